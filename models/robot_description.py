@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from models.hand import fingertip_geometry
 from models.params import ARM, ARM_BODIES, CAMERA_BODY, HAND, HAND_BODY, LIMITS, RigidBody
 
 ARM_JOINTS: tuple[str, ...] = tuple(f"iiwa_joint_{i}" for i in range(1, 8))
@@ -144,21 +145,15 @@ def _segment_cylinder(d: tuple[float, float, float], radius: float) -> Cylinder:
 def fingertip_outline_yz(n_arc: int = 9) -> list[tuple[float, float]]:
     """Outline (y, z) [m] of the distal link of finger 1 in its joint frame (Fig. 2.3).
 
-    The grasp surface is the arc of radius r_T2 about C1 = (-s_C sin theta,
-    s_C cos theta) (2.23b) from height h_T1 up to its top end T1 = (s_T sin eta,
-    s_T cos eta) = (b_T2, h_T4); the back of the finger is a flat face at y = -b_M.
-    +y points at the opposing finger when the finger is straight.
+    The grasp surface is the arc of ``models.hand.fingertip_geometry`` (radius r_T2
+    about C1, from height h_T1 up to its top end T1 (2.39)); the back of the finger is
+    a flat face at y = -b_M. +y points at the opposing finger when the finger is
+    straight.
     """
-    c_y = -HAND.s_C * np.sin(HAND.theta)
-    c_z = HAND.s_C * np.cos(HAND.theta)
-    t_y = HAND.s_T * np.sin(HAND.eta)
-    t_z = HAND.s_T * np.cos(HAND.eta)
-    angle_top = np.arctan2(t_z - c_z, t_y - c_y)
-    angle_bottom = np.arcsin((HAND.h_T1 - c_z) / HAND.r_T2)
-    angles = np.linspace(angle_bottom, angle_top, n_arc)
-    arc = [(c_y + HAND.r_T2 * np.cos(a), c_z + HAND.r_T2 * np.sin(a)) for a in angles]
-    back = [(-HAND.b_M, t_z), (-HAND.b_M, 0.0), (FINGER_THICKNESS / 2, 0.0)]
-    return [(float(y), float(z)) for y, z in arc + back]
+    arc = fingertip_geometry().arc_points(n_arc)[:, 1:]
+    top_z = float(arc[-1, 1])
+    back = [(-HAND.b_M, top_z), (-HAND.b_M, 0.0), (FINGER_THICKNESS / 2, 0.0)]
+    return [(float(y), float(z)) for y, z in arc] + back
 
 
 def _fingertip_mesh(name: str, mirror_y: bool) -> ConvexMesh:

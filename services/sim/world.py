@@ -1,0 +1,249 @@
+"""The PyBullet world: iiwa + SDH2 + camera, the support and the grasp object.
+
+A thin, synchronous wrapper over one PyBullet client (``p.DIRECT``): it builds the
+scene, applies arm torques and finger motor velocities, steps the physics (1 ms), and
+reads back joint states, the object pose, finger-object contacts and camera images.
+No bus, no clock policy: ``services.sim.core`` owns those.
+
+Physics choices: arm joints are in torque mode (PyBullet's default velocity motors are
+switched off with zero force), link damping is zero so the sim's rigid-body dynamics
+equal the model's (``models.robot``), URDF joint limits are enforced by PyBullet's
+joint-limit constraints. Fingers are velocity motors with bounded torque (the SDH2
+emulation), parked joints are position motors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as pb
+from scipy.spatial.transform import Rotation
+
+from models import grasp_object as obj
+from models.camera import opengl_projection_matrix, pybullet_view_matrix
+from models.params import GRAVITY, CameraIntrinsics
+from models.robot_description import ARM_JOINTS, FINGER_JOINTS
+from models.urdf import urdf_path
+from services.sim.object_assets import write_assets
+from services.sim.sdh2 import ACTIVE_JOINTS, MAX_TORQUE, PARKED_POSITIONS
+
+TIME_STEP = 1e-3  # [s] physics step
+SUPPORT_HALF_EXTENTS = (0.15, 0.01, 0.15)  # [m] in the object frame (x_o, y_o, z_o)
+CAMERA_NEAR, CAMERA_FAR = 0.02, 5.0  # [m] clipping distances of the renderer
+FINGERTIP_LINKS = ("sdh2_finger_1_distal_link", "sdh2_finger_3_distal_link")
+
+
+def _pose_to_matrix(position, quat_xyzw) -> np.ndarray:
+    H = np.eye(4)
+    H[:3, :3] = Rotation.from_quat(quat_xyzw).as_matrix()
+    H[:3, 3] = position
+    return H
+
+
+def _matrix_to_pose(H: np.ndarray) -> tuple[list[float], list[float]]:
+    return list(map(float, H[:3, 3])), list(map(float, Rotation.from_matrix(H[:3, :3]).as_quat()))
+
+
+@dataclass(frozen=True)
+class Contact:
+    """One finger-object contact point."""
+
+    link: str
+    normal_force: float  # [N]
+    position: tuple[float, float, float]  # [m] on the object, base frame
+
+
+class World:
+    """One PyBullet scene (DIRECT mode) with the robot, the support and the object."""
+
+    def __init__(self) -> None:
+        self.client = pb.connect(pb.DIRECT)
+        c = self.client
+        pb.setTimeStep(TIME_STEP, physicsClientId=c)
+        pb.setGravity(*GRAVITY, physicsClientId=c)
+        pb.setPhysicsEngineParameter(numSolverIterations=100, physicsClientId=c)
+        self.robot = pb.loadURDF(str(urdf_path()), useFixedBase=True,
+                                 flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+        joint_index: dict[str, int] = {}
+        self.link_index: dict[str, int] = {}
+        for j in range(pb.getNumJoints(self.robot, physicsClientId=c)):
+            info = pb.getJointInfo(self.robot, j, physicsClientId=c)
+            joint_index[info[1].decode()] = j
+            self.link_index[info[12].decode()] = j
+        self.arm_joints = [joint_index[n] for n in ARM_JOINTS]
+        self.finger_joints = [(joint_index[n], k) for n, k in FINGER_JOINTS]
+        # model coordinate q_h[k] is read from the first URDF joint that carries it
+        self.finger_read = [next(j for j, kk in self.finger_joints if kk == k) for k in range(7)]
+        for link in range(-1, pb.getNumJoints(self.robot, physicsClientId=c)):
+            pb.changeDynamics(self.robot, link, linearDamping=0.0, angularDamping=0.0,
+                              physicsClientId=c)
+        for name in FINGERTIP_LINKS:
+            pb.changeDynamics(self.robot, self.link_index[name], lateralFriction=obj.FRICTION,
+                              physicsClientId=c)
+        pb.setJointMotorControlArray(self.robot, self.arm_joints, pb.VELOCITY_CONTROL,
+                                     forces=[0.0] * 7, physicsClientId=c)
+        self.camera_link = self.link_index["camera"]
+        self._build_object()
+        self.applied_torque = np.zeros(7)
+
+    # ---------------------------------------------------------------- building
+    def _build_object(self) -> None:
+        c = self.client
+        mesh, texture = write_assets()
+        shapes = [pb.GEOM_BOX] * len(obj.BOX_PARTS)
+        col = pb.createCollisionShapeArray(
+            shapes, halfExtents=[list(p.half_extents) for p in obj.BOX_PARTS],
+            collisionFramePositions=[list(p.centre) for p in obj.BOX_PARTS],
+            physicsClientId=c)
+        vis = pb.createVisualShape(pb.GEOM_MESH, fileName=str(mesh), physicsClientId=c)
+        com = obj.centre_of_mass()
+        # PyBullet's base pose is the pose of the inertial frame (the COM), not of the
+        # object frame o; keep the offset to convert in both directions.
+        self._object_com = com
+        self.object = pb.createMultiBody(
+            baseMass=obj.mass(), baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
+            basePosition=[0, 0, -1], baseInertialFramePosition=list(com), physicsClientId=c)
+        pb.changeDynamics(self.object, -1, lateralFriction=obj.FRICTION,
+                          localInertiaDiagonal=list(np.diag(obj.inertia_at_com())),
+                          physicsClientId=c)
+        self._texture = pb.loadTexture(str(texture), physicsClientId=c)
+        pb.changeVisualShape(self.object, -1, textureUniqueId=self._texture,
+                             rgbaColor=[1, 1, 1, 1], physicsClientId=c)
+        sup_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=SUPPORT_HALF_EXTENTS,
+                                          physicsClientId=c)
+        sup_vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=SUPPORT_HALF_EXTENTS,
+                                       rgbaColor=[0.35, 0.3, 0.25, 1], physicsClientId=c)
+        self.support = pb.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=sup_col,
+                                          baseVisualShapeIndex=sup_vis,
+                                          basePosition=[0, 0, -2], physicsClientId=c)
+        pb.changeDynamics(self.support, -1, lateralFriction=0.6, physicsClientId=c)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, q: np.ndarray, q_h: np.ndarray,
+              transform_object_to_base: np.ndarray) -> None:
+        """Place the arm at q [rad] (at rest), fingers at q_h, object and support."""
+        c = self.client
+        for j, qj in zip(self.arm_joints, q, strict=True):
+            pb.resetJointState(self.robot, j, float(qj), 0.0, physicsClientId=c)
+        for j, k in self.finger_joints:
+            pb.resetJointState(self.robot, j, float(q_h[k]), 0.0, physicsClientId=c)
+        self.set_finger_velocity(np.zeros(7))
+        inertial = transform_object_to_base.copy()
+        inertial[:3, 3] = transform_object_to_base[:3, :3] @ self._object_com + inertial[:3, 3]
+        pos, quat = _matrix_to_pose(inertial)
+        pb.resetBasePositionAndOrientation(self.object, pos, quat, physicsClientId=c)
+        pb.resetBaseVelocity(self.object, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+        support = transform_object_to_base.copy()
+        support[:3, 3] = transform_object_to_base[:3, :3] @ np.array(
+            [0.0, -SUPPORT_HALF_EXTENTS[1], 0.0]) + transform_object_to_base[:3, 3]
+        spos, squat = _matrix_to_pose(support)
+        pb.resetBasePositionAndOrientation(self.support, spos, squat, physicsClientId=c)
+        self.applied_torque = np.zeros(7)
+
+    def arm_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q [rad], qd [rad/s]) of the 7 arm joints."""
+        states = pb.getJointStates(self.robot, self.arm_joints, physicsClientId=self.client)
+        return (np.array([s[0] for s in states]), np.array([s[1] for s in states]))
+
+    def finger_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q_h [rad], qd_h [rad/s]) in the model's 7 finger coordinates."""
+        states = pb.getJointStates(self.robot, self.finger_read, physicsClientId=self.client)
+        return (np.array([s[0] for s in states]), np.array([s[1] for s in states]))
+
+    def link_pose(self, link: str) -> np.ndarray:
+        """H_0^link of a URDF link frame."""
+        s = pb.getLinkState(self.robot, self.link_index[link], computeForwardKinematics=True,
+                            physicsClientId=self.client)
+        return _pose_to_matrix(s[4], s[5])
+
+    def transform_camera_to_base(self) -> np.ndarray:
+        """H_0^c, OpenCV camera axes (the URDF camera link is frame c of Table A.1)."""
+        return self.link_pose("camera")
+
+    def transform_object_to_base(self) -> np.ndarray:
+        """H_0^o of the object."""
+        pos, quat = pb.getBasePositionAndOrientation(self.object, physicsClientId=self.client)
+        H = _pose_to_matrix(pos, quat)
+        H[:3, 3] -= H[:3, :3] @ self._object_com
+        return H
+
+    def object_velocity(self) -> tuple[np.ndarray, np.ndarray]:
+        """(linear [m/s], angular [rad/s]) velocity of the object in the base frame."""
+        lin, ang = pb.getBaseVelocity(self.object, physicsClientId=self.client)
+        return np.array(lin), np.array(ang)
+
+    def finger_contacts(self) -> list[Contact]:
+        """Contacts between any hand link and the object."""
+        out = []
+        names = {v: k for k, v in self.link_index.items()}
+        for cp in pb.getContactPoints(self.robot, self.object, physicsClientId=self.client):
+            out.append(Contact(link=names.get(cp[3], str(cp[3])), normal_force=float(cp[9]),
+                               position=tuple(float(x) for x in cp[6])))
+        return out
+
+    def object_on_support(self) -> bool:
+        """True if the object touches the support."""
+        return bool(pb.getContactPoints(self.object, self.support, physicsClientId=self.client))
+
+    # ---------------------------------------------------------------- actuation
+    def set_arm_torque(self, tau: np.ndarray) -> None:
+        """Joint torques [N m] for the next step (torque mode)."""
+        self.applied_torque = np.asarray(tau, dtype=float).copy()
+        pb.setJointMotorControlArray(self.robot, self.arm_joints, pb.TORQUE_CONTROL,
+                                     forces=list(map(float, tau)), physicsClientId=self.client)
+
+    def set_finger_velocity(self, qd_h: np.ndarray) -> None:
+        """Drive active finger joints at qd_h [rad/s] (bounded torque), hold parked ones."""
+        c = self.client
+        for j, k in self.finger_joints:
+            if k in ACTIVE_JOINTS:
+                pb.setJointMotorControl2(self.robot, j, pb.VELOCITY_CONTROL,
+                                         targetVelocity=float(qd_h[k]),
+                                         force=float(MAX_TORQUE[k]), physicsClientId=c)
+            else:
+                pb.setJointMotorControl2(self.robot, j, pb.POSITION_CONTROL,
+                                         targetPosition=float(PARKED_POSITIONS[k]),
+                                         force=float(MAX_TORQUE[k]) * 5, physicsClientId=c)
+
+    def gravity_torque(self, q: np.ndarray) -> np.ndarray:
+        """g(q) of the sim's own model [N m] (fingers at their current angles)."""
+        q_h, _ = self.finger_state()
+        n = pb.getNumJoints(self.robot, physicsClientId=self.client)
+        movable = [j for j in range(n)
+                   if pb.getJointInfo(self.robot, j, physicsClientId=self.client)[2]
+                   != pb.JOINT_FIXED]
+        pos = []
+        for j in movable:
+            if j in self.arm_joints:
+                pos.append(float(q[self.arm_joints.index(j)]))
+            else:
+                k = dict(self.finger_joints)[j]
+                pos.append(float(q_h[k]))
+        zeros = [0.0] * len(pos)
+        tau = pb.calculateInverseDynamics(self.robot, pos, zeros, zeros,
+                                          physicsClientId=self.client)
+        return np.array([tau[movable.index(j)] for j in self.arm_joints])
+
+    def step(self) -> None:
+        """One physics step of TIME_STEP."""
+        pb.stepSimulation(physicsClientId=self.client)
+
+    # ---------------------------------------------------------------- camera
+    def render(self, intrinsics: CameraIntrinsics) -> np.ndarray:
+        """BGR image (H, W, 3) uint8 from the eye-in-hand camera, OpenCV convention."""
+        view = pybullet_view_matrix(self.transform_camera_to_base())
+        proj = opengl_projection_matrix(intrinsics, CAMERA_NEAR, CAMERA_FAR)
+        _, _, rgba, _, _ = pb.getCameraImage(
+            intrinsics.width, intrinsics.height, viewMatrix=view, projectionMatrix=proj,
+            renderer=pb.ER_TINY_RENDERER, flags=pb.ER_NO_SEGMENTATION_MASK, shadow=0,
+            lightDirection=[0.3, 0.2, 1.0], lightAmbientCoeff=0.6, lightDiffuseCoeff=0.4,
+            lightSpecularCoeff=0.0, physicsClientId=self.client)
+        img = np.asarray(rgba, dtype=np.uint8).reshape(intrinsics.height, intrinsics.width, 4)
+        return np.ascontiguousarray(img[:, :, 2::-1])
+
+    def close(self) -> None:
+        """Disconnect the PyBullet client."""
+        if self.client is not None:
+            pb.disconnect(physicsClientId=self.client)
+            self.client = None
