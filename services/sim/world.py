@@ -21,16 +21,15 @@ import pybullet as pb
 from scipy.spatial.transform import Rotation
 
 from models import grasp_object as obj
-from models.camera import opengl_projection_matrix, pybullet_view_matrix
 from models.params import GRAVITY, CameraIntrinsics
 from models.robot_description import ARM_JOINTS, FINGER_JOINTS
 from models.urdf import urdf_path
+from services.sim.camera import render_bgr
 from services.sim.object_assets import write_assets
 from services.sim.sdh2 import ACTIVE_JOINTS, MAX_TORQUE, PARKED_POSITIONS
 
 TIME_STEP = 1e-3  # [s] physics step
 SUPPORT_HALF_EXTENTS = (0.15, 0.01, 0.15)  # [m] in the object frame (x_o, y_o, z_o)
-CAMERA_NEAR, CAMERA_FAR = 0.02, 5.0  # [m] clipping distances of the renderer
 FINGERTIP_LINKS = ("sdh2_finger_1_distal_link", "sdh2_finger_3_distal_link")
 
 
@@ -232,15 +231,7 @@ class World:
     # ---------------------------------------------------------------- camera
     def render(self, intrinsics: CameraIntrinsics) -> np.ndarray:
         """BGR image (H, W, 3) uint8 from the eye-in-hand camera, OpenCV convention."""
-        view = pybullet_view_matrix(self.transform_camera_to_base())
-        proj = opengl_projection_matrix(intrinsics, CAMERA_NEAR, CAMERA_FAR)
-        _, _, rgba, _, _ = pb.getCameraImage(
-            intrinsics.width, intrinsics.height, viewMatrix=view, projectionMatrix=proj,
-            renderer=pb.ER_TINY_RENDERER, flags=pb.ER_NO_SEGMENTATION_MASK, shadow=0,
-            lightDirection=[0.3, 0.2, 1.0], lightAmbientCoeff=0.6, lightDiffuseCoeff=0.4,
-            lightSpecularCoeff=0.0, physicsClientId=self.client)
-        img = np.asarray(rgba, dtype=np.uint8).reshape(intrinsics.height, intrinsics.width, 4)
-        return np.ascontiguousarray(img[:, :, 2::-1])
+        return render_bgr(self.client, self.transform_camera_to_base(), intrinsics)
 
     def close(self) -> None:
         """Disconnect the PyBullet client."""
