@@ -1,0 +1,216 @@
+"""The simulation core: one robot cell, stepped one millisecond at a time.
+
+Pure of any bus: ``SimCore`` owns the PyBullet ``World``, the SDH2 emulation, the
+optional flexible joints, the command validation and the torque watchdog. The node
+(``services.sim.node``) feeds it commands from Zenoh and publishes what it returns.
+
+Watchdog (architecture "Failure is a state"): when no valid torque command arrived for
+longer than ``watchdog_timeout`` [s, sim time], the arm is held where it is by a PD law
+on top of the sim's own gravity torque, and ``holding`` is reported; the next valid
+command resumes torque mode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from models import grasp_object
+from models.params import HAND, LIMITS, SCENARIO, CameraIntrinsics
+from services.sim.sdh2 import SDH2Error, SDH2VelocityController
+from services.sim.world import TIME_STEP, Contact, World
+
+# Rated joint torques of the iiwa 14 [N m]: Table A.8 lists 0.4 times these. A command
+# beyond the rated torque is a bad command (rejected); within it, it is applied.
+TAU_RATED = np.asarray(LIMITS.tau_max) / 0.4
+HOLD_KP = np.array([800.0, 800.0, 600.0, 600.0, 300.0, 200.0, 100.0])  # [N m/rad]
+HOLD_KD = np.array([60.0, 60.0, 40.0, 40.0, 20.0, 12.0, 6.0])  # [N m s/rad]
+
+
+class SimError(Exception):
+    """Base error of the simulation service."""
+
+
+class CommandError(SimError):
+    """A command that is rejected (wrong length, NaN, beyond the rated limits)."""
+
+
+@dataclass
+class SimConfig:
+    """Settings of one simulated cell."""
+
+    watchdog_timeout: float = 0.05  # [s] sim time without torque command before holding
+    flexible_joints: bool = False  # motor-side dynamics (2.15)-(2.17)
+    camera_scale: float = 1.0  # image size relative to 1024 x 1024 (intrinsics scaled)
+
+    def intrinsics(self) -> CameraIntrinsics:
+        from models.params import CAMERA
+
+        return CAMERA if self.camera_scale == 1.0 else CAMERA.scaled(self.camera_scale)
+
+
+@dataclass
+class ArmState:
+    """What the joint-state topic carries, as arrays."""
+
+    q: np.ndarray  # [rad]
+    qd: np.ndarray  # [rad/s]
+    tau_measured: np.ndarray  # [N m]
+    q_h: np.ndarray  # [rad]
+    qd_h: np.ndarray  # [rad/s]
+
+
+@dataclass
+class Truth:
+    """Ground truth for evaluation only."""
+
+    transform_object_to_base: np.ndarray
+    transform_camera_to_base: np.ndarray
+    contacts: list[Contact]
+    object_on_support: bool
+
+
+def validate_torque(tau: np.ndarray | list[float]) -> np.ndarray:
+    """7 finite torques within the rated limits, or ``CommandError``."""
+    t = np.asarray(tau, dtype=float)
+    if t.shape != (7,):
+        raise CommandError(f"torque command needs 7 values, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise CommandError(f"torque command is not finite: {t}")
+    over = np.abs(t) > TAU_RATED
+    if np.any(over):
+        raise CommandError(
+            f"torque beyond rated limits at joints {np.flatnonzero(over) + 1}: {t[over]}")
+    return t
+
+
+def start_configuration(name: str) -> np.ndarray:
+    """q0 of (6.1a) ('a') or (6.1b) ('b') [rad]."""
+    if name == "a":
+        return np.asarray(SCENARIO.q0_a, dtype=float)
+    if name == "b":
+        return np.asarray(SCENARIO.q0_b, dtype=float)
+    raise SimError(f"unknown start state {name!r}; valid: 'a', 'b'")
+
+
+@dataclass
+class SimCore:
+    """One cell: physics, hand emulation, watchdog, counters."""
+
+    config: SimConfig = field(default_factory=SimConfig)
+
+    def __post_init__(self) -> None:
+        self.world = World()
+        self.hand = SDH2VelocityController()
+        self.flex = None
+        if self.config.flexible_joints:
+            from services.sim.flexible import FlexibleJoints
+
+            self.flex = FlexibleJoints()
+        self.counters: dict[str, int] = {
+            "steps": 0, "torque_accepted": 0, "torque_rejected": 0, "torque_stale": 0,
+            "finger_accepted": 0, "finger_rejected": 0, "watchdog_holds": 0, "resets": 0,
+        }
+        self.step_index = 0
+        self.reset(start_configuration("a"), grasp_object.random_object_pose(0))
+
+    # ---------------------------------------------------------------- episodes
+    @property
+    def time(self) -> float:
+        """Sim time [s] of the current step."""
+        return self.step_index * TIME_STEP
+
+    def reset(self, q0: np.ndarray, transform_object_to_base: np.ndarray) -> None:
+        """Start an episode: arm at rest at q0 [rad], fingers at q_h,0, object placed."""
+        q0 = np.asarray(q0, dtype=float)
+        if q0.shape != (7,) or not np.all(np.isfinite(q0)):
+            raise SimError(f"q0 must be 7 finite angles, got {q0}")
+        if np.any(np.abs(q0) > np.asarray(LIMITS.q_max)):
+            raise SimError(f"q0 outside the joint limits: {np.rad2deg(q0)} deg")
+        self.world.reset(q0, np.asarray(HAND.q_h0), np.asarray(transform_object_to_base))
+        self.hand.reset()
+        if self.flex is not None:
+            self.flex.reset(q0)
+        self.step_index = 0
+        self.tau_command = np.zeros(7)
+        self.last_command_time = 0.0
+        self.holding = False
+        self.q_hold = q0.copy()
+        self.tau_measured = np.zeros(7)
+        self.counters["resets"] += 1
+
+    # ---------------------------------------------------------------- commands
+    def command_torque(self, tau: np.ndarray | list[float], step: int | None = None) -> None:
+        """Take the controller's torque [N m] for ``step`` (default: the current one)."""
+        if step is not None and step < self.step_index:
+            self.counters["torque_stale"] += 1
+            raise CommandError(f"stale torque command for step {step} at step {self.step_index}")
+        try:
+            t = validate_torque(tau)
+        except CommandError:
+            self.counters["torque_rejected"] += 1
+            raise
+        self.tau_command = t
+        self.last_command_time = self.time
+        self.counters["torque_accepted"] += 1
+        self.holding = False
+
+    def command_fingers(self, qd_h: np.ndarray | list[float]) -> None:
+        """Take a finger velocity set-point [rad/s] (SDH2 mode 2, Sec. 5.2)."""
+        try:
+            self.hand.command(qd_h)
+        except SDH2Error as exc:
+            self.counters["finger_rejected"] += 1
+            raise CommandError(str(exc)) from exc
+        self.counters["finger_accepted"] += 1
+
+    # ------------------------------------------------------------------- step
+    def _watchdog_torque(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray | None:
+        """Hold torque when the commands went stale, else None."""
+        stale = self.time - self.last_command_time > self.config.watchdog_timeout + 1e-9
+        if not stale:
+            return None
+        if not self.holding:
+            self.holding = True
+            self.q_hold = q.copy()
+            self.counters["watchdog_holds"] += 1
+        tau = self.world.gravity_torque(q) + HOLD_KP * (self.q_hold - q) - HOLD_KD * qd
+        return np.clip(tau, -TAU_RATED, TAU_RATED)
+
+    def step(self) -> None:
+        """Advance the cell by one physics step of 1 ms."""
+        q, qd = self.world.arm_state()
+        hold = self._watchdog_torque(q, qd)
+        tau_d = self.tau_command if hold is None else hold
+        tau_joint = tau_d if self.flex is None else self.flex.step(q, qd, tau_d, TIME_STEP)
+        self.world.set_arm_torque(tau_joint)
+        self.tau_measured = np.asarray(tau_joint, dtype=float).copy()
+        self.world.set_finger_velocity(self.hand.step(TIME_STEP))
+        self.world.step()
+        self.step_index += 1
+        self.counters["steps"] += 1
+
+    # ------------------------------------------------------------------ output
+    def arm_state(self) -> ArmState:
+        """Joint state of arm and hand at the current step."""
+        q, qd = self.world.arm_state()
+        q_h, qd_h = self.world.finger_state()
+        return ArmState(q=q, qd=qd, tau_measured=self.tau_measured.copy(), q_h=q_h, qd_h=qd_h)
+
+    def render(self) -> np.ndarray:
+        """Camera image (BGR) at the current step."""
+        return self.world.render(self.config.intrinsics())
+
+    def truth(self) -> Truth:
+        """Object pose, camera pose, contacts: for evaluation, never for the loop."""
+        return Truth(
+            transform_object_to_base=self.world.transform_object_to_base(),
+            transform_camera_to_base=self.world.transform_camera_to_base(),
+            contacts=self.world.finger_contacts(),
+            object_on_support=self.world.object_on_support(),
+        )
+
+    def close(self) -> None:
+        """Release the physics client."""
+        self.world.close()

@@ -1,0 +1,228 @@
+"""The simulation node: ``SimCore`` on the Zenoh bus, in lockstep or real time.
+
+Every step k (sim time t_k = k * 1 ms) the node publishes the joint state stamped t_k,
+then (``lockstep``) waits until the controller's torque command for step k has arrived
+or a wall-clock deadline has passed (a miss: the last command is held), or
+(``realtime``) sleeps until the wall clock reaches t_k and takes the newest command.
+The controller learns k from the stamp: k = round(stamp / 1 ms).
+
+Images are rendered at the camera rate (sim time) and stamped with the exposure time;
+the clock and the truth go out at their own rates. Resets arrive through a queryable
+and are carried out by the loop thread between two steps (PyBullet is single-threaded).
+All PyBullet work happens on the loop thread; Zenoh callbacks only hand data over.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.bus import Bus
+from common.convert import matrix_from_pose, pose_from_matrix
+from models import grasp_object
+from schemas import topics
+from schemas.envelope import Envelope
+from schemas.image import CameraImage
+from schemas.perception import Contact, GroundTruth
+from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
+from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
+from services.sim.core import CommandError, SimCore, SimError, start_configuration
+from services.sim.world import TIME_STEP
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class NodeConfig:
+    """Timing of the node."""
+
+    mode: str = "lockstep"  # "lockstep" | "realtime"
+    lockstep_deadline: float = 0.05  # [s wall] wait for the step's torque, then miss
+    camera_rate: float = 10.0  # [Hz sim time]; 0 disables the camera
+    truth_rate: float = 100.0  # [Hz sim time]
+    clock_rate: float = 100.0  # [Hz sim time]
+    status_period: float = 0.5  # [s wall]
+    realtime_max_lag_steps: int = 50  # realtime: oldest command step still accepted
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("lockstep", "realtime"):
+            raise SimError(f"mode must be 'lockstep' or 'realtime', got {self.mode!r}")
+
+
+def _every(rate: float) -> int:
+    """Steps between two publications at ``rate`` [Hz] (0: never)."""
+    return 0 if rate <= 0 else max(1, int(round(1.0 / (rate * TIME_STEP))))
+
+
+class SimNode:
+    """Publishes the cell's state, takes commands and resets, runs the clock."""
+
+    def __init__(self, bus: Bus, core: SimCore, config: NodeConfig | None = None) -> None:
+        self.bus = bus
+        self.core = core
+        self.config = config or NodeConfig()
+        self._pub_state = bus.publisher(topics.JOINT_STATE)
+        self._pub_image = bus.publisher(topics.IMAGE)
+        self._pub_clock = bus.publisher(topics.CLOCK)
+        self._pub_truth = bus.publisher(topics.TRUTH)
+        self._pub_status = bus.publisher(topics.STATUS.resolve(service="sim"))
+        self._cond = threading.Condition()
+        self._torque: JointTorqueCommand | None = None  # newest, guarded by _cond
+        self._finger: FingerVelocityCommand | None = None
+        self._resets: queue.Queue[tuple[EpisodeResetRequest, queue.Queue]] = queue.Queue()
+        self.counters = {"deadline_misses": 0, "images": 0, "realtime_overruns": 0}
+        bus.subscribe(topics.TORQUE, self._on_torque)
+        bus.subscribe(topics.FINGER_VELOCITY, self._on_finger)
+        bus.queryable(topics.RESET, self._on_reset)
+        self._stop = threading.Event()
+        self._cam_every = _every(self.config.camera_rate)
+        self._truth_every = _every(self.config.truth_rate)
+        self._clock_every = _every(self.config.clock_rate)
+        self._last_status = 0.0
+
+    # ------------------------------------------------------------ callbacks
+    def _on_torque(self, _env: Envelope, msg: JointTorqueCommand) -> None:
+        with self._cond:
+            if self._torque is None or msg.step >= self._torque.step:
+                self._torque = msg
+            self._cond.notify_all()
+
+    def _on_finger(self, _env: Envelope, msg: FingerVelocityCommand) -> None:
+        with self._cond:
+            self._finger = msg
+
+    def _on_reset(self, _env: Envelope, req: EpisodeResetRequest) -> EpisodeResetReply:
+        answer: queue.Queue[EpisodeResetReply] = queue.Queue(maxsize=1)
+        self._resets.put((req, answer))
+        try:
+            return answer.get(timeout=topics.RESET.timeout_s - 1.0)
+        except queue.Empty:
+            return EpisodeResetReply(ok=False, message="sim loop did not take the reset")
+
+    # ------------------------------------------------------------ loop parts
+    def _do_resets(self) -> None:
+        while True:
+            try:
+                req, answer = self._resets.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                q0 = (start_configuration(req.start_state) if req.start_state is not None
+                      else np.asarray(req.q0, dtype=float))
+                if req.pose_obj_in_base is not None:
+                    H = matrix_from_pose(req.pose_obj_in_base)
+                else:
+                    H = grasp_object.random_object_pose(req.seed or 0)
+                self.core.reset(q0, H)
+                with self._cond:
+                    self._torque = None
+                    self._finger = None
+                reply = EpisodeResetReply(ok=True, message="new episode")
+            except SimError as exc:
+                reply = EpisodeResetReply(ok=False, message=str(exc))
+            answer.put(reply)
+
+    def _publish_outputs(self) -> None:
+        core, k, t = self.core, self.core.step_index, self.core.time
+        s = core.arm_state()
+        self._pub_state.put(JointState(q=s.q, qd=s.qd, tau_measured=s.tau_measured,
+                                       q_h=s.q_h, qd_h=s.qd_h), stamp=t)
+        if self._clock_every and k % self._clock_every == 0:
+            self._pub_clock.put(Clock(t=t, step=k, mode=self.config.mode), stamp=t)
+        if self._cam_every and k % self._cam_every == 0:
+            intr = core.config.intrinsics()
+            img = CameraImage.from_array(core.render(), encoding="bgr8", exposure_stamp=t,
+                                         fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy)
+            self._pub_image.put(img, stamp=t)
+            self.counters["images"] += 1
+        if self._truth_every and k % self._truth_every == 0:
+            tr = core.truth()
+            self._pub_truth.put(GroundTruth(
+                pose_obj_in_base=pose_from_matrix(tr.transform_object_to_base),
+                pose_cam_in_base=pose_from_matrix(tr.transform_camera_to_base),
+                contacts=[Contact(link=c.link, body="object", normal_force=max(0.0, c.normal_force),
+                                  position=list(c.position)) for c in tr.contacts],
+            ), stamp=t)
+
+    def _take_commands(self, wall_target: float) -> None:
+        """Hand the newest commands to the core; in lockstep wait for step k's torque."""
+        core, k = self.core, self.core.step_index
+        lockstep = self.config.mode == "lockstep"
+        deadline = time.monotonic() + self.config.lockstep_deadline
+        with self._cond:
+            if lockstep:
+                while (self._torque is None or self._torque.step < k) and not self._stop.is_set():
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        self.counters["deadline_misses"] += 1
+                        break
+                    self._cond.wait(left)
+            torque, self._torque = self._torque, None
+            finger, self._finger = self._finger, None
+        if torque is not None:
+            # lockstep: the command must be for step k; realtime: the newest one that is
+            # not older than the allowed lag counts for the current step.
+            step = torque.step
+            if not lockstep and step >= k - self.config.realtime_max_lag_steps:
+                step = None
+            try:
+                core.command_torque(torque.tau, step)
+            except CommandError as exc:
+                log.debug("torque rejected: %s", exc)
+        if finger is not None:
+            try:
+                core.command_fingers(finger.qd_h)
+            except CommandError as exc:
+                log.debug("finger command rejected: %s", exc)
+        if not lockstep:
+            lag = time.monotonic() - wall_target
+            if lag > TIME_STEP:
+                self.counters["realtime_overruns"] += 1
+            else:
+                time.sleep(max(0.0, -lag))
+
+    def _publish_status(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last_status < self.config.status_period:
+            return
+        self._last_status = now
+        counters = {**self.core.counters, **self.counters}
+        state = "degraded" if self.core.holding else "ok"
+        msg = "holding: no torque commands" if self.core.holding else ""
+        self._pub_status.put(Status(service="sim", state=state, message=msg, counters=counters),
+                             stamp=self.core.time)
+
+    # ------------------------------------------------------------------ run
+    def step_once(self, wall_target: float | None = None) -> None:
+        """One cycle: resets, outputs of step k, commands for step k, physics step."""
+        self._do_resets()
+        self._publish_outputs()
+        self._take_commands(time.monotonic() if wall_target is None else wall_target)
+        self.core.step()
+        self._publish_status()
+
+    def run(self, max_steps: int | None = None) -> None:
+        """Loop until ``stop()`` or ``max_steps`` steps."""
+        start_wall = time.monotonic()
+        start_step = self.core.step_index
+        resets = self.core.counters["resets"]
+        n = 0
+        while not self._stop.is_set() and (max_steps is None or n < max_steps):
+            target = start_wall + (self.core.step_index - start_step) * TIME_STEP
+            self.step_once(target)
+            n += 1
+            if self.core.counters["resets"] != resets:  # a new episode: re-anchor the clock
+                resets = self.core.counters["resets"]
+                start_wall, start_step = time.monotonic(), self.core.step_index
+        self._publish_status(force=True)
+
+    def stop(self) -> None:
+        """Ask the loop to end after the current step."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()

@@ -1,0 +1,134 @@
+"""The simulation node over real Zenoh on loopback, with a mocked controller peer."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common.bus import Bus, BusConfig
+from models.params import SCENARIO
+from models.robot import Robot
+from schemas import topics
+from schemas.robot import JointTorqueCommand
+from schemas.system import EpisodeResetRequest
+from services.sim.core import SimConfig, SimCore
+from services.sim.node import NodeConfig, SimNode
+from services.sim.world import TIME_STEP
+
+
+class MockController:
+    """Answers every joint state with the model's gravity torque for that step."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.robot = Robot()
+        self.pub = bus.publisher(topics.TORQUE)
+        self.enabled = threading.Event()
+        self.enabled.set()
+        self.states = 0
+        self.images = []
+        self.statuses = []
+        bus.subscribe(topics.JOINT_STATE, self._on_state)
+        bus.subscribe(topics.IMAGE, lambda env, img: self.images.append((env, img)))
+        bus.subscribe(topics.STATUS, lambda env, st: self.statuses.append(st))
+
+    def _on_state(self, env, msg) -> None:
+        self.states += 1
+        if not self.enabled.is_set():
+            return
+        step = int(round(env.stamp / TIME_STEP))
+        tau = self.robot.gravity(np.asarray(msg.q))
+        self.pub.put(JointTorqueCommand(tau=tau, step=step), stamp=env.stamp)
+
+
+@pytest.fixture
+def stack(free_port: int, namespace: str):
+    sim_bus = Bus(BusConfig.loopback(namespace, "sim", listen_port=free_port))
+    ctl_bus = Bus(BusConfig.loopback(namespace, "controller", connect_ports=(free_port,)))
+    core = SimCore(SimConfig(camera_scale=0.25))
+    node = SimNode(sim_bus, core, NodeConfig(lockstep_deadline=0.02, camera_rate=20.0))
+    ctl = MockController(ctl_bus)
+    assert node._pub_state.wait_for_subscribers(5.0)
+    assert ctl.pub.wait_for_subscribers(5.0)
+    time.sleep(0.2)
+    yield node, core, ctl, ctl_bus, sim_bus
+    node.stop()
+    ctl_bus.close()
+    sim_bus.close()
+    core.close()
+
+
+def _run(node: SimNode, steps: int) -> None:
+    node.run(max_steps=steps)
+
+
+def test_lockstep_with_mock_controller(stack) -> None:
+    """Every step waits for its torque: no misses, the arm holds still, images arrive."""
+    node, core, ctl, _, _ = stack
+    q0 = core.arm_state().q.copy()
+    _run(node, 600)
+    assert node.counters["deadline_misses"] == 0
+    assert core.counters["torque_accepted"] == 600
+    assert np.abs(core.arm_state().q - q0).max() < 1e-3
+    time.sleep(0.2)
+    assert len(ctl.images) == 600 // 50
+    env, img = ctl.images[1]
+    assert img.pixels.shape == (256, 256, 3)
+    assert env.stamp == pytest.approx(0.05)
+    assert img.header.exposure_stamp == pytest.approx(0.05)
+
+
+def test_watchdog_through_the_node(stack) -> None:
+    """The controller goes silent: misses are counted, the sim holds and says so."""
+    node, core, ctl, _, _ = stack
+    _run(node, 50)
+    ctl.enabled.clear()
+    node.config.lockstep_deadline = 0.002
+    node.config.status_period = 0.0
+    _run(node, 100)
+    assert node.counters["deadline_misses"] >= 90
+    assert core.holding
+    time.sleep(0.3)
+    assert any(s.state == "degraded" and "holding" in s.message for s in ctl.statuses)
+    ctl.enabled.set()
+    node.config.lockstep_deadline = 0.05
+    _run(node, 20)
+    assert not core.holding
+
+
+def test_episode_reset_by_query(stack) -> None:
+    node, core, _, ctl_bus, _ = stack
+    worker = threading.Thread(target=_run, args=(node, 3000))
+    worker.start()
+    try:
+        time.sleep(0.3)
+        _, reply = ctl_bus.query(topics.RESET, EpisodeResetRequest(start_state="b", seed=4))
+        assert reply.ok
+        _, bad = ctl_bus.query(topics.RESET, EpisodeResetRequest(q0=[4.0] * 7))
+        assert not bad.ok and "limits" in bad.message
+    finally:
+        node.stop()
+        worker.join(10)
+    assert core.counters["resets"] == 2  # construction + the query
+    assert np.abs(core.arm_state().q - SCENARIO.q0_b).max() < 1e-2
+
+
+def test_malformed_commands_are_counted_not_fatal(stack) -> None:
+    """Garbage bytes and out-of-limit torques on the command keys: counted, sim goes on."""
+    node, core, ctl, ctl_bus, sim_bus = stack
+    key = ctl_bus.key(topics.TORQUE.key)
+    ctl.enabled.clear()
+    ctl_bus.session.put(key, b"\x00garbage")
+    ctl.pub.put(JointTorqueCommand(tau=[1000.0] * 7, step=0), stamp=0.0)
+    time.sleep(0.3)
+    node.config.lockstep_deadline = 0.002
+    _run(node, 5)
+    counters = sim_bus.counters()[sim_bus.key(topics.TORQUE.key)]
+    assert counters.decode_errors >= 1
+    assert core.counters["torque_rejected"] == 1
+    ctl.enabled.set()
+    node.config.lockstep_deadline = 0.05
+    _run(node, 20)
+    assert core.counters["torque_accepted"] >= 19
