@@ -13,7 +13,7 @@ through the flange, x_o along the flange, z_o across it):
 - base: 200 x 200 mm (x_o in [-130, 70] mm, z_o in [-100, 100] mm), 2 mm thick
   (y_o in [0, 2] mm);
 - flange: folded from the same sheet as a hem, so it is two layers thick (4 mm,
-  z_o in [-2, 2] mm), 60 mm high above the base (y_o in [2, 62] mm), 200 mm long;
+  z_o in [-2, 2] mm), 80 mm high above the base (y_o in [2, 82] mm), 200 mm long;
 - the base wings on both sides of the flange make the part symmetric about the flange
   plane, so that it hangs level between two fingers and both grasp variants g and g~
   (4.8) see the same part;
@@ -42,7 +42,8 @@ from models.params import SCENARIO
 SHEET_THICKNESS = 0.002  # [m]
 BASE_X_RANGE = (-0.13, 0.07)  # [m] extent of base and flange along x_o
 BASE_SIZE_Z = 0.20  # [m] along z_o
-FLANGE_HEIGHT = 0.06  # [m] above the base, along y_o
+FLANGE_HEIGHT = 0.08  # [m] above the base, along y_o: the open fingertips (q_h,0) reach
+# 42 mm below G, so g must sit higher than that above the base (4.10a)
 FLANGE_THICKNESS = 2 * SHEET_THICKNESS  # [m] hemmed: two layers
 GRASP_DEPTH = 0.02  # [m] grasp point below the flange's top edge
 DENSITY = 2700.0  # [kg/m^3] aluminium
