@@ -169,3 +169,18 @@ def test_object_rests_on_its_support(core: SimCore, robot: Robot) -> None:
     assert truth.object_on_support
     assert np.linalg.norm(truth.transform_object_to_base[:3, 3] - H[:3, 3]) < 1e-3
     assert not truth.contacts
+
+
+def test_flexible_joints_hold_under_gravity_compensation(robot: Robot) -> None:
+    """With motor-side dynamics (2.15)-(2.17) on, tau_d = g(q) still holds the arm."""
+    c = SimCore(SimConfig(flexible_joints=True))
+    try:
+        q0 = np.asarray(SCENARIO.q0_a)
+        c.reset(q0, grasp_object.random_object_pose(2))
+        _gravity_steps(c, robot, 1000)
+        s = c.arm_state()
+        assert np.abs(s.q - q0).max() < 1e-3
+        # the measured torque is the spring torque K (theta - q), close to g(q)
+        np.testing.assert_allclose(s.tau_measured, robot.gravity(s.q), atol=0.5)
+    finally:
+        c.close()

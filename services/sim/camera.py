@@ -1,30 +1,302 @@
 """Eye-in-hand camera rendering for the simulation (Sec. 3.1, Table A.4).
 
 Renders the PyBullet scene from the camera frame c (OpenCV convention) with the
-pinhole intrinsics of ``models.params.CAMERA`` (or a scaled copy), and returns a BGR
-image as OpenCV expects it.
+pinhole intrinsics (3.1)-(3.5) of ``models.params.CAMERA`` (or a scaled copy), and
+returns a BGR image as OpenCV expects it. Two backends:
+
+* ``"tiny"`` (default): PyBullet's CPU TinyRenderer on the physics client itself.
+* ``"egl"``: PyBullet's EGL plugin (hardware OpenGL; on a machine without a GPU Mesa's
+  llvmpipe). It needs three work-arounds, all measured with pybullet 3.2.7 and Mesa 22.3:
+
+  1. The plugin only draws bodies created *after* it was loaded into a client, and
+     ``World`` builds its scene at construction. The renderer therefore keeps a
+     **mirror client** (``p.DIRECT``, plugin loaded first) holding one visual-only body
+     per visual shape of the physics client, and copies the link poses over before
+     every frame (< 1 ms). Textures cannot be read back from PyBullet, so textured
+     bodies are named explicitly (``textures``); by default the grasp object's OBJ of
+     ``services.sim.object_assets`` gets its marker atlas.
+  2. The plugin renders into a fixed 1024 x 768 pbuffer and *nearest-neighbour
+     resamples* larger requests (1024 rows from 768: a 0.33 px mean shift and
+     +-0.375 px jitter in v). It is therefore asked for tiles of at most 1024 x 768
+     pixels, each with its own principal point, which it returns unresampled.
+  3. The EGL config has a 16-bit depth buffer. With near = 0.02 m the depth step at
+     0.9 m is ~0.6 mm, larger than the 0.1 mm lift of the marker quads over the
+     object's top face (``object_assets.LIFT``): the markers z-fight (the "textures
+     rendered white" of the first probe). The frame is rendered in two depth passes
+     that are composited per pixel: ``[near, z_a]`` for what lies in front of the
+     textured bodies (fingertips at ~0.12 m) and ``[z_a, far]`` for the textured
+     bodies and everything behind, where z_a is just in front of their bounding
+     boxes; the step at 1 m is then ~0.02 mm.
+
+  Lighting differs slightly from the TinyRenderer's (the plugin uses its own shading
+  model; ambient/diffuse coefficients are ignored), the background is light
+  grey-blue; the markers stay black on white.
+
+Pixel convention: ``models.camera.opengl_projection_matrix`` with ``renderer="tiny"``
+resp. ``"opengl"``; tests/test_sim_camera.py checks that rendered marker corners
+land within 1 px of their projection (3.1)-(3.5) for both backends.
 """
 
 from __future__ import annotations
 
+import contextlib
+import importlib.util
+import math
+import os
+import sys
+from collections.abc import Iterator, Mapping
+from dataclasses import replace
+from pathlib import Path
+from typing import Literal
+
 import numpy as np
 import pybullet as pb
+from scipy.spatial.transform import Rotation
 
 from models.camera import opengl_projection_matrix, pybullet_view_matrix
 from models.params import CameraIntrinsics
 
 CAMERA_NEAR, CAMERA_FAR = 0.02, 5.0  # [m] clipping distances of the renderer
+Backend = Literal["tiny", "egl"]
+BACKENDS: tuple[str, ...] = ("tiny", "egl")
+# Light: mostly ambient so that the markers keep a high contrast at any tilt.
+LIGHT = {"lightDirection": [0.3, 0.2, 1.0], "lightAmbientCoeff": 0.6,
+         "lightDiffuseCoeff": 0.4, "lightSpecularCoeff": 0.0}
+EGL_MAX_TILE = (1024, 768)  # [px] (width, height) of the EGL plugin's pbuffer
+EGL_DEPTH_SPLIT_MARGIN = 0.01  # [m] split plane in front of the textured bodies' boxes
+EGL_APT_PACKAGES = ("libegl1", "libgl1-mesa-dri", "libegl-mesa0")
+
+
+class RendererUnavailableError(RuntimeError):
+    """The requested rendering backend cannot run on this machine."""
 
 
 def render_bgr(client: int, transform_camera_to_base: np.ndarray,
                intrinsics: CameraIntrinsics) -> np.ndarray:
-    """BGR image (H, W, 3) uint8 seen from H_0^c (OpenCV camera axes), TinyRenderer."""
+    """BGR image (H, W, 3) uint8 seen from H_0^c (OpenCV camera axes), TinyRenderer.
+
+    A pixel (u, v) of the result shows the point that projects to (u, v) by (3.1)-(3.5)
+    with ``intrinsics``.
+    """
     view = pybullet_view_matrix(transform_camera_to_base)
     proj = opengl_projection_matrix(intrinsics, CAMERA_NEAR, CAMERA_FAR)
     _, _, rgba, _, _ = pb.getCameraImage(
         intrinsics.width, intrinsics.height, viewMatrix=view, projectionMatrix=proj,
         renderer=pb.ER_TINY_RENDERER, flags=pb.ER_NO_SEGMENTATION_MASK, shadow=0,
-        lightDirection=[0.3, 0.2, 1.0], lightAmbientCoeff=0.6, lightDiffuseCoeff=0.4,
-        lightSpecularCoeff=0.0, physicsClientId=client)
+        physicsClientId=client, **LIGHT)
     img = np.asarray(rgba, dtype=np.uint8).reshape(intrinsics.height, intrinsics.width, 4)
     return np.ascontiguousarray(img[:, :, 2::-1])
+
+
+class Renderer:
+    """Camera renderer for one physics client with a selectable backend.
+
+    ``Renderer(client).render_bgr(H_0^c, K)`` equals the module-level
+    :func:`render_bgr`; ``Renderer(client, "egl")`` renders through the EGL plugin
+    (see the module docstring) and raises :class:`RendererUnavailableError` if the
+    plugin cannot be loaded. ``textures`` maps body ids of ``client`` to texture image
+    files (EGL only, see above).
+    """
+
+    def __init__(self, client: int, backend: Backend = "tiny",
+                 textures: Mapping[int, str | Path] | None = None) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.client = client
+        self.backend: Backend = backend
+        self._egl: _EglMirror | None = None
+        if backend == "egl":
+            self._egl = _EglMirror(client, textures)
+
+    def render_bgr(self, transform_camera_to_base: np.ndarray,
+                   intrinsics: CameraIntrinsics) -> np.ndarray:
+        """BGR image (H, W, 3) uint8 seen from H_0^c with the pinhole model (3.1)-(3.5)."""
+        if self._egl is None:
+            return render_bgr(self.client, transform_camera_to_base, intrinsics)
+        return self._egl.render_bgr(transform_camera_to_base, intrinsics)
+
+    def close(self) -> None:
+        """Release the EGL mirror client (no-op for ``"tiny"``)."""
+        if self._egl is not None:
+            self._egl.close()
+            self._egl = None
+
+    def __enter__(self) -> Renderer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------------------ EGL
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence the plugin's C-level prints (GL strings) on file descriptor 1."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _matrix(position, quat_xyzw) -> np.ndarray:
+    H = np.eye(4)
+    H[:3, :3] = Rotation.from_quat(quat_xyzw).as_matrix()
+    H[:3, 3] = position
+    return H
+
+
+def _default_textures(client: int) -> dict[int, Path]:
+    """Bodies whose visual is the grasp object's OBJ -> its marker atlas."""
+    from services.sim.object_assets import ASSET_DIR, write_assets
+
+    mesh, texture = write_assets(ASSET_DIR)
+    out: dict[int, Path] = {}
+    for k in range(pb.getNumBodies(physicsClientId=client)):
+        body = pb.getBodyUniqueId(k, physicsClientId=client)
+        for shape in pb.getVisualShapeData(body, physicsClientId=client):
+            if shape[4] and Path(shape[4].decode()).resolve() == mesh.resolve():
+                out[body] = texture
+    return out
+
+
+def _tiles(size: int, max_size: int) -> list[tuple[int, int]]:
+    """(offset, length) of ceil(size / max_size) near-equal tiles covering [0, size)."""
+    n = max(1, math.ceil(size / max_size))
+    edges = [round(i * size / n) for i in range(n + 1)]
+    return [(a, b - a) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+
+class _EglMirror:
+    """A visual-only copy of a physics client, rendered by the EGL plugin."""
+
+    def __init__(self, source: int, textures: Mapping[int, str | Path] | None) -> None:
+        spec = importlib.util.find_spec("eglRenderer")
+        if spec is None or spec.origin is None:
+            raise RendererUnavailableError("this pybullet build has no eglRenderer module")
+        self.source = source
+        self.client = pb.connect(pb.DIRECT)
+        with _quiet_stdout():
+            self.plugin = pb.loadPlugin(spec.origin, "_eglRendererPlugin",
+                                        physicsClientId=self.client)
+        if self.plugin < 0:
+            pb.disconnect(physicsClientId=self.client)
+            raise RendererUnavailableError(
+                "PyBullet could not load the EGL renderer plugin; install the Debian "
+                f"packages {' '.join(EGL_APT_PACKAGES)}")
+        self._textures = dict(textures) if textures is not None else None
+        self._build()
+        self._first_frame = True
+
+    def _build(self) -> None:
+        src, c = self.source, self.client
+        textures = (self._textures if self._textures is not None
+                    else _default_textures(src))
+        self._n_bodies = pb.getNumBodies(physicsClientId=src)
+        self._items: list[tuple[int, int, int]] = []  # (source body, link, mirror body)
+        self.focus_bodies = sorted(textures)
+        loaded: dict[str, int] = {}
+        for k in range(self._n_bodies):
+            body = pb.getBodyUniqueId(k, physicsClientId=src)
+            for shape in pb.getVisualShapeData(body, physicsClientId=src):
+                _, link, gtype, dims, fname, pos, orn, rgba = shape[:8]
+                kw: dict = {"shapeType": gtype, "rgbaColor": rgba, "visualFramePosition": pos,
+                            "visualFrameOrientation": orn, "physicsClientId": c}
+                if gtype == pb.GEOM_BOX:
+                    kw["halfExtents"] = [d / 2 for d in dims]
+                elif gtype == pb.GEOM_SPHERE:
+                    kw["radius"] = dims[0]
+                elif gtype in (pb.GEOM_CYLINDER, pb.GEOM_CAPSULE):
+                    kw["length"], kw["radius"] = dims[0], dims[1]
+                elif gtype == pb.GEOM_MESH:
+                    kw["fileName"], kw["meshScale"] = fname.decode(), list(dims)
+                else:
+                    raise RendererUnavailableError(
+                        f"EGL mirror: unsupported visual geometry type {gtype}")
+                visual = pb.createVisualShape(**kw)
+                mirror = pb.createMultiBody(baseMass=0.0, baseVisualShapeIndex=visual,
+                                            physicsClientId=c)
+                if body in textures:
+                    path = str(textures[body])
+                    if path not in loaded:
+                        loaded[path] = pb.loadTexture(path, physicsClientId=c)
+                    pb.changeVisualShape(mirror, -1, textureUniqueId=loaded[path],
+                                         rgbaColor=rgba, physicsClientId=c)
+                self._items.append((body, link, mirror))
+        self._base_inertial = {
+            body: np.linalg.inv(_matrix(*pb.getDynamicsInfo(body, -1, physicsClientId=src)[3:5]))
+            for body, link, _ in self._items if link == -1}
+
+    def _sync(self) -> None:
+        """Copy the link frames of the source client onto the mirror bodies."""
+        src = self.source
+        if pb.getNumBodies(physicsClientId=src) != self._n_bodies:
+            pb.resetSimulation(physicsClientId=self.client)
+            self._build()
+        for body, link, mirror in self._items:
+            if link == -1:
+                pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=src)
+                H = _matrix(pos, orn) @ self._base_inertial[body]  # COM -> link frame
+                pos, orn = H[:3, 3], Rotation.from_matrix(H[:3, :3]).as_quat()
+            else:
+                state = pb.getLinkState(body, link, computeForwardKinematics=True,
+                                        physicsClientId=src)
+                pos, orn = state[4], state[5]
+            pb.resetBasePositionAndOrientation(mirror, list(pos), list(orn),
+                                               physicsClientId=self.client)
+
+    def _split_depth(self, transform_camera_to_base: np.ndarray) -> float | None:
+        """z_a [m]: just in front of the textured bodies' boxes, or None (one pass)."""
+        zmin = math.inf
+        H_cb = np.linalg.inv(transform_camera_to_base)
+        for body in self.focus_bodies:
+            lo, hi = pb.getAABB(body, -1, physicsClientId=self.source)
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                                for z in (lo[2], hi[2])])
+            zmin = min(zmin, float((corners @ H_cb[:3, :3].T + H_cb[:3, 3])[:, 2].min()))
+        z_a = zmin - EGL_DEPTH_SPLIT_MARGIN
+        return z_a if CAMERA_NEAR < z_a < CAMERA_FAR else None
+
+    def _render_pass(self, view: list[float], intrinsics: CameraIntrinsics, near: float,
+                     far: float) -> tuple[np.ndarray, np.ndarray]:
+        """(RGBA (H, W, 4), depth buffer (H, W)) of one depth range, tile by tile."""
+        K = intrinsics
+        rgba = np.empty((K.height, K.width, 4), dtype=np.uint8)
+        depth = np.empty((K.height, K.width), dtype=np.float32)
+        for y0, h in _tiles(K.height, EGL_MAX_TILE[1]):
+            for x0, w in _tiles(K.width, EGL_MAX_TILE[0]):
+                tile = replace(K, cx=K.cx - x0, cy=K.cy - y0, width=w, height=h)
+                proj = opengl_projection_matrix(tile, near, far, renderer="opengl")
+                with _quiet_stdout() if self._first_frame else contextlib.nullcontext():
+                    _, _, px, zb, _ = pb.getCameraImage(
+                        w, h, viewMatrix=view, projectionMatrix=proj,
+                        renderer=pb.ER_BULLET_HARDWARE_OPENGL,
+                        flags=pb.ER_NO_SEGMENTATION_MASK, shadow=0,
+                        physicsClientId=self.client, **LIGHT)
+                rgba[y0:y0 + h, x0:x0 + w] = np.asarray(px, dtype=np.uint8).reshape(h, w, 4)
+                depth[y0:y0 + h, x0:x0 + w] = np.asarray(zb, dtype=np.float32).reshape(h, w)
+        return rgba, depth
+
+    def render_bgr(self, transform_camera_to_base: np.ndarray,
+                   intrinsics: CameraIntrinsics) -> np.ndarray:
+        self._sync()
+        view = pybullet_view_matrix(transform_camera_to_base)
+        z_a = self._split_depth(transform_camera_to_base)
+        if z_a is None:
+            rgba, _ = self._render_pass(view, intrinsics, CAMERA_NEAR, CAMERA_FAR)
+        else:
+            rgba, _ = self._render_pass(view, intrinsics, z_a, CAMERA_FAR)
+            front, depth = self._render_pass(view, intrinsics, CAMERA_NEAR, z_a)
+            hit = depth < 1.0  # something in front of z_a covers the pixel
+            rgba[hit] = front[hit]
+        self._first_frame = False
+        return np.ascontiguousarray(rgba[:, :, 2::-1])
+
+    def close(self) -> None:
+        with _quiet_stdout():
+            pb.unloadPlugin(self.plugin, physicsClientId=self.client)
+            pb.disconnect(physicsClientId=self.client)

@@ -131,7 +131,8 @@ class SimCore:
         self.world.reset(q0, np.asarray(HAND.q_h0), np.asarray(transform_object_to_base))
         self.hand.reset()
         if self.flex is not None:
-            self.flex.reset(q0)
+            # start in the static equilibrium: motors deflected by K^-1 g(q0)
+            self.flex.reset(q0, tau_s=self.world.gravity_torque(q0))
         self.step_index = 0
         self.tau_command = np.zeros(7)
         self.last_command_time = 0.0

@@ -33,7 +33,9 @@ whose equilibrium is e = K^-1 tau_d. It is advanced with its exact discretisatio
 (the 2x2 matrix exponential, cached per dt), so the stiff motor side is stable for any
 dt; only the explicit link/motor coupling limits dt, and at dt = 1 ms that coupling has
 spectral radius < 1 for all 7 joints (checked in tests/test_sim_flexible.py, where the
-slowest-decaying mode of the coupled discrete loop is computed at several poses).
+slowest-decaying mode of the coupled discrete loop is computed at several poses: <= 0.988
+with the computed-torque loop on top). The coupled loop loses stability near dt = 2 ms
+at some poses: do not run this model with a coarser physics step.
 
 Values the thesis does not give (CHOSEN):
 
@@ -49,9 +51,10 @@ Values the thesis does not give (CHOSEN):
   singular-perturbation parameter and gives no value. The fast torque loop with the
   link held is B e'' + eps D_tau K e' + (1 + K_tau) K e = ..., damping ratio
   zeta_i = eps D_tau,i sqrt(K_i) / (2 sqrt(B_i (1 + K_tau,i))). With eps = 1 all seven
-  zeta_i lie in 0.14..0.19 (lightly damped 10-35 Hz ringing); we choose eps = 5, which
-  gives zeta_i = 0.68..0.93: well damped, no overshoot worth the name, and the slowest
-  fast pole is still >= 30 rad/s.
+  zeta_i lie in 0.14..0.19 (lightly damped 14-21 Hz ringing); we choose eps = 5, which
+  gives zeta_i = 0.68..0.93: well damped (step overshoot about 5 % at most), and the
+  slowest fast pole is still >= 60 rad/s, above the 35 rad/s of the computed-torque
+  loop (K0 = 1200).
 * d(tau_s)/dt is the exact derivative K (thetad - qd) of the model (the real robot
   forms it with a differentiating filter; we take the ideal filter).
 """

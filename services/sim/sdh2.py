@@ -49,7 +49,7 @@ class SDH2VelocityController:
     last_accept_time: float = -np.inf  # [s]
     pending: np.ndarray | None = None
     counters: dict[str, int] = field(default_factory=lambda: {
-        "accepted": 0, "deferred": 0, "clipped": 0, "parked_ignored": 0})
+        "accepted": 0, "overwritten": 0, "clipped": 0, "parked_ignored": 0})
 
     def reset(self) -> None:
         """Zero velocities and set-points, forget pending commands."""
@@ -64,8 +64,8 @@ class SDH2VelocityController:
         v = np.asarray(qd_h_setpoint, dtype=float)
         if v.shape != (N_FINGER_JOINTS,) or not np.all(np.isfinite(v)):
             raise SDH2Error(f"finger set-point must be 7 finite values, got {v!r}")
-        if self.pending is not None:
-            self.counters["deferred"] += 1
+        if self.pending is not None:  # the previous one never reached its slot
+            self.counters["overwritten"] += 1
         self.pending = v.copy()
 
     def _accept_pending(self) -> None:
@@ -86,6 +86,8 @@ class SDH2VelocityController:
 
     def step(self, dt: float) -> np.ndarray:
         """Advance by ``dt`` [s]: accept a due set-point, ramp the velocity towards it."""
+        if not dt > 0.0 or not np.isfinite(dt):
+            raise SDH2Error(f"time step must be positive and finite, got {dt}")
         self._accept_pending()
         dv = np.clip(self.setpoint - self.velocity, -self.qdd_max * dt, self.qdd_max * dt)
         self.velocity = self.velocity + dv
