@@ -1,0 +1,29 @@
+"""The wire contract of dyngrasp: message models, topic registry, encode / decode."""
+
+from schemas.envelope import SCHEMA_VERSION, Envelope
+from schemas.errors import DecodeError, EncodeError, SchemaError
+from schemas.image import CameraImage, ImageHeader
+from schemas.perception import CameraPoseMeasurement, Contact, GroundTruth, ObjectPoseEstimate
+from schemas.planning import (
+    BSplineSegment,
+    GraspInfo,
+    Plan,
+    PlanOptions,
+    PlanRequest,
+    SolverStats,
+    TrajectoryUpdate,
+)
+from schemas.registry import MESSAGE_TYPES
+from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
+from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
+from schemas.types import Pose
+from schemas.wire import decode, encode
+
+__all__ = [
+    "BSplineSegment", "CameraImage", "CameraPoseMeasurement", "Clock", "Contact",
+    "DecodeError", "EncodeError", "Envelope", "EpisodeResetReply", "EpisodeResetRequest",
+    "FingerVelocityCommand", "GraspInfo", "GroundTruth", "ImageHeader", "JointState",
+    "JointTorqueCommand", "MESSAGE_TYPES", "ObjectPoseEstimate", "Plan", "PlanOptions",
+    "PlanRequest", "Pose", "SCHEMA_VERSION", "SchemaError", "SolverStats", "Status",
+    "TrajectoryUpdate", "decode", "encode",
+]

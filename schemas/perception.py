@@ -1,0 +1,94 @@
+"""Object pose from vision, from the estimator, and the sim's ground truth."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BeforeValidator, Field, FiniteFloat, model_validator
+
+from schemas.types import NonNegFloat, NonNegInt, Pose, Vec3, WireModel
+
+
+class CameraPoseMeasurement(WireModel):
+    """Object pose measured by vision in the OpenCV camera frame (x right, y down, z forward).
+
+    ``pose_obj_in_cam`` maps object to camera coordinates; its quaternion is Hamilton,
+    scalar first [w, x, y, z]. When ``status`` is ``"no_detection"`` the pose and the
+    reprojection error are None. ``image_stamp`` is the exposure time [s] of the image.
+    """
+
+    status: Literal["ok", "no_detection"]
+    pose_obj_in_cam: Pose | None = None
+    marker_ids: list[NonNegInt] = Field(default_factory=list)
+    reprojection_rms_px: NonNegFloat | None = None  # [px]
+    n_points: NonNegInt = 0
+    image_stamp: FiniteFloat  # [s] sim time of exposure
+
+    @model_validator(mode="after")
+    def _pose_iff_ok(self) -> CameraPoseMeasurement:
+        if self.status == "ok" and self.pose_obj_in_cam is None:
+            raise ValueError("status 'ok' requires pose_obj_in_cam")
+        if self.status == "no_detection" and self.pose_obj_in_cam is not None:
+            raise ValueError("status 'no_detection' must not carry a pose")
+        return self
+
+
+def _flatten_6x6(value: Any) -> Any:
+    """Accept a 6x6 nested list / numpy array and store it row-major as 36 floats."""
+    if hasattr(value, "tolist") and not isinstance(value, list):
+        value = value.tolist()
+    if isinstance(value, list) and len(value) == 6 and all(isinstance(r, list) for r in value):
+        if any(len(r) != 6 for r in value):
+            raise ValueError("nested covariance must be 6x6")
+        return [x for row in value for x in row]
+    return value
+
+
+Cov6 = Annotated[
+    list[FiniteFloat], BeforeValidator(_flatten_6x6), Field(min_length=36, max_length=36)
+]
+
+
+class ObjectPoseEstimate(WireModel):
+    """EKF estimate of the object pose in the robot base frame.
+
+    ``covariance`` is 6x6, row-major, over [position (3) [m], rotation error (3) [rad]]
+    where the rotation error is a small rotation vector in the base frame; it must be
+    symmetric. The envelope's ``valid`` flag says whether the filter is initialised.
+    Velocities are optional (a constant-velocity filter publishes them).
+    """
+
+    pose_obj_in_base: Pose
+    covariance: Cov6
+    age_of_last_measurement: NonNegFloat  # [s] sim time since the last vision update
+    linear_velocity: Vec3 | None = None  # [m/s] in base
+    angular_velocity: Vec3 | None = None  # [rad/s] in base
+
+    @model_validator(mode="after")
+    def _symmetric(self) -> ObjectPoseEstimate:
+        c = np.asarray(self.covariance).reshape(6, 6)
+        if not np.allclose(c, c.T, rtol=1e-9, atol=1e-12):
+            raise ValueError("covariance must be symmetric")
+        return self
+
+    def covariance_matrix(self) -> np.ndarray:
+        """The covariance as a (6, 6) float array."""
+        return np.asarray(self.covariance, dtype=float).reshape(6, 6)
+
+
+class Contact(WireModel):
+    """One contact point between a robot link and a body, in the base frame."""
+
+    link: str  # robot link name
+    body: str  # other body name
+    normal_force: NonNegFloat  # [N]
+    position: Vec3  # [m] in base
+
+
+class GroundTruth(WireModel):
+    """Simulator truth, for evaluation and logging only: never an input of the loop."""
+
+    pose_obj_in_base: Pose
+    pose_cam_in_base: Pose  # OpenCV camera frame in base
+    contacts: list[Contact] = Field(default_factory=list)

@@ -1,0 +1,102 @@
+"""Plan requests, plans made of B-spline segments, and online trajectory updates."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, FiniteFloat, model_validator
+
+from schemas.types import NonNegFloat, NonNegInt, Pose, PosFloat, Vec4, Vec7, VecN, WireModel
+
+
+class PlanOptions(WireModel):
+    """Options of an offline planning request."""
+
+    start_state: str | None = None  # named start state, e.g. "a" or "b"
+    variant: str = "default"  # planner problem variant
+    nodes: int = Field(default=50, ge=2)  # collocation nodes N
+
+
+class PlanRequest(WireModel):
+    """Ask the planner for a grasp plan from ``q0`` towards an object pose."""
+
+    request_id: str = Field(min_length=1)
+    q0: Vec7  # [rad]
+    pose_obj_in_base: Pose
+    options: PlanOptions = Field(default_factory=PlanOptions)
+
+
+class BSplineSegment(WireModel):
+    """A B-spline of ``degree`` in ``dim`` dimensions over [t_start, t_start + duration].
+
+    ``knots`` are on the normalised parameter (any non-decreasing sequence); there are
+    ``len(knots) - degree - 1`` control points, each of length ``dim``.
+    """
+
+    name: Literal["approach", "grasp", "retreat", "fingers"]
+    t_start: FiniteFloat  # [s] sim time
+    duration: PosFloat  # [s]
+    degree: int = Field(default=3, ge=1, le=7)
+    dim: int = Field(ge=1)
+    knots: VecN
+    control_points: list[VecN]
+
+    @model_validator(mode="after")
+    def _consistent(self) -> BSplineSegment:
+        n_ctrl = len(self.control_points)
+        if n_ctrl < self.degree + 1:
+            raise ValueError(f"need at least degree+1 = {self.degree + 1} control points")
+        if len(self.knots) != n_ctrl + self.degree + 1:
+            raise ValueError(
+                f"len(knots) must be n_ctrl + degree + 1 = {n_ctrl + self.degree + 1}, "
+                f"got {len(self.knots)}"
+            )
+        if any(b < a for a, b in zip(self.knots, self.knots[1:], strict=False)):
+            raise ValueError("knots must be non-decreasing")
+        if any(len(p) != self.dim for p in self.control_points):
+            raise ValueError(f"every control point must have dim = {self.dim} entries")
+        return self
+
+
+class SolverStats(WireModel):
+    """What one solver run did (which problem, how long, did it succeed)."""
+
+    problem: str  # e.g. "4.30", the thesis problem number
+    success: bool
+    status: str  # solver's own status string
+    iterations: NonNegInt
+    build_time_s: NonNegFloat  # [s] wall clock
+    solve_time_s: NonNegFloat  # [s] wall clock
+    objective: FiniteFloat | None = None
+
+
+class GraspInfo(WireModel):
+    """The grasp the plan ends in."""
+
+    phi_g: FiniteFloat  # [rad] grasp angle about the object
+    q_G: Vec4  # noqa: N815  [rad] final hand grasp state (thesis notation)
+
+
+class Plan(WireModel):
+    """A full plan: versioned by ``revision``, answering ``request_id``."""
+
+    revision: NonNegInt
+    request_id: str
+    segments: list[BSplineSegment]
+    solver_stats: list[SolverStats] = Field(default_factory=list)
+    grasp: GraspInfo | None = None
+
+
+class TrajectoryUpdate(WireModel):
+    """Replace segments of plan ``base_revision`` from sim time ``valid_from`` on."""
+
+    base_revision: NonNegInt
+    revision: NonNegInt
+    valid_from: FiniteFloat  # [s] sim time
+    segments: list[BSplineSegment] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _newer(self) -> TrajectoryUpdate:
+        if self.revision <= self.base_revision:
+            raise ValueError("revision must be greater than base_revision")
+        return self

@@ -1,0 +1,161 @@
+"""The topic registry, as data: key, message type, rate and quality of service.
+
+Keys are suffixes; the bus prefixes them with ``dyngrasp/<run_id>/``. A key containing
+``{service}`` is a template: publishers resolve it, subscribers may use its wildcard.
+
+Quality of service, argued:
+
+* ``block`` congestion control for everything that must not be lost: images (large,
+  the Zenoh default drops what it cannot queue within ~1 ms), plans and updates,
+  vision measurements, torque and finger commands (in lockstep the sim waits for each
+  command; a dropped one is a deadline miss).
+* ``drop`` for latest-wins state streams: joint states at 1 kHz, the clock, the truth
+  and heartbeats. A slow consumer must never stall the physics loop; a stale state is
+  worthless, and every receiver counts sequence gaps, so a drop is never silent.
+* ``real_time`` priority and ``express`` (no batching) for the 1 kHz control loop.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, replace
+from enum import StrEnum
+
+from schemas.image import CameraImage
+from schemas.perception import CameraPoseMeasurement, GroundTruth, ObjectPoseEstimate
+from schemas.planning import Plan, PlanRequest, TrajectoryUpdate
+from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
+from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
+
+
+class Reliability(StrEnum):
+    RELIABLE = "reliable"
+    BEST_EFFORT = "best_effort"
+
+
+class Congestion(StrEnum):
+    BLOCK = "block"
+    DROP = "drop"
+
+
+class Priority(StrEnum):
+    """Zenoh priorities, highest first."""
+
+    REAL_TIME = "real_time"
+    INTERACTIVE_HIGH = "interactive_high"
+    INTERACTIVE_LOW = "interactive_low"
+    DATA_HIGH = "data_high"
+    DATA = "data"
+    DATA_LOW = "data_low"
+    BACKGROUND = "background"
+
+
+_TEMPLATE = re.compile(r"\{(\w+)\}")
+
+
+@dataclass(frozen=True)
+class TopicSpec:
+    """One published stream."""
+
+    key: str  # suffix under the run namespace, e.g. "sim/joint_state"
+    msg_type: type
+    rate_hz: float | None  # nominal rate; None: on demand
+    reliability: Reliability = Reliability.RELIABLE
+    congestion: Congestion = Congestion.BLOCK
+    priority: Priority = Priority.DATA
+    express: bool = False
+    description: str = ""
+
+    @property
+    def is_template(self) -> bool:
+        """True when the key still contains ``{placeholders}``."""
+        return bool(_TEMPLATE.search(self.key))
+
+    @property
+    def pattern(self) -> str:
+        """The key with each placeholder replaced by the ``*`` wildcard."""
+        return _TEMPLATE.sub("*", self.key)
+
+    def resolve(self, **params: str) -> TopicSpec:
+        """A copy with placeholders filled, e.g. ``STATUS.resolve(service="vision")``."""
+        for value in params.values():
+            if not value or any(c in value for c in "/*$?#"):
+                raise ValueError(f"invalid key chunk {value!r}")
+        try:
+            key = self.key.format(**params)
+        except KeyError as exc:
+            raise ValueError(f"missing placeholder {exc} for key {self.key!r}") from None
+        return replace(self, key=key)
+
+
+@dataclass(frozen=True)
+class QuerySpec:
+    """A request/reply key served by a queryable."""
+
+    key: str
+    request_type: type
+    reply_type: type
+    timeout_s: float
+    description: str = ""
+
+
+JOINT_STATE = TopicSpec(
+    "sim/joint_state", JointState, 1000.0, congestion=Congestion.DROP,
+    priority=Priority.REAL_TIME, express=True, description="arm and hand joint state",
+)
+IMAGE = TopicSpec(
+    "sim/image", CameraImage, 30.0, priority=Priority.DATA,
+    description="eye-in-hand camera image (rate bounded by the renderer in simulation)",
+)
+CLOCK = TopicSpec(
+    "sim/clock", Clock, 1000.0, congestion=Congestion.DROP, priority=Priority.REAL_TIME,
+    express=True, description="simulation time",
+)
+TRUTH = TopicSpec(
+    "sim/truth", GroundTruth, 100.0, congestion=Congestion.DROP, priority=Priority.DATA_LOW,
+    description="ground truth, evaluation and logging only",
+)
+CAMERA_POSE = TopicSpec(
+    "vision/camera_pose", CameraPoseMeasurement, 30.0, priority=Priority.INTERACTIVE_LOW,
+    express=True, description="object pose in the OpenCV camera frame, one per image",
+)
+OBJECT_POSE = TopicSpec(
+    "estimator/object_pose", ObjectPoseEstimate, 100.0, priority=Priority.INTERACTIVE_LOW,
+    express=True, description="EKF object pose in base",
+)
+PLAN = TopicSpec(
+    "planner/plan", Plan, None, priority=Priority.INTERACTIVE_HIGH, description="full plan",
+)
+UPDATE = TopicSpec(
+    "planner/update", TrajectoryUpdate, None, priority=Priority.INTERACTIVE_HIGH,
+    express=True, description="online trajectory update",
+)
+TORQUE = TopicSpec(
+    "controller/torque", JointTorqueCommand, 1000.0, priority=Priority.REAL_TIME,
+    express=True, description="arm torque command per sim step",
+)
+FINGER_VELOCITY = TopicSpec(
+    "controller/finger_velocity", FingerVelocityCommand, 50.0,
+    priority=Priority.INTERACTIVE_HIGH, express=True, description="hand velocity set-points",
+)
+STATUS = TopicSpec(
+    "status/{service}", Status, 1.0, congestion=Congestion.DROP,
+    priority=Priority.BACKGROUND, description="heartbeat of each service",
+)
+
+TOPICS: dict[str, TopicSpec] = {
+    t.key: t
+    for t in (
+        JOINT_STATE, IMAGE, CLOCK, TRUTH, CAMERA_POSE, OBJECT_POSE,
+        PLAN, UPDATE, TORQUE, FINGER_VELOCITY, STATUS,
+    )
+}
+
+PLAN_REQUEST = QuerySpec(
+    "planner/plan_request", PlanRequest, Plan, 60.0, description="offline plan (slow: solver)"
+)
+RESET = QuerySpec(
+    "sim/reset", EpisodeResetRequest, EpisodeResetReply, 10.0, description="episode reset"
+)
+
+QUERIES: dict[str, QuerySpec] = {q.key: q for q in (PLAN_REQUEST, RESET)}

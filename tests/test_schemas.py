@@ -1,0 +1,564 @@
+"""Tests of the wire contract: models, framing, registry and JSON Schema export."""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from pydantic import ValidationError
+
+from schemas import (
+    MESSAGE_TYPES,
+    SCHEMA_VERSION,
+    BSplineSegment,
+    CameraImage,
+    CameraPoseMeasurement,
+    Clock,
+    Contact,
+    DecodeError,
+    EncodeError,
+    EpisodeResetReply,
+    EpisodeResetRequest,
+    FingerVelocityCommand,
+    GraspInfo,
+    GroundTruth,
+    JointState,
+    JointTorqueCommand,
+    ObjectPoseEstimate,
+    Plan,
+    PlanOptions,
+    PlanRequest,
+    Pose,
+    SchemaError,
+    SolverStats,
+    Status,
+    TrajectoryUpdate,
+    decode,
+    encode,
+    topics,
+)
+from schemas.examples import examples
+from schemas.image import ENCODING_CHANNELS
+from schemas.wire import PREFIX
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# ---------------------------------------------------------------- strategies
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+small = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False)
+nonneg = st.floats(min_value=0.0, max_value=1e6, allow_nan=False)
+positive = st.floats(min_value=1e-6, max_value=1e6, allow_nan=False)
+name = st.text(min_size=1, max_size=20)
+
+
+def vec(n: int) -> st.SearchStrategy[list[float]]:
+    return st.lists(finite, min_size=n, max_size=n)
+
+
+@st.composite
+def quats(draw: st.DrawFn) -> list[float]:
+    q = draw(st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(
+        lambda v: math.sqrt(sum(c * c for c in v)) > 0.1))
+    n = math.sqrt(sum(c * c for c in q))
+    return [c / n for c in q]
+
+
+poses = st.builds(Pose, position=vec(3), quat_wxyz=quats())
+
+
+@st.composite
+def segments(draw: st.DrawFn) -> BSplineSegment:
+    degree = draw(st.integers(1, 5))
+    dim = draw(st.integers(1, 8))
+    n_ctrl = draw(st.integers(degree + 1, degree + 6))
+    knots = sorted(draw(st.lists(small, min_size=n_ctrl + degree + 1,
+                                 max_size=n_ctrl + degree + 1)))
+    ctrl = draw(st.lists(vec(dim), min_size=n_ctrl, max_size=n_ctrl))
+    return BSplineSegment(
+        name=draw(st.sampled_from(["approach", "grasp", "retreat", "fingers"])),
+        t_start=draw(small), duration=draw(positive), degree=degree, dim=dim,
+        knots=knots, control_points=ctrl,
+    )
+
+
+@st.composite
+def covariances(draw: st.DrawFn) -> list[float]:
+    a = np.array(draw(st.lists(small, min_size=36, max_size=36))).reshape(6, 6)
+    return ((a + a.T) / 2.0).ravel().tolist()
+
+
+@st.composite
+def images(draw: st.DrawFn) -> CameraImage:
+    encoding = draw(st.sampled_from(sorted(ENCODING_CHANNELS)))
+    h, w = draw(st.integers(1, 12)), draw(st.integers(1, 12))
+    c = ENCODING_CHANNELS[encoding]
+    raw = draw(st.binary(min_size=h * w * c, max_size=h * w * c))
+    pixels = np.frombuffer(raw, dtype=np.uint8).reshape(h, w, c)
+    return CameraImage.from_array(pixels, encoding=encoding, exposure_stamp=draw(small),
+                                  fx=draw(positive), fy=draw(positive), cx=draw(small),
+                                  cy=draw(small))
+
+
+@st.composite
+def camera_poses(draw: st.DrawFn) -> CameraPoseMeasurement:
+    if draw(st.booleans()):
+        return CameraPoseMeasurement(
+            status="ok", pose_obj_in_cam=draw(poses),
+            marker_ids=draw(st.lists(st.integers(0, 1000), max_size=5)),
+            reprojection_rms_px=draw(nonneg), n_points=draw(st.integers(0, 100)),
+            image_stamp=draw(small))
+    return CameraPoseMeasurement(status="no_detection", image_stamp=draw(small))
+
+
+@st.composite
+def resets(draw: st.DrawFn) -> EpisodeResetRequest:
+    named = draw(st.booleans())
+    return EpisodeResetRequest(
+        start_state=draw(st.sampled_from(["a", "b"])) if named else None,
+        q0=None if named else draw(vec(7)),
+        pose_obj_in_base=draw(st.none() | poses),
+        seed=draw(st.none() | st.integers(-(2**31), 2**31)))
+
+
+@st.composite
+def updates(draw: st.DrawFn) -> TrajectoryUpdate:
+    base = draw(st.integers(0, 1000))
+    return TrajectoryUpdate(base_revision=base, revision=base + draw(st.integers(1, 5)),
+                            valid_from=draw(small),
+                            segments=draw(st.lists(segments(), min_size=1, max_size=3)))
+
+
+STRATEGIES: dict[type, st.SearchStrategy] = {
+    JointState: st.builds(JointState, q=vec(7), qd=vec(7), tau_measured=vec(7),
+                          q_h=vec(7), qd_h=vec(7)),
+    CameraImage: images(),
+    CameraPoseMeasurement: camera_poses(),
+    ObjectPoseEstimate: st.builds(
+        ObjectPoseEstimate, pose_obj_in_base=poses, covariance=covariances(),
+        age_of_last_measurement=nonneg, linear_velocity=st.none() | vec(3),
+        angular_velocity=st.none() | vec(3)),
+    PlanRequest: st.builds(
+        PlanRequest, request_id=name, q0=vec(7), pose_obj_in_base=poses,
+        options=st.builds(PlanOptions, start_state=st.none() | name, variant=name,
+                          nodes=st.integers(2, 500))),
+    Plan: st.builds(
+        Plan, revision=st.integers(0, 10**6), request_id=st.text(max_size=10),
+        segments=st.lists(segments(), max_size=4),
+        solver_stats=st.lists(st.builds(
+            SolverStats, problem=name, success=st.booleans(), status=st.text(max_size=20),
+            iterations=st.integers(0, 10**6), build_time_s=nonneg, solve_time_s=nonneg,
+            objective=st.none() | finite), max_size=3),
+        grasp=st.none() | st.builds(GraspInfo, phi_g=finite, q_G=vec(4))),
+    TrajectoryUpdate: updates(),
+    JointTorqueCommand: st.builds(JointTorqueCommand, tau=vec(7),
+                                  step=st.integers(0, 2**62)),
+    FingerVelocityCommand: st.builds(FingerVelocityCommand, qd_h=vec(7)),
+    Clock: st.builds(Clock, t=finite, step=st.integers(0, 2**62),
+                     mode=st.sampled_from(["lockstep", "realtime"])),
+    Status: st.builds(
+        Status, service=name, state=st.sampled_from(
+            ["starting", "ok", "degraded", "error", "stopping"]),
+        message=st.text(max_size=50),
+        counters=st.dictionaries(st.text(max_size=10), st.integers(-(2**62), 2**62),
+                                 max_size=5)),
+    GroundTruth: st.builds(
+        GroundTruth, pose_obj_in_base=poses, pose_cam_in_base=poses,
+        contacts=st.lists(st.builds(Contact, link=name, body=name, normal_force=nonneg,
+                                    position=vec(3)), max_size=4)),
+    EpisodeResetRequest: resets(),
+    EpisodeResetReply: st.builds(EpisodeResetReply, ok=st.booleans(),
+                                 message=st.text(max_size=50)),
+}
+
+envelopes = st.fixed_dictionaries({
+    "stamp": finite, "seq": st.integers(0, 2**62),
+    "source": st.text(min_size=1, max_size=30), "valid": st.booleans(),
+})
+
+
+def frame(msg: object, **env: object) -> bytes:
+    fields = {"stamp": 1.0, "seq": 0, "source": "test", "valid": True} | env
+    return encode(msg, **fields)  # type: ignore[arg-type]
+
+
+def js_frame() -> bytes:
+    return frame(examples()[JointState])
+
+
+def replace_header(data: bytes, header: bytes) -> bytes:
+    """Rebuild a frame with another JSON header (same type name, no blob)."""
+    magic, fv, tlen, sv, _ = PREFIX.unpack_from(data)
+    name_bytes = data[PREFIX.size:PREFIX.size + tlen]
+    return PREFIX.pack(magic, fv, tlen, sv, len(header)) + name_bytes + header
+
+
+def header_of(data: bytes) -> dict:
+    _, _, tlen, _, hlen = PREFIX.unpack_from(data)
+    start = PREFIX.size + tlen
+    return json.loads(data[start:start + hlen])
+
+
+# ---------------------------------------------------------------- round trips
+
+
+def test_every_message_type_has_a_strategy_and_an_example() -> None:
+    """The tests cover every registered message type."""
+    assert set(STRATEGIES) == set(MESSAGE_TYPES.values())
+    assert set(examples()) == set(MESSAGE_TYPES.values())
+
+
+@pytest.mark.parametrize("cls", list(STRATEGIES), ids=lambda c: c.__name__)
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_round_trip(cls: type, data: st.DataObject) -> None:
+    """decode(encode(m)) returns the same message and envelope, for any valid message."""
+    msg = data.draw(STRATEGIES[cls])
+    env = data.draw(envelopes)
+    got_env, got = decode(encode(msg, **env), cls)
+    assert type(got) is cls
+    assert got == msg
+    assert got_env.model_dump() == {"schema_version": SCHEMA_VERSION, **env}
+
+
+@given(data=st.data())
+@settings(max_examples=30, deadline=None)
+def test_decode_without_expected_type(data: st.DataObject) -> None:
+    """decode(data) without a type returns the registered type of the frame."""
+    cls = data.draw(st.sampled_from(list(STRATEGIES)))
+    msg = data.draw(STRATEGIES[cls])
+    _, got = decode(frame(msg))
+    assert type(got) is cls and got == msg
+
+
+def test_image_decodes_to_a_zero_copy_view() -> None:
+    """A decoded image is an (H, W, C) uint8 read-only view into the received bytes."""
+    pixels = np.random.default_rng(0).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    img = CameraImage.from_array(pixels, encoding="bgr8", exposure_stamp=0.5,
+                                 fx=100.0, fy=100.0, cx=32.0, cy=24.0)
+    data = frame(img)
+    _, got = decode(data, CameraImage)
+    assert got.pixels.shape == (48, 64, 3) and got.pixels.dtype == np.uint8
+    assert np.array_equal(got.pixels, pixels)
+    assert not got.pixels.flags.writeable
+    assert not got.pixels.flags.owndata  # a view, not a copy
+    assert got.header.frame_id == "opencv" and got.header.exposure_stamp == 0.5
+
+
+def test_image_wire_carries_no_json_pixels() -> None:
+    """The pixels follow the JSON header as raw bytes: the frame is pixels + a small header."""
+    pixels = np.full((100, 100, 3), 7, dtype=np.uint8)
+    img = CameraImage.from_array(pixels, encoding="rgb8", exposure_stamp=0.0,
+                                 fx=1.0, fy=1.0, cx=0.0, cy=0.0)
+    data = frame(img)
+    assert data.endswith(pixels.tobytes())
+    assert len(data) - pixels.nbytes < 512
+    assert set(header_of(data)["msg"]) >= {"width", "height", "channels", "encoding",
+                                           "exposure_stamp", "fx", "fy", "cx", "cy"}
+
+
+def test_numpy_inputs_are_accepted() -> None:
+    """Vectors and the covariance may be given as numpy arrays (nested 6x6 too)."""
+    js = JointState(q=np.arange(7.0), qd=np.zeros(7), tau_measured=np.ones(7),
+                    q_h=np.zeros(7), qd_h=np.zeros(7))
+    assert js.q == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    est = examples()[ObjectPoseEstimate]
+    assert len(est.covariance) == 36
+    assert np.array_equal(est.covariance_matrix(), np.eye(6) * 1e-4)
+
+
+# ---------------------------------------------------------------- model validation
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_constructor_rejects_non_finite(bad: float) -> None:
+    """NaN and infinities are rejected in vectors and scalars."""
+    with pytest.raises(ValidationError):
+        JointTorqueCommand(tau=[0.0] * 6 + [bad], step=0)
+    with pytest.raises(ValidationError):
+        Clock(t=bad, step=0, mode="lockstep")
+
+
+@pytest.mark.parametrize("n", [0, 6, 8])
+def test_constructor_rejects_wrong_vector_length(n: int) -> None:
+    """A 7-vector must have exactly 7 entries."""
+    with pytest.raises(ValidationError):
+        FingerVelocityCommand(qd_h=[0.0] * n)
+
+
+@pytest.mark.parametrize("kwargs, fragment", [
+    ({"quat_wxyz": [1.0, 1.0, 0.0, 0.0]}, "unit norm"),
+    ({"quat_wxyz": [1.0, 0.0, 0.0]}, "at least 4"),
+])
+def test_pose_validation(kwargs: dict, fragment: str) -> None:
+    """Quaternions must be unit 4-vectors."""
+    with pytest.raises(ValidationError, match=fragment):
+        Pose(position=[0.0, 0.0, 0.0], **kwargs)
+
+
+def test_cross_field_rules() -> None:
+    """Models reject inconsistent combinations of fields."""
+    pose = examples()[GroundTruth].pose_obj_in_base
+    with pytest.raises(ValidationError, match="requires pose"):
+        CameraPoseMeasurement(status="ok", image_stamp=0.0)
+    with pytest.raises(ValidationError, match="must not carry"):
+        CameraPoseMeasurement(status="no_detection", pose_obj_in_cam=pose, image_stamp=0.0)
+    asym = np.eye(6)
+    asym[0, 1] = 0.5
+    with pytest.raises(ValidationError, match="symmetric"):
+        ObjectPoseEstimate(pose_obj_in_base=pose, covariance=asym, age_of_last_measurement=0.0)
+    with pytest.raises(ValidationError, match="36"):
+        ObjectPoseEstimate(pose_obj_in_base=pose, covariance=[0.0] * 35,
+                           age_of_last_measurement=0.0)
+    seg = examples()[Plan].segments[0].model_dump()
+    with pytest.raises(ValidationError, match="len\\(knots\\)"):
+        BSplineSegment(**{**seg, "knots": seg["knots"][:-1]})
+    with pytest.raises(ValidationError, match="non-decreasing"):
+        BSplineSegment(**{**seg, "knots": list(reversed(seg["knots"]))})
+    with pytest.raises(ValidationError, match="dim"):
+        BSplineSegment(**{**seg, "dim": 6})
+    upd = examples()[TrajectoryUpdate].model_dump()
+    with pytest.raises(ValidationError, match="greater than base_revision"):
+        TrajectoryUpdate(**{**upd, "revision": upd["base_revision"]})
+    with pytest.raises(ValidationError, match="exactly one"):
+        EpisodeResetRequest(start_state="a", q0=[0.0] * 7)
+    with pytest.raises(ValidationError, match="exactly one"):
+        EpisodeResetRequest()
+    with pytest.raises(ValueError, match="pixels shape"):
+        CameraImage(header=examples()[CameraImage].header, pixels=np.zeros((4, 6, 1), np.uint8))
+    with pytest.raises(ValidationError, match="channels"):
+        examples()[CameraImage].header.model_validate(
+            {**examples()[CameraImage].header.model_dump(), "channels": 1})
+
+
+def test_unknown_fields_are_rejected() -> None:
+    """The contract is closed: an unknown field is an error, not silently ignored."""
+    with pytest.raises(ValidationError):
+        Status(service="x", state="ok", extra_field=1)  # type: ignore[call-arg]
+
+
+# ---------------------------------------------------------------- encode errors
+
+
+def test_encode_rejects_bad_input() -> None:
+    """encode raises EncodeError for unregistered types and invalid envelope fields."""
+    js = examples()[JointState]
+    with pytest.raises(EncodeError):
+        frame(Pose(position=[0, 0, 0], quat_wxyz=[1, 0, 0, 0]))
+    with pytest.raises(EncodeError):
+        frame({"q": [0.0] * 7})
+    for env in ({"stamp": float("nan")}, {"seq": -1}, {"source": ""}, {"valid": 1},
+                {"stamp": "1.0"}):
+        with pytest.raises(EncodeError):
+            frame(js, **env)
+    assert issubclass(EncodeError, SchemaError) and issubclass(DecodeError, SchemaError)
+
+
+# ---------------------------------------------------------------- malformed input
+
+
+def reason_of(data: object, expected: type | None = JointState) -> str:
+    with pytest.raises(DecodeError) as info:
+        decode(data, expected)
+    return info.value.reason
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=300))
+def test_random_bytes_raise_only_decode_error(data: bytes) -> None:
+    """Arbitrary bytes never raise anything but DecodeError."""
+    for expected in (None, JointState, CameraImage):
+        try:
+            decode(data, expected)
+        except DecodeError:
+            pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.data())
+def test_mutated_frames_raise_only_decode_error(data: st.DataObject) -> None:
+    """Valid frames with corrupted or inserted bytes decode or raise DecodeError only."""
+    cls = data.draw(st.sampled_from(list(MESSAGE_TYPES.values())))
+    raw = bytearray(frame(examples()[cls]))
+    for _ in range(data.draw(st.integers(1, 4))):
+        pos = data.draw(st.integers(0, len(raw) - 1))
+        raw[pos] = data.draw(st.integers(0, 255))
+    try:
+        decode(bytes(raw), cls)
+    except DecodeError:
+        pass
+
+
+@settings(max_examples=100, deadline=None)
+@given(data=st.data())
+def test_truncated_frames_raise_decode_error(data: st.DataObject) -> None:
+    """Every strict prefix of a valid frame is rejected with DecodeError."""
+    cls = data.draw(st.sampled_from(list(MESSAGE_TYPES.values())))
+    raw = frame(examples()[cls])
+    cut = data.draw(st.integers(0, len(raw) - 1))
+    with pytest.raises(DecodeError):
+        decode(raw[:cut], cls)
+
+
+def test_specific_malformations_have_specific_reasons() -> None:
+    """Each kind of bad frame raises DecodeError with its own reason."""
+    raw = js_frame()
+    assert reason_of(b"XXXX" + raw[4:]) == "magic"
+    assert reason_of(raw[:4] + b"\x09" + raw[5:]) == "frame_version"
+    bumped = raw[:6] + struct.pack("<H", SCHEMA_VERSION + 1) + raw[8:]
+    assert reason_of(bumped) == "schema_version"
+    assert reason_of(raw, Clock) == "wrong_type"
+    assert reason_of(raw + b"\x00") == "invalid"
+    assert reason_of(raw[:PREFIX.size - 1]) == "truncated"
+    assert reason_of("not bytes") == "not_bytes"
+    assert reason_of(None) == "not_bytes"
+    assert reason_of(12) == "not_bytes"
+    renamed = PREFIX.pack(b"DGRP", 1, 5, SCHEMA_VERSION, 2) + b"Bogus{}"
+    assert reason_of(renamed, None) == "unknown_type"
+    assert reason_of(replace_header(raw, b"{not json"), JointState) == "invalid"
+
+
+def test_decode_accepts_bytes_like() -> None:
+    """bytearray and memoryview decode like bytes."""
+    raw = js_frame()
+    for data in (bytearray(raw), memoryview(raw)):
+        assert decode(data, JointState)[1] == examples()[JointState]
+
+
+@pytest.mark.parametrize("token", ["NaN", "Infinity", "-Infinity", "1e999"])
+def test_non_finite_on_the_wire_is_rejected(token: str) -> None:
+    """NaN / infinity inside the JSON header is a DecodeError, not a NaN field."""
+    raw = js_frame()
+    hdr = header_of(raw)
+    text = json.dumps(hdr, separators=(",", ":"))
+    first = json.dumps(hdr["msg"]["q"][0])
+    bad = text.replace(f'"q":[{first}', f'"q":[{token}', 1).encode()
+    assert bad != text.encode()
+    assert reason_of(replace_header(raw, bad)) == "invalid"
+    stamp_bad = text.replace(f'"stamp":{json.dumps(hdr["stamp"])}', f'"stamp":{token}')
+    assert reason_of(replace_header(raw, stamp_bad.encode())) == "invalid"
+
+
+@pytest.mark.parametrize("n", [6, 8])
+def test_wrong_vector_length_on_the_wire_is_rejected(n: int) -> None:
+    """A 6- or 8-vector where 7 are due is a DecodeError."""
+    raw = js_frame()
+    hdr = header_of(raw)
+    hdr["msg"]["qd"] = [0.0] * n
+    assert reason_of(replace_header(raw, json.dumps(hdr).encode())) == "invalid"
+
+
+def test_wrong_envelope_on_the_wire_is_rejected() -> None:
+    """Missing or ill-typed envelope fields are a DecodeError."""
+    raw = js_frame()
+    for mutate in (lambda h: h.pop("seq"), lambda h: h.update(seq=-1),
+                   lambda h: h.update(valid="yes"), lambda h: h.update(source=""),
+                   lambda h: h.update(extra=1), lambda h: h.pop("msg")):
+        hdr = header_of(raw)
+        mutate(hdr)
+        assert reason_of(replace_header(raw, json.dumps(hdr).encode())) == "invalid"
+
+
+def test_image_blob_length_must_match_header() -> None:
+    """An image frame whose pixel bytes do not match width*height*channels is rejected."""
+    raw = frame(examples()[CameraImage])
+    assert reason_of(raw[:-1], CameraImage) == "invalid"
+    assert reason_of(raw + b"\x00", CameraImage) == "invalid"
+
+
+# ---------------------------------------------------------------- registry
+
+
+def test_topic_registry_is_consistent() -> None:
+    """Every topic carries a registered type; keys are unique; QoS follows the contract."""
+    assert len(topics.TOPICS) == 11
+    for spec in topics.TOPICS.values():
+        assert MESSAGE_TYPES[spec.msg_type.__name__] is spec.msg_type
+        assert spec.rate_hz is None or spec.rate_hz > 0
+    must_not_drop = (topics.IMAGE, topics.PLAN, topics.UPDATE, topics.TORQUE,
+                     topics.FINGER_VELOCITY, topics.CAMERA_POSE)
+    for spec in must_not_drop:
+        assert spec.congestion is topics.Congestion.BLOCK, spec.key
+    assert topics.JOINT_STATE.rate_hz == 1000.0 and topics.TORQUE.rate_hz == 1000.0
+    assert topics.TORQUE.priority is topics.Priority.REAL_TIME and topics.TORQUE.express
+    for q in topics.QUERIES.values():
+        assert q.request_type in MESSAGE_TYPES.values()
+        assert q.reply_type in MESSAGE_TYPES.values()
+    assert topics.PLAN_REQUEST.reply_type is Plan
+    assert topics.RESET.request_type is EpisodeResetRequest
+
+
+def test_status_key_is_a_template() -> None:
+    """status/{service} resolves per service and subscribes by wildcard."""
+    assert topics.STATUS.is_template and topics.STATUS.pattern == "status/*"
+    vision = topics.STATUS.resolve(service="vision")
+    assert vision.key == "status/vision" and not vision.is_template
+    for bad in ("", "a/b", "*"):
+        with pytest.raises(ValueError):
+            topics.STATUS.resolve(service=bad)
+    with pytest.raises(ValueError, match="missing"):
+        topics.STATUS.resolve(other="x")
+
+
+# ---------------------------------------------------------------- JSON Schema export
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("schemas")
+    subprocess.run([sys.executable, "-m", "schemas", "--export", str(out)], cwd=ROOT,
+                   check=True, capture_output=True, timeout=60)
+    return out
+
+
+def test_export_writes_one_schema_per_message(exported: Path) -> None:
+    """python -m schemas --export DIR writes <Name>.schema.json for each message + envelope."""
+    names = {p.name.removesuffix(".schema.json") for p in exported.glob("*.schema.json")}
+    assert names == set(MESSAGE_TYPES) | {"Envelope"}
+    image = json.loads((exported / "CameraImage.schema.json").read_text())
+    assert "DGRP" in image["description"] and "width*height*channels" in image["description"]
+
+
+@pytest.mark.parametrize("cls", list(MESSAGE_TYPES.values()), ids=lambda c: c.__name__)
+def test_exported_schema_validates_examples(exported: Path, cls: type) -> None:
+    """Each exported schema accepts the example message and rejects a mangled one."""
+    schema = json.loads((exported / f"{cls.__name__}.schema.json").read_text())
+    jsonschema.Draft202012Validator.check_schema(schema)
+    msg = examples()[cls]
+    doc = (msg.header if cls is CameraImage else msg).model_dump(mode="json")
+    jsonschema.validate(doc, schema)
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({**doc, "not_a_field": 1}, schema)
+
+
+def test_exported_schema_checks_vector_length(exported: Path) -> None:
+    """Length constraints survive the export."""
+    schema = json.loads((exported / "JointState.schema.json").read_text())
+    doc = examples()[JointState].model_dump(mode="json")
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({**doc, "q": [0.0] * 6}, schema)
+
+
+# ---------------------------------------------------------------- performance
+
+
+@pytest.mark.timeout(30)
+def test_joint_state_encode_decode_is_fast() -> None:
+    """Regression guard: encode+decode of a JointState well under 100 us median (target 50)."""
+    js = examples()[JointState]
+    times = []
+    for i in range(3000):
+        t0 = time.perf_counter()
+        decode(encode(js, stamp=1e-3 * i, seq=i, source="sim"), JointState)
+        times.append(time.perf_counter() - t0)
+    assert float(np.median(times)) < 100e-6
