@@ -1,0 +1,130 @@
+"""The controller core: reference + control laws + safety, one call per joint state.
+
+``ControllerCore.on_joint_state(t, q, qd, q_h)`` returns the arm torque for this step
+and, every 20 ms, a finger velocity set-point. Pure of any bus.
+
+Safety (architecture "Failure is a state"): without a plan, or when the plan has ended
+and no goal hold is wanted, the arm is held by gravity compensation + damping; a
+torque that is not finite is never returned (hold instead, counted); a torque beyond
+the rated limits is clipped to them and counted as ``torque_saturated`` (reported in
+the heartbeat, never silent). Finger set-points of the parked joints (q_h1, q_h4, q_h5)
+are always zero.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from models.params import HAND_CONTROL, LIMITS
+from models.robot import Robot
+from schemas.planning import Plan, TrajectoryUpdate
+from services.controller.law import ComputedTorque, FingerPI
+from services.controller.reference import PlanReferenceError, Reference, UpdateRejectedError
+
+TAU_RATED = np.asarray(LIMITS.tau_max) / 0.4  # [N m] rated torques (Table A.8 / 0.4)
+PARKED = (0, 3, 4)
+FINGER_PERIOD = HAND_CONTROL.period  # [s]
+
+
+class ControllerError(Exception):
+    """Base error of the controller service."""
+
+
+@dataclass
+class Command:
+    """What the controller sends for one step."""
+
+    tau: np.ndarray  # [N m]
+    finger_setpoint: np.ndarray | None  # [rad/s] or None when not due
+    holding: bool
+
+
+@dataclass
+class ControllerCore:
+    """Tracks the current plan; see the module docstring."""
+
+    robot: Robot = field(default_factory=Robot)
+    flexible_joints: bool = False
+
+    def __post_init__(self) -> None:
+        self.reference = Reference()
+        self.law = ComputedTorque(self.robot, flexible_joints=self.flexible_joints)
+        self.finger = FingerPI()
+        self._last_t: float | None = None
+        self._next_finger_t = 0.0
+        self.counters: dict[str, int] = {
+            "ticks": 0, "hold_ticks": 0, "non_finite": 0, "torque_saturated": 0,
+            "plans_rejected": 0, "updates_rejected": 0, "finger_commands": 0,
+        }
+        self.last_tracking_error = np.zeros(7)  # [rad]
+
+    # --------------------------------------------------------------- inputs
+    def set_plan(self, plan: Plan) -> None:
+        """Start tracking a new offline plan (integral states cleared)."""
+        try:
+            self.reference.set_plan(plan)
+        except PlanReferenceError as exc:
+            self.counters["plans_rejected"] += 1
+            raise ControllerError(str(exc)) from exc
+        self.law.reset()
+        self.finger.reset()
+
+    def add_update(self, update: TrajectoryUpdate, now: float) -> None:
+        """Schedule an online update (rejected ones raise ``ControllerError``)."""
+        try:
+            self.reference.add_update(update, now)
+        except UpdateRejectedError as exc:
+            self.counters["updates_rejected"] += 1
+            raise ControllerError(str(exc)) from exc
+
+    def reset(self) -> None:
+        """Forget the plan (a new episode)."""
+        self.reference = Reference()
+        self.law.reset()
+        self.finger.reset()
+        self._last_t = None
+        self._next_finger_t = 0.0
+
+    # ------------------------------------------------------------- one tick
+    def on_joint_state(self, t: float, q: np.ndarray, qd: np.ndarray,
+                       q_h: np.ndarray) -> Command:
+        """Torque for the step at sim time t [s] and, when due, a finger set-point."""
+        self.counters["ticks"] += 1
+        dt = 1e-3 if self._last_t is None else min(max(t - self._last_t, 0.0), 0.01)
+        self._last_t = t
+        self.reference.advance(t)
+        ref = self.reference.robot_reference(t)
+        holding = ref is None
+        if holding:
+            tau = self.law.hold(q, qd)
+            self.counters["hold_ticks"] += 1
+        else:
+            q_d, qd_d, qdd_d = ref
+            self.last_tracking_error = q - q_d
+            tau = self.law.torque(q, qd, q_d, qd_d, qdd_d, dt)
+        if not np.all(np.isfinite(tau)):
+            self.counters["non_finite"] += 1
+            tau = self.robot.gravity(q) if np.all(np.isfinite(q)) else np.zeros(7)
+            holding = True
+        if np.any(np.abs(tau) > TAU_RATED):
+            self.counters["torque_saturated"] += 1
+            tau = np.clip(tau, -TAU_RATED, TAU_RATED)
+        return Command(tau=tau, finger_setpoint=self._finger(t, q_h), holding=holding)
+
+    def _finger(self, t: float, q_h: np.ndarray) -> np.ndarray | None:
+        if t + 1e-9 < self._next_finger_t:
+            return None
+        self._next_finger_t = t + FINGER_PERIOD
+        ref = self.reference.finger_reference(t)
+        if ref is None:
+            return None
+        q_h_d, qd_h_d = ref
+        setpoint = self.finger.setpoint(q_h, q_h_d, qd_h_d, FINGER_PERIOD)
+        setpoint[list(PARKED)] = 0.0
+        if not np.all(np.isfinite(setpoint)):
+            self.counters["non_finite"] += 1
+            return np.zeros(7)
+        self.counters["finger_commands"] += 1
+        return setpoint

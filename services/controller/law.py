@@ -1,0 +1,79 @@
+"""Control laws of the controller service (Chapter 5, Tables A.6, A.7).
+
+- Robot: computed torque with integral action (5.1)-(5.3), Coriolis neglected as in the
+  thesis: tau_d = D(q) v + g(q), v = qdd_d - K1 (qd - qd_d) - K0 (q - q_d)
+  - K_I int(q - q_d). With flexible joints and the torque loop (2.18) the closed loop is
+  (2.19), so the inertia used is D(q) + (E + K_tau)^-1 B.
+- Hand: velocity feed-forward + PI on top of the SDH2's velocity interface (5.4)-(5.5):
+  qd_h,s = qd_h,d + K_P e + K_I int e, e = q_h,d - q_h.
+- Hold (watchdog, no plan): gravity compensation + damping on the measured state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from models.params import ARM_CONTROL, HAND_CONTROL
+from models.robot import Robot
+
+# CHOSEN: anti-windup bound of the integral state int(q - q_d) [rad s]; the thesis
+# gives none. With K_I = 8000 it caps the integral term at 80 rad/s^2 per unit inertia.
+INTEGRAL_LIMIT = 1e-2
+HOLD_DAMPING = np.array([30.0, 30.0, 15.0, 15.0, 5.0, 3.0, 0.8])  # [N m s/rad]
+
+
+@dataclass
+class ComputedTorque:
+    """(5.1)-(5.3) with the gains of Table A.6."""
+
+    robot: Robot
+    flexible_joints: bool = False
+    k0: np.ndarray = field(default_factory=lambda: np.asarray(ARM_CONTROL.k0))
+    k1: np.ndarray = field(default_factory=lambda: np.asarray(ARM_CONTROL.k1))
+    k_i: np.ndarray = field(default_factory=lambda: np.asarray(ARM_CONTROL.k_i))
+    integral: np.ndarray = field(default_factory=lambda: np.zeros(7))  # [rad s]
+
+    def __post_init__(self) -> None:
+        b = np.asarray(ARM_CONTROL.rotor_inertia_b)
+        k_tau = np.asarray(ARM_CONTROL.k_tau)
+        self._motor_inertia = np.diag(b / (1.0 + k_tau))  # (E + K_tau)^-1 B of (2.19)
+
+    def reset(self) -> None:
+        """Clear the integral state."""
+        self.integral = np.zeros(7)
+
+    def torque(self, q: np.ndarray, qd: np.ndarray, q_d: np.ndarray, qd_d: np.ndarray,
+               qdd_d: np.ndarray, dt: float) -> np.ndarray:
+        """tau_d (5.2) for one control period ``dt`` [s]; updates the integral (5.3)."""
+        e = q - q_d
+        self.integral = np.clip(self.integral + e * dt, -INTEGRAL_LIMIT, INTEGRAL_LIMIT)
+        v = qdd_d - self.k1 * (qd - qd_d) - self.k0 * e - self.k_i * self.integral
+        D = self.robot.mass_matrix(q)
+        if self.flexible_joints:
+            D = D + self._motor_inertia
+        return D @ v + self.robot.gravity(q)
+
+    def hold(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """Gravity compensation + damping on the measured state."""
+        return self.robot.gravity(q) - HOLD_DAMPING * qd
+
+
+@dataclass
+class FingerPI:
+    """(5.4)-(5.5): velocity set-points for the SDH2 from the finger reference."""
+
+    k_p: float = HAND_CONTROL.k_p
+    k_i: float = HAND_CONTROL.k_i
+    integral: np.ndarray = field(default_factory=lambda: np.zeros(7))  # [rad s]
+
+    def reset(self) -> None:
+        self.integral = np.zeros(7)
+
+    def setpoint(self, q_h: np.ndarray, q_h_d: np.ndarray, qd_h_d: np.ndarray,
+                 dt: float) -> np.ndarray:
+        """qd_h,s = qd_h,d + K_P e + K_I int e, e = q_h,d - q_h, for a period ``dt`` [s]."""
+        e = q_h_d - q_h
+        self.integral = self.integral + e * dt
+        return qd_h_d + self.k_p * e + self.k_i * self.integral

@@ -1,0 +1,221 @@
+"""The controller's reference: the plan's splines on the whole timeline (4.63a/b), with
+online updates applied from their valid-from time and never a jump.
+
+A B-spline segment of the plan (``schemas.planning.BSplineSegment``) is converted once
+into exact piecewise cubic polynomials in absolute time, so that one 1 kHz tick costs a
+bisection and a Horner step (the general Cox-de Boor evaluation of ``models.bspline``
+takes ~250 us for position, velocity and acceleration; too slow for a 1 kHz loop).
+
+Updates (Sec. 4.5): a ``TrajectoryUpdate`` names the plan revision it modifies and the
+sim time from which it is valid. It is rejected (and counted) when it is stale (its
+base revision is not the current one), out of order or duplicated (its revision is not
+newer), starts in the past, is not finite, or when the new reference would jump at its
+valid-from time (position, velocity or acceleration differ from the current reference
+beyond a tolerance). An accepted update takes effect only at ``valid_from``.
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from models.bspline import CubicBSpline
+from schemas.planning import BSplineSegment, Plan, TrajectoryUpdate
+
+ROBOT_SEGMENTS = ("approach", "grasp", "retreat")
+
+
+class PlanReferenceError(ValueError):
+    """Base error of the reference (a plan or update that cannot be used)."""
+
+
+class UpdateRejectedError(PlanReferenceError):
+    """An online update that is stale, out of order, in the past, or would jump."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class PolySegment:
+    """One plan segment as exact cubic pieces in absolute time t [s].
+
+    ``breaks`` (n+1,) are the piece boundaries; ``coeffs`` (n, 4, dim) hold
+    c0 + c1 dt + c2 dt^2 + c3 dt^3 with dt = t - breaks[i].
+    """
+
+    name: str
+    breaks: np.ndarray
+    coeffs: np.ndarray
+
+    @property
+    def t_start(self) -> float:
+        return float(self.breaks[0])
+
+    @property
+    def t_end(self) -> float:
+        return float(self.breaks[-1])
+
+    @classmethod
+    def from_message(cls, seg: BSplineSegment) -> PolySegment:
+        """Exact conversion: each knot span of a cubic spline is one cubic polynomial."""
+        if seg.degree != 3:
+            raise PlanReferenceError(f"segment {seg.name!r}: only cubic splines, got {seg.degree}")
+        spline = CubicBSpline.from_knots_and_control_points(
+            np.asarray(seg.knots, dtype=float), np.asarray(seg.control_points, dtype=float), 3)
+        a, b = spline.domain
+        knots = np.unique(np.asarray(seg.knots, dtype=float))
+        knots = knots[(knots >= a) & (knots <= b)]
+        scale = seg.duration / (b - a)  # dt/ds
+        breaks = seg.t_start + (knots - a) * scale
+        coeffs = []
+        for s0, s1 in zip(knots[:-1], knots[1:], strict=True):
+            # four samples of the span determine its cubic exactly
+            s = np.linspace(s0, s1, 4)
+            values = spline.evaluate(s).reshape(4, -1)
+            dt = (s - s0) * scale
+            V = np.vander(dt, 4, increasing=True)
+            coeffs.append(np.linalg.solve(V, values))
+        c = np.asarray(coeffs)
+        if not np.all(np.isfinite(c)):
+            raise PlanReferenceError(f"segment {seg.name!r} is not finite")
+        return cls(name=seg.name, breaks=breaks, coeffs=c)
+
+    def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(position, velocity, acceleration) at t, clamped to the segment."""
+        t = min(max(t, self.t_start), self.t_end)
+        i = min(max(bisect.bisect_right(self.breaks, t) - 1, 0), len(self.coeffs) - 1)
+        c = self.coeffs[i]
+        dt = t - self.breaks[i]
+        pos = c[0] + dt * (c[1] + dt * (c[2] + dt * c[3]))
+        vel = c[1] + dt * (2.0 * c[2] + dt * 3.0 * c[3])
+        acc = 2.0 * c[2] + 6.0 * dt * c[3]
+        return pos, vel, acc
+
+
+@dataclass
+class Timeline:
+    """Consecutive segments; holds the first value before and the last after (4.63)."""
+
+    segments: list[PolySegment]
+
+    def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        segs = self.segments
+        if t < segs[0].t_start:
+            pos, _, _ = segs[0].evaluate(segs[0].t_start)
+            return pos, np.zeros_like(pos), np.zeros_like(pos)
+        for seg in segs:
+            if t <= seg.t_end:
+                return seg.evaluate(t)
+        pos, _, _ = segs[-1].evaluate(segs[-1].t_end)
+        return pos, np.zeros_like(pos), np.zeros_like(pos)
+
+
+@dataclass
+class Reference:
+    """The current plan plus pending updates; ``evaluate`` at 1 kHz."""
+
+    jump_tolerance: tuple[float, float, float] = (1e-4, 1e-3, 0.05)  # [rad, rad/s, rad/s^2]
+    revision: int | None = None
+    robot: Timeline | None = None
+    fingers: Timeline | None = None
+    pending: list[tuple[float, int, dict[str, PolySegment]]] = field(default_factory=list)
+    counters: dict[str, int] = field(default_factory=lambda: {
+        "plans": 0, "updates_accepted": 0, "updates_applied": 0, "stale": 0,
+        "out_of_order": 0, "in_the_past": 0, "jump": 0, "malformed": 0})
+
+    def set_plan(self, plan: Plan) -> None:
+        """Replace everything by a new offline plan."""
+        try:
+            segs = {s.name: PolySegment.from_message(s) for s in plan.segments}
+        except (PlanReferenceError, ValueError) as exc:
+            self.counters["malformed"] += 1
+            raise PlanReferenceError(f"plan {plan.revision}: {exc}") from exc
+        robot = [segs[n] for n in ROBOT_SEGMENTS if n in segs]
+        if not robot:
+            self.counters["malformed"] += 1
+            raise PlanReferenceError(f"plan {plan.revision} has no robot segment")
+        self.robot = Timeline(sorted(robot, key=lambda s: s.t_start))
+        self.fingers = Timeline([segs["fingers"]]) if "fingers" in segs else None
+        self.revision = plan.revision
+        self.pending.clear()
+        self.counters["plans"] += 1
+
+    def _latest_revision(self) -> int | None:
+        return self.pending[-1][1] if self.pending else self.revision
+
+    def add_update(self, update: TrajectoryUpdate, now: float) -> None:
+        """Validate and schedule an update; raises ``UpdateRejectedError`` (counted)."""
+        def reject(reason: str, detail: str) -> None:
+            self.counters[reason] += 1
+            raise UpdateRejectedError(reason, detail)
+
+        latest = self._latest_revision()
+        if latest is None:
+            reject("stale", "no plan yet")
+        if update.revision <= latest:
+            reject("out_of_order", f"revision {update.revision} not newer than {latest}")
+        if update.base_revision != latest:
+            reject("stale", f"base revision {update.base_revision}, current {latest}")
+        if update.valid_from < now:
+            reject("in_the_past", f"valid from {update.valid_from:.4f} s < now {now:.4f} s")
+        try:
+            new = {s.name: PolySegment.from_message(s) for s in update.segments}
+        except (PlanReferenceError, ValueError) as exc:
+            reject("malformed", str(exc))
+        # The reference must not jump where the update takes over.
+        before = self._evaluate_at(update.valid_from)
+        after = self._evaluate_at(update.valid_from, extra=new)
+        for kind, (b, a, tol) in enumerate(zip(before, after, self.jump_tolerance, strict=True)):
+            if b is None or a is None:
+                continue
+            if np.abs(a - b).max() > tol:
+                reject("jump", f"{('position', 'velocity', 'acceleration')[kind]} differs by "
+                               f"{np.abs(a - b).max():.3g} at {update.valid_from:.4f} s")
+        self.pending.append((update.valid_from, update.revision, new))
+        self.counters["updates_accepted"] += 1
+
+    def _replaced(self, timeline: Timeline | None, new: dict[str, PolySegment],
+                  names: tuple[str, ...]) -> Timeline | None:
+        if timeline is None:
+            return None
+        segs = [new.get(s.name, s) if s.name in names else s for s in timeline.segments]
+        return Timeline(sorted(segs, key=lambda s: s.t_start))
+
+    def _evaluate_at(self, t: float, extra: dict[str, PolySegment] | None = None):
+        robot, fingers = self.robot, self.fingers
+        for _, _, new in self.pending:
+            robot = self._replaced(robot, new, ROBOT_SEGMENTS)
+            fingers = self._replaced(fingers, new, ("fingers",))
+        if extra:
+            robot = self._replaced(robot, extra, ROBOT_SEGMENTS)
+            fingers = self._replaced(fingers, extra, ("fingers",))
+        return robot.evaluate(t) if robot is not None else (None, None, None)
+
+    def advance(self, now: float) -> None:
+        """Apply every pending update whose valid-from time has come."""
+        while self.pending and self.pending[0][0] <= now:
+            _, revision, new = self.pending.pop(0)
+            self.robot = self._replaced(self.robot, new, ROBOT_SEGMENTS)
+            self.fingers = self._replaced(self.fingers, new, ("fingers",))
+            self.revision = revision
+            self.counters["updates_applied"] += 1
+
+    def robot_reference(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(q_d, qd_d, qdd_d) at t, or None without a plan."""
+        return None if self.robot is None else self.robot.evaluate(t)
+
+    def finger_reference(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(q_h,d, qd_h,d) at t, or None without a finger plan (4.63b)."""
+        if self.fingers is None:
+            return None
+        pos, vel, _ = self.fingers.evaluate(t)
+        return pos, vel
+
+    @property
+    def t_end(self) -> float | None:
+        """End [s] of the robot timeline."""
+        return None if self.robot is None else self.robot.segments[-1].t_end

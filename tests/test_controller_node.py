@@ -1,0 +1,107 @@
+"""The controller node over real Zenoh with mocked sim and planner peers."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common.bus import Bus, BusConfig
+from models.params import HAND, SCENARIO
+from models.robot import Robot
+from schemas import topics
+from schemas.robot import JointState
+from services.controller.core import ControllerCore
+from services.controller.node import ControllerNode
+from tests.controller_plans import joint_move_plan, update_from
+
+Q0 = np.asarray(SCENARIO.q0_a)
+Q1 = Q0 + np.deg2rad([10.0, 5.0, 0.0, 10.0, 0.0, -5.0, 10.0])
+
+
+@pytest.fixture
+def peers(free_port: int, namespace: str):
+    ctl_bus = Bus(BusConfig.loopback(namespace, "controller", listen_port=free_port))
+    peer_bus = Bus(BusConfig.loopback(namespace, "sim", connect_ports=(free_port,)))
+    node = ControllerNode(ctl_bus, ControllerCore(Robot()), status_period=0.05)
+    got = {"tau": [], "finger": [], "status": []}
+    cond = threading.Condition()
+
+    def keep(kind):
+        def cb(env, msg):
+            with cond:
+                got[kind].append((env, msg))
+                cond.notify_all()
+        return cb
+
+    peer_bus.subscribe(topics.TORQUE, keep("tau"))
+    peer_bus.subscribe(topics.FINGER_VELOCITY, keep("finger"))
+    peer_bus.subscribe(topics.STATUS, keep("status"))
+    pubs = {t.key: peer_bus.publisher(t) for t in (topics.JOINT_STATE, topics.PLAN,
+                                                   topics.UPDATE)}
+    assert pubs[topics.JOINT_STATE.key].wait_for_subscribers(5.0)
+    time.sleep(0.3)
+    yield node, pubs, got, cond, peer_bus
+    node.stop()
+    peer_bus.close()
+    ctl_bus.close()
+
+
+def _state(pubs, t: float, q: np.ndarray = Q0) -> None:
+    pubs[topics.JOINT_STATE.key].put(
+        JointState(q=q, qd=np.zeros(7), tau_measured=np.zeros(7), q_h=HAND.q_h0,
+                   qd_h=np.zeros(7)), stamp=t)
+
+
+def _wait(cond, got, kind: str, n: int) -> None:
+    with cond:
+        assert cond.wait_for(lambda: len(got[kind]) >= n, timeout=5.0)
+
+
+def test_answers_each_state_with_the_step_torque_and_holds_without_plan(peers) -> None:
+    node, pubs, got, cond, _ = peers
+    robot = Robot()
+    for k in range(5):
+        _state(pubs, k * 1e-3)
+    _wait(cond, got, "tau", 5)
+    steps = [m.step for _, m in got["tau"]]
+    assert steps == [0, 1, 2, 3, 4]
+    np.testing.assert_allclose(got["tau"][0][1].tau, robot.gravity(Q0), atol=1e-9)
+    _wait(cond, got, "status", 1)
+    assert any("no plan" in s.message for _, s in got["status"])
+
+
+def test_plan_tracked_and_bad_updates_rejected(peers) -> None:
+    node, pubs, got, cond, _ = peers
+    plan = joint_move_plan(Q0, Q1, 0.0, 1.0, revision=3)
+    pubs[topics.PLAN.key].put(plan, stamp=0.0)
+    time.sleep(0.2)
+    _state(pubs, 0.1)
+    seg = plan.segments[0]
+    good = update_from(seg, Q1 + 0.005, 0.5, base_revision=3, revision=4)
+    stale = update_from(seg, Q1, 0.6, base_revision=2, revision=5)
+    past = update_from(seg, Q1, 0.05, base_revision=4, revision=6)
+    for u in (good, good, stale, past):
+        pubs[topics.UPDATE.key].put(u, stamp=0.1)
+    time.sleep(0.3)
+    c = node.core.reference.counters
+    assert c["updates_accepted"] == 1
+    assert c["out_of_order"] == 1 and c["stale"] == 1 and c["in_the_past"] == 1
+    assert node.core.counters["updates_rejected"] == 3
+
+
+def test_garbage_is_counted_and_time_reversal_drops_the_plan(peers) -> None:
+    node, pubs, got, cond, peer_bus = peers
+    pubs[topics.PLAN.key].put(joint_move_plan(Q0, Q1, 0.0, 1.0), stamp=0.0)
+    time.sleep(0.2)
+    peer_bus.session.put(peer_bus.key(topics.UPDATE.key), b"DGRP\x00\x01junk")
+    _state(pubs, 0.5)
+    _state(pubs, 0.0)  # a new episode
+    _wait(cond, got, "tau", 2)
+    time.sleep(0.2)
+    counters = node.bus.counters()[node.bus.key(topics.UPDATE.key)]
+    assert counters.decode_errors == 1
+    assert node.counters["episodes"] == 1
+    assert node.core.reference.robot is None
