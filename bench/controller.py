@@ -1,0 +1,63 @@
+"""Controller compute per 1 kHz tick (median, p99), in one process.
+
+``python -m bench.controller --json PATH [--ticks N] [--repeats R]``
+
+Times ``ControllerCore.on_joint_state`` (reference evaluation, computed torque (5.2)
+with D(q), g(q) from pinocchio, safety checks, finger PI every 20 ms) along a tracked
+3 s plan with measured states from the lockstep sim. Target: p99 <= 200 us.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from models import grasp_object
+from models.params import SCENARIO
+from models.robot import Robot
+from services.controller.core import ControllerCore
+from services.sim.core import SimConfig, SimCore
+from tests.controller_plans import joint_move_plan
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--ticks", type=int, default=3000)
+    p.add_argument("--repeats", type=int, default=5)
+    args = p.parse_args(argv)
+    robot = Robot()
+    q0 = np.asarray(SCENARIO.q0_a)
+    q1 = q0 + np.deg2rad([20.0, 15.0, -10.0, 20.0, 15.0, -20.0, 30.0])
+    sim = SimCore(SimConfig())
+    samples: list[float] = []
+    for _ in range(args.repeats):
+        sim.reset(q0, grasp_object.random_object_pose(0))
+        core = ControllerCore(robot)
+        core.set_plan(joint_move_plan(q0, q1, 0.0, args.ticks * 1e-3))
+        for _ in range(args.ticks):
+            s = sim.arm_state()
+            t0 = time.perf_counter()
+            cmd = core.on_joint_state(sim.time, s.q, s.qd, s.q_h)
+            samples.append((time.perf_counter() - t0) * 1e6)
+            sim.command_torque(cmd.tau, sim.step_index)
+            sim.step()
+    sim.close()
+    a = np.asarray(samples)
+    result = {"benchmark": "controller_tick", "ticks": int(a.size),
+              "tick_us": {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)),
+                          "max": float(a.max())}}
+    print(json.dumps(result, indent=2))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
