@@ -25,7 +25,7 @@ Markers: OpenCV ``DICT_4X4_50``, IDs 1..3, 40 mm black square (the side OpenCV's
 base's top face (normal +y_o), not collinear, spread so that a fingertip in the
 camera's view hides at most one of them.
 
-Mass and friction: aluminium (2700 kg/m^3) -> 0.35 kg; a friction coefficient
+Mass and friction: aluminium (2700 kg/m^3) -> 0.39 kg; a friction coefficient
 of 1.0 between fingertip pads (rubber on the SDH2) and aluminium lets a squeeze of a
 few newton hold it (2 mu F >= m (g + a)).
 """
