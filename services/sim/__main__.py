@@ -23,6 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--camera-rate", type=float, default=10.0, help="[Hz sim time], 0: off")
     p.add_argument("--camera-scale", type=float, default=1.0, help="image size / 1024")
     p.add_argument("--flexible-joints", action="store_true", help="motor-side dynamics")
+    p.add_argument("--renderer", choices=("egl", "tiny"), default="egl")
     p.add_argument("--watchdog", type=float, default=0.05, help="torque timeout [s sim]")
     p.add_argument("--max-steps", type=int, default=None)
     args = p.parse_args(argv)
@@ -31,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
                            connect=tuple(args.connect))
     core = SimCore(SimConfig(watchdog_timeout=args.watchdog,
                              flexible_joints=args.flexible_joints,
-                             camera_scale=args.camera_scale))
+                             camera_scale=args.camera_scale, renderer=args.renderer))
     with Bus(bus_config) as bus:
         node = SimNode(bus, core, NodeConfig(mode=args.mode, lockstep_deadline=args.deadline,
                                              camera_rate=args.camera_rate))

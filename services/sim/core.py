@@ -43,6 +43,7 @@ class SimConfig:
     watchdog_timeout: float = 0.05  # [s] sim time without torque command before holding
     flexible_joints: bool = False  # motor-side dynamics (2.15)-(2.17)
     camera_scale: float = 1.0  # image size relative to 1024 x 1024 (intrinsics scaled)
+    renderer: str = "egl"  # "egl" (default: 2x faster, corners within 0.35 px) | "tiny"
 
     def intrinsics(self) -> CameraIntrinsics:
         from models.params import CAMERA
@@ -101,7 +102,7 @@ class SimCore:
     config: SimConfig = field(default_factory=SimConfig)
 
     def __post_init__(self) -> None:
-        self.world = World()
+        self.world = World(renderer=self.config.renderer)
         self.hand = SDH2VelocityController()
         self.flex = None
         if self.config.flexible_joints:

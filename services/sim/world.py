@@ -24,7 +24,7 @@ from models import grasp_object as obj
 from models.params import GRAVITY, CameraIntrinsics
 from models.robot_description import ARM_JOINTS, FINGER_JOINTS
 from models.urdf import urdf_path
-from services.sim.camera import render_bgr
+from services.sim.camera import Backend, Renderer
 from services.sim.object_assets import write_assets
 from services.sim.sdh2 import ACTIVE_JOINTS, MAX_TORQUE, PARKED_POSITIONS
 
@@ -56,8 +56,10 @@ class Contact:
 class World:
     """One PyBullet scene (DIRECT mode) with the robot, the support and the object."""
 
-    def __init__(self) -> None:
+    def __init__(self, renderer: Backend = "egl") -> None:
         self.client = pb.connect(pb.DIRECT)
+        self._renderer_backend = renderer
+        self._renderer: Renderer | None = None
         c = self.client
         pb.setTimeStep(TIME_STEP, physicsClientId=c)
         pb.setGravity(*GRAVITY, physicsClientId=c)
@@ -230,11 +232,20 @@ class World:
 
     # ---------------------------------------------------------------- camera
     def render(self, intrinsics: CameraIntrinsics) -> np.ndarray:
-        """BGR image (H, W, 3) uint8 from the eye-in-hand camera, OpenCV convention."""
-        return render_bgr(self.client, self.transform_camera_to_base(), intrinsics)
+        """BGR image (H, W, 3) uint8 from the eye-in-hand camera, OpenCV convention.
+
+        The renderer (EGL by default, see ``services.sim.camera``) is created at the
+        first call, after the scene is complete.
+        """
+        if self._renderer is None:
+            self._renderer = Renderer(self.client, self._renderer_backend)
+        return self._renderer.render_bgr(self.transform_camera_to_base(), intrinsics)
 
     def close(self) -> None:
         """Disconnect the PyBullet client."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         if self.client is not None:
             pb.disconnect(physicsClientId=self.client)
             self.client = None
