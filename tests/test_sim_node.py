@@ -132,3 +132,17 @@ def test_malformed_commands_are_counted_not_fatal(stack) -> None:
     node.config.lockstep_deadline = 0.05
     _run(node, 20)
     assert core.counters["torque_accepted"] >= 19
+
+
+def test_realtime_mode_is_paced_to_the_wall_clock(stack) -> None:
+    """realtime: 300 steps take ~0.3 s of wall time and use the newest commands."""
+    node, core, ctl, _, _ = stack
+    node.config.mode = "realtime"
+    node.config.camera_rate = 0.0
+    node._cam_every = 0
+    t0 = time.monotonic()
+    _run(node, 300)
+    wall = time.monotonic() - t0
+    assert 0.28 < wall < 0.6
+    assert core.counters["torque_accepted"] > 200
+    assert node.counters["deadline_misses"] == 0
