@@ -1,0 +1,450 @@
+"""Object pose from the ArUco markers in one image (Sec. 3.1, (3.1)-(3.6)): the pure core.
+
+``MarkerPoseEstimator.estimate(image)`` returns the pose H_c^o = [R_c^o | t_c^o] of the
+object in the OpenCV camera frame (x right, y down, z forward), or an explicit
+``no_detection`` with the reason. No bus, no clock: ``services.vision.node`` feeds it.
+
+Pipeline, and why:
+
+1. **Gray once.** The detector works on one 8-bit gray image; a colour image is converted
+   exactly once (:func:`to_gray`), the node hands the gray image in directly.
+2. **Detection** with ``cv2.aruco.ArucoDetector`` (``DICT_4X4_50``) and sub-pixel corner
+   refinement (``CORNER_REFINE_SUBPIX``). Ids not in the marker map are ignored; an id
+   seen twice is dropped altogether (at most one copy can be the object's, and we
+   cannot tell which).
+3. **All corners of all visible markers** go into one PnP problem (3.6): n = 4 x markers
+   point pairs, the thesis' choice (one marker alone is badly conditioned in depth and
+   tilt).
+4. **Candidates.** The thesis solved (3.6) with EPnP. All our markers lie in *one plane*
+   (the base's top face), and for coplanar points EPnP is fragile: on the four corners
+   of one marker it lands on the wrong branch a third of the time
+   (docs: MEASURED.md). We therefore solve with EPnP *and* with IPPE (the analytic
+   planar solver, which returns *both* solutions of the planar ambiguity, i.e. the
+   true pose and its mirror about the viewing ray), and SQPnP (globally optimal for any
+   point layout). Every candidate is refined by Levenberg-Marquardt on the
+   reprojection error (``cv2.solvePnPRefineLM``).
+5. **Physical checks** drop a candidate whose points lie behind the camera (z <= 0) or
+   whose marker face points away from the camera (a printed marker is only decodable
+   from its front side, so the true pose always shows its front).
+6. **Choice.** The candidate with the lowest RMS reprojection error wins.
+7. **Rejection** (explicit ``no_detection``, never a stale or a guessed pose):
+
+   * fewer than ``min_points`` point pairs (4 = one marker);
+   * best RMS error above ``max_rms_px``;
+   * *ambiguity*: another valid candidate that is a distinct pose (rotation differs
+     by more than ``distinct_angle`` or translation by more than ``distinct_distance``)
+     explains the corners almost as well (RMS within ``ambiguity_margin_px`` of the
+     best). Then the corners cannot tell the two poses apart at the image noise level,
+     and picking one would be a coin toss. With the three spread markers this never
+     fires on our renders; with a single far marker it does, so a lone marker yields a
+     correct pose when its perspective decides the flip and a rejection when it does
+     not (tests/test_vision.py measures both).
+
+Two more guards, measured on approach renders (``bench/vision.py``):
+
+* **Outlier marker.** A fingertip that covers part of a marker's white quiet zone merges
+  its black border with the (black) finger: the marker still decodes, but its corners
+  move by several pixels. A set whose total RMS exceeds ``max_rms_px`` or in which one
+  marker's RMS exceeds ``max_marker_rms_px`` is rejected; the sets with one marker left
+  out are then tried and the best accepted one is used (``rejected_ids``).
+* **Conditioning.** The first-order covariance noise^2 (J^T J)^-1 of the pose for a
+  corner noise of ``corner_noise_px`` (0.4 px, the residual level of our renders;
+  :func:`pose_std`) predicts the error well (measured errors are mostly within 1-3
+  sigma). A pose whose predicted 1-sigma exceeds ``max_translation_std`` (3 mm) or
+  ``max_rotation_std`` (2 deg) is rejected as ``ill_conditioned``. This is what decides
+  the single-marker case: one 40 mm marker gives 2-3 mm sigma within ~0.45 m (accepted,
+  errors of 1-5 mm) but 4-15 mm sigma beyond (rejected; the errors there reach 10-27 mm
+  and 10 deg, which would mislead the filter).
+
+Detector parameters (``DetectorConfig``), chosen for 1024^2 frames of markers that are
+at least ~40 px wide (40 mm at <= 1.1 m, f = 1123 px): adaptive-threshold windows of 7
+and 19 px (OpenCV's default runs three passes, 3, 13 and 23 px; the 3 px window only
+finds noise-sized blobs at this resolution and a third pass found no extra marker on
+our renders, while detection time fell from ~5.4 ms to ~2.4 ms median on 60 approach
+frames), ``minMarkerPerimeterRate`` 0.05 (perimeter >= 51 px, sides >= ~13 px: drops
+small contour candidates early, still far below the smallest real marker), sub-pixel
+refinement in a 5 px half window to 0.01 px.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from models import grasp_object
+from models.params import CAMERA, CameraIntrinsics
+from models.rotations import rotation_angle_between
+
+__all__ = [
+    "DetectorConfig",
+    "MarkerPoseEstimator",
+    "PnPCandidate",
+    "PoseResult",
+    "VisionError",
+    "pose_std",
+    "reprojection_rms",
+    "solve_pnp_candidates",
+    "to_gray",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+class VisionError(Exception):
+    """Base of every error raised by :mod:`services.vision`."""
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """ArUco detection and PnP acceptance settings (see the module docstring)."""
+
+    dictionary: str = grasp_object.ARUCO_DICTIONARY
+    adaptive_thresh_win_min: int = 7  # [px]
+    adaptive_thresh_win_max: int = 19  # [px]
+    adaptive_thresh_win_step: int = 12  # [px]: windows 7 and 19
+    min_marker_perimeter_rate: float = 0.05  # [-] of the larger image side
+    corner_refine_win: int = 5  # [px] half window of the sub-pixel refinement
+    corner_refine_max_iter: int = 30
+    corner_refine_min_accuracy: float = 0.01  # [px]
+    min_points: int = 4  # point pairs needed, (3.6) needs n >= 4
+    max_rms_px: float = 1.5  # [px] worst accepted RMS reprojection error over all corners
+    max_marker_rms_px: float = 2.0  # [px] worst accepted RMS of any one marker's corners
+    corner_noise_px: float = 0.4  # [px] assumed corner noise (1 sigma) for the covariance
+    max_translation_std: float = 0.003  # [m] worst accepted predicted 1-sigma of t_c^o
+    max_rotation_std: float = float(np.deg2rad(2.0))  # [rad] same for the rotation
+    ambiguity_margin_px: float = 0.5  # [px] see "ambiguity" in the module docstring
+    distinct_angle: float = float(np.deg2rad(3.0))  # [rad]
+    distinct_distance: float = 0.01  # [m]
+
+    def __post_init__(self) -> None:
+        if not hasattr(cv2.aruco, self.dictionary):
+            raise VisionError(f"unknown ArUco dictionary {self.dictionary!r}")
+        w_min, w_max = self.adaptive_thresh_win_min, self.adaptive_thresh_win_max
+        if not 3 <= w_min <= w_max or self.adaptive_thresh_win_step < 1:
+            raise VisionError(
+                f"need 3 <= adaptive_thresh_win_min <= adaptive_thresh_win_max and step >= 1, "
+                f"got {w_min}, {w_max}, {self.adaptive_thresh_win_step}"
+            )
+        if self.min_points < 4:
+            raise VisionError(f"PnP (3.6) needs min_points >= 4, got {self.min_points}")
+        if self.max_rms_px <= 0 or self.ambiguity_margin_px < 0:
+            raise VisionError("max_rms_px must be > 0 and ambiguity_margin_px >= 0")
+
+    def detector_parameters(self) -> cv2.aruco.DetectorParameters:
+        """The OpenCV parameter object for these settings."""
+        p = cv2.aruco.DetectorParameters()
+        p.adaptiveThreshWinSizeMin = self.adaptive_thresh_win_min
+        p.adaptiveThreshWinSizeMax = self.adaptive_thresh_win_max
+        p.adaptiveThreshWinSizeStep = self.adaptive_thresh_win_step
+        p.minMarkerPerimeterRate = self.min_marker_perimeter_rate
+        p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        p.cornerRefinementWinSize = self.corner_refine_win
+        p.cornerRefinementMaxIterations = self.corner_refine_max_iter
+        p.cornerRefinementMinAccuracy = self.corner_refine_min_accuracy
+        return p
+
+
+@dataclass
+class PoseResult:
+    """What one image gave.
+
+    ``status`` is ``"ok"`` with ``transform_object_to_camera`` (4x4 H_c^o) or
+    ``"no_detection"`` with ``transform_object_to_camera = None`` and ``reason`` one of
+    ``"no_markers"``, ``"too_few_points"``, ``"no_valid_solution"``,
+    ``"reprojection_error"``, ``"ambiguous"``, ``"ill_conditioned"``, ``"bad_image"``.
+    ``marker_ids`` lists the markers the pose rests on (or, on a rejection, those that
+    were tried); ``corners_px`` (id -> (4, 2) refined corners [px]) holds every detected
+    map marker, for logging.
+    """
+
+    status: str
+    transform_object_to_camera: FloatArray | None = None
+    marker_ids: list[int] = field(default_factory=list)
+    reprojection_rms_px: float | None = None  # [px] of the chosen pose
+    n_points: int = 0
+    corners_px: dict[int, FloatArray] = field(default_factory=dict)
+    method: str = ""  # solver of the chosen candidate: "epnp", "ippe0", "ippe1", "sqpnp"
+    reason: str = ""  # why there is no pose
+    runner_up_rms_px: float | None = None  # [px] best distinct alternative, if any
+    translation_std: float | None = None  # [m] predicted 1-sigma of t_c^o (largest axis)
+    rotation_std: float | None = None  # [rad] predicted 1-sigma of R_c^o (largest axis)
+    rejected_ids: list[int] = field(default_factory=list)  # detected, left out as outliers
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+@dataclass(frozen=True)
+class PnPCandidate:
+    """One refined PnP solution: H_c^o, RMS reprojection error [px], solver name."""
+
+    method: str
+    transform_object_to_camera: FloatArray
+    rms_px: float
+    valid: bool  # in front of the camera and marker face towards it
+
+
+def to_gray(image: np.ndarray, encoding: str = "bgr8") -> np.ndarray:
+    """8-bit gray image from an (H, W), (H, W, 1), (H, W, 3) or (H, W, 4) uint8 array.
+
+    ``encoding`` (``bgr8``, ``rgb8``, ``bgra8``, ``rgba8``, ``mono8``) gives the channel
+    order. Raises :class:`VisionError` for anything else.
+    """
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+        raise VisionError("image must be a uint8 numpy array")
+    if image.ndim == 2:
+        return image
+    if image.ndim != 3:
+        raise VisionError(f"image must be (H, W) or (H, W, C), got shape {image.shape}")
+    channels = image.shape[2]
+    codes = {
+        ("bgr8", 3): cv2.COLOR_BGR2GRAY, ("rgb8", 3): cv2.COLOR_RGB2GRAY,
+        ("bgra8", 4): cv2.COLOR_BGRA2GRAY, ("rgba8", 4): cv2.COLOR_RGBA2GRAY,
+    }
+    if channels == 1:
+        return image[:, :, 0]
+    code = codes.get((encoding, channels))
+    if code is None:
+        raise VisionError(f"cannot convert encoding {encoding!r} with {channels} channels")
+    return cv2.cvtColor(image, code)
+
+
+def _transform(rvec: np.ndarray, tvec: np.ndarray) -> FloatArray:
+    H = np.eye(4)
+    H[:3, :3] = cv2.Rodrigues(np.asarray(rvec, dtype=float).reshape(3, 1))[0]
+    H[:3, 3] = np.asarray(tvec, dtype=float).ravel()
+    return H
+
+
+def reprojection_rms(
+    points_object: np.ndarray, points_px: np.ndarray,
+    transform_object_to_camera: np.ndarray, camera_matrix: np.ndarray,
+) -> float:
+    """RMS [px] of the pinhole reprojection (3.1)-(3.5) residuals; inf if a point is behind."""
+    H = transform_object_to_camera
+    pc = points_object @ H[:3, :3].T + H[:3, 3]
+    if np.any(pc[:, 2] <= 0):
+        return float("inf")
+    uv = pc[:, :2] / pc[:, 2:3] * np.diag(camera_matrix)[:2] + camera_matrix[:2, 2]
+    return float(np.sqrt(np.mean(np.sum((uv - points_px) ** 2, axis=1))))
+
+
+def _faces_camera(H: np.ndarray, points_object: np.ndarray,
+                  normal_object: np.ndarray) -> bool:
+    """All points in front of the camera and the marker face (normal) towards it."""
+    pc = points_object @ H[:3, :3].T + H[:3, 3]
+    if np.any(pc[:, 2] <= 0):
+        return False
+    normal_c = H[:3, :3] @ normal_object
+    # the vector from a point to the camera origin is -pc; the face is seen from the front
+    # when the normal has a positive component along it
+    return bool(np.all(-pc @ normal_c > 0))
+
+
+def solve_pnp_candidates(
+    points_object: np.ndarray, points_px: np.ndarray, camera_matrix: np.ndarray,
+    normal_object: np.ndarray | None = None,
+) -> list[PnPCandidate]:
+    """EPnP (3.6), both IPPE solutions and SQPnP, each refined by Levenberg-Marquardt.
+
+    ``points_object`` (N, 3) [m] must be coplanar for IPPE (else IPPE is skipped);
+    ``points_px`` (N, 2) [px]; no distortion (Table A.4 gives none). ``normal_object``
+    is the side of the plane the markers are printed on (default: the plane normal
+    pointing to the camera, i.e. no face check). Candidates are returned unsorted.
+    """
+    obj = np.ascontiguousarray(points_object, dtype=np.float64).reshape(-1, 3)
+    img = np.ascontiguousarray(points_px, dtype=np.float64).reshape(-1, 2)
+    K = np.asarray(camera_matrix, dtype=np.float64)
+    dist = np.zeros(0)
+    seeds: list[tuple[str, np.ndarray, np.ndarray]] = []
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_EPNP)
+    if ok:
+        seeds.append(("epnp", rvec, tvec))
+    try:
+        n_sol, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE)
+        for i in range(n_sol):
+            seeds.append((f"ippe{i}", rvecs[i], tvecs[i]))
+    except cv2.error:
+        pass  # not coplanar: IPPE does not apply
+    try:
+        ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_SQPNP)
+        if ok:
+            seeds.append(("sqpnp", rvec, tvec))
+    except cv2.error:
+        pass
+    out: list[PnPCandidate] = []
+    for method, rvec, tvec in seeds:
+        r = np.asarray(rvec, dtype=np.float64).reshape(3, 1).copy()
+        t = np.asarray(tvec, dtype=np.float64).reshape(3, 1).copy()
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(t))):
+            continue
+        r, t = cv2.solvePnPRefineLM(obj, img, K, dist, r, t)
+        H = _transform(r, t)
+        rms = reprojection_rms(obj, img, H, K)
+        valid = np.isfinite(rms) and (
+            normal_object is None or _faces_camera(H, obj, normal_object))
+        out.append(PnPCandidate(method, H, rms, bool(valid)))
+    return out
+
+
+def pose_std(points_object: np.ndarray, transform_object_to_camera: np.ndarray,
+             camera_matrix: np.ndarray, noise_px: float) -> tuple[float, float]:
+    """First-order 1-sigma [m], [rad] of the PnP pose for i.i.d. corner noise ``noise_px``.
+
+    Cov = noise^2 (J^T J)^-1 with J the Jacobian of the projections (3.1)-(3.5) with
+    respect to (rotation vector, translation); returns the square roots of the largest
+    eigenvalues of its translation and rotation blocks (inf if J is rank deficient).
+    """
+    H = transform_object_to_camera
+    rvec = cv2.Rodrigues(H[:3, :3])[0]
+    _, jac = cv2.projectPoints(np.ascontiguousarray(points_object, dtype=np.float64), rvec,
+                               H[:3, 3].reshape(3, 1).copy(), camera_matrix, np.zeros(0))
+    J = jac[:, :6]
+    try:
+        cov = noise_px**2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return float("inf"), float("inf")
+    std_r = float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3]).max(), 0.0)))
+    std_t = float(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:]).max(), 0.0)))
+    return std_t, std_r
+
+
+def _distinct(a: np.ndarray, b: np.ndarray, angle: float, distance: float) -> bool:
+    return (rotation_angle_between(a[:3, :3], b[:3, :3]) > angle
+            or float(np.linalg.norm(a[:3, 3] - b[:3, 3])) > distance)
+
+
+class MarkerPoseEstimator:
+    """H_c^o from the ArUco markers of one image, (3.1)-(3.6) plus the guards above.
+
+    ``marker_corners_object`` maps marker id -> (4, 3) corners [m] in the object frame in
+    OpenCV corner order (default: the grasp object's, ``models.grasp_object``);
+    ``marker_normal_object`` is the unit normal of the printed side (default +y_o).
+    """
+
+    def __init__(
+        self,
+        marker_corners_object: dict[int, np.ndarray] | None = None,
+        intrinsics: CameraIntrinsics = CAMERA,
+        config: DetectorConfig | None = None,
+        marker_normal_object: np.ndarray | None = None,
+    ) -> None:
+        corners = (grasp_object.marker_corners_object() if marker_corners_object is None
+                   else marker_corners_object)
+        if not corners:
+            raise VisionError("the marker map is empty")
+        self.marker_corners_object: dict[int, FloatArray] = {}
+        for mid, c in corners.items():
+            arr = np.asarray(c, dtype=float)
+            if arr.shape != (4, 3):
+                raise VisionError(f"marker {mid}: corners must be (4, 3), got {arr.shape}")
+            self.marker_corners_object[int(mid)] = arr
+        self.intrinsics = intrinsics
+        self.config = config or DetectorConfig()
+        self.marker_normal_object = (np.array([0.0, 1.0, 0.0]) if marker_normal_object is None
+                                     else np.asarray(marker_normal_object, dtype=float))
+        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco,
+                                                               self.config.dictionary))
+        self._detector = cv2.aruco.ArucoDetector(dictionary,
+                                                 self.config.detector_parameters())
+
+    def detect(self, gray: np.ndarray) -> dict[int, FloatArray]:
+        """Refined corners [px] (4, 2) of each map marker seen exactly once in ``gray``."""
+        corners, ids, _ = self._detector.detectMarkers(gray)
+        if ids is None:
+            return {}
+        flat = [int(i) for i in np.asarray(ids).ravel()]
+        out: dict[int, FloatArray] = {}
+        for mid, c in zip(flat, corners, strict=True):
+            if mid in self.marker_corners_object and flat.count(mid) == 1:
+                out[mid] = np.asarray(c, dtype=float).reshape(4, 2)
+        return out
+
+    def estimate(self, image_bgr: np.ndarray,
+                 intrinsics: CameraIntrinsics | None = None) -> PoseResult:
+        """Pose of the object in the camera from a BGR (or gray) uint8 image.
+
+        ``intrinsics`` overrides the constructor's (e.g. those of an image header).
+        Never raises for image content; a non-image raises :class:`VisionError`.
+        """
+        return self.estimate_gray(to_gray(image_bgr), intrinsics)
+
+    def estimate_gray(self, gray: np.ndarray,
+                      intrinsics: CameraIntrinsics | None = None) -> PoseResult:
+        """As :meth:`estimate` for an (H, W) uint8 gray image."""
+        if gray.ndim != 2 or gray.dtype != np.uint8:
+            raise VisionError(f"gray image must be (H, W) uint8, got {gray.shape} {gray.dtype}")
+        detected = self.detect(gray)
+        return self.estimate_from_corners(detected, intrinsics)
+
+    def estimate_from_corners(self, corners_px: dict[int, np.ndarray],
+                              intrinsics: CameraIntrinsics | None = None) -> PoseResult:
+        """PnP (3.6) over all corners of the given markers, with the guards above.
+
+        The full marker set is tried first; if it is rejected for its reprojection
+        error and has several markers, every set with one marker left out is tried (a
+        fingertip over a marker's quiet zone shifts its corners while it still decodes), and
+        the accepted one with the lowest RMS error wins. ``rejected_ids`` names the
+        marker left out.
+        """
+        K = (intrinsics or self.intrinsics).matrix()
+        ids = sorted(m for m in corners_px if m in self.marker_corners_object)
+        corners = {m: np.asarray(corners_px[m], dtype=float).reshape(4, 2) for m in ids}
+        if not ids:
+            return PoseResult("no_detection", reason="no_markers")
+        full = self._solve_set(ids, corners, K)
+        if full.ok or len(ids) < 2 or full.reason != "reprojection_error":
+            full.corners_px = corners
+            return full
+        subsets = [self._solve_set([m for m in ids if m != out], corners, K) for out in ids]
+        accepted = [r for r in subsets if r.ok]
+        if not accepted:
+            full.corners_px = corners
+            return full
+        best = min(accepted, key=lambda r: r.reprojection_rms_px)
+        best.corners_px = corners
+        best.rejected_ids = [m for m in ids if m not in best.marker_ids]
+        return best
+
+    def _solve_set(self, ids: list[int], corners: dict[int, FloatArray],
+                   K: np.ndarray) -> PoseResult:
+        """PnP on one marker set and the acceptance tests of the module docstring."""
+        cfg = self.config
+        n = 4 * len(ids)
+        out = PoseResult("no_detection", marker_ids=list(ids), n_points=n)
+        if n < cfg.min_points:
+            out.reason = "too_few_points"
+            return out
+        obj = np.concatenate([self.marker_corners_object[m] for m in ids])
+        img = np.concatenate([corners[m] for m in ids])
+        candidates = [c for c in solve_pnp_candidates(obj, img, K, self.marker_normal_object)
+                      if c.valid]
+        if not candidates:
+            out.reason = "no_valid_solution"
+            return out
+        candidates.sort(key=lambda c: c.rms_px)
+        best = candidates[0]
+        H = best.transform_object_to_camera
+        rivals = [c for c in candidates[1:] if _distinct(
+            c.transform_object_to_camera, H, cfg.distinct_angle, cfg.distinct_distance)]
+        out.reprojection_rms_px = best.rms_px
+        out.method = best.method
+        out.runner_up_rms_px = rivals[0].rms_px if rivals else None
+        marker_rms = [reprojection_rms(self.marker_corners_object[m], corners[m], H, K)
+                      for m in ids]
+        out.translation_std, out.rotation_std = pose_std(obj, H, K, cfg.corner_noise_px)
+        if best.rms_px > cfg.max_rms_px or max(marker_rms) > cfg.max_marker_rms_px:
+            out.reason = "reprojection_error"
+        elif rivals and rivals[0].rms_px - best.rms_px < cfg.ambiguity_margin_px:
+            out.reason = "ambiguous"
+        elif (out.translation_std > cfg.max_translation_std
+              or out.rotation_std > cfg.max_rotation_std):
+            out.reason = "ill_conditioned"
+        else:
+            out.status = "ok"
+            out.transform_object_to_camera = H
+        return out

@@ -1,0 +1,148 @@
+"""The vision node over real Zenoh on loopback, with a mocked sim and a mocked estimator."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common.bus import Bus, BusConfig
+from common.convert import matrix_from_pose
+from models import grasp_object
+from models.params import CAMERA, HAND, SCENARIO
+from schemas import topics
+from schemas.image import CameraImage
+from services.sim.world import World
+from services.vision.node import NodeConfig, VisionNode
+
+INTRINSICS = CAMERA.scaled(0.5)
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    """One 512^2 sim frame of the object from (6.1b) and its truth H_c^o."""
+    world = World()
+    try:
+        world.reset(np.asarray(SCENARIO.q0_b), np.asarray(HAND.q_h0),
+                    grasp_object.random_object_pose(1))
+        image = world.render(INTRINSICS)
+        truth = (np.linalg.inv(world.transform_camera_to_base())
+                 @ world.transform_object_to_base())
+    finally:
+        world.close()
+    return image, truth
+
+
+def _image(pixels: np.ndarray, stamp: float, encoding: str = "bgr8",
+           intrinsics=INTRINSICS) -> CameraImage:
+    return CameraImage.from_array(pixels, encoding=encoding, exposure_stamp=stamp,
+                                  fx=intrinsics.fx, fy=intrinsics.fy,
+                                  cx=intrinsics.cx, cy=intrinsics.cy)
+
+
+class MockEstimator:
+    """Collects every CameraPoseMeasurement and every vision heartbeat."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.poses: list = []
+        self.statuses: list = []
+        self._cond = threading.Condition()
+        bus.subscribe(topics.CAMERA_POSE, self._on_pose)
+        bus.subscribe(topics.STATUS, lambda env, st: self.statuses.append(st))
+
+    def _on_pose(self, env, msg) -> None:
+        with self._cond:
+            self.poses.append((env, msg))
+            self._cond.notify_all()
+
+    def wait(self, n: int, timeout: float = 10.0) -> list:
+        with self._cond:
+            assert self._cond.wait_for(lambda: len(self.poses) >= n, timeout), (
+                f"got {len(self.poses)} of {n} measurements")
+            return list(self.poses)
+
+
+@pytest.fixture
+def stack(free_port: int, namespace: str):
+    vision_bus = Bus(BusConfig.loopback(namespace, "vision", listen_port=free_port))
+    sim_bus = Bus(BusConfig.loopback(namespace, "sim", connect_ports=(free_port,)))
+    est_bus = Bus(BusConfig.loopback(namespace, "estimator", connect_ports=(free_port,)))
+    node = VisionNode(vision_bus, config=NodeConfig(status_period=0.1))
+    estimator = MockEstimator(est_bus)
+    image_pub = sim_bus.publisher(topics.IMAGE)
+    assert image_pub.wait_for_subscribers(5.0)
+    assert node._pub_pose.wait_for_subscribers(5.0)
+    time.sleep(0.2)
+    yield node, image_pub, estimator, sim_bus
+    node.close()
+    for bus in (sim_bus, est_bus, vision_bus):
+        bus.close()
+
+
+def test_pose_with_stamps_carried_through(stack, rendered) -> None:
+    """A rendered image gives an ok pose stamped with the image's exposure time."""
+    node, pub, est, _ = stack
+    pixels, truth = rendered
+    pub.put(_image(pixels, 1.234), stamp=1.234)
+    env, msg = est.wait(1)[0]
+    assert msg.status == "ok"
+    assert env.stamp == pytest.approx(1.234) and msg.image_stamp == pytest.approx(1.234)
+    assert env.source == "vision"
+    H = matrix_from_pose(msg.pose_obj_in_cam)
+    assert np.linalg.norm(H[:3, 3] - truth[:3, 3]) < 0.005
+    assert msg.n_points == 4 * len(msg.marker_ids) >= 8
+    assert msg.reprojection_rms_px is not None and msg.reprojection_rms_px < 1.5
+
+
+def test_blank_image_is_no_detection(stack) -> None:
+    node, pub, est, _ = stack
+    pub.put(_image(np.zeros((512, 512, 3), np.uint8), 0.5), stamp=0.5)
+    env, msg = est.wait(1)[0]
+    assert msg.status == "no_detection"
+    assert msg.pose_obj_in_cam is None and msg.reprojection_rms_px is None
+    assert env.stamp == pytest.approx(0.5) and msg.image_stamp == pytest.approx(0.5)
+    assert node.counters["no_detection"] == 1 and node.counters["detections"] == 0
+
+
+def test_garbage_and_odd_images_are_counted_not_fatal(stack, rendered) -> None:
+    """Garbage bytes are decode errors; a tiny image is a bad image; an rgb8 one works."""
+    node, pub, est, sim_bus = stack
+    pixels, _ = rendered
+    sim_bus.session.put(sim_bus.key(topics.IMAGE.key), b"\x00garbage")
+    sim_bus.session.put(sim_bus.key(topics.IMAGE.key), b"")
+    pub.put(_image(np.zeros((8, 8, 3), np.uint8), 1.0), stamp=1.0)
+    est.wait(1)
+    pub.put(_image(np.ascontiguousarray(pixels[:, :, ::-1]), 2.0, encoding="rgb8"), stamp=2.0)
+    poses = est.wait(2)
+    assert [m.status for _, m in poses] == ["no_detection", "ok"]
+    assert [m.image_stamp for _, m in poses] == [1.0, 2.0]
+    time.sleep(0.3)
+    counters = node.status_counters()
+    assert counters["decode_errors"] == 2
+    assert counters["bad_images"] == 1 and counters["images"] == 2
+    assert node._worker.is_alive()
+    beat = est.statuses[-1]
+    assert beat.service == "vision" and beat.state == "ok"
+    assert beat.counters["decode_errors"] == 2 and beat.counters["detections"] == 1
+    assert "processing_us_p95" in beat.counters
+
+
+def test_latest_wins_under_a_burst(stack, rendered) -> None:
+    """A burst of images: each is answered or counted as dropped; the newest is answered."""
+    node, pub, est, _ = stack
+    pixels, _ = rendered
+    n = 12
+    for k in range(n):
+        pub.put(_image(pixels, 0.1 * (k + 1)), stamp=0.1 * (k + 1))
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline:
+        if len(est.poses) + node.counters["dropped"] == n:
+            break
+        time.sleep(0.02)
+    stamps = [m.image_stamp for _, m in est.poses]
+    assert len(stamps) + node.counters["dropped"] == n
+    assert stamps == sorted(stamps)
+    assert stamps[-1] == pytest.approx(0.1 * n)
+    assert all(m.status == "ok" for _, m in est.poses)
