@@ -1,0 +1,11 @@
+"""The object pose estimator: EKF of Sec. 3.2 (pure core) and its Zenoh node."""
+
+from services.estimator.ekf import (
+    Estimate,
+    EstimatorError,
+    FilterConfig,
+    ObjectPoseFilter,
+    Outcome,
+)
+
+__all__ = ["Estimate", "EstimatorError", "FilterConfig", "ObjectPoseFilter", "Outcome"]

@@ -1,0 +1,51 @@
+"""``python -m services.estimator --run-id ID --connect tcp/127.0.0.1:7447``: the EKF service."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+
+from common.bus import Bus, BusConfig
+from services.estimator.ekf import FilterConfig, ObjectPoseFilter
+from services.estimator.node import EstimatorNode, NodeConfig
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    return tuple(float(v) for v in text.split(","))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse the command line, open the bus, run until SIGINT/SIGTERM."""
+    defaults = FilterConfig()
+    p = argparse.ArgumentParser(description="dyngrasp object pose estimator (EKF, Sec. 3.2)")
+    p.add_argument("--run-id", required=True, help="namespace of this run")
+    p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
+    p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect")
+    p.add_argument("--rate", type=float, default=100.0, help="publish rate [Hz sim time]")
+    p.add_argument("--max-age", type=float, default=defaults.max_age,
+                   help="estimate invalid when the last measurement is older [s]")
+    p.add_argument("--r-diag", type=_floats, default=defaults.r_diag,
+                   help="R_k, 7 (quat, d) or 6 (rotvec [rad^2], d [m^2]) comma-separated")
+    p.add_argument("--q-diag", type=_floats, default=defaults.q_diag,
+                   help="Q_k per 1 ms step: w_omega (3) [(rad/s)^2], w_v (3) [(m/s)^2]")
+    p.add_argument("--gate", type=float, default=defaults.gate_probability,
+                   help="chi-square gate probability (1: no gating)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO,
+                        format="%(asctime)s estimator %(levelname)s %(message)s")
+    config = FilterConfig(r_diag=args.r_diag, q_diag=args.q_diag, max_age=args.max_age,
+                          gate_probability=args.gate)
+    bus_config = BusConfig(run_id=args.run_id, source="estimator", listen=tuple(args.listen),
+                           connect=tuple(args.connect))
+    with Bus(bus_config) as bus:
+        node = EstimatorNode(bus, ObjectPoseFilter(config), NodeConfig(publish_rate=args.rate))
+        signal.signal(signal.SIGTERM, lambda *_: node.stop())
+        signal.signal(signal.SIGINT, lambda *_: node.stop())
+        node.run()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

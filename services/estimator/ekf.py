@@ -1,0 +1,658 @@
+"""Extended Kalman filter of the object pose relative to the eye-in-hand camera (Sec. 3.2).
+
+The pure core of the estimator service: no bus, no threads. It implements (3.16)-(3.23)
+on top of :class:`filterpy.kalman.ExtendedKalmanFilter` (filterpy does the predict and
+update algebra; this module supplies the model, the Jacobians and the bookkeeping).
+
+State, input and model (frames: 0 base, c camera (OpenCV axes), o object):
+
+* ``x = [r_c^o (4), d_c^o (3)]``: Hamilton unit quaternion [w, x, y, z] of R_c^o (object
+  to camera) and ``d_c^o = d_0^o - d_0^c`` [m] expressed in the BASE frame.
+* ``u = [omega_c (3), v_c (3)]`` (3.15): camera angular velocity [rad/s] in the CAMERA
+  frame, ``omega_c = (R_0^c)^T J_w(q) qd``, and camera linear velocity [m/s] in the BASE
+  frame, ``v_c = J_v(q) qd`` (geometric Jacobian of the camera frame, (2.6)-(2.8)).
+* Continuous model, derived here (the printed (3.12)-(3.16) mix conventions). For a
+  static object ``R_c^o = (R_0^c)^T R_0^o`` and ``d/dt R_0^c = R_0^c [omega_c]x``, so
+  ``d/dt R_c^o = -[omega_c]x R_c^o``, i.e. in Hamilton quaternions (left product)::
+
+      r_dot = -1/2 [0, omega_c] (x) r = -1/2 M(omega_c) r,       d_dot = -v_c      (3.16)
+
+  with ``M(w) r = [0, w] (x) r`` (:func:`models.rotations.omega_matrix_world`). The
+  thesis' (3.14) with its Omega (3.13) is the *right* product ``r (x) [0, w]`` and a
+  plus sign; that is the rate of the inverse rotation and would turn the wrong way.
+* Process noise on the input, ``u_true = u_measured - w`` (3.15).
+* Euler discretisation (3.17) with the step ``T_a = t_{k+1} - t_k`` between two joint
+  states::
+
+      x_{k+1} = Phi_k x_k + B_k u_k,  Phi_k = blockdiag(E_4 - T_a/2 M(omega), E_3),
+                                     B_k u_k = [0; -T_a v]                     (3.19a)
+
+  The model is *linear* in x for a given u, so filterpy's ``x = F x + B u`` is the
+  exact Euler step. The noise Jacobian (3.19b, printed with errors) is::
+
+      G_k = dF/dw = T_a * [ 1/2 Xi(r)   0  ]   Xi(r) = [ -r_v^T            ]
+                          [ 0           E_3 ]           [ r_0 E_3 - [r_v]x ]
+
+  (``[0, w] (x) r = Xi(r) w``), and ``C_k = E_7`` (3.19c).
+
+Modelling decisions beyond the thesis (each one documented at its place below):
+
+* Input hold: by default the input over ``[t_k, t_{k+1})`` is the mean of the inputs
+  measured at both ends (both are known when the joint state k+1 arrives); the thesis'
+  zero-order hold ``u_k`` is available with ``input_hold="zoh"``.
+* Q_k (Table A.5) is the covariance of w_k per step of the *nominal* sample time
+  ``nominal_dt`` (1 ms, the joint-state period). For a step of another length the
+  added covariance is scaled by ``nominal_dt / T_a`` (i.e. Q_k * T_a is a spectral
+  density), so splitting a step (delayed measurements) does not change the result.
+* R_k (Table A.5) has 6 printed entries for a 7-dim output. ``r_diag`` takes either 7
+  entries (used as given on [quaternion (4), d (3)]; the default, from
+  :data:`models.params.KALMAN`, puts 0.0004 on all 7) or 6 entries ``[rotation vector
+  of the measurement error in the object frame (3) [rad^2], d (3) [m^2]]``, which are
+  mapped to the quaternion components through ``dq = 1/2 q (x) [0, dtheta]`` plus a
+  radial term ``(mean rotation variance / 4) q q^T`` that keeps S invertible.
+* Quaternion sign: the measured quaternion is aligned with the state (q.r >= 0) before
+  every update; after every update the quaternion is re-normalised and its covariance
+  projected onto the tangent space (``P <- N P N^T``, ``N = E - r r^T``).
+* Innovation gating: Mahalanobis distance ``y^T S^-1 y`` against the chi-square
+  quantile ``gate_probability`` with ``gate_dof = 6`` degrees of freedom (the pose
+  has 6; the radial quaternion component of y is zero to second order). Rejected
+  measurements are counted; ``max_consecutive_rejections`` in a row re-initialise the
+  filter from the newest one (the object was moved, or the filter had locked onto a
+  wrong first measurement).
+* Time alignment: every joint state appends a history entry (stamp, q, qd, u, x, P).
+  A measurement stamped ``t_m`` (exposure time) restores the entry at or before
+  ``t_m``, predicts to ``t_m``, is applied there with the camera pose at ``t_m``
+  (``q`` interpolated linearly between joint states) and the later inputs are
+  replayed up to now. Measurements older than ``history_horizon`` or than the last
+  applied measurement are stale; measurements newer than the newest joint state are
+  deferred until the joint states catch up.
+* Output (3.23) with the camera pose of the newest joint state; its 6x6 covariance over
+  [position in base (3), rotation vector in base (3)] is ``J P J^T`` with the output
+  map Jacobian ``J`` (:func:`output_jacobian`). The estimate is valid once initialised
+  and while the newest accepted measurement is at most ``max_age`` old.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Literal
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from numpy.typing import ArrayLike, NDArray
+from scipy.stats import chi2
+
+from models.params import KALMAN
+from models.robot import Robot
+from models.rotations import homogeneous, matrix_from_quat, omega_matrix_world
+
+__all__ = [
+    "Estimate",
+    "EstimatorError",
+    "FilterConfig",
+    "ObjectPoseFilter",
+    "Outcome",
+    "measurement_covariance",
+    "noise_jacobian",
+    "output_jacobian",
+    "state_rate",
+    "transition",
+]
+
+FloatArray = NDArray[np.float64]
+
+_E3 = np.eye(3)
+_E7 = np.eye(7)
+
+
+class EstimatorError(Exception):
+    """Base of every error raised by the estimator package (bad config or input)."""
+
+
+# --------------------------------------------------------------------------------------
+# Model functions (3.16)-(3.19), pure and testable on their own
+# --------------------------------------------------------------------------------------
+def _skew(v: FloatArray) -> FloatArray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+# Constant bases of the maps that are linear in their argument (faster than building
+# the matrices element by element): M(w) = w . _M_BASIS, Xi(r) = r . _XI_LEFT_BASIS.
+_M_BASIS = np.stack([omega_matrix_world(e) for e in _E3]).reshape(3, 16)
+_XI_LEFT_BASIS = np.stack([np.vstack((-e[1:][None, :], e[0] * _E3 - _skew(e[1:])))
+                           for e in np.eye(4)]).reshape(4, 12)
+_XI_RIGHT_BASIS = np.stack([np.vstack((-e[1:][None, :], e[0] * _E3 + _skew(e[1:])))
+                            for e in np.eye(4)]).reshape(4, 12)
+
+
+def _xi_left(r: FloatArray) -> FloatArray:
+    """4x3 Xi(r) with ``[0, w] (x) r = Xi(r) w`` (left product)."""
+    return (r @ _XI_LEFT_BASIS).reshape(4, 3)
+
+
+def _xi_right(r: FloatArray) -> FloatArray:
+    """4x3 with ``r (x) [0, w] = Xi_R(r) w`` (right product)."""
+    return (r @ _XI_RIGHT_BASIS).reshape(4, 3)
+
+
+def state_rate(x: ArrayLike, u: ArrayLike) -> FloatArray:
+    """Continuous model f(x, u, 0) (3.16a), derived: [-1/2 [0, omega_c] (x) r; -v_c].
+
+    ``x = [r_c^o (4), d_c^o (3) [m, base]]``, ``u = [omega_c (3) [rad/s, camera],
+    v_c (3) [m/s, base]]``.
+    """
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    return np.concatenate((-0.5 * omega_matrix_world(u[:3]) @ x[:4], -u[3:]))
+
+
+def transition(u: ArrayLike, dt: float) -> tuple[FloatArray, FloatArray]:
+    """Euler step (3.17a) as ``x_{k+1} = Phi x_k + B u``: returns (Phi (7x7), B (7x6)).
+
+    Phi is (3.19a) with the derived sign, ``E_4 - dt/2 M(omega_c)``; B maps v_c to
+    ``-dt v_c``. Exact for the Euler step because f is linear in x.
+    """
+    u = np.asarray(u, dtype=float)
+    Phi = _E7.copy()
+    Phi[:4, :4] -= (0.5 * dt) * (u[:3] @ _M_BASIS).reshape(4, 4)
+    B = np.zeros((7, 6))
+    B[4:, 3:] = -dt * _E3
+    return Phi, B
+
+
+def noise_jacobian(x: ArrayLike, dt: float) -> FloatArray:
+    """G_k = dF/dw (3.19b), corrected: ``dt * blockdiag(1/2 Xi(r), E_3)`` (7x6)."""
+    x = np.asarray(x, dtype=float)
+    G = np.zeros((7, 6))
+    G[:4, :3] = (0.5 * dt) * _xi_left(x[:4])
+    G[4:, 3:] = dt * _E3
+    return G
+
+
+def measurement_covariance(r_diag: ArrayLike, quat: ArrayLike) -> FloatArray:
+    """R_k (3.21a) on the 7-dim output [quaternion (4), d (3)].
+
+    7 entries: ``diag(r_diag)``. 6 entries ``[rotation (3) [rad^2], position (3) [m^2]]``:
+    the rotation part, a small rotation vector dtheta of the error in the object frame
+    (``q_meas = q (x) exp(dtheta / 2)``), is mapped by ``dq = 1/2 Xi_R(q) dtheta``; a
+    radial variance ``mean(rotation) / 4`` along ``q`` keeps the matrix invertible
+    (for isotropic rotation noise s^2 the quaternion block is exactly ``s^2/4 E_4``).
+    """
+    r = np.asarray(r_diag, dtype=float)
+    if r.shape == (7,):
+        return np.diag(r)
+    q = np.asarray(quat, dtype=float)
+    Xi = _xi_right(q)
+    R = np.zeros((7, 7))
+    R[:4, :4] = 0.25 * Xi @ np.diag(r[:3]) @ Xi.T + 0.25 * float(np.mean(r[:3])) * np.outer(q, q)
+    R[4:, 4:] = np.diag(r[3:])
+    return R
+
+
+def output_jacobian(x: ArrayLike, rotation_camera_to_base: ArrayLike) -> FloatArray:
+    """6x7 Jacobian of the output error [d_0^o (3), rotation vector in base (3)] w.r.t. x.
+
+    Position: ``d_0^o = d_0^c + d_c^o`` (3.23), so ``d d_0^o / d d_c^o = E_3``. Rotation:
+    a state error dq is the left perturbation ``dphi_c = 2 vec(dq (x) r*)`` in the camera
+    frame, and ``R_0^o = R_0^c R_c^o`` rotates it to base: ``dphi_0 = R_0^c dphi_c``.
+    """
+    r = np.asarray(x, dtype=float)[:4]
+    R0c = np.asarray(rotation_camera_to_base, dtype=float)
+    J = np.zeros((6, 7))
+    J[:3, 4:] = _E3
+    # vec(a (x) r*) = [-r_v, r_0 E_3 + [r_v]x] a
+    J[3:, :4] = 2.0 * R0c @ np.hstack((-r[1:][:, None], r[0] * _E3 + _skew(r[1:])))
+    return J
+
+
+# --------------------------------------------------------------------------------------
+# Configuration and results
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FilterConfig:
+    """Tuning and bookkeeping of :class:`ObjectPoseFilter` (defaults: Table A.5)."""
+
+    #: R_k: 7 entries [quat (4) [-], d (3) [m^2]] or 6 [rotvec (3) [rad^2], d (3) [m^2]].
+    r_diag: tuple[float, ...] = KALMAN.r_diag
+    #: Q_k: [w_omega (3) [(rad/s)^2], w_v (3) [(m/s)^2]] per step of ``nominal_dt``.
+    q_diag: tuple[float, ...] = KALMAN.q_diag
+    nominal_dt: float = 1e-3  # [s] T_a at which q_diag is the per-step covariance
+    #: P_0: "identity" (thesis, E_7) or "measurement" (R_k of the first measurement).
+    initial_covariance: Literal["identity", "measurement"] = "identity"
+    input_hold: Literal["average", "zoh"] = "average"
+    gate_probability: float = 0.999  # chi-square quantile of the innovation gate
+    gate_dof: int = 6
+    max_consecutive_rejections: int = 5  # then re-initialise from the newest measurement
+    max_age: float = 1.0  # [s] newest accepted measurement older than this: invalid
+    history_horizon: float = 0.5  # [s] oldest measurement delay that can be applied
+    max_pending: int = 8  # measurements waiting for joint states to catch up
+    camera_frame: str = "camera"
+
+    def __post_init__(self) -> None:
+        if len(self.r_diag) not in (6, 7) or not all(v > 0 and math.isfinite(v)
+                                                     for v in self.r_diag):
+            raise EstimatorError(f"r_diag needs 6 or 7 positive entries, got {self.r_diag}")
+        if len(self.q_diag) != 6 or not all(v >= 0 and math.isfinite(v) for v in self.q_diag):
+            raise EstimatorError(f"q_diag needs 6 non-negative entries, got {self.q_diag}")
+        if self.initial_covariance not in ("identity", "measurement"):
+            raise EstimatorError("initial_covariance must be 'identity' or 'measurement', "
+                                 f"got {self.initial_covariance!r}")
+        if self.input_hold not in ("average", "zoh"):
+            raise EstimatorError(f"input_hold must be 'average' or 'zoh', got {self.input_hold!r}")
+        if not 0.0 < self.gate_probability <= 1.0:
+            raise EstimatorError(f"gate_probability must be in (0, 1], got {self.gate_probability}")
+        if self.gate_dof < 1:
+            raise EstimatorError(f"gate_dof must be >= 1, got {self.gate_dof}")
+        for name in ("nominal_dt", "max_age", "history_horizon"):
+            if not getattr(self, name) > 0:
+                raise EstimatorError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.max_consecutive_rejections < 1 or self.max_pending < 0:
+            raise EstimatorError("max_consecutive_rejections >= 1 and max_pending >= 0 required")
+
+    @property
+    def gate_threshold(self) -> float:
+        """Squared Mahalanobis distance above which a measurement is rejected."""
+        if self.gate_probability >= 1.0:
+            return math.inf
+        return float(chi2.ppf(self.gate_probability, self.gate_dof))
+
+
+class Outcome(StrEnum):
+    """What :meth:`ObjectPoseFilter.on_measurement` did with a measurement."""
+
+    INITIALISED = "initialised"  # first measurement: x_0 = y, P_0
+    ACCEPTED = "accepted"  # measurement update applied at its stamp
+    REINITIALISED = "reinitialised"  # too many rejections in a row: x_0 = y again
+    GATED = "gated"  # rejected by the innovation gate
+    STALE = "stale"  # older than the history or than the last applied measurement
+    DEFERRED = "deferred"  # newer than the newest joint state: applied later
+
+    @property
+    def accepted(self) -> bool:
+        """True when the measurement went into the state."""
+        return self in (Outcome.INITIALISED, Outcome.ACCEPTED, Outcome.REINITIALISED)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The filter output (3.23) at ``stamp`` (the newest joint state) [s]."""
+
+    stamp: float  # [s] time of the pose
+    transform_object_to_base: FloatArray  # 4x4 H_0^o
+    transform_object_to_camera: FloatArray  # 4x4 H_c^o
+    covariance: FloatArray  # 6x6 over [position in base [m], rotation vector in base [rad]]
+    age: float  # [s] now minus the stamp of the newest accepted measurement
+    valid: bool  # initialised and age <= max_age
+    state: FloatArray  # 7 [r_c^o, d_c^o]
+    state_covariance: FloatArray  # 7x7
+
+
+@dataclass
+class _Entry:
+    """One point of the history: the filter state right after the joint state at t."""
+
+    t: float  # [s]
+    q: FloatArray  # [rad]
+    qd: FloatArray  # [rad/s]
+    u: FloatArray  # [omega_c (camera), v_c (base)] at t
+    x: FloatArray | None  # state (None: not initialised yet)
+    P: FloatArray | None
+    #: cached (Phi, B, held input, dt) of the step from the previous entry to this one
+    step: tuple[FloatArray, FloatArray, FloatArray, float] | None = None
+
+
+@dataclass
+class _Pending:
+    t: float
+    transform_object_to_camera: FloatArray
+
+
+def _counters() -> dict[str, int]:
+    return {k: 0 for k in ("joint_states", "joint_states_stale", "predictions",
+                           "replayed_predictions", "measurements_accepted",
+                           "measurements_gated", "measurements_stale", "measurements_deferred",
+                           "initialisations", "reinitialisations")}
+
+
+# --------------------------------------------------------------------------------------
+# The filter
+# --------------------------------------------------------------------------------------
+class ObjectPoseFilter:
+    """EKF (3.22) of the object pose from camera-pose measurements and joint states.
+
+    Usage: feed every joint state with :meth:`on_joint_state` (prediction, (3.22d-g)),
+    every vision pose with :meth:`on_measurement` (update at its exposure stamp,
+    (3.22a-c)), read :meth:`estimate` (3.23). Not thread-safe: the node holds a lock.
+
+    Args:
+        config: tuning; default Table A.5 values.
+        robot: kinematic model for the camera Jacobian and pose; default ``Robot()``.
+    """
+
+    def __init__(self, config: FilterConfig | None = None, robot: Robot | None = None) -> None:
+        self.config = config or FilterConfig()
+        self.robot = robot or Robot()
+        if self.config.camera_frame not in self.robot.frames:
+            raise EstimatorError(f"unknown camera frame {self.config.camera_frame!r}; "
+                                 f"valid: {sorted(self.robot.frames)}")
+        self._kf = ExtendedKalmanFilter(dim_x=7, dim_z=7, dim_u=6)
+        self._q_diag = np.asarray(self.config.q_diag, dtype=float)
+        self._gate = self.config.gate_threshold
+        self._history: list[_Entry] = []
+        self._stamps: list[float] = []
+        self._pending: list[_Pending] = []
+        self._last_measurement_t: float | None = None  # newest applied (any outcome but stale)
+        self._last_accepted_t: float | None = None
+        self._rejections_in_row = 0
+        self._camera_cache: tuple[float, FloatArray] | None = None
+        self.counters = _counters()
+        self.last_mahalanobis2: float | None = None  # squared distance of the last test
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def initialised(self) -> bool:
+        """True once the first measurement set x_0."""
+        return bool(self._history) and self._history[-1].x is not None
+
+    @property
+    def time(self) -> float | None:
+        """Stamp [s] of the newest joint state (the time of the state), None before one."""
+        return self._stamps[-1] if self._stamps else None
+
+    # ------------------------------------------------------------------ inputs
+    def camera_input(self, q: ArrayLike, qd: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """u (3.15) from the model Jacobian: ([omega_c (camera), v_c (base)], H_0^c)."""
+        H0c = self.robot.fk(q, self.config.camera_frame)
+        twist = self.robot.jacobian(q, self.config.camera_frame) @ np.asarray(qd, float)
+        return np.concatenate((H0c[:3, :3].T @ twist[3:], twist[:3])), H0c
+
+    def on_joint_state(self, stamp: float, q: ArrayLike, qd: ArrayLike) -> None:
+        """Predict the state to ``stamp`` [s] with the joint state (q [rad], qd [rad/s]).
+
+        A stamp not newer than the previous one is counted as stale and ignored.
+        Raises :class:`EstimatorError` for non-finite or wrongly shaped input.
+        """
+        q = _vector(q, "q")
+        qd = _vector(qd, "qd")
+        if not math.isfinite(stamp):
+            raise EstimatorError(f"stamp must be finite, got {stamp}")
+        if self._stamps and stamp <= self._stamps[-1]:
+            self.counters["joint_states_stale"] += 1
+            return
+        u, H0c = self.camera_input(q, qd)
+        self.counters["joint_states"] += 1
+        entry = _Entry(stamp, q, qd, u, None, None)
+        if self._history:
+            prev = self._history[-1]
+            if prev.x is not None:
+                entry.x, entry.P = self._predict(prev, entry)
+                self.counters["predictions"] += 1
+        self._history.append(entry)
+        self._stamps.append(stamp)
+        self._camera_cache = (stamp, H0c)
+        self._trim()
+        if self._pending and self._pending[0].t <= stamp:
+            ready = [p for p in self._pending if p.t <= stamp]
+            self._pending = [p for p in self._pending if p.t > stamp]
+            for p in ready:
+                self._apply(p.t, p.transform_object_to_camera)
+
+    # ------------------------------------------------------------------ measurements
+    def on_measurement(self, stamp: float, transform_object_to_camera: ArrayLike) -> Outcome:
+        """Measurement update with the vision pose H_c^o = [R_c^o | t_c^o] (3.6) at ``stamp``.
+
+        ``stamp`` is the exposure time [s]; the update is applied there (time
+        alignment) with y = [quat(R_c^o) (3.10a), R_0^c(stamp) t_c^o]. Returns what was
+        done; raises :class:`EstimatorError` for a non-finite or non-rigid transform.
+        """
+        H = _rigid(transform_object_to_camera)
+        if not math.isfinite(stamp):
+            raise EstimatorError(f"stamp must be finite, got {stamp}")
+        if not self._stamps or self._stale(stamp):
+            self.counters["measurements_stale"] += 1
+            return Outcome.STALE
+        if stamp > self._stamps[-1]:
+            if len(self._pending) >= self.config.max_pending:
+                self.counters["measurements_stale"] += 1
+                return Outcome.STALE
+            self._pending.append(_Pending(stamp, H))
+            self._pending.sort(key=lambda p: p.t)
+            self.counters["measurements_deferred"] += 1
+            return Outcome.DEFERRED
+        return self._apply(stamp, H)
+
+    def _stale(self, stamp: float) -> bool:
+        if stamp < self._stamps[0] or stamp < self._stamps[-1] - self.config.history_horizon:
+            return True
+        return self._last_measurement_t is not None and stamp < self._last_measurement_t
+
+    def _apply(self, stamp: float, H_co: FloatArray) -> Outcome:
+        """Restore the state at ``stamp``, update (3.22a-c) or initialise, replay to now."""
+        if self._stale(stamp):
+            self.counters["measurements_stale"] += 1
+            return Outcome.STALE
+        i = bisect.bisect_right(self._stamps, stamp) - 1
+        base = self._history[i]
+        # the joint state at the stamp: q interpolated, u interpolated (or held)
+        if stamp > base.t:
+            nxt = self._history[i + 1]
+            a = (stamp - base.t) / (nxt.t - base.t)
+            q_m = (1.0 - a) * base.q + a * nxt.q
+            qd_m = (1.0 - a) * base.qd + a * nxt.qd
+            u_m, H0c = self.camera_input(q_m, qd_m)
+            if self.config.input_hold == "zoh":
+                u_m = base.u
+            entry = _Entry(stamp, q_m, qd_m, u_m, None, None)
+            if base.x is not None:
+                entry.x, entry.P = self._predict(base, entry)
+                self.counters["replayed_predictions"] += 1
+            nxt.step = None  # its predecessor changes
+            self._history.insert(i + 1, entry)
+            self._stamps.insert(i + 1, stamp)
+            i += 1
+        else:
+            entry = base
+            H0c = self.robot.fk(entry.q, self.config.camera_frame)
+        y = np.concatenate((_quat_of_rotation(H_co[:3, :3]), H0c[:3, :3] @ H_co[:3, 3]))
+        self._last_measurement_t = stamp
+        if entry.x is None:
+            outcome = Outcome.INITIALISED
+            self.counters["initialisations"] += 1
+        else:
+            outcome = self._update(entry, y)
+            if outcome is Outcome.GATED:
+                self.counters["measurements_gated"] += 1
+                self._rejections_in_row += 1
+                if self._rejections_in_row < self.config.max_consecutive_rejections:
+                    return outcome
+                outcome = Outcome.REINITIALISED
+                self.counters["reinitialisations"] += 1
+        if outcome is not Outcome.ACCEPTED:  # (re-)initialise: x_0 = y_k, P_0
+            entry.x = y.copy()
+            entry.P = (_E7.copy() if self.config.initial_covariance == "identity"
+                       else measurement_covariance(self.config.r_diag, y[:4]))
+            _project(entry.x, entry.P)
+        self._rejections_in_row = 0
+        self._last_accepted_t = stamp
+        self.counters["measurements_accepted"] += 1
+        self._replay(i)
+        return outcome
+
+    def _update(self, entry: _Entry, y: FloatArray) -> Outcome:
+        """Gate, then (3.22a-c) with filterpy; modifies ``entry`` in place when accepted."""
+        x, P = entry.x, entry.P
+        assert x is not None and P is not None
+        if float(np.dot(y[:4], x[:4])) < 0.0:  # q and -q are the same rotation
+            y[:4] = -y[:4]
+        R = measurement_covariance(self.config.r_diag, y[:4])
+        innovation = y - x
+        S = P + R  # C_k = E_7 (3.19c)
+        d2 = float(innovation @ np.linalg.solve(S, innovation))
+        self.last_mahalanobis2 = d2
+        if not d2 <= self._gate:
+            return Outcome.GATED
+        kf = self._kf
+        kf.x, kf.P = x.copy(), P.copy()
+        kf.update(y, HJacobian=_identity_jacobian, Hx=_hx, R=R)
+        entry.x, entry.P = kf.x, kf.P
+        _project(entry.x, entry.P)
+        return Outcome.ACCEPTED
+
+    # ------------------------------------------------------------------ prediction
+    def _predict(self, prev: _Entry, cur: _Entry) -> tuple[FloatArray, FloatArray]:
+        """One Euler step (3.22f-g) from ``prev`` to ``cur`` with filterpy's predict.
+
+        The transition (Phi, B) depends only on the input and the step, so it is cached
+        on ``cur`` for replays; the noise term depends on the state and is rebuilt.
+        """
+        if cur.step is None:
+            dt = cur.t - prev.t
+            u = 0.5 * (prev.u + cur.u) if self.config.input_hold == "average" else prev.u
+            Phi, B = transition(u, dt)
+            cur.step = (Phi, B, u, dt)
+        Phi, B, u, dt = cur.step
+        x, P = prev.x, prev.P
+        assert x is not None and P is not None
+        # G_k Q_k G_k^T with Q_k per nominal step, scaled by nominal_dt / dt for other
+        # step lengths; G is block diagonal, so the product is built per block.
+        G_r = (0.5 * dt) * _xi_left(x[:4])
+        scale = self.config.nominal_dt / dt
+        Q = np.zeros((7, 7))
+        Q[:4, :4] = (G_r * (self._q_diag[:3] * scale)) @ G_r.T
+        Q[4:, 4:] = np.diag(self._q_diag[3:] * (scale * dt * dt))
+        kf = self._kf
+        kf.x, kf.P = x, P
+        kf.F, kf.B, kf.Q = Phi, B, Q
+        kf.predict(u)
+        x_new = kf.x
+        x_new[:4] /= np.linalg.norm(x_new[:4])
+        return x_new, kf.P
+
+    def _replay(self, i: int) -> None:
+        """Re-predict history entries i+1.. from entry i with their stored inputs."""
+        h = self._history
+        for j in range(i + 1, len(h)):
+            h[j].x, h[j].P = self._predict(h[j - 1], h[j])
+            self.counters["replayed_predictions"] += 1
+
+    def _trim(self) -> None:
+        """Forget history older than the horizon (amortised: in batches)."""
+        limit = self._stamps[-1] - self.config.history_horizon
+        if len(self._stamps) > 64 and self._stamps[32] < limit:
+            k = bisect.bisect_left(self._stamps, limit) - 1
+            if k > 0:
+                del self._history[:k]
+                del self._stamps[:k]
+
+    # ------------------------------------------------------------------ output
+    def estimate(self, now: float | None = None) -> Estimate | None:
+        """Output (3.23) at the newest joint state; None before the first measurement.
+
+        ``now`` [s] (default: the newest joint-state stamp) sets the age of the newest
+        accepted measurement and with it ``valid``.
+        """
+        if not self.initialised or self._last_accepted_t is None:
+            return None
+        entry = self._history[-1]
+        x, P = entry.x, entry.P
+        assert x is not None and P is not None
+        if self._camera_cache is not None and self._camera_cache[0] == entry.t:
+            H0c = self._camera_cache[1]
+        else:
+            H0c = self.robot.fk(entry.q, self.config.camera_frame)
+        R0c = H0c[:3, :3]
+        R_co = matrix_from_quat(x[:4])
+        H_co = homogeneous(R_co, R0c.T @ x[4:])  # t_c^o = (R_0^c)^T d_c^o
+        H_0o = homogeneous(R0c @ R_co, H0c[:3, 3] + x[4:])  # (3.23)
+        J = output_jacobian(x, R0c)
+        cov = J @ P @ J.T
+        cov = 0.5 * (cov + cov.T)
+        now = entry.t if now is None else now
+        age = max(0.0, now - self._last_accepted_t)
+        return Estimate(stamp=entry.t, transform_object_to_base=H_0o,
+                        transform_object_to_camera=H_co, covariance=cov, age=age,
+                        valid=age <= self.config.max_age, state=x.copy(),
+                        state_covariance=P.copy())
+
+    def reset(self) -> None:
+        """Forget everything (a new episode); counters are kept."""
+        self._history.clear()
+        self._stamps.clear()
+        self._pending.clear()
+        self._last_measurement_t = self._last_accepted_t = None
+        self._rejections_in_row = 0
+        self._camera_cache = None
+
+
+# --------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------
+def _identity_jacobian(_x: FloatArray) -> FloatArray:
+    return _E7
+
+
+def _hx(x: FloatArray) -> FloatArray:
+    return x
+
+
+def _project(x: FloatArray, P: FloatArray) -> None:
+    """Re-normalise the quaternion and project its covariance on the tangent space."""
+    x[:4] /= np.linalg.norm(x[:4])
+    r = x[:4]
+    N = np.eye(4) - np.outer(r, r)
+    P[:4, :] = N @ P[:4, :]
+    P[:, :4] = P[:, :4] @ N
+    P[:] = 0.5 * (P + P.T)
+
+
+def _quat_of_rotation(R: FloatArray) -> FloatArray:
+    """Unit quaternion [w, x, y, z] of one rotation matrix (3.10a), Shepperd's method.
+
+    A scalar fast path of :func:`models.rotations.quat_from_matrix` (that one
+    broadcasts and costs ~0.1 ms per call); the sign is fixed later by the alignment.
+    """
+    (r11, r12, r13), (r21, r22, r23), (r31, r32, r33) = R.tolist()
+    trace = r11 + r22 + r33
+    k = max(range(4), key=(trace, r11, r22, r33).__getitem__)
+    if k == 0:
+        s = 2.0 * math.sqrt(max(1.0 + trace, 0.0))
+        q = (0.25 * s, (r32 - r23) / s, (r13 - r31) / s, (r21 - r12) / s)
+    elif k == 1:
+        s = 2.0 * math.sqrt(max(1.0 + r11 - r22 - r33, 0.0))
+        q = ((r32 - r23) / s, 0.25 * s, (r12 + r21) / s, (r13 + r31) / s)
+    elif k == 2:
+        s = 2.0 * math.sqrt(max(1.0 - r11 + r22 - r33, 0.0))
+        q = ((r13 - r31) / s, (r12 + r21) / s, 0.25 * s, (r23 + r32) / s)
+    else:
+        s = 2.0 * math.sqrt(max(1.0 - r11 - r22 + r33, 0.0))
+        q = ((r21 - r12) / s, (r13 + r31) / s, (r23 + r32) / s, 0.25 * s)
+    out = np.array(q)
+    return out / np.linalg.norm(out)
+
+
+def _vector(v: ArrayLike, name: str, n: int = 7) -> FloatArray:
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise EstimatorError(f"{name} is not numeric: {exc}") from None
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise EstimatorError(f"{name} must be {n} finite numbers, got shape {a.shape}")
+    return a
+
+
+def _rigid(H: ArrayLike, tol: float = 1e-4) -> FloatArray:
+    try:
+        H = np.asarray(H, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise EstimatorError(f"transform is not numeric: {exc}") from None
+    if H.shape != (4, 4) or not np.all(np.isfinite(H)):
+        raise EstimatorError(f"transform must be a finite 4x4 matrix, got shape {H.shape}")
+    R = H[:3, :3]
+    if (np.abs(R.T @ R - _E3).max() > tol or np.linalg.det(R) < 0.0
+            or np.abs(H[3] - [0.0, 0.0, 0.0, 1.0]).max() > tol):
+        raise EstimatorError("transform is not a rigid (rotation + translation) transform")
+    return H
+
