@@ -173,3 +173,32 @@ def test_delayed_measurement_through_the_node(stack, robot: Robot) -> None:
             naive.on_measurement(0.05, peer.object_to_camera(0.05))
     naive.on_measurement(0.299, H_m)
     assert np.abs(naive.estimate().transform_object_to_base - expected).max() > 1e-3
+
+
+def test_time_reversal_starts_a_new_episode(free_port: int, namespace: str) -> None:
+    """Sim time running backwards resets the filter; old-episode measurements are dropped."""
+    from common.bus import Bus, BusConfig
+    from services.estimator.node import EstimatorNode
+
+    with Bus(BusConfig.loopback(namespace, "estimator", listen_port=free_port)) as bus:
+        node = EstimatorNode(bus)
+        from schemas.robot import JointState
+
+        class Env:
+            def __init__(self, stamp: float) -> None:
+                self.stamp = stamp
+
+        state = JointState(q=[0.0] * 7, qd=[0.0] * 7, tau_measured=[0.0] * 7,
+                           q_h=[0.0] * 7, qd_h=[0.0] * 7)
+        node._on_joint_state(Env(5.0), state)
+        node._on_joint_state(Env(0.0), state)
+        assert node.counters["episodes"] == 1
+        from schemas.perception import CameraPoseMeasurement
+        from schemas.types import Pose
+
+        old = CameraPoseMeasurement(status="ok", image_stamp=4.9, n_points=12,
+                                    pose_obj_in_cam=Pose(position=[0, 0, 0.8],
+                                                         quat_wxyz=[1, 0, 0, 0]))
+        node._on_camera_pose(Env(4.9), old)
+        assert node.counters["measurements_from_old_episode"] == 1
+        assert node.filter.estimate() is None

@@ -61,10 +61,12 @@ class EstimatorNode:
         self._period = 1.0 / self.config.publish_rate
         self._next_publish: float | None = None
         self._first_stamp: float | None = None
+        self._last_stamp: float | None = None
         self._stop = threading.Event()
         self._last_status = 0.0
         self.counters = {"published": 0, "published_valid": 0, "no_detection": 0,
-                         "joint_states_rejected": 0, "measurements_rejected": 0}
+                         "joint_states_rejected": 0, "measurements_rejected": 0,
+                         "episodes": 0, "measurements_from_old_episode": 0}
         self._pub = bus.publisher(topics.OBJECT_POSE)
         self._pub_status = bus.publisher(topics.STATUS.resolve(service=SERVICE))
         self._sub_state = bus.subscribe(topics.JOINT_STATE, self._on_joint_state)
@@ -73,6 +75,12 @@ class EstimatorNode:
     # ------------------------------------------------------------ callbacks
     def _on_joint_state(self, env: Envelope, msg: JointState) -> None:
         with self._lock:
+            if self._last_stamp is not None and env.stamp < self._last_stamp - 1e-9:
+                # sim time ran backwards: a new episode; forget the old object
+                self.filter.reset()
+                self._first_stamp = self._next_publish = None
+                self.counters["episodes"] += 1
+            self._last_stamp = env.stamp
             try:
                 self.filter.on_joint_state(env.stamp, msg.q, msg.qd)
             except EstimatorError as exc:
@@ -93,6 +101,11 @@ class EstimatorNode:
         with self._lock:
             if msg.status != "ok" or msg.pose_obj_in_cam is None:
                 self.counters["no_detection"] += 1
+                return
+            if self._last_stamp is not None and msg.image_stamp > self._last_stamp + 0.1:
+                # images are exposed before the state stream passes them: a stamp ahead
+                # of it comes from an episode before the last reset
+                self.counters["measurements_from_old_episode"] += 1
                 return
             try:
                 outcome = self.filter.on_measurement(msg.image_stamp,
