@@ -146,3 +146,19 @@ def test_realtime_mode_is_paced_to_the_wall_clock(stack) -> None:
     assert 0.28 < wall < 0.6
     assert core.counters["torque_accepted"] > 200
     assert node.counters["deadline_misses"] == 0
+
+
+def test_rerun_recording_of_the_sim_verifies(free_port: int, namespace: str, tmp_path) -> None:
+    """The sim's Rerun file (URDF, joint transforms, images, truth) passes `rerun rrd verify`."""
+    from common.recording import Recorder, verify_recording
+
+    core = SimCore(SimConfig(camera_scale=0.25))
+    rec = Recorder("sim", tmp_path, "test-recording")
+    with Bus(BusConfig.loopback(namespace, "sim", listen_port=free_port)) as bus:
+        node = SimNode(bus, core, NodeConfig(lockstep_deadline=0.001, camera_rate=20.0), rec)
+        node.run(max_steps=120)
+    rec.close()
+    core.close()
+    path = tmp_path / "sim.rrd"
+    assert path.stat().st_size > 10_000
+    assert verify_recording(path)

@@ -8,6 +8,7 @@ import signal
 import sys
 
 from common.bus import Bus, BusConfig
+from common.recording import Recorder
 from services.sim.core import SimConfig, SimCore
 from services.sim.node import NodeConfig, SimNode
 
@@ -26,6 +27,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--renderer", choices=("egl", "tiny"), default="egl")
     p.add_argument("--watchdog", type=float, default=0.05, help="torque timeout [s sim]")
     p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--rrd-dir", default=None, help="write the Rerun recording here")
+    p.add_argument("--recording-id", default="dyngrasp")
+    p.add_argument("--viewer", default=None, help="Rerun viewer gRPC address to stream to")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")
     bus_config = BusConfig(run_id=args.run_id, source="sim", listen=tuple(args.listen),
@@ -34,11 +38,13 @@ def main(argv: list[str] | None = None) -> int:
                              flexible_joints=args.flexible_joints,
                              camera_scale=args.camera_scale, renderer=args.renderer))
     with Bus(bus_config) as bus:
+        recorder = Recorder("sim", args.rrd_dir, args.recording_id, args.viewer)
         node = SimNode(bus, core, NodeConfig(mode=args.mode, lockstep_deadline=args.deadline,
-                                             camera_rate=args.camera_rate))
+                                             camera_rate=args.camera_rate), recorder)
         signal.signal(signal.SIGTERM, lambda *_: node.stop())
         signal.signal(signal.SIGINT, lambda *_: node.stop())
         node.run(args.max_steps)
+        recorder.close()
     core.close()
     return 0
 

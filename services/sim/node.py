@@ -21,10 +21,14 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import rerun as rr
 
 from common.bus import Bus
 from common.convert import matrix_from_pose, pose_from_matrix
+from common.recording import Recorder
 from models import grasp_object
+from models.robot_description import finger_joint_values
+from models.urdf import urdf_path
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.image import CameraImage
@@ -48,6 +52,7 @@ class NodeConfig:
     clock_rate: float = 100.0  # [Hz sim time]
     status_period: float = 0.5  # [s wall]
     realtime_max_lag_steps: int = 50  # realtime: oldest command step still accepted
+    record_rate: float = 50.0  # [Hz sim time] joint transforms into the Rerun recording
 
     def __post_init__(self) -> None:
         if self.mode not in ("lockstep", "realtime"):
@@ -62,10 +67,16 @@ def _every(rate: float) -> int:
 class SimNode:
     """Publishes the cell's state, takes commands and resets, runs the clock."""
 
-    def __init__(self, bus: Bus, core: SimCore, config: NodeConfig | None = None) -> None:
+    def __init__(self, bus: Bus, core: SimCore, config: NodeConfig | None = None,
+                 recorder: Recorder | None = None) -> None:
         self.bus = bus
         self.core = core
         self.config = config or NodeConfig()
+        self.rec = recorder or Recorder("sim", None, "")
+        self._record_every = _every(self.config.record_rate)
+        self._urdf_joints = []
+        if self.rec.enabled:
+            self._log_static()
         self._pub_state = bus.publisher(topics.JOINT_STATE)
         self._pub_image = bus.publisher(topics.IMAGE)
         self._pub_clock = bus.publisher(topics.CLOCK)
@@ -84,6 +95,40 @@ class SimNode:
         self._truth_every = _every(self.config.truth_rate)
         self._clock_every = _every(self.config.clock_rate)
         self._last_status = 0.0
+
+    # ------------------------------------------------------------ recording
+    def _log_static(self) -> None:
+        """The robot model (URDF), the object's shape and the camera's pinhole, once."""
+        tree = rr.urdf.UrdfTree.from_file_path(str(urdf_path()), entity_path_prefix="world/robot")
+        tree.log_urdf_to_recording(recording=self.rec.stream)
+        self._urdf_joints = [j for j in tree.joints() if j.joint_type == "revolute"]
+        parts = grasp_object.BOX_PARTS
+        self.rec.log("world/object_truth/shape", rr.Boxes3D(
+            half_sizes=[p.half_extents for p in parts], centers=[p.centre for p in parts],
+            colors=[(190, 190, 200)] * len(parts)), static=True)
+        intr = self.core.config.intrinsics()
+        self.rec.log("world/camera/image", rr.Pinhole(
+            image_from_camera=intr.matrix(), resolution=[intr.width, intr.height],
+            camera_xyz=rr.ViewCoordinates.RDF), static=True)
+
+    def _record(self, image) -> None:
+        core, k = self.core, self.core.step_index
+        rec = self.rec
+        rec.time(core.time)
+        if self._record_every and k % self._record_every == 0:
+            s = core.arm_state()
+            values = dict(zip([f"iiwa_joint_{i + 1}" for i in range(7)], s.q, strict=True))
+            values.update(finger_joint_values(s.q_h))
+            for joint in self._urdf_joints:
+                if joint.name in values:
+                    rec.log(f"tf/{joint.name}", joint.compute_transform(float(values[joint.name]),
+                                                                        clamp=False))
+            rec.scalars("plots/sim/q", s.q)
+            rec.scalars("plots/sim/tau_measured", s.tau_measured)
+            rec.scalars("plots/sim/q_h", s.q_h)
+        if image is not None:
+            rec.transform("world/camera", core.world.transform_camera_to_base())
+            rec.image_bgr("world/camera/image", image)
 
     # ------------------------------------------------------------ callbacks
     def _on_torque(self, _env: Envelope, msg: JointTorqueCommand) -> None:
@@ -134,14 +179,20 @@ class SimNode:
                                        q_h=s.q_h, qd_h=s.qd_h), stamp=t)
         if self._clock_every and k % self._clock_every == 0:
             self._pub_clock.put(Clock(t=t, step=k, mode=self.config.mode), stamp=t)
+        pixels = None
         if self._cam_every and k % self._cam_every == 0:
             intr = core.config.intrinsics()
-            img = CameraImage.from_array(core.render(), encoding="bgr8", exposure_stamp=t,
+            pixels = core.render()
+            img = CameraImage.from_array(pixels, encoding="bgr8", exposure_stamp=t,
                                          fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy)
             self._pub_image.put(img, stamp=t)
             self.counters["images"] += 1
+        if self.rec.enabled:
+            self._record(pixels)
         if self._truth_every and k % self._truth_every == 0:
             tr = core.truth()
+            if self.rec.enabled:
+                self.rec.transform("world/object_truth", tr.transform_object_to_base)
             self._pub_truth.put(GroundTruth(
                 pose_obj_in_base=pose_from_matrix(tr.transform_object_to_base),
                 pose_cam_in_base=pose_from_matrix(tr.transform_camera_to_base),
