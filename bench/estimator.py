@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -112,10 +113,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n", type=int, default=10, help="episodes per configuration and rate")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--replay", choices=("composed", "sequential"), default="composed",
+                   help="delayed-measurement replay of the filter (sequential: the 1 ms loop)")
     args = p.parse_args(argv)
     robot = Robot()
     result: dict[str, object] = {
-        "episodes": args.n, "seed": args.seed, "duration_s": DURATION,
+        "episodes": args.n, "seed": args.seed, "duration_s": DURATION, "replay": args.replay,
         "noise": {"sigma_pos_cam_mm": (SIGMA_POS_CAM * 1e3).tolist(),
                   "sigma_rot_deg": float(np.rad2deg(SIGMA_ROT)), "latency_ms": [50, 150]},
         "runs": {},
@@ -124,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     cases.append(("tuned", 30.0, (0.0, 0.0)))  # on time: the bare update, no replay
     for name, rate, latency in cases:
         acc: dict[str, list] = {}
-        config = CONFIGS[name]
+        config = replace(CONFIGS[name], replay=args.replay)
         for i in range(args.n):
             for key, values in episode(robot, config, rate, args.seed + i,
                                        latency).items():

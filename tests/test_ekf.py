@@ -450,3 +450,46 @@ def test_scalar_quaternion_of_rotation_matches_rotations_module() -> None:
         q = _quat_of_rotation(R)
         np.testing.assert_allclose(quat_align_sign(q, quat_from_matrix(R)),
                                    quat_from_matrix(R), atol=1e-12)
+
+
+@pytest.mark.parametrize("hold", ["average", "zoh"])
+def test_composed_replay_equals_step_by_step_replay(robot: Robot, hold: str) -> None:
+    """The closed-form replay (default) gives the 1 ms step-by-step results to rounding.
+
+    Measurements every 33 ms arriving 120.5 ms late (between joint states: split
+    steps), thesis Q (large: the state-dependent noise term matters) and the tuned one.
+    Every history entry, also those filled in on demand, agrees to 1e-12 relative.
+    """
+    from dataclasses import replace
+
+    motion = Motion(robot)
+    for base in (FilterConfig(input_hold=hold), replace(REALISTIC, input_hold=hold)):
+        filters = {}
+        for mode in ("sequential", "composed"):
+            f = ObjectPoseFilter(replace(base, replay=mode), robot)
+            _run(f, motion, 0.3, 30.0, np.random.default_rng(7))
+            rng = np.random.default_rng(3)
+            for k in range(1, 401):
+                t = round(0.3 + k * DT, 9)
+                f.on_joint_state(t, *motion.joint(t))
+                if k % 33 == 0 and k > 121:  # stamps after the last on-time one
+                    t_m = t - 0.1205
+                    assert f.on_measurement(t_m, _noisy(motion.object_to_camera(t_m), rng)) \
+                        is Outcome.ACCEPTED
+            filters[mode] = f
+        seq, comp = filters["sequential"], filters["composed"]
+        assert comp.counters == seq.counters
+        assert len(comp._history) == len(seq._history)
+        for a, b in zip(seq._history, comp._history, strict=True):
+            ObjectPoseFilter._materialise(b)
+            assert a.t == b.t
+            np.testing.assert_allclose(b.x, a.x, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(b.P, a.P, rtol=0, atol=1e-12 * np.abs(a.P).max())
+        cov = seq.estimate().covariance
+        np.testing.assert_allclose(comp.estimate().covariance, cov, rtol=0,
+                                   atol=1e-12 * np.abs(cov).max())
+
+
+def test_replay_config_is_validated() -> None:
+    with pytest.raises(EstimatorError, match="replay"):
+        FilterConfig(replay="fast")

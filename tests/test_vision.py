@@ -157,6 +157,27 @@ def test_single_marker_on_renders(start_frames, near_frames) -> None:
     assert far_seen >= 4
 
 
+def test_two_stage_detection_equals_full_resolution(start_frames, near_frames) -> None:
+    """Locate at half size, detect in boxes at full size: the same corners as full size.
+
+    Also on the near frames where a finger touches a marker's quiet zone (there the
+    half-size corners alone are 5-6 px off). The boxes are a fraction of the image.
+    """
+    fast = MarkerPoseEstimator()
+    full = MarkerPoseEstimator(config=DetectorConfig(detection_scale=1))
+    fractions = []
+    for image, _ in start_frames + near_frames:
+        gray = to_gray(image)
+        a, b = fast.detect(gray), full.detect(gray)
+        assert sorted(a) == sorted(b) and a
+        for m in b:
+            np.testing.assert_array_equal(a[m], b[m])
+        assert fast.last_roi is not None and full.last_roi is None
+        fractions.append(sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in fast.last_roi)
+                         / gray.size)
+    assert np.median(fractions) < 0.4
+
+
 def test_ids_not_in_the_map_are_ignored(near_frames) -> None:
     image, _ = near_frames[0]
     r = MarkerPoseEstimator({42: MARKERS[1]}).estimate(image)

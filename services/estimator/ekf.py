@@ -63,9 +63,16 @@ Modelling decisions beyond the thesis (each one documented at its place below):
   A measurement stamped ``t_m`` (exposure time) restores the entry at or before
   ``t_m``, predicts to ``t_m``, is applied there with the camera pose at ``t_m``
   (``q`` interpolated linearly between joint states) and the later inputs are
-  replayed up to now. Measurements older than ``history_horizon`` or than the last
-  applied measurement are stale; measurements newer than the newest joint state are
-  deferred until the joint states catch up.
+  replayed up to now. The replay is done in closed form (``replay="composed"``,
+  :meth:`ObjectPoseFilter._replay_composed`): f is linear in x for a given input, so the
+  n stored 1 ms steps compose into products of the A_k blocks (a prefix scan) and
+  prefix sums of the propagated process noise, with the state-dependent G_k evaluated
+  on the *new* trajectory; the result equals the step-by-step replay to rounding
+  (1e-15 relative measured, 1e-12 tested) at ~1/5 of its cost (0.4-0.6 ms instead of
+  2-3.6 ms for a 100-150 ms delay; bench/estimator.py). Entries in between are only
+  filled in when a later measurement needs one. Measurements older than
+  ``history_horizon`` or than the last applied measurement are stale; measurements
+  newer than the newest joint state are deferred until the joint states catch up.
 * Output (3.23) with the camera pose of the newest joint state; its 6x6 covariance over
   [position in base (3), rotation vector in base (3)] is ``J P J^T`` with the output
   map Jacobian ``J`` (:func:`output_jacobian`). The estimate is valid once initialised
@@ -229,6 +236,11 @@ class FilterConfig:
     max_age: float = 1.0  # [s] newest accepted measurement older than this: invalid
     history_horizon: float = 0.5  # [s] oldest measurement delay that can be applied
     max_pending: int = 8  # measurements waiting for joint states to catch up
+    #: replay of the inputs after a delayed measurement: "composed" (closed form,
+    #: vectorised, exact; :meth:`ObjectPoseFilter._replay_composed`) or "sequential"
+    #: (one filterpy predict per stored step)
+    replay: Literal["composed", "sequential"] = "composed"
+    composed_min_steps: int = 8  # shorter replays run step by step (cheaper there)
     camera_frame: str = "camera"
 
     def __post_init__(self) -> None:
@@ -249,6 +261,8 @@ class FilterConfig:
         for name in ("nominal_dt", "max_age", "history_horizon"):
             if not getattr(self, name) > 0:
                 raise EstimatorError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.replay not in ("composed", "sequential"):
+            raise EstimatorError(f"replay must be 'composed' or 'sequential', got {self.replay!r}")
         if self.max_consecutive_rejections < 1 or self.max_pending < 0:
             raise EstimatorError("max_consecutive_rejections >= 1 and max_pending >= 0 required")
 
@@ -302,6 +316,38 @@ class _Entry:
     P: FloatArray | None
     #: cached (Phi, B, held input, dt) of the step from the previous entry to this one
     step: tuple[FloatArray, FloatArray, FloatArray, float] | None = None
+    #: the same step for the composed replay: [A (16, row-major), held v_c (3), dt]
+    packed: FloatArray | None = None
+    #: (segment, index) when a composed replay left x, P to be filled in on demand;
+    #: x and P are then out of date (``ObjectPoseFilter._materialise``)
+    lazy: tuple[_Segment, int] | None = None
+
+
+@dataclass
+class _Segment:
+    """The closed-form replay of ``ObjectPoseFilter._replay_composed`` from one entry.
+
+    Step k (0-based) after the start entry: ``C[k]`` = A_k ... A_0, ``U[k]`` = sum of
+    C_j^-1 Q_rr,j C_j^-T, ``r[k]`` the unit quaternion, ``d[k]`` the position,
+    ``P_dd[k]`` the summed position noise; ``P0`` the covariance at the start entry.
+    """
+
+    C: FloatArray
+    U: FloatArray
+    r: FloatArray
+    d: FloatArray
+    P_dd: FloatArray
+    P0: FloatArray
+
+    def state(self, k: int) -> tuple[FloatArray, FloatArray]:
+        """(x, P) after step k."""
+        C = self.C[k]
+        P = np.empty((7, 7))
+        P[:4, :4] = C @ (self.P0[:4, :4] + self.U[k]) @ C.T
+        P[:4, 4:] = C @ self.P0[:4, 4:]
+        P[4:, :4] = P[:4, 4:].T
+        P[4:, 4:] = self.P0[4:, 4:] + np.diag(self.P_dd[k])
+        return np.concatenate((self.r[k], self.d[k])), P
 
 
 @dataclass
@@ -436,6 +482,7 @@ class ObjectPoseFilter:
             return Outcome.STALE
         i = bisect.bisect_right(self._stamps, stamp) - 1
         base = self._history[i]
+        self._materialise(base)
         # the joint state at the stamp: q interpolated, u interpolated (or held)
         if stamp > base.t:
             nxt = self._history[i + 1]
@@ -449,7 +496,7 @@ class ObjectPoseFilter:
             if base.x is not None:
                 entry.x, entry.P = self._predict(base, entry)
                 self.counters["replayed_predictions"] += 1
-            nxt.step = None  # its predecessor changes
+            nxt.step = nxt.packed = None  # its predecessor changes
             self._history.insert(i + 1, entry)
             self._stamps.insert(i + 1, stamp)
             i += 1
@@ -513,6 +560,7 @@ class ObjectPoseFilter:
             u = 0.5 * (prev.u + cur.u) if self.config.input_hold == "average" else prev.u
             Phi, B = transition(u, dt)
             cur.step = (Phi, B, u, dt)
+            cur.packed = np.concatenate((Phi[:4, :4].ravel(), u[3:], (dt,)))
         Phi, B, u, dt = cur.step
         x, P = prev.x, prev.P
         assert x is not None and P is not None
@@ -532,11 +580,100 @@ class ObjectPoseFilter:
         return x_new, kf.P
 
     def _replay(self, i: int) -> None:
-        """Re-predict history entries i+1.. from entry i with their stored inputs."""
+        """Re-predict history entries i+1.. from entry i with their stored inputs.
+
+        ``replay="composed"`` (default) and at least ``composed_min_steps`` steps:
+        :meth:`_replay_composed`, the same recursion in closed form; else one
+        :meth:`_predict` per step.
+        """
         h = self._history
+        n = len(h) - 1 - i
+        if self.config.replay == "composed" and n >= self.config.composed_min_steps:
+            self._replay_composed(i)
+            self.counters["replayed_predictions"] += n
+            return
         for j in range(i + 1, len(h)):
             h[j].x, h[j].P = self._predict(h[j - 1], h[j])
+            h[j].lazy = None
             self.counters["replayed_predictions"] += 1
+
+    def _replay_composed(self, i: int) -> None:
+        """The replay of :meth:`_replay` from entry i, all steps at once (exact).
+
+        Per step j (3.22f-g): ``r_j = A_j r_{j-1} / |.|`` with ``A_j = E_4 - T_a/2
+        M(omega_j)``, ``d_j = d_{j-1} - T_a v_j``, ``P_j = Phi_j P_{j-1} Phi_j^T + Q_j``,
+        ``Q_j = G_j Q G_j^T`` with G_j (3.19b) taken at r_{j-1}. With the products
+        ``C_k = A_k ... A_{i+1}`` (a parallel prefix scan: log2(n) batched 4x4 products)
+        this is, exactly::
+
+            r_k = C_k r_i / |C_k r_i|            (f is linear in r; the norm only scales)
+            d_k = d_i + sum_{j<=k} (-T_a v_j)
+            P_rr,k = C_k (P_rr,i + sum_{j<=k} C_j^-1 Q_rr,j C_j^-T) C_k^T
+            P_rd,k = C_k P_rd,i,   P_dd,k = P_dd,i + sum_{j<=k} Q_dd,j
+
+        (``Phi_j = blockdiag(A_j, E_3)`` and G_j is block diagonal, so the blocks
+        separate; ``C_k C_j^-1 = A_k ... A_{j+1}``). Q_rr,j needs r_{j-1}, which the
+        first line gives for all j at once, so nothing is approximated: the results
+        equal the step-by-step replay to rounding (tests/test_ekf.py checks < 1e-12
+        relative on states and covariances over 150 steps).
+        """
+        h = self._history
+        cur = h[i]
+        assert cur.x is not None and cur.P is not None
+        packed = []
+        for j in range(i + 1, len(h)):
+            e = h[j]
+            if e.packed is None:
+                if e.step is None:
+                    dt_j = e.t - h[j - 1].t
+                    u = 0.5 * (h[j - 1].u + e.u) if self.config.input_hold == "average" \
+                        else h[j - 1].u
+                    Phi, B = transition(u, dt_j)
+                    e.step = (Phi, B, u, dt_j)
+                Phi, _, u, dt_j = e.step
+                e.packed = np.concatenate((Phi[:4, :4].ravel(), u[3:], (dt_j,)))
+            packed.append(e.packed)
+        n = len(packed)
+        steps = np.array(packed)  # (n, 20): A_j (16), held v_c (3), T_a
+        A = steps[:, :16].reshape(n, 4, 4)
+        v = steps[:, 16:19]
+        dt = steps[:, 19]
+        # inclusive prefix products C[k] = A[k] ... A[0] (Hillis-Steele scan)
+        C = A.copy()
+        shift = 1
+        while shift < n:
+            C[shift:] = C[shift:] @ C[:-shift]
+            shift *= 2
+        r = C @ cur.x[:4]  # (n, 4)
+        r /= np.linalg.norm(r, axis=1)[:, None]
+        r_prev = np.vstack((cur.x[:4][None, :], r[:-1]))
+        scale = self.config.nominal_dt / dt
+        G = (0.5 * dt)[:, None, None] * (r_prev @ _XI_LEFT_BASIS).reshape(n, 4, 3)
+        G_T = G.transpose(0, 2, 1)
+        Q_rr = (G * (self._q_diag[:3][None, :] * scale[:, None])[:, None, :]) @ G_T
+        # A_j^T A_j = (1 + T_a^2 |omega|^2 / 4) E_4 (M(omega) is skew with M^2 =
+        # -|omega|^2 E_4), so C_k^-1 = C_k^T / c_k with c_k the squared column norm
+        C_T = C.transpose(0, 2, 1)
+        C_inv = C_T / np.einsum("nij,nij->n", C[:, :, :1], C[:, :, :1])[:, None, None]
+        U = np.cumsum(C_inv @ Q_rr @ C_inv.transpose(0, 2, 1), axis=0)
+        P_dd = np.cumsum(self._q_diag[3:][None, :] * (scale * dt * dt)[:, None], axis=0)
+        d = cur.x[4:] + np.cumsum(-dt[:, None] * v, axis=0)
+        seg = _Segment(C, U, r, d, P_dd, cur.P.copy())
+        # the entries in between are filled in only when a later measurement needs one
+        # (``_materialise``); the newest is needed at once (estimate, next prediction)
+        for k, e in enumerate(h[i + 1:-1]):
+            e.lazy = (seg, k)
+        last = h[-1]
+        last.x, last.P = seg.state(n - 1)
+        last.lazy = None
+
+    @staticmethod
+    def _materialise(e: _Entry) -> None:
+        """Fill in the state of an entry left behind by a composed replay."""
+        if e.lazy is not None:
+            seg, k = e.lazy
+            e.x, e.P = seg.state(k)
+            e.lazy = None
 
     def _trim(self) -> None:
         """Forget history older than the horizon (amortised: in batches)."""

@@ -9,9 +9,12 @@ Pipeline, and why:
 1. **Gray once.** The detector works on one 8-bit gray image; a colour image is converted
    exactly once (:func:`to_gray`), the node hands the gray image in directly.
 2. **Detection** with ``cv2.aruco.ArucoDetector`` (``DICT_4X4_50``) and sub-pixel corner
-   refinement (``CORNER_REFINE_SUBPIX``). Ids not in the marker map are ignored; an id
-   seen twice is dropped altogether (at most one copy can be the object's, and we
-   cannot tell which).
+   refinement, in two stages (see "Detection speed" below): the markers are *located*
+   on the gray image downscaled by 2, then *detected again at full resolution* in
+   small boxes around them, and the corners are refined on the full image
+   (``cv2.cornerSubPix`` with OpenCV's own window rule for ``CORNER_REFINE_SUBPIX``).
+   Ids not in the marker map are ignored; an id seen twice is dropped altogether (at
+   most one copy can be the object's, and we cannot tell which).
 3. **All corners of all visible markers** go into one PnP problem (3.6): n = 4 x markers
    point pairs, the thesis' choice (one marker alone is badly conditioned in depth and
    tilt).
@@ -57,17 +60,51 @@ Two more guards, measured on approach renders (``bench/vision.py``):
   and 10 deg, which would mislead the filter).
 
 Detector parameters (``DetectorConfig``), chosen for 1024^2 frames of markers that are
-at least ~40 px wide (40 mm at <= 1.1 m, f = 1123 px): adaptive-threshold windows of 7
-and 19 px (OpenCV's default runs three passes, 3, 13 and 23 px; the 3 px window only
-finds noise-sized blobs at this resolution and a third pass found no extra marker on
-our renders, while detection time fell from ~5.4 ms to ~2.4 ms median on 60 approach
-frames), ``minMarkerPerimeterRate`` 0.05 (perimeter >= 51 px, sides >= ~13 px: drops
-small contour candidates early, still far below the smallest real marker), sub-pixel
-refinement in a 5 px half window to 0.01 px.
+at least ~40 px wide (40 mm at <= 1.1 m, f = 1123 px): at full resolution,
+adaptive-threshold windows of 7 and 19 px (OpenCV's default runs three passes, 3, 13 and
+23 px; the 3 px window only finds noise-sized blobs at this resolution and a third pass
+found no extra marker on our renders, while detection time fell from ~5.4 ms to ~2.4 ms
+median on 60 approach frames), ``minMarkerPerimeterRate`` 0.05 (perimeter >= 51 px,
+sides >= ~13 px: drops small contour candidates early, still far below the smallest
+real marker), sub-pixel refinement in a 5 px half window to 0.01 px.
+
+Detection speed. Full-resolution detection of a 1024^2 frame cost 2.3-5 ms median (more
+than half of the image-to-pose path) and ~10 ms with both cores busy; the cost grows
+faster than the pixel count (0.39 ms for 512^2, 3.9 ms for 1024^2 on the same content).
+Hence:
+
+* **Locate** on the half-size image (``cv2.resize``, ``INTER_AREA``, i.e. a 2x2 box mean;
+  ``detection_scale``) with one adaptive-threshold window of 5 px (10 full-size px).
+  The perimeter rate is relative to the image side, so it keeps its physical meaning.
+* **Boxes.** The map markers are coplanar, so the corners found (scaled up,
+  ``x_full = 2 x_half + 1/2`` with pixel centres at integers) give a plane-to-image
+  homography; every map marker is projected through it (also those not found at half
+  size) and gets a box of its projected corners plus ``roi_margin_px`` + ``roi_margin_rel``
+  times its side (quiet zone, threshold windows, extrapolation error); overlapping boxes
+  are merged (:meth:`MarkerPoseEstimator._roi`). They cover a median 11 % (max 31 %) of
+  the image on the approach frames.
+* **Detect** in each box at full resolution with the full-resolution parameters above
+  (the perimeter rates rescaled to the box side) and **refine** on the full image with
+  ``cv2.cornerSubPix``, half window ``min(corner_refine_win, max(1, round(0.3 * module
+  size)))``: OpenCV's rule, which reproduces its own refinement to the last bit.
+
+The result equals full-resolution detection: on 67 approach frames (60 of
+``bench/vision.py`` and the 7 near frames of tests/test_vision.py) every refined corner
+is bit-identical, and so is every pose. (Refining the half-size corners directly at full
+resolution, without the second detection, is not: where a finger touches a marker's
+quiet zone the half-size quad's corner lies 5-6 px off, outside the refinement
+window, and one near frame lost its pose.) Detection time fell from 5.2 to 2.5 ms
+median and the whole node path from 6.0 to 3.7 ms (interleaved on the same frames, one
+core busy with other work). Fallbacks to the whole full-resolution image: images whose
+downscaled smaller side would be below ``min_downscaled_side`` (e.g. 512^2), frames in
+which the half-size image shows no map marker (``full_resolution_fallback``; costs one
+full detection on frames without the object), and a homography whose plane horizon
+crosses the image.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -76,7 +113,6 @@ from numpy.typing import NDArray
 
 from models import grasp_object
 from models.params import CAMERA, CameraIntrinsics
-from models.rotations import rotation_angle_between
 
 __all__ = [
     "DetectorConfig",
@@ -91,6 +127,7 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+Box = tuple[int, int, int, int]  # [px] x0, y0, x1, y1 (exclusive)
 
 
 class VisionError(Exception):
@@ -106,9 +143,20 @@ class DetectorConfig:
     adaptive_thresh_win_max: int = 19  # [px]
     adaptive_thresh_win_step: int = 12  # [px]: windows 7 and 19
     min_marker_perimeter_rate: float = 0.05  # [-] of the larger image side
+    detection_scale: int = 2  # [-] detect on the gray image downscaled by this (1: full)
+    scaled_thresh_win_min: int = 5  # [px of the downscaled image]
+    scaled_thresh_win_max: int = 5  # [px of the downscaled image]: one pass, 10 full px
+    scaled_thresh_win_step: int = 4  # [px]
+    min_downscaled_side: int = 400  # [px] smaller images are detected at full resolution
+    full_resolution_fallback: bool = True  # no map marker at the small scale: retry full
+    roi_margin_px: float = 16.0  # [px] fixed margin of a full-resolution region
+    roi_margin_rel: float = 0.35  # [-] margin per largest projected marker side [px]
     corner_refine_win: int = 5  # [px] half window of the sub-pixel refinement
     corner_refine_max_iter: int = 30
     corner_refine_min_accuracy: float = 0.01  # [px]
+    #: refinement half window relative to the module size (OpenCV's
+    #: ``relativeCornerRefinmentWinSize``), capped by ``corner_refine_win``
+    corner_refine_relative_win: float = 0.3
     min_points: int = 4  # point pairs needed, (3.6) needs n >= 4
     max_rms_px: float = 1.5  # [px] worst accepted RMS reprojection error over all corners
     max_marker_rms_px: float = 2.0  # [px] worst accepted RMS of any one marker's corners
@@ -122,29 +170,48 @@ class DetectorConfig:
     def __post_init__(self) -> None:
         if not hasattr(cv2.aruco, self.dictionary):
             raise VisionError(f"unknown ArUco dictionary {self.dictionary!r}")
-        w_min, w_max = self.adaptive_thresh_win_min, self.adaptive_thresh_win_max
-        if not 3 <= w_min <= w_max or self.adaptive_thresh_win_step < 1:
-            raise VisionError(
-                f"need 3 <= adaptive_thresh_win_min <= adaptive_thresh_win_max and step >= 1, "
-                f"got {w_min}, {w_max}, {self.adaptive_thresh_win_step}"
-            )
+        for prefix in ("adaptive", "scaled"):
+            w_min = getattr(self, f"{prefix}_thresh_win_min")
+            w_max = getattr(self, f"{prefix}_thresh_win_max")
+            step = getattr(self, f"{prefix}_thresh_win_step")
+            if not 3 <= w_min <= w_max or step < 1:
+                raise VisionError(
+                    f"need 3 <= {prefix}_thresh_win_min <= {prefix}_thresh_win_max and "
+                    f"step >= 1, got {w_min}, {w_max}, {step}"
+                )
+        if self.detection_scale < 1:
+            raise VisionError(f"detection_scale must be >= 1, got {self.detection_scale}")
         if self.min_points < 4:
             raise VisionError(f"PnP (3.6) needs min_points >= 4, got {self.min_points}")
         if self.max_rms_px <= 0 or self.ambiguity_margin_px < 0:
             raise VisionError("max_rms_px must be > 0 and ambiguity_margin_px >= 0")
 
-    def detector_parameters(self) -> cv2.aruco.DetectorParameters:
-        """The OpenCV parameter object for these settings."""
+    def detector_parameters(self, scaled: bool = False,
+                            refine: bool = True) -> cv2.aruco.DetectorParameters:
+        """The OpenCV parameter object for these settings.
+
+        ``scaled``: the adaptive-threshold windows of the downscaled image; ``refine``:
+        OpenCV's own sub-pixel refinement (off when :class:`MarkerPoseEstimator`
+        refines on the full-resolution image itself).
+        """
+        prefix = "scaled" if scaled else "adaptive"
         p = cv2.aruco.DetectorParameters()
-        p.adaptiveThreshWinSizeMin = self.adaptive_thresh_win_min
-        p.adaptiveThreshWinSizeMax = self.adaptive_thresh_win_max
-        p.adaptiveThreshWinSizeStep = self.adaptive_thresh_win_step
+        p.adaptiveThreshWinSizeMin = getattr(self, f"{prefix}_thresh_win_min")
+        p.adaptiveThreshWinSizeMax = getattr(self, f"{prefix}_thresh_win_max")
+        p.adaptiveThreshWinSizeStep = getattr(self, f"{prefix}_thresh_win_step")
         p.minMarkerPerimeterRate = self.min_marker_perimeter_rate
-        p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        p.cornerRefinementMethod = (cv2.aruco.CORNER_REFINE_SUBPIX if refine
+                                    else cv2.aruco.CORNER_REFINE_NONE)
         p.cornerRefinementWinSize = self.corner_refine_win
         p.cornerRefinementMaxIterations = self.corner_refine_max_iter
         p.cornerRefinementMinAccuracy = self.corner_refine_min_accuracy
+        p.relativeCornerRefinmentWinSize = self.corner_refine_relative_win
         return p
+
+    def refine_criteria(self) -> tuple[int, int, float]:
+        """``cv2.cornerSubPix`` termination: iterations or step below the accuracy."""
+        return (cv2.TERM_CRITERIA_MAX_ITER | cv2.TERM_CRITERIA_EPS,
+                self.corner_refine_max_iter, self.corner_refine_min_accuracy)
 
 
 @dataclass
@@ -313,8 +380,20 @@ def pose_std(points_object: np.ndarray, transform_object_to_camera: np.ndarray,
     return std_t, std_r
 
 
+def _angle_between(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Angle [rad] of Ra^T Rb, ``atan2(|vee(skew)|, (trace - 1) / 2)``: accurate everywhere.
+
+    Equals :func:`models.rotations.rotation_angle_between` (which goes through a
+    quaternion and costs ~0.15 ms a call, three calls per marker set).
+    """
+    R = Ra.T @ Rb
+    s = 0.5 * math.hypot(R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1])
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    return math.atan2(s, c)
+
+
 def _distinct(a: np.ndarray, b: np.ndarray, angle: float, distance: float) -> bool:
-    return (rotation_angle_between(a[:3, :3], b[:3, :3]) > angle
+    return (_angle_between(a[:3, :3], b[:3, :3]) > angle
             or float(np.linalg.norm(a[:3, 3] - b[:3, 3])) > distance)
 
 
@@ -349,19 +428,166 @@ class MarkerPoseEstimator:
                                      else np.asarray(marker_normal_object, dtype=float))
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco,
                                                                self.config.dictionary))
-        self._detector = cv2.aruco.ArucoDetector(dictionary,
-                                                 self.config.detector_parameters())
+        self._dictionary = dictionary
+        self._detector = cv2.aruco.ArucoDetector(
+            dictionary, self.config.detector_parameters(refine=False))
+        self._scaled_detector = cv2.aruco.ArucoDetector(
+            dictionary, self.config.detector_parameters(scaled=True, refine=False))
+        # modules along a marker side: data bits plus the black border on both sides
+        self._modules = (dictionary.markerSize
+                         + 2 * self._detector.getDetectorParameters().markerBorderBits)
+        self._criteria = self.config.refine_criteria()
+        self._roi_params = self.config.detector_parameters(refine=False)
+        self._max_perimeter_rate = float(self._roi_params.maxMarkerPerimeterRate)
+        self._roi_detector = cv2.aruco.ArucoDetector(dictionary, self._roi_params)
+        self._plane_xy, self._plane_all = self._plane_coordinates()
+        #: pixel boxes (x0, y0, x1, y1) of the last :meth:`detect`, None: whole image
+        self.last_roi: list[Box] | None = None
+
+    def _plane_coordinates(self) -> tuple[dict[int, FloatArray] | None, FloatArray]:
+        """2-D coordinates [m] of the map corners in their common plane (None: not planar).
+
+        Returns (id -> (4, 2), all corners as (N, 3) homogeneous [x, y, 1]).
+        """
+        pts = np.concatenate(list(self.marker_corners_object.values()))
+        n = self.marker_normal_object / np.linalg.norm(self.marker_normal_object)
+        if np.abs((pts - pts[0]) @ n).max() > 1e-6:
+            return None, np.zeros((0, 3))
+        e1 = pts[1] - pts[0] - ((pts[1] - pts[0]) @ n) * n
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        basis = np.column_stack((e1, e2))
+        xy = {m: (c - pts[0]) @ basis for m, c in self.marker_corners_object.items()}
+        all_xy = (pts - pts[0]) @ basis
+        return xy, np.column_stack((all_xy, np.ones(len(all_xy))))
 
     def detect(self, gray: np.ndarray) -> dict[int, FloatArray]:
-        """Refined corners [px] (4, 2) of each map marker seen exactly once in ``gray``."""
-        corners, ids, _ = self._detector.detectMarkers(gray)
-        if ids is None:
-            return {}
-        flat = [int(i) for i in np.asarray(ids).ravel()]
+        """Refined corners [px] (4, 2) of each map marker seen exactly once in ``gray``.
+
+        Finds the markers on the downscaled image (``detection_scale``), detects them
+        again at full resolution in the region of interest they span (:meth:`_roi`), and
+        refines the corners on ``gray``; the fallbacks of the module docstring detect
+        on the whole full-resolution image instead. ``last_roi`` tells which was used.
+        """
+        cfg = self.config
+        s = cfg.detection_scale
+        h, w = gray.shape[:2]
+        self.last_roi = None
+        if s > 1 and min(h, w) // s >= cfg.min_downscaled_side:
+            # crop to a multiple of s so that the box filter is exactly s x s
+            hs, ws = h // s, w // s
+            small = cv2.resize(gray[:hs * s, :ws * s], (ws, hs), interpolation=cv2.INTER_AREA)
+            found = self._map_markers(self._scaled_detector, small)
+            if not found and not cfg.full_resolution_fallback:
+                return {}
+            # pixel centres at integers: small pixel i covers s*i .. s*i + s - 1
+            boxes = self._roi({m: s * c + 0.5 * (s - 1) for m, c in found.items()}, h, w)
+            if boxes:
+                params = self._roi_params
+                raw: list[tuple[int, FloatArray]] = []
+                for x0, y0, x1, y1 in boxes:
+                    # OpenCV takes the perimeter limits relative to the larger image side
+                    scale = max(h, w) / max(x1 - x0, y1 - y0)
+                    params.minMarkerPerimeterRate = cfg.min_marker_perimeter_rate * scale
+                    params.maxMarkerPerimeterRate = self._max_perimeter_rate * scale
+                    self._roi_detector.setDetectorParameters(params)
+                    offset = np.array([x0, y0], dtype=np.float32)
+                    raw += [(m, c + offset) for m, c in
+                            self._raw_markers(self._roi_detector, gray[y0:y1, x0:x1])]
+                in_roi = self._unique(raw)
+                if in_roi or not cfg.full_resolution_fallback:
+                    self.last_roi = boxes
+                    return self._refine(gray, in_roi)
+        return self._refine(gray, self._map_markers(self._detector, gray))
+
+    def _roi(self, corners: dict[int, FloatArray], h: int, w: int) -> list[Box]:
+        """Pixel boxes (x0, y0, x1, y1) around every map marker; empty: use the whole image.
+
+        The map markers are coplanar (the base's top face), so the corners found give a
+        plane-to-image homography (least squares over all of them); each map marker's
+        corners are projected through it and its box is grown by ``roi_margin_px`` plus
+        ``roi_margin_rel`` times its largest projected side, which covers the
+        homography's extrapolation error, the white quiet zone and the
+        adaptive-threshold windows. Overlapping boxes are merged, so that one marker is
+        never seen in two boxes. Empty without corners, for a non-planar map, or when
+        the plane's horizon is near (a projection with the wrong sign).
+        """
+        if not corners or self._plane_xy is None:
+            return []
+        ids = sorted(corners)
+        src = np.concatenate([self._plane_xy[m] for m in ids])
+        dst = np.concatenate([corners[m] for m in ids]).astype(np.float64)
+        Hp, _ = cv2.findHomography(src, dst, 0)
+        if Hp is None or not np.all(np.isfinite(Hp)):
+            return []
+        uvw = self._plane_all @ Hp.T
+        if not (np.all(uvw[:, 2] > 0) or np.all(uvw[:, 2] < 0)):
+            return []
+        quads = (uvw[:, :2] / uvw[:, 2:3]).reshape(-1, 4, 2)
+        sides = np.linalg.norm(quads - np.roll(quads, -1, axis=1), axis=2).max(axis=1)
+        cfg = self.config
+        boxes: list[list[float]] = []
+        for quad, side in zip(quads, sides, strict=True):
+            pad = cfg.roi_margin_px + cfg.roi_margin_rel * float(side)
+            lo, hi = quad.min(axis=0) - pad, quad.max(axis=0) + pad
+            boxes.append([max(lo[0], 0.0), max(lo[1], 0.0), min(hi[0] + 1, w), min(hi[1] + 1, h)])
+        boxes = [b for b in boxes if b[2] - b[0] >= 16 and b[3] - b[1] >= 16]
+        merged = True
+        while merged:  # a handful of boxes: quadratic merging is fine
+            merged = False
+            for i in range(len(boxes)):
+                for j in range(i + 1, len(boxes)):
+                    a, b = boxes[i], boxes[j]
+                    if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                        boxes[i] = [min(a[0], b[0]), min(a[1], b[1]),
+                                    max(a[2], b[2]), max(a[3], b[3])]
+                        del boxes[j]
+                        merged = True
+                        break
+                if merged:
+                    break
+        return [(int(np.floor(b[0])), int(np.floor(b[1])), int(np.ceil(b[2])),
+                 int(np.ceil(b[3]))) for b in boxes]
+
+    def _raw_markers(self, detector: cv2.aruco.ArucoDetector,
+                     gray: np.ndarray) -> list[tuple[int, FloatArray]]:
+        """(id, unrefined corners [px of ``gray``] (4, 2)) of every map-id detection."""
+        corners, ids, _ = detector.detectMarkers(gray)
+        if ids is None or len(corners) == 0:
+            return []
+        return [(int(mid), np.asarray(c, dtype=np.float32).reshape(4, 2))
+                for mid, c in zip(np.asarray(ids).ravel(), corners, strict=True)
+                if int(mid) in self.marker_corners_object]
+
+    @staticmethod
+    def _unique(raw: list[tuple[int, FloatArray]]) -> dict[int, FloatArray]:
+        """The detections whose id occurs exactly once."""
+        flat = [m for m, _ in raw]
+        return {m: c for m, c in raw if flat.count(m) == 1}
+
+    def _map_markers(self, detector: cv2.aruco.ArucoDetector,
+                     gray: np.ndarray) -> dict[int, FloatArray]:
+        """Unrefined corners [px of ``gray``] of each map marker seen exactly once."""
+        return self._unique(self._raw_markers(detector, gray))
+
+    def _refine(self, gray: np.ndarray, corners: dict[int, FloatArray],
+                reach: int = 1) -> dict[int, FloatArray]:
+        """``cv2.cornerSubPix`` on ``gray``, OpenCV's ``CORNER_REFINE_SUBPIX`` window rule.
+
+        Half window per marker: ``min(corner_refine_win, max(1, round(rel * module)))``
+        with the module size = mean side length / modules per side (OpenCV's
+        ``getAverageModuleSize``; ``round`` is half-to-even like ``cvRound``).
+        """
+        cfg = self.config
         out: dict[int, FloatArray] = {}
-        for mid, c in zip(flat, corners, strict=True):
-            if mid in self.marker_corners_object and flat.count(mid) == 1:
-                out[mid] = np.asarray(c, dtype=float).reshape(4, 2)
+        for mid, c in corners.items():
+            c = np.ascontiguousarray(c, dtype=np.float32).reshape(4, 1, 2)
+            side = float(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=2).sum())
+            module = side / (4 * self._modules)
+            win = reach * min(cfg.corner_refine_win,
+                              max(1, round(cfg.corner_refine_relative_win * module)))
+            c = cv2.cornerSubPix(gray, c, (win, win), (-1, -1), self._criteria)
+            out[mid] = c.reshape(4, 2).astype(np.float64)
         return out
 
     def estimate(self, image_bgr: np.ndarray,
