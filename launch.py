@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.bus import Bus, BusConfig
+from common.bus import Bus, BusConfig, QueryError
 from common.convert import matrix_from_pose, pose_from_matrix
 from common.supervisor import ServiceSpec, Supervisor
 from models import grasp_object
@@ -55,14 +55,18 @@ def _free_port() -> int:
 
 def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[ServiceSpec]:
     """The services of one run, as data."""
-    common = ("--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}")
+    # every service also listens on an OS-chosen loopback port, so that Zenoh's gossip
+    # can connect the peers to each other directly (one hop), not only to launch.py
+    common = ("--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}",
+              "--listen", "tcp/127.0.0.1:0")
     sim = (*common, "--mode", args.mode, "--camera-scale", str(args.camera_scale),
            "--camera-rate", str(args.camera_rate))
     return [
         ServiceSpec("sim", "services.sim", sim),
         ServiceSpec("vision", "services.vision", common),
         ServiceSpec("estimator", "services.estimator", common),
-        ServiceSpec("planner", "services.planner", common),
+        ServiceSpec("planner", "services.planner", ("--run-id", run_id, "--connect", str(port),
+                                                      "--listen", "0")),
         ServiceSpec("controller", "services.controller", common),
     ]
 
@@ -217,7 +221,7 @@ def run(args: argparse.Namespace) -> dict:
                   "the end of the plan")
             time.sleep(0.3)
             result.update(evaluate(obs, H_est))
-        except LaunchError as exc:
+        except (LaunchError, QueryError) as exc:
             result["reason"] = str(exc)
             log.error("%s", exc)
         finally:
@@ -230,7 +234,7 @@ def run(args: argparse.Namespace) -> dict:
             result["n_kf_updates"] = est_counters.get("accepted")
             sim_counters = statuses.get("sim", {}).get("counters", {})
             result["deadline_misses"] = sim_counters.get("deadline_misses")
-            result["sim_counters"] = sim_counters
+            result["service_counters"] = {k: v.get("counters", {}) for k, v in statuses.items()}
             sup.stop()
     return result
 

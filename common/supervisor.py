@@ -43,6 +43,7 @@ class _Running:
     process: subprocess.Popen
     started: float
     restarts: int = 0
+    given_up: bool = False
 
 
 @dataclass
@@ -88,11 +89,13 @@ class Supervisor:
             with self._lock:
                 for name, run in self._running.items():
                     code = run.process.poll()
-                    if code is None or self._stop.is_set():
+                    if code is None or run.given_up or self._stop.is_set():
                         continue
                     self.events.append((time.time(), name, f"exited {code}"))
                     log.warning("service %s exited with %s", name, code)
                     if not run.spec.restart or run.restarts >= run.spec.max_restarts:
+                        run.given_up = True
+                        log.error("service %s is not restarted again", name)
                         continue
                     time.sleep(self.backoff)
                     run.process = self._spawn(run.spec)
