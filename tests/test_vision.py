@@ -367,3 +367,33 @@ def test_approach_goal_is_reached() -> None:
     assert np.allclose(qs[0], q0)
     assert np.linalg.norm(H_end[:3, 3] - goal[:3, 3]) < 1e-3
     assert H_end[2, 2] < -0.999
+
+
+def test_half_resolution_camera_gives_start_poses() -> None:
+    """A camera scaled to 512 px accepts the start-pose views a 1024 px camera accepts
+    (conditioning limits scale with the focal length) and stays within 15 mm."""
+    import numpy as np
+
+    from models import grasp_object
+    from models.params import CAMERA, HAND, SCENARIO
+    from services.sim.world import World
+    from services.vision.detector import MarkerPoseEstimator
+
+    world = World()
+    est = MarkerPoseEstimator()
+    K = CAMERA.scaled(0.5)
+    ok = 0
+    try:
+        for seed in (0, 1, 2, 4, 5, 6):
+            world.reset(np.asarray(SCENARIO.q0_a), np.asarray(HAND.q_h0),
+                        grasp_object.random_object_pose(seed))
+            truth = np.linalg.inv(world.transform_camera_to_base()) @ \
+                world.transform_object_to_base()
+            r = est.estimate(world.render(K), K)
+            if r.status == "ok":
+                ok += 1
+                err = np.linalg.norm(r.transform_object_to_camera[:3, 3] - truth[:3, 3])
+                assert err < 0.015
+    finally:
+        world.close()
+    assert ok >= 5

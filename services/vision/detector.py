@@ -163,6 +163,10 @@ class DetectorConfig:
     corner_noise_px: float = 0.4  # [px] assumed corner noise (1 sigma) for the covariance
     max_translation_std: float = 0.003  # [m] worst accepted predicted 1-sigma of t_c^o
     max_rotation_std: float = float(np.deg2rad(2.0))  # [rad] same for the rotation
+    #: the two limits above hold for a camera of this focal length [px] (Table A.4); a
+    #: scaled camera (fewer pixels per radian) gets them scaled by fx_reference / fx, so
+    #: that it accepts poses at the same distances as the full-resolution camera
+    std_reference_fx: float = 1122.98
     ambiguity_margin_px: float = 0.5  # [px] see "ambiguity" in the module docstring
     distinct_angle: float = float(np.deg2rad(3.0))  # [rad]
     distinct_distance: float = 0.01  # [m]
@@ -590,6 +594,10 @@ class MarkerPoseEstimator:
             out[mid] = c.reshape(4, 2).astype(np.float64)
         return out
 
+    def _std_scale(self, camera_matrix: np.ndarray) -> float:
+        """Factor on the conditioning limits for a camera of focal length fx (>= 1)."""
+        return max(1.0, self.config.std_reference_fx / float(camera_matrix[0, 0]))
+
     def estimate(self, image_bgr: np.ndarray,
                  intrinsics: CameraIntrinsics | None = None) -> PoseResult:
         """Pose of the object in the camera from a BGR (or gray) uint8 image.
@@ -667,8 +675,8 @@ class MarkerPoseEstimator:
             out.reason = "reprojection_error"
         elif rivals and rivals[0].rms_px - best.rms_px < cfg.ambiguity_margin_px:
             out.reason = "ambiguous"
-        elif (out.translation_std > cfg.max_translation_std
-              or out.rotation_std > cfg.max_rotation_std):
+        elif (out.translation_std > cfg.max_translation_std * self._std_scale(K)
+              or out.rotation_std > cfg.max_rotation_std * self._std_scale(K)):
             out.reason = "ill_conditioned"
         else:
             out.status = "ok"
