@@ -15,6 +15,7 @@ class PlanOptions(WireModel):
     start_state: str | None = None  # named start state, e.g. "a" or "b"
     variant: str = "default"  # planner problem variant
     nodes: int = Field(default=50, ge=2)  # collocation nodes N
+    deadline_s: PosFloat | None = None  # [s] wall-clock budget of the planner; None: default
 
 
 class PlanRequest(WireModel):
@@ -24,6 +25,7 @@ class PlanRequest(WireModel):
     q0: Vec7  # [rad]
     pose_obj_in_base: Pose
     options: PlanOptions = Field(default_factory=PlanOptions)
+    q_goal: Vec7 | None = None  # [rad] goal of the retreat (6.2); None: the scenario's q_T
 
 
 class BSplineSegment(WireModel):
@@ -77,14 +79,36 @@ class GraspInfo(WireModel):
     q_G: Vec4  # noqa: N815  [rad] final hand grasp state (thesis notation)
 
 
+class PlanFailure(WireModel):
+    """Why no plan was made: the thesis problem that failed (e.g. "4.30") and the reason."""
+
+    problem: str  # "4.7" .. "4.46", "verification", "request" or "planner"
+    # reason: human text; exactly "deadline" when the request's deadline ran out
+    reason: str
+    solver_stats: list[SolverStats] = Field(default_factory=list)
+
+
 class Plan(WireModel):
-    """A full plan: versioned by ``revision``, answering ``request_id``."""
+    """A full plan: versioned by ``revision``, answering ``request_id``.
+
+    A planner that fails replies with a ``Plan`` whose ``failure`` is set and whose
+    ``segments`` are empty (a typed failure rather than a transport error).
+    ``margins`` holds the worst margin of each verification check (name -> value in the
+    check's unit, positive = inside the limit).
+    """
 
     revision: NonNegInt
     request_id: str
     segments: list[BSplineSegment]
     solver_stats: list[SolverStats] = Field(default_factory=list)
     grasp: GraspInfo | None = None
+    failure: PlanFailure | None = None
+    margins: dict[str, FiniteFloat] = Field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """True for a plan, False for a typed failure."""
+        return self.failure is None
 
 
 class TrajectoryUpdate(WireModel):

@@ -1,0 +1,98 @@
+"""Planner options: node counts, formulation variants, margins and IPOPT settings.
+
+Every option that changes a thesis formulation keeps the thesis' version selectable;
+the default is the variant this project measured to be more reliable (see the
+``bench.offline_planning`` report). SI units throughout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+GraspChoice = Literal["norm", "height"]
+Sign417 = Literal["max", "min", "auto"]
+TorqueModelName = Literal["bound", "exact"]
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """All knobs of the offline planner (Sec. 4.1-4.4).
+
+    Attributes:
+        n_approach: N of (4.44), nodes N + 1 (thesis: not given).
+        n_grasp: N_G of (4.19) and (4.30), nodes N_G + 1 (thesis: not given).
+        n_retreat: N of (4.46).
+        grasp_choice: (4.13) reading: ``"norm"`` compares ||d_0^c|| as printed,
+            ``"height"`` the camera height above the support (digest reading).
+        grasp_fallback: on a failure downstream, retry with the other grasp frame
+            (g / g~) and the other sign of (4.17). Off = thesis (one attempt).
+        sign_417: sign of the cost of (4.17): ``"max"`` J = -s^2 (hand origin as high
+            above G as possible), ``"min"`` J = +s^2, ``"auto"`` both, the one with the
+            larger s_zGh first.
+        finger_reach_fraction: (4.17) also bounds |q_h,T2 - q_h,0| by this fraction of
+            what the fingers can cover in T2 under the acceleration bounds (bang-bang
+            a T2^2 / 4), so that (4.19) is feasible; None = thesis (no such bound).
+        finger_y_tol: (4.19c) relaxed to |y_G,k - linear| <= this [m]; 0 = thesis.
+        torque_model: ``"bound"`` = (4.33), Coriolis replaced by its bound C_bar of
+            Table A.8; ``"exact"`` = (4.31) with C(q, qd) qd in the NLP.
+        funnel_sigma2: (sigma_x^2, sigma_y^2) of (4.39) [m^2]; the thesis prints
+            "5 mm, 2 mm", read as 0.005 m^2 and 0.002 m^2 (see the digest).
+        funnel_height: z_G of (4.38)-(4.39) [m].
+        camera_min_depth: the object origin must stay this far in front of the camera
+            [m] (keeps (4.34b) defined; not in the thesis).
+        match_junction_acceleration: also pin u at the junctions (u_1,N = u_2,0,
+            u_3,0 = u_2,N_G) so that the acceleration is continuous; the thesis pins
+            only the states (4.44c), (4.46c).
+        effort_from_zero: the effort sum of (4.3a) includes u_0 (printed: k = 1..N).
+        margin_qd, margin_tau, margin_q: relative shrink of the NLP bounds so that the
+            interpolated splines (checked at 1 kHz) stay inside the true limits.
+        margin_finger_acc: the same for the finger accelerations (bang-bang profiles
+            overshoot most in the spline's acceleration channel).
+        funnel_margin: (4.43) as s_z >= funnel_margin [m] at all nodes but the last.
+        funnel_midpoints: also impose (4.43) at the interval midpoints (cubic Hermite of
+            the node states); False = nodes only, as printed.
+        max_attempts: at most this many passes (4.17) -> (4.46) per request.
+        max_iter, tol, max_wall_time: IPOPT settings per problem.
+    """
+
+    n_approach: int = 20
+    n_grasp: int = 10
+    n_retreat: int = 20
+    grasp_choice: GraspChoice = "norm"
+    grasp_fallback: bool = True
+    sign_417: Sign417 = "auto"
+    finger_reach_fraction: float | None = 0.8
+    finger_y_tol: float = 0.003
+    torque_model: TorqueModelName = "bound"
+    funnel_sigma2: tuple[float, float] = (0.005, 0.002)
+    funnel_height: float = 0.2
+    camera_min_depth: float = 0.05
+    match_junction_acceleration: bool = True
+    effort_from_zero: bool = True
+    margin_q: float = 0.005
+    margin_qd: float = 0.02
+    margin_tau: float = 0.02
+    margin_finger_acc: float = 0.06
+    funnel_margin: float = 0.001
+    funnel_midpoints: bool = True
+    max_attempts: int = 8
+    max_iter: int = 300
+    tol: float = 1e-6
+    max_wall_time: float = 10.0
+    ipopt_extra: dict[str, float | int | str] = field(default_factory=dict)
+
+    @classmethod
+    def thesis_robot(cls) -> PlannerConfig:
+        """The robot problems (4.30), (4.44), (4.46) and the pipeline as printed (one
+        attempt, effort from k = 1, no acceleration pinning), with the two finger fixes
+        that this object needs for (4.19) to be feasible at all."""
+        return cls(grasp_fallback=False, match_junction_acceleration=False, sign_417="max",
+                   effort_from_zero=False, funnel_midpoints=False, funnel_margin=0.0)
+
+    @classmethod
+    def thesis(cls) -> PlannerConfig:
+        """The thesis' formulation as printed: no fallback, no junction acceleration."""
+        return cls(grasp_fallback=False, match_junction_acceleration=False, sign_417="max",
+                   finger_reach_fraction=None, finger_y_tol=0.0,
+                   effort_from_zero=False, funnel_midpoints=False, funnel_margin=0.0)

@@ -1,0 +1,88 @@
+"""Numerical inverse kinematics of a hand pose (4.24) with pinocchio (damped least squares).
+
+The 7-DoF arm is redundant: the solution nearest to a reference configuration is
+taken by a null-space step towards it, seeded from that reference. Joint limits are
+kept by clipping each step into the limits shrunk by ``limit_margin``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from models.params import LIMITS
+from models.robot import Robot
+from services.planner.errors import IKError
+
+__all__ = ["solve_hand_ik"]
+
+
+def pose_error(robot: Robot, q: np.ndarray, target: np.ndarray, frame: str) -> np.ndarray:
+    """6-vector [position error; rotation error (log3)] of ``frame`` w.r.t. ``target`` (base)."""
+    H = robot.fk(q, frame)
+    e_p = target[:3, 3] - H[:3, 3]
+    e_r = pin.log3(target[:3, :3] @ H[:3, :3].T)
+    return np.concatenate([e_p, e_r])
+
+
+def _dls(
+    robot: Robot, target: np.ndarray, q: np.ndarray, q_ref: np.ndarray, frame: str,
+    tol: float, max_iter: int, null_gain: float, q_max: np.ndarray,
+) -> tuple[np.ndarray, float]:
+    """Levenberg-Marquardt style DLS with a backtracking step; returns (q, |error|)."""
+    err = pose_error(robot, q, target, frame)
+    norm = float(np.linalg.norm(err))
+    damping = 1e-3
+    for _ in range(max_iter):
+        if norm < tol:
+            break
+        J = robot.jacobian(q, frame)
+        J_pinv = J.T @ np.linalg.inv(J @ J.T + damping * np.eye(6))
+        step = J_pinv @ err
+        null = (np.eye(7) - J_pinv @ J) @ (q_ref - q) * null_gain
+        accepted = False
+        for scale in (1.0, 0.5, 0.25, 0.1):
+            q_new = np.clip(q + scale * step + null * scale, -q_max, q_max)
+            err_new = pose_error(robot, q_new, target, frame)
+            n_new = float(np.linalg.norm(err_new))
+            if n_new < norm:
+                q, err, norm, accepted = q_new, err_new, n_new, True
+                break
+        damping = max(damping * 0.3, 1e-8) if accepted else damping * 10.0
+        if damping > 1e3:
+            break
+    return q, norm
+
+
+def solve_hand_ik(
+    robot: Robot,
+    target: np.ndarray,
+    q_seed: np.ndarray,
+    q_ref: np.ndarray | None = None,
+    frame: str = "hand",
+    tol: float = 1e-8,
+    max_iter: int = 150,
+    null_gain: float = 0.05,
+    limit_margin: float = 0.02,
+    extra_seeds: int = 4,
+    rng_seed: int = 0,
+) -> np.ndarray:
+    """q with H_0^frame(q) = ``target`` (4x4), locally nearest to ``q_ref``.
+
+    Tries ``q_seed`` first, then ``extra_seeds`` deterministic perturbations of it.
+
+    Raises:
+        IKError: no convergence to ``tol`` (norm of the 6-D error, m and rad).
+    """
+    q_max = np.asarray(LIMITS.q_max) * (1.0 - limit_margin)
+    seed = np.clip(np.asarray(q_seed, dtype=float), -q_max, q_max)
+    q_ref = seed if q_ref is None else np.asarray(q_ref, dtype=float)
+    rng = np.random.default_rng(rng_seed)
+    best = np.inf
+    for attempt in range(1 + extra_seeds):
+        start = seed if attempt == 0 else np.clip(seed + rng.normal(0.0, 0.3, 7), -q_max, q_max)
+        q, norm = _dls(robot, target, start.copy(), q_ref, frame, tol, max_iter, null_gain, q_max)
+        best = min(best, norm)
+        if norm < tol * 10:
+            return q
+    raise IKError(f"IK of {frame} did not converge: |error| = {best:.2e}")

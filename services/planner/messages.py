@@ -1,0 +1,70 @@
+"""Conversions between the planner's pure results and the wire messages (schemas.planning)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from models.params import LIMITS
+from schemas.planning import GraspInfo, Plan, PlanFailure, SolverStats
+from schemas.types import Pose
+from services.planner.interpolate import segment_message
+from services.planner.planner import PROBLEMS, PlanOutcome
+
+__all__ = ["failure_plan", "outcome_to_plan", "pose_to_matrix", "solver_stats"]
+
+
+def pose_to_matrix(pose: Pose) -> np.ndarray:
+    """H_0^o from a ``Pose`` (position, unit quaternion [w, x, y, z])."""
+    w, x, y, z = pose.quat_wxyz
+    H = np.eye(4)
+    H[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
+    H[:3, 3] = pose.position
+    return H
+
+
+def solver_stats(outcome: PlanOutcome) -> list[SolverStats]:
+    """One ``SolverStats`` per problem that ran, in the thesis' order."""
+    out = []
+    for p in PROBLEMS:
+        r = outcome.records.get(p)
+        if r is None:
+            continue
+        obj = r.objective if r.objective is not None and np.isfinite(r.objective) else None
+        out.append(SolverStats(problem=p, success=r.success, status=r.status,
+                               iterations=int(r.iterations), build_time_s=float(r.build_time_s),
+                               solve_time_s=float(r.solve_time_s), objective=obj))
+    return out
+
+
+def failure_plan(request_id: str, revision: int, problem: str, reason: str,
+                 stats: list[SolverStats] | None = None) -> Plan:
+    """A typed failure reply: no segments, ``failure`` set."""
+    return Plan(revision=revision, request_id=request_id, segments=[],
+                solver_stats=stats or [],
+                failure=PlanFailure(problem=problem, reason=reason or "unknown",
+                                    solver_stats=stats or []))
+
+
+def outcome_to_plan(outcome: PlanOutcome, request_id: str, revision: int) -> Plan:
+    """The plan message: four B-spline segments (4.63) with knots, control points and
+    durations, the solver statistics, the grasp and the verification margins."""
+    stats = solver_stats(outcome)
+    if not outcome.success:
+        return failure_plan(request_id, revision, outcome.failed_problem or "?",
+                            outcome.reason, stats)
+    T1, T2, T3 = outcome.durations
+    segs = [
+        segment_message("approach", 0.0, T1, outcome.splines["approach"]),
+        segment_message("grasp", T1, T2, outcome.splines["grasp"]),
+        segment_message("retreat", T1 + T2, T3, outcome.splines["retreat"]),
+        segment_message("fingers", T1, T2, outcome.splines["fingers"]),
+    ]
+    margins = {}
+    if outcome.verification is not None:
+        margins = {k: float(v) for k, v in outcome.verification.margins.items()
+                   if np.isfinite(v)}
+    q_G = np.clip(outcome.q_G, LIMITS.q_g_min, LIMITS.q_g_max) if outcome.q_G is not None \
+        else np.zeros(4)
+    return Plan(revision=revision, request_id=request_id, segments=segs, solver_stats=stats,
+                grasp=GraspInfo(phi_g=float(outcome.phi_g), q_G=q_G.tolist()), margins=margins)

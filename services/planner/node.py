@@ -1,0 +1,102 @@
+"""The planner node: serves the ``planner/plan_request`` queryable (schemas.topics.PLAN_REQUEST).
+
+Request: ``PlanRequest`` (start state q0, optional goal q_goal, object pose estimate,
+options incl. a deadline). Reply: a ``Plan`` with four B-spline segments, or the same
+type with ``failure = PlanFailure(problem, reason, solver_stats)`` and no segments.
+Successful plans are also published on ``planner/plan``. The solvers are built once
+at start-up (several seconds), never per request.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+
+import numpy as np
+
+from common.bus import Bus, BusConfig
+from models.params import LIMITS, SCENARIO
+from schemas import topics
+from schemas.envelope import Envelope
+from schemas.planning import Plan, PlanRequest
+from services.planner.config import PlannerConfig
+from services.planner.messages import failure_plan, outcome_to_plan, pose_to_matrix
+from services.planner.planner import OfflinePlanner
+
+__all__ = ["PlannerNode", "main"]
+
+log = logging.getLogger(__name__)
+DEFAULT_DEADLINE_S = 30.0  # [s] when the request gives none (query timeout: 60 s)
+
+
+class PlannerNode:
+    """Answers plan requests with ``OfflinePlanner``; one request at a time."""
+
+    def __init__(self, bus: Bus, planner: OfflinePlanner | None = None) -> None:
+        self.bus = bus
+        self.planner = planner or OfflinePlanner(PlannerConfig())
+        self.revision = 0
+        self.counters = {"requests": 0, "plans": 0, "failures": 0}
+        self._lock = threading.Lock()
+        self._pub = bus.publisher(topics.PLAN)
+        self._qbl = bus.queryable(topics.PLAN_REQUEST, self.handle)
+
+    def handle(self, envelope: Envelope, request: PlanRequest) -> Plan:
+        """Plan for one request; never raises for a bad pose or an infeasible problem."""
+        with self._lock:
+            self.counters["requests"] += 1
+            self.revision += 1
+            rev = self.revision
+            q0 = np.asarray(request.q0, dtype=float)
+            q_goal = np.asarray(request.q_goal if request.q_goal is not None
+                                else SCENARIO.q_goal, dtype=float)
+            q_max = np.asarray(LIMITS.q_max)
+            for name, q in (("q0", q0), ("q_goal", q_goal)):
+                if np.any(np.abs(q) > q_max):
+                    self.counters["failures"] += 1
+                    return failure_plan(request.request_id, rev, "request",
+                                        f"{name} outside the joint limits of Table A.8")
+            budget = request.options.deadline_s or DEFAULT_DEADLINE_S
+            deadline = time.perf_counter() + budget
+            try:
+                outcome = self.planner.plan(pose_to_matrix(request.pose_obj_in_base), q0=q0,
+                                            q_goal=q_goal, deadline=deadline)
+            except Exception as exc:  # a bug must still produce a typed reply
+                log.exception("planner raised")
+                self.counters["failures"] += 1
+                return failure_plan(request.request_id, rev, "planner",
+                                    f"{type(exc).__name__}: {exc}")
+            plan = outcome_to_plan(outcome, request.request_id, rev)
+            if plan.ok:
+                self.counters["plans"] += 1
+                self._pub.put(plan, stamp=envelope.stamp)
+            else:
+                self.counters["failures"] += 1
+            return plan
+
+    def close(self) -> None:
+        self._qbl.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the planner node until interrupted."""
+    ap = argparse.ArgumentParser(description="dyngrasp offline planner node")
+    ap.add_argument("--run-id", default="default")
+    ap.add_argument("--connect", type=int, nargs="*", default=())
+    ap.add_argument("--listen", type=int, default=None)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO)
+    config = BusConfig.loopback(args.run_id, "planner", listen_port=args.listen,
+                                connect_ports=tuple(args.connect))
+    with Bus(config) as bus:
+        node = PlannerNode(bus)
+        log.info("planner ready (solver build %s s)", node.planner.build_time_s)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+        node.close()
+    return 0

@@ -1,0 +1,372 @@
+"""The offline planner: optimal grasp and four trajectories (Sec. 4.1-4.4), verified.
+
+Order of solution (Sec. 4): (4.7) -> (4.13) -> (4.17) -> (4.19) -> (4.30) -> (4.44),
+(4.46), then B-spline interpolation (4.47)-(4.63) and an independent verification
+(``services.planner.verify``). Every solver is built once in ``OfflinePlanner.__init__``
+with the pose as a parameter (MEASURED.md) and reused for every request.
+
+Reliability additions (each switchable in ``PlannerConfig``; the thesis' path is the
+first attempt of every request):
+
+- tilt search: when the hand pose of the optimal grasp angle (4.7) is out of reach
+  (no IK), the next larger grasp angles are tried (``phi_search_deg``): (4.7) with the
+  reachability of (4.24) as an extra constraint;
+- fallback: when a downstream problem fails, the other sign of (4.17) and the other
+  grasp frame (g / g~, (4.13)) are tried.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from models.hand import finger_points, joints_to_grasp
+from models.params import CAMERA, HAND, LIMITS, SCENARIO
+from models.robot import Robot
+from services.planner.config import PlannerConfig
+from services.planner.errors import IKError, ProblemFailedError
+from services.planner.grasp import (
+    GraspCandidate,
+    GraspStateProblem,
+    choose_grasp,
+    finger_reach,
+    grasp_candidates,
+    optimal_grasp_angle,
+    rot_x,
+    transform_hand_to_camera,
+)
+from services.planner.ik import solve_hand_ik
+from services.planner.interpolate import segment_spline
+from services.planner.nlp import (
+    RobotModels,
+    build_approach_nlp,
+    build_fingers_nlp,
+    build_retreat_nlp,
+    build_swing_nlp,
+    hermite_guess,
+)
+from services.planner.solver import NlpSolver, SolveResult
+
+__all__ = ["OfflinePlanner", "PlanOutcome", "ProblemRecord", "PROBLEMS"]
+
+PROBLEMS = ("4.7", "4.17", "4.19", "4.30", "4.44", "4.46")
+
+
+@dataclass
+class ProblemRecord:
+    """One problem's outcome in a planning attempt."""
+
+    problem: str
+    success: bool
+    status: str
+    iterations: int = 0
+    solve_time_s: float = 0.0
+    build_time_s: float = 0.0
+    objective: float | None = None
+    reason: str = ""
+
+
+@dataclass
+class PlanOutcome:
+    """Everything one plan request produced (pure data; the node turns it into messages)."""
+
+    success: bool
+    records: dict[str, ProblemRecord]
+    failed_problem: str | None = None
+    reason: str = ""
+    phi_g: float = float("nan")
+    flipped: bool = False
+    q_G: np.ndarray | None = None
+    durations: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    nodes: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # seg -> q, qd, u
+    splines: dict[str, object] = field(default_factory=dict)
+    verification: object | None = None
+    attempts: int = 0
+    wall_time_s: float = 0.0
+    object_pose: np.ndarray | None = None
+    grasp_point: np.ndarray | None = None
+    rotation_grasp: np.ndarray | None = None
+
+
+def _in_image(p_c: np.ndarray) -> bool:
+    """(4.34)-(4.36) for a point in the camera frame (z > 0)."""
+    u = CAMERA.fx * p_c[0] / p_c[2] + CAMERA.cx
+    v = CAMERA.fy * p_c[1] / p_c[2] + CAMERA.cy
+    return bool(LIMITS.image_min[0] <= u <= LIMITS.image_max[0]
+                and LIMITS.image_min[1] <= v <= LIMITS.image_max[1])
+
+
+def _rec(res: SolveResult, build: float, reason: str = "") -> ProblemRecord:
+    ok = res.success and not reason
+    why = reason or ("" if res.success else f"IPOPT: {res.status}")
+    return ProblemRecord(res.problem, ok, res.status, res.iterations, res.wall_time_s, build,
+                         res.objective, why)
+
+
+class OfflinePlanner:
+    """Builds all solvers once; ``plan(H_0^o, q0, q_goal)`` runs Sec. 4.1-4.4."""
+
+    def __init__(self, config: PlannerConfig | None = None,
+                 phi_search_deg: tuple[float, ...] = (10.0, 20.0, 30.0, 45.0, 60.0)) -> None:
+        self.config = cfg = config or PlannerConfig()
+        self.phi_search = tuple(np.deg2rad(phi_search_deg))
+        self.robot = Robot()
+        self.models = RobotModels.create()
+        self.hand_to_camera = transform_hand_to_camera(self.robot)
+        ipopt = {"max_iter": cfg.max_iter, "tol": cfg.tol, "max_wall_time": cfg.max_wall_time,
+                 **cfg.ipopt_extra}
+        t2 = SCENARIO.t2
+        self.t2 = t2
+        self.grasp_state = GraspStateProblem(reach=finger_reach(cfg.finger_reach_fraction, t2))
+        self.fingers = NlpSolver(build_fingers_nlp(cfg.n_grasp, t2, cfg.finger_y_tol, cfg), ipopt)
+        self.swing = NlpSolver(build_swing_nlp(self.models, cfg, t2), ipopt)
+        self.approach = NlpSolver(build_approach_nlp(self.models, cfg), ipopt)
+        self.retreat = NlpSolver(build_retreat_nlp(self.models, cfg), ipopt)
+        self.build_time_s = {s.nlp.name: s.build_time_s for s in
+                             (self.fingers, self.swing, self.approach, self.retreat)}
+        self.q_h0 = np.asarray(HAND.q_h0, dtype=float)
+        self.p_G0 = finger_points(self.q_h0)["G"]
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _fix(lbx: np.ndarray, ubx: np.ndarray, idx: np.ndarray, value: np.ndarray) -> None:
+        lbx[idx.ravel()] = np.asarray(value, dtype=float).ravel()
+        ubx[idx.ravel()] = np.asarray(value, dtype=float).ravel()
+
+    def _pack(self, nlp, X: np.ndarray, U: np.ndarray, T: float | None = None) -> np.ndarray:
+        w = np.zeros(nlp.n_w)
+        w[nlp.layout["X"].ravel()] = X.ravel()
+        w[nlp.layout["U"].ravel()] = U.ravel()
+        if T is not None:
+            w[nlp.layout["T"]] = T
+        return w
+
+    # ------------------------------------------------------------------ problems
+    def solve_fingers(self, q_h_t2: np.ndarray) -> tuple[SolveResult, np.ndarray]:
+        """(4.19) from [q_h,0, 0] to [q_h,T2*, 0]; returns the result and X_h (14, N_G+1)."""
+        s = self.fingers
+        nlp = s.nlp
+        n = self.config.n_grasp + 1
+        lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
+        X = nlp.layout["X"]
+        self._fix(lbx, ubx, X[:7, 0], self.q_h0)
+        self._fix(lbx, ubx, X[7:, 0], np.zeros(7))
+        self._fix(lbx, ubx, X[:7, -1], q_h_t2)
+        self._fix(lbx, ubx, X[7:, -1], np.zeros(7))
+        # q_h1, q_h4, q_h5 (Sec. 2.3.1): same start and end, decoupled from y_G, so the
+        # effort optimum keeps them constant (u = 0) without fixing them
+        q, qd, u = hermite_guess(self.q_h0, np.zeros(7), q_h_t2, np.zeros(7), self.t2, n)
+        y0 = joints_to_grasp(self.q_h0)[2]
+        y1 = joints_to_grasp(q_h_t2)[2]
+        res = s.solve(np.array([y0, y1]), self._pack(nlp, np.vstack([q, qd]), u), lbx, ubx)
+        return res, nlp.block(res.w, "X")
+
+    def swing_targets(
+        self, cand: GraspCandidate, Xh: np.ndarray
+    ) -> tuple[list, np.ndarray, np.ndarray]:
+        """Hand poses (4.24) at every node and the parameters of (4.30)."""
+        poses, P_G, D_h = [], [], []
+        for k in range(Xh.shape[1]):
+            q_hk = Xh[:7, k]
+            phi_Gk = joints_to_grasp(q_hk)[1]
+            p_G = finger_points(q_hk)["G"]
+            R = cand.rotation_grasp_to_base @ rot_x(-phi_Gk)  # (4.24a)
+            d = cand.grasp_point_base - R @ p_G  # (4.24b)
+            H = np.eye(4)
+            H[:3, :3], H[:3, 3] = R, d
+            poses.append(H)
+            P_G.append(p_G)
+            D_h.append(d)
+        return poses, np.array(P_G).T, np.array(D_h).T
+
+    def solve_swing(self, cand: GraspCandidate, Xh: np.ndarray, q_s2: np.ndarray,
+                    ) -> tuple[SolveResult | None, str, np.ndarray | None]:
+        """IK of (4.24) at every node (guess; endpoints (4.30c)), then (4.30)."""
+        poses, P_G, D_h = self.swing_targets(cand, Xh)
+        qs = [q_s2]
+        try:
+            for H in poses[1:]:
+                qs.append(solve_hand_ik(self.robot, H, qs[-1], qs[-1]))
+        except IKError as exc:
+            return None, f"IK of the swing poses (4.24): {exc}", None
+        q = np.array(qs).T
+        qd = np.gradient(q, self.t2 / self.config.n_grasp, axis=1)
+        u = np.gradient(qd, self.t2 / self.config.n_grasp, axis=1)
+        nlp = self.swing.nlp
+        lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
+        X = nlp.layout["X"]
+        self._fix(lbx, ubx, X[:7, 0], q[:, 0])
+        self._fix(lbx, ubx, X[:7, -1], q[:, -1])
+        p = np.concatenate([cand.grasp_point_base, P_G.T.ravel(), D_h.T.ravel()])
+        res = self.swing.solve(p, self._pack(nlp, np.vstack([q, qd]), u), lbx, ubx)
+        return res, "", nlp.block(res.w, "X")
+
+    def solve_approach(self, cand: GraspCandidate, H_o: np.ndarray, q0: np.ndarray,
+                       x_end: np.ndarray, u_end: np.ndarray | None) -> SolveResult:
+        """(4.44) from [q_0, 0] to x_2,0* (and u_2,0* when matching accelerations)."""
+        nlp = self.approach.nlp
+        N = self.config.n_approach
+        lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
+        X, U = nlp.layout["X"], nlp.layout["U"]
+        self._fix(lbx, ubx, X[:, 0], np.concatenate([q0, np.zeros(7)]))
+        self._fix(lbx, ubx, X[:, -1], x_end)
+        if u_end is not None:
+            self._fix(lbx, ubx, U[:, -1], u_end)
+        R_gg = cand.rotation_grasp_to_base @ rot_x(np.pi) @ np.diag([-1.0, -1.0, 1.0])  # (4.40)
+        p = np.concatenate([H_o[:3, :3].ravel(order="F"), H_o[:3, 3], cand.grasp_point_base,
+                            R_gg.ravel(order="F"), self.p_G0])
+        T0 = 4.5
+        q, qd, u = hermite_guess(q0, np.zeros(7), x_end[:7], x_end[7:], T0, N + 1)
+        return self.approach.solve(p, self._pack(nlp, np.vstack([q, qd]), u, T0), lbx, ubx)
+
+    def solve_retreat(self, x_start: np.ndarray, u_start: np.ndarray | None,
+                      q_goal: np.ndarray) -> SolveResult:
+        """(4.46) from x_2,N_G* (and u_2,N_G*) to [q_T, 0]."""
+        nlp = self.retreat.nlp
+        N = self.config.n_retreat
+        lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
+        X, U = nlp.layout["X"], nlp.layout["U"]
+        self._fix(lbx, ubx, X[:, 0], x_start)
+        if u_start is not None:
+            self._fix(lbx, ubx, U[:, 0], u_start)
+        self._fix(lbx, ubx, X[:, -1], np.concatenate([q_goal, np.zeros(7)]))
+        T0 = 4.5
+        q, qd, u = hermite_guess(x_start[:7], x_start[7:], q_goal, np.zeros(7), T0, N + 1)
+        return self.retreat.solve(np.zeros(0), self._pack(nlp, np.vstack([q, qd]), u, T0),
+                                  lbx, ubx)
+
+    # ------------------------------------------------------------------ pipeline
+    def plan(self, transform_object_to_base: np.ndarray, q0: np.ndarray | None = None,
+             q_goal: np.ndarray | None = None, deadline: float | None = None,
+             verify: bool = True) -> PlanOutcome:
+        """Run Sec. 4.1-4.4 for the object pose H_0^o; never raises for an infeasible pose.
+
+        ``deadline`` is an absolute ``time.perf_counter()`` value; past it no further
+        problem is started and the outcome fails with reason "deadline".
+        """
+        from services.planner.verify import verify_plan  # local: verify imports this module
+
+        t_start = time.perf_counter()
+        cfg = self.config
+        H_o = np.asarray(transform_object_to_base, dtype=float)
+        q0 = np.asarray(SCENARIO.q0_a if q0 is None else q0, dtype=float)
+        q_goal = np.asarray(SCENARIO.q_goal if q_goal is None else q_goal, dtype=float)
+        records: dict[str, ProblemRecord] = {}
+        out = PlanOutcome(False, records, object_pose=H_o)
+
+        def fail(problem: str, reason: str) -> PlanOutcome:
+            out.success, out.failed_problem, out.reason = False, problem, reason
+            out.wall_time_s = time.perf_counter() - t_start
+            return out
+
+        phi_opt, _ = optimal_grasp_angle(H_o[:3, :3])  # (4.7)
+        records["4.7"] = ProblemRecord("4.7", True, "closed_form")
+        # (4.44e) at k = 0 needs the object in view from the start pose: check it first
+        H_c0 = self.robot.fk(q0, "camera")
+        p_c0 = H_c0[:3, :3].T @ (H_o[:3, 3] - H_c0[:3, 3])
+        if p_c0[2] <= cfg.camera_min_depth or not _in_image(p_c0):
+            return fail("4.44", "object origin not in the image at the start pose (4.36), "
+                        "k = 0: (4.44) is infeasible for any grasp")
+        phis = [phi_opt] + [min(phi_opt + d, np.deg2rad(110.0)) for d in self.phi_search]
+        if not cfg.grasp_fallback:
+            phis = phis[:1]
+        last_problem, last_reason = "4.30", "no attempt"
+        for phi in dict.fromkeys(phis):
+            ordered = choose_grasp(grasp_candidates(H_o, phi, self.hand_to_camera),
+                                   cfg.grasp_choice)  # (4.13)
+            if not cfg.grasp_fallback:
+                ordered = ordered[:1]
+            for cand in ordered:
+                if deadline is not None and time.perf_counter() > deadline:
+                    return fail(last_problem, "deadline")
+                try:
+                    q_s2 = solve_hand_ik(self.robot, cand.transform_hand_to_base, q0, q0)
+                except IKError as exc:
+                    last_problem, last_reason = "4.30", f"grasp pose unreachable (4.24): {exc}"
+                    continue
+                variants = ["max", "min"] if cfg.sign_417 == "auto" else [cfg.sign_417]
+                if not cfg.grasp_fallback:
+                    variants = variants[:1]
+                for variant in variants:
+                    if out.attempts >= cfg.max_attempts:
+                        return fail(last_problem, f"{last_reason} (after {out.attempts} attempts)")
+                    out.attempts += 1
+                    ok = self._attempt(out, H_o, q0, q_goal, phi, cand, q_s2, variant)
+                    if ok:
+                        out.phi_g, out.flipped = phi, cand.flipped
+                        if verify:
+                            out.verification = verify_plan(self, out)
+                            if not out.verification.ok:
+                                last_problem = "verification"
+                                last_reason = out.verification.summary()
+                                continue
+                        out.success = True
+                        out.failed_problem, out.reason = None, ""
+                        out.wall_time_s = time.perf_counter() - t_start
+                        return out
+                    last_problem, last_reason = out.failed_problem or "?", out.reason
+                    if deadline is not None and time.perf_counter() > deadline:
+                        return fail(last_problem, "deadline")
+        return fail(last_problem, last_reason)
+
+    def _attempt(self, out: PlanOutcome, H_o: np.ndarray, q0: np.ndarray, q_goal: np.ndarray,
+                 phi: float, cand: GraspCandidate, q_s2: np.ndarray, variant: str) -> bool:
+        """One pass (4.17) -> (4.46) for one grasp; fills ``out``; True when all solved."""
+        cfg = self.config
+        rec = out.records
+        out.failed_problem, out.reason = None, ""
+        gs = self.grasp_state.solve(cand.transform_hand_to_base[:3, :3], variant)  # (4.17)
+        rec["4.17"] = _rec(gs.result, self.grasp_state.solvers[variant].build_time_s, gs.reason)
+        if not rec["4.17"].success or gs.q_h is None:
+            out.failed_problem, out.reason = "4.17", rec["4.17"].reason
+            return False
+        out.q_G = gs.q_G
+        res_h, Xh = self.solve_fingers(gs.q_h)  # (4.19)
+        rec["4.19"] = _rec(res_h, self.build_time_s["4.19"])
+        if not res_h.success:
+            out.failed_problem, out.reason = "4.19", rec["4.19"].reason
+            return False
+        Uh = self.fingers.nlp.block(res_h.w, "U")
+        res2, why, X2 = self.solve_swing(cand, Xh, q_s2)  # (4.30)
+        if res2 is None:
+            rec["4.30"] = ProblemRecord("4.30", False, "ik_failed", reason=why)
+            out.failed_problem, out.reason = "4.30", why
+            return False
+        rec["4.30"] = _rec(res2, self.build_time_s["4.30"])
+        U2 = self.swing.nlp.block(res2.w, "U")
+        # (4.44), (4.46) are attempted from whatever (4.30) returned (as in Sec. 6.3)
+        match = cfg.match_junction_acceleration
+        res1 = self.solve_approach(cand, H_o, q0, X2[:, 0], U2[:, 0] if match else None)
+        rec["4.44"] = _rec(res1, self.build_time_s["4.44"])
+        res3 = self.solve_retreat(X2[:, -1], U2[:, -1] if match else None, q_goal)
+        rec["4.46"] = _rec(res3, self.build_time_s["4.46"])
+        a, r = self.approach.nlp, self.retreat.nlp
+        X1, U1, T1 = a.block(res1.w, "X"), a.block(res1.w, "U"), float(a.block(res1.w, "T")[0])
+        X3, U3, T3 = r.block(res3.w, "X"), r.block(res3.w, "U"), float(r.block(res3.w, "T")[0])
+        out.durations = (T1, self.t2, T3)
+        out.nodes = {
+            "approach": {"q": X1[:7], "qd": X1[7:], "u": U1},
+            "grasp": {"q": X2[:7], "qd": X2[7:], "u": U2},
+            "retreat": {"q": X3[:7], "qd": X3[7:], "u": U3},
+            "fingers": {"q": Xh[:7], "qd": Xh[7:], "u": Uh},
+        }
+        out.grasp_point = cand.grasp_point_base
+        out.rotation_grasp = cand.rotation_grasp_to_base
+        for name in ("4.30", "4.44", "4.46"):
+            if not rec[name].success:
+                out.failed_problem, out.reason = name, rec[name].reason
+                return False
+        T = {"approach": T1, "grasp": self.t2, "retreat": T3, "fingers": self.t2}
+        out.splines = {k: segment_spline(v["q"], v["qd"], v["u"], T[k])
+                       for k, v in out.nodes.items()}
+        return True
+
+
+def plan_or_raise(planner: OfflinePlanner, H_o: np.ndarray, **kw: object) -> PlanOutcome:
+    """``planner.plan`` that raises ``ProblemFailedError`` on failure (for scripts)."""
+    out = planner.plan(H_o, **kw)  # type: ignore[arg-type]
+    if not out.success:
+        raise ProblemFailedError(out.failed_problem or "?", out.reason)
+    return out

@@ -1,0 +1,115 @@
+"""The planner node over real Zenoh on loopback, with a mocked client peer."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from common.bus import Bus, BusConfig
+from models.grasp_object import random_object_pose
+from models.params import LIMITS, SCENARIO
+from schemas import topics
+from schemas.planning import Plan, PlanOptions, PlanRequest
+from schemas.types import Pose
+from services.planner.interpolate import trajectory_of
+from services.planner.node import PlannerNode
+from services.planner.planner import OfflinePlanner
+
+
+def _pose(H: np.ndarray) -> Pose:
+    x, y, z, w = Rotation.from_matrix(H[:3, :3]).as_quat()
+    return Pose(position=H[:3, 3].tolist(), quat_wxyz=[w, x, y, z])
+
+
+class MockClient:
+    """Asks for plans and records what arrives on planner/plan."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.bus = bus
+        self.published: list[Plan] = []
+        self.got = threading.Event()
+        bus.subscribe(topics.PLAN, self._on_plan)
+
+    def _on_plan(self, env, msg: Plan) -> None:
+        self.published.append(msg)
+        self.got.set()
+
+    def ask(self, request: PlanRequest) -> Plan:
+        _, reply = self.bus.query(topics.PLAN_REQUEST, request, timeout=60.0)
+        return reply
+
+
+@pytest.fixture(scope="module")
+def planner() -> OfflinePlanner:
+    return OfflinePlanner()
+
+
+@pytest.fixture
+def stack(planner: OfflinePlanner, free_port: int, namespace: str):
+    node_bus = Bus(BusConfig.loopback(namespace, "planner", listen_port=free_port))
+    client_bus = Bus(BusConfig.loopback(namespace, "client", connect_ports=(free_port,)))
+    node = PlannerNode(node_bus, planner)
+    client = MockClient(client_bus)
+    time.sleep(0.3)
+    yield node, client
+    node.close()
+    client_bus.close()
+    node_bus.close()
+
+
+def test_plan_by_query(stack) -> None:
+    """A reachable pose: four segments with knots, control points and durations."""
+    node, client = stack
+    req = PlanRequest(request_id="r1", q0=list(SCENARIO.q0_a),
+                      pose_obj_in_base=_pose(random_object_pose(0)),
+                      q_goal=list(SCENARIO.q_goal), options=PlanOptions(deadline_s=30.0))
+    plan = client.ask(req)
+    assert plan.ok and plan.request_id == "r1"
+    assert [s.name for s in plan.segments] == ["approach", "grasp", "retreat", "fingers"]
+    assert {s.problem for s in plan.solver_stats} == {"4.7", "4.17", "4.19", "4.30", "4.44",
+                                                      "4.46"}
+    assert all(s.success for s in plan.solver_stats)
+    assert plan.margins["torque"] > 0 and plan.margins["velocity"] > 0
+    robot = [s for s in plan.segments if s.name != "fingers"]
+    traj = trajectory_of(robot)
+    T = traj.t_end
+    assert T == pytest.approx(sum(s.duration for s in robot))
+    assert np.allclose(traj.evaluate(0.0)[:7], SCENARIO.q0_a, atol=1e-9)
+    assert np.allclose(traj.evaluate(T)[:7], SCENARIO.q_goal, atol=1e-9)
+    assert client.got.wait(5.0)
+    assert client.published[-1].revision == plan.revision
+
+
+def test_unreachable_pose_gives_a_typed_failure(stack) -> None:
+    node, client = stack
+    H = np.eye(4)
+    H[:3, :3] = Rotation.from_euler("x", 90, degrees=True).as_matrix()
+    H[:3, 3] = [1.6, 0.0, 0.2]
+    plan = client.ask(PlanRequest(request_id="far", q0=list(SCENARIO.q0_a),
+                                  pose_obj_in_base=_pose(H)))
+    assert not plan.ok and plan.segments == []
+    assert plan.failure.problem in ("4.30", "4.44") and plan.failure.reason
+    assert node.counters["failures"] == 1
+
+
+def test_bad_start_state_gives_a_typed_failure(stack) -> None:
+    _, client = stack
+    q0 = np.asarray(LIMITS.q_max) * 1.1
+    plan = client.ask(PlanRequest(request_id="bad", q0=q0.tolist(),
+                                  pose_obj_in_base=_pose(random_object_pose(1))))
+    assert not plan.ok and plan.failure.problem == "request"
+
+
+def test_deadline_is_honoured(stack) -> None:
+    """A tiny deadline: a typed 'deadline' failure, quickly."""
+    _, client = stack
+    t0 = time.perf_counter()
+    plan = client.ask(PlanRequest(request_id="late", q0=list(SCENARIO.q0_a),
+                                  pose_obj_in_base=_pose(random_object_pose(2)),
+                                  options=PlanOptions(deadline_s=1e-6)))
+    assert not plan.ok and plan.failure.reason == "deadline"
+    assert time.perf_counter() - t0 < 10.0
