@@ -34,7 +34,7 @@ from common.supervisor import ServiceSpec, Supervisor
 from models import grasp_object
 from models.rotations import rotation_angle_between
 from schemas import topics
-from schemas.planning import Plan, PlanOptions, PlanRequest
+from schemas.planning import PlanOptions, PlanRequest
 from schemas.system import EpisodeResetRequest
 
 log = logging.getLogger("launch")
@@ -123,12 +123,6 @@ def _wait(predicate, timeout: float, what: str, period: float = 0.05) -> None:
         time.sleep(period)
 
 
-def shift_plan(plan: Plan, t0: float) -> Plan:
-    """The plan with every segment moved to start ``t0`` [s] later (sim time)."""
-    segs = [s.model_copy(update={"t_start": s.t_start + t0}) for s in plan.segments]
-    return plan.model_copy(update={"segments": segs})
-
-
 def parse_object(text: str) -> np.ndarray:
     """'x,y,z,alpha,beta,gamma' (m, deg as in (6.3)) -> H_0^o."""
     vals = [float(v) for v in text.split(",")]
@@ -201,9 +195,11 @@ def run(args: argparse.Namespace) -> dict:
                 q_now = np.asarray(obs.state[1].q)
             H_est = matrix_from_pose(est.pose_obj_in_base)
             t_req = time.monotonic()
+            t_plan = obs.sim_time() + args.plan_lead
             _, plan = bus.query(topics.PLAN_REQUEST, PlanRequest(
                 request_id=run_id, q0=q_now, pose_obj_in_base=est.pose_obj_in_base,
-                options=PlanOptions(start_state=args.q0)), timeout=args.plan_timeout)
+                t_start=t_plan, options=PlanOptions(start_state=args.q0)),
+                timeout=args.plan_timeout)
             result["offline_plan_wall_s"] = time.monotonic() - t_req
             if not plan.ok:
                 raise LaunchError(f"planner failed at ({plan.failure.problem}): "
@@ -211,10 +207,11 @@ def run(args: argparse.Namespace) -> dict:
             durations = {s.name: s.duration for s in plan.segments}
             result.update({"T1": durations.get("approach"), "T2": durations.get("grasp"),
                            "T3": durations.get("retreat")})
-            t0 = obs.sim_time() + args.start_delay
-            shifted = shift_plan(plan, t0)
-            bus.publisher(topics.PLAN).put(shifted, stamp=obs.sim_time())
-            t_end = max(s.t_start + s.duration for s in shifted.segments)
+            if obs.sim_time() > t_plan:
+                raise LaunchError(f"the plan arrived at sim time {obs.sim_time():.2f} s, after "
+                                  f"its start {t_plan:.2f} s: raise --plan-lead")
+            # the planner published the plan to the controller itself (planner/plan)
+            t_end = max(s.t_start + s.duration for s in plan.segments)
             log.info("plan received (%.2f s wall), executing until t = %.2f s",
                      result["offline_plan_wall_s"], t_end)
             _wait(lambda: obs.sim_time() > t_end + args.settle, args.execute_timeout,
@@ -259,7 +256,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--observe-timeout", type=float, default=60.0, help="[s wall]")
     p.add_argument("--plan-timeout", type=float, default=60.0, help="[s wall]")
     p.add_argument("--execute-timeout", type=float, default=300.0, help="[s wall]")
-    p.add_argument("--start-delay", type=float, default=0.3, help="[s sim] plan start margin")
+    p.add_argument("--plan-lead", type=float, default=3.0,
+                   help="[s sim] the plan starts this long after it was requested")
     p.add_argument("--settle", type=float, default=0.5, help="[s sim] after the plan's end")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s launch %(message)s")

@@ -26,6 +26,7 @@ class PlanRequest(WireModel):
     pose_obj_in_base: Pose
     options: PlanOptions = Field(default_factory=PlanOptions)
     q_goal: Vec7 | None = None  # [rad] goal of the retreat (6.2); None: the scenario's q_T
+    t_start: FiniteFloat = 0.0  # [s] sim time at which the plan starts (segment times absolute)
 
 
 class BSplineSegment(WireModel):

@@ -69,6 +69,14 @@ class ControllerNode:
 
     def _on_plan(self, _env: Envelope, plan: Plan) -> None:
         with self._lock:
+            now = self._last_stamp
+            starts = [s.t_start for s in plan.segments]
+            if not starts or (now is not None and min(starts) < now - 1e-6):
+                # a plan that starts in the past would make the reference jump
+                self.core.counters["plans_rejected"] += 1
+                log.warning("plan %d rejected: starts at %s, now %s", plan.revision,
+                            min(starts) if starts else None, now)
+                return
             try:
                 self.core.set_plan(plan)
             except ControllerError as exc:

@@ -25,6 +25,7 @@ from models.bspline import CubicBSpline
 from schemas.planning import BSplineSegment, Plan, TrajectoryUpdate
 
 ROBOT_SEGMENTS = ("approach", "grasp", "retreat")
+N_CHANNELS = 7  # joints of the arm and of the hand
 
 
 class PlanReferenceError(ValueError):
@@ -85,12 +86,21 @@ class PolySegment:
         return cls(name=seg.name, breaks=breaks, coeffs=c)
 
     def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(position, velocity, acceleration) at t, clamped to the segment."""
+        """(position, velocity, acceleration) at t, clamped to the segment.
+
+        A segment of 3 n channels holds the thesis' nodes Q_k = [q_k, qd_k, u_k]
+        (4.47): position, velocity and acceleration are its three interpolated
+        channel groups. A segment of n channels holds positions only; velocity and
+        acceleration are its time derivatives.
+        """
         t = min(max(t, self.t_start), self.t_end)
         i = min(max(bisect.bisect_right(self.breaks, t) - 1, 0), len(self.coeffs) - 1)
         c = self.coeffs[i]
         dt = t - self.breaks[i]
         pos = c[0] + dt * (c[1] + dt * (c[2] + dt * c[3]))
+        if c.shape[1] == 3 * N_CHANNELS:
+            n = N_CHANNELS
+            return pos[:n], pos[n:2 * n], pos[2 * n:]
         vel = c[1] + dt * (2.0 * c[2] + dt * 3.0 * c[3])
         acc = 2.0 * c[2] + 6.0 * dt * c[3]
         return pos, vel, acc

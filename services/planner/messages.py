@@ -46,19 +46,23 @@ def failure_plan(request_id: str, revision: int, problem: str, reason: str,
                                     solver_stats=stats or []))
 
 
-def outcome_to_plan(outcome: PlanOutcome, request_id: str, revision: int) -> Plan:
+def outcome_to_plan(outcome: PlanOutcome, request_id: str, revision: int,
+                    t_start: float = 0.0) -> Plan:
     """The plan message: four B-spline segments (4.63) with knots, control points and
-    durations, the solver statistics, the grasp and the verification margins."""
+    durations, the solver statistics, the grasp and the verification margins.
+
+    Segment start times are absolute sim times: the plan starts at ``t_start`` [s].
+    """
     stats = solver_stats(outcome)
     if not outcome.success:
         return failure_plan(request_id, revision, outcome.failed_problem or "?",
                             outcome.reason, stats)
     T1, T2, T3 = outcome.durations
     segs = [
-        segment_message("approach", 0.0, T1, outcome.splines["approach"]),
-        segment_message("grasp", T1, T2, outcome.splines["grasp"]),
-        segment_message("retreat", T1 + T2, T3, outcome.splines["retreat"]),
-        segment_message("fingers", T1, T2, outcome.splines["fingers"]),
+        segment_message("approach", t_start, T1, outcome.splines["approach"]),
+        segment_message("grasp", t_start + T1, T2, outcome.splines["grasp"]),
+        segment_message("retreat", t_start + T1 + T2, T3, outcome.splines["retreat"]),
+        segment_message("fingers", t_start + T1, T2, outcome.splines["fingers"]),
     ]
     margins = {}
     if outcome.verification is not None:

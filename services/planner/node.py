@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import threading
 import time
 
@@ -21,6 +22,7 @@ from models.params import LIMITS, SCENARIO
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.planning import Plan, PlanRequest
+from schemas.system import Status
 from services.planner.config import PlannerConfig
 from services.planner.messages import failure_plan, outcome_to_plan, pose_to_matrix
 from services.planner.planner import OfflinePlanner
@@ -41,7 +43,22 @@ class PlannerNode:
         self.counters = {"requests": 0, "plans": 0, "failures": 0}
         self._lock = threading.Lock()
         self._pub = bus.publisher(topics.PLAN)
+        self._pub_status = bus.publisher(topics.STATUS.resolve(service="planner"))
         self._qbl = bus.queryable(topics.PLAN_REQUEST, self.handle)
+        self._stop = threading.Event()
+        self._beat = threading.Thread(target=self._heartbeat, daemon=True)
+        self._beat.start()
+
+    def _heartbeat(self, period: float = 0.5) -> None:
+        """Status at ``period`` [s wall]: the node is up only once its solvers exist."""
+        while not self._stop.wait(period):
+            busy = self._lock.locked()
+            try:
+                self._pub_status.put(Status(
+                    service="planner", state="ok", message="planning" if busy else "",
+                    counters=dict(self.counters)), stamp=0.0)
+            except Exception:  # never let the heartbeat kill the node
+                log.exception("heartbeat failed")
 
     def handle(self, envelope: Envelope, request: PlanRequest) -> Plan:
         """Plan for one request; never raises for a bad pose or an infeasible problem."""
@@ -68,7 +85,7 @@ class PlannerNode:
                 self.counters["failures"] += 1
                 return failure_plan(request.request_id, rev, "planner",
                                     f"{type(exc).__name__}: {exc}")
-            plan = outcome_to_plan(outcome, request.request_id, rev)
+            plan = outcome_to_plan(outcome, request.request_id, rev, request.t_start)
             if plan.ok:
                 self.counters["plans"] += 1
                 self._pub.put(plan, stamp=envelope.stamp)
@@ -77,19 +94,25 @@ class PlannerNode:
             return plan
 
     def close(self) -> None:
+        self._stop.set()
         self._qbl.close()
+
+
+def _interrupt(*_: object) -> None:
+    raise KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the planner node until interrupted."""
     ap = argparse.ArgumentParser(description="dyngrasp offline planner node")
-    ap.add_argument("--run-id", default="default")
-    ap.add_argument("--connect", type=int, nargs="*", default=())
-    ap.add_argument("--listen", type=int, default=None)
+    ap.add_argument("--run-id", required=True)
+    ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect")
+    ap.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO)
-    config = BusConfig.loopback(args.run_id, "planner", listen_port=args.listen,
-                                connect_ports=tuple(args.connect))
+    signal.signal(signal.SIGTERM, _interrupt)
+    config = BusConfig(run_id=args.run_id, source="planner", listen=tuple(args.listen),
+                       connect=tuple(args.connect))
     with Bus(config) as bus:
         node = PlannerNode(bus)
         log.info("planner ready (solver build %s s)", node.planner.build_time_s)
