@@ -65,8 +65,7 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
         ServiceSpec("sim", "services.sim", sim),
         ServiceSpec("vision", "services.vision", common),
         ServiceSpec("estimator", "services.estimator", common),
-        ServiceSpec("planner", "services.planner", ("--run-id", run_id, "--connect", str(port),
-                                                      "--listen", "0")),
+        ServiceSpec("planner", "services.planner", common),
         ServiceSpec("controller", "services.controller", common),
     ]
 
