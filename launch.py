@@ -30,14 +30,19 @@ import numpy as np
 
 from common.bus import Bus, BusConfig, QueryError
 from common.convert import matrix_from_pose, pose_from_matrix
+from common.recording import Recorder, merge_recordings, verify_recording
+from common.run_report import log_trajectory, write_plots
 from common.supervisor import ServiceSpec, Supervisor
-from models import grasp_object
+from models import grasp_object, hand
+from models.params import LIMITS
+from models.robot import Robot
 from models.rotations import rotation_angle_between
 from schemas import topics
 from schemas.planning import PlanOptions, PlanRequest
 from schemas.system import EpisodeResetRequest
 
 log = logging.getLogger("launch")
+TAU_RATED = np.asarray(LIMITS.tau_max) / 0.4  # [N m] rated torques (Table A.8 / 0.4)
 LIFT_SUCCESS = 0.05  # [m] lift above the support that counts as success
 FINGERTIPS = {"sdh2_finger_1_distal_link", "sdh2_finger_3_distal_link"}
 SERVICES = ("sim", "vision", "estimator", "planner", "controller")
@@ -61,6 +66,8 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
               "--listen", "tcp/127.0.0.1:0")
     sim = (*common, "--mode", args.mode, "--camera-scale", str(args.camera_scale),
            "--camera-rate", str(args.camera_rate))
+    if args.rrd_dir is not None:
+        sim = (*sim, "--rrd-dir", str(args.rrd_dir), "--recording-id", run_id)
     return [
         ServiceSpec("sim", "services.sim", sim),
         ServiceSpec("vision", "services.vision", common),
@@ -79,9 +86,14 @@ class Observer:
     state: tuple[float, object] | None = None
     truth: tuple[float, object] | None = None
     first_truth: object | None = None
-    kf_updates: int = 0
-    traj_updates: list[float] = field(default_factory=list)
+    measurements: list[float] = field(default_factory=list)  # stamps of vision poses
+    traj_updates: list[tuple[float, object]] = field(default_factory=list)
+    plans: list[object] = field(default_factory=list)
     estimate_log: list[tuple[float, np.ndarray]] = field(default_factory=list)
+    truth_log: list[tuple[float, np.ndarray]] = field(default_factory=list)
+    state_log: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
+    unsafe_commands: int = 0
+    rec: Recorder | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def attach(self, bus: Bus) -> None:
@@ -89,7 +101,32 @@ class Observer:
         bus.subscribe(topics.OBJECT_POSE, self._on_estimate)
         bus.subscribe(topics.JOINT_STATE, self._on_state)
         bus.subscribe(topics.TRUTH, self._on_truth)
-        bus.subscribe(topics.UPDATE, lambda env, _m: self.traj_updates.append(env.stamp))
+        bus.subscribe(topics.CAMERA_POSE, self._on_measurement)
+        bus.subscribe(topics.PLAN, lambda env, m: self.plans.append(m))
+        bus.subscribe(topics.UPDATE, lambda env, m: self.traj_updates.append((env.stamp, m)))
+        bus.subscribe(topics.TORQUE, self._on_torque)
+
+    def clear_episode(self) -> None:
+        with self.lock:
+            self.first_truth = None
+            self.estimate = None
+            for log_ in (self.measurements, self.traj_updates, self.plans, self.estimate_log,
+                         self.truth_log, self.state_log):
+                log_.clear()
+
+    def _on_measurement(self, env, msg) -> None:
+        if msg.status == "ok":
+            with self.lock:
+                self.measurements.append(msg.image_stamp)
+            if self.rec is not None:
+                self.rec.time(msg.image_stamp)
+                self.rec.transform("world/camera/object_measured",
+                                   matrix_from_pose(msg.pose_obj_in_cam))
+
+    def _on_torque(self, env, msg) -> None:
+        if np.any(np.abs(np.asarray(msg.tau)) > TAU_RATED):
+            with self.lock:
+                self.unsafe_commands += 1
 
     def _on_status(self, _env, msg) -> None:
         with self.lock:
@@ -98,16 +135,27 @@ class Observer:
     def _on_estimate(self, env, msg) -> None:
         with self.lock:
             self.estimate = (env.stamp, env.valid, msg)
+            if env.valid and (not self.estimate_log
+                              or env.stamp - self.estimate_log[-1][0] >= 0.05):
+                H = matrix_from_pose(msg.pose_obj_in_base)
+                self.estimate_log.append((env.stamp, H))
+                if self.rec is not None:
+                    self.rec.time(env.stamp)
+                    self.rec.transform("world/object_estimate", H)
 
     def _on_state(self, env, msg) -> None:
         with self.lock:
             self.state = (env.stamp, msg)
+            if not self.state_log or env.stamp - self.state_log[-1][0] >= 0.05:
+                self.state_log.append((env.stamp, np.asarray(msg.q), np.asarray(msg.q_h)))
 
     def _on_truth(self, env, msg) -> None:
         with self.lock:
             self.truth = (env.stamp, msg)
             if self.first_truth is None:
                 self.first_truth = msg
+            if not self.truth_log or env.stamp - self.truth_log[-1][0] >= 0.05:
+                self.truth_log.append((env.stamp, matrix_from_pose(msg.pose_obj_in_base)))
 
     def sim_time(self) -> float:
         with self.lock:
@@ -131,7 +179,7 @@ def parse_object(text: str) -> np.ndarray:
     return grasp_object.transform_object_to_base(vals[:3], a, b, g)
 
 
-def evaluate(obs: Observer, estimate_at_plan: np.ndarray | None) -> dict:
+def evaluate(obs: Observer) -> dict:
     """Success and errors from the sim's truth (never fed back into the loop)."""
     with obs.lock:
         truth = obs.truth[1] if obs.truth else None
@@ -145,14 +193,45 @@ def evaluate(obs: Observer, estimate_at_plan: np.ndarray | None) -> dict:
     held = FINGERTIPS <= links
     out = {"success": bool(held and lift >= LIFT_SUCCESS), "lift_height_m": lift,
            "held_between_fingers": held, "contact_links": sorted(links)}
-    if estimate_at_plan is not None:
-        out["estimate_error_at_plan"] = {
-            "translation_mm": float(np.linalg.norm(estimate_at_plan[:3, 3] - H_start[:3, 3])
-                                    * 1e3),
-            "rotation_deg": float(np.rad2deg(rotation_angle_between(
-                estimate_at_plan[:3, :3], H_start[:3, :3]))),
-        }
     return out
+
+
+def _nearest(log_: list, t: float):
+    """Entry of a (stamp, ...) log nearest to t, or None."""
+    if not log_:
+        return None
+    return min(log_, key=lambda e: abs(e[0] - t))
+
+
+def grasp_errors(obs: Observer, robot: Robot, t_grasp: float) -> dict:
+    """Estimate error and |G - g| (hand grasp point vs object grasp point, (4.9)) at the
+    moment the fingers start closing, from the logged streams and the sim's truth."""
+    with obs.lock:
+        est, truth, state = (_nearest(obs.estimate_log, t_grasp),
+                             _nearest(obs.truth_log, t_grasp), _nearest(obs.state_log, t_grasp))
+    out: dict = {}
+    if est is not None and truth is not None:
+        H_e, H_t = est[1], truth[1]
+        out["estimate_error_at_grasp"] = {
+            "translation_mm": float(np.linalg.norm(H_e[:3, 3] - H_t[:3, 3]) * 1e3),
+            "rotation_deg": float(np.rad2deg(rotation_angle_between(H_e[:3, :3],
+                                                                    H_t[:3, :3])))}
+    if state is not None and truth is not None:
+        H_h = robot.fk(state[1], "hand")
+        G = H_h[:3, :3] @ hand.finger_points(state[2])["G"] + H_h[:3, 3]
+        g = truth[1][:3, :3] @ grasp_object.GRASP_POINT_OBJECT + truth[1][:3, 3]
+        out["grasp_point_error_mm"] = float(np.linalg.norm(G - g) * 1e3)
+    return out
+
+
+def estimate_error(H_est: np.ndarray, first) -> dict:
+    """Error of an estimate against the object's initial true pose."""
+    H_start = matrix_from_pose(first.pose_obj_in_base)
+    return {
+        "translation_mm": float(np.linalg.norm(H_est[:3, 3] - H_start[:3, 3]) * 1e3),
+        "rotation_deg": float(np.rad2deg(rotation_angle_between(H_est[:3, :3],
+                                                                H_start[:3, :3]))),
+    }
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -163,8 +242,11 @@ def run(args: argparse.Namespace) -> dict:
     port = _free_port()
     result: dict = {"run_id": run_id, "mode": args.mode, "q0": args.q0, "seed": args.seed,
                     "camera_scale": args.camera_scale, "success": False}
+    args.rrd_dir = None if args.no_rrd else run_dir / "rrd"
     sup = Supervisor(process_table(run_id, port, args), run_dir / "logs")
-    obs = Observer()
+    rec = Recorder("launch", args.rrd_dir, run_id)
+    obs = Observer(rec=rec if rec.enabled else None)
+    robot = Robot()
     t_wall0 = time.monotonic()
     with Bus(BusConfig.loopback(run_id, "launch", listen_port=port)) as bus:
         obs.attach(bus)
@@ -184,9 +266,7 @@ def run(args: argparse.Namespace) -> dict:
                 raise LaunchError(f"episode reset refused: {reply.message}")
             # the new episode starts at sim time 0: wait until the streams show it
             _wait(lambda: obs.sim_time() < t_before or t_before < 0.05, 10.0, "the reset")
-            with obs.lock:
-                obs.first_truth = None
-                obs.estimate = None
+            obs.clear_episode()
             _wait(lambda: obs.estimate is not None and obs.estimate[1]
                   and obs.sim_time() > 0.0, args.observe_timeout, "a valid object estimate")
             with obs.lock:
@@ -216,7 +296,15 @@ def run(args: argparse.Namespace) -> dict:
             _wait(lambda: obs.sim_time() > t_end + args.settle, args.execute_timeout,
                   "the end of the plan")
             time.sleep(0.3)
-            result.update(evaluate(obs, H_est))
+            result.update(evaluate(obs))
+            with obs.lock:
+                first = obs.first_truth
+            if first is not None:
+                result["estimate_error_at_plan"] = estimate_error(H_est, first)
+                result["object_pose"] = {"position": list(first.pose_obj_in_base.position),
+                                         "quat_wxyz": list(first.pose_obj_in_base.quat_wxyz)}
+            t_grasp = next(s.t_start for s in plan.segments if s.name == "grasp")
+            result.update(grasp_errors(obs, robot, t_grasp))
         except (LaunchError, QueryError) as exc:
             result["reason"] = str(exc)
             log.error("%s", exc)
@@ -231,8 +319,36 @@ def run(args: argparse.Namespace) -> dict:
             sim_counters = statuses.get("sim", {}).get("counters", {})
             result["deadline_misses"] = sim_counters.get("deadline_misses")
             result["service_counters"] = {k: v.get("counters", {}) for k, v in statuses.items()}
+            result["unsafe_commands"] = obs.unsafe_commands
+            result["faults_injected"] = []
             sup.stop()
+    report(run_dir, obs, rec, robot, result)
     return result
+
+
+def report(run_dir: Path, obs: Observer, rec: Recorder, robot: Robot, result: dict) -> None:
+    """The run's plots, the plan in the recording, and the merged, verified ``run.rrd``."""
+    with obs.lock:
+        plans = list(obs.plans)
+        updates = list(obs.traj_updates)
+        events = {"Kalman measurement": list(obs.measurements),
+                  "trajectory update": [u.valid_from for _, u in updates]}
+    labelled = [("offline", plans[0].segments)] if plans else []
+    labelled += [(f"update_{u.revision}", u.segments) for _, u in updates]
+    try:
+        result["plots"] = [str(p) for p in write_plots(run_dir / "plots", labelled, events)]
+    except Exception as exc:  # plots must not spoil the result of a run
+        log.warning("plots failed: %s", exc)
+    if not rec.enabled:
+        return
+    for label, segs in labelled:
+        log_trajectory(rec, robot, segs, label)
+    rec.close()
+    parts = sorted((run_dir / "rrd").glob("*.rrd"))
+    out = run_dir / "run.rrd"
+    if merge_recordings(parts, out):
+        result["rrd"] = str(out)
+        result["rrd_verified"] = verify_recording(out)
 
 
 def _interrupt(*_: object) -> None:
@@ -255,6 +371,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--observe-timeout", type=float, default=60.0, help="[s wall]")
     p.add_argument("--plan-timeout", type=float, default=60.0, help="[s wall]")
     p.add_argument("--execute-timeout", type=float, default=300.0, help="[s wall]")
+    p.add_argument("--no-rrd", action="store_true", help="do not write a Rerun recording")
     p.add_argument("--plan-lead", type=float, default=3.0,
                    help="[s sim] the plan starts this long after it was requested")
     p.add_argument("--settle", type=float, default=0.5, help="[s sim] after the plan's end")

@@ -53,8 +53,10 @@ Two more guards, measured on approach renders (``bench/vision.py``):
 * **Conditioning.** The first-order covariance noise^2 (J^T J)^-1 of the pose for a
   corner noise of ``corner_noise_px`` (0.4 px, the residual level of our renders;
   :func:`pose_std`) predicts the error well (measured errors are mostly within 1-3
-  sigma). A pose whose predicted 1-sigma exceeds ``max_translation_std`` (3 mm) or
-  ``max_rotation_std`` (2 deg) is rejected as ``ill_conditioned``. This is what decides
+  sigma). A single-marker pose whose predicted 1-sigma exceeds ``max_translation_std``
+  (3 mm) or ``max_rotation_std`` (2 deg), or a multi-marker pose beyond 5 mm / 3 deg
+  (``*_multi``), is rejected as ``ill_conditioned``; both limits grow with 1/fx for a
+  scaled camera (``std_reference_fx``). This is what decides
   the single-marker case: one 40 mm marker gives 2-3 mm sigma within ~0.45 m (accepted,
   errors of 1-5 mm) but 4-15 mm sigma beyond (rejected; the errors there reach 10-27 mm
   and 10 deg, which would mislead the filter).
@@ -163,6 +165,11 @@ class DetectorConfig:
     corner_noise_px: float = 0.4  # [px] assumed corner noise (1 sigma) for the covariance
     max_translation_std: float = 0.003  # [m] worst accepted predicted 1-sigma of t_c^o
     max_rotation_std: float = float(np.deg2rad(2.0))  # [rad] same for the rotation
+    # with two or more markers the pose cannot flip (no planar ambiguity of a single
+    # square); the limits are looser so that the start poses (6.1a/b) at ~0.8 m, where
+    # two markers give 2-3.5 mm sigma, yield an estimate (errors measured 0.3-3.3 mm)
+    max_translation_std_multi: float = 0.005  # [m]
+    max_rotation_std_multi: float = float(np.deg2rad(3.0))  # [rad]
     #: the two limits above hold for a camera of this focal length [px] (Table A.4); a
     #: scaled camera (fewer pixels per radian) gets them scaled by fx_reference / fx, so
     #: that it accepts poses at the same distances as the full-resolution camera
@@ -594,9 +601,13 @@ class MarkerPoseEstimator:
             out[mid] = c.reshape(4, 2).astype(np.float64)
         return out
 
-    def _std_scale(self, camera_matrix: np.ndarray) -> float:
-        """Factor on the conditioning limits for a camera of focal length fx (>= 1)."""
-        return max(1.0, self.config.std_reference_fx / float(camera_matrix[0, 0]))
+    def _limits(self, camera_matrix: np.ndarray, n_markers: int) -> tuple[float, float]:
+        """Conditioning limits [m], [rad] for this camera and number of markers."""
+        cfg = self.config
+        scale = max(1.0, cfg.std_reference_fx / float(camera_matrix[0, 0]))
+        if n_markers == 1:
+            return cfg.max_translation_std * scale, cfg.max_rotation_std * scale
+        return cfg.max_translation_std_multi * scale, cfg.max_rotation_std_multi * scale
 
     def estimate(self, image_bgr: np.ndarray,
                  intrinsics: CameraIntrinsics | None = None) -> PoseResult:
@@ -675,8 +686,8 @@ class MarkerPoseEstimator:
             out.reason = "reprojection_error"
         elif rivals and rivals[0].rms_px - best.rms_px < cfg.ambiguity_margin_px:
             out.reason = "ambiguous"
-        elif (out.translation_std > cfg.max_translation_std * self._std_scale(K)
-              or out.rotation_std > cfg.max_rotation_std * self._std_scale(K)):
+        elif (out.translation_std > self._limits(K, len(ids))[0]
+              or out.rotation_std > self._limits(K, len(ids))[1]):
             out.reason = "ill_conditioned"
         else:
             out.status = "ok"

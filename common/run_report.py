@@ -1,0 +1,119 @@
+"""What a run shows: the plan and its updates in the Rerun recording, and PNG plots.
+
+Used by launch.py, which observes the bus: the offline plan and every online update
+(joint curves and the 3D hand path), estimates and measurements, torque commands,
+and the timeline of Kalman and trajectory updates (as Fig. 6.13). Plots follow the
+thesis' figures: joint position / velocity / acceleration per segment (Figs. 6.2-6.4,
+6.7-6.12, offline vs updated), finger joints (Figs. 6.5-6.6), update timeline (6.13).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import rerun as rr  # noqa: E402
+
+from common.recording import Recorder  # noqa: E402
+from models.robot import Robot  # noqa: E402
+from schemas.planning import BSplineSegment  # noqa: E402
+from services.controller.reference import PolySegment  # noqa: E402
+
+ROBOT_SEGMENTS = ("approach", "grasp", "retreat")
+
+
+def sample_segments(segments: list[BSplineSegment], period: float = 0.01
+                    ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """name -> (t, position, velocity, acceleration) sampled every ``period`` [s]."""
+    out = {}
+    for seg in segments:
+        poly = PolySegment.from_message(seg)
+        ts = np.arange(poly.t_start, poly.t_end + 1e-9, period)
+        samples = [poly.evaluate(t) for t in ts]
+        out[seg.name] = (ts, *(np.array([s[k] for s in samples]) for k in range(3)))
+    return out
+
+
+def log_trajectory(rec: Recorder, robot: Robot, segments: list[BSplineSegment],
+                   label: str) -> None:
+    """Joint curves and the 3D hand path of a plan or update under ``plan/<label>``."""
+    if not rec.enabled:
+        return
+    sampled = sample_segments(segments, 0.02)
+    path = []
+    for name in ROBOT_SEGMENTS:
+        if name not in sampled:
+            continue
+        ts, q, _, _ = sampled[name]
+        for t, qk in zip(ts, q, strict=True):
+            rec.time(float(t))
+            rec.scalars(f"plots/plan/{label}/q", qk)
+            path.append(robot.fk(qk, "hand")[:3, 3])
+    if "fingers" in sampled:
+        ts, qh, _, _ = sampled["fingers"]
+        for t, qk in zip(ts, qh, strict=True):
+            rec.time(float(t))
+            rec.scalars(f"plots/plan/{label}/q_h", qk)
+    if path:
+        rec.log(f"world/plan/{label}/hand_path", rr.LineStrips3D([np.array(path)]), static=True)
+
+
+def write_plots(out_dir: Path, plans: list[tuple[str, list[BSplineSegment]]],
+                events: dict[str, list[float]]) -> list[Path]:
+    """PNG plots of the run; ``plans`` is [(label, segments)], offline first."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    sampled = [(label, sample_segments(segs)) for label, segs in plans]
+    for k, (what, unit) in enumerate((("position", "rad"), ("velocity", "rad/s"),
+                                      ("acceleration", "rad/s^2"))):
+        fig, axes = plt.subplots(7, 1, figsize=(9, 12), sharex=True)
+        for label, data in sampled:
+            style = "-" if label == "offline" else "--"
+            for name in ROBOT_SEGMENTS:
+                if name not in data:
+                    continue
+                t, *vals = data[name]
+                for j in range(7):
+                    axes[j].plot(t, vals[k][:, j], style, lw=1.0,
+                                 label=f"{label}" if (name == "approach" and j == 0) else None)
+        for j, ax in enumerate(axes):
+            ax.set_ylabel(f"q{j + 1} [{unit}]" if k == 0 else f"{j + 1} [{unit}]")
+            ax.grid(alpha=0.3)
+        axes[0].legend(loc="upper right", fontsize=7)
+        axes[-1].set_xlabel("sim time [s]")
+        fig.suptitle(f"robot joint {what}: offline plan (solid) and online updates (dashed)")
+        fig.tight_layout()
+        path = out_dir / f"joint_{what}.png"
+        fig.savefig(path, dpi=80)
+        plt.close(fig)
+        written.append(path)
+    if sampled and "fingers" in sampled[0][1]:
+        t, q, _, _ = sampled[0][1]["fingers"]
+        fig, ax = plt.subplots(figsize=(8, 4))
+        for j in (1, 2, 5, 6):
+            ax.plot(t, np.rad2deg(q[:, j]), label=f"q_h{j + 1}")
+        ax.set_xlabel("sim time [s]")
+        ax.set_ylabel("finger joint [deg]")
+        ax.legend()
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        path = out_dir / "fingers.png"
+        fig.savefig(path, dpi=80)
+        plt.close(fig)
+        written.append(path)
+    fig, ax = plt.subplots(figsize=(8, 2.5))
+    for row, (name, stamps) in enumerate(events.items()):
+        ax.plot(stamps, np.full(len(stamps), row), "|", ms=12, label=f"{name} ({len(stamps)})")
+    ax.set_yticks(range(len(events)), list(events))
+    ax.set_xlabel("sim time [s]")
+    ax.set_title("Kalman measurement updates and trajectory updates (cf. Fig. 6.13)")
+    fig.tight_layout()
+    path = out_dir / "update_timeline.png"
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    written.append(path)
+    return written
