@@ -315,7 +315,7 @@ def run(args: argparse.Namespace) -> dict:
             result["n_traj_updates"] = len(obs.traj_updates)
             result["wall_s"] = time.monotonic() - t_wall0
             est_counters = statuses.get("estimator", {}).get("counters", {})
-            result["n_kf_updates"] = est_counters.get("accepted")
+            result["n_kf_updates"] = est_counters.get("measurements_accepted")
             sim_counters = statuses.get("sim", {}).get("counters", {})
             result["deadline_misses"] = sim_counters.get("deadline_misses")
             result["service_counters"] = {k: v.get("counters", {}) for k, v in statuses.items()}
