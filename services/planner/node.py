@@ -4,7 +4,10 @@ Request: ``PlanRequest`` (start state q0, optional goal q_goal, object pose esti
 options incl. a deadline). Reply: a ``Plan`` with four B-spline segments, or the same
 type with ``failure = PlanFailure(problem, reason, solver_stats)`` and no segments.
 Successful plans are also published on ``planner/plan``. The solvers are built once
-at start-up (several seconds), never per request.
+at start-up (several seconds), never per request. With ``online=True`` (default) the
+online update loop of Sec. 4.5 (``services.planner.online_node``) then streams
+``TrajectoryUpdate``s on ``planner/update`` for the newest plan; its counters are in
+the heartbeat.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from schemas.planning import Plan, PlanRequest
 from schemas.system import Status
 from services.planner.config import PlannerConfig
 from services.planner.messages import failure_plan, outcome_to_plan, pose_to_matrix
+from services.planner.online_node import OnlineUpdateLoop
 from services.planner.planner import OfflinePlanner
 
 __all__ = ["PlannerNode", "main"]
@@ -36,18 +40,27 @@ DEFAULT_DEADLINE_S = 30.0  # [s] when the request gives none (query timeout: 60 
 class PlannerNode:
     """Answers plan requests with ``OfflinePlanner``; one request at a time."""
 
-    def __init__(self, bus: Bus, planner: OfflinePlanner | None = None) -> None:
+    def __init__(self, bus: Bus, planner: OfflinePlanner | None = None,
+                 online: bool = True) -> None:
         self.bus = bus
         self.planner = planner or OfflinePlanner(PlannerConfig())
         self.revision = 0
         self.counters = {"requests": 0, "plans": 0, "failures": 0}
         self._lock = threading.Lock()
+        self._rev_lock = threading.Lock()
+        self.online = OnlineUpdateLoop(bus, self._next_revision) if online else None
         self._pub = bus.publisher(topics.PLAN)
         self._pub_status = bus.publisher(topics.STATUS.resolve(service="planner"))
         self._qbl = bus.queryable(topics.PLAN_REQUEST, self.handle)
         self._stop = threading.Event()
         self._beat = threading.Thread(target=self._heartbeat, daemon=True)
         self._beat.start()
+
+    def _next_revision(self) -> int:
+        """A fresh revision, shared by plans and online updates (strictly increasing)."""
+        with self._rev_lock:
+            self.revision += 1
+            return self.revision
 
     def _heartbeat(self, period: float = 0.5) -> None:
         """Status at ``period`` [s wall]: the node is up only once its solvers exist."""
@@ -56,7 +69,8 @@ class PlannerNode:
             try:
                 self._pub_status.put(Status(
                     service="planner", state="ok", message="planning" if busy else "",
-                    counters=dict(self.counters)), stamp=0.0)
+                    counters={**self.counters, **(self.online.counters if self.online
+                                                  else {})}), stamp=0.0)
             except Exception:  # never let the heartbeat kill the node
                 log.exception("heartbeat failed")
 
@@ -64,8 +78,7 @@ class PlannerNode:
         """Plan for one request; never raises for a bad pose or an infeasible problem."""
         with self._lock:
             self.counters["requests"] += 1
-            self.revision += 1
-            rev = self.revision
+            rev = self._next_revision()
             q0 = np.asarray(request.q0, dtype=float)
             q_goal = np.asarray(request.q_goal if request.q_goal is not None
                                 else SCENARIO.q_goal, dtype=float)
@@ -77,9 +90,9 @@ class PlannerNode:
                                         f"{name} outside the joint limits of Table A.8")
             budget = request.options.deadline_s or DEFAULT_DEADLINE_S
             deadline = time.perf_counter() + budget
+            H_o = pose_to_matrix(request.pose_obj_in_base)
             try:
-                outcome = self.planner.plan(pose_to_matrix(request.pose_obj_in_base), q0=q0,
-                                            q_goal=q_goal, deadline=deadline)
+                outcome = self.planner.plan(H_o, q0=q0, q_goal=q_goal, deadline=deadline)
             except Exception as exc:  # a bug must still produce a typed reply
                 log.exception("planner raised")
                 self.counters["failures"] += 1
@@ -88,6 +101,8 @@ class PlannerNode:
             plan = outcome_to_plan(outcome, request.request_id, rev, request.t_start)
             if plan.ok:
                 self.counters["plans"] += 1
+                if self.online is not None:
+                    self.online.start(plan, H_o)  # armed before the controller has it
                 self._pub.put(plan, stamp=envelope.stamp)
             else:
                 self.counters["failures"] += 1
@@ -96,6 +111,8 @@ class PlannerNode:
     def close(self) -> None:
         self._stop.set()
         self._qbl.close()
+        if self.online is not None:
+            self.online.close()
 
 
 def _interrupt(*_: object) -> None:

@@ -1,0 +1,90 @@
+"""The online update loop in the planner node over real Zenoh: a mocked estimator
+publishes moving object estimates; a subscriber checks the streamed updates."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from common.bus import Bus, BusConfig
+from models.grasp_object import random_object_pose
+from models.params import SCENARIO
+from schemas import topics
+from schemas.perception import ObjectPoseEstimate
+from schemas.planning import Plan, PlanOptions, PlanRequest, TrajectoryUpdate
+from schemas.types import Pose
+from services.controller.reference import Reference
+from services.planner.node import PlannerNode
+from services.planner.planner import OfflinePlanner
+
+
+def _pose(H: np.ndarray) -> Pose:
+    x, y, z, w = Rotation.from_matrix(H[:3, :3]).as_quat()
+    return Pose(position=H[:3, 3].tolist(), quat_wxyz=[w, x, y, z])
+
+
+@pytest.fixture(scope="module")
+def planner() -> OfflinePlanner:
+    return OfflinePlanner()
+
+
+def test_updates_stream_with_consistent_versions(planner, free_port, namespace) -> None:
+    node_bus = Bus(BusConfig.loopback(namespace, "planner", listen_port=free_port))
+    peer = Bus(BusConfig.loopback(namespace, "peer", connect_ports=(free_port,)))
+    node = PlannerNode(node_bus, planner)
+    updates: list[TrajectoryUpdate] = []
+    plans: list[Plan] = []
+    got = threading.Event()
+    peer.subscribe(topics.UPDATE, lambda env, m: (updates.append(m), got.set()))
+    peer.subscribe(topics.PLAN, lambda env, m: plans.append(m))
+    pub = peer.publisher(topics.OBJECT_POSE)
+    try:
+        time.sleep(0.3)
+        H = random_object_pose(0)
+        t0 = 1.0
+        _, plan = peer.query(topics.PLAN_REQUEST, PlanRequest(
+            request_id="on", q0=list(SCENARIO.q0_a), pose_obj_in_base=_pose(H), t_start=t0,
+            options=PlanOptions(deadline_s=30.0)), timeout=60.0)
+        assert plan.ok
+        ref = Reference()
+        ref.set_plan(plan)
+        T1 = next(s.duration for s in plan.segments if s.name == "approach")
+        cov = np.eye(6).ravel().tolist()
+        # invalid estimates are ignored; then the object drifts 1 mm per 0.1 s sim
+        pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(H), covariance=cov,
+                                   age_of_last_measurement=0.0), stamp=t0, valid=False)
+        stamps = np.arange(t0 + 0.2, t0 + 0.95 * T1, 0.1)
+        for i, t in enumerate(stamps):
+            Hi = H.copy()
+            Hi[:3, 3] += np.array([0.001, -0.0005, 0.0]) * (i + 1)
+            pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(Hi), covariance=cov,
+                                       age_of_last_measurement=0.0), stamp=float(t))
+            time.sleep(0.03)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and len(updates) < 3:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        assert len(updates) >= 3
+        base = plan.revision
+        for u in updates:  # a chain: each builds on the previous
+            assert u.base_revision == base and u.revision > u.base_revision
+            base = u.revision
+            assert {s.name for s in u.segments} == {"approach", "grasp", "retreat", "fingers"}
+            ref.add_update(u, now=u.valid_from - 0.05)  # the controller accepts each
+        assert ref.counters["updates_accepted"] == len(updates)
+        assert any(min(s.t_start for s in u.segments if s.name == "grasp") > 0 for u in updates)
+        c = node.online.counters
+        assert c["updates_published"] == len(updates)
+        # the offline queryable still answers while the loop runs
+        _, plan2 = peer.query(topics.PLAN_REQUEST, PlanRequest(
+            request_id="again", q0=list(SCENARIO.q0_a), pose_obj_in_base=_pose(H),
+            t_start=50.0, options=PlanOptions(deadline_s=30.0)), timeout=60.0)
+        assert plan2.ok and plan2.revision > updates[-1].revision
+    finally:
+        node.close()
+        peer.close()
+        node_bus.close()
