@@ -28,7 +28,7 @@ from models.robot_description import (
 )
 
 
-def _rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
+def rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
     """URDF rpy: R = Rz(yaw) Ry(pitch) Rx(roll), elementary rotations (2.1a)-(2.1c)."""
     r, p, y = rpy
     cx, sx, cy, sy, cz, sz = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
@@ -38,14 +38,14 @@ def _rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
     return rz @ ry @ rx
 
 
-def _axis_rotation(axis: np.ndarray, angle: ca.SX | float) -> ca.SX:
+def axis_rotation(axis: np.ndarray, angle: ca.SX | float) -> ca.SX:
     """Rotation by ``angle`` about the unit ``axis`` (Rodrigues)."""
     k = ca.SX(np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]],
                         [-axis[1], axis[0], 0]]))
     return ca.SX.eye(3) + ca.sin(angle) * k + (1 - ca.cos(angle)) * (k @ k)
 
 
-def _homogeneous(R: ca.SX, d: ca.SX) -> ca.SX:
+def homogeneous(R: ca.SX, d: ca.SX) -> ca.SX:
     """H = [R d; 0 1] (2.2)."""
     return ca.vertcat(ca.horzcat(R, d), ca.horzcat(ca.SX.zeros(1, 3), ca.SX.ones(1, 1)))
 
@@ -78,7 +78,7 @@ class CasadiRobot:
         ancestors: dict[str, set[int]] = {desc.links[0].name: set()}
         for joint in desc.joints:
             parent_T = transforms[joint.parent]
-            origin = _homogeneous(ca.SX(_rpy_matrix(joint.rpy)), ca.SX(np.array(joint.xyz)))
+            origin = homogeneous(ca.SX(rpy_matrix(joint.rpy)), ca.SX(np.array(joint.xyz)))
             T = parent_T @ origin
             above = set(ancestors[joint.parent])
             if joint.kind == "revolute":
@@ -90,7 +90,7 @@ class CasadiRobot:
                     above.add(idx)
                 else:
                     angle = finger_values[joint.name]
-                T = T @ _homogeneous(_axis_rotation(axis, angle), ca.SX.zeros(3, 1))
+                T = T @ homogeneous(axis_rotation(axis, angle), ca.SX.zeros(3, 1))
             transforms[joint.child] = T
             ancestors[joint.child] = above
 

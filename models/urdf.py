@@ -8,11 +8,10 @@ pinocchio both load this one file.
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 from pathlib import Path
 from xml.sax.saxutils import escape
 
+from common.files import write_atomic
 from models.robot_description import (
     Box,
     ConvexMesh,
@@ -106,15 +105,6 @@ def urdf_text(description: RobotDescription | None = None) -> str:
     return "\n".join(out) + "\n"
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    if path.exists() and path.read_text() == text:
-        return
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
-
-
 def urdf_path(directory: Path | None = None) -> Path:
     """Write the URDF and meshes (if changed) and return the URDF's path."""
     desc = build_description()
@@ -124,8 +114,8 @@ def urdf_path(directory: Path | None = None) -> Path:
     for link in desc.links:
         for shape in link.shapes:
             if isinstance(shape, ConvexMesh):
-                _write_atomic(folder / f"{shape.name}.obj", _obj_text(shape))
+                write_atomic(folder / f"{shape.name}.obj", _obj_text(shape))
     digest = hashlib.sha1(text.encode()).hexdigest()[:10]
     path = folder / f"iiwa14_sdh2_{digest}.urdf"
-    _write_atomic(path, text)
+    write_atomic(path, text)
     return path

@@ -24,23 +24,10 @@ import numpy as np
 
 from models.params import GRAVITY, HAND
 from models.robot import N_JOINTS
+from models.robot_casadi import axis_rotation, rpy_matrix
 from models.robot_description import ARM_JOINTS, FINGER_JOINTS, build_description
 
 __all__ = ["TorqueModel"]
-
-
-def _rpy(rpy: tuple[float, float, float]) -> np.ndarray:
-    r, p, y = rpy
-    cx, sx, cy, sy, cz, sz = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    return rz @ ry @ rx
-
-
-def _axis_rot(axis: np.ndarray, angle: ca.SX | float) -> ca.SX:
-    k = ca.SX(np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]]))
-    return ca.SX.eye(3) + ca.sin(angle) * k + (1 - ca.cos(angle)) * (k @ k)
 
 
 class TorqueModel:
@@ -70,7 +57,7 @@ class TorqueModel:
         axis_world: dict[int, ca.SX] = {}
         joint_origin: dict[int, ca.SX] = {}
         for joint in desc.joints:
-            R = rot[joint.parent] @ ca.SX(_rpy(joint.rpy))
+            R = rot[joint.parent] @ ca.SX(rpy_matrix(joint.rpy))
             p = pos[joint.parent] + rot[joint.parent] @ ca.SX(np.array(joint.xyz))
             w, al = omega[joint.parent], alpha[joint.parent]
             a = acc[joint.parent] + ca.cross(al, p - pos[joint.parent])
@@ -82,11 +69,11 @@ class TorqueModel:
                     z = R @ ca.SX(axis)
                     w = w + z * qd[idx]
                     al = al + z * u[idx]
-                    R = R @ _axis_rot(axis, q[idx])
+                    R = R @ axis_rotation(axis, q[idx])
                     anc.append(idx)
                     axis_world[idx], joint_origin[idx] = z, p
                 else:
-                    R = R @ _axis_rot(axis, fingers[joint.name])
+                    R = R @ axis_rotation(axis, fingers[joint.name])
             rot[joint.child], pos[joint.child] = R, p
             omega[joint.child], alpha[joint.child], acc[joint.child] = w, al, a
             above[joint.child] = anc

@@ -9,13 +9,12 @@ solid boxes of ``models.grasp_object.BOX_PARTS``, not this mesh.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from common.files import write_atomic
 from models import grasp_object as obj
 
 TILE_PX = 256  # texture pixels per atlas tile
@@ -101,24 +100,15 @@ def obj_text() -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    if path.exists() and path.read_bytes() == data:
-        return
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
-
-
 def write_assets(directory: Path | None = None) -> tuple[Path, Path]:
     """Write (if changed) and return (mesh path, texture path)."""
     folder = directory or ASSET_DIR
     folder.mkdir(parents=True, exist_ok=True)
     mesh = folder / "grasp_object.obj"
     texture = folder / "grasp_object_atlas.png"
-    _write_atomic(mesh, obj_text().encode())
+    write_atomic(mesh, obj_text().encode())
     ok, png = cv2.imencode(".png", cv2.cvtColor(texture_atlas(), cv2.COLOR_RGB2BGR))
     if not ok:
         raise RuntimeError("could not encode the marker texture")
-    _write_atomic(texture, png.tobytes())
+    write_atomic(texture, png.tobytes())
     return mesh, texture
