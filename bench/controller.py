@@ -10,13 +10,13 @@ with D(q), g(q) from pinocchio, safety checks, finger PI every 20 ms) along a tr
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from bench.report import emit
 from models import grasp_object
 from models.params import SCENARIO
 from models.robot import Robot
@@ -52,10 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {"benchmark": "controller_tick", "ticks": int(a.size),
               "tick_us": {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)),
                           "max": float(a.max())}}
-    print(json.dumps(result, indent=2))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    emit(result, args.json)
     return 0
 
 

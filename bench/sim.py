@@ -11,7 +11,6 @@ real-time factor >= 1 without the camera). Prints and writes a JSON summary.
 from __future__ import annotations
 
 import argparse
-import json
 import socket
 import subprocess
 import sys
@@ -21,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.report import emit
 from common.bus import Bus, BusConfig
 from schemas import topics
 from schemas.robot import JointTorqueCommand
@@ -105,10 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         "deadline_misses": misses,
         "camera": "off",
     }
-    print(json.dumps(result, indent=2))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    emit(result, args.json)
     return 0
 
 
