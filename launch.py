@@ -162,12 +162,110 @@ class Observer:
             return -1.0 if self.state is None else self.state[0]
 
 
-def _wait(predicate, timeout: float, what: str, period: float = 0.05) -> None:
+def _wait(predicate, timeout: float, what: str, period: float = 0.05,
+          abort=None) -> None:
+    """Wait until predicate() holds; ``abort()`` returning a reason ends the wait early."""
     deadline = time.monotonic() + timeout
     while not predicate():
+        reason = abort() if abort is not None else None
+        if reason:
+            raise LaunchError(reason)
         if time.monotonic() > deadline:
             raise LaunchError(f"timed out after {timeout:.0f} s waiting for {what}")
         time.sleep(period)
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One injected fault: ``kind:target@t_sim`` (e.g. ``kill:vision@4.0``)."""
+
+    kind: str  # "kill" (SIGKILL the process group) | "term" (SIGTERM it)
+    target: str  # a service of SERVICES
+    t_sim: float  # [s sim time of the episode]
+
+    @property
+    def signal(self) -> int:
+        return {"kill": signal.SIGKILL, "term": signal.SIGTERM}[self.kind]
+
+
+FAULT_KINDS = ("kill", "term")
+
+
+def parse_fault(text: str) -> Fault:
+    """'kill:<service>@<sim seconds>' -> Fault."""
+    try:
+        what, at = text.rsplit("@", 1)
+        kind, target = what.split(":", 1)
+        t_sim = float(at)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--inject needs KIND:SERVICE@T_SIM (e.g. kill:vision@4.0), got {text!r}") from None
+    if kind not in FAULT_KINDS:
+        raise argparse.ArgumentTypeError(f"fault kind must be one of {FAULT_KINDS}, got {kind!r}")
+    if target not in SERVICES:
+        raise argparse.ArgumentTypeError(f"fault target must be one of {SERVICES}, "
+                                         f"got {target!r}")
+    if not np.isfinite(t_sim) or t_sim < 0.0:
+        raise argparse.ArgumentTypeError(f"fault time must be >= 0 s, got {at!r}")
+    return Fault(kind, target, t_sim)
+
+
+class FaultInjector:
+    """Fires the faults at their episode sim times through the supervisor.
+
+    What a fault does to the run, by service (the supervisor restarts each one):
+    vision / estimator -- the estimate keeps its last value until the restarted service
+    measures again, the controller goes on with the plan it has; planner -- no online
+    updates until it is back, the controller goes on with the last plan/update;
+    controller -- the restarted controller has no plan (the planner publishes it once and
+    a plan that starts in the past is refused), so the arm is HELD (sim watchdog /
+    missed lockstep deadlines hold the last torque, then the controller's hold law) and
+    the grasp fails safely; sim -- the physics state lives in the sim process, so the
+    episode cannot go on: the run is ended as lost.
+    """
+
+    def __init__(self, faults: list[Fault], sup: Supervisor, obs: Observer,
+                 t_wall0: float) -> None:
+        self.pending = sorted(faults, key=lambda f: f.t_sim)
+        self.sup, self.obs, self.t_wall0 = sup, obs, t_wall0
+        self.injected: list[dict] = []
+        self.episode_lost: str | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="faults", daemon=True)
+
+    def start(self) -> None:
+        if self.pending:
+            self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+
+    def _loop(self) -> None:
+        while self.pending and not self._stop.wait(0.005):
+            t = self.obs.sim_time()
+            while self.pending and t >= self.pending[0].t_sim:
+                self._fire(self.pending.pop(0), t)
+
+    def _fire(self, fault: Fault, t: float) -> None:
+        pid = self.sup.pid(fault.target)
+        self.sup.kill(fault.target, fault.signal)
+        entry = {"fault": f"{fault.kind}:{fault.target}@{fault.t_sim:g}", "kind": fault.kind,
+                 "service": fault.target, "pid": pid, "t_sim_requested": fault.t_sim,
+                 "t_sim": t, "wall_time": time.time(),
+                 "t_wall_since_start": time.monotonic() - self.t_wall0}
+        self.injected.append(entry)
+        log.warning("fault injected: %s at sim %.3f s (pid %d)", entry["fault"], t, pid)
+        if fault.target == "sim":
+            # let the supervisor restart it (so that the restart is counted and the new
+            # process is stopped with the others), then end the episode
+            n0 = self.sup.restarts()["sim"]
+            deadline = time.monotonic() + 3.0
+            while self.sup.restarts()["sim"] == n0 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            self.episode_lost = (f"the sim was killed at sim time {t:.2f} s ({entry['fault']}): "
+                                 "the episode's physics state is lost")
 
 
 def parse_object(text: str) -> np.ndarray:
@@ -224,6 +322,19 @@ def grasp_errors(obs: Observer, robot: Robot, t_grasp: float) -> dict:
     return out
 
 
+def t1_counts(obs: Observer, plan) -> dict:
+    """Vision measurements (poses with status ok, i.e. Kalman measurement candidates) and
+    trajectory updates whose stamps fall in the approach segment T1 of ``plan``."""
+    t1 = next((s for s in plan.segments if s.name == "approach"), None)
+    if t1 is None:
+        return {}
+    a, b = t1.t_start, t1.t_start + t1.duration
+    with obs.lock:
+        meas = sum(a <= t <= b for t in obs.measurements)
+        upd = sum(a <= u.valid_from <= b for _, u in obs.traj_updates)
+    return {"n_measurements_T1": int(meas), "n_traj_updates_T1": int(upd)}
+
+
 def estimate_error(H_est: np.ndarray, first) -> dict:
     """Error of an estimate against the object's initial true pose."""
     H_start = matrix_from_pose(first.pose_obj_in_base)
@@ -248,6 +359,11 @@ def run(args: argparse.Namespace) -> dict:
     obs = Observer(rec=rec if rec.enabled else None)
     robot = Robot()
     t_wall0 = time.monotonic()
+    faults = FaultInjector(list(getattr(args, "inject", None) or []), sup, obs, t_wall0)
+
+    def lost() -> str | None:
+        return faults.episode_lost
+
     with Bus(BusConfig.loopback(run_id, "launch", listen_port=port)) as bus:
         obs.attach(bus)
         sup.start()
@@ -267,8 +383,10 @@ def run(args: argparse.Namespace) -> dict:
             # the new episode starts at sim time 0: wait until the streams show it
             _wait(lambda: obs.sim_time() < t_before or t_before < 0.05, 10.0, "the reset")
             obs.clear_episode()
+            faults.start()  # fault times are sim times of this episode
             _wait(lambda: obs.estimate is not None and obs.estimate[1]
-                  and obs.sim_time() > 0.0, args.observe_timeout, "a valid object estimate")
+                  and obs.sim_time() > 0.0, args.observe_timeout, "a valid object estimate",
+                  abort=lost)
             with obs.lock:
                 stamp, _, est = obs.estimate
                 q_now = np.asarray(obs.state[1].q)
@@ -294,9 +412,17 @@ def run(args: argparse.Namespace) -> dict:
             log.info("plan received (%.2f s wall), executing until t = %.2f s",
                      result["offline_plan_wall_s"], t_end)
             _wait(lambda: obs.sim_time() > t_end + args.settle, args.execute_timeout,
-                  "the end of the plan")
+                  "the end of the plan", abort=lost)
             time.sleep(0.3)
+            if lost():
+                raise LaunchError(lost())
             result.update(evaluate(obs))
+            if not result["success"] and faults.injected:
+                result["reason"] = ("grasp failed after the injected fault(s) "
+                                    + ", ".join(f["fault"] for f in faults.injected)
+                                    + (" (a restarted controller has no plan: the arm is "
+                                       "held)" if any(f["service"] == "controller"
+                                                      for f in faults.injected) else ""))
             with obs.lock:
                 first = obs.first_truth
             if first is not None:
@@ -305,10 +431,12 @@ def run(args: argparse.Namespace) -> dict:
                                          "quat_wxyz": list(first.pose_obj_in_base.quat_wxyz)}
             t_grasp = next(s.t_start for s in plan.segments if s.name == "grasp")
             result.update(grasp_errors(obs, robot, t_grasp))
+            result.update(t1_counts(obs, plan))
         except (LaunchError, QueryError) as exc:
             result["reason"] = str(exc)
             log.error("%s", exc)
         finally:
+            faults.stop()
             with obs.lock:
                 statuses = {k: v.model_dump() for k, v in obs.statuses.items()}
             result["restarts"] = sup.restarts()
@@ -320,8 +448,13 @@ def run(args: argparse.Namespace) -> dict:
             result["deadline_misses"] = sim_counters.get("deadline_misses")
             result["service_counters"] = {k: v.get("counters", {}) for k, v in statuses.items()}
             result["unsafe_commands"] = obs.unsafe_commands
-            result["faults_injected"] = []
+            result["faults_injected"] = faults.injected
+            result["faults_pending"] = [f"{f.kind}:{f.target}@{f.t_sim:g}"
+                                        for f in faults.pending]
+            result["supervisor_events"] = [{"wall_time": w, "service": n, "event": e}
+                                           for w, n, e in sup.events]
             sup.stop()
+            result["alive_after_stop"] = [n for n, a in sup.alive().items() if a]
     report(run_dir, obs, rec, robot, result)
     return result
 
@@ -375,6 +508,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--plan-lead", type=float, default=3.0,
                    help="[s sim] the plan starts this long after it was requested")
     p.add_argument("--settle", type=float, default=0.5, help="[s sim] after the plan's end")
+    p.add_argument("--inject", nargs="+", type=parse_fault, default=[], metavar="FAULT@T",
+                   help="faults at episode sim times, e.g. kill:vision@4.0 "
+                        f"(kinds {', '.join(FAULT_KINDS)}; services {', '.join(SERVICES)})")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s launch %(message)s")
     signal.signal(signal.SIGTERM, _interrupt)

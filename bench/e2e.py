@@ -1,0 +1,136 @@
+"""End-to-end benchmark: N full grasps (seeds S..S+N-1) through ``launch.py``.
+
+``python -m bench.e2e --n N --seed S --q0 a|b --json PATH [--camera-scale S]``
+
+Each episode runs the launch CLI in its own subprocess (a clean process tree per
+episode; the supervisor inside it stops every service) and reads its ``result.json``.
+The JSON written to PATH holds the success rate, a summary per episode and the
+aggregates: wall time per episode, grasp-point error |G - g| and estimate error at the
+grasp (median, p95), trajectory-update and Kalman-update counts (mean; the thesis reports
+about 30 Kalman updates and 17 trajectory updates during T1 on average) and the sim's
+deadline misses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SUMMARY_KEYS = ("success", "reason", "lift_height_m", "held_between_fingers", "T1", "T2", "T3",
+                "offline_plan_wall_s", "wall_s", "grasp_point_error_mm",
+                "estimate_error_at_grasp", "estimate_error_at_plan", "n_kf_updates",
+                "n_traj_updates", "n_measurements_T1", "n_traj_updates_T1",
+                "deadline_misses", "unsafe_commands", "restarts", "run_id")
+
+
+def _stats(values: list[float]) -> dict:
+    vals = [float(v) for v in values if v is not None]
+    if not vals:
+        return {"n": 0, "median": None, "p95": None, "mean": None}
+    a = np.asarray(vals)
+    return {"n": len(vals), "median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
+            "mean": float(a.mean()), "max": float(a.max())}
+
+
+def _mean(values: list) -> float | None:
+    vals = [float(v) for v in values if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def episode(seed: int, args: argparse.Namespace, out_dir: Path) -> dict:
+    """One launch run; returns its summary (from result.json, or the failure)."""
+    result_path = out_dir / f"seed{seed}" / "result.json"
+    cmd = [sys.executable, "launch.py", "--seed", str(seed), "--q0", args.q0,
+           "--camera-scale", str(args.camera_scale), "--mode", args.mode,
+           "--result", str(result_path)]
+    if args.no_rrd:
+        cmd.append("--no-rrd")
+    t0 = time.monotonic()
+    try:
+        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
+                              timeout=args.timeout)
+        code, tail = proc.returncode, proc.stderr[-1500:]
+    except subprocess.TimeoutExpired:
+        code, tail = None, "timed out"
+    wall = time.monotonic() - t0
+    if not result_path.exists():
+        return {"seed": seed, "success": False, "returncode": code,
+                "reason": f"no result.json: {tail}", "episode_wall_s": wall}
+    r = json.loads(result_path.read_text())
+    out = {"seed": seed, "returncode": code, "episode_wall_s": wall,
+           "result": str(result_path)}
+    out.update({k: r.get(k) for k in SUMMARY_KEYS})
+    out["steps"] = r.get("service_counters", {}).get("sim", {}).get("steps")
+    return out
+
+
+def aggregate(episodes: list[dict]) -> dict:
+    """Success rate and the statistics over the episodes."""
+    ok = [e for e in episodes if e.get("success")]
+    est = [e.get("estimate_error_at_grasp") or {} for e in episodes]
+    return {
+        "n": len(episodes),
+        "successes": len(ok),
+        "success_rate": len(ok) / len(episodes) if episodes else None,
+        "episode_wall_s": _stats([e.get("episode_wall_s") for e in episodes]),
+        "run_wall_s": _stats([e.get("wall_s") for e in episodes]),
+        "grasp_point_error_mm": _stats([e.get("grasp_point_error_mm") for e in episodes]),
+        "estimate_error_at_grasp_translation_mm": _stats([x.get("translation_mm")
+                                                          for x in est]),
+        "estimate_error_at_grasp_rotation_deg": _stats([x.get("rotation_deg") for x in est]),
+        "T1_s": _stats([e.get("T1") for e in episodes]),
+        "offline_plan_wall_s": _stats([e.get("offline_plan_wall_s") for e in episodes]),
+        "n_kf_updates_mean": _mean([e.get("n_kf_updates") for e in episodes]),
+        "n_measurements_T1_mean": _mean([e.get("n_measurements_T1") for e in episodes]),
+        "n_traj_updates_mean": _mean([e.get("n_traj_updates") for e in episodes]),
+        "n_traj_updates_T1_mean": _mean([e.get("n_traj_updates_T1") for e in episodes]),
+        "thesis_T1_means": {"kalman_updates": 30, "trajectory_updates": 17},
+        "deadline_misses_total": sum(e.get("deadline_misses") or 0 for e in episodes),
+        "deadline_misses_max": max((e.get("deadline_misses") or 0 for e in episodes),
+                                   default=0),
+        "unsafe_commands_total": sum(e.get("unsafe_commands") or 0 for e in episodes),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=4, help="episodes")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--q0", choices=("a", "b"), default="a")
+    p.add_argument("--json", required=True, help="output JSON path")
+    p.add_argument("--camera-scale", type=float, default=1.0)
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--timeout", type=float, default=600.0, help="[s wall] per episode")
+    p.add_argument("--out", default=None, help="folder of the episodes' results "
+                                               "(default: a temporary folder)")
+    p.add_argument("--no-rrd", action="store_true", help="no Rerun recordings")
+    args = p.parse_args(argv)
+    out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-e2e-"))
+    episodes = []
+    for seed in range(args.seed, args.seed + args.n):
+        e = episode(seed, args, out_dir)
+        episodes.append(e)
+        print(f"seed {seed}: success={e.get('success')} wall={e['episode_wall_s']:.1f} s "
+              f"|G-g|={e.get('grasp_point_error_mm')} reason={e.get('reason')}", flush=True)
+    report = {"config": {"n": args.n, "seed": args.seed, "q0": args.q0,
+                         "camera_scale": args.camera_scale, "mode": args.mode,
+                         "out": str(out_dir)},
+              **aggregate(episodes), "episodes": episodes}
+    path = Path(args.json)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2, default=str) + "\n")
+    print(json.dumps({k: v for k, v in report.items() if k != "episodes"}, indent=2,
+                     default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
