@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
+from models.checks import finite_vector
 from models.params import GRAVITY, HAND
 from models.robot_description import ARM_JOINTS, FINGER_JOINTS
 from models.urdf import urdf_path
@@ -34,12 +35,7 @@ class RobotError(ValueError):
 
 
 def _vector(x: np.ndarray | list[float], name: str, n: int = N_JOINTS) -> np.ndarray:
-    v = np.asarray(x, dtype=float)
-    if v.shape != (n,):
-        raise RobotError(f"{name} must have shape ({n},), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise RobotError(f"{name} must be finite, got {v}")
-    return v
+    return finite_vector(x, n, name, RobotError)
 
 
 class Robot:

@@ -66,6 +66,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
+from models.checks import finite_vector
 from models.params import ARM_CONTROL
 
 N_JOINTS = 7
@@ -81,12 +82,7 @@ class FlexibleJointError(ValueError):
 
 
 def _vec(x: np.ndarray | list[float] | tuple[float, ...], name: str) -> np.ndarray:
-    v = np.asarray(x, dtype=float)
-    if v.shape != (N_JOINTS,):
-        raise FlexibleJointError(f"{name} must have shape ({N_JOINTS},), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise FlexibleJointError(f"{name} must be finite, got {v}")
-    return v
+    return finite_vector(x, N_JOINTS, name, FlexibleJointError)
 
 
 def _positive(x: np.ndarray | list[float] | tuple[float, ...], name: str) -> np.ndarray:
