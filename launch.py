@@ -1,7 +1,8 @@
 """Start and supervise the dyngrasp stack, run one grasp, evaluate it, write the result.
 
 ``python launch.py [--q0 a|b] [--seed N | --object x,y,z,alpha,beta,gamma]
-[--mode lockstep|realtime] [--camera-scale S] [--result PATH] [--inject FAULT@T ...]``
+[--mode lockstep|realtime] [--camera-scale S] [--result PATH] [--rrd PATH] [--viewer]
+[--inject FAULT@T ...]``
 
 Every service runs as its own OS process (``common.supervisor``) in one Zenoh namespace;
 this process listens on a loopback port that all services connect to. The task:
@@ -17,8 +18,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -30,6 +33,7 @@ import numpy as np
 
 from common.bus import Bus, BusConfig, QueryError
 from common.convert import matrix_from_pose, pose_from_matrix
+from common.faults import KINDS, Fault, FaultSpecError, for_service, parse_fault
 from common.recording import Recorder, merge_recordings, verify_recording
 from common.run_report import log_trajectory, write_plots
 from common.supervisor import ServiceSpec, Supervisor
@@ -68,13 +72,22 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
            "--camera-rate", str(args.camera_rate))
     if args.rrd_dir is not None:
         sim = (*sim, "--rrd-dir", str(args.rrd_dir), "--recording-id", run_id)
+        if getattr(args, "viewer_url", None):
+            sim = (*sim, "--viewer", args.viewer_url)
+    injected = list(getattr(args, "inject", None) or [])
     return [
-        ServiceSpec("sim", "services.sim", sim),
-        ServiceSpec("vision", "services.vision", common),
+        ServiceSpec("sim", "services.sim", (*sim, *fault_args(injected, "sim"))),
+        ServiceSpec("vision", "services.vision", (*common, *fault_args(injected, "vision"))),
         ServiceSpec("estimator", "services.estimator", common),
-        ServiceSpec("planner", "services.planner", common),
+        ServiceSpec("planner", "services.planner",
+                    (*common, *fault_args(injected, "planner"))),
         ServiceSpec("controller", "services.controller", common),
     ]
+
+
+def fault_args(injected: list[Fault], service: str) -> tuple[str, ...]:
+    """``--fault SPEC`` arguments of the faults a service carries out itself."""
+    return tuple(a for f in for_service(injected, service) for a in ("--fault", f.spec()))
 
 
 @dataclass
@@ -175,39 +188,15 @@ def _wait(predicate, timeout: float, what: str, period: float = 0.05,
         time.sleep(period)
 
 
-@dataclass(frozen=True)
-class Fault:
-    """One injected fault: ``kind:target@t_sim`` (e.g. ``kill:vision@4.0``)."""
-
-    kind: str  # "kill" (SIGKILL the process group) | "term" (SIGTERM it)
-    target: str  # a service of SERVICES
-    t_sim: float  # [s sim time of the episode]
-
-    @property
-    def signal(self) -> int:
-        return {"kill": signal.SIGKILL, "term": signal.SIGTERM}[self.kind]
-
-
-FAULT_KINDS = ("kill", "term")
-
-
-def parse_fault(text: str) -> Fault:
-    """'kill:<service>@<sim seconds>' -> Fault."""
+def parse_inject(text: str) -> Fault:
+    """One ``--inject`` spec (grammar of common/faults.py) -> Fault."""
     try:
-        what, at = text.rsplit("@", 1)
-        kind, target = what.split(":", 1)
-        t_sim = float(at)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"--inject needs KIND:SERVICE@T_SIM (e.g. kill:vision@4.0), got {text!r}") from None
-    if kind not in FAULT_KINDS:
-        raise argparse.ArgumentTypeError(f"fault kind must be one of {FAULT_KINDS}, got {kind!r}")
-    if target not in SERVICES:
-        raise argparse.ArgumentTypeError(f"fault target must be one of {SERVICES}, "
-                                         f"got {target!r}")
-    if not np.isfinite(t_sim) or t_sim < 0.0:
-        raise argparse.ArgumentTypeError(f"fault time must be >= 0 s, got {at!r}")
-    return Fault(kind, target, t_sim)
+        return parse_fault(text)
+    except FaultSpecError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+SIGNALS = {"kill": signal.SIGKILL, "term": signal.SIGTERM}
 
 
 class FaultInjector:
@@ -226,9 +215,13 @@ class FaultInjector:
 
     def __init__(self, faults: list[Fault], sup: Supervisor, obs: Observer,
                  t_wall0: float) -> None:
-        self.pending = sorted(faults, key=lambda f: f.t_sim)
+        self.pending = sorted(for_service(faults, "launch"), key=lambda f: f.t0)
+        # the services carry out their own faults (``--fault``); listed here as injected
+        self.injected: list[dict] = [
+            {"fault": f.spec(), "kind": f.kind, "service": f.service, "t_sim_requested": f.t0,
+             "t_sim_end": None if f.t1 == float("inf") else f.t1}
+            for f in faults if f.service != "launch"]
         self.sup, self.obs, self.t_wall0 = sup, obs, t_wall0
-        self.injected: list[dict] = []
         self.episode_lost: str | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="faults", daemon=True)
@@ -245,14 +238,14 @@ class FaultInjector:
     def _loop(self) -> None:
         while self.pending and not self._stop.wait(0.005):
             t = self.obs.sim_time()
-            while self.pending and t >= self.pending[0].t_sim:
+            while self.pending and t >= self.pending[0].t0:
                 self._fire(self.pending.pop(0), t)
 
     def _fire(self, fault: Fault, t: float) -> None:
         pid = self.sup.pid(fault.target)
-        self.sup.kill(fault.target, fault.signal)
-        entry = {"fault": f"{fault.kind}:{fault.target}@{fault.t_sim:g}", "kind": fault.kind,
-                 "service": fault.target, "pid": pid, "t_sim_requested": fault.t_sim,
+        self.sup.kill(fault.target, SIGNALS[fault.kind])
+        entry = {"fault": fault.spec(), "kind": fault.kind,
+                 "service": fault.target, "pid": pid, "t_sim_requested": fault.t0,
                  "t_sim": t, "wall_time": time.time(),
                  "t_wall_since_start": time.monotonic() - self.t_wall0}
         self.injected.append(entry)
@@ -335,6 +328,18 @@ def t1_counts(obs: Observer, plan) -> dict:
     return {"n_measurements_T1": int(meas), "n_traj_updates_T1": int(upd)}
 
 
+def update_wall_stats(obs: Observer) -> dict:
+    """Median and p95 of the planner's wall time per online update (IK + QP +
+    re-interpolation, ``TrajectoryUpdate.compute_wall_ms``) [ms]."""
+    with obs.lock:
+        walls = [w for _, u in obs.traj_updates
+                 if (w := getattr(u, "compute_wall_ms", None)) is not None]
+    if not walls:
+        return {"n": 0, "median": None, "p95": None}
+    return {"n": len(walls), "median": float(np.median(walls)),
+            "p95": float(np.percentile(walls, 95))}
+
+
 def estimate_error(H_est: np.ndarray, first) -> dict:
     """Error of an estimate against the object's initial true pose."""
     H_start = matrix_from_pose(first.pose_obj_in_base)
@@ -354,8 +359,11 @@ def run(args: argparse.Namespace) -> dict:
     result: dict = {"run_id": run_id, "mode": args.mode, "q0": args.q0, "seed": args.seed,
                     "camera_scale": args.camera_scale, "success": False}
     args.rrd_dir = None if args.no_rrd else run_dir / "rrd"
+    viewer, args.viewer_url = None, None
+    if getattr(args, "viewer", False) and args.rrd_dir is not None:
+        viewer, args.viewer_url = start_viewer(_free_port())
     sup = Supervisor(process_table(run_id, port, args), run_dir / "logs")
-    rec = Recorder("launch", args.rrd_dir, run_id)
+    rec = Recorder("launch", args.rrd_dir, run_id, args.viewer_url)
     obs = Observer(rec=rec if rec.enabled else None)
     robot = Robot()
     t_wall0 = time.monotonic()
@@ -441,6 +449,7 @@ def run(args: argparse.Namespace) -> dict:
                 statuses = {k: v.model_dump() for k, v in obs.statuses.items()}
             result["restarts"] = sup.restarts()
             result["n_traj_updates"] = len(obs.traj_updates)
+            result["online_update_wall_ms"] = update_wall_stats(obs)
             result["wall_s"] = time.monotonic() - t_wall0
             est_counters = statuses.get("estimator", {}).get("counters", {})
             result["n_kf_updates"] = est_counters.get("measurements_accepted")
@@ -449,17 +458,22 @@ def run(args: argparse.Namespace) -> dict:
             result["service_counters"] = {k: v.get("counters", {}) for k, v in statuses.items()}
             result["unsafe_commands"] = obs.unsafe_commands
             result["faults_injected"] = faults.injected
-            result["faults_pending"] = [f"{f.kind}:{f.target}@{f.t_sim:g}"
-                                        for f in faults.pending]
+            result["faults_pending"] = [f.spec() for f in faults.pending]
             result["supervisor_events"] = [{"wall_time": w, "service": n, "event": e}
                                            for w, n, e in sup.events]
             sup.stop()
             result["alive_after_stop"] = [n for n, a in sup.alive().items() if a]
-    report(run_dir, obs, rec, robot, result)
+    report(run_dir, obs, rec, robot, result, args.rrd)
+    if viewer is not None:
+        result["viewer_url"] = args.viewer_url
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            viewer.terminate()  # a headless server holds no window the user looks at
+            viewer.wait(10)
     return result
 
 
-def report(run_dir: Path, obs: Observer, rec: Recorder, robot: Robot, result: dict) -> None:
+def report(run_dir: Path, obs: Observer, rec: Recorder, robot: Robot, result: dict,
+           rrd_path: str | None = None) -> None:
     """The run's plots, the plan in the recording, and the merged, verified ``run.rrd``."""
     with obs.lock:
         plans = list(obs.plans)
@@ -478,10 +492,37 @@ def report(run_dir: Path, obs: Observer, rec: Recorder, robot: Robot, result: di
         log_trajectory(rec, robot, segs, label)
     rec.close()
     parts = sorted((run_dir / "rrd").glob("*.rrd"))
-    out = run_dir / "run.rrd"
+    out = Path(rrd_path) if rrd_path else run_dir / "run.rrd"
+    out.parent.mkdir(parents=True, exist_ok=True)
     if merge_recordings(parts, out):
         result["rrd"] = str(out)
         result["rrd_verified"] = verify_recording(out)
+
+
+def start_viewer(port: int) -> tuple[subprocess.Popen, str]:
+    """The Rerun viewer for ``--viewer``: the native viewer when there is a display, else
+    a headless gRPC server (connect a viewer later with ``rerun --connect URL``). Returns
+    the process and the URL the recorders stream to."""
+    rerun = Path(sys.executable).with_name("rerun")
+    headless = not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    cmd = [str(rerun), "--port", str(port)] + (["--serve-grpc"] if headless else [])
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    deadline = time.monotonic() + 20.0
+    while time.monotonic() < deadline:  # wait until it listens
+        if proc.poll() is not None:
+            raise LaunchError(f"the Rerun viewer exited at once ({' '.join(cmd)})")
+        with socket.socket() as sock:
+            if sock.connect_ex(("127.0.0.1", port)) == 0:
+                break
+        time.sleep(0.1)
+    else:
+        proc.kill()
+        raise LaunchError(f"the Rerun viewer did not listen on port {port} within 20 s")
+    log.info("Rerun %s at %s%s", "server" if headless else "viewer", url,
+             f" (no display: connect with `rerun --connect {url}`)" if headless else "")
+    return proc, url
 
 
 def _interrupt(*_: object) -> None:
@@ -505,12 +546,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--plan-timeout", type=float, default=60.0, help="[s wall]")
     p.add_argument("--execute-timeout", type=float, default=300.0, help="[s wall]")
     p.add_argument("--no-rrd", action="store_true", help="do not write a Rerun recording")
+    p.add_argument("--rrd", default=None, help="the merged recording (default "
+                   "runs/<id>/run.rrd)")
+    p.add_argument("--viewer", action="store_true",
+                   help="stream the recording live to a Rerun viewer (spawned; headless "
+                        "machines get a gRPC server to `rerun --connect` to)")
     p.add_argument("--plan-lead", type=float, default=3.0,
                    help="[s sim] the plan starts this long after it was requested")
     p.add_argument("--settle", type=float, default=0.5, help="[s sim] after the plan's end")
-    p.add_argument("--inject", nargs="+", type=parse_fault, default=[], metavar="FAULT@T",
-                   help="faults at episode sim times, e.g. kill:vision@4.0 "
-                        f"(kinds {', '.join(FAULT_KINDS)}; services {', '.join(SERVICES)})")
+    p.add_argument("--inject", nargs="+", type=parse_inject, default=[], metavar="FAULT@T",
+                   help="faults at episode sim times, KIND[:ARG]@T0[-T1], e.g. "
+                        "kill:vision@4.0 drop:0.5@3-6 (kinds: "
+                        f"{', '.join(KINDS)}; see common/faults.py)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s launch %(message)s")
     signal.signal(signal.SIGTERM, _interrupt)
