@@ -31,18 +31,18 @@ from pathlib import Path
 
 import numpy as np
 
-from common.bus import Bus, BusConfig, QueryError
+from common.bus import Bus, BusConfig, BusError, QueryError
 from common.convert import matrix_from_pose, pose_from_matrix
 from common.faults import KINDS, Fault, FaultSpecError, for_service, parse_fault
 from common.recording import Recorder, merge_recordings, verify_recording
 from common.run_report import log_trajectory, write_plots
 from common.supervisor import ServiceSpec, Supervisor
 from models import grasp_object, hand
-from models.params import LIMITS
+from models.params import LIMITS, SCENARIO
 from models.robot import Robot
 from models.rotations import rotation_angle_between
 from schemas import topics
-from schemas.planning import PlanOptions, PlanRequest
+from schemas.planning import MoveRequest, PlanOptions, PlanRequest
 from schemas.system import EpisodeResetRequest
 
 log = logging.getLogger("launch")
@@ -50,6 +50,7 @@ TAU_RATED = np.asarray(LIMITS.tau_max) / 0.4  # [N m] rated torques (Table A.8 /
 LIFT_SUCCESS = 0.05  # [m] lift above the support that counts as success
 FINGERTIPS = {"sdh2_finger_1_distal_link", "sdh2_finger_3_distal_link"}
 SERVICES = ("sim", "vision", "estimator", "planner", "controller")
+OBSERVATION_POSE = np.asarray(SCENARIO.q0_a)  # [rad] (6.1a): the (6.3) region in view
 
 
 class LaunchError(Exception):
@@ -392,29 +393,10 @@ def run(args: argparse.Namespace) -> dict:
             _wait(lambda: obs.sim_time() < t_before or t_before < 0.05, 10.0, "the reset")
             obs.clear_episode()
             faults.start()  # fault times are sim times of this episode
-            _wait(lambda: obs.estimate is not None and obs.estimate[1]
-                  and obs.sim_time() > 0.0, args.observe_timeout, "a valid object estimate",
-                  abort=lost)
-            with obs.lock:
-                stamp, _, est = obs.estimate
-                q_now = np.asarray(obs.state[1].q)
-            H_est = matrix_from_pose(est.pose_obj_in_base)
-            t_req = time.monotonic()
-            t_plan = obs.sim_time() + args.plan_lead
-            _, plan = bus.query(topics.PLAN_REQUEST, PlanRequest(
-                request_id=run_id, q0=q_now, pose_obj_in_base=est.pose_obj_in_base,
-                t_start=t_plan, options=PlanOptions(start_state=args.q0)),
-                timeout=args.plan_timeout)
-            result["offline_plan_wall_s"] = time.monotonic() - t_req
-            if not plan.ok:
-                raise LaunchError(f"planner failed at ({plan.failure.problem}): "
-                                  f"{plan.failure.reason}")
+            plan, H_est = observe_and_plan(bus, obs, args, run_id, result, lost)
             durations = {s.name: s.duration for s in plan.segments}
             result.update({"T1": durations.get("approach"), "T2": durations.get("grasp"),
                            "T3": durations.get("retreat")})
-            if obs.sim_time() > t_plan:
-                raise LaunchError(f"the plan arrived at sim time {obs.sim_time():.2f} s, after "
-                                  f"its start {t_plan:.2f} s: raise --plan-lead")
             # the planner published the plan to the controller itself (planner/plan)
             t_end = max(s.t_start + s.duration for s in plan.segments)
             log.info("plan received (%.2f s wall), executing until t = %.2f s",
@@ -440,7 +422,7 @@ def run(args: argparse.Namespace) -> dict:
             t_grasp = next(s.t_start for s in plan.segments if s.name == "grasp")
             result.update(grasp_errors(obs, robot, t_grasp))
             result.update(t1_counts(obs, plan))
-        except (LaunchError, QueryError) as exc:
+        except (LaunchError, QueryError, BusError) as exc:
             result["reason"] = str(exc)
             log.error("%s", exc)
         finally:
@@ -480,7 +462,8 @@ def report(run_dir: Path, obs: Observer, rec: Recorder, robot: Robot, result: di
         updates = list(obs.traj_updates)
         events = {"Kalman measurement": list(obs.measurements),
                   "trajectory update": [u.valid_from for _, u in updates]}
-    labelled = [("offline", plans[0].segments)] if plans else []
+    grasp_plans = [p for p in plans if any(s.name == "approach" for s in p.segments)]
+    labelled = [("offline", grasp_plans[0].segments)] if grasp_plans else []
     labelled += [(f"update_{u.revision}", u.segments) for _, u in updates]
     try:
         result["plots"] = [str(p) for p in write_plots(run_dir / "plots", labelled, events)]
@@ -525,6 +508,93 @@ def start_viewer(port: int) -> tuple[subprocess.Popen, str]:
     return proc, url
 
 
+def _valid_estimate_after(obs: Observer, t_min: float) -> bool:
+    with obs.lock:
+        return obs.estimate is not None and obs.estimate[1] and obs.estimate[0] > t_min
+
+
+def request_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
+                 result: dict):
+    """The offline plan query for the newest estimate, from the measured joint state."""
+    with obs.lock:
+        _, _, est = obs.estimate
+        q_now = np.asarray(obs.state[1].q)
+    t_req = time.monotonic()
+    t_plan = obs.sim_time() + args.plan_lead
+    _, plan = bus.query(topics.PLAN_REQUEST, PlanRequest(
+        request_id=run_id, q0=q_now, pose_obj_in_base=est.pose_obj_in_base,
+        t_start=t_plan, options=PlanOptions(start_state=args.q0)), timeout=args.plan_timeout)
+    result["offline_plan_wall_s"] = time.monotonic() - t_req
+    return plan, matrix_from_pose(est.pose_obj_in_base), t_plan
+
+
+def move_to_observe(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
+                    why: str, lost) -> dict:
+    """Move the arm at rest to the observation pose (6.1a) with a (4.46) move and wait
+    until it has arrived: used when the object is not (well enough) in view from the
+    start state. Returns what was done, for the result file."""
+    with obs.lock:
+        q_now = np.asarray(obs.state[1].q)
+    t_start = obs.sim_time() + args.plan_lead
+    log.info("object not usable from the start pose (%s): moving to the observation pose",
+             why)
+    _, move = bus.query(topics.MOVE_REQUEST, MoveRequest(
+        request_id=f"{run_id}-observe", q0=q_now, q_goal=OBSERVATION_POSE, t_start=t_start),
+        timeout=args.plan_timeout)
+    if not move.ok:
+        raise LaunchError(f"the observation move failed ({move.failure.problem}): "
+                          f"{move.failure.reason}")
+    t_end = max(seg.t_start + seg.duration for seg in move.segments)
+    _wait(lambda: obs.sim_time() > t_end + args.settle, args.execute_timeout,
+          "the end of the observation move", abort=lost)
+    return {"reason": why, "t_start": t_start, "duration": t_end - t_start,
+            "q_goal_deg": np.rad2deg(OBSERVATION_POSE).tolist()}
+
+
+def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
+                     result: dict, lost):
+    """Observe until the estimate is valid, then plan. When there is no valid estimate
+    within ``--look-after`` [s sim] or the planner finds the object outside the image at
+    the start pose ((4.44e) infeasible at k = 0), move to the observation pose first
+    (beyond the thesis, which assumes the object in view) and observe and plan again."""
+    def _estimate_by(t_sim: float) -> bool:
+        return _valid_estimate_after(obs, 0.0) or obs.sim_time() > t_sim
+
+    _wait(lambda: _estimate_by(args.look_after), args.observe_timeout,
+          "a valid object estimate or the end of the look window", abort=lost)
+    why = None
+    with obs.lock:
+        at_observation_pose = bool(np.all(np.abs(np.asarray(obs.state[1].q)
+                                                 - OBSERVATION_POSE) < 0.01))
+    if not _valid_estimate_after(obs, 0.0) and at_observation_pose:
+        _wait(lambda: _valid_estimate_after(obs, 0.0), args.observe_timeout,
+              "a valid object estimate", abort=lost)
+    if not _valid_estimate_after(obs, 0.0):
+        why = f"no valid estimate within {args.look_after:g} s"
+    else:
+        plan, H_est, t_plan = request_plan(bus, obs, args, run_id, result)
+        if plan.ok or plan.failure.problem != "4.44":
+            return _checked(plan, H_est, t_plan, obs)
+        why = f"planner: {plan.failure.reason}"
+    if args.no_observation_move:
+        raise LaunchError(f"object not usable from the start pose ({why}) and "
+                          "--no-observation-move is set")
+    result["observation_move"] = move_to_observe(bus, obs, args, run_id, why, lost)
+    t_arrived = obs.sim_time()
+    _wait(lambda: _valid_estimate_after(obs, t_arrived), args.observe_timeout,
+          "a valid object estimate at the observation pose", abort=lost)
+    return _checked(*request_plan(bus, obs, args, run_id, result), obs)
+
+
+def _checked(plan, H_est: np.ndarray, t_plan: float, obs: Observer):
+    if not plan.ok:
+        raise LaunchError(f"planner failed at ({plan.failure.problem}): {plan.failure.reason}")
+    if obs.sim_time() > t_plan:
+        raise LaunchError(f"the plan arrived at sim time {obs.sim_time():.2f} s, after "
+                          f"its start {t_plan:.2f} s: raise --plan-lead")
+    return plan, H_est
+
+
 def _interrupt(*_: object) -> None:
     raise KeyboardInterrupt
 
@@ -553,6 +623,11 @@ def main(argv: list[str] | None = None) -> int:
                         "machines get a gRPC server to `rerun --connect` to)")
     p.add_argument("--plan-lead", type=float, default=3.0,
                    help="[s sim] the plan starts this long after it was requested")
+    p.add_argument("--look-after", type=float, default=2.0,
+                   help="[s sim] without a valid estimate by then, move to the observation "
+                        "pose (6.1a)")
+    p.add_argument("--no-observation-move", action="store_true",
+                   help="fail instead of moving to the observation pose (thesis behaviour)")
     p.add_argument("--settle", type=float, default=0.5, help="[s sim] after the plan's end")
     p.add_argument("--inject", nargs="+", type=parse_inject, default=[], metavar="FAULT@T",
                    help="faults at episode sim times, KIND[:ARG]@T0[-T1], e.g. "

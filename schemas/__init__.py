@@ -7,6 +7,7 @@ from schemas.perception import CameraPoseMeasurement, Contact, GroundTruth, Obje
 from schemas.planning import (
     BSplineSegment,
     GraspInfo,
+    MoveRequest,
     Plan,
     PlanOptions,
     PlanRequest,
@@ -23,7 +24,7 @@ __all__ = [
     "BSplineSegment", "CameraImage", "CameraPoseMeasurement", "Clock", "Contact",
     "DecodeError", "EncodeError", "Envelope", "EpisodeResetReply", "EpisodeResetRequest",
     "FingerVelocityCommand", "GraspInfo", "GroundTruth", "ImageHeader", "JointState",
-    "JointTorqueCommand", "MESSAGE_TYPES", "ObjectPoseEstimate", "Plan", "PlanOptions",
-    "PlanRequest", "Pose", "SCHEMA_VERSION", "SchemaError", "SolverStats", "Status",
+    "JointTorqueCommand", "MESSAGE_TYPES", "MoveRequest", "ObjectPoseEstimate", "Plan",
+    "PlanOptions", "PlanRequest", "Pose", "SCHEMA_VERSION", "SchemaError", "SolverStats", "Status",
     "TrajectoryUpdate", "decode", "encode",
 ]

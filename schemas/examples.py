@@ -9,6 +9,7 @@ from schemas.perception import CameraPoseMeasurement, Contact, GroundTruth, Obje
 from schemas.planning import (
     BSplineSegment,
     GraspInfo,
+    MoveRequest,
     Plan,
     PlanOptions,
     PlanRequest,
@@ -46,6 +47,7 @@ def examples() -> dict[type, object]:
                            age_of_last_measurement=0.02, linear_velocity=[0.1, 0.0, 0.0]),
         PlanRequest(request_id="req-1", q0=_Q0, pose_obj_in_base=_POSE,
                     options=PlanOptions(start_state="a", variant="4.30", nodes=50)),
+        MoveRequest(request_id="move-1", q0=_Q0, q_goal=[0.0] * 7, t_start=1.5),
         Plan(revision=1, request_id="req-1",
              segments=[_segment("approach"), _segment("fingers", dim=7)],
              solver_stats=[SolverStats(problem="4.30", success=True, status="Solve_Succeeded",

@@ -125,3 +125,13 @@ class TrajectoryUpdate(WireModel):
         if self.revision <= self.base_revision:
             raise ValueError("revision must be greater than base_revision")
         return self
+
+
+class MoveRequest(WireModel):
+    """Ask the planner for a rest-to-rest joint move ``q0`` -> ``q_goal`` (no grasp), e.g.
+    to an observation pose when the object is not in view from the start state."""
+
+    request_id: str = Field(min_length=1)
+    q0: Vec7  # [rad]
+    q_goal: Vec7  # [rad]
+    t_start: FiniteFloat = 0.0  # [s] sim time at which the move starts

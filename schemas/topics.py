@@ -23,7 +23,7 @@ from enum import StrEnum
 
 from schemas.image import CameraImage
 from schemas.perception import CameraPoseMeasurement, GroundTruth, ObjectPoseEstimate
-from schemas.planning import Plan, PlanRequest, TrajectoryUpdate
+from schemas.planning import MoveRequest, Plan, PlanRequest, TrajectoryUpdate
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
 
@@ -154,8 +154,12 @@ TOPICS: dict[str, TopicSpec] = {
 PLAN_REQUEST = QuerySpec(
     "planner/plan_request", PlanRequest, Plan, 60.0, description="offline plan (slow: solver)"
 )
+MOVE_REQUEST = QuerySpec(
+    "planner/move_request", MoveRequest, Plan, 30.0,
+    description="rest-to-rest joint move (4.46), e.g. to an observation pose",
+)
 RESET = QuerySpec(
     "sim/reset", EpisodeResetRequest, EpisodeResetReply, 10.0, description="episode reset"
 )
 
-QUERIES: dict[str, QuerySpec] = {q.key: q for q in (PLAN_REQUEST, RESET)}
+QUERIES: dict[str, QuerySpec] = {q.key: q for q in (PLAN_REQUEST, MOVE_REQUEST, RESET)}

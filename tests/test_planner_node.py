@@ -13,7 +13,7 @@ from common.bus import Bus, BusConfig
 from models.grasp_object import random_object_pose
 from models.params import LIMITS, SCENARIO
 from schemas import topics
-from schemas.planning import Plan, PlanOptions, PlanRequest
+from schemas.planning import MoveRequest, Plan, PlanOptions, PlanRequest
 from schemas.types import Pose
 from services.planner.interpolate import trajectory_of
 from services.planner.node import PlannerNode
@@ -113,3 +113,34 @@ def test_deadline_is_honoured(stack) -> None:
                                   options=PlanOptions(deadline_s=1e-6)))
     assert not plan.ok and plan.failure.reason == "deadline"
     assert time.perf_counter() - t0 < 10.0
+
+
+def test_move_to_the_observation_pose(stack) -> None:
+    """The observation move (6.1b) -> (6.1a): one rest-to-rest segment from q0 to q_goal,
+    published to the controller, within the joint and velocity limits of Table A.8."""
+    node, client = stack
+    _, move = client.bus.query(topics.MOVE_REQUEST, MoveRequest(
+        request_id="look", q0=list(SCENARIO.q0_b), q_goal=list(SCENARIO.q0_a), t_start=2.0),
+        timeout=30.0)
+    assert move.ok and [s.name for s in move.segments] == ["retreat"]
+    assert move.solver_stats[0].problem == "4.46" and move.solver_stats[0].success
+    traj = trajectory_of(move.segments)
+    assert traj.t_start == pytest.approx(2.0)
+    start, end = traj.evaluate(traj.t_start), traj.evaluate(traj.t_end)
+    assert np.allclose(start[:7], SCENARIO.q0_b, atol=1e-9)
+    assert np.allclose(end[:7], SCENARIO.q0_a, atol=1e-9)
+    assert np.allclose(start[7:14], 0.0, atol=1e-9) and np.allclose(end[7:14], 0.0, atol=1e-9)
+    ts = np.linspace(traj.t_start, traj.t_end, 400)
+    X = np.array([traj.evaluate(t) for t in ts])
+    assert np.all(np.abs(X[:, :7]) <= np.asarray(LIMITS.q_max) + 1e-6)
+    assert np.all(np.abs(X[:, 7:14]) <= np.asarray(LIMITS.qd_max) * 1.01)
+    assert client.got.wait(5.0) and client.published[-1].revision == move.revision
+    assert node.counters["moves"] == 1
+
+
+def test_move_outside_the_joint_limits_is_refused(stack) -> None:
+    _, client = stack
+    _, move = client.bus.query(topics.MOVE_REQUEST, MoveRequest(
+        request_id="bad", q0=list(SCENARIO.q0_b),
+        q_goal=(np.asarray(LIMITS.q_max) * 1.1).tolist()), timeout=30.0)
+    assert not move.ok and move.failure.problem == "request"

@@ -34,6 +34,7 @@ from schemas import (
     GroundTruth,
     JointState,
     JointTorqueCommand,
+    MoveRequest,
     ObjectPoseEstimate,
     Plan,
     PlanOptions,
@@ -152,6 +153,8 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
         PlanRequest, request_id=name, q0=vec(7), pose_obj_in_base=poses,
         options=st.builds(PlanOptions, start_state=st.none() | name, variant=name,
                           nodes=st.integers(2, 500))),
+    MoveRequest: st.builds(MoveRequest, request_id=name, q0=vec(7), q_goal=vec(7),
+                           t_start=finite),
     Plan: st.builds(
         Plan, revision=st.integers(0, 10**6), request_id=st.text(max_size=10),
         segments=st.lists(segments(), max_size=4),

@@ -10,8 +10,10 @@ from schemas.planning import GraspInfo, Plan, PlanFailure, SolverStats
 from schemas.types import Pose
 from services.planner.interpolate import segment_message
 from services.planner.planner import PROBLEMS, PlanOutcome
+from services.planner.solver import SolveResult
 
-__all__ = ["failure_plan", "outcome_to_plan", "pose_to_matrix", "solver_stats"]
+__all__ = ["failure_plan", "outcome_to_plan", "pose_to_matrix", "solver_stats",
+           "solver_stats_of"]
 
 
 def pose_to_matrix(pose: Pose) -> np.ndarray:
@@ -35,6 +37,14 @@ def solver_stats(outcome: PlanOutcome) -> list[SolverStats]:
                                iterations=int(r.iterations), build_time_s=float(r.build_time_s),
                                solve_time_s=float(r.solve_time_s), objective=obj))
     return out
+
+
+def solver_stats_of(result: SolveResult, build_time_s: float) -> SolverStats:
+    """``SolverStats`` of one IPOPT run."""
+    obj = result.objective if np.isfinite(result.objective) else None
+    return SolverStats(problem=result.problem, success=result.success, status=result.status,
+                       iterations=int(result.iterations), build_time_s=float(build_time_s),
+                       solve_time_s=float(result.wall_time_s), objective=obj)
 
 
 def failure_plan(request_id: str, revision: int, problem: str, reason: str,

@@ -24,10 +24,16 @@ from common.bus import Bus, BusConfig
 from models.params import LIMITS, SCENARIO
 from schemas import topics
 from schemas.envelope import Envelope
-from schemas.planning import Plan, PlanRequest
+from schemas.planning import MoveRequest, Plan, PlanRequest
 from schemas.system import Status
 from services.planner.config import PlannerConfig
-from services.planner.messages import failure_plan, outcome_to_plan, pose_to_matrix
+from services.planner.interpolate import segment_message
+from services.planner.messages import (
+    failure_plan,
+    outcome_to_plan,
+    pose_to_matrix,
+    solver_stats_of,
+)
 from services.planner.online_node import OnlineUpdateLoop
 from services.planner.planner import OfflinePlanner
 
@@ -45,13 +51,15 @@ class PlannerNode:
         self.bus = bus
         self.planner = planner or OfflinePlanner(PlannerConfig())
         self.revision = 0
-        self.counters = {"requests": 0, "plans": 0, "failures": 0}
+        self.counters = {"requests": 0, "plans": 0, "failures": 0, "moves": 0,
+                         "move_failures": 0}
         self._lock = threading.Lock()
         self._rev_lock = threading.Lock()
         self.online = OnlineUpdateLoop(bus, self._next_revision) if online else None
         self._pub = bus.publisher(topics.PLAN)
         self._pub_status = bus.publisher(topics.STATUS.resolve(service="planner"))
         self._qbl = bus.queryable(topics.PLAN_REQUEST, self.handle)
+        self._qbl_move = bus.queryable(topics.MOVE_REQUEST, self.handle_move)
         self._stop = threading.Event()
         self._beat = threading.Thread(target=self._heartbeat, daemon=True)
         self._beat.start()
@@ -108,9 +116,44 @@ class PlannerNode:
                 self.counters["failures"] += 1
             return plan
 
+    def handle_move(self, envelope: Envelope, request: MoveRequest) -> Plan:
+        """A rest-to-rest joint move (4.46) as a one-segment plan, published to the
+        controller; the online loop is stopped (there is no grasp to correct)."""
+        with self._lock:
+            rev = self._next_revision()
+            q0, q_goal = (np.asarray(request.q0, dtype=float),
+                          np.asarray(request.q_goal, dtype=float))
+            q_max = np.asarray(LIMITS.q_max)
+            for name, q in (("q0", q0), ("q_goal", q_goal)):
+                if np.any(np.abs(q) > q_max):
+                    self.counters["move_failures"] += 1
+                    return failure_plan(request.request_id, rev, "request",
+                                        f"{name} outside the joint limits of Table A.8")
+            try:
+                res, spline, T = self.planner.plan_move(q0, q_goal)
+            except Exception as exc:  # a bug must still produce a typed reply
+                log.exception("move planner raised")
+                self.counters["move_failures"] += 1
+                return failure_plan(request.request_id, rev, "planner",
+                                    f"{type(exc).__name__}: {exc}")
+            stats = [solver_stats_of(res, self.planner.build_time_s.get("4.46", 0.0))]
+            if spline is None:
+                self.counters["move_failures"] += 1
+                return failure_plan(request.request_id, rev, "4.46",
+                                    f"move not solved: {res.status}", stats)
+            plan = Plan(revision=rev, request_id=request.request_id,
+                        segments=[segment_message("retreat", request.t_start, T, spline)],
+                        solver_stats=stats)
+            if self.online is not None:
+                self.online.stop()
+            self.counters["moves"] += 1
+            self._pub.put(plan, stamp=envelope.stamp)
+            return plan
+
     def close(self) -> None:
         self._stop.set()
         self._qbl.close()
+        self._qbl_move.close()
         if self.online is not None:
             self.online.close()
 

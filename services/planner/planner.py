@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from models.bspline import CubicBSpline
 from models.hand import finger_points, joints_to_grasp
 from models.params import CAMERA, HAND, LIMITS, SCENARIO
 from models.robot import Robot
@@ -236,6 +237,20 @@ class OfflinePlanner:
         q, qd, u = hermite_guess(x_start[:7], x_start[7:], q_goal, np.zeros(7), T0, N + 1)
         return self.retreat.solve(np.zeros(0), self._pack(nlp, np.vstack([q, qd]), u, T0),
                                   lbx, ubx)
+
+    def plan_move(self, q0: np.ndarray, q_goal: np.ndarray
+                  ) -> tuple[SolveResult, CubicBSpline | None, float]:
+        """A time-optimal rest-to-rest joint move q0 -> q_goal with the retreat problem
+        (4.46) (torque, velocity and joint bounds; no grasp). Returns the solve, the
+        21-channel spline (4.47)-(4.61) (None on failure) and the duration T [s]."""
+        x_start = np.concatenate([np.asarray(q0, dtype=float), np.zeros(7)])
+        res = self.solve_retreat(x_start, None, np.asarray(q_goal, dtype=float))
+        nlp = self.retreat.nlp
+        X, U = nlp.block(res.w, "X"), nlp.block(res.w, "U")
+        T = float(nlp.block(res.w, "T")[0])
+        if not res.success:
+            return res, None, T
+        return res, segment_spline(X[:7], X[7:], U, T), T
 
     # ------------------------------------------------------------------ pipeline
     def plan(self, transform_object_to_base: np.ndarray, q0: np.ndarray | None = None,
