@@ -31,14 +31,14 @@ from pathlib import Path
 
 import numpy as np
 
-from common.bus import Bus, BusConfig, BusError, QueryError
+from common.bus import Bus, BusConfig, BusError, QueryError, stack_deployment
 from common.convert import matrix_from_pose, pose_from_matrix
 from common.faults import KINDS, Fault, FaultSpecError, for_service, parse_fault
 from common.recording import Recorder, merge_recordings, verify_recording
 from common.run_report import log_trajectory, write_plots
 from common.supervisor import ServiceSpec, Supervisor
 from models import grasp_object, hand
-from models.params import LIMITS, SCENARIO
+from models.params import CAMERA, LIMITS, SCENARIO
 from models.robot import Robot
 from models.rotations import rotation_angle_between
 from schemas import topics
@@ -64,12 +64,23 @@ def _free_port() -> int:
 
 
 def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[ServiceSpec]:
-    """The services of one run, as data."""
-    # every service also listens on an OS-chosen loopback port, so that Zenoh's gossip
-    # can connect the peers to each other directly (one hop), not only to launch.py
-    common = ("--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}",
-              "--listen", "tcp/127.0.0.1:0")
-    sim = (*common, "--mode", args.mode, "--camera-scale", str(args.camera_scale),
+    """The services of one run, as data.
+
+    Secured unless ``args.access_control`` is false: launch.py's session is the Zenoh
+    router that enforces ``deploy/access_control.json5`` and every service is a client of
+    it, authenticated with its own per-run credentials (``common.bus.stack_deployment``,
+    docs/deployment.md). Unsecured, every service is a peer that also listens on an
+    OS-chosen loopback port, so that gossip connects the peers directly (one hop).
+    """
+    deployment = stack_deployment(run_id) if getattr(args, "access_control", True) else None
+
+    def common_for(service: str) -> tuple[str, ...]:
+        head = ("--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}")
+        if deployment is None:
+            return (*head, "--listen", "tcp/127.0.0.1:0")
+        return (*head, *deployment.cli_args(service))
+
+    sim = (*common_for("sim"), "--mode", args.mode, "--camera-scale", str(args.camera_scale),
            "--camera-rate", str(args.camera_rate))
     if args.rrd_dir is not None:
         sim = (*sim, "--rrd-dir", str(args.rrd_dir), "--recording-id", run_id)
@@ -78,11 +89,12 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
     injected = list(getattr(args, "inject", None) or [])
     return [
         ServiceSpec("sim", "services.sim", (*sim, *fault_args(injected, "sim"))),
-        ServiceSpec("vision", "services.vision", (*common, *fault_args(injected, "vision"))),
-        ServiceSpec("estimator", "services.estimator", common),
+        ServiceSpec("vision", "services.vision",
+                    (*common_for("vision"), *fault_args(injected, "vision"))),
+        ServiceSpec("estimator", "services.estimator", common_for("estimator")),
         ServiceSpec("planner", "services.planner",
-                    (*common, *fault_args(injected, "planner"))),
-        ServiceSpec("controller", "services.controller", common),
+                    (*common_for("planner"), *fault_args(injected, "planner"))),
+        ServiceSpec("controller", "services.controller", common_for("controller")),
     ]
 
 
@@ -108,6 +120,7 @@ class Observer:
     state_log: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
     unsafe_commands: int = 0
     rec: Recorder | None = None
+    robot: Robot | None = None  # for the image-bounds margin in the recording
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def attach(self, bus: Bus) -> None:
@@ -117,8 +130,29 @@ class Observer:
         bus.subscribe(topics.TRUTH, self._on_truth)
         bus.subscribe(topics.CAMERA_POSE, self._on_measurement)
         bus.subscribe(topics.PLAN, lambda env, m: self.plans.append(m))
-        bus.subscribe(topics.UPDATE, lambda env, m: self.traj_updates.append((env.stamp, m)))
+        bus.subscribe(topics.UPDATE, self._on_update)
         bus.subscribe(topics.TORQUE, self._on_torque)
+
+    def _on_update(self, env, msg) -> None:
+        with self.lock:
+            self.traj_updates.append((env.stamp, msg))
+        if self.rec is not None:
+            self.rec.time(msg.valid_from)
+            self.rec.scalars("plots/timeline/trajectory_update", 2.0)  # as Fig. 6.13
+
+    def image_margin_px(self, H_obj_in_base: np.ndarray, q: np.ndarray) -> float | None:
+        """Margin of the estimated object origin's projection (4.34) to the image bounds
+        (4.36) at joints q [px, full resolution]; < 0 outside."""
+        if self.robot is None:
+            return None
+        H_c = self.robot.fk(np.asarray(q), "camera")
+        p_c = H_c[:3, :3].T @ (H_obj_in_base[:3, 3] - H_c[:3, 3])
+        if p_c[2] <= 0.0:
+            return None
+        u = CAMERA.fx * p_c[0] / p_c[2] + CAMERA.cx
+        v = CAMERA.fy * p_c[1] / p_c[2] + CAMERA.cy
+        lo, hi = np.asarray(LIMITS.image_min), np.asarray(LIMITS.image_max)
+        return float(min(u - lo[0], hi[0] - u, v - lo[1], hi[1] - v))
 
     def clear_episode(self) -> None:
         with self.lock:
@@ -134,13 +168,18 @@ class Observer:
                 self.measurements.append(msg.image_stamp)
             if self.rec is not None:
                 self.rec.time(msg.image_stamp)
+                self.rec.scalars("plots/timeline/kalman_measurement", 1.0)  # as Fig. 6.13
                 self.rec.transform("world/camera/object_measured",
                                    matrix_from_pose(msg.pose_obj_in_cam))
 
     def _on_torque(self, env, msg) -> None:
-        if np.any(np.abs(np.asarray(msg.tau)) > TAU_RATED):
+        tau = np.asarray(msg.tau)
+        if not np.all(np.isfinite(tau)) or np.any(np.abs(tau) > TAU_RATED):
             with self.lock:
                 self.unsafe_commands += 1
+        if self.rec is not None and msg.step % 10 == 0:  # 100 Hz of the 1 kHz commands
+            self.rec.time(env.stamp)
+            self.rec.scalars("plots/torque/tau_over_limit", tau / np.asarray(LIMITS.tau_max))
 
     def _on_status(self, _env, msg) -> None:
         with self.lock:
@@ -156,6 +195,10 @@ class Observer:
                 if self.rec is not None:
                     self.rec.time(env.stamp)
                     self.rec.transform("world/object_estimate", H)
+                    margin = (None if self.state is None
+                              else self.image_margin_px(H, np.asarray(self.state[1].q)))
+                    if margin is not None:
+                        self.rec.scalars("plots/image_bounds_margin_px", margin)
 
     def _on_state(self, env, msg) -> None:
         with self.lock:
@@ -365,15 +408,18 @@ def run(args: argparse.Namespace) -> dict:
         viewer, args.viewer_url = start_viewer(_free_port())
     sup = Supervisor(process_table(run_id, port, args), run_dir / "logs")
     rec = Recorder("launch", args.rrd_dir, run_id, args.viewer_url)
-    obs = Observer(rec=rec if rec.enabled else None)
     robot = Robot()
+    obs = Observer(rec=rec if rec.enabled else None, robot=robot)
     t_wall0 = time.monotonic()
     faults = FaultInjector(list(getattr(args, "inject", None) or []), sup, obs, t_wall0)
 
     def lost() -> str | None:
         return faults.episode_lost
 
-    with Bus(BusConfig.loopback(run_id, "launch", listen_port=port)) as bus:
+    deployment = stack_deployment(run_id) if getattr(args, "access_control", True) else None
+    with Bus(BusConfig.loopback(run_id, "launch", listen_port=port,
+                                **({} if deployment is None
+                                   else deployment.router_options("launch")))) as bus:
         obs.attach(bus)
         sup.start()
         try:

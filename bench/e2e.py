@@ -28,7 +28,8 @@ SUMMARY_KEYS = ("success", "reason", "lift_height_m", "held_between_fingers", "T
                 "offline_plan_wall_s", "wall_s", "grasp_point_error_mm",
                 "estimate_error_at_grasp", "estimate_error_at_plan", "n_kf_updates",
                 "n_traj_updates", "n_measurements_T1", "n_traj_updates_T1",
-                "deadline_misses", "unsafe_commands", "restarts", "run_id")
+                "deadline_misses", "unsafe_commands", "restarts", "run_id",
+                "online_update_wall_ms", "observation_move")
 
 
 def _stats(values: list[float]) -> dict:
@@ -97,6 +98,15 @@ def aggregate(episodes: list[dict]) -> dict:
         "deadline_misses_max": max((e.get("deadline_misses") or 0 for e in episodes),
                                    default=0),
         "unsafe_commands_total": sum(e.get("unsafe_commands") or 0 for e in episodes),
+        "online_update_wall_ms_median": _stats([(e.get("online_update_wall_ms") or {})
+                                                .get("median") for e in episodes]),
+        "online_update_wall_ms_p95": _stats([(e.get("online_update_wall_ms") or {})
+                                             .get("p95") for e in episodes]),
+        "observation_moves": sum(bool(e.get("observation_move")) for e in episodes),
+        "successes_after_observation_move": sum(bool(e.get("observation_move"))
+                                                and bool(e.get("success")) for e in episodes),
+        "failures": [{"seed": e["seed"], "reason": e.get("reason")} for e in episodes
+                     if not e.get("success")],
     }
 
 
