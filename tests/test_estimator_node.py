@@ -202,3 +202,62 @@ def test_time_reversal_starts_a_new_episode(free_port: int, namespace: str) -> N
         node._on_camera_pose(Env(4.9), old)
         assert node.counters["measurements_from_old_episode"] == 1
         assert node.filter.estimate() is None
+
+
+def test_false_detections_are_gated_and_counted(stack) -> None:
+    """Every second pose 5 or 50 cm off (as vision's ``false`` fault): all rejected by the
+    gates, counted in the heartbeat; the published estimate stays within 1 mm."""
+    node, peer = stack
+    rng = np.random.default_rng(3)
+    peer.send_states(0, 50)
+    k = 50
+    for n in range(8):
+        t = (k - 1) * DT
+        H = peer.object_to_camera(t)
+        if n % 2:
+            d = rng.normal(size=3)
+            H[:3, 3] += (0.05 if n % 4 == 1 else 0.5) * d / np.linalg.norm(d)
+        peer.send_pose(t, H)
+        peer.send_states(k, k + 50)
+        k += 50
+        env, msg = peer.last()
+        err = matrix_from_pose(msg.pose_obj_in_base)[:3, 3] - peer.transform_object_to_base[:3, 3]
+        assert env.valid and np.linalg.norm(err) < 1e-3, (n, np.linalg.norm(err))
+    st = node.status()
+    assert st.counters["measurements_gated"] == 4
+    assert st.counters["measurements_gated_distance"] + st.counters[
+        "measurements_gated_chi2"] == 4
+    assert st.counters["reinitialisations"] == 0
+    assert st.counters["measurements_accepted"] == 4
+
+
+def test_rerun_recording_of_the_estimator_verifies(free_port: int, namespace: str,
+                                                   robot: Robot, tmp_path) -> None:
+    """Estimated pose, covariance traces and gate decisions go into estimator.rrd."""
+    from common.recording import Recorder, verify_recording
+
+    rec = Recorder("estimator", tmp_path, "test-recording")
+    with Bus(BusConfig.loopback(namespace, "estimator", listen_port=free_port)) as bus:
+        node = EstimatorNode(bus, ObjectPoseFilter(CONFIG, robot), recorder=rec)
+        peer = Peer(bus, robot)
+
+        class Env:
+            def __init__(self, stamp: float) -> None:
+                self.stamp = stamp
+
+        for k in range(300):
+            q, qd = peer.joint(k * DT)
+            node._on_joint_state(Env(k * DT), JointState(
+                q=q, qd=qd, tau_measured=[0.0] * 7, q_h=[0.0] * 7, qd_h=[0.0] * 7))
+            if k % 50 == 49:
+                H = peer.object_to_camera(k * DT)
+                if k == 199:
+                    H[:3, 3] += [0.0, 0.0, 0.1]  # one false detection: gated
+                node._on_camera_pose(Env(k * DT), CameraPoseMeasurement(
+                    status="ok", pose_obj_in_cam=pose_from_matrix(H), marker_ids=[1, 2],
+                    n_points=8, image_stamp=k * DT))
+    rec.close()
+    assert node.filter.counters["measurements_gated"] == 1
+    path = tmp_path / "estimator.rrd"
+    assert path.stat().st_size > 1000
+    assert verify_recording(path)

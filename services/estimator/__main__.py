@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import signal
 import sys
 
 from common.bus import Bus, BusConfig
+from common.recording import Recorder
 from services.estimator.ekf import FilterConfig, ObjectPoseFilter
 from services.estimator.node import EstimatorNode, NodeConfig
 
@@ -31,19 +33,31 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--q-diag", type=_floats, default=defaults.q_diag,
                    help="Q_k per 1 ms step: w_omega (3) [(rad/s)^2], w_v (3) [(m/s)^2]")
     p.add_argument("--gate", type=float, default=defaults.gate_probability,
-                   help="chi-square gate probability (1: no gating)")
+                   help="chi-square gate probability (1: no gating at all)")
+    p.add_argument("--gate-translation", type=float, default=defaults.gate_translation,
+                   help="distance gate: largest accepted position innovation [m] (inf: off)")
+    p.add_argument("--gate-rotation", type=float,
+                   default=math.degrees(defaults.gate_rotation),
+                   help="distance gate: largest accepted rotation innovation [deg] (inf: off)")
+    p.add_argument("--rrd-dir", default=None, help="write the Rerun recording here")
+    p.add_argument("--recording-id", default="dyngrasp")
+    p.add_argument("--viewer", default=None, help="Rerun viewer gRPC address to stream to")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO,
                         format="%(asctime)s estimator %(levelname)s %(message)s")
     config = FilterConfig(r_diag=args.r_diag, q_diag=args.q_diag, max_age=args.max_age,
-                          gate_probability=args.gate)
+                          gate_probability=args.gate, gate_translation=args.gate_translation,
+                          gate_rotation=math.radians(args.gate_rotation))
     bus_config = BusConfig(run_id=args.run_id, source="estimator", listen=tuple(args.listen),
                            connect=tuple(args.connect))
     with Bus(bus_config) as bus:
-        node = EstimatorNode(bus, ObjectPoseFilter(config), NodeConfig(publish_rate=args.rate))
+        recorder = Recorder("estimator", args.rrd_dir, args.recording_id, args.viewer)
+        node = EstimatorNode(bus, ObjectPoseFilter(config), NodeConfig(publish_rate=args.rate),
+                             recorder)
         signal.signal(signal.SIGTERM, lambda *_: node.stop())
         signal.signal(signal.SIGINT, lambda *_: node.stop())
         node.run()
+        recorder.close()
     return 0
 
 

@@ -53,12 +53,28 @@ Modelling decisions beyond the thesis (each one documented at its place below):
 * Quaternion sign: the measured quaternion is aligned with the state (q.r >= 0) before
   every update; after every update the quaternion is re-normalised and its covariance
   projected onto the tangent space (``P <- N P N^T``, ``N = E - r r^T``).
-* Innovation gating: Mahalanobis distance ``y^T S^-1 y`` against the chi-square
-  quantile ``gate_probability`` with ``gate_dof = 6`` degrees of freedom (the pose
-  has 6; the radial quaternion component of y is zero to second order). Rejected
-  measurements are counted; ``max_consecutive_rejections`` in a row re-initialise the
+* Innovation gating, two tests, either one rejects:
+
+  1. Mahalanobis distance ``y^T S^-1 y`` against the chi-square quantile
+     ``gate_probability`` with ``gate_dof = 6`` degrees of freedom (the pose has 6;
+     the radial quaternion component of y is zero to second order).
+  2. A distance gate in metres and radians: ``|d_meas - d_pred| > gate_translation``
+     or the angle between the measured and predicted rotation ``> gate_rotation``.
+     Table A.5's Q (10 (m/s)^2 per 1 ms step on the camera velocity) lets P grow by
+     ~1e-3 m^2 between two 10 Hz images, so S ~ 1.7e-3 m^2 and the chi-square gate
+     passes a 5 cm jump (squared distance ~1.5) and a 10 cm one (~5); the update
+     gain is ~0.77, so a 5 cm false detection pulled the estimate by ~4 cm. The
+     distance gate does not depend on the tuning: a static object does not jump.
+
+  ``gate_probability = 1`` turns both tests off (no gating at all).
+  Rejected measurements are counted (``measurements_gated``, split into
+  ``measurements_gated_chi2`` and ``measurements_gated_distance``).
+  ``max_consecutive_rejections`` rejected measurements in a row re-initialise the
   filter from the newest one (the object was moved, or the filter had locked onto a
-  wrong first measurement).
+  wrong first measurement), but only when they agree with each other: each one lies
+  within the distance gate of the one before it, compared in the base frame (a moved
+  object is seen consistently; false detections scatter in random directions and
+  never re-initialise the filter, however many arrive in a row).
 * Time alignment: every joint state appends a history entry (stamp, q, qd, u, x, P).
   A measurement stamped ``t_m`` (exposure time) restores the entry at or before
   ``t_m``, predicts to ``t_m``, is applied there with the camera pose at ``t_m``
@@ -232,7 +248,12 @@ class FilterConfig:
     input_hold: Literal["average", "zoh"] = "average"
     gate_probability: float = 0.999  # chi-square quantile of the innovation gate
     gate_dof: int = 6
-    max_consecutive_rejections: int = 5  # then re-initialise from the newest measurement
+    #: distance gate on the innovation: position [m] and rotation angle [rad]
+    #: (math.inf: off); see the module docstring
+    gate_translation: float = 0.03
+    gate_rotation: float = math.radians(10.0)
+    #: then re-initialise from the newest measurement, if the rejected ones agree
+    max_consecutive_rejections: int = 5
     max_age: float = 1.0  # [s] newest accepted measurement older than this: invalid
     history_horizon: float = 0.5  # [s] oldest measurement delay that can be applied
     max_pending: int = 8  # measurements waiting for joint states to catch up
@@ -258,7 +279,8 @@ class FilterConfig:
             raise EstimatorError(f"gate_probability must be in (0, 1], got {self.gate_probability}")
         if self.gate_dof < 1:
             raise EstimatorError(f"gate_dof must be >= 1, got {self.gate_dof}")
-        for name in ("nominal_dt", "max_age", "history_horizon"):
+        for name in ("nominal_dt", "max_age", "history_horizon", "gate_translation",
+                     "gate_rotation"):
             if not getattr(self, name) > 0:
                 raise EstimatorError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.replay not in ("composed", "sequential"):
@@ -280,7 +302,7 @@ class Outcome(StrEnum):
     INITIALISED = "initialised"  # first measurement: x_0 = y, P_0
     ACCEPTED = "accepted"  # measurement update applied at its stamp
     REINITIALISED = "reinitialised"  # too many rejections in a row: x_0 = y again
-    GATED = "gated"  # rejected by the innovation gate
+    GATED = "gated"  # rejected by an innovation gate (chi-square or distance)
     STALE = "stale"  # older than the history or than the last applied measurement
     DEFERRED = "deferred"  # newer than the newest joint state: applied later
 
@@ -359,7 +381,9 @@ class _Pending:
 def _counters() -> dict[str, int]:
     return {k: 0 for k in ("joint_states", "joint_states_stale", "predictions",
                            "replayed_predictions", "measurements_accepted",
-                           "measurements_gated", "measurements_stale", "measurements_deferred",
+                           "measurements_gated", "measurements_gated_chi2",
+                           "measurements_gated_distance", "measurements_stale",
+                           "measurements_deferred",
                            "initialisations", "reinitialisations")}
 
 
@@ -392,10 +416,12 @@ class ObjectPoseFilter:
         self._pending: list[_Pending] = []
         self._last_measurement_t: float | None = None  # newest applied (any outcome but stale)
         self._last_accepted_t: float | None = None
-        self._rejections_in_row = 0
+        self._rejected: list[FloatArray] = []  # H_0^o of the rejections in a row (newest last)
         self._camera_cache: tuple[float, FloatArray] | None = None
         self.counters = _counters()
         self.last_mahalanobis2: float | None = None  # squared distance of the last test
+        #: (|position innovation| [m], rotation innovation [rad]) of the last test
+        self.last_innovation: tuple[float, float] | None = None
 
     # ------------------------------------------------------------------ properties
     @property
@@ -512,8 +538,7 @@ class ObjectPoseFilter:
             outcome = self._update(entry, y)
             if outcome is Outcome.GATED:
                 self.counters["measurements_gated"] += 1
-                self._rejections_in_row += 1
-                if self._rejections_in_row < self.config.max_consecutive_rejections:
+                if not self._reinitialise_after(H0c @ H_co):
                     return outcome
                 outcome = Outcome.REINITIALISED
                 self.counters["reinitialisations"] += 1
@@ -522,7 +547,7 @@ class ObjectPoseFilter:
             entry.P = (_E7.copy() if self.config.initial_covariance == "identity"
                        else measurement_covariance(self.config.r_diag, y[:4]))
             _project(entry.x, entry.P)
-        self._rejections_in_row = 0
+        self._rejected.clear()
         self._last_accepted_t = stamp
         self.counters["measurements_accepted"] += 1
         self._replay(i)
@@ -539,7 +564,16 @@ class ObjectPoseFilter:
         S = P + R  # C_k = E_7 (3.19c)
         d2 = float(innovation @ np.linalg.solve(S, innovation))
         self.last_mahalanobis2 = d2
+        moved = float(np.linalg.norm(innovation[4:]))
+        turned = 2.0 * math.acos(min(1.0, abs(float(np.dot(y[:4], x[:4])))
+                                     / float(np.linalg.norm(x[:4]))))
+        self.last_innovation = (moved, turned)
         if not d2 <= self._gate:
+            self.counters["measurements_gated_chi2"] += 1
+            return Outcome.GATED
+        if not math.isinf(self._gate) and (moved > self.config.gate_translation
+                                           or turned > self.config.gate_rotation):
+            self.counters["measurements_gated_distance"] += 1
             return Outcome.GATED
         kf = self._kf
         kf.x, kf.P = x.copy(), P.copy()
@@ -547,6 +581,23 @@ class ObjectPoseFilter:
         entry.x, entry.P = kf.x, kf.P
         _project(entry.x, entry.P)
         return Outcome.ACCEPTED
+
+    def _reinitialise_after(self, transform_object_to_base: FloatArray) -> bool:
+        """Note a rejected measurement (H_0^o); True when the filter should re-start.
+
+        That is when the last ``max_consecutive_rejections`` rejections form a chain in
+        which each pose lies within the distance gate of the one before it.
+        """
+        n = self.config.max_consecutive_rejections
+        self._rejected.append(transform_object_to_base)
+        del self._rejected[:-n]
+        if len(self._rejected) < n:
+            return False
+        for a, b in zip(self._rejected[:-1], self._rejected[1:], strict=True):
+            if (np.linalg.norm(a[:3, 3] - b[:3, 3]) > self.config.gate_translation
+                    or _angle(a[:3, :3], b[:3, :3]) > self.config.gate_rotation):
+                return False
+        return True
 
     # ------------------------------------------------------------------ prediction
     def _predict(self, prev: _Entry, cur: _Entry) -> tuple[FloatArray, FloatArray]:
@@ -720,7 +771,7 @@ class ObjectPoseFilter:
         self._stamps.clear()
         self._pending.clear()
         self._last_measurement_t = self._last_accepted_t = None
-        self._rejections_in_row = 0
+        self._rejected.clear()
         self._camera_cache = None
 
 
@@ -743,6 +794,12 @@ def _project(x: FloatArray, P: FloatArray) -> None:
     P[:4, :] = N @ P[:4, :]
     P[:, :4] = P[:, :4] @ N
     P[:] = 0.5 * (P + P.T)
+
+
+def _angle(R_a: FloatArray, R_b: FloatArray) -> float:
+    """Angle [rad] of the rotation between two rotation matrices."""
+    c = 0.5 * (float(np.trace(R_a.T @ R_b)) - 1.0)
+    return math.acos(max(-1.0, min(1.0, c)))
 
 
 def _quat_of_rotation(R: FloatArray) -> FloatArray:

@@ -9,8 +9,18 @@ with ``valid=False`` so that consumers see the stream is alive. A heartbeat on
 ``STATUS/estimator`` carries the counters. The sim's truth topic is never subscribed.
 
 Zenoh callbacks run on Zenoh threads; one lock serialises them around the filter.
-Malformed messages are counted by the bus (decode errors); input the filter refuses
-(:class:`EstimatorError`) is counted here; neither stops the node.
+Malformed messages are counted by the bus (decode errors, in the heartbeat per topic
+and reason: ``joint_state_decode_errors_<reason>``, ``camera_pose_decode_errors_<reason>``);
+input the filter refuses (:class:`EstimatorError`) is counted here; neither stops the
+node. False detections are rejected by the filter's innovation gates (chi-square and
+distance, :mod:`services.estimator.ekf`), counted as ``measurements_gated``
+(``measurements_gated_chi2``, ``measurements_gated_distance``).
+
+Rerun (``recorder``): the estimated pose ``world/object_estimate`` (with the object's
+boxes) and the covariance traces ``plots/estimator/cov_trace_position_m2`` /
+``cov_trace_rotation_rad2`` at ``NodeConfig.record_rate``; per measurement its gate
+decision ``plots/estimator/gate`` (1 accepted, 0 rejected by a gate, -1 stale,
+2 (re)initialised), the squared Mahalanobis distance and the innovation [mm, deg].
 """
 
 from __future__ import annotations
@@ -21,20 +31,35 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import rerun as rr
 
-from common.bus import Bus
+from common.bus import Bus, TopicCounters
 from common.convert import matrix_from_pose, pose_from_matrix
+from common.recording import Recorder
+from models import grasp_object
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.perception import CameraPoseMeasurement, ObjectPoseEstimate
 from schemas.robot import JointState
 from schemas.system import Status
-from services.estimator.ekf import EstimatorError, ObjectPoseFilter
+from services.estimator.ekf import EstimatorError, ObjectPoseFilter, Outcome
 
 log = logging.getLogger(__name__)
 
 SERVICE = "estimator"
 _PLACEHOLDER_COVARIANCE = (1e6 * np.eye(6)).tolist()
+#: gate decision per outcome on the ``plots/estimator/gate`` timeline
+GATE_CODES = {Outcome.ACCEPTED: 1.0, Outcome.GATED: 0.0, Outcome.STALE: -1.0,
+              Outcome.INITIALISED: 2.0, Outcome.REINITIALISED: 2.0}
+
+
+def decode_counters(name: str, c: TopicCounters) -> dict[str, int]:
+    """Heartbeat counters of one subscription: received, gaps, decode errors per reason."""
+    out = {f"{name}_received": c.received, f"{name}_decode_errors": c.decode_errors,
+           f"{name}_gaps": c.gaps, f"{name}_callback_errors": c.callback_errors}
+    out.update({f"{name}_decode_errors_{reason}": n
+                for reason, n in c.decode_errors_by_reason.items()})
+    return out
 
 
 @dataclass
@@ -43,6 +68,7 @@ class NodeConfig:
 
     publish_rate: float = 100.0  # [Hz sim time] OBJECT_POSE
     status_period: float = 0.5  # [s wall] heartbeat
+    record_rate: float = 20.0  # [Hz sim time] estimate into the Rerun recording
 
     def __post_init__(self) -> None:
         if not self.publish_rate > 0:
@@ -53,10 +79,19 @@ class EstimatorNode:
     """Feeds the filter from the bus and publishes its estimate."""
 
     def __init__(self, bus: Bus, filt: ObjectPoseFilter | None = None,
-                 config: NodeConfig | None = None) -> None:
+                 config: NodeConfig | None = None, recorder: Recorder | None = None) -> None:
         self.bus = bus
         self.filter = filt or ObjectPoseFilter()
         self.config = config or NodeConfig()
+        self.rec = recorder or Recorder(SERVICE, None, "")
+        self._record_period = 1.0 / self.config.record_rate if self.config.record_rate > 0 \
+            else float("inf")
+        self._next_record = -float("inf")
+        if self.rec.enabled:
+            parts = grasp_object.BOX_PARTS
+            self.rec.log("world/object_estimate/shape", rr.Boxes3D(
+                half_sizes=[p.half_extents for p in parts], centers=[p.centre for p in parts],
+                colors=[(60, 140, 255)] * len(parts)), static=True)
         self._lock = threading.Lock()
         self._period = 1.0 / self.config.publish_rate
         self._next_publish: float | None = None
@@ -79,6 +114,7 @@ class EstimatorNode:
                 # sim time ran backwards: a new episode; forget the old object
                 self.filter.reset()
                 self._first_stamp = self._next_publish = None
+                self._next_record = -float("inf")
                 self.counters["episodes"] += 1
             self._last_stamp = env.stamp
             try:
@@ -115,6 +151,8 @@ class EstimatorNode:
                 log.debug("measurement refused: %s", exc)
                 return
             log.debug("measurement at %.3f: %s", msg.image_stamp, outcome)
+            if self.rec.enabled and outcome in GATE_CODES:
+                self._record_gate(msg.image_stamp, outcome)
 
     # ------------------------------------------------------------ outputs
     def _publish(self, stamp: float) -> None:
@@ -133,6 +171,33 @@ class EstimatorNode:
         self._pub.put(msg, stamp=stamp, valid=valid)
         self.counters["published"] += 1
         self.counters["published_valid"] += int(valid)
+        if est is not None and self.rec.enabled and stamp + 1e-9 >= self._next_record:
+            self._next_record = stamp + self._record_period
+            self._record_estimate(stamp, est.transform_object_to_base, est.covariance, valid)
+
+    # ------------------------------------------------------------ recording
+    def _record_estimate(self, stamp: float, H: np.ndarray, cov: np.ndarray,
+                         valid: bool) -> None:
+        """Estimated pose H_0^o and covariance traces at ``stamp`` [s]."""
+        rec = self.rec
+        rec.time(stamp)
+        rec.transform("world/object_estimate", H)
+        rec.scalars("plots/estimator/cov_trace_position_m2", float(np.trace(cov[:3, :3])))
+        rec.scalars("plots/estimator/cov_trace_rotation_rad2", float(np.trace(cov[3:, 3:])))
+        rec.scalars("plots/estimator/valid", float(valid))
+
+    def _record_gate(self, stamp: float, outcome: Outcome) -> None:
+        """The gate decision on one measurement, at its exposure stamp [s]."""
+        rec = self.rec
+        rec.time(stamp)
+        rec.scalars("plots/estimator/gate", GATE_CODES[outcome])
+        if outcome in (Outcome.ACCEPTED, Outcome.GATED, Outcome.REINITIALISED):
+            if self.filter.last_mahalanobis2 is not None:
+                rec.scalars("plots/estimator/mahalanobis2", self.filter.last_mahalanobis2)
+            if self.filter.last_innovation is not None:
+                moved, turned = self.filter.last_innovation
+                rec.scalars("plots/estimator/innovation_mm", 1e3 * moved)
+                rec.scalars("plots/estimator/innovation_deg", float(np.degrees(turned)))
 
     def status(self) -> Status:
         """The heartbeat: filter counters, node counters and bus decode errors."""
@@ -140,11 +205,7 @@ class EstimatorNode:
             counters = {**self.filter.counters, **self.counters}
             est = self.filter.estimate()
         for name, sub in (("joint_state", self._sub_state), ("camera_pose", self._sub_pose)):
-            c = sub.counters
-            counters[f"{name}_received"] = c.received
-            counters[f"{name}_decode_errors"] = c.decode_errors
-            counters[f"{name}_gaps"] = c.gaps
-            counters[f"{name}_callback_errors"] = c.callback_errors
+            counters.update(decode_counters(name, sub.counters))
         if est is None:
             state, message = "starting", "waiting for the first measurement"
         elif est.valid:
