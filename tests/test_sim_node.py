@@ -162,3 +162,19 @@ def test_rerun_recording_of_the_sim_verifies(free_port: int, namespace: str, tmp
     path = tmp_path / "sim.rrd"
     assert path.stat().st_size > 10_000
     assert verify_recording(path)
+
+
+def test_drop_fault_over_the_bus(stack) -> None:
+    """drop:0.5@0-1 with the mock controller: every second frame is not published, and
+    the heartbeat counts them."""
+    from common.faults import parse_fault
+
+    node, core, ctl, _, _ = stack
+    node.faults = [parse_fault("drop:0.5@0-1")]
+    _run(node, 300)  # frames at 0, 0.05, ..., 0.25 s
+    time.sleep(0.3)
+    assert [round(env.stamp, 3) for env, _ in ctl.images] == [0.0, 0.1, 0.2]
+    assert node.counters["frames_dropped_fault"] == 3
+    beats = [s for s in ctl.statuses if s.service == "sim"]
+    assert beats[-1].counters["frames_dropped_fault"] == 3
+    assert beats[-1].counters["torque_received"] > 0

@@ -8,6 +8,7 @@ import signal
 import sys
 
 from common.bus import Bus, BusConfig
+from common.faults import add_fault_argument, for_service
 from common.recording import Recorder
 from services.sim.core import SimConfig, SimCore
 from services.sim.node import NodeConfig, SimNode
@@ -30,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rrd-dir", default=None, help="write the Rerun recording here")
     p.add_argument("--recording-id", default="dyngrasp")
     p.add_argument("--viewer", default=None, help="Rerun viewer gRPC address to stream to")
+    add_fault_argument(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")
     bus_config = BusConfig(run_id=args.run_id, source="sim", listen=tuple(args.listen),
@@ -40,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     with Bus(bus_config) as bus:
         recorder = Recorder("sim", args.rrd_dir, args.recording_id, args.viewer)
         node = SimNode(bus, core, NodeConfig(mode=args.mode, lockstep_deadline=args.deadline,
-                                             camera_rate=args.camera_rate), recorder)
+                                             camera_rate=args.camera_rate), recorder,
+                       faults=for_service(args.fault, "sim"))
         signal.signal(signal.SIGTERM, lambda *_: node.stop())
         signal.signal(signal.SIGINT, lambda *_: node.stop())
         node.run(args.max_steps)

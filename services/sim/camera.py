@@ -53,7 +53,7 @@ import numpy as np
 import pybullet as pb
 from scipy.spatial.transform import Rotation
 
-from models.camera import opengl_projection_matrix, pybullet_view_matrix
+from models.camera import opengl_projection_matrix, project, pybullet_view_matrix
 from models.params import CameraIntrinsics
 
 CAMERA_NEAR, CAMERA_FAR = 0.02, 5.0  # [m] clipping distances of the renderer
@@ -65,6 +65,30 @@ LIGHT = {"lightDirection": [0.3, 0.2, 1.0], "lightAmbientCoeff": 0.6,
 EGL_MAX_TILE = (1024, 768)  # [px] (width, height) of the EGL plugin's pbuffer
 EGL_DEPTH_SPLIT_MARGIN = 0.01  # [m] split plane in front of the textured bodies' boxes
 EGL_APT_PACKAGES = ("libegl1", "libgl1-mesa-dri", "libegl-mesa0")
+
+
+def paint_over_points(image: np.ndarray, points_camera: np.ndarray,
+                      intrinsics: CameraIntrinsics, colour: tuple[int, int, int] = (128, 128, 128),
+                      margin_px: int = 4) -> bool:
+    """Fill the bounding box of the projected points with a flat colour, in place.
+
+    ``points_camera`` (N, 3) [m] in the OpenCV camera frame, e.g. the corners of the
+    object's boxes (its markers lie inside them). The box grows by ``margin_px``
+    [px] and is clipped to the image. A point behind the camera makes the projection
+    unbounded: then the whole image is painted. Returns True when any pixel was painted.
+    """
+    px = project(np.asarray(points_camera, dtype=float).reshape(-1, 3), intrinsics)
+    h, w = image.shape[:2]
+    if not np.all(np.isfinite(px)):
+        image[...] = colour
+        return True
+    u0, v0 = np.floor(px.min(axis=0)).astype(int) - margin_px
+    u1, v1 = np.ceil(px.max(axis=0)).astype(int) + margin_px
+    u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1 + 1, w), min(v1 + 1, h)
+    if u0 >= u1 or v0 >= v1:
+        return False
+    image[v0:v1, u0:u1] = colour
+    return True
 
 
 class RendererUnavailableError(RuntimeError):

@@ -10,6 +10,19 @@ Images are rendered at the camera rate (sim time) and stamped with the exposure 
 the clock and the truth go out at their own rates. Resets arrive through a queryable
 and are carried out by the loop thread between two steps (PyBullet is single-threaded).
 All PyBullet work happens on the loop thread; Zenoh callbacks only hand data over.
+
+Injected faults (``--fault``, :mod:`common.faults`), judged at the sim time of the
+frame: ``drop[:p]@t0-t1`` leaves out a fraction p of the camera frames (not even
+rendered; an accumulator picks them, so p = 0.5 drops every second frame, the same in
+every run), counted as ``frames_dropped_fault``; ``occlude@t0-t1`` paints the bounding
+box of the object (its two boxes, which hold the markers, projected with the camera
+model and the true pose) in a flat grey, counted as ``frames_occluded_fault``.
+
+Malformed commands (undecodable bytes, a wrong type or schema version) are dropped and
+counted by the bus; the heartbeat carries them per topic and reason
+(``torque_decode_errors``, ``torque_decode_errors_<reason>``, the same for
+``finger_velocity``) and the undecodable or failed reset queries
+(``reset_request_errors``).
 """
 
 from __future__ import annotations
@@ -23,8 +36,9 @@ from dataclasses import dataclass
 import numpy as np
 import rerun as rr
 
-from common.bus import Bus
+from common.bus import Bus, TopicCounters
 from common.convert import matrix_from_pose, pose_from_matrix
+from common.faults import Fault, active
 from common.recording import Recorder
 from models import grasp_object
 from models.robot_description import finger_joint_values
@@ -35,10 +49,17 @@ from schemas.image import CameraImage
 from schemas.perception import Contact, GroundTruth
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
+from services.sim.camera import paint_over_points
 from services.sim.core import CommandError, SimCore, SimError, start_configuration
 from services.sim.world import TIME_STEP
 
 log = logging.getLogger(__name__)
+
+OCCLUSION_COLOUR = (128, 128, 128)  # BGR of the occluder painted over the object
+#: the object's box corners [m] in the object frame (the markers lie on the base)
+_OBJECT_CORNERS = np.array([
+    np.asarray(p.centre) + np.asarray(p.half_extents) * np.array([sx, sy, sz])
+    for p in grasp_object.BOX_PARTS for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
 
 
 @dataclass
@@ -59,6 +80,17 @@ class NodeConfig:
             raise SimError(f"mode must be 'lockstep' or 'realtime', got {self.mode!r}")
 
 
+def decode_counters(name: str, c: TopicCounters | None) -> dict[str, int]:
+    """Heartbeat counters of one subscription: received, decode errors per reason."""
+    if c is None:
+        return {f"{name}_received": 0, f"{name}_decode_errors": 0}
+    out = {f"{name}_received": c.received, f"{name}_decode_errors": c.decode_errors,
+           f"{name}_callback_errors": c.callback_errors}
+    out.update({f"{name}_decode_errors_{reason}": n
+                for reason, n in c.decode_errors_by_reason.items()})
+    return out
+
+
 def _every(rate: float) -> int:
     """Steps between two publications at ``rate`` [Hz] (0: never)."""
     return 0 if rate <= 0 else max(1, int(round(1.0 / (rate * TIME_STEP))))
@@ -68,10 +100,12 @@ class SimNode:
     """Publishes the cell's state, takes commands and resets, runs the clock."""
 
     def __init__(self, bus: Bus, core: SimCore, config: NodeConfig | None = None,
-                 recorder: Recorder | None = None) -> None:
+                 recorder: Recorder | None = None, faults: list[Fault] | None = None) -> None:
         self.bus = bus
         self.core = core
         self.config = config or NodeConfig()
+        self.faults = list(faults or [])
+        self._drop_acc = 0.0  # fraction accumulator of the drop fault
         self.rec = recorder or Recorder("sim", None, "")
         self._record_every = _every(self.config.record_rate)
         self._urdf_joints = []
@@ -86,10 +120,11 @@ class SimNode:
         self._torque: JointTorqueCommand | None = None  # newest, guarded by _cond
         self._finger: FingerVelocityCommand | None = None
         self._resets: queue.Queue[tuple[EpisodeResetRequest, queue.Queue]] = queue.Queue()
-        self.counters = {"deadline_misses": 0, "images": 0, "realtime_overruns": 0}
-        bus.subscribe(topics.TORQUE, self._on_torque)
-        bus.subscribe(topics.FINGER_VELOCITY, self._on_finger)
-        bus.queryable(topics.RESET, self._on_reset)
+        self.counters = {"deadline_misses": 0, "images": 0, "realtime_overruns": 0,
+                         "frames_dropped_fault": 0, "frames_occluded_fault": 0}
+        self._sub_torque = bus.subscribe(topics.TORQUE, self._on_torque)
+        self._sub_finger = bus.subscribe(topics.FINGER_VELOCITY, self._on_finger)
+        self._qbl_reset = bus.queryable(topics.RESET, self._on_reset)
         self._stop = threading.Event()
         self._cam_every = _every(self.config.camera_rate)
         self._truth_every = _every(self.config.truth_rate)
@@ -164,6 +199,7 @@ class SimNode:
                 else:
                     H = grasp_object.random_object_pose(req.seed or 0)
                 self.core.reset(q0, H)
+                self._drop_acc = 0.0
                 with self._cond:
                     self._torque = None
                     self._finger = None
@@ -180,9 +216,11 @@ class SimNode:
         if self._clock_every and k % self._clock_every == 0:
             self._pub_clock.put(Clock(t=t, step=k, mode=self.config.mode), stamp=t)
         pixels = None
-        if self._cam_every and k % self._cam_every == 0:
+        if self._cam_every and k % self._cam_every == 0 and not self._drop_frame(t):
             intr = core.config.intrinsics()
             pixels = core.render()
+            if active(self.faults, "occlude", t) is not None:
+                self._occlude(pixels)
             img = CameraImage.from_array(pixels, encoding="bgr8", exposure_stamp=t,
                                          fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy)
             self._pub_image.put(img, stamp=t)
@@ -199,6 +237,26 @@ class SimNode:
                 contacts=[Contact(link=c.link, body="object", normal_force=max(0.0, c.normal_force),
                                   position=list(c.position)) for c in tr.contacts],
             ), stamp=t)
+
+    def _drop_frame(self, t: float) -> bool:
+        """Whether the drop fault leaves out the frame at sim time t [s] (counted)."""
+        fault = active(self.faults, "drop", t)
+        if fault is None:
+            return False
+        self._drop_acc += fault.fraction if fault.fraction is not None else 0.5
+        if self._drop_acc < 1.0 - 1e-9:
+            return False
+        self._drop_acc -= 1.0
+        self.counters["frames_dropped_fault"] += 1
+        return True
+
+    def _occlude(self, pixels: np.ndarray) -> None:
+        """Paint over the object in ``pixels`` (in place) from the true pose; counted."""
+        world = self.core.world
+        H_co = np.linalg.inv(world.transform_camera_to_base()) @ world.transform_object_to_base()
+        corners = _OBJECT_CORNERS @ H_co[:3, :3].T + H_co[:3, 3]
+        if paint_over_points(pixels, corners, self.core.config.intrinsics(), OCCLUSION_COLOUR):
+            self.counters["frames_occluded_fault"] += 1
 
     def _take_commands(self, wall_target: float) -> None:
         """Hand the newest commands to the core; in lockstep wait for step k's torque."""
@@ -243,6 +301,9 @@ class SimNode:
             return
         self._last_status = now
         counters = {**self.core.counters, **self.counters}
+        for name, sub in (("torque", self._sub_torque), ("finger_velocity", self._sub_finger)):
+            counters.update(decode_counters(name, sub.counters))
+        counters["reset_request_errors"] = self._qbl_reset.errors
         state = "degraded" if self.core.holding else "ok"
         msg = "holding: no torque commands" if self.core.holding else ""
         self._pub_status.put(Status(service="sim", state=state, message=msg, counters=counters),
