@@ -146,3 +146,41 @@ def test_latest_wins_under_a_burst(stack, rendered) -> None:
     assert stamps == sorted(stamps)
     assert stamps[-1] == pytest.approx(0.1 * n)
     assert all(m.status == "ok" for _, m in est.poses)
+
+
+def test_decode_errors_by_reason_in_the_heartbeat(stack, rendered) -> None:
+    """A wrong schema version is not processed and is counted under its reason."""
+    import struct
+
+    from schemas.wire import encode
+
+    node, pub, est, sim_bus = stack
+    pixels, _ = rendered
+    frame = encode(_image(pixels, 0.7), stamp=0.7, seq=0, source="stray")
+    bad = frame[:6] + struct.pack("<H", 99) + frame[8:]
+    sim_bus.session.put(sim_bus.key(topics.IMAGE.key), bad)
+    sim_bus.session.put(sim_bus.key(topics.IMAGE.key), frame[:100])
+    time.sleep(0.3)
+    counters = node.status_counters()
+    assert counters["decode_errors_schema_version"] == 1
+    assert counters["decode_errors_truncated"] == 1
+    assert counters["images"] == 0 and not est.poses
+
+
+def test_rerun_recording_of_vision_verifies(free_port: int, namespace: str, rendered,
+                                            tmp_path) -> None:
+    """Image with marker corners, measured pose and status go into vision.rrd."""
+    from common.recording import Recorder, verify_recording
+
+    pixels, _ = rendered
+    rec = Recorder("vision", tmp_path, "test-recording")
+    with Bus(BusConfig.loopback(namespace, "vision", listen_port=free_port)) as bus:
+        node = VisionNode(bus, config=NodeConfig(status_period=0.1), recorder=rec)
+        node._process(_image(pixels, 0.1), time.perf_counter())
+        node._process(_image(np.zeros_like(pixels), 0.2), time.perf_counter())
+        node.close()
+    rec.close()
+    assert node.counters["detections"] == 1 and node.counters["no_detection"] == 1
+    path = tmp_path / "vision.rrd"
+    assert path.stat().st_size > 5000
+    assert verify_recording(path)

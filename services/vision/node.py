@@ -20,8 +20,21 @@ Thin I/O around :class:`services.vision.detector.MarkerPoseEstimator`:
   rgb8, bgra8, rgba8, mono8) and any size with its own intrinsics are valid input.
 * a heartbeat :class:`~schemas.system.Status` on ``status/vision`` every
   ``status_period`` [s wall] with counters: images, detections, no_detection,
-  dropped, bad_images, decode_errors, and processing times (receive -> published)
-  [us]: last, median and p95 over the last 200 images.
+  dropped, bad_images, false_detections_injected, decode_errors (and per reason,
+  ``decode_errors_<reason>``, e.g. ``decode_errors_schema_version``), received, and
+  processing times (receive -> published) [us]: last, median and p95 over the last
+  200 images.
+* injected fault ``false[:p]@t0-t1`` (``--fault``, :mod:`common.faults`), judged at
+  the image's exposure time: a fraction p of the successful detections is replaced
+  by a false one, its position moved 5-50 cm in a random direction from the measured
+  pose (rotation kept). An accumulator picks which (p = 0.5: every second detection,
+  so never several in a row for p <= 0.5), a seeded generator draws the jumps: the
+  same in every run. Counted as ``false_detections_injected``.
+* Rerun (``recorder``): the camera image (gray, ``record_width`` px wide, every
+  ``record_every``-th processed image) at ``vision/image`` with the detected marker
+  corners as 2-D points, the measured pose under ``world/camera``, and the detection
+  status as scalars (``plots/vision/detected``, ``n_markers``, ``reprojection_rms_px``,
+  ``false_injected``).
 """
 
 from __future__ import annotations
@@ -33,18 +46,23 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+import rerun as rr
 
 from common.bus import Bus
-from common.convert import pose_from_matrix
+from common.convert import matrix_from_pose, pose_from_matrix
+from common.faults import Fault, active
+from common.recording import Recorder
 from models.params import CameraIntrinsics
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.image import CameraImage
 from schemas.perception import CameraPoseMeasurement
 from schemas.system import Status
+from schemas.types import Pose
 from services.vision.detector import MarkerPoseEstimator, PoseResult, VisionError, to_gray
 
-__all__ = ["NodeConfig", "VisionNode", "intrinsics_of", "measure", "measurement_from_result"]
+__all__ = ["NodeConfig", "VisionNode", "false_measurement", "intrinsics_of", "measure",
+           "measurement_from_result"]
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +74,10 @@ class NodeConfig:
     status_period: float = 1.0  # [s wall] between heartbeats
     min_image_side: int = 16  # [px] smaller images are answered with no_detection
     timing_window: int = 200  # images over which the processing-time percentiles run
+    fault_seed: int = 0  # seed of the false-detection jumps
+    false_jump: tuple[float, float] = (0.05, 0.50)  # [m] range of a false detection's jump
+    record_every: int = 1  # log every n-th processed image into the recording
+    record_width: int = 256  # [px] width of the logged image
 
 
 def intrinsics_of(image: CameraImage) -> CameraIntrinsics:
@@ -99,6 +121,20 @@ def measure(estimator: MarkerPoseEstimator, image: CameraImage,
     return measurement_from_result(result, stamp), result
 
 
+def false_measurement(msg: CameraPoseMeasurement, rng: np.random.Generator,
+                      jump: tuple[float, float] = (0.05, 0.50)) -> CameraPoseMeasurement:
+    """``msg`` (status ok) with t_c^o moved by |jump| in [jump[0], jump[1]] [m], random
+    direction (uniform on the sphere); the rotation and the rest are kept."""
+    assert msg.pose_obj_in_cam is not None
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    length = rng.uniform(*jump)
+    pose = msg.pose_obj_in_cam
+    position = (np.asarray(pose.position, dtype=float) + length * direction).tolist()
+    return msg.model_copy(update={"pose_obj_in_cam": Pose(position=position,
+                                                          quat_wxyz=pose.quat_wxyz)})
+
+
 class VisionNode:
     """Subscribes to images, estimates on a worker thread, publishes measurements.
 
@@ -107,12 +143,17 @@ class VisionNode:
     """
 
     def __init__(self, bus: Bus, estimator: MarkerPoseEstimator | None = None,
-                 config: NodeConfig | None = None) -> None:
+                 config: NodeConfig | None = None, recorder: Recorder | None = None,
+                 faults: list[Fault] | None = None) -> None:
         self.bus = bus
         self.estimator = estimator or MarkerPoseEstimator()
         self.config = config or NodeConfig()
+        self.rec = recorder or Recorder("vision", None, "")
+        self.faults = list(faults or [])
+        self._false_acc = 0.0  # fraction accumulator of the false-detection fault
+        self._rng = np.random.default_rng(self.config.fault_seed)
         self.counters = {"images": 0, "detections": 0, "no_detection": 0, "dropped": 0,
-                         "bad_images": 0}
+                         "bad_images": 0, "false_detections_injected": 0}
         self._times_us: deque[int] = deque(maxlen=self.config.timing_window)
         self._pub_pose = bus.publisher(topics.CAMERA_POSE)
         self._pub_status = bus.publisher(topics.STATUS.resolve(service="vision"))
@@ -151,6 +192,9 @@ class VisionNode:
 
     def _process(self, image: CameraImage, received: float) -> None:
         msg, result = measure(self.estimator, image, self.config.min_image_side)
+        injected = result.ok and self._inject_false(msg.image_stamp)
+        if injected:
+            msg = false_measurement(msg, self._rng, self.config.false_jump)
         with self._cond:  # counted before the answer leaves, so a peer never sees it early
             self.counters["images"] += 1
             if result.ok:
@@ -159,9 +203,57 @@ class VisionNode:
                 self.counters["no_detection"] += 1
                 if result.reason == "bad_image":
                     self.counters["bad_images"] += 1
+            self.counters["false_detections_injected"] += int(injected)
         self._last_stamp = msg.image_stamp
         self._pub_pose.put(msg, stamp=msg.image_stamp)
         self._times_us.append(int(round((time.perf_counter() - received) * 1e6)))
+        if self.rec.enabled:
+            try:
+                self._record(image, msg, result, injected)
+            except Exception:  # logging must never cost a measurement
+                log.debug("vision: recording failed", exc_info=True)
+
+    def _inject_false(self, t: float) -> bool:
+        """Whether the false-detection fault replaces the detection at sim time t [s]."""
+        fault = active(self.faults, "false", t)
+        if fault is None:
+            return False
+        self._false_acc += fault.fraction if fault.fraction is not None else 0.5
+        if self._false_acc < 1.0 - 1e-9:
+            return False
+        self._false_acc -= 1.0
+        return True
+
+    # ------------------------------------------------------------ recording
+    def _record(self, image: CameraImage, msg: CameraPoseMeasurement, result: PoseResult,
+                injected: bool) -> None:
+        """Image with the detected corners, measured pose and status, at the exposure time."""
+        rec, h = self.rec, image.header
+        rec.time(msg.image_stamp)
+        rec.scalars("plots/vision/detected", float(result.ok))
+        rec.scalars("plots/vision/n_markers", float(len(result.corners_px)))
+        rec.scalars("plots/vision/false_injected", float(injected))
+        if msg.reprojection_rms_px is not None:
+            rec.scalars("plots/vision/reprojection_rms_px", msg.reprojection_rms_px)
+        if msg.status == "ok" and msg.pose_obj_in_cam is not None:
+            rec.transform("world/camera/object_measured", matrix_from_pose(msg.pose_obj_in_cam))
+        if (self.counters["images"] - 1) % max(1, self.config.record_every):
+            return
+        width = min(self.config.record_width, h.width)
+        scale = width / h.width
+        pixels = image.pixels if h.encoding == "bgr8" else to_gray(image.pixels, h.encoding)
+        rec.image_bgr("vision/image", pixels, max_width=width)
+        if result.corners_px:
+            ids = sorted(result.corners_px)
+            points = np.concatenate([result.corners_px[i] for i in ids]) * scale
+            rec.log("vision/image/corners", rr.Points2D(
+                points, radii=1.5, labels=[f"{i}" for i in ids for _ in range(4)],
+                colors=[(0, 255, 0) if result.ok else (255, 160, 0)] * len(points)))
+        else:
+            rec.log("vision/image/corners", rr.Clear(recursive=False))
+        label = "false (injected)" if injected else (msg.status if result.ok
+                                                      else f"{msg.status}: {result.reason}")
+        rec.log("vision/status", rr.TextLog(label))
 
     # ------------------------------------------------------------ status
     def status_counters(self) -> dict[str, int]:
@@ -171,6 +263,9 @@ class VisionNode:
         image_counters = self.bus.counters().get(self._image_key)
         out["decode_errors"] = image_counters.decode_errors if image_counters else 0
         out["received"] = image_counters.received if image_counters else 0
+        if image_counters is not None:
+            out.update({f"decode_errors_{reason}": n
+                        for reason, n in image_counters.decode_errors_by_reason.items()})
         times = np.asarray(self._times_us, dtype=float)
         if times.size:
             out["processing_us_last"] = int(times[-1])
