@@ -7,14 +7,21 @@ updates perturbs one plan's pose by up to 3 cm / 5 deg (uniform direction, unifo
 magnitude), picks t_act uniformly in [0, 0.85 T1] of the approach, and runs the
 approach update (4.68), (4.69) from the offline plan (a fresh reset per update, the
 QPs set up once and warm-started); every 5th update also runs segments 2, 3 once.
-Reported: wall times in ms (median, p95, max), IK convergence rate, QP success rate,
-verification pass rate.
+Reported: wall times in ms (median, p95, max), the same update's CPU time of the
+computing thread (``update_cpu_ms``: less sensitive to other load on the machine), the
+load average, IK convergence rate, QP success rate and which path solved the QP
+(``qp_methods``: "kkt" = the condensed equality optimum met every inequality, "osqp" =
+an inequality was active), verification pass rate. Every IK failure is re-tried
+offline from 64 random seeds (``ik_failures``): a target that none of them reaches is
+counted as unreachable, and ``ik_converged_rate_reachable`` is the rate over the
+others (``ik_converged_rate`` stays the rate over all updates).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 import warnings
 
@@ -22,6 +29,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from models.grasp_object import random_object_pose
+from models.params import LIMITS
+from services.planner.errors import IKError
+from services.planner.ik import solve_hand_ik
 from services.planner.messages import outcome_to_plan
 from services.planner.online import OnlineUpdater
 from services.planner.planner import OfflinePlanner
@@ -49,7 +59,10 @@ def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
         s += 1
     up = OnlineUpdater(robot=planner.robot)
     rng = np.random.default_rng(seed)
-    qp, upd, ver, ik, gr = [], [], [], [], []
+    load_before = os.getloadavg()
+    qp, upd, ver, ik, gr, cpu = [], [], [], [], [], []
+    methods: dict[str, int] = {}
+    ik_failures: list[dict[str, object]] = []
     ik_ok = ik_n = qp_ok = qp_n = ver_ok = gr_ok = gr_n = 0
     failures: dict[str, int] = {}
     for i in range(n):
@@ -61,8 +74,13 @@ def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
             r / np.linalg.norm(r) * np.deg2rad(rng.uniform(0, 5.0))).as_matrix() @ H[:3, :3]
         Hn[:3, 3] = H[:3, 3] + d / np.linalg.norm(d) * rng.uniform(0, 0.03)
         T1 = up.segments["approach"].duration
-        out = up.update_approach(Hn, rng.uniform(0.0, 0.85 * T1))
+        t_act = rng.uniform(0.0, 0.85 * T1)
+        out = up.update_approach(Hn, t_act)
         ik_n += 1
+        if out.failure == "ik":
+            ik_failures.append(_diagnose_ik(up, H, Hn, t_act, out.reason))
+        if out.qp_method:
+            methods[out.qp_method] = methods.get(out.qp_method, 0) + 1
         if out.failure != "ik":
             ik_ok += 1
             ik.append(out.timings_ms["ik"])
@@ -72,6 +90,7 @@ def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
         if out.failure not in ("ik", "qp", "horizon"):
             qp_ok += 1
             upd.append(out.timings_ms["update"])
+            cpu.append(out.timings_ms["update_cpu"])
             ver.append(out.timings_ms.get("verify", float("nan")))
         if out.ok:
             ver_ok += 1
@@ -88,17 +107,43 @@ def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
             else:
                 failures["grasp_retreat_" + o2.failure] = (
                     failures.get("grasp_retreat_" + o2.failure, 0) + 1)
+    unreachable = sum(1 for f in ik_failures if not f["reachable"])
     return {
         "n": n, "seed": seed, "plans": len(plans),
-        "qp_ms": _stats(qp), "update_ms": _stats(upd), "ik_ms": _stats(ik),
+        "load_average_1_5_15": {"before": list(load_before), "after": list(os.getloadavg())},
+        "qp_ms": _stats(qp), "update_ms": _stats(upd), "update_cpu_ms": _stats(cpu),
+        "ik_ms": _stats(ik), "qp_methods": methods,
         "verify_ms": _stats(ver), "grasp_retreat_update_ms": _stats(gr),
         "ik_converged_rate": ik_ok / max(ik_n, 1),
+        "ik_converged_rate_reachable": ik_ok / max(ik_n - unreachable, 1),
+        "ik_unreachable": unreachable, "ik_failures": ik_failures,
         "qp_solved_rate": qp_ok / max(qp_n, 1),
         "verified_rate": ver_ok / max(n, 1),
         "grasp_retreat_ok_rate": gr_ok / max(gr_n, 1),
         "failures": failures,
         "perturbation": {"max_translation_m": 0.03, "max_rotation_deg": 5.0},
     }
+
+
+def _diagnose_ik(up: OnlineUpdater, H: np.ndarray, Hn: np.ndarray, t_act: float,
+                 reason: str, n_seeds: int = 64) -> dict[str, object]:
+    """Why the update's IK failed: is the moved hand pose reachable from any seed?"""
+    a = up.segments["approach"]
+    q_end = a.sample(np.array([a.t_end]))[0][:, 0]
+    target = Hn @ np.linalg.inv(H) @ up.robot.fk(q_end, "hand")
+    q_max = np.asarray(LIMITS.q_max)
+    rng = np.random.default_rng(0)
+    reachable = False
+    for _ in range(n_seeds):
+        seed = rng.uniform(-0.98 * q_max, 0.98 * q_max)
+        try:
+            solve_hand_ik(up.robot, target, seed, seed, max_iter=300, extra_seeds=0)
+        except IKError:
+            continue
+        reachable = True
+        break
+    return {"t_act": float(t_act), "reason": reason, "reachable": reachable,
+            "seed_limit_ratio": float(np.max(np.abs(q_end) / q_max))}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from models.grasp_object import random_object_pose
 from services.controller.reference import Reference
 from services.planner.messages import outcome_to_plan
-from services.planner.online import OnlineConfig, OnlineUpdater
+from services.planner.online import OnlineConfig, OnlineUpdater, SegmentQP
 from services.planner.planner import OfflinePlanner
 
 T_START = 2.0  # [s] sim time at which the test plans start
@@ -99,7 +99,7 @@ def test_small_perturbations_meet_the_constraints(updater: OnlineUpdater, plan0,
 
 
 def test_ik_converges_from_the_old_end_state(updater: OnlineUpdater, plan0) -> None:
-    """>= 99.5 % (here: all) of 200 perturbations up to 3 cm / 5 deg."""
+    """All of 200 perturbations up to 3 cm / 5 deg (target >= 99.5 %)."""
     H, _ = plan0
     a = updater.segments["approach"]
     q_end = a.sample(np.array([a.t_end]))[0][:, 0]
@@ -114,7 +114,7 @@ def test_ik_converges_from_the_old_end_state(updater: OnlineUpdater, plan0) -> N
             continue
         err = updater.robot.fk(q, "hand")[:3, 3] - (dH @ H_hand)[:3, 3]
         assert np.linalg.norm(err) < 1e-6
-    assert fails <= 1
+    assert fails == 0
 
 
 def test_update_is_accepted_by_the_controller_reference(updater: OnlineUpdater, plan0) -> None:
@@ -196,3 +196,69 @@ def test_agrees_with_an_offline_resolve(offline: OfflinePlanner, plan0) -> None:
     e_on = up.robot.fk(q_on[-1], "hand")[:3, 3]
     e_re = up.robot.fk(q_re[-1], "hand")[:3, 3]
     assert np.linalg.norm(e_on - e_re) < 1e-3
+
+
+def test_condensed_kkt_equals_osqp(plan0) -> None:
+    """The condensed equality optimum (``EqualityKKT``) is the QP optimum when no
+    inequality is active: the same problems solved by OSQP alone (eps 1e-5, polished)
+    agree to 1e-4 (OSQP's tolerance; the KKT path is exact to rounding)."""
+    H, plan = plan0
+    fast = OnlineUpdater()
+    slow = OnlineUpdater()
+    slow.qp["approach"] = SegmentQP(21, image=True, fast=False,
+                                    image_margin=slow.config.image_margin)
+    for up in (fast, slow):
+        up.reset(plan, H)
+    n_kkt = 0
+    for dp, rv in perturbations(5, seed=3, dp_max=0.02, rot_max_deg=3.0):
+        H_new = perturb(H, dp, rv)
+        a = fast.update_approach(H_new, T_START + 0.8, verify=False)
+        b = slow.update_approach(H_new, T_START + 0.8, verify=False)
+        assert a.ok and b.ok, (a.reason, b.reason)
+        assert b.qp_method == "osqp"
+        n_kkt += a.qp_method == "kkt"
+        sa, sb = a.segments["approach"], b.segments["approach"]
+        assert sa.duration == pytest.approx(sb.duration, abs=1e-4 * 20)
+        t = np.linspace(sa.t_start, sa.t_end, 50)
+        for xa, xb in zip(sa.sample(t), sb.sample(t), strict=True):
+            assert np.abs(xa - xb).max() < 1e-3
+    assert n_kkt >= 4
+
+
+def test_active_inequality_falls_back_to_osqp(plan0) -> None:
+    """A bound the equality optimum violates (here: the joint bounds (4.68d) shrunk
+    onto the nominal) is handed to OSQP, and its answer meets the bound."""
+    H, plan = plan0
+    up = OnlineUpdater()
+    up.reset(plan, H)
+    a = up.segments["approach"]
+    q, qd, u, dt = up._nodes(a, T_START + 0.5, 20)
+    qp = SegmentQP(21, image=False)
+    dx_end = np.concatenate([np.full(7, 0.02), np.zeros(7)])
+    free = qp.solve(up.model, up.data, q, qd, u, dt, np.zeros(14), dx_end)
+    assert free.ok and free.method == "kkt"
+    # the joint whose free optimum goes furthest beyond its nominal |q| at the interior
+    # nodes (the end nodes are fixed by (4.68c)): cap it halfway
+    qi, dqi = q[:, 1:-1], free.dq[:, 1:-1]
+    grow = np.max(np.abs(qi + dqi), axis=1) - np.max(np.abs(qi), axis=1)
+    j = int(np.argmax(grow))
+    assert grow[j] > 1e-3
+    cap = float(np.max(np.abs(qi[j]))) + 0.5 * grow[j]
+    qp.q_max = qp.q_max.copy()
+    qp.q_max[j] = cap
+    res = qp.solve(up.model, up.data, q, qd, u, dt, np.zeros(14), dx_end)
+    assert res.ok and res.method == "osqp"
+    assert np.all(np.abs(qi[j] + res.dq[j, 1:-1]) <= cap + 1e-4)
+    assert np.abs(res.dq[:, -1] - dx_end[:7]).max() < 1e-12
+
+
+def test_cached_interpolation_equals_the_general_fit() -> None:
+    """``segment_spline`` (cached collocation inverse) == ``fit_through_nodes``."""
+    from services.planner.interpolate import _fit, segment_spline
+
+    rng = np.random.default_rng(0)
+    for n in (11, 21, 51):
+        q, qd, u = rng.normal(size=(3, 7, n))
+        a, b = segment_spline(q, qd, u, 2.3), _fit(q, qd, u, 2.3)
+        assert np.array_equal(a.knots, b.knots)
+        assert np.abs(a.control_points - b.control_points).max() < 1e-12

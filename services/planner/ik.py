@@ -41,12 +41,19 @@ def _dls(
         step = J_pinv @ err
         null = (np.eye(7) - J_pinv @ J) @ (q_ref - q) * null_gain
         accepted = False
-        for scale in (1.0, 0.5, 0.25, 0.1):
-            q_new = np.clip(q + scale * step + null * scale, -q_max, q_max)
-            err_new = pose_error(robot, q_new, target, frame)
-            n_new = float(np.linalg.norm(err_new))
-            if n_new < norm:
-                q, err, norm, accepted = q_new, err_new, n_new, True
+        # the null-space pull (towards q_ref) first; near the solution the damped
+        # projector I - J+ J leaks O(damping) of it into the task error, which could
+        # reject every scaled step and stall at |e| ~ 1e-6: then the task step alone
+        for with_null in (True, False):
+            for scale in (1.0, 0.5, 0.25, 0.1):
+                dq = scale * (step + null) if with_null else scale * step
+                q_new = np.clip(q + dq, -q_max, q_max)
+                err_new = pose_error(robot, q_new, target, frame)
+                n_new = float(np.linalg.norm(err_new))
+                if n_new < norm:
+                    q, err, norm, accepted = q_new, err_new, n_new, True
+                    break
+            if accepted:
                 break
         damping = max(damping * 0.3, 1e-8) if accepted else damping * 10.0
         if damping > 1e3:

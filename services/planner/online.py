@@ -21,9 +21,18 @@ about the nominal: tau* + dtau/dq dq + D(q*) du in [-(tau_max - C_bar), tau_max 
 the object origin's pixel (4.34)-(4.36) linearised, p* + J_p dq in the image, and
 linearised hand-pose tracking J_h dq = twist (the swing (4.24)-(4.26)).
 
-Solved with OSQP: the sparse P and A are built once per segment shape; every cycle
-only their values and the bounds are updated in place (``update(Px, Ax, q, l, u)``)
-and the solver is warm-started from the previous solution.
+Solved in two steps (the approach and retreat QPs; the swing's tracking cost couples
+the joints and goes to OSQP directly):
+
+1. ``EqualityKKT``: the exact optimum of (4.68a) under the equalities (4.68b,c) alone,
+   condensed per joint (the double integrator makes every joint's states affine in
+   its own du and the common d(dt)), with d(dt) clipped to (4.68e) in closed form.
+   If it meets every inequality row (state bounds (4.68d), linearised torque (4.68f),
+   linearised image (4.36)) it is the optimum of the full QP; measured on 235 bench
+   QPs that holds for 98 % and agrees with OSQP's answer to OSQP's tolerance.
+2. Otherwise OSQP, warm-started from step 1: the sparse P and A are built once per
+   segment shape; every cycle only their values and the bounds are updated in place
+   (``update(Px, Ax, q, l, u)``).
 """
 
 from __future__ import annotations
@@ -50,6 +59,9 @@ __all__ = [
 ]
 
 N_ARM = 7
+_ZERO7 = np.zeros(N_ARM)
+_IL = np.tril_indices(N_ARM, -1)  # strictly lower triangle of a 7 x 7 matrix
+FEAS_TOL = 1e-9  # [rad, rad/s, rad/s^2, s, N m, px] slack of the KKT feasibility check
 
 
 @dataclass(frozen=True)
@@ -75,6 +87,7 @@ class QPResult:
     ddt: float
     solve_ms: float
     iterations: int = 0
+    method: str = "osqp"  # "kkt": the equality-constrained optimum met every inequality
 
 
 def linearise_torque(model: pin.Model, data: pin.Data, q: np.ndarray, u: np.ndarray
@@ -84,11 +97,11 @@ def linearise_torque(model: pin.Model, data: pin.Data, q: np.ndarray, u: np.ndar
     Pinocchio's RNEA derivatives at qd = 0 (no velocity terms: the Coriolis part is
     replaced by its bound C_bar, (4.33)).
     """
-    zero = np.zeros(N_ARM)
-    dtau_dq, _, M = pin.computeRNEADerivatives(model, data, q, zero, u)
-    tau = pin.rnea(model, data, q, zero, u)
-    M = np.triu(M) + np.triu(M, 1).T
-    return np.array(tau), np.array(dtau_dq), M
+    dtau_dq, _, M = pin.computeRNEADerivatives(model, data, q, _ZERO7, u)
+    tau = np.array(data.tau)  # the RNEA value computed on the way (== pin.rnea)
+    M = np.array(M)
+    M[_IL] = M.T[_IL]  # pinocchio fills the upper triangle only
+    return tau, np.array(dtau_dq), M
 
 
 def pixel_jacobian(H_c: np.ndarray, J_c: np.ndarray, d_o: np.ndarray
@@ -108,6 +121,90 @@ def pixel_jacobian(H_c: np.ndarray, J_c: np.ndarray, d_o: np.ndarray
     dpix = np.array([[CAMERA.fx / z, 0.0, -CAMERA.fx * x / z**2],
                      [0.0, CAMERA.fy / z, -CAMERA.fy * y / z**2]])
     return pix, dpix @ dp_dq, float(z)
+
+
+def _trapezoid_operator(n: int) -> np.ndarray:
+    """T0 (n x n) with (T0 x)_0 = 0, (T0 x)_{k+1} = (T0 x)_k + (x_k + x_{k+1}) / 2.
+
+    The trapezoidal collocation (4.2) of the double integrator, summed from node 0:
+    x_k = x_0 + dt (T0 xdot)_k.
+    """
+    T0 = np.zeros((n, n))
+    for k in range(1, n):
+        T0[k] = T0[k - 1]
+        T0[k, k - 1] += 0.5
+        T0[k, k] += 0.5
+    return T0
+
+
+class EqualityKKT:
+    """Exact optimum of (4.68) with its inequalities dropped, condensed per joint.
+
+    With the double integrator (4.1) the linearised collocation (4.66) is solved
+    forward from the fixed start deviation dx_0 (4.68c) by the trapezoid operator
+    T = dt* T0 (``_trapezoid_operator``):
+
+        dqd = dqd_0 + T du + d(dt) T0 u*,    dq = dq_0 + T dqd + d(dt) T0 qd*.
+
+    So every joint's (dq, dqd) is affine in its own du and in the common d(dt), and
+    (4.68a) (diagonal Q) is a sum over joints of one quadratic with the same Hessian
+    H = w_q B_q'B_q + w_qd B_v'B_v + w_u I. The end conditions dx_N = x_T - x*_N (4.68c)
+    are two rows E per joint; du_0 = 0 (and du_N = 0) remove columns. One (m+2)
+    KKT matrix serves all seven joints; for fixed d(dt) the optimum is affine in d(dt),
+    so the reduced cost is a 1-D convex quadratic in d(dt), minimised in closed form
+    and clipped to [0, d(dt)_max] (4.68e) (exact: a convex 1-D function's minimiser on
+    an interval is the clipped unconstrained one).
+
+    If the result also meets every inequality row of (4.68d,f) and the linearised
+    (4.36), it is the optimum of the full QP (KKT conditions hold with zero
+    inequality multipliers); ``SegmentQP`` checks that and otherwise hands it to
+    OSQP as the warm start.
+    """
+
+    def __init__(self, n: int, fix_u_end: bool) -> None:
+        self.n = n
+        self.T0 = _trapezoid_operator(n)
+        self.free = np.arange(1, n - 1 if fix_u_end else n)  # du_0 (and du_N) = 0
+        self.T0f = self.T0[:, self.free]
+        self.TT0f = self.T0 @ self.T0f
+        self.Gq = self.TT0f.T @ self.TT0f  # B_q'B_q / dt^4
+        self.Gv = self.T0f.T @ self.T0f  # B_v'B_v / dt^2
+        self.k_steps = self.T0 @ np.ones(n)  # (T0 1)_k = k
+
+    def solve(self, w: QPWeights, qd: np.ndarray, u: np.ndarray, dt: float,
+              dx_start: np.ndarray, dx_end: np.ndarray, ddt_max: float
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """(dq, dqd, du) (7, n) and d(dt) [s] of the equality-constrained (4.68)."""
+        n, m = self.n, len(self.free)
+        T0 = self.T0
+        Bv, Bq = dt * self.T0f, dt * dt * self.TT0f  # d(dqd)/d(du_F), d(dq)/d(du_F)
+        q0, v0 = dx_start[:7], dx_start[7:]
+        # the parts not set by du: constant (a, b) and per unit d(dt) (g, c); (7, n)
+        b = np.repeat(v0[:, None], n, axis=1)
+        a = q0[:, None] + dt * v0[:, None] * self.k_steps[None, :]
+        c = u @ T0.T
+        g = dt * (c @ T0.T) + qd @ T0.T
+        H = (w.q * dt**4) * self.Gq + (w.qd * dt**2) * self.Gv + w.u * np.eye(m)
+        E = np.vstack([Bq[-1], Bv[-1]])
+        K = np.zeros((m + 2, m + 2))
+        K[:m, :m], K[:m, m:], K[m:, :m] = H, E.T, E
+        rhs = np.zeros((m + 2, 14))
+        rhs[:m, :7] = -(w.q * Bq.T @ a.T + w.qd * Bv.T @ b.T)
+        rhs[:m, 7:] = -(w.q * Bq.T @ g.T + w.qd * Bv.T @ c.T)
+        rhs[m, :7], rhs[m + 1, :7] = dx_end[:7] - a[:, -1], dx_end[7:] - b[:, -1]
+        rhs[m, 7:], rhs[m + 1, 7:] = -g[:, -1], -c[:, -1]
+        S = np.linalg.solve(K, rhs)
+        du0, du1 = np.zeros((7, n)), np.zeros((7, n))
+        du0[:, self.free], du1[:, self.free] = S[:m, :7].T, S[:m, 7:].T
+        dqd0 = b + dt * (du0 @ T0.T)
+        dqd1 = c + dt * (du1 @ T0.T)
+        dq0 = q0[:, None] + dt * (dqd0 @ T0.T)
+        dq1 = dt * (dqd1 @ T0.T) + qd @ T0.T
+        num = w.q * np.vdot(dq0, dq1) + w.qd * np.vdot(dqd0, dqd1) + w.u * np.vdot(du0, du1)
+        den = (w.q * np.vdot(dq1, dq1) + w.qd * np.vdot(dqd1, dqd1) + w.u * np.vdot(du1, du1)
+               + w.dt)
+        t = min(max(-num / den, 0.0), ddt_max)
+        return dq0 + t * dq1, dqd0 + t * dqd1, du0 + t * du1, float(t)
 
 
 class _Pattern:
@@ -169,8 +266,11 @@ class SegmentQP:
     def __init__(self, n_nodes: int, image: bool = False, track: bool = False,
                  weights: QPWeights | None = None,
                  margins: tuple[float, float, float] = (0.005, 0.02, 0.02),
-                 image_margin: float = 20.0, eps: float = 1e-5) -> None:
+                 image_margin: float = 20.0, eps: float = 1e-5, fast: bool = True,
+                 max_iter: int = 5000) -> None:
         n = self.n = n_nodes
+        self.fast = fast and not track  # the condensed KKT needs the diagonal (4.68a)
+        self._kkt: dict[bool, EqualityKKT] = {}
         self.image, self.track = image, track
         self.weights = w = weights or QPWeights()
         self.q_max = np.asarray(LIMITS.q_max) * (1.0 - margins[0])
@@ -212,6 +312,8 @@ class SegmentQP:
         for k in range(n):  # (4.68f)
             self._tq.append(pat.block(r + 7 * k, 14 * k, 7, 7))
             self._tu.append(pat.block(r + 7 * k, self.nx + 7 * k, 7, 7))
+        self._tq_idx = np.concatenate([np.arange(b.start, b.stop) for b in self._tq])
+        self._tu_idx = np.concatenate([np.arange(b.start, b.stop) for b in self._tu])
         rows.torque = slice(r, r + 7 * n)
         r += 7 * n
         self._img = []
@@ -257,9 +359,14 @@ class SegmentQP:
         self._u[rows.bounds] = np.inf
         self._l[rows.torque] = -1e3
         self._u[rows.torque] = 1e3
+        self._A = A.copy()  # the pattern; values set per cycle for the feasibility check
+        # OSQP is the fallback when an inequality is active (a few % of the updates);
+        # iterations capped (deterministic, unlike a wall-time limit) so that a hard
+        # case fails (the previous plan is kept) instead of stalling the loop: measured
+        # on 274 bench QPs, solved ones need <= 4150 iterations, one ran to 20000 (0.8 s)
         self._solver = osqp.OSQP()
         self._solver.setup(P, self._q, A, self._l, self._u, verbose=False,
-                           eps_abs=eps, eps_rel=eps, max_iter=20000, polishing=True,
+                           eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=True,
                            warm_starting=True, adaptive_rho=True)
         self._x_prev: np.ndarray | None = None
         self._y_prev: np.ndarray | None = None
@@ -309,27 +416,31 @@ class SegmentQP:
         lo[b + self.nx:b + self.nx + self.nu] = ul.T.ravel()
         hi[b + self.nx:b + self.nx + self.nu] = uh.T.ravel()
         lo[b + self.it], hi[b + self.it] = 0.0, ddt_max
-        # (4.68f) linearised torque
-        tr = rows.torque.start
+        # (4.68f) linearised torque: one RNEA-derivative pass per node, written in bulk
+        tau = np.empty((n, 7))
+        dtau = np.empty((n, 7, 7))
+        Mk = np.empty((n, 7, 7))
         for k in range(n):
-            tau, dtau_dq, M = linearise_torque(model, data, q[:, k], u[:, k])
-            v[self._tq[k]] = dtau_dq.ravel()
-            v[self._tu[k]] = M.ravel()
-            lo[tr + 7 * k:tr + 7 * k + 7] = -self.tau_lim - tau
-            hi[tr + 7 * k:tr + 7 * k + 7] = self.tau_lim - tau
+            dtau_dq, _, M = pin.computeRNEADerivatives(model, data, q[:, k], _ZERO7, u[:, k])
+            tau[k], dtau[k], Mk[k] = data.tau, dtau_dq, M
+        Mk[:, _IL[0], _IL[1]] = Mk[:, _IL[1], _IL[0]]  # pinocchio fills the upper triangle
+        v[self._tq_idx] = dtau.ravel()
+        v[self._tu_idx] = Mk.ravel()
+        tr = rows.torque
+        lo[tr] = (-self.tau_lim - tau).ravel()
+        hi[tr] = (self.tau_lim - tau).ravel()
         need_frames = self.image or self.track
+        if self.image and object_position is None:
+            raise ValueError("image rows need object_position")
         if need_frames:
+            lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+            fc, fh = self._frame("camera", model), self._frame("hand", model)
             for k in range(n):
                 pin.computeJointJacobians(model, data, q[:, k])
-                pin.updateFramePlacements(model, data)
                 if self.image:
-                    if object_position is None:
-                        raise ValueError("image rows need object_position")
-                    fid = self._frame("camera", model)
-                    H_c = data.oMf[fid].homogeneous
-                    J_c = pin.getFrameJacobian(model, data, fid,
-                                               pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-                    pix, J_p, _ = pixel_jacobian(H_c, J_c, object_position)
+                    pin.updateFramePlacement(model, data, fc)
+                    J_c = pin.getFrameJacobian(model, data, fc, lwa)
+                    pix, J_p, _ = pixel_jacobian(data.oMf[fc].homogeneous, J_c, object_position)
                     v[self._img[k]] = J_p.ravel()
                     ir = rows.image.start + 2 * k
                     # nominal already outside (should not be): only ask to not get worse
@@ -338,9 +449,8 @@ class SegmentQP:
                 if self.track:
                     if twists is None:
                         raise ValueError("track rows need twists")
-                    fid = self._frame("hand", model)
-                    J_h = pin.getFrameJacobian(model, data, fid,
-                                               pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+                    pin.updateFramePlacement(model, data, fh)
+                    J_h = pin.getFrameJacobian(model, data, fh, lwa)
                     v[self._trk[k]] = J_h.ravel()
                     tk = rows.track.start + 6 * k
                     tol = np.full(6, np.inf) if track_tol is None else track_tol
@@ -354,12 +464,34 @@ class SegmentQP:
                     pd = self._diag[14 * k:14 * k + 7] + np.diag(JWJ)
                     self._pvals[self._p_diag.start + 14 * k:self._p_diag.start + 14 * k + 7] = pd
                     self._q[14 * k:14 * k + 7] = -J_h.T @ W @ twists[:, k]
+        z_warm = None
+        if self.fast:
+            kkt = self._kkt.get(fix_u_end)
+            if kkt is None:
+                kkt = self._kkt[fix_u_end] = EqualityKKT(n, fix_u_end)
+            dq, dqd, du, ddt = kkt.solve(self.weights, qd, u, dt, dx_start, dx_end, ddt_max)
+            z = np.concatenate([np.vstack([dq, dqd]).T.ravel(), du.T.ravel(), [ddt]])
+            self._A.data = v[self._perm]
+            Az = self._A @ z
+            if (np.all(np.isfinite(Az)) and np.all(Az >= lo - FEAS_TOL)
+                    and np.all(Az <= hi + FEAS_TOL)):
+                dq[:, 0], dqd[:, 0] = dx_start[:7], dx_start[7:]
+                dq[:, -1], dqd[:, -1] = dx_end[:7], dx_end[7:]
+                du[:, 0] = 0.0
+                if fix_u_end:
+                    du[:, -1] = 0.0
+                return QPResult(True, "solved", dq, dqd, du, ddt,
+                                (time.perf_counter() - t0) * 1e3, 0, "kkt")
+            z_warm = z
         s = self._solver
         if self.track:
             s.update(Px=self._pvals[self._pperm], q=self._q, Ax=v[self._perm], l=lo, u=hi)
         else:
             s.update(Ax=v[self._perm], l=lo, u=hi)
-        if self._x_prev is not None:
+        if z_warm is not None:  # the equality optimum: only the active bounds are missing
+            s.warm_start(x=z_warm, y=self._y_prev if self._y_prev is not None
+                         else np.zeros(self.m))
+        elif self._x_prev is not None:
             s.warm_start(x=self._x_prev, y=self._y_prev)
         res = s.solve()
         status = str(res.info.status)
@@ -461,6 +593,7 @@ class UpdateOutcome:
     margins: dict[str, float] = field(default_factory=dict)
     pose: np.ndarray | None = None
     deviation: float = float("nan")  # max |dxi| of the (last) QP [rad, rad/s, rad/s^2, s]
+    qp_method: str = ""  # "kkt" (condensed equality optimum) or "osqp" (an inequality active)
 
 
 def _dev(res: QPResult) -> float:
@@ -579,7 +712,7 @@ class OnlineUpdater:
     def update_approach(self, transform_object_to_base: np.ndarray, t_act: float,
                         verify: bool = True) -> UpdateOutcome:
         """Segment 1 over [t_act + dt', T1] for the new pose (4.68), (4.69)."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         cfg = self.config
         H_new = np.asarray(transform_object_to_base, dtype=float)
         out = UpdateOutcome(False, "approach", pose=H_new.copy())
@@ -615,10 +748,11 @@ class OnlineUpdater:
         segs = self._shifted(self.segments, "approach", N * res.ddt)
         segs["approach"] = SegState("approach", vf, duration, spline)
         out.segments, out.changed, out.ddt = segs, ("approach",), res.ddt
-        out.deviation = _dev(res)
+        out.deviation, out.qp_method = _dev(res), res.method
         t4 = time.perf_counter()
         out.timings_ms["interp"] = (t4 - t3) * 1e3
         out.timings_ms["update"] = (t4 - t0) * 1e3
+        out.timings_ms["update_cpu"] = (time.thread_time() - c0) * 1e3  # this thread's CPU
         out.ok = True
         if verify:
             self._verify(out, H_new[:3, 3])
@@ -626,7 +760,7 @@ class OnlineUpdater:
 
     def update_grasp_retreat(self, t_act: float, verify: bool = True) -> UpdateOutcome:
         """Segments 2 and 3 once, for the pose of the current segment 1 (Sec. 4.5)."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         cfg = self.config
         out = UpdateOutcome(False, "grasp_retreat", pose=self.pose_approach.copy())
         g, r, a = self.segments["grasp"], self.segments["retreat"], self.segments["approach"]
@@ -675,9 +809,11 @@ class OnlineUpdater:
         segs["grasp"], segs["retreat"] = g_new, r_new
         out.segments, out.changed, out.ddt = segs, ("grasp", "retreat"), res3.ddt
         out.deviation = max(_dev(res), _dev(res3))
+        out.qp_method = f"{res.method}+{res3.method}"
         t4 = time.perf_counter()
         out.timings_ms["interp"] = (t4 - t3) * 1e3
         out.timings_ms["update"] = (t4 - t0) * 1e3
+        out.timings_ms["update_cpu"] = (time.thread_time() - c0) * 1e3
         out.ok = True
         if verify:
             self._verify(out, None)
@@ -722,24 +858,25 @@ def verify_segments(robot: Robot, segments: dict[str, SegState], names: tuple[st
             return m
         m["joint"] = min(m["joint"], float(np.min(q_max[:, None] - np.abs(q))))
         m["velocity"] = min(m["velocity"], float(np.min(qd_max[:, None] - np.abs(qd))))
-        worst = np.inf
+        tau = np.empty((n, 7))
         for i in range(n):
-            tau = pin.rnea(model, data, q[:, i], qd[:, i], qdd[:, i])
-            worst = min(worst, float(np.min(tau_max - np.abs(tau))))
-        m["torque"] = min(m["torque"], worst)
+            tau[i] = pin.rnea(model, data, q[:, i], qd[:, i], qdd[:, i])
+        m["torque"] = min(m["torque"], float(np.min(tau_max[None, :] - np.abs(tau))))
         if name == "approach" and object_position is not None:
-            fid = robot.model.getFrameId("camera")
-            img = np.inf
-            for i in range(0, n):
-                pin.framesForwardKinematics(model, data, q[:, i])
-                H = data.oMf[fid]
-                p_c = H.rotation.T @ (object_position - H.translation)
-                if p_c[2] <= 0:
-                    img = -np.inf
-                    break
-                uv = np.array([CAMERA.fx * p_c[0] / p_c[2] + CAMERA.cx,
-                               CAMERA.fy * p_c[1] / p_c[2] + CAMERA.cy])
-                img = min(img, float(np.min(uv - np.asarray(LIMITS.image_min))),
-                          float(np.min(np.asarray(LIMITS.image_max) - uv)))
+            fid = SegmentQP._frame("camera", model)
+            R = np.empty((n, 3, 3))
+            d = np.empty((n, 3))
+            for i in range(n):
+                pin.forwardKinematics(model, data, q[:, i])
+                H = pin.updateFramePlacement(model, data, fid)
+                R[i], d[i] = H.rotation, H.translation
+            p_c = np.einsum("nji,nj->ni", R, object_position[None, :] - d)  # R' (d_o - d_c)
+            if np.any(p_c[:, 2] <= 0.0):
+                img = -np.inf
+            else:
+                uv = np.stack([CAMERA.fx * p_c[:, 0] / p_c[:, 2] + CAMERA.cx,
+                               CAMERA.fy * p_c[:, 1] / p_c[:, 2] + CAMERA.cy], axis=1)
+                img = float(min(np.min(uv - np.asarray(LIMITS.image_min)),
+                                np.min(np.asarray(LIMITS.image_max) - uv)))
             m["image"] = img
     return m
