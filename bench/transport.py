@@ -1,6 +1,13 @@
 """Transport benchmark: message codec, image and ping-pong latency between two processes.
 
-``python -m bench.transport --json PATH [--n N] [--images M] [--reps R]``
+``python -m bench.transport --json PATH [--n N] [--images M] [--reps R] [--acl | --router]``
+
+Default: two peer processes connected directly (the unsecured stack). ``--acl``: the
+secured deployment (docs/deployment.md): a third process is the Zenoh router with the
+shipped access control and usrpwd authentication, both ends are clients of it, user
+"sim" (this process) and "controller" (the echo), on keys their rules allow; the router
+also subscribes to the JointState keys from Python, as launch.py does. ``--router``: the
+same topology without authentication or access control (attributes the cost).
 
 Cross-process one-way latencies use CLOCK_MONOTONIC (``time.monotonic_ns``), which all
 processes of one Linux machine share. The peer process is spawned by this program
@@ -18,16 +25,18 @@ import socket
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import uuid
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zenoh
 
-from common.bus import Bus, BusConfig
+from common.bus import STACK_USERS, Bus, BusConfig, Credentials, Deployment
 from schemas import CameraImage, JointState, decode, encode, topics
 from schemas.examples import examples
 
@@ -65,20 +74,74 @@ def bench_codec(n: int, reps: int) -> dict[str, Any]:
     return summary(out)
 
 
-def run_peer(port: int, run_id: str) -> None:
+#: keys of the secured topology: each end publishes under its user's own prefix
+SECURED_KEYS = {PING: "sim/bench_ping", PONG: "controller/bench_pong",
+                ACK: "controller/bench_ack", JS_PING.key: "sim/bench_js_ping",
+                JS_PONG.key: "controller/bench_js_pong"}
+
+
+def _key(name: str, topology: str) -> str:
+    return name if topology == "peer" else SECURED_KEYS[name]
+
+
+def _topic(topic: topics.TopicSpec, topology: str) -> topics.TopicSpec:
+    return replace(topic, key=_key(topic.key, topology))
+
+
+def _client_config(run_id: str, user: str, port: int, topology: str,
+                   cred_dir: str | None) -> BusConfig:
+    if topology == "peer":
+        return BusConfig.loopback(run_id, user, listen_port=0, connect_ports=(port,))
+    options: dict[str, Any] = {"mode": "client"}
+    if topology == "acl":
+        options = Deployment(Credentials(Path(cred_dir or ""), STACK_USERS)).bus_options(user)
+    return BusConfig.loopback(run_id, user, connect_ports=(port,), **options)
+
+
+def run_router(port: int, run_id: str, topology: str, cred_dir: str | None) -> None:
+    """The spawned router (as launch.py's session): forwards, and watches JointStates."""
+    options: dict[str, Any] = {}
+    if topology == "acl":
+        options = Deployment(Credentials(Path(cred_dir or ""), STACK_USERS)).router_options()
+        options.pop("mode")
+    conf = BusConfig.loopback(run_id, "launch", listen_port=port, **options).to_zenoh()
+    conf.insert_json5("mode", json.dumps("router"))  # BusConfig has no plain router
+    seen = [0]
+
+    def on_state(sample: zenoh.Sample) -> None:
+        decode(sample.payload.to_bytes(), JointState)
+        seen[0] += 1
+
+    session = zenoh.open(conf)
+    try:
+        prefix = f"dyngrasp/{run_id}"
+        subs = [session.declare_subscriber(f"{prefix}/{_key(t.key, topology)}", on_state)
+                for t in (JS_PING, JS_PONG)]
+        print("ready", flush=True)
+        sys.stdin.read()
+        for sub in subs:
+            sub.undeclare()
+    finally:
+        session.close()
+
+
+def run_peer(port: int, run_id: str, topology: str = "peer",
+             cred_dir: str | None = None) -> None:
     """The spawned process: echo pings, acknowledge decoded images."""
-    conf = BusConfig.loopback(run_id, "bench-peer", listen_port=0, connect_ports=(port,))
+    conf = _client_config(run_id, "controller", port, topology, cred_dir)
     with Bus(conf) as bus:
         s = bus.session
-        pong = s.declare_publisher(bus.key(PONG), priority=zenoh.Priority.REAL_TIME,
-                                   express=True,
+        pong = s.declare_publisher(bus.key(_key(PONG, topology)),
+                                   priority=zenoh.Priority.REAL_TIME, express=True,
                                    congestion_control=zenoh.CongestionControl.BLOCK)
-        ack = s.declare_publisher(bus.key(ACK), priority=zenoh.Priority.REAL_TIME,
-                                  express=True,
+        ack = s.declare_publisher(bus.key(_key(ACK, topology)),
+                                  priority=zenoh.Priority.REAL_TIME, express=True,
                                   congestion_control=zenoh.CongestionControl.BLOCK)
-        js_pong = bus.publisher(JS_PONG)
-        s.declare_subscriber(bus.key(PING), lambda sample: pong.put(sample.payload))
-        bus.subscribe(JS_PING, lambda env, msg: js_pong.put(msg, stamp=env.stamp))
+        js_pong = bus.publisher(_topic(JS_PONG, topology))
+        s.declare_subscriber(bus.key(_key(PING, topology)),
+                             lambda sample: pong.put(sample.payload))
+        bus.subscribe(_topic(JS_PING, topology),
+                      lambda env, msg: js_pong.put(msg, stamp=env.stamp))
 
         def on_image(env: Any, img: CameraImage) -> None:
             ack.put(ACK_FMT.pack(env.seq, time.monotonic_ns()))
@@ -114,41 +177,65 @@ def _wait_match(pub: Any, timeout: float = 10.0) -> None:
         time.sleep(0.01)
 
 
-def bench_two_processes(n: int, n_images: int, reps: int) -> dict[str, Any]:
+def _spawn(role: str, port: int, run_id: str, topology: str,
+           cred_dir: str | None) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "bench.transport", role, "--port", str(port),
+           "--run-id", run_id, "--topology", topology]
+    if cred_dir is not None:
+        cmd += ["--cred-dir", cred_dir]
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                            cwd=Path(__file__).resolve().parents[1])
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+    return proc
+
+
+def _stop(proc: subprocess.Popen[str]) -> None:
+    assert proc.stdin is not None
+    proc.stdin.close()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def bench_two_processes(n: int, n_images: int, reps: int,
+                        topology: str = "peer") -> dict[str, Any]:
     """Image publish -> receive, raw 64 B and typed JointState round trips."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     run_id = f"bench-{uuid.uuid4().hex[:8]}"
-    with Bus(BusConfig.loopback(run_id, "bench", listen_port=port)) as bus:
-        peer = subprocess.Popen(
-            [sys.executable, "-m", "bench.transport", "--peer", "--port", str(port),
-             "--run-id", run_id],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-            cwd=Path(__file__).resolve().parents[1],
-        )
+    with tempfile.TemporaryDirectory(prefix="bench-zenoh-") as tmp:
+        cred_dir = None
+        procs = []
+        if topology == "acl":
+            cred_dir = str(Credentials.generate(tmp, STACK_USERS).directory)
         try:
-            assert peer.stdout is not None and peer.stdout.readline().strip() == "ready"
-            return _measure(bus, n, n_images, reps)
+            if topology == "peer":
+                conf = BusConfig.loopback(run_id, "bench", listen_port=port)
+            else:
+                procs.append(_spawn("--serve-router", port, run_id, topology, cred_dir))
+                conf = _client_config(run_id, "sim", port, topology, cred_dir)
+            with Bus(conf) as bus:
+                procs.append(_spawn("--peer", port, run_id, topology, cred_dir))
+                return _measure(bus, n, n_images, reps, topology)
         finally:
-            assert peer.stdin is not None
-            peer.stdin.close()
-            try:
-                peer.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                peer.kill()
+            for proc in reversed(procs):
+                _stop(proc)
 
 
-def _measure(bus: Bus, n: int, n_images: int, reps: int) -> dict[str, Any]:
+def _measure(bus: Bus, n: int, n_images: int, reps: int,
+             topology: str = "peer") -> dict[str, Any]:
     s = bus.session
     pong, ack, js_pong = _Waiter(), _Waiter(), _Waiter()
-    s.declare_subscriber(bus.key(PONG), lambda sample: pong.set(None))
-    s.declare_subscriber(bus.key(ACK), lambda sample: ack.set(
+    s.declare_subscriber(bus.key(_key(PONG, topology)), lambda sample: pong.set(None))
+    s.declare_subscriber(bus.key(_key(ACK, topology)), lambda sample: ack.set(
         ACK_FMT.unpack(sample.payload.to_bytes())))
-    bus.subscribe(JS_PONG, lambda env, msg: js_pong.set(None))
-    ping = s.declare_publisher(bus.key(PING), priority=zenoh.Priority.REAL_TIME, express=True,
+    bus.subscribe(_topic(JS_PONG, topology), lambda env, msg: js_pong.set(None))
+    ping = s.declare_publisher(bus.key(_key(PING, topology)),
+                               priority=zenoh.Priority.REAL_TIME, express=True,
                                congestion_control=zenoh.CongestionControl.BLOCK)
-    js_ping = bus.publisher(JS_PING)
+    js_ping = bus.publisher(_topic(JS_PING, topology))
     image_pub = bus.publisher(topics.IMAGE)
     for pub in (ping, js_ping._pub, image_pub._pub):
         _wait_match(pub)
@@ -207,15 +294,27 @@ def main(argv: list[str] | None = None) -> int:
                         help="ping-pongs per repetition (codec: 10x this)")
     parser.add_argument("--images", type=int, default=50, help="images per repetition")
     parser.add_argument("--reps", type=int, default=5, help="repetitions")
+    secured = parser.add_mutually_exclusive_group()
+    secured.add_argument("--acl", action="store_const", const="acl", dest="topology",
+                         help="secured deployment: router with access control + auth")
+    secured.add_argument("--router", action="store_const", const="router", dest="topology",
+                         help="router topology without access control")
     parser.add_argument("--peer", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--serve-router", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--run-id", help=argparse.SUPPRESS)
+    parser.set_defaults(topology="peer")
+    parser.add_argument("--topology", help=argparse.SUPPRESS)
+    parser.add_argument("--cred-dir", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.peer:
-        run_peer(args.port, args.run_id)
+        run_peer(args.port, args.run_id, args.topology, args.cred_dir)
+        return 0
+    if args.serve_router:
+        run_router(args.port, args.run_id, args.topology, args.cred_dir)
         return 0
     results = {"joint_state_encode_decode": bench_codec(10 * args.n, args.reps)}
-    results |= bench_two_processes(args.n, args.images, args.reps)
+    results |= bench_two_processes(args.n, args.images, args.reps, args.topology)
     report = {
         "benchmark": "transport",
         "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
@@ -224,6 +323,7 @@ def main(argv: list[str] | None = None) -> int:
                     "python": platform.python_version()},
         "targets_us": {"joint_state_encode_decode": 50.0,
                        "image_1024x1024x3_publish_to_decoded": 10000.0},
+        "topology": args.topology,
         "results": results,
     }
     text = json.dumps(report, indent=2)

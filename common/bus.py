@@ -5,6 +5,14 @@ explicit (``tcp/127.0.0.1:<port>``) and multicast scouting is off by default; go
 stays on so that peers which all connect to one listener also find each other.
 Loopback endpoints only, unless ``allow_remote`` is set.
 
+Access control is opt-in: ``user``/``password`` authenticate the session (Zenoh
+``transport/auth/usrpwd``), ``dictionary_file`` lists the users a listening session
+accepts, and ``access_control_file`` (a Zenoh config file with an ``access_control``
+section, ``deploy/access_control.json5``) filters what each authenticated user may send.
+The secured deployment (:class:`Deployment`, :func:`stack_deployment`) makes launch.py's
+session the router that enforces it and every service a client of that router
+(``--zenoh-mode client --zenoh-auth PATH``); see docs/deployment.md.
+
 Close the bus (``with Bus(conf) as bus:``): an open Zenoh session can hang interpreter
 exit, so the bus also closes itself at exit as a last resort.
 
@@ -14,14 +22,20 @@ counted (see :class:`TopicCounters`) and logged, never raised into Zenoh.
 
 from __future__ import annotations
 
+import argparse
 import atexit
 import json
 import logging
+import os
 import queue
 import re
+import secrets
+import shutil
+import tempfile
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any, Generic, TypeVar
 
 import zenoh
@@ -32,7 +46,11 @@ from schemas.errors import DecodeError, SchemaError
 from schemas.topics import Congestion, Priority, QuerySpec, Reliability, TopicSpec
 from schemas.wire import decode, encode
 
-__all__ = ["Bus", "BusConfig", "BusError", "QueryError", "TopicCounters"]
+__all__ = [
+    "DEFAULT_ACCESS_CONTROL", "STACK_USERS", "Bus", "BusConfig", "BusError", "Credentials",
+    "Deployment", "QueryError", "TopicCounters", "add_deployment_arguments",
+    "deployment_options", "stack_deployment",
+]
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +67,11 @@ _RELIABILITY = {Reliability.RELIABLE: zenoh.Reliability.RELIABLE,
                 Reliability.BEST_EFFORT: zenoh.Reliability.BEST_EFFORT}
 _PRIORITY = {p: getattr(zenoh.Priority, p.name) for p in Priority}
 
+#: the Zenoh users of one stack: each service authenticates as its own name
+STACK_USERS = ("launch", "sim", "vision", "estimator", "planner", "controller")
+#: the access-control config the default deployment ships (rules per user, see the file)
+DEFAULT_ACCESS_CONTROL = Path(__file__).resolve().parents[1] / "deploy" / "access_control.json5"
+
 
 @dataclass(frozen=True)
 class BusConfig:
@@ -58,20 +81,36 @@ class BusConfig:
     source: str  # name of this process, written into every envelope
     listen: tuple[str, ...] = ()  # e.g. ("tcp/127.0.0.1:7447",)
     connect: tuple[str, ...] = ()
-    mode: str = "peer"  # "peer" or "client"
+    mode: str = "peer"  # "peer", "client"; "router" only with access_control_file
     multicast_scouting: bool = False
     gossip: bool = True
     allow_remote: bool = False  # permit non-loopback endpoints (several hosts)
     root: str = "dyngrasp"
     query_timeout_s: float | None = None  # overrides QuerySpec.timeout_s when set
+    # access control, all opt-in (None: plain session, as in the unit tests)
+    user: str | None = None  # usrpwd user this session authenticates as
+    password: str | None = field(default=None, repr=False)
+    dictionary_file: str | None = None  # "user:password" lines of the peers it accepts
+    access_control_file: str | None = None  # Zenoh config file with access_control
 
     def __post_init__(self) -> None:
         for name in ("run_id", "root", "source"):
             value = getattr(self, name)
             if not isinstance(value, str) or not _CHUNK.match(value):
                 raise BusConfigError(f"{name} must match {_CHUNK.pattern}, got {value!r}")
-        if self.mode not in ("peer", "client"):
+        if (self.user is None) != (self.password is None):
+            raise BusConfigError("user and password go together")
+        if self.user is not None and not _CHUNK.match(self.user):
+            raise BusConfigError(f"user must match {_CHUNK.pattern}, got {self.user!r}")
+        for name in ("dictionary_file", "access_control_file"):
+            path = getattr(self, name)
+            if path is not None and not Path(path).is_file():
+                raise BusConfigError(f"{name} {path!r} is not a file")
+        if self.mode not in ("peer", "client", "router"):
             raise BusConfigError(f"mode must be 'peer' or 'client', got {self.mode!r}")
+        if self.mode == "router" and self.access_control_file is None:
+            # the router exists to enforce the rules (Deployment); never a plain one
+            raise BusConfigError("mode 'router' only with an access_control_file")
         for endpoint in (*self.listen, *self.connect):
             match = _ENDPOINT.match(endpoint)
             if match is None:
@@ -97,15 +136,183 @@ class BusConfig:
         """The same bus for another process name."""
         return replace(self, source=source)
 
+    def with_credentials(self, auth_file: str | os.PathLike[str]) -> BusConfig:
+        """The same bus authenticating with a credentials file of :class:`Credentials`."""
+        return replace(self, **Credentials.load(auth_file))
+
+    @property
+    def secured(self) -> bool:
+        """Whether the session authenticates and enforces access control."""
+        return self.user is not None and self.access_control_file is not None
+
     def to_zenoh(self) -> zenoh.Config:
-        """The Zenoh session config."""
-        conf = zenoh.Config()
+        """The Zenoh session config (the access-control file, when set, is its base)."""
+        try:
+            conf = (zenoh.Config() if self.access_control_file is None
+                    else zenoh.Config.from_file(self.access_control_file))
+        except zenoh.ZError as exc:
+            raise BusConfigError(f"bad access-control file {self.access_control_file}: "
+                                 f"{exc}") from exc
         conf.insert_json5("mode", json.dumps(self.mode))
         conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         conf.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip))
+        if self.user is not None:
+            conf.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
+            conf.insert_json5("transport/auth/usrpwd/password", json.dumps(self.password))
+        if self.dictionary_file is not None:
+            conf.insert_json5("transport/auth/usrpwd/dictionary_file",
+                              json.dumps(str(self.dictionary_file)))
         return conf
+
+
+# ------------------------------------------------------------------ credentials
+
+def _write_private(path: Path, text: str) -> None:
+    """Write ``text`` to a file readable by its owner only (mode 0600)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.chmod(path, 0o600)  # also when the file existed with wider rights
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """Zenoh usrpwd credentials of one stack, as files in one private directory.
+
+    ``<user>.json`` holds ``{"user", "password"}`` of one service
+    (:meth:`BusConfig.with_credentials`, ``--zenoh-auth``); ``dictionary.txt`` holds a
+    ``user:password`` line per user and goes to the router only, which is the one
+    session that checks passwords. Passwords are random (``secrets``), files mode
+    0600, the directory 0700; passwords never go on a command line (``ps`` shows it).
+    """
+
+    directory: Path
+    users: tuple[str, ...]
+
+    @property
+    def dictionary_file(self) -> Path:
+        """The file listing every user and password (for the router)."""
+        return self.directory / "dictionary.txt"
+
+    def auth_file(self, user: str) -> Path:
+        """The credentials file of ``user``."""
+        if user not in self.users:
+            raise BusConfigError(f"no credentials for user {user!r} (have {self.users})")
+        return self.directory / f"{user}.json"
+
+    @classmethod
+    def generate(cls, directory: str | os.PathLike[str],
+                 users: tuple[str, ...] = STACK_USERS) -> Credentials:
+        """Fresh random passwords for ``users``, written into ``directory``."""
+        for user in users:
+            if not _CHUNK.match(user):
+                raise BusConfigError(f"user must match {_CHUNK.pattern}, got {user!r}")
+        path = Path(directory).resolve()
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+        os.chmod(path, 0o700)
+        creds = cls(path, tuple(users))
+        passwords = {u: secrets.token_urlsafe(24) for u in users}  # [A-Za-z0-9_-]: no ':'
+        _write_private(creds.dictionary_file,
+                       "".join(f"{u}:{p}\n" for u, p in passwords.items()))
+        for user, password in passwords.items():
+            _write_private(creds.auth_file(user),
+                           json.dumps({"user": user, "password": password}) + "\n")
+        return creds
+
+    @staticmethod
+    def load(auth_file: str | os.PathLike[str]) -> dict[str, str]:
+        """The :class:`BusConfig` fields ``user``, ``password`` (and ``dictionary_file``
+        when the file names one, relative to the file) of a credentials file."""
+        try:
+            data = json.loads(Path(auth_file).read_text())
+            out = {k: str(data[k]) for k in ("user", "password")}
+            if data.get("dictionary_file"):
+                out["dictionary_file"] = str(Path(auth_file).resolve().parent
+                                             / str(data["dictionary_file"]))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise BusConfigError(f"bad credentials file {auth_file}: {exc!r}") from None
+        return out
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """A secured stack: one router enforcing the access control, services as clients.
+
+    Zenoh's usrpwd authentication is one-way: the session that ACCEPTS a connection
+    learns the user of the one that opened it, never the reverse. In a peer mesh half
+    of the links would carry no identity, so the access rules (by user name) could not
+    be applied to them. Here every service is a client of the router (launch.py's
+    session): every link is accepted by the router, so every link has a user, and the
+    router applies ``access_control_file`` to everything it forwards. Only the router
+    holds the password dictionary.
+    """
+
+    credentials: Credentials
+    access_control_file: Path = DEFAULT_ACCESS_CONTROL
+
+    def cli_args(self, user: str) -> tuple[str, ...]:
+        """Service arguments (:func:`add_deployment_arguments`) of a client ``user``."""
+        return ("--zenoh-mode", "client", "--zenoh-auth", str(self.credentials.auth_file(user)))
+
+    def bus_options(self, user: str) -> dict[str, Any]:
+        """:class:`BusConfig` keyword arguments of a client session of ``user``."""
+        return {"mode": "client", **Credentials.load(self.credentials.auth_file(user))}
+
+    def router_options(self, user: str = "launch") -> dict[str, Any]:
+        """:class:`BusConfig` keyword arguments of the router session."""
+        return {"mode": "router", **Credentials.load(self.credentials.auth_file(user)),
+                "dictionary_file": str(self.credentials.dictionary_file),
+                "access_control_file": str(self.access_control_file)}
+
+
+_DEPLOYMENTS: dict[str, Deployment] = {}
+_DEPLOYMENTS_LOCK = threading.Lock()
+
+
+def stack_deployment(run_id: str, users: tuple[str, ...] = STACK_USERS) -> Deployment:
+    """The secured deployment of run ``run_id``, generated on first use.
+
+    Credentials go into a private temporary directory that is removed when this
+    process exits: they are only good for this run, so they are not left in the run
+    folder (which gets copied and shared). Later calls for the same run return the same
+    deployment, so launch.py's process table and its own session agree.
+    """
+    with _DEPLOYMENTS_LOCK:
+        dep = _DEPLOYMENTS.get(run_id)
+        if dep is None:
+            directory = tempfile.mkdtemp(prefix=f"dyngrasp-{run_id}-zenoh-")
+            atexit.register(shutil.rmtree, directory, ignore_errors=True)
+            dep = Deployment(Credentials.generate(directory, users))
+            _DEPLOYMENTS[run_id] = dep
+        return dep
+
+
+def add_deployment_arguments(parser: argparse.ArgumentParser) -> None:
+    """The services' shared options for access control and several hosts."""
+    group = parser.add_argument_group("deployment (docs/deployment.md)")
+    group.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
+                       help="client: connect only to the router (secured deployment)")
+    group.add_argument("--zenoh-auth", metavar="PATH", default=None,
+                       help="Zenoh credentials file ({user, password}, mode 0600)")
+    group.add_argument("--access-control", metavar="PATH", default=None,
+                       help="Zenoh config file with access_control rules to enforce")
+    group.add_argument("--allow-remote", action="store_true",
+                       help="permit non-loopback endpoints (the stack on several hosts)")
+
+
+def deployment_options(args: argparse.Namespace) -> dict[str, Any]:
+    """:class:`BusConfig` keyword arguments from :func:`add_deployment_arguments`."""
+    out: dict[str, Any] = {"allow_remote": bool(getattr(args, "allow_remote", False)),
+                           "mode": getattr(args, "zenoh_mode", None) or "peer"}
+    auth = getattr(args, "zenoh_auth", None)
+    if auth is not None:
+        out.update(Credentials.load(auth))
+    acl = getattr(args, "access_control", None)
+    if acl is not None:
+        out["access_control_file"] = str(acl)
+    return out
 
 
 @dataclass
@@ -321,6 +528,11 @@ class Bus:
     def key(self, suffix: str) -> str:
         """Full key of a suffix under this run's namespace."""
         return f"{self.prefix}/{suffix}"
+
+    def peers(self) -> list[str]:
+        """Zenoh ids of the peers this session has a transport with (authenticated ones
+        only when the peers require credentials)."""
+        return [str(zid) for zid in self.session.info.peers_zid()]
 
     def publisher(self, topic: TopicSpec) -> Publisher[Any]:
         """A typed publisher; template topics must be resolved first."""

@@ -8,7 +8,7 @@ import signal
 import sys
 import threading
 
-from common.bus import Bus, BusConfig
+from common.bus import Bus, BusConfig, add_deployment_arguments, deployment_options
 from services.controller.core import ControllerCore
 from services.controller.node import ControllerNode
 
@@ -20,13 +20,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--listen", action="append", default=[])
     p.add_argument("--connect", action="append", default=[])
     p.add_argument("--flexible-joints", action="store_true")
+    add_deployment_arguments(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s controller %(message)s")
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     signal.signal(signal.SIGINT, lambda *_: done.set())
     config = BusConfig(run_id=args.run_id, source="controller", listen=tuple(args.listen),
-                       connect=tuple(args.connect))
+                       connect=tuple(args.connect), **deployment_options(args))
     with Bus(config) as bus:
         node = ControllerNode(bus, ControllerCore(flexible_joints=args.flexible_joints))
         done.wait()

@@ -8,7 +8,7 @@ import math
 import signal
 import sys
 
-from common.bus import Bus, BusConfig
+from common.bus import Bus, BusConfig, add_deployment_arguments, deployment_options
 from common.recording import Recorder
 from services.estimator.ekf import FilterConfig, ObjectPoseFilter
 from services.estimator.node import EstimatorNode, NodeConfig
@@ -42,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rrd-dir", default=None, help="write the Rerun recording here")
     p.add_argument("--recording-id", default="dyngrasp")
     p.add_argument("--viewer", default=None, help="Rerun viewer gRPC address to stream to")
+    add_deployment_arguments(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO,
                         format="%(asctime)s estimator %(levelname)s %(message)s")
@@ -49,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
                           gate_probability=args.gate, gate_translation=args.gate_translation,
                           gate_rotation=math.radians(args.gate_rotation))
     bus_config = BusConfig(run_id=args.run_id, source="estimator", listen=tuple(args.listen),
-                           connect=tuple(args.connect))
+                           connect=tuple(args.connect), **deployment_options(args))
     with Bus(bus_config) as bus:
         recorder = Recorder("estimator", args.rrd_dir, args.recording_id, args.viewer)
         node = EstimatorNode(bus, ObjectPoseFilter(config), NodeConfig(publish_rate=args.rate),

@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from common.bus import Bus, BusConfig
+from common.bus import Bus, BusConfig, add_deployment_arguments, deployment_options
 from models.params import LIMITS, SCENARIO
 from schemas import topics
 from schemas.envelope import Envelope
@@ -168,11 +168,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run-id", required=True)
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect")
     ap.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
+    add_deployment_arguments(ap)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO)
     signal.signal(signal.SIGTERM, _interrupt)
     config = BusConfig(run_id=args.run_id, source="planner", listen=tuple(args.listen),
-                       connect=tuple(args.connect))
+                       connect=tuple(args.connect), **deployment_options(args))
     with Bus(config) as bus:
         node = PlannerNode(bus)
         log.info("planner ready (solver build %s s)", node.planner.build_time_s)

@@ -7,7 +7,7 @@ import logging
 import signal
 import sys
 
-from common.bus import Bus, BusConfig
+from common.bus import Bus, BusConfig, add_deployment_arguments, deployment_options
 from common.faults import add_fault_argument, for_service
 from common.recording import Recorder
 from services.sim.core import SimConfig, SimCore
@@ -32,10 +32,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--recording-id", default="dyngrasp")
     p.add_argument("--viewer", default=None, help="Rerun viewer gRPC address to stream to")
     add_fault_argument(p)
+    add_deployment_arguments(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")
     bus_config = BusConfig(run_id=args.run_id, source="sim", listen=tuple(args.listen),
-                           connect=tuple(args.connect))
+                           connect=tuple(args.connect), **deployment_options(args))
     core = SimCore(SimConfig(watchdog_timeout=args.watchdog,
                              flexible_joints=args.flexible_joints,
                              camera_scale=args.camera_scale, renderer=args.renderer))

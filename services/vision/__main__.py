@@ -8,7 +8,7 @@ import signal
 import sys
 import threading
 
-from common.bus import Bus, BusConfig
+from common.bus import Bus, BusConfig, add_deployment_arguments, deployment_options
 from common.faults import add_fault_argument, for_service
 from common.recording import Recorder
 from services.vision.detector import DetectorConfig, MarkerPoseEstimator
@@ -31,11 +31,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="log every n-th processed image into the recording")
     p.add_argument("--fault-seed", type=int, default=0, help="seed of injected false detections")
     add_fault_argument(p)
+    add_deployment_arguments(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO,
                         format="%(asctime)s vision %(levelname)s %(message)s")
     bus_config = BusConfig(run_id=args.run_id, source="vision", listen=tuple(args.listen),
-                           connect=tuple(args.connect))
+                           connect=tuple(args.connect), **deployment_options(args))
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
