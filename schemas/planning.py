@@ -113,12 +113,17 @@ class Plan(WireModel):
 
 
 class TrajectoryUpdate(WireModel):
-    """Replace segments of plan ``base_revision`` from sim time ``valid_from`` on."""
+    """Replace segments of plan ``base_revision`` from sim time ``valid_from`` on.
+
+    ``compute_wall_ms`` is the planner's wall time of this update's IK + QP (4.68) +
+    re-interpolation (None when not measured, e.g. older senders).
+    """
 
     base_revision: NonNegInt
     revision: NonNegInt
     valid_from: FiniteFloat  # [s] sim time
     segments: list[BSplineSegment] = Field(min_length=1)
+    compute_wall_ms: NonNegFloat | None = None  # [ms wall]
 
     @model_validator(mode="after")
     def _newer(self) -> TrajectoryUpdate:

@@ -46,25 +46,42 @@ def _reference(valid_plan: Plan) -> Reference:
 
 
 def test_update_rules() -> None:
-    """Stale, out-of-order, duplicated, past and jumping updates are rejected and counted."""
+    """Duplicated, out-of-order, stale, past, non-finite and jumping updates are rejected
+    and counted by reason; the accepted and the newest received revision are kept."""
     plan = joint_move_plan(Q0, Q1, 0.0, 3.0, revision=5)
     seg = plan.segments[0]
     ref = _reference(plan)
     good = update_from(seg, Q1 + 0.01, 1.0, base_revision=5, revision=6)
     ref.add_update(good, now=0.5)
-    with pytest.raises(ValueError, match="out_of_order"):
-        ref.add_update(good, now=0.5)  # duplicate
+    with pytest.raises(ValueError, match="duplicate"):
+        ref.add_update(good, now=0.5)
     with pytest.raises(ValueError, match="stale"):
         ref.add_update(update_from(seg, Q1, 1.2, base_revision=5, revision=7), now=0.5)
-    with pytest.raises(ValueError, match="in_the_past"):
+    with pytest.raises(ValueError, match="past"):
         ref.add_update(update_from(seg, Q1, 0.4, base_revision=6, revision=8), now=0.5)
     jump = segment("approach", 1.5, 1.5, smooth_nodes(Q1 + 0.1, Q1, 10))
     bad = good.model_copy(update={"base_revision": 6, "revision": 9, "valid_from": 1.5,
                                   "segments": [jump]})
     with pytest.raises(ValueError, match="jump"):
         ref.add_update(bad, now=0.5)
+    # an older revision after a newer one (even on the right base) is out of order
+    with pytest.raises(ValueError, match="stale"):
+        ref.add_update(update_from(seg, Q1, 1.1, base_revision=5, revision=11), now=0.5)
+    with pytest.raises(ValueError, match="out_of_order"):
+        ref.add_update(update_from(seg, Q1, 1.1, base_revision=6, revision=10), now=0.5)
+    with pytest.raises(ValueError, match="duplicate"):
+        ref.add_update(update_from(seg, Q1, 1.1, base_revision=6, revision=7), now=0.5)
+    # NaN in a constructed (not decoded) message
+    nan_seg = good.segments[0].model_copy(update={
+        "control_points": [[float("nan")] * len(good.segments[0].control_points[0])]
+        + good.segments[0].control_points[1:]})
+    nan = good.model_copy(update={"base_revision": 6, "revision": 12, "segments": [nan_seg]})
+    with pytest.raises(ValueError, match="non_finite"):
+        ref.add_update(nan, now=0.5)
     c = ref.counters
-    assert (c["out_of_order"], c["stale"], c["in_the_past"], c["jump"]) == (1, 1, 1, 1)
+    assert (c["rejected_duplicate"], c["rejected_stale"], c["rejected_past"], c["rejected_jump"],
+            c["rejected_out_of_order"], c["rejected_non_finite"]) == (2, 2, 1, 1, 1, 1)
+    assert ref.accepted_revision == 6 and ref.seen_revision == 12
     assert c["updates_accepted"] == 1
 
 

@@ -88,8 +88,17 @@ def test_plan_tracked_and_bad_updates_rejected(peers) -> None:
     time.sleep(0.3)
     c = node.core.reference.counters
     assert c["updates_accepted"] == 1
-    assert c["out_of_order"] == 1 and c["stale"] == 1 and c["in_the_past"] == 1
+    assert c["rejected_duplicate"] == 1 and c["rejected_stale"] == 1
+    assert c["rejected_past"] == 1
     assert node.core.counters["updates_rejected"] == 3
+    # the status (published at once after each update) carries the revision feedback
+    with cond:
+        assert cond.wait_for(lambda: any(s.counters.get("revision_seen") == 6
+                                         for _, s in got["status"]), timeout=5.0)
+    last = got["status"][-1][1].counters
+    assert last["revision_accepted"] == 4 and last["revision_seen"] == 6
+    for reason in ("stale", "out_of_order", "duplicate", "non_finite", "past"):
+        assert f"rejected_{reason}" in last
 
 
 def test_garbage_is_counted_and_time_reversal_drops_the_plan(peers) -> None:

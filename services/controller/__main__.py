@@ -9,6 +9,7 @@ import sys
 import threading
 
 from common.bus import Bus, BusConfig, add_deployment_arguments, deployment_options
+from common.recording import Recorder
 from services.controller.core import ControllerCore
 from services.controller.node import ControllerNode
 
@@ -20,6 +21,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--listen", action="append", default=[])
     p.add_argument("--connect", action="append", default=[])
     p.add_argument("--flexible-joints", action="store_true")
+    p.add_argument("--rrd-dir", default=None, help="directory of the run's .rrd files")
+    p.add_argument("--recording-id", default=None, help="the run's Rerun recording id")
     add_deployment_arguments(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s controller %(message)s")
@@ -28,10 +31,15 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: done.set())
     config = BusConfig(run_id=args.run_id, source="controller", listen=tuple(args.listen),
                        connect=tuple(args.connect), **deployment_options(args))
+    recorder = (Recorder("controller", args.rrd_dir, args.recording_id or "dyngrasp")
+                if args.rrd_dir is not None else None)
     with Bus(config) as bus:
-        node = ControllerNode(bus, ControllerCore(flexible_joints=args.flexible_joints))
+        node = ControllerNode(bus, ControllerCore(flexible_joints=args.flexible_joints),
+                              recorder=recorder)
         done.wait()
         node.stop()
+    if recorder is not None:
+        recorder.close()
     return 0
 
 

@@ -7,11 +7,22 @@ bisection and a Horner step (the general Cox-de Boor evaluation of ``models.bspl
 takes ~250 us for position, velocity and acceleration; too slow for a 1 kHz loop).
 
 Updates (Sec. 4.5): a ``TrajectoryUpdate`` names the plan revision it modifies and the
-sim time from which it is valid. It is rejected (and counted) when it is stale (its
-base revision is not the current one), out of order or duplicated (its revision is not
-newer), starts in the past, is not finite, or when the new reference would jump at its
-valid-from time (position, velocity or acceleration differ from the current reference
-beyond a tolerance). An accepted update takes effect only at ``valid_from``.
+sim time from which it is valid. It is rejected and counted by reason (counter
+``rejected_<reason>``, checked in this order):
+
+- ``duplicate``: its revision was received before (since the current plan);
+- ``out_of_order``: its revision is not newer than the newest one received (an older
+  update arriving after a newer one), or not newer than the accepted revision;
+- ``stale``: its base revision is not the latest accepted one (or there is no plan);
+- ``past``: it is valid from a time already passed;
+- ``non_finite``: a time, knot or control point is NaN or infinite;
+- ``malformed``: the segments cannot be converted;
+- ``jump``: the new reference would jump at its valid-from time (position, velocity
+  or acceleration differ from the current reference beyond a tolerance).
+
+An accepted update takes effect only at ``valid_from``. ``accepted_revision`` (the
+newest accepted, pending or applied) and ``seen_revision`` (the newest received) are
+what the planner bases its next update on (``services.planner.online_node``).
 """
 
 from __future__ import annotations
@@ -25,6 +36,8 @@ from models.bspline import CubicBSpline
 from schemas.planning import BSplineSegment, Plan, TrajectoryUpdate
 
 ROBOT_SEGMENTS = ("approach", "grasp", "retreat")
+REJECT_REASONS = ("duplicate", "out_of_order", "stale", "past", "non_finite", "malformed",
+                  "jump")
 N_CHANNELS = 7  # joints of the arm and of the hand
 
 
@@ -124,6 +137,20 @@ class Timeline:
         return pos, np.zeros_like(pos), np.zeros_like(pos)
 
 
+def _finite_update(update: TrajectoryUpdate) -> bool:
+    """Every number of the update is finite (a constructed, not decoded, message may
+    carry NaN: the wire decoder already refuses it)."""
+    if not np.isfinite(update.valid_from):
+        return False
+    for seg in update.segments:
+        if not (np.isfinite(seg.t_start) and np.isfinite(seg.duration)):
+            return False
+        if not (np.all(np.isfinite(np.asarray(seg.knots, dtype=float)))
+                and np.all(np.isfinite(np.asarray(seg.control_points, dtype=float)))):
+            return False
+    return True
+
+
 @dataclass
 class Reference:
     """The current plan plus pending updates; ``evaluate`` at 1 kHz."""
@@ -133,45 +160,63 @@ class Reference:
     robot: Timeline | None = None
     fingers: Timeline | None = None
     pending: list[tuple[float, int, dict[str, PolySegment]]] = field(default_factory=list)
+    seen: set[int] = field(default_factory=set)  # revisions received since the plan
+    seen_revision: int | None = None  # the newest revision received (plan or update)
     counters: dict[str, int] = field(default_factory=lambda: {
-        "plans": 0, "updates_accepted": 0, "updates_applied": 0, "stale": 0,
-        "out_of_order": 0, "in_the_past": 0, "jump": 0, "malformed": 0})
+        "plans": 0, "plans_malformed": 0, "updates_accepted": 0, "updates_applied": 0,
+        **{f"rejected_{reason}": 0 for reason in REJECT_REASONS}})
 
     def set_plan(self, plan: Plan) -> None:
         """Replace everything by a new offline plan."""
         try:
             segs = {s.name: PolySegment.from_message(s) for s in plan.segments}
         except (PlanReferenceError, ValueError) as exc:
-            self.counters["malformed"] += 1
+            self.counters["plans_malformed"] += 1
             raise PlanReferenceError(f"plan {plan.revision}: {exc}") from exc
         robot = [segs[n] for n in ROBOT_SEGMENTS if n in segs]
         if not robot:
-            self.counters["malformed"] += 1
+            self.counters["plans_malformed"] += 1
             raise PlanReferenceError(f"plan {plan.revision} has no robot segment")
         self.robot = Timeline(sorted(robot, key=lambda s: s.t_start))
         self.fingers = Timeline([segs["fingers"]]) if "fingers" in segs else None
         self.revision = plan.revision
         self.pending.clear()
+        # a restarted planner counts revisions from 1 again: forget the old ones
+        self.seen = {plan.revision}
+        self.seen_revision = plan.revision
         self.counters["plans"] += 1
 
     def _latest_revision(self) -> int | None:
         return self.pending[-1][1] if self.pending else self.revision
 
+    @property
+    def accepted_revision(self) -> int | None:
+        """The newest accepted revision (pending or applied), None without a plan."""
+        return self._latest_revision()
+
     def add_update(self, update: TrajectoryUpdate, now: float) -> None:
         """Validate and schedule an update; raises ``UpdateRejectedError`` (counted)."""
         def reject(reason: str, detail: str) -> None:
-            self.counters[reason] += 1
+            self.counters[f"rejected_{reason}"] += 1
             raise UpdateRejectedError(reason, detail)
 
         latest = self._latest_revision()
         if latest is None:
             reject("stale", "no plan yet")
-        if update.revision <= latest:
-            reject("out_of_order", f"revision {update.revision} not newer than {latest}")
+        rev = update.revision
+        if rev in self.seen:
+            reject("duplicate", f"revision {rev} received before")
+        self.seen.add(rev)
+        newest = self.seen_revision
+        self.seen_revision = rev if newest is None else max(newest, rev)
+        if rev <= latest or (newest is not None and rev < newest):
+            reject("out_of_order", f"revision {rev} after {max(latest, newest or latest)}")
         if update.base_revision != latest:
             reject("stale", f"base revision {update.base_revision}, current {latest}")
         if update.valid_from < now:
-            reject("in_the_past", f"valid from {update.valid_from:.4f} s < now {now:.4f} s")
+            reject("past", f"valid from {update.valid_from:.4f} s < now {now:.4f} s")
+        if not _finite_update(update):
+            reject("non_finite", "a time, knot or control point is not finite")
         try:
             new = {s.name: PolySegment.from_message(s) for s in update.segments}
         except (PlanReferenceError, ValueError) as exc:

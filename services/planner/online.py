@@ -678,12 +678,15 @@ class OnlineUpdater:
 
     def message(self, out: UpdateOutcome, base_revision: int, revision: int
                 ) -> TrajectoryUpdate:
-        """The wire update: every segment of the new reference (shifted times included)."""
+        """The wire update: every segment of the new reference (shifted times included)
+        and the wall time of its IK + QP + re-interpolation (``compute_wall_ms``)."""
         segs = [segment_message(n, out.segments[n].t_start, out.segments[n].duration,
                                 out.segments[n].spline)
                 for n in self.SEGMENTS if n in out.segments]
+        wall = out.timings_ms.get("update")  # IK + QP + re-interpolation [ms]
         return TrajectoryUpdate(base_revision=base_revision, revision=revision,
-                                valid_from=float(out.valid_from), segments=segs)
+                                valid_from=float(out.valid_from), segments=segs,
+                                compute_wall_ms=None if wall is None else float(wall))
 
     # ------------------------------------------------------------------ helpers
     def _ik(self, target: np.ndarray, seed: np.ndarray) -> np.ndarray:

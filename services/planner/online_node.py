@@ -11,9 +11,26 @@ worker thread (the offline queryable stays responsive):
 
 Each update is verified (joint, velocity, full-RNEA torque and image limits) before it
 is published as ``TrajectoryUpdate`` on topics.UPDATE with base_revision = the
-revision it modifies and a new revision from the node's counter; a failed IK, QP or
-verification keeps the previous reference and is counted. Only the newest estimate is
-processed (older ones are skipped and counted).
+revision it modifies, a new revision from the node's counter and ``compute_wall_ms``
+(IK + QP + re-interpolation); a failed IK, QP or verification keeps the previous
+reference and is counted. Only the newest estimate is processed (older ones are
+skipped and counted).
+
+Revision feedback: the controller's status (``status/controller``, published at once
+after each update it handled) carries ``revision_accepted`` (newest accepted) and
+``revision_seen`` (newest received). The loop keeps the state (segments and poses)
+of each revision it published and builds optimistically on its own newest one; when
+the feedback shows that a revision of that chain was handled but not accepted (or
+that the controller accepted a revision off the chain), the loop rolls back to the
+controller's accepted revision and bases the next update on it (``updates_rebased``).
+So one rejected update costs at most the updates already in flight.
+
+Injected faults (``common.faults``, planner kinds; active at the estimate's sim time
+t_act): ``update_fail`` (the update counts as failed, the previous reference stays),
+``update_stale`` (each update is followed by a copy with a new revision on a base
+older than the plan: the controller must reject it as stale), ``update_reorder``
+(an update is held back and published after the next one), ``update_duplicate``
+(every update is published twice).
 """
 
 from __future__ import annotations
@@ -21,21 +38,41 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
 
 from common.bus import Bus
+from common.faults import Fault, active
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.perception import ObjectPoseEstimate
-from schemas.planning import Plan
+from schemas.planning import Plan, TrajectoryUpdate
+from schemas.system import Status
 from services.planner.messages import pose_to_matrix
-from services.planner.online import OnlineUpdater
+from services.planner.online import OnlineUpdater, SegState, UpdateOutcome
 
-__all__ = ["OnlineUpdateLoop"]
+__all__ = ["DEFAULTS", "OnlineUpdateLoop"]
 
 log = logging.getLogger(__name__)
+
+#: Process-wide defaults of the loop, set from the planner's command line
+#: (``services/planner/__main__.py``) because ``PlannerNode`` builds the loop itself:
+#: ``faults`` (list of planner ``Fault``) and ``recorder`` (a ``common.recording``
+#: Recorder or None).
+DEFAULTS: dict[str, Any] = {"faults": [], "recorder": None}
+HISTORY = 64  # revisions whose state is kept for a rollback
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    """The updater's reference at one revision (what a rollback restores)."""
+
+    segments: dict[str, SegState]
+    pose_approach: np.ndarray
+    pose_grasp: np.ndarray
 
 
 def pose_change(H_a: np.ndarray, H_b: np.ndarray) -> tuple[float, float]:
@@ -58,22 +95,37 @@ class OnlineUpdateLoop:
 
     def __init__(self, bus: Bus, next_revision: Callable[[], int],
                  updater: OnlineUpdater | None = None,
-                 min_change: tuple[float, float] = (2e-4, np.deg2rad(0.05))) -> None:
+                 min_change: tuple[float, float] = (2e-4, np.deg2rad(0.05)),
+                 faults: list[Fault] | None = None, recorder: Any = None) -> None:
         self.updater = updater or OnlineUpdater()
         self.next_revision = next_revision
         self.min_change = min_change
+        self.faults: list[Fault] = list(DEFAULTS["faults"] if faults is None else faults)
+        self.recorder = DEFAULTS["recorder"] if recorder is None else recorder
         self.counters = {"updates_published": 0, "updates_failed_ik": 0,
                          "updates_failed_qp": 0, "updates_failed_verify": 0,
-                         "updates_failed_horizon": 0, "estimates_skipped": 0,
-                         "update_ms_max": 0}
+                         "updates_failed_horizon": 0, "updates_failed_fault": 0,
+                         "estimates_skipped": 0, "update_ms_max": 0,
+                         "updates_rebased": 0, "revision_feedback": 0,
+                         "fault_stale_copies": 0, "fault_duplicates": 0,
+                         "fault_reordered": 0}
         self.last_update_ms: list[float] = []
         self._pub = bus.publisher(topics.UPDATE)
         self._cv = threading.Condition()
         self._latest: tuple[float, np.ndarray] | None = None
-        self._active = False
-        self._base_revision = 0
+        self._active = False  # the schedule of Sec. 4.5 still has work
+        self._armed = False  # a plan was started (a rollback may re-open the schedule)
+        self._base_revision = 0  # the head: the revision the next update builds on
+        self._plan_revision = 0
+        self._history: dict[int, _Snapshot] = {}
+        self._parent: dict[int, int] = {}  # revision -> its base revision
+        self._fb_lock = threading.Lock()
+        self._feedback: tuple[int, int] | None = None  # (accepted, seen) of the controller
+        self._held: TrajectoryUpdate | None = None  # update_reorder: sent after the next
         self._stop = False
         self._sub = bus.subscribe(topics.OBJECT_POSE, self._on_pose)
+        self._sub_ctl = bus.subscribe(topics.STATUS.resolve(service="controller"),
+                                      self._on_controller_status)
         self._thread = threading.Thread(target=self._run, daemon=True, name="online-update")
         self._thread.start()
 
@@ -82,9 +134,14 @@ class OnlineUpdateLoop:
         """Arm the schedule for a new plan made for H_0^o (replaces any previous)."""
         with self._cv:
             self.updater.reset(plan, transform_object_to_base)
-            self._base_revision = plan.revision
+            self._base_revision = self._plan_revision = plan.revision
+            self._history = {plan.revision: self._snapshot()}
+            self._parent = {}
+            self._held = None
+            with self._fb_lock:
+                self._feedback = None
             self._latest = None
-            self._active = True
+            self._active = self._armed = True
 
     def _on_pose(self, env: Envelope, msg: ObjectPoseEstimate) -> None:
         if not env.valid:
@@ -96,24 +153,77 @@ class OnlineUpdateLoop:
             self._latest = (env.stamp, H)
             self._cv.notify()
 
+    def _on_controller_status(self, _env: Envelope, msg: Status) -> None:
+        c = msg.counters
+        if "revision_accepted" not in c:
+            return
+        with self._fb_lock:
+            self._feedback = (int(c["revision_accepted"]), int(c.get("revision_seen", -1)))
+            self.counters["revision_feedback"] += 1
+
+    # ------------------------------------------------------------------ revisions
+    def _snapshot(self) -> _Snapshot:
+        up = self.updater
+        return _Snapshot(dict(up.segments), up.pose_approach.copy(), up.pose_grasp.copy())
+
+    def _chain(self, head: int) -> list[int]:
+        """head, its base, ... back to the plan revision (what the head builds on)."""
+        out = [head]
+        while out[-1] in self._parent:
+            out.append(self._parent[out[-1]])
+        return out
+
+    def _resync(self) -> bool:
+        """Roll back to the controller's accepted revision when the own chain broke
+        (module docstring); True when it did."""
+        with self._fb_lock:
+            fb = self._feedback
+        if fb is None:
+            return False
+        accepted, seen = fb
+        head = self._base_revision
+        if accepted == head or accepted not in self._history:
+            return False
+        chain = self._chain(head)
+        broken = accepted not in chain or any(accepted < x <= seen for x in chain)
+        if not broken:
+            return False  # the controller has not handled the newest ones yet
+        snap = self._history[accepted]
+        up = self.updater
+        up.segments = dict(snap.segments)
+        up.pose_approach, up.pose_grasp = snap.pose_approach.copy(), snap.pose_grasp.copy()
+        self._base_revision = accepted
+        self._held = None  # built on the abandoned chain
+        self.counters["updates_rebased"] += 1
+        log.info("online loop rebased on the controller's revision %d (head was %d)",
+                 accepted, head)
+        return True
+
     # ------------------------------------------------------------------ worker
     def _run(self) -> None:
         while True:
             with self._cv:
-                while not self._stop and (self._latest is None or not self._active):
+                while not self._stop and (self._latest is None or not self._armed):
                     self._cv.wait(0.5)
                 if self._stop:
                     return
                 t_act, H = self._latest
                 self._latest = None
                 try:
-                    self._step(t_act, H)
+                    if self._resync():
+                        self._active = True  # e.g. a rejected swing update is redone
+                    if self._active:
+                        self._step(t_act, H)
                 except Exception:  # the loop must survive a bug in one update
                     log.exception("online update raised")
 
     def _step(self, t_act: float, H: np.ndarray) -> None:
         """One pass of the schedule of Sec. 4.5 (called with the lock held)."""
         up = self.updater
+        if active(self.faults, "update_fail", t_act) and (
+                up.approach_open(t_act) or up.grasp_pending):
+            self.counters["updates_failed_fault"] += 1  # injected: as if IK/QP failed
+            return
         if up.approach_open(t_act):
             dp, dr = pose_change(H, up.pose_approach)
             if dp < self.min_change[0] and dr < self.min_change[1]:
@@ -135,17 +245,86 @@ class OnlineUpdateLoop:
             return
         rev = self.next_revision()
         msg = self.updater.message(out, self._base_revision, rev)
-        self._pub.put(msg, stamp=t_act)
+        self._emit(msg, t_act)
         up.commit(out)
+        self._parent[rev] = self._base_revision
+        self._history[rev] = self._snapshot()
+        for old in sorted(self._history)[:-HISTORY]:
+            if old != self._plan_revision:
+                self._history.pop(old)
         self._base_revision = rev
         self.counters["updates_published"] += 1
         ms = out.timings_ms.get("update", 0.0)
         self.last_update_ms.append(ms)
         self.counters["update_ms_max"] = max(self.counters["update_ms_max"], int(ms))
+        self._record(out, msg, t_act)
+
+    def _emit(self, msg: TrajectoryUpdate, t_act: float) -> None:
+        """Publish an update, with the injected wire faults applied (module docstring)."""
+        if self._held is not None:  # update_reorder: the held one goes after this one
+            batch, self._held = [msg, self._held], None
+        elif active(self.faults, "update_reorder", t_act):
+            self._held = msg
+            self.counters["fault_reordered"] += 1
+            return
+        else:
+            batch = [msg]
+        for m in batch:
+            self._pub.put(m, stamp=t_act)
+            if active(self.faults, "update_duplicate", t_act):
+                self._pub.put(m, stamp=t_act)
+                self.counters["fault_duplicates"] += 1
+            if active(self.faults, "update_stale", t_act):
+                # a fresh revision on a base before the current plan: never current
+                old = max(self._plan_revision - 1, 0)
+                copy = m.model_copy(update={"revision": max(self.next_revision(), old + 1),
+                                            "base_revision": old})
+                self._pub.put(copy, stamp=t_act)
+                self.counters["fault_stale_copies"] += 1
+
+    def _record(self, out: UpdateOutcome, msg: TrajectoryUpdate, t_act: float) -> None:
+        """Each update's joint curves into the Rerun recording (when recording)."""
+        rec = self.recorder
+        if rec is None or not getattr(rec, "enabled", False):
+            return
+        try:
+            log_update_curves(rec, out, msg.revision, t_act)
+        except Exception:  # logging must never break the loop
+            log.exception("recording the update failed")
+
+    def stop(self) -> None:
+        """Disarm the schedule (a move without a grasp replaced the plan)."""
+        with self._cv:
+            self._active = self._armed = False
+            self._latest = None
+            self._held = None
 
     def close(self) -> None:
         with self._cv:
             self._stop = True
-            self._active = False
+            self._active = self._armed = False
             self._cv.notify()
         self._thread.join(timeout=2.0)
+
+
+def log_update_curves(rec: Any, out: UpdateOutcome, revision: int, t_act: float,
+                      rate_hz: float = 50.0) -> None:
+    """The changed segments of one update as joint curves q_i(t) [rad] (4.63a) at
+    ``rate_hz`` from valid-from on, under ``plots/update/<segment>/q<i>``, one series
+    per revision (``rev<r>``) so that successive updates can be compared."""
+    import rerun as rr
+
+    for name in out.changed:
+        seg = out.segments[name]
+        a = max(out.valid_from, seg.t_start)
+        n = max(int(np.ceil((seg.t_end - a) * rate_hz)) + 1, 2)
+        t = np.linspace(a, seg.t_end, n)
+        q, _, _ = seg.sample(t)
+        for i in range(q.shape[0]):  # one batch per curve (not one log call per sample)
+            rr.send_columns(f"plots/update/{name}/q{i + 1}/rev{revision}",
+                            indexes=[rr.TimeColumn("sim_time", duration=t)],
+                            columns=rr.Scalars.columns(scalars=q[i]), recording=rec.stream)
+    rec.time(float(t_act))
+    rec.log("plots/update/events", rr.TextLog(
+        f"update rev {revision} ({out.kind}) valid from {out.valid_from:.3f} s, "
+        f"{out.timings_ms.get('update', float('nan')):.2f} ms"))
