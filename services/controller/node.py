@@ -60,6 +60,7 @@ class ControllerNode:
         self.record_period = record_period
         self._rec_buf: list[tuple[float, np.ndarray, np.ndarray]] = []
         self._rec_next_t = -np.inf
+        self.recorded_samples = 0  # torque samples sent to the recording
         self._lock = threading.Lock()
         self._pub_tau = bus.publisher(topics.TORQUE)
         self._pub_finger = bus.publisher(topics.FINGER_VELOCITY)
@@ -160,6 +161,7 @@ class ControllerNode:
             buf, self._rec_buf = self._rec_buf, []
         if not buf:
             return
+        self.recorded_samples += len(buf)
         try:
             import rerun as rr
 

@@ -1,0 +1,66 @@
+"""Rerun logging of the controller (torques vs limits, 50 Hz) and of the online loop
+(each update's joint curves): the files they write pass ``rerun rrd verify``."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from common.bus import Bus, BusConfig
+from common.recording import Recorder, verify_recording
+from models.grasp_object import random_object_pose
+from models.params import HAND, SCENARIO
+from models.robot import Robot
+from schemas import topics
+from schemas.robot import JointState
+from services.controller.core import ControllerCore
+from services.controller.node import ControllerNode
+from services.planner.messages import outcome_to_plan
+from services.planner.online import OnlineUpdater
+from services.planner.online_node import log_update_curves
+from services.planner.planner import OfflinePlanner
+from tests.controller_plans import joint_move_plan
+
+Q0 = np.asarray(SCENARIO.q0_a)
+
+
+def test_controller_records_torques_at_50_hz(tmp_path, free_port, namespace) -> None:
+    rec = Recorder("controller", tmp_path, "rec-test")
+    ctl_bus = Bus(BusConfig.loopback(namespace, "controller", listen_port=free_port))
+    peer = Bus(BusConfig.loopback(namespace, "sim", connect_ports=(free_port,)))
+    node = ControllerNode(ctl_bus, ControllerCore(Robot()), status_period=0.05, recorder=rec)
+    try:
+        pub = peer.publisher(topics.JOINT_STATE)
+        assert pub.wait_for_subscribers(5.0)
+        peer.publisher(topics.PLAN).put(joint_move_plan(Q0, Q0 + 0.05, 0.0, 0.5), stamp=0.0)
+        time.sleep(0.3)
+        for k in range(200):  # 0.2 s of sim time
+            pub.put(JointState(q=Q0, qd=np.zeros(7), tau_measured=np.zeros(7), q_h=HAND.q_h0,
+                               qd_h=np.zeros(7)), stamp=k * 1e-3)
+            time.sleep(0.001)
+        time.sleep(0.3)
+    finally:
+        node.stop()
+        peer.close()
+        ctl_bus.close()
+    rec.close()
+    assert 5 <= node.recorded_samples <= 11  # 0.2 s of states at 50 Hz (a few may drop)
+    assert verify_recording(tmp_path / "controller.rrd")
+
+
+def test_online_update_curves_are_recorded(tmp_path) -> None:
+    planner = OfflinePlanner()
+    H = random_object_pose(0)
+    out = planner.plan(H)
+    assert out.success
+    up = OnlineUpdater(robot=planner.robot)
+    up.reset(outcome_to_plan(out, "rec", 1, 0.0), H)
+    H2 = H.copy()
+    H2[:3, 3] += [0.01, 0.0, 0.0]
+    upd = up.update_approach(H2, 0.5, verify=False)
+    assert upd.ok
+    rec = Recorder("planner", tmp_path, "rec-test")
+    log_update_curves(rec, upd, 2, 0.5)
+    rec.close()
+    assert verify_recording(tmp_path / "planner.rrd")
