@@ -10,6 +10,7 @@ with D(q), g(q) from pinocchio, safety checks, finger PI every 20 ms) along a tr
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -35,6 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     q0 = np.asarray(SCENARIO.q0_a)
     q1 = q0 + np.deg2rad([20.0, 15.0, -10.0, 20.0, 15.0, -20.0, 30.0])
     sim = SimCore(SimConfig())
+    load_before = os.getloadavg()
     samples: list[float] = []
     for _ in range(args.repeats):
         sim.reset(q0, grasp_object.random_object_pose(0))
@@ -51,7 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     a = np.asarray(samples)
     result = {"benchmark": "controller_tick", "ticks": int(a.size),
               "tick_us": {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)),
-                          "max": float(a.max())}}
+                          "max": float(a.max())},
+              "load_average_1_5_15": {"before": list(load_before),
+                                      "after": list(os.getloadavg())}}
     emit(result, args.json)
     return 0
 

@@ -220,16 +220,16 @@ class OnlineUpdateLoop:
     def _step(self, t_act: float, H: np.ndarray) -> None:
         """One pass of the schedule of Sec. 4.5 (called with the lock held)."""
         up = self.updater
-        if active(self.faults, "update_fail", t_act) and (
-                up.approach_open(t_act) or up.grasp_pending):
-            self.counters["updates_failed_fault"] += 1  # injected: as if IK/QP failed
-            return
         if up.approach_open(t_act):
             dp, dr = pose_change(H, up.pose_approach)
             if dp < self.min_change[0] and dr < self.min_change[1]:
                 return
+            if self._injected_failure(t_act):
+                return
             out = up.update_approach(H, t_act)
         elif up.grasp_pending:
+            if self._injected_failure(t_act):
+                return
             out = up.update_grasp_retreat(t_act)
             if not out.ok and out.failure == "horizon":
                 self._active = False
@@ -258,6 +258,13 @@ class OnlineUpdateLoop:
         self.last_update_ms.append(ms)
         self.counters["update_ms_max"] = max(self.counters["update_ms_max"], int(ms))
         self._record(out, msg, t_act)
+
+    def _injected_failure(self, t_act: float) -> bool:
+        """``update_fail``: this update counts as failed (as if IK/QP had failed)."""
+        if active(self.faults, "update_fail", t_act) is None:
+            return False
+        self.counters["updates_failed_fault"] += 1
+        return True
 
     def _emit(self, msg: TrajectoryUpdate, t_act: float) -> None:
         """Publish an update, with the injected wire faults applied (module docstring)."""
