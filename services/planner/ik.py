@@ -11,7 +11,7 @@ import numpy as np
 import pinocchio as pin
 
 from models.params import LIMITS
-from models.robot import Robot
+from models.robot import FRAMES, Robot
 from services.planner.errors import IKError
 
 __all__ = ["solve_hand_ik"]
@@ -25,21 +25,51 @@ def pose_error(robot: Robot, q: np.ndarray, target: np.ndarray, frame: str) -> n
     return np.concatenate([e_p, e_r])
 
 
+class _Kinematics:
+    """Pose error and Jacobian of one frame straight from pinocchio (the same as
+    ``pose_error`` / ``Robot.jacobian``, without their per-call input checks: the IK
+    evaluates them ~20 times per solve)."""
+
+    def __init__(self, robot: Robot, frame: str, target: np.ndarray) -> None:
+        self.model, self.data = robot.model, robot.data
+        self.fid = robot.model.getFrameId(FRAMES[frame])
+        self.p_t = np.asarray(target[:3, 3], dtype=float)
+        self.R_t = np.asarray(target[:3, :3], dtype=float)
+
+    def error(self, q: np.ndarray) -> np.ndarray:
+        pin.forwardKinematics(self.model, self.data, q)
+        H = pin.updateFramePlacement(self.model, self.data, self.fid)
+        return np.concatenate([self.p_t - H.translation, pin.log3(self.R_t @ H.rotation.T)])
+
+    def jacobian(self, q: np.ndarray) -> np.ndarray:
+        return pin.computeFrameJacobian(self.model, self.data, q, self.fid,
+                                        pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+
+
+_EYE6, _EYE7 = np.eye(6), np.eye(7)
+
+
 def _dls(
     robot: Robot, target: np.ndarray, q: np.ndarray, q_ref: np.ndarray, frame: str,
     tol: float, max_iter: int, null_gain: float, q_max: np.ndarray,
 ) -> tuple[np.ndarray, float]:
-    """Levenberg-Marquardt style DLS with a backtracking step; returns (q, |error|)."""
-    err = pose_error(robot, q, target, frame)
+    """Levenberg-Marquardt style DLS with a backtracking step; returns (q, |error|).
+
+    Step dq = J' (J J' + lambda I)^-1 e (damped least squares on the 6-D pose error of
+    (4.24)) plus a null-space pull (I - J+ J)(q_ref - q) null_gain; lambda shrinks
+    (x 0.3) after an accepted step and grows (x 10) after a rejected one.
+    """
+    kin = _Kinematics(robot, frame, target)
+    err = kin.error(q)
     norm = float(np.linalg.norm(err))
     damping = 1e-3
     for _ in range(max_iter):
         if norm < tol:
             break
-        J = robot.jacobian(q, frame)
-        J_pinv = J.T @ np.linalg.inv(J @ J.T + damping * np.eye(6))
+        J = kin.jacobian(q)
+        J_pinv = J.T @ np.linalg.solve(J @ J.T + damping * _EYE6, _EYE6)
         step = J_pinv @ err
-        null = (np.eye(7) - J_pinv @ J) @ (q_ref - q) * null_gain
+        null = (_EYE7 - J_pinv @ J) @ (q_ref - q) * null_gain
         accepted = False
         # the null-space pull (towards q_ref) first; near the solution the damped
         # projector I - J+ J leaks O(damping) of it into the task error, which could
@@ -48,7 +78,7 @@ def _dls(
             for scale in (1.0, 0.5, 0.25, 0.1):
                 dq = scale * (step + null) if with_null else scale * step
                 q_new = np.clip(q + dq, -q_max, q_max)
-                err_new = pose_error(robot, q_new, target, frame)
+                err_new = kin.error(q_new)
                 n_new = float(np.linalg.norm(err_new))
                 if n_new < norm:
                     q, err, norm, accepted = q_new, err_new, n_new, True

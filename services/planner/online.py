@@ -54,8 +54,9 @@ from services.planner.ik import solve_hand_ik
 from services.planner.interpolate import segment_message, segment_spline, spline_of
 
 __all__ = [
-    "OnlineConfig", "OnlineUpdater", "QPResult", "QPWeights", "SegState", "SegmentQP",
-    "UpdateOutcome", "linearise_torque", "pixel_jacobian", "verify_segments",
+    "EqualityKKT", "OnlineConfig", "OnlineUpdater", "QPResult", "QPWeights", "SegState",
+    "SegmentQP", "UpdateOutcome", "linearise_torque", "pixel_jacobian", "pixel_jacobians",
+    "verify_segments",
 ]
 
 N_ARM = 7
@@ -207,6 +208,28 @@ class EqualityKKT:
         return dq0 + t * dq1, dqd0 + t * dqd1, du0 + t * du1, float(t)
 
 
+def pixel_jacobians(R_c: np.ndarray, d_c: np.ndarray, J_c: np.ndarray, d_o: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """``pixel_jacobian`` for n camera poses at once: pixels (n, 2), Jacobians (n, 2, 7).
+
+    R_c (n, 3, 3), d_c (n, 3) the camera poses H_0^c, J_c (n, 6, 7) their Jacobians in
+    the base frame; (4.34), (4.35) as in ``pixel_jacobian``.
+    """
+    r = d_o[None, :] - d_c  # (n, 3)
+    p_c = np.einsum("nji,nj->ni", R_c, r)  # R_c' r
+    skew = np.zeros((len(r), 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2] = -r[:, 2], r[:, 1]
+    skew[:, 1, 0], skew[:, 1, 2] = r[:, 2], -r[:, 0]
+    skew[:, 2, 0], skew[:, 2, 1] = -r[:, 1], r[:, 0]
+    dp_dq = np.einsum("nji,njk->nik", R_c, skew @ J_c[:, 3:] - J_c[:, :3])
+    x, y, z = p_c[:, 0], p_c[:, 1], p_c[:, 2]
+    pix = np.stack([CAMERA.fx * x / z + CAMERA.cx, CAMERA.fy * y / z + CAMERA.cy], axis=1)
+    dpix = np.zeros((len(r), 2, 3))
+    dpix[:, 0, 0], dpix[:, 0, 2] = CAMERA.fx / z, -CAMERA.fx * x / z**2
+    dpix[:, 1, 1], dpix[:, 1, 2] = CAMERA.fy / z, -CAMERA.fy * y / z**2
+    return pix, dpix @ dp_dq
+
+
 class _Pattern:
     """COO pattern collected once; values are later given in the same order."""
 
@@ -320,6 +343,7 @@ class SegmentQP:
         if image:
             for k in range(n):
                 self._img.append(pat.block(r + 2 * k, 14 * k, 2, 7))
+            self._img_idx = np.concatenate([np.arange(b.start, b.stop) for b in self._img])
             rows.image = slice(r, r + 2 * n)
             r += 2 * n
         self._trk = []
@@ -429,41 +453,40 @@ class SegmentQP:
         tr = rows.torque
         lo[tr] = (-self.tau_lim - tau).ravel()
         hi[tr] = (self.tau_lim - tau).ravel()
-        need_frames = self.image or self.track
         if self.image and object_position is None:
             raise ValueError("image rows need object_position")
-        if need_frames:
-            lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-            fc, fh = self._frame("camera", model), self._frame("hand", model)
+        if self.track and twists is None:
+            raise ValueError("track rows need twists")
+        lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        if self.image:  # camera poses and Jacobians per node, the pixel rows in bulk
+            fc = self._frame("camera", model)
+            R_c, d_c, J_c = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 6, 7))
             for k in range(n):
-                pin.computeJointJacobians(model, data, q[:, k])
-                if self.image:
-                    pin.updateFramePlacement(model, data, fc)
-                    J_c = pin.getFrameJacobian(model, data, fc, lwa)
-                    pix, J_p, _ = pixel_jacobian(data.oMf[fc].homogeneous, J_c, object_position)
-                    v[self._img[k]] = J_p.ravel()
-                    ir = rows.image.start + 2 * k
-                    # nominal already outside (should not be): only ask to not get worse
-                    lo[ir:ir + 2] = np.minimum(self.img_lo - pix, 0.0)
-                    hi[ir:ir + 2] = np.maximum(self.img_hi - pix, 0.0)
-                if self.track:
-                    if twists is None:
-                        raise ValueError("track rows need twists")
-                    pin.updateFramePlacement(model, data, fh)
-                    J_h = pin.getFrameJacobian(model, data, fh, lwa)
-                    v[self._trk[k]] = J_h.ravel()
-                    tk = rows.track.start + 6 * k
-                    tol = np.full(6, np.inf) if track_tol is None else track_tol
-                    lo[tk:tk + 6] = twists[:, k] - tol
-                    hi[tk:tk + 6] = twists[:, k] + tol
-                    # soft part: w_track |J_h dq_k - twist_k|^2 / 2 (Q of (4.68a) + track)
-                    W = np.diag(np.r_[np.ones(3), np.full(3, 0.01)]) * self.weights.track
-                    JWJ = J_h.T @ W @ J_h
-                    sl, iu, ju = self._p_trk[k]
-                    self._pvals[sl] = JWJ[iu, ju]
-                    pd = self._diag[14 * k:14 * k + 7] + np.diag(JWJ)
-                    self._pvals[self._p_diag.start + 14 * k:self._p_diag.start + 14 * k + 7] = pd
-                    self._q[14 * k:14 * k + 7] = -J_h.T @ W @ twists[:, k]
+                J_c[k] = pin.computeFrameJacobian(model, data, q[:, k], fc, lwa)
+                H = data.oMf[fc]
+                R_c[k], d_c[k] = H.rotation, H.translation
+            pix, J_p = pixel_jacobians(R_c, d_c, J_c, np.asarray(object_position, dtype=float))
+            v[self._img_idx] = J_p.ravel()
+            # nominal already outside (should not be): only ask to not get worse
+            lo[rows.image] = np.minimum(self.img_lo[None, :] - pix, 0.0).ravel()
+            hi[rows.image] = np.maximum(self.img_hi[None, :] - pix, 0.0).ravel()
+        if self.track:
+            fh = self._frame("hand", model)
+            W = np.diag(np.r_[np.ones(3), np.full(3, 0.01)]) * self.weights.track
+            tol = np.full(6, np.inf) if track_tol is None else track_tol
+            for k in range(n):
+                J_h = pin.computeFrameJacobian(model, data, q[:, k], fh, lwa)
+                v[self._trk[k]] = J_h.ravel()
+                tk = rows.track.start + 6 * k
+                lo[tk:tk + 6] = twists[:, k] - tol
+                hi[tk:tk + 6] = twists[:, k] + tol
+                # soft part: w_track |J_h dq_k - twist_k|^2 / 2 (Q of (4.68a) + track)
+                JWJ = J_h.T @ W @ J_h
+                sl, iu, ju = self._p_trk[k]
+                self._pvals[sl] = JWJ[iu, ju]
+                pd = self._diag[14 * k:14 * k + 7] + np.diag(JWJ)
+                self._pvals[self._p_diag.start + 14 * k:self._p_diag.start + 14 * k + 7] = pd
+                self._q[14 * k:14 * k + 7] = -J_h.T @ W @ twists[:, k]
         z_warm = None
         if self.fast:
             kkt = self._kkt.get(fix_u_end)
