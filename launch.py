@@ -590,6 +590,7 @@ def move_to_observe(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: s
     if not move.ok:
         raise LaunchError(f"the observation move failed ({move.failure.problem}): "
                           f"{move.failure.reason}")
+    t_start = min(seg.t_start for seg in move.segments)  # later if the solve was late
     t_end = max(seg.t_start + seg.duration for seg in move.segments)
     _wait(lambda: obs.sim_time() > t_end + args.settle, args.execute_timeout,
           "the end of the observation move", abort=lost)
@@ -632,9 +633,14 @@ def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: 
     return _checked(*request_plan(bus, obs, args, run_id, result), obs)
 
 
-def _checked(plan, H_est: np.ndarray, t_plan: float, obs: Observer):
+def _checked(plan, H_est: np.ndarray, t_requested: float, obs: Observer):
     if not plan.ok:
         raise LaunchError(f"planner failed at ({plan.failure.problem}): {plan.failure.reason}")
+    # the planner starts a late plan later than requested (the arm waits at rest)
+    t_plan = min(seg.t_start for seg in plan.segments)
+    if t_plan > t_requested + 1e-9:
+        log.info("the plan starts at %.2f s instead of %.2f s (solving took longer than "
+                 "--plan-lead)", t_plan, t_requested)
     if obs.sim_time() > t_plan:
         raise LaunchError(f"the plan arrived at sim time {obs.sim_time():.2f} s, after "
                           f"its start {t_plan:.2f} s: raise --plan-lead")

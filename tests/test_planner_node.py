@@ -144,3 +144,17 @@ def test_move_outside_the_joint_limits_is_refused(stack) -> None:
         request_id="bad", q0=list(SCENARIO.q0_b),
         q_goal=(np.asarray(LIMITS.q_max) * 1.1).tolist()), timeout=30.0)
     assert not move.ok and move.failure.problem == "request"
+
+
+def test_a_late_plan_starts_after_the_newest_sim_time(stack) -> None:
+    """Solving took longer than the requester allowed: the plan (from rest) starts
+    START_MARGIN_S after the newest sim time the planner has seen, never in the past;
+    after an episode reset (time back at 0) the requested start is kept."""
+    node, _ = stack
+    from services.planner.node import START_MARGIN_S
+
+    node._sim_time = 10.0
+    assert node.start_time(4.0) == pytest.approx(10.0 + START_MARGIN_S)
+    assert node.start_time(12.0) == pytest.approx(12.0)
+    node._on_estimate_stamp(type("E", (), {"stamp": 0.2})(), None)  # a new episode
+    assert node.start_time(3.0) == pytest.approx(3.0)

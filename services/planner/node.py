@@ -41,6 +41,7 @@ __all__ = ["PlannerNode", "main"]
 
 log = logging.getLogger(__name__)
 DEFAULT_DEADLINE_S = 30.0  # [s] when the request gives none (query timeout: 60 s)
+START_MARGIN_S = 0.5  # [s sim] a late plan starts this long after the newest sim time seen
 
 
 class PlannerNode:
@@ -58,11 +59,22 @@ class PlannerNode:
         self.online = OnlineUpdateLoop(bus, self._next_revision) if online else None
         self._pub = bus.publisher(topics.PLAN)
         self._pub_status = bus.publisher(topics.STATUS.resolve(service="planner"))
+        self._sim_time = -np.inf  # [s] sim time of the newest estimate seen
+        self._sub_clock = bus.subscribe(topics.OBJECT_POSE, self._on_estimate_stamp)
         self._qbl = bus.queryable(topics.PLAN_REQUEST, self.handle)
         self._qbl_move = bus.queryable(topics.MOVE_REQUEST, self.handle_move)
         self._stop = threading.Event()
         self._beat = threading.Thread(target=self._heartbeat, daemon=True)
         self._beat.start()
+
+    def _on_estimate_stamp(self, env: Envelope, _msg: object) -> None:
+        self._sim_time = env.stamp  # the newest, not the largest: a reset restarts at 0
+
+    def start_time(self, requested: float) -> float:
+        """When a plan from rest can start [s sim]: the requested time, or later when
+        solving took longer than the requester allowed (the arm waits at rest at q0, so
+        starting later is safe; a plan that starts in the past would be refused)."""
+        return float(max(requested, self._sim_time + START_MARGIN_S))
 
     def _next_revision(self) -> int:
         """A fresh revision, shared by plans and online updates (strictly increasing)."""
@@ -106,7 +118,8 @@ class PlannerNode:
                 self.counters["failures"] += 1
                 return failure_plan(request.request_id, rev, "planner",
                                     f"{type(exc).__name__}: {exc}")
-            plan = outcome_to_plan(outcome, request.request_id, rev, request.t_start)
+            plan = outcome_to_plan(outcome, request.request_id, rev,
+                                   self.start_time(request.t_start))
             if plan.ok:
                 self.counters["plans"] += 1
                 if self.online is not None:
@@ -142,7 +155,8 @@ class PlannerNode:
                 return failure_plan(request.request_id, rev, "4.46",
                                     f"move not solved: {res.status}", stats)
             plan = Plan(revision=rev, request_id=request.request_id,
-                        segments=[segment_message("retreat", request.t_start, T, spline)],
+                        segments=[segment_message("retreat", self.start_time(request.t_start),
+                                                  T, spline)],
                         solver_stats=stats)
             if self.online is not None:
                 self.online.stop()
