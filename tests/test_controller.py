@@ -64,25 +64,31 @@ def test_update_rules() -> None:
                                   "segments": [jump]})
     with pytest.raises(ValueError, match="jump"):
         ref.add_update(bad, now=0.5)
-    # an older revision after a newer one (even on the right base) is out of order
-    with pytest.raises(ValueError, match="stale"):
-        ref.add_update(update_from(seg, Q1, 1.1, base_revision=5, revision=11), now=0.5)
+    # a swapped pair: 11 (built on 10) arrives first, is out of order; then 10 (built on
+    # the accepted 6) is accepted although a newer revision was received before
     with pytest.raises(ValueError, match="out_of_order"):
-        ref.add_update(update_from(seg, Q1, 1.1, base_revision=6, revision=10), now=0.5)
+        ref.add_update(update_from(seg, Q1, 1.1, base_revision=10, revision=11), now=0.5)
+    ref.add_update(update_from(good.segments[0], Q1 + 0.02, 1.1, base_revision=6,
+                               revision=10), now=0.5)
+    with pytest.raises(ValueError, match="stale"):  # on a base older than the accepted 10
+        ref.add_update(update_from(seg, Q1, 1.2, base_revision=6, revision=13), now=0.5)
+    with pytest.raises(ValueError, match="out_of_order"):  # older than the accepted 10
+        ref.add_update(update_from(seg, Q1, 1.2, base_revision=3, revision=4), now=0.5)
     with pytest.raises(ValueError, match="duplicate"):
         ref.add_update(update_from(seg, Q1, 1.1, base_revision=6, revision=7), now=0.5)
     # NaN in a constructed (not decoded) message
     nan_seg = good.segments[0].model_copy(update={
         "control_points": [[float("nan")] * len(good.segments[0].control_points[0])]
         + good.segments[0].control_points[1:]})
-    nan = good.model_copy(update={"base_revision": 6, "revision": 12, "segments": [nan_seg]})
+    nan = good.model_copy(update={"base_revision": 10, "revision": 14,
+                                  "segments": [nan_seg]})
     with pytest.raises(ValueError, match="non_finite"):
         ref.add_update(nan, now=0.5)
     c = ref.counters
     assert (c["rejected_duplicate"], c["rejected_stale"], c["rejected_past"], c["rejected_jump"],
-            c["rejected_out_of_order"], c["rejected_non_finite"]) == (2, 2, 1, 1, 1, 1)
-    assert ref.accepted_revision == 6 and ref.seen_revision == 12
-    assert c["updates_accepted"] == 1
+            c["rejected_out_of_order"], c["rejected_non_finite"]) == (2, 2, 1, 1, 2, 1)
+    assert ref.accepted_revision == 10 and ref.seen_revision == 14
+    assert c["updates_accepted"] == 2
 
 
 def test_update_takes_effect_only_from_valid_from_and_is_continuous() -> None:

@@ -160,9 +160,25 @@ def test_reordered_updates_are_rejected_and_the_loop_recovers(planner, free_port
     run = _run(planner, free_port, namespace, faults=[f"update_reorder@0-{T0 + 1.2}"])
     c = run.controller
     assert run.planner["fault_reordered"] >= 1
-    assert c["rejected_out_of_order"] >= 1  # the held, older revision after the newer
-    assert c["rejected_stale"] >= 1  # the newer one builds on the held one
+    # the newer one of a swapped pair arrives before the one it builds on: out of
+    # order; the held one (on the accepted revision) is still accepted
+    assert c["rejected_out_of_order"] >= 1
+    assert c["rejected_stale"] == 0
     assert run.planner["updates_rebased"] >= 1
     # after the window the updates are accepted again
     assert c["updates_accepted"] >= 2
     assert run.accepted_revision == run.updates[-1].revision
+
+
+def test_all_wire_faults_at_once_still_deliver_good_updates(planner, free_port,
+                                                            namespace) -> None:
+    """Stale copies, swapped pairs and duplicates for the whole approach (as the fault
+    matrix of issue 7 injects them): every reason is counted, and the held update of
+    each swapped pair (built on the accepted revision) keeps the reference moving."""
+    run = _run(planner, free_port, namespace,
+               faults=["update_stale@0", "update_reorder@0", "update_duplicate@0"])
+    c = run.controller
+    assert c["rejected_stale"] >= 1 and c["rejected_duplicate"] >= 1
+    assert c["rejected_out_of_order"] >= 1
+    assert c["updates_accepted"] >= 2
+    assert c["rejected_past"] == c["rejected_jump"] == c["rejected_non_finite"] == 0

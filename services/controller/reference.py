@@ -11,16 +11,21 @@ sim time from which it is valid. It is rejected and counted by reason (counter
 ``rejected_<reason>``, checked in this order):
 
 - ``duplicate``: its revision was received before (since the current plan);
-- ``out_of_order``: its revision is not newer than the newest one received (an older
-  update arriving after a newer one), or not newer than the accepted revision;
-- ``stale``: its base revision is not the latest accepted one (or there is no plan);
+- ``out_of_order``: its revision is not newer than the accepted one (it arrived after
+  a newer one was accepted), or its base revision is newer than the accepted one and
+  was never received (it arrived before the update it builds on);
+- ``stale``: its base revision is otherwise not the latest accepted one (it builds on
+  an older or a rejected revision; or there is no plan);
 - ``past``: it is valid from a time already passed;
 - ``non_finite``: a time, knot or control point is NaN or infinite;
 - ``malformed``: the segments cannot be converted;
 - ``jump``: the new reference would jump at its valid-from time (position, velocity
   or acceleration differ from the current reference beyond a tolerance).
 
-An accepted update takes effect only at ``valid_from``. ``accepted_revision`` (the
+An update on the accepted revision is accepted even when a newer one was received
+before (a swapped pair: the newer one, built on the late one, was rejected): updates
+form a chain by their base revisions, so applying it is consistent. An accepted
+update takes effect only at ``valid_from``. ``accepted_revision`` (the
 newest accepted, pending or applied) and ``seen_revision`` (the newest received) are
 what the planner bases its next update on (``services.planner.online_node``).
 """
@@ -207,12 +212,15 @@ class Reference:
         if rev in self.seen:
             reject("duplicate", f"revision {rev} received before")
         self.seen.add(rev)
-        newest = self.seen_revision
-        self.seen_revision = rev if newest is None else max(newest, rev)
-        if rev <= latest or (newest is not None and rev < newest):
-            reject("out_of_order", f"revision {rev} after {max(latest, newest or latest)}")
-        if update.base_revision != latest:
-            reject("stale", f"base revision {update.base_revision}, current {latest}")
+        base = update.base_revision
+        self.seen_revision = rev if self.seen_revision is None else max(self.seen_revision, rev)
+        if rev <= latest:
+            reject("out_of_order", f"revision {rev} not newer than the accepted {latest}")
+        if base != latest:
+            if base > latest and base not in self.seen:
+                reject("out_of_order", f"base revision {base} not received yet "
+                                       f"(accepted {latest})")
+            reject("stale", f"base revision {base}, current {latest}")
         if update.valid_from < now:
             reject("past", f"valid from {update.valid_from:.4f} s < now {now:.4f} s")
         if not _finite_update(update):
