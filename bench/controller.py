@@ -5,6 +5,8 @@
 Times ``ControllerCore.on_joint_state`` (reference evaluation, computed torque (5.2)
 with D(q), g(q) from pinocchio, safety checks, finger PI every 20 ms) along a tracked
 3 s plan with measured states from the lockstep sim. Target: p99 <= 200 us.
+Also reported: the same ticks in CPU time of the thread (``tick_cpu_us``: what the
+tick costs when other work shares the cores and preempts it) and the load average.
 """
 
 from __future__ import annotations
@@ -38,15 +40,17 @@ def main(argv: list[str] | None = None) -> int:
     sim = SimCore(SimConfig())
     load_before = os.getloadavg()
     samples: list[float] = []
+    cpu: list[float] = []  # the same ticks in CPU time of this thread [us]
     for _ in range(args.repeats):
         sim.reset(q0, grasp_object.random_object_pose(0))
         core = ControllerCore(robot)
         core.set_plan(joint_move_plan(q0, q1, 0.0, args.ticks * 1e-3))
         for _ in range(args.ticks):
             s = sim.arm_state()
-            t0 = time.perf_counter()
+            c0, t0 = time.thread_time(), time.perf_counter()
             cmd = core.on_joint_state(sim.time, s.q, s.qd, s.q_h)
             samples.append((time.perf_counter() - t0) * 1e6)
+            cpu.append((time.thread_time() - c0) * 1e6)
             sim.command_torque(cmd.tau, sim.step_index)
             sim.step()
     sim.close()
@@ -54,6 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {"benchmark": "controller_tick", "ticks": int(a.size),
               "tick_us": {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)),
                           "max": float(a.max())},
+              "tick_cpu_us": {"median": float(np.median(cpu)),
+                              "p99": float(np.percentile(cpu, 99)), "max": float(np.max(cpu))},
               "load_average_1_5_15": {"before": list(load_before),
                                       "after": list(os.getloadavg())}}
     emit(result, args.json)

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import pinocchio as pin
 
 from models.params import ARM_CONTROL, HAND_CONTROL
 from models.robot import Robot
@@ -22,6 +23,7 @@ from models.robot import Robot
 # gives none. With K_I = 8000 it caps the integral term at 80 rad/s^2 per unit inertia.
 INTEGRAL_LIMIT = 1e-2
 HOLD_DAMPING = np.array([30.0, 30.0, 15.0, 15.0, 5.0, 3.0, 0.8])  # [N m s/rad]
+_ZERO7 = np.zeros(7)
 
 
 @dataclass
@@ -39,6 +41,7 @@ class ComputedTorque:
         b = np.asarray(ARM_CONTROL.rotor_inertia_b)
         k_tau = np.asarray(ARM_CONTROL.k_tau)
         self._motor_inertia = np.diag(b / (1.0 + k_tau))  # (E + K_tau)^-1 B of (2.19)
+        self._data = self.robot.model.createData()
 
     def reset(self) -> None:
         """Clear the integral state."""
@@ -50,10 +53,13 @@ class ComputedTorque:
         e = q - q_d
         self.integral = np.clip(self.integral + e * dt, -INTEGRAL_LIMIT, INTEGRAL_LIMIT)
         v = qdd_d - self.k1 * (qd - qd_d) - self.k0 * e - self.k_i * self.integral
-        D = self.robot.mass_matrix(q)
+        # D(q) v + g(q) is the inverse dynamics at zero velocity: one RNEA pass instead
+        # of the mass matrix (CRBA), a product and the gravity vector (same value)
+        tau = pin.rnea(self.robot.model, self._data, np.asarray(q, dtype=float), _ZERO7,
+                       np.asarray(v, dtype=float)).copy()
         if self.flexible_joints:
-            D = D + self._motor_inertia
-        return D @ v + self.robot.gravity(q)
+            tau += self._motor_inertia @ v
+        return tau
 
     def hold(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """Gravity compensation + damping on the measured state."""
