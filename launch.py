@@ -80,21 +80,22 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
             return (*head, "--listen", "tcp/127.0.0.1:0")
         return (*head, *deployment.cli_args(service))
 
-    sim = (*common_for("sim"), "--mode", args.mode, "--camera-scale", str(args.camera_scale),
-           "--camera-rate", str(args.camera_rate))
-    if args.rrd_dir is not None:
-        sim = (*sim, "--rrd-dir", str(args.rrd_dir), "--recording-id", run_id)
+    rrd: tuple[str, ...] = ()
+    if args.rrd_dir is not None:  # every service logs into the run's recording
+        rrd = ("--rrd-dir", str(args.rrd_dir), "--recording-id", run_id)
         if getattr(args, "viewer_url", None):
-            sim = (*sim, "--viewer", args.viewer_url)
+            rrd = (*rrd, "--viewer", args.viewer_url)
+    sim = (*common_for("sim"), "--mode", args.mode, "--camera-scale", str(args.camera_scale),
+           "--camera-rate", str(args.camera_rate), *rrd)
     injected = list(getattr(args, "inject", None) or [])
     return [
         ServiceSpec("sim", "services.sim", (*sim, *fault_args(injected, "sim"))),
         ServiceSpec("vision", "services.vision",
-                    (*common_for("vision"), *fault_args(injected, "vision"))),
-        ServiceSpec("estimator", "services.estimator", common_for("estimator")),
+                    (*common_for("vision"), *rrd, *fault_args(injected, "vision"))),
+        ServiceSpec("estimator", "services.estimator", (*common_for("estimator"), *rrd)),
         ServiceSpec("planner", "services.planner",
-                    (*common_for("planner"), *fault_args(injected, "planner"))),
-        ServiceSpec("controller", "services.controller", common_for("controller")),
+                    (*common_for("planner"), *rrd, *fault_args(injected, "planner"))),
+        ServiceSpec("controller", "services.controller", (*common_for("controller"), *rrd)),
     ]
 
 
@@ -169,8 +170,6 @@ class Observer:
             if self.rec is not None:
                 self.rec.time(msg.image_stamp)
                 self.rec.scalars("plots/timeline/kalman_measurement", 1.0)  # as Fig. 6.13
-                self.rec.transform("world/camera/object_measured",
-                                   matrix_from_pose(msg.pose_obj_in_cam))
 
     def _on_torque(self, env, msg) -> None:
         tau = np.asarray(msg.tau)
@@ -193,8 +192,7 @@ class Observer:
                 H = matrix_from_pose(msg.pose_obj_in_base)
                 self.estimate_log.append((env.stamp, H))
                 if self.rec is not None:
-                    self.rec.time(env.stamp)
-                    self.rec.transform("world/object_estimate", H)
+                    self.rec.time(env.stamp)  # (vision and estimator log the poses)
                     margin = (None if self.state is None
                               else self.image_margin_px(H, np.asarray(self.state[1].q)))
                     if margin is not None:
@@ -368,7 +366,7 @@ def t1_counts(obs: Observer, plan) -> dict:
     a, b = t1.t_start, t1.t_start + t1.duration
     with obs.lock:
         meas = sum(a <= t <= b for t in obs.measurements)
-        upd = sum(a <= u.valid_from <= b for _, u in obs.traj_updates)
+        upd = len({u.revision for _, u in obs.traj_updates if a <= u.valid_from <= b})
     return {"n_measurements_T1": int(meas), "n_traj_updates_T1": int(upd)}
 
 
@@ -376,8 +374,8 @@ def update_wall_stats(obs: Observer) -> dict:
     """Median and p95 of the planner's wall time per online update (IK + QP +
     re-interpolation, ``TrajectoryUpdate.compute_wall_ms``) [ms]."""
     with obs.lock:
-        walls = [w for _, u in obs.traj_updates
-                 if (w := getattr(u, "compute_wall_ms", None)) is not None]
+        walls = list({u.revision: w for _, u in obs.traj_updates
+                      if (w := getattr(u, "compute_wall_ms", None)) is not None}.values())
     if not walls:
         return {"n": 0, "median": None, "p95": None}
     return {"n": len(walls), "median": float(np.median(walls)),
@@ -476,11 +474,15 @@ def run(args: argparse.Namespace) -> dict:
             with obs.lock:
                 statuses = {k: v.model_dump() for k, v in obs.statuses.items()}
             result["restarts"] = sup.restarts()
-            result["n_traj_updates"] = len(obs.traj_updates)
+            # distinct revisions (injected update faults send copies of the same ones)
+            result["n_traj_updates"] = len({u.revision for _, u in obs.traj_updates})
+            result["n_traj_update_messages"] = len(obs.traj_updates)
             result["online_update_wall_ms"] = update_wall_stats(obs)
             result["wall_s"] = time.monotonic() - t_wall0
             est_counters = statuses.get("estimator", {}).get("counters", {})
             result["n_kf_updates"] = est_counters.get("measurements_accepted")
+            result["n_traj_updates_accepted"] = statuses.get("controller", {}).get(
+                "counters", {}).get("updates_accepted")
             sim_counters = statuses.get("sim", {}).get("counters", {})
             result["deadline_misses"] = sim_counters.get("deadline_misses")
             result["service_counters"] = {k: v.get("counters", {}) for k, v in statuses.items()}

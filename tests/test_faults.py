@@ -120,9 +120,7 @@ def test_false_detections_are_rejected(tmp_path: Path) -> None:
     assert r["success"] is True and code == 0, r.get("reason")
     injected = _counter(r, "vision", "false_detections_injected")
     assert injected > 5
-    est = r["service_counters"]["estimator"]
-    rejected = sum(v for k, v in est.items() if k.startswith("measurements_rejected"))
-    assert rejected >= injected * 0.9
+    assert _counter(r, "estimator", "measurements_gated") >= injected * 0.9
     assert r["estimate_error_at_grasp"]["translation_mm"] < 5.0
     assert r["unsafe_commands"] == 0
 
@@ -153,9 +151,14 @@ def test_stale_reordered_and_duplicated_updates_are_rejected(tmp_path: Path) -> 
     r, code = _launch(tmp_path, "update_stale@0", "update_reorder@0", "update_duplicate@0")
     assert r["success"] is True and code == 0, r.get("reason")
     ctl = r["service_counters"]["controller"]
-    assert ctl.get("stale", 0) > 0
-    assert ctl.get("out_of_order", 0) + ctl.get("duplicate", 0) > 0
-    assert ctl.get("updates_accepted", 0) > 0
+    planner = r["service_counters"]["planner"]
+    assert planner["fault_stale_copies"] > 0 and planner["fault_duplicates"] > 0
+    assert planner["fault_reordered"] > 0
+    # every bad copy is refused, by its reason
+    assert ctl["rejected_stale"] >= planner["fault_stale_copies"]
+    assert ctl["rejected_duplicate"] >= planner["fault_duplicates"]
+    assert ctl["rejected_out_of_order"] > 0
+    assert ctl["updates_accepted"] > 0 and ctl["rejected_jump"] == 0
     assert r["unsafe_commands"] == 0
 
 

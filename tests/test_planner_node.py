@@ -158,3 +158,22 @@ def test_a_late_plan_starts_after_the_newest_sim_time(stack) -> None:
     assert node.start_time(12.0) == pytest.approx(12.0)
     node._on_estimate_stamp(type("E", (), {"stamp": 0.2})(), None)  # a new episode
     assert node.start_time(3.0) == pytest.approx(3.0)
+
+
+def test_funnel_surface_passes_through_the_grasp_point_and_opens_upwards() -> None:
+    """(4.38)-(4.40): f_G(0, 0) = 0, so the grid's middle line passes through g; far
+    from the axis the surface reaches z_G along R_g^g's z axis."""
+    from services.planner.config import PlannerConfig
+    from services.planner.grasp import rot_x
+    from services.planner.node import funnel_surface_in_base
+
+    cfg = PlannerConfig()
+    R = Rotation.from_euler("xyz", [0.3, -0.2, 1.0]).as_matrix()
+    g = np.array([0.6, 0.1, 0.2])
+    lines = funnel_surface_in_base(R, g, cfg, half_width=0.6, n=13)
+    mid = lines[6]  # x = 0, y along the line
+    assert np.min(np.linalg.norm(mid - g, axis=1)) < 0.02
+    R_gg = R @ rot_x(np.pi) @ np.diag([-1.0, -1.0, 1.0])
+    local = (R_gg.T @ (lines[0] - g).T).T  # x = -0.6: z ~ z_G everywhere
+    assert np.allclose(local[:, 2], cfg.funnel_height, atol=1e-3)
+    assert np.allclose(local[:, 0], -0.6)

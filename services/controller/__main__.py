@@ -23,6 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--flexible-joints", action="store_true")
     p.add_argument("--rrd-dir", default=None, help="directory of the run's .rrd files")
     p.add_argument("--recording-id", default=None, help="the run's Rerun recording id")
+    p.add_argument("--viewer", default=None, help="Rerun viewer gRPC address to stream to")
     add_deployment_arguments(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s controller %(message)s")
@@ -31,8 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: done.set())
     config = BusConfig(run_id=args.run_id, source="controller", listen=tuple(args.listen),
                        connect=tuple(args.connect), **deployment_options(args))
-    recorder = (Recorder("controller", args.rrd_dir, args.recording_id or "dyngrasp")
-                if args.rrd_dir is not None else None)
+    recorder = (Recorder("controller", args.rrd_dir, args.recording_id or "dyngrasp",
+                         args.viewer) if args.rrd_dir is not None else None)
     with Bus(config) as bus:
         node = ControllerNode(bus, ControllerCore(flexible_joints=args.flexible_joints),
                               recorder=recorder)

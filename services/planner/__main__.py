@@ -6,8 +6,9 @@ On top of the options of ``services.planner.node.main`` (``--run-id``, ``--liste
 - ``--fault SPEC`` (repeated; grammar of ``common.faults``): the planner's kinds
   (``update_fail``, ``update_stale``, ``update_reorder``, ``update_duplicate``) are
   applied by ``services.planner.online_node``; other kinds are ignored here;
-- ``--rrd-dir DIR --recording-id ID``: log each online update's joint curves into
-  ``DIR/planner.rrd`` of the run's Rerun recording (as the sim does).
+- ``--rrd-dir DIR --recording-id ID [--viewer URL]``: log each plan's funnel and each
+  online update's joint curves into ``DIR/planner.rrd`` of the run's Rerun recording
+  (as the sim does).
 """
 
 from __future__ import annotations
@@ -26,11 +27,13 @@ def main(argv: list[str] | None = None) -> int:
     add_fault_argument(ap)
     ap.add_argument("--rrd-dir", default=None, help="directory of the run's .rrd files")
     ap.add_argument("--recording-id", default=None, help="the run's Rerun recording id")
+    ap.add_argument("--viewer", default=None, help="Rerun viewer gRPC address to stream to")
     args, rest = ap.parse_known_args(argv)
     online_node.DEFAULTS["faults"] = for_service(args.fault, "planner")
     recorder = None
     if args.rrd_dir is not None:
-        recorder = Recorder("planner", args.rrd_dir, args.recording_id or "dyngrasp")
+        recorder = Recorder("planner", args.rrd_dir, args.recording_id or "dyngrasp",
+                            args.viewer)
     online_node.DEFAULTS["recorder"] = recorder
     try:
         return node_main(rest)

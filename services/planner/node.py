@@ -19,14 +19,17 @@ import threading
 import time
 
 import numpy as np
+import rerun as rr
 
 from common.bus import Bus, BusConfig, add_deployment_arguments, deployment_options
+from common.recording import Recorder
 from models.params import LIMITS, SCENARIO
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.planning import MoveRequest, Plan, PlanRequest
 from schemas.system import Status
 from services.planner.config import PlannerConfig
+from services.planner.grasp import rot_x
 from services.planner.interpolate import segment_message
 from services.planner.messages import (
     failure_plan,
@@ -34,7 +37,7 @@ from services.planner.messages import (
     pose_to_matrix,
     solver_stats_of,
 )
-from services.planner.online_node import OnlineUpdateLoop
+from services.planner.online_node import DEFAULTS, OnlineUpdateLoop
 from services.planner.planner import OfflinePlanner
 
 __all__ = ["PlannerNode", "main"]
@@ -48,8 +51,9 @@ class PlannerNode:
     """Answers plan requests with ``OfflinePlanner``; one request at a time."""
 
     def __init__(self, bus: Bus, planner: OfflinePlanner | None = None,
-                 online: bool = True) -> None:
+                 online: bool = True, recorder: Recorder | None = None) -> None:
         self.bus = bus
+        self.recorder = recorder
         self.planner = planner or OfflinePlanner(PlannerConfig())
         self.revision = 0
         self.counters = {"requests": 0, "plans": 0, "failures": 0, "moves": 0,
@@ -122,12 +126,28 @@ class PlannerNode:
                                    self.start_time(request.t_start))
             if plan.ok:
                 self.counters["plans"] += 1
+                self._log_funnel(outcome, plan.segments[0].t_start)
                 if self.online is not None:
                     self.online.start(plan, H_o)  # armed before the controller has it
                 self._pub.put(plan, stamp=envelope.stamp)
             else:
                 self.counters["failures"] += 1
             return plan
+
+    def _log_funnel(self, outcome, t_start: float) -> None:
+        """The Gaussian funnel (4.38)-(4.40) of the chosen grasp in the base frame, and
+        the plan's verification margins, into the recording."""
+        if self.recorder is None or outcome.grasp_point is None:
+            return
+        try:
+            surface = funnel_surface_in_base(outcome.rotation_grasp, outcome.grasp_point,
+                                             self.planner.config)
+            self.recorder.time(t_start)
+            self.recorder.log("world/plan/funnel", rr.LineStrips3D(surface), static=False)
+            self.recorder.log("world/plan/grasp_point",
+                              rr.Points3D([outcome.grasp_point], radii=0.004))
+        except Exception:  # the recording must never spoil a plan
+            log.exception("funnel logging failed")
 
     def handle_move(self, envelope: Envelope, request: MoveRequest) -> Plan:
         """A rest-to-rest joint move (4.46) as a one-segment plan, published to the
@@ -172,6 +192,26 @@ class PlannerNode:
             self.online.close()
 
 
+def funnel_surface_in_base(rotation_grasp: np.ndarray, grasp_point: np.ndarray,
+                           config: PlannerConfig, half_width: float = 0.15,
+                           n: int = 13) -> list[np.ndarray]:
+    """Grid lines of the funnel surface z = f_G(x, y) = z_G (1 - exp(-1/2 (x^2/s_x^2 +
+    y^2/s_y^2))) (4.38) in the grasp frame g, R_g^g from (4.40), mapped to the base frame
+    as d_g + R_g^g [x, y, f_G] [m]."""
+    R_gg = rotation_grasp @ rot_x(np.pi) @ np.diag([-1.0, -1.0, 1.0])  # (4.40)
+    sx2, sy2 = config.funnel_sigma2
+    z_top = config.funnel_height
+    ticks = np.linspace(-half_width, half_width, n)
+    fine = np.linspace(-half_width, half_width, 4 * n)
+    lines = []
+    for fixed_is_x in (True, False):
+        for c in ticks:
+            x, y = (np.full_like(fine, c), fine) if fixed_is_x else (fine, np.full_like(fine, c))
+            z = z_top - z_top * np.exp(-0.5 * (x ** 2 / sx2 + y ** 2 / sy2))
+            lines.append((R_gg @ np.vstack([x, y, z])).T + grasp_point)
+    return lines
+
+
 def _interrupt(*_: object) -> None:
     raise KeyboardInterrupt
 
@@ -189,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     config = BusConfig(run_id=args.run_id, source="planner", listen=tuple(args.listen),
                        connect=tuple(args.connect), **deployment_options(args))
     with Bus(config) as bus:
-        node = PlannerNode(bus)
+        node = PlannerNode(bus, recorder=DEFAULTS.get("recorder"))
         log.info("planner ready (solver build %s s)", node.planner.build_time_s)
         try:
             while True:
