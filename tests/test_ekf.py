@@ -302,19 +302,20 @@ def test_outlier_is_rejected_and_counted(robot: Robot) -> None:
 
 
 def test_repeated_rejections_reinitialise(robot: Robot) -> None:
-    """The object really moved by 10 cm: after 5 gated measurements the filter re-starts."""
+    """The object really moved by 10 cm: the 3rd consistent gated measurement
+    (``reinit_support``) re-starts the filter."""
     motion = Motion(robot)
     filt = ObjectPoseFilter(REALISTIC, robot)
     _run(filt, motion, 0.3, 30.0, np.random.default_rng(6))
     outcomes = []
-    for k in range(1, 6):
+    for k in range(1, 4):
         t = 0.3 + 0.03 * k
         for j in range(30):
             filt.on_joint_state(t - 0.029 + j * DT, *motion.joint(t - 0.029 + j * DT))
         H = motion.object_to_camera(t)
         H[:3, 3] += [0.1, 0.0, 0.0]
         outcomes.append(filt.on_measurement(t, H))
-    assert outcomes == [Outcome.GATED] * 4 + [Outcome.REINITIALISED]
+    assert outcomes == [Outcome.GATED] * 2 + [Outcome.REINITIALISED]
     assert filt.counters["reinitialisations"] == 1
 
 
@@ -493,3 +494,31 @@ def test_composed_replay_equals_step_by_step_replay(robot: Robot, hold: str) -> 
 def test_replay_config_is_validated() -> None:
     with pytest.raises(EstimatorError, match="replay"):
         FilterConfig(replay="fast")
+
+
+def test_a_false_first_measurement_is_never_valid_and_is_replaced(robot: Robot) -> None:
+    """The first measurement is a false detection 20 cm off, then good and false ones
+    alternate (false ones scattered): with ``min_confirmations = 3`` the false start is
+    never a valid estimate; the good ones re-initialise the filter (``reinit_support``)
+    and the estimate ends valid and within 2 mm of the truth."""
+    motion = Motion(robot)
+    filt = ObjectPoseFilter(FilterConfig(r_diag=REALISTIC.r_diag, q_diag=REALISTIC.q_diag,
+                                         min_confirmations=3), robot)
+    rng = np.random.default_rng(3)
+    valid_while_wrong = 0
+    for k in range(40):
+        t = 0.1 * (k + 1)
+        for j in range(100):
+            filt.on_joint_state(t - 0.099 + j * DT, *motion.joint(t - 0.099 + j * DT))
+        H = motion.object_to_camera(t).copy()
+        if k % 2 == 0:  # a false detection 5-50 cm off in a random direction
+            d = rng.normal(size=3)
+            H[:3, 3] += (0.2 if k == 0 else rng.uniform(0.05, 0.5)) * d / np.linalg.norm(d)
+        filt.on_measurement(t, H)
+        est = filt.estimate()
+        H_true = motion.transform_object_to_base
+        err = np.linalg.norm(est.transform_object_to_base[:3, 3] - H_true[:3, 3])
+        valid_while_wrong += int(est.valid and err > 0.01)
+    assert valid_while_wrong == 0
+    assert est.valid and err < 2e-3
+    assert filt.counters["reinitialisations"] == 1

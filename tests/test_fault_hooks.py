@@ -312,7 +312,7 @@ def test_only_false_detections_never_reinitialise(robot: Robot) -> None:
 
 
 def test_a_really_moved_object_reinitialises(robot: Robot) -> None:
-    """The object moved 10 cm (consistent measurements): 5 rejections, then a re-start."""
+    """The object moved 10 cm (consistent measurements): 3 rejections, then a re-start."""
     motion, filt = _Motion(robot), ObjectPoseFilter(FilterConfig(), robot)
     outcomes = []
     for k in range(2001):
@@ -323,6 +323,6 @@ def test_a_really_moved_object_reinitialises(robot: Robot) -> None:
             if t > 1.0:
                 H[:3, 3] += motion.object_to_camera(t)[:3, :3] @ [0.1, 0.0, 0.0]
             outcomes.append(filt.on_measurement(t, H))
-    assert outcomes[11:16] == [Outcome.GATED] * 4 + [Outcome.REINITIALISED]
+    assert outcomes[11:14] == [Outcome.GATED] * 2 + [Outcome.REINITIALISED]
     assert filt.counters["reinitialisations"] == 1
-    assert filt.counters["measurements_gated_distance"] == 5  # the 5th too, then re-start
+    assert filt.counters["measurements_gated_distance"] == 3  # the 3rd too, then re-start

@@ -39,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gate-rotation", type=float,
                    default=math.degrees(defaults.gate_rotation),
                    help="distance gate: largest accepted rotation innovation [deg] (inf: off)")
+    p.add_argument("--confirmations", type=int, default=3,
+                   help="accepted measurements since (re-)initialisation before the "
+                        "estimate is valid (1: as the thesis)")
     p.add_argument("--rrd-dir", default=None, help="write the Rerun recording here")
     p.add_argument("--recording-id", default="dyngrasp")
     p.add_argument("--viewer", default=None, help="Rerun viewer gRPC address to stream to")
@@ -48,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s estimator %(levelname)s %(message)s")
     config = FilterConfig(r_diag=args.r_diag, q_diag=args.q_diag, max_age=args.max_age,
                           gate_probability=args.gate, gate_translation=args.gate_translation,
-                          gate_rotation=math.radians(args.gate_rotation))
+                          gate_rotation=math.radians(args.gate_rotation),
+                          min_confirmations=args.confirmations)
     bus_config = BusConfig(run_id=args.run_id, source="estimator", listen=tuple(args.listen),
                            connect=tuple(args.connect), **deployment_options(args))
     with Bus(bus_config) as bus:

@@ -69,12 +69,15 @@ Modelling decisions beyond the thesis (each one documented at its place below):
   ``gate_probability = 1`` turns both tests off (no gating at all).
   Rejected measurements are counted (``measurements_gated``, split into
   ``measurements_gated_chi2`` and ``measurements_gated_distance``).
-  ``max_consecutive_rejections`` rejected measurements in a row re-initialise the
-  filter from the newest one (the object was moved, or the filter had locked onto a
-  wrong first measurement), but only when they agree with each other: each one lies
-  within the distance gate of the one before it, compared in the base frame (a moved
-  object is seen consistently; false detections scatter in random directions and
-  never re-initialise the filter, however many arrive in a row).
+  Rejected measurements in a row re-initialise the filter from the newest one (the
+  object was moved, or the filter had locked onto a wrong first measurement) when at
+  least ``reinit_support`` of the last ``max_consecutive_rejections`` agree with the
+  newest, within the distance gate in the base frame (a moved object is seen
+  consistently; false detections scatter in random directions and never re-initialise
+  the filter, however many arrive in a row, but the good measurements between them
+  do). With ``min_confirmations`` > 1 an estimate is valid only after that many
+  accepted measurements since the (re-)initialisation, so a false first measurement
+  alone never gives a valid estimate.
 * Time alignment: every joint state appends a history entry (stamp, q, qd, u, x, P).
   A measurement stamped ``t_m`` (exposure time) restores the entry at or before
   ``t_m``, predicts to ``t_m``, is applied there with the camera pose at ``t_m``
@@ -254,6 +257,15 @@ class FilterConfig:
     gate_rotation: float = math.radians(10.0)
     #: then re-initialise from the newest measurement, if the rejected ones agree
     max_consecutive_rejections: int = 5
+    #: re-initialise when the newest rejected pose agrees (within the distance gate)
+    #: with at least ``reinit_support - 1`` of the last ``max_consecutive_rejections``
+    #: rejected ones: good measurements interleaved with false ones still re-start a
+    #: filter that locked onto a false first measurement
+    reinit_support: int = 3
+    #: the estimate is valid only after this many accepted measurements since the last
+    #: (re-)initialisation (1: as the thesis, valid from the first measurement); a
+    #: single false detection then never yields a valid estimate
+    min_confirmations: int = 1
     max_age: float = 1.0  # [s] newest accepted measurement older than this: invalid
     history_horizon: float = 0.5  # [s] oldest measurement delay that can be applied
     max_pending: int = 8  # measurements waiting for joint states to catch up
@@ -287,6 +299,11 @@ class FilterConfig:
             raise EstimatorError(f"replay must be 'composed' or 'sequential', got {self.replay!r}")
         if self.max_consecutive_rejections < 1 or self.max_pending < 0:
             raise EstimatorError("max_consecutive_rejections >= 1 and max_pending >= 0 required")
+        if not 1 <= self.reinit_support <= self.max_consecutive_rejections:
+            raise EstimatorError("reinit_support must be in [1, max_consecutive_rejections], "
+                                 f"got {self.reinit_support}")
+        if self.min_confirmations < 1:
+            raise EstimatorError(f"min_confirmations must be >= 1, got {self.min_confirmations}")
 
     @property
     def gate_threshold(self) -> float:
@@ -417,6 +434,7 @@ class ObjectPoseFilter:
         self._last_measurement_t: float | None = None  # newest applied (any outcome but stale)
         self._last_accepted_t: float | None = None
         self._rejected: list[FloatArray] = []  # H_0^o of the rejections in a row (newest last)
+        self._confirmations = 0  # accepted measurements since the last (re-)initialisation
         self._camera_cache: tuple[float, FloatArray] | None = None
         self.counters = _counters()
         self.last_mahalanobis2: float | None = None  # squared distance of the last test
@@ -549,6 +567,7 @@ class ObjectPoseFilter:
             _project(entry.x, entry.P)
         self._rejected.clear()
         self._last_accepted_t = stamp
+        self._confirmations = 1 if outcome is not Outcome.ACCEPTED else self._confirmations + 1
         self.counters["measurements_accepted"] += 1
         self._replay(i)
         return outcome
@@ -585,19 +604,19 @@ class ObjectPoseFilter:
     def _reinitialise_after(self, transform_object_to_base: FloatArray) -> bool:
         """Note a rejected measurement (H_0^o); True when the filter should re-start.
 
-        That is when the last ``max_consecutive_rejections`` rejections form a chain in
-        which each pose lies within the distance gate of the one before it.
+        That is when at least ``reinit_support`` of the last
+        ``max_consecutive_rejections`` rejections (the newest included) lie within the
+        distance gate of the newest one.
         """
-        n = self.config.max_consecutive_rejections
+        cfg = self.config
         self._rejected.append(transform_object_to_base)
-        del self._rejected[:-n]
-        if len(self._rejected) < n:
-            return False
-        for a, b in zip(self._rejected[:-1], self._rejected[1:], strict=True):
-            if (np.linalg.norm(a[:3, 3] - b[:3, 3]) > self.config.gate_translation
-                    or _angle(a[:3, :3], b[:3, :3]) > self.config.gate_rotation):
-                return False
-        return True
+        del self._rejected[:-cfg.max_consecutive_rejections]
+        newest = self._rejected[-1]
+        support = sum(
+            1 for H in self._rejected
+            if np.linalg.norm(H[:3, 3] - newest[:3, 3]) <= cfg.gate_translation
+            and _angle(H[:3, :3], newest[:3, :3]) <= cfg.gate_rotation)  # incl. newest
+        return support >= cfg.reinit_support
 
     # ------------------------------------------------------------------ prediction
     def _predict(self, prev: _Entry, cur: _Entry) -> tuple[FloatArray, FloatArray]:
@@ -762,7 +781,9 @@ class ObjectPoseFilter:
         age = max(0.0, now - self._last_accepted_t)
         return Estimate(stamp=entry.t, transform_object_to_base=H_0o,
                         transform_object_to_camera=H_co, covariance=cov, age=age,
-                        valid=age <= self.config.max_age, state=x.copy(),
+                        valid=(age <= self.config.max_age
+                               and self._confirmations >= self.config.min_confirmations),
+                        state=x.copy(),
                         state_covariance=P.copy())
 
     def reset(self) -> None:
@@ -772,6 +793,7 @@ class ObjectPoseFilter:
         self._pending.clear()
         self._last_measurement_t = self._last_accepted_t = None
         self._rejected.clear()
+        self._confirmations = 0
         self._camera_cache = None
 
 
