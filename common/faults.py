@@ -124,6 +124,25 @@ def active(faults: list[Fault], kind: str, t: float) -> Fault | None:
     return next((f for f in faults if f.kind == kind and f.active(t)), None)
 
 
+class FractionPicker:
+    """Picks a fraction p of the events deterministically (an accumulator: p = 0.5 hits
+    every second event, the same in every run)."""
+
+    def __init__(self) -> None:
+        self.acc = 0.0
+
+    def reset(self) -> None:
+        self.acc = 0.0
+
+    def hit(self, fraction: float | None, default: float = 0.5) -> bool:
+        """Whether this event is one of the fraction picked."""
+        self.acc += default if fraction is None else fraction
+        if self.acc < 1.0 - 1e-9:
+            return False
+        self.acc -= 1.0
+        return True
+
+
 def add_fault_argument(parser) -> None:  # argparse.ArgumentParser
     """The services' repeated ``--fault SPEC`` argument (list of Fault, default [])."""
     import argparse

@@ -106,12 +106,10 @@ class PlannerNode:
             q0 = np.asarray(request.q0, dtype=float)
             q_goal = np.asarray(request.q_goal if request.q_goal is not None
                                 else SCENARIO.q_goal, dtype=float)
-            q_max = np.asarray(LIMITS.q_max)
-            for name, q in (("q0", q0), ("q_goal", q_goal)):
-                if np.any(np.abs(q) > q_max):
-                    self.counters["failures"] += 1
-                    return failure_plan(request.request_id, rev, "request",
-                                        f"{name} outside the joint limits of Table A.8")
+            bad = outside_joint_limits(q0=q0, q_goal=q_goal)
+            if bad is not None:
+                self.counters["failures"] += 1
+                return failure_plan(request.request_id, rev, "request", bad)
             budget = request.options.deadline_s or DEFAULT_DEADLINE_S
             deadline = time.perf_counter() + budget
             H_o = pose_to_matrix(request.pose_obj_in_base)
@@ -156,12 +154,10 @@ class PlannerNode:
             rev = self._next_revision()
             q0, q_goal = (np.asarray(request.q0, dtype=float),
                           np.asarray(request.q_goal, dtype=float))
-            q_max = np.asarray(LIMITS.q_max)
-            for name, q in (("q0", q0), ("q_goal", q_goal)):
-                if np.any(np.abs(q) > q_max):
-                    self.counters["move_failures"] += 1
-                    return failure_plan(request.request_id, rev, "request",
-                                        f"{name} outside the joint limits of Table A.8")
+            bad = outside_joint_limits(q0=q0, q_goal=q_goal)
+            if bad is not None:
+                self.counters["move_failures"] += 1
+                return failure_plan(request.request_id, rev, "request", bad)
             try:
                 res, spline, T = self.planner.plan_move(q0, q_goal)
             except Exception as exc:  # a bug must still produce a typed reply
@@ -190,6 +186,15 @@ class PlannerNode:
         self._qbl_move.close()
         if self.online is not None:
             self.online.close()
+
+
+def outside_joint_limits(**joints: np.ndarray) -> str | None:
+    """The reason when a named joint vector leaves the joint limits of Table A.8."""
+    q_max = np.asarray(LIMITS.q_max)
+    for name, q in joints.items():
+        if np.any(np.abs(q) > q_max):
+            return f"{name} outside the joint limits of Table A.8"
+    return None
 
 
 def funnel_surface_in_base(rotation_grasp: np.ndarray, grasp_point: np.ndarray,

@@ -38,7 +38,7 @@ import rerun as rr
 
 from common.bus import Bus, TopicCounters
 from common.convert import matrix_from_pose, pose_from_matrix
-from common.faults import Fault, active
+from common.faults import Fault, FractionPicker, active
 from common.recording import Recorder
 from models import grasp_object
 from models.robot_description import finger_joint_values
@@ -105,7 +105,7 @@ class SimNode:
         self.core = core
         self.config = config or NodeConfig()
         self.faults = list(faults or [])
-        self._drop_acc = 0.0  # fraction accumulator of the drop fault
+        self._drop_pick = FractionPicker()  # which frames the drop fault takes
         self.rec = recorder or Recorder("sim", None, "")
         self._record_every = _every(self.config.record_rate)
         self._urdf_joints = []
@@ -199,7 +199,7 @@ class SimNode:
                 else:
                     H = grasp_object.random_object_pose(req.seed or 0)
                 self.core.reset(q0, H)
-                self._drop_acc = 0.0
+                self._drop_pick.reset()
                 with self._cond:
                     self._torque = None
                     self._finger = None
@@ -243,10 +243,8 @@ class SimNode:
         fault = active(self.faults, "drop", t)
         if fault is None:
             return False
-        self._drop_acc += fault.fraction if fault.fraction is not None else 0.5
-        if self._drop_acc < 1.0 - 1e-9:
+        if not self._drop_pick.hit(fault.fraction):
             return False
-        self._drop_acc -= 1.0
         self.counters["frames_dropped_fault"] += 1
         return True
 

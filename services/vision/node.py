@@ -50,7 +50,7 @@ import rerun as rr
 
 from common.bus import Bus
 from common.convert import matrix_from_pose, pose_from_matrix
-from common.faults import Fault, active
+from common.faults import Fault, FractionPicker, active
 from common.recording import Recorder
 from models.params import CameraIntrinsics
 from schemas import topics
@@ -150,7 +150,7 @@ class VisionNode:
         self.config = config or NodeConfig()
         self.rec = recorder or Recorder("vision", None, "")
         self.faults = list(faults or [])
-        self._false_acc = 0.0  # fraction accumulator of the false-detection fault
+        self._false_pick = FractionPicker()  # which detections are made false
         self._rng = np.random.default_rng(self.config.fault_seed)
         self.counters = {"images": 0, "detections": 0, "no_detection": 0, "dropped": 0,
                          "bad_images": 0, "false_detections_injected": 0}
@@ -218,11 +218,7 @@ class VisionNode:
         fault = active(self.faults, "false", t)
         if fault is None:
             return False
-        self._false_acc += fault.fraction if fault.fraction is not None else 0.5
-        if self._false_acc < 1.0 - 1e-9:
-            return False
-        self._false_acc -= 1.0
-        return True
+        return self._false_pick.hit(fault.fraction)
 
     # ------------------------------------------------------------ recording
     def _record(self, image: CameraImage, msg: CameraPoseMeasurement, result: PoseResult,
