@@ -27,9 +27,10 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(PY) -m ruff check .
 
-# The benchmarks of docs/benchmarks.md (about 20 minutes on 2 cores; not part of CI).
+# The benchmarks of docs/benchmarks.md (about 65 minutes on 2 cores; not part of CI).
 bench: $(STAMP)
 	$(PY) -m bench.transport --json bench/results/transport.json
+	$(PY) -m bench.transport --acl --json bench/results/transport_acl.json
 	$(PY) -m bench.sim --json bench/results/sim_lockstep.json
 	$(PY) -m bench.sim_render --n 30 --json bench/results/sim_render.json
 	$(PY) -m bench.vision --n 60 --seed 0 --json bench/results/vision_egl.json
@@ -38,6 +39,9 @@ bench: $(STAMP)
 	$(PY) -m bench.controller --json bench/results/controller.json
 	$(PY) -m bench.online_update --n 200 --seed 0 --json bench/results/online_update.json
 	$(PY) -m bench.offline_planning --n 200 --seed 0 --q0 a --json bench/results/offline_planning_a_n200.json
+	$(PY) -m bench.e2e --n 20 --seed 0 --q0 a --json bench/results/e2e_a.json
+	$(PY) -m bench.e2e --n 20 --seed 0 --q0 b --json bench/results/e2e_b.json
+	$(PY) -m bench.faults --seed 0 --json bench/results/faults.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info
