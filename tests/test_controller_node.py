@@ -114,3 +114,30 @@ def test_garbage_is_counted_and_time_reversal_drops_the_plan(peers) -> None:
     assert counters.decode_errors == 1
     assert node.counters["episodes"] == 1
     assert node.core.reference.robot is None
+
+
+def test_a_restarted_controller_joins_a_plan_under_way_only_near_it(peers) -> None:
+    """A plan that started in the past is refused by a controller that has a plan; a
+    controller without one (restarted) joins it when the reference at now is within
+    RESUME_TOLERANCE of the measured state, and refuses it when the arm is elsewhere."""
+    from services.controller.reference import plan_state_at
+
+    node, pubs, got, cond, _ = peers
+    plan = joint_move_plan(Q0, Q1, 0.0, 2.0, revision=4)
+    t_now = 1.0  # mid-move: the reference moves fast here
+    q_ref, _ = plan_state_at(plan, t_now)
+    _state(pubs, t_now, q=Q0)  # the arm is elsewhere: refused
+    time.sleep(0.2)
+    pubs[topics.PLAN.key].put(plan, stamp=t_now)
+    time.sleep(0.3)
+    assert node.core.reference.robot is None
+    assert node.counters["plans_resumed"] == 0 and node.core.counters["plans_rejected"] == 1
+    _state(pubs, t_now + 1e-3, q=q_ref)  # the arm is at the reference: joined
+    time.sleep(0.2)
+    pubs[topics.PLAN.key].put(plan.model_copy(update={"revision": 5}), stamp=t_now)
+    time.sleep(0.3)
+    assert node.counters["plans_resumed"] == 1 and node.core.reference.revision == 5
+    # with a plan, a plan in the past is refused again
+    pubs[topics.PLAN.key].put(plan.model_copy(update={"revision": 6}), stamp=t_now)
+    time.sleep(0.3)
+    assert node.core.reference.revision == 5 and node.core.counters["plans_rejected"] == 2

@@ -16,6 +16,7 @@ from models.params import SCENARIO
 from schemas import topics
 from schemas.perception import ObjectPoseEstimate
 from schemas.planning import Plan, PlanOptions, PlanRequest, TrajectoryUpdate
+from schemas.system import Status
 from schemas.types import Pose
 from services.controller.reference import Reference
 from services.planner.node import PlannerNode
@@ -84,6 +85,59 @@ def test_updates_stream_with_consistent_versions(planner, free_port, namespace) 
             request_id="again", q0=list(SCENARIO.q0_a), pose_obj_in_base=_pose(H),
             t_start=50.0, options=PlanOptions(deadline_s=30.0)), timeout=60.0)
         assert plan2.ok and plan2.revision > updates[-1].revision
+    finally:
+        node.close()
+        peer.close()
+        node_bus.close()
+
+
+def test_a_restarted_controller_gets_its_reference_again(planner, free_port, namespace) -> None:
+    """The controller's feedback goes from 'accepted = the plan' to 'no plan at all' (it
+    restarted): the loop re-sends the reference the controller had as a new plan
+    revision with the same segments, once, and bases its next updates on it."""
+    node_bus = Bus(BusConfig.loopback(namespace, "planner", listen_port=free_port))
+    peer = Bus(BusConfig.loopback(namespace, "controller", connect_ports=(free_port,)))
+    node = PlannerNode(node_bus, planner)
+    plans: list[Plan] = []
+    peer.subscribe(topics.PLAN, lambda env, m: plans.append(m))
+    pub = peer.publisher(topics.OBJECT_POSE)
+    status = peer.publisher(topics.STATUS.resolve(service="controller"))
+    try:
+        time.sleep(0.3)
+        H = random_object_pose(0)
+        _, plan = peer.query(topics.PLAN_REQUEST, PlanRequest(
+            request_id="re", q0=list(SCENARIO.q0_a), pose_obj_in_base=_pose(H), t_start=1.0,
+            options=PlanOptions(deadline_s=30.0)), timeout=60.0)
+        assert plan.ok
+        cov = np.eye(6).ravel().tolist()
+
+        def feedback(accepted: int) -> None:
+            status.put(Status(service="controller", state="ok", counters={
+                "revision_accepted": accepted, "revision_active": accepted,
+                "revision_seen": accepted}), stamp=1.5)
+            time.sleep(0.1)
+
+        feedback(plan.revision)
+        feedback(-1)  # restarted
+        pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(H), covariance=cov,
+                                   age_of_last_measurement=0.0), stamp=1.5)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and len(plans) < 2:
+            time.sleep(0.05)
+        assert len(plans) == 2, plans
+        resent = plans[-1]
+        assert resent.revision > plan.revision and resent.request_id == "re-resume"
+        for a, b in zip(sorted(plan.segments, key=lambda s: s.name),
+                        sorted(resent.segments, key=lambda s: s.name), strict=True):
+            assert a.name == b.name and a.t_start == pytest.approx(b.t_start)
+            np.testing.assert_allclose(a.control_points, b.control_points, atol=1e-12)
+        assert node.online.counters["plans_resent"] == 1
+        assert node.online._base_revision == resent.revision
+        feedback(-1)  # still without a plan: only a new restart re-sends
+        pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(H), covariance=cov,
+                                   age_of_last_measurement=0.0), stamp=1.6)
+        time.sleep(0.5)
+        assert node.online.counters["plans_resent"] == 1
     finally:
         node.close()
         peer.close()

@@ -34,9 +34,13 @@ from schemas.planning import Plan, TrajectoryUpdate
 from schemas.robot import FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import Status
 from services.controller.core import ControllerCore, ControllerError
+from services.controller.reference import PlanReferenceError, resume_mismatch
 
 log = logging.getLogger(__name__)
 TIME_STEP = 1e-3  # [s] the sim's physics step
+#: a plan under way is joined after a restart only this close to the measured state:
+#: (position [rad], velocity [rad/s]); further off, the arm stays held
+RESUME_TOLERANCE = (0.05, 0.5)
 
 
 def revision_counters(accepted: int | None, active: int | None, seen: int | None
@@ -68,7 +72,9 @@ class ControllerNode:
         self._last_stamp: float | None = None
         self._last_state_wall = time.monotonic()
         self.state_timeout = state_timeout
-        self.counters = {"episodes": 0, "compute_us_max": 0}
+        self.counters = {"episodes": 0, "compute_us_max": 0, "plans_resumed": 0}
+        self._last_q: np.ndarray | None = None  # [rad] newest measured joints
+        self._last_qd: np.ndarray | None = None  # [rad/s]
         bus.subscribe(topics.JOINT_STATE, self._on_state)
         bus.subscribe(topics.PLAN, self._on_plan)
         bus.subscribe(topics.UPDATE, self._on_update)
@@ -85,7 +91,8 @@ class ControllerNode:
                 self.counters["episodes"] += 1
             self._last_stamp = env.stamp
             self._last_state_wall = time.monotonic()
-            cmd = self.core.on_joint_state(env.stamp, np.asarray(msg.q), np.asarray(msg.qd),
+            self._last_q, self._last_qd = np.asarray(msg.q), np.asarray(msg.qd)
+            cmd = self.core.on_joint_state(env.stamp, self._last_q, self._last_qd,
                                            np.asarray(msg.q_h))
             if self.recorder is not None and env.stamp >= self._rec_next_t:
                 self._rec_next_t = env.stamp + self.record_period - 1e-9
@@ -102,7 +109,8 @@ class ControllerNode:
         with self._lock:
             now = self._last_stamp
             starts = [s.t_start for s in plan.segments]
-            if not starts or (now is not None and min(starts) < now - 1e-6):
+            if not starts or (now is not None and min(starts) < now - 1e-6
+                              and not self._can_resume(plan, now)):
                 # a plan that starts in the past would make the reference jump
                 self.core.counters["plans_rejected"] += 1
                 log.warning("plan %d rejected: starts at %s, now %s", plan.revision,
@@ -113,6 +121,24 @@ class ControllerNode:
             except ControllerError as exc:
                 log.warning("plan rejected: %s", exc)
         self._feedback()
+
+    def _can_resume(self, plan: Plan, now: float) -> bool:
+        """A restarted controller (no plan yet) joins a plan already under way when its
+        reference at ``now`` is where the arm is (``RESUME_TOLERANCE``): the planner
+        re-sends the current reference after a restart. Counted as ``plans_resumed``."""
+        if self.core.reference.robot is not None or self._last_q is None:
+            return False
+        try:
+            why = resume_mismatch(plan, now, self._last_q, self._last_qd, RESUME_TOLERANCE)
+        except (PlanReferenceError, ValueError) as exc:
+            why = str(exc)
+        if why is not None:
+            log.warning("plan %d cannot be resumed: %s", plan.revision, why)
+            return False
+        self.counters["plans_resumed"] += 1
+        log.warning("plan %d resumed at t = %.3f s (it started at %.3f s)", plan.revision,
+                    now, min(s.t_start for s in plan.segments))
+        return True
 
     def _on_update(self, _env: Envelope, update: TrajectoryUpdate) -> None:
         with self._lock:

@@ -124,6 +124,29 @@ class PolySegment:
         return pos, vel, acc
 
 
+def plan_state_at(plan: Plan, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """(q, qd) of the plan's robot reference (4.63a) at sim time t [s]."""
+    robot = sorted((PolySegment.from_message(s) for s in plan.segments
+                    if s.name in ROBOT_SEGMENTS), key=lambda s: s.t_start)
+    if not robot:
+        raise PlanReferenceError(f"plan {plan.revision} has no robot segment")
+    q, qd, _ = Timeline(robot).evaluate(t)
+    return q, qd
+
+
+def resume_mismatch(plan: Plan, t: float, q: np.ndarray, qd: np.ndarray,
+                    tolerance: tuple[float, float]) -> str | None:
+    """Why a plan that started before t cannot be joined from the measured (q, qd)
+    without a jump (None when it can): the reference at t must be within
+    ``tolerance`` = (position [rad], velocity [rad/s]) of the measured state."""
+    q_ref, qd_ref = plan_state_at(plan, t)
+    dq, dqd = float(np.max(np.abs(q_ref - q))), float(np.max(np.abs(qd_ref - qd)))
+    if dq > tolerance[0] or dqd > tolerance[1]:
+        return (f"reference at t = {t:.3f} s is {dq:.4f} rad / {dqd:.3f} rad/s from the "
+                f"measured state (tolerance {tolerance[0]} rad / {tolerance[1]} rad/s)")
+    return None
+
+
 @dataclass
 class Timeline:
     """Consecutive segments; holds the first value before and the last after (4.63)."""

@@ -60,7 +60,8 @@ class PlannerNode:
                          "move_failures": 0}
         self._lock = threading.Lock()
         self._rev_lock = threading.Lock()
-        self.online = OnlineUpdateLoop(bus, self._next_revision) if online else None
+        self.online = (OnlineUpdateLoop(bus, self._next_revision,
+                                        publish_plan=self._publish_plan) if online else None)
         self._pub = bus.publisher(topics.PLAN)
         self._pub_status = bus.publisher(topics.STATUS.resolve(service="planner"))
         self._sim_time = -np.inf  # [s] sim time of the newest estimate seen
@@ -70,6 +71,10 @@ class PlannerNode:
         self._stop = threading.Event()
         self._beat = threading.Thread(target=self._heartbeat, daemon=True)
         self._beat.start()
+
+    def _publish_plan(self, plan: Plan, stamp: float) -> None:
+        """Publish a plan to the controller (also used by the online loop's re-send)."""
+        self._pub.put(plan, stamp=stamp)
 
     def _on_estimate_stamp(self, env: Envelope, _msg: object) -> None:
         self._sim_time = env.stamp  # the newest, not the largest: a reset restarts at 0

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -51,6 +52,7 @@ from schemas.envelope import Envelope
 from schemas.perception import ObjectPoseEstimate
 from schemas.planning import Plan, TrajectoryUpdate
 from schemas.system import Status
+from services.planner.interpolate import segment_message
 from services.planner.messages import pose_to_matrix
 from services.planner.online import OnlineUpdater, SegState, UpdateOutcome
 
@@ -96,8 +98,10 @@ class OnlineUpdateLoop:
     def __init__(self, bus: Bus, next_revision: Callable[[], int],
                  updater: OnlineUpdater | None = None,
                  min_change: tuple[float, float] = (2e-4, np.deg2rad(0.05)),
-                 faults: list[Fault] | None = None, recorder: Any = None) -> None:
+                 faults: list[Fault] | None = None, recorder: Any = None,
+                 publish_plan: Callable[[Plan, float], None] | None = None) -> None:
         self.updater = updater or OnlineUpdater()
+        self.publish_plan = publish_plan  # re-sends the reference to a restarted controller
         self.next_revision = next_revision
         self.min_change = min_change
         self.faults: list[Fault] = list(DEFAULTS["faults"] if faults is None else faults)
@@ -108,7 +112,7 @@ class OnlineUpdateLoop:
                          "estimates_skipped": 0, "update_ms_max": 0,
                          "updates_rebased": 0, "revision_feedback": 0,
                          "fault_stale_copies": 0, "fault_duplicates": 0,
-                         "fault_reordered": 0}
+                         "fault_reordered": 0, "plans_resent": 0}
         self.last_update_ms: list[float] = []
         self._pub = bus.publisher(topics.UPDATE)
         self._cv = threading.Condition()
@@ -122,6 +126,9 @@ class OnlineUpdateLoop:
         self._fb_lock = threading.Lock()
         self._feedback: tuple[int, int] | None = None  # (accepted, seen) of the controller
         self._held: TrajectoryUpdate | None = None  # update_reorder: sent after the next
+        self._plan: Plan | None = None
+        self._resend_from: int | None = None  # revision to re-send (controller restarted)
+        self._resent_wall = -np.inf  # [s monotonic] of the last re-send
         self._stop = False
         self._sub = bus.subscribe(topics.OBJECT_POSE, self._on_pose)
         self._sub_ctl = bus.subscribe(topics.STATUS.resolve(service="controller"),
@@ -134,6 +141,7 @@ class OnlineUpdateLoop:
         """Arm the schedule for a new plan made for H_0^o (replaces any previous)."""
         with self._cv:
             self.updater.reset(plan, transform_object_to_base)
+            self._plan, self._resend_from = plan, None
             self._base_revision = self._plan_revision = plan.revision
             self._history = {plan.revision: self._snapshot()}
             self._parent = {}
@@ -157,9 +165,17 @@ class OnlineUpdateLoop:
         c = msg.counters
         if "revision_accepted" not in c:
             return
+        accepted, seen = int(c["revision_accepted"]), int(c.get("revision_seen", -1))
         with self._fb_lock:
-            self._feedback = (int(c["revision_accepted"]), int(c.get("revision_seen", -1)))
+            before = self._feedback
+            self._feedback = (accepted, seen)
             self.counters["revision_feedback"] += 1
+        if before is not None and before[0] >= 0 and accepted < 0 and seen < 0:
+            # a controller without any plan after one that had ours: it restarted
+            with self._cv:
+                if self._armed:
+                    self._resend_from = before[0]
+                    self._cv.notify()
 
     # ------------------------------------------------------------------ revisions
     def _snapshot(self) -> _Snapshot:
@@ -210,6 +226,8 @@ class OnlineUpdateLoop:
                 t_act, H = self._latest
                 self._latest = None
                 try:
+                    if self._resend_from is not None:
+                        self._resend(t_act)
                     if self._resync():
                         self._active = True  # e.g. a rejected swing update is redone
                     if self._active:
@@ -258,6 +276,36 @@ class OnlineUpdateLoop:
         self.last_update_ms.append(ms)
         self.counters["update_ms_max"] = max(self.counters["update_ms_max"], int(ms))
         self._record(out, msg, t_act)
+
+    def _resend(self, t_act: float, min_period: float = 1.0) -> None:
+        """The controller restarted without a plan: send it the reference it had (the
+        revision it last accepted) as a new plan revision, which the controller joins
+        when the arm is still near it (services.controller.node); at most once per
+        ``min_period`` [s wall], and only while the reference has not ended."""
+        rev_old, self._resend_from = self._resend_from, None
+        if self.publish_plan is None or self._plan is None:
+            return
+        if time.monotonic() - self._resent_wall < min_period:
+            return
+        snap = self._history.get(rev_old, self._snapshot())
+        if max(st.t_start + st.duration for st in snap.segments.values()) <= t_act:
+            return  # the plan is over: nothing to resume
+        rev = self.next_revision()
+        plan = self._plan.model_copy(update={
+            "revision": rev, "request_id": f"{self._plan.request_id}-resume",
+            "segments": [segment_message(st.name, st.t_start, st.duration, st.spline)
+                         for st in snap.segments.values()]})
+        up = self.updater
+        up.segments = dict(snap.segments)
+        up.pose_approach, up.pose_grasp = snap.pose_approach.copy(), snap.pose_grasp.copy()
+        self._history[rev] = snap
+        self._parent[rev] = rev_old
+        self._base_revision = rev
+        self._held = None
+        self._resent_wall = time.monotonic()
+        self.publish_plan(plan, t_act)
+        self.counters["plans_resent"] += 1
+        log.warning("controller restarted: re-sent revision %d as plan %d", rev_old, rev)
 
     def _injected_failure(self, t_act: float) -> bool:
         """``update_fail``: this update counts as failed (as if IK/QP had failed)."""
