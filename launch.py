@@ -248,11 +248,12 @@ class FaultInjector:
     vision / estimator -- the estimate keeps its last value until the restarted service
     measures again, the controller goes on with the plan it has; planner -- no online
     updates until it is back, the controller goes on with the last plan/update;
-    controller -- the restarted controller has no plan (the planner publishes it once and
-    a plan that starts in the past is refused), so the arm is HELD (sim watchdog /
-    missed lockstep deadlines hold the last torque, then the controller's hold law) and
-    the grasp fails safely; sim -- the physics state lives in the sim process, so the
-    episode cannot go on: the run is ended as lost.
+    controller -- meanwhile the sim holds (watchdog / missed lockstep deadlines); the
+    restarted controller reports that it has no plan, the planner's online loop re-sends
+    the reference it had, and the controller joins it if the arm is still near it
+    (services.controller.node.RESUME_TOLERANCE), else it holds the arm and the grasp
+    fails safely; sim -- the physics state lives in the sim process, so the episode
+    cannot go on: the run is ended as lost.
     """
 
     def __init__(self, faults: list[Fault], sup: Supervisor, obs: Observer,
@@ -454,9 +455,10 @@ def run(args: argparse.Namespace) -> dict:
             if not result["success"] and faults.injected:
                 result["reason"] = ("grasp failed after the injected fault(s) "
                                     + ", ".join(f["fault"] for f in faults.injected)
-                                    + (" (a restarted controller has no plan: the arm is "
-                                       "held)" if any(f["service"] == "controller"
-                                                      for f in faults.injected) else ""))
+                                    + (" (the restarted controller could not resume the "
+                                       "plan: the arm is held)"
+                                       if any(f["service"] == "controller"
+                                              for f in faults.injected) else ""))
             with obs.lock:
                 first = obs.first_truth
             if first is not None:

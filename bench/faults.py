@@ -45,9 +45,10 @@ COUNTERS = {
     "vision": ("false_detections_injected",),
     "estimator": ("measurements_accepted", "measurements_gated", "reinitialisations"),
     "planner": ("updates_published", "updates_failed_fault", "fault_stale_copies",
-                "fault_duplicates", "fault_reordered", "updates_rebased"),
+                "fault_duplicates", "fault_reordered", "updates_rebased", "plans_resent"),
     "controller": ("updates_accepted", "rejected_stale", "rejected_out_of_order",
-                   "rejected_duplicate", "rejected_past", "rejected_jump", "plans_rejected"),
+                   "rejected_duplicate", "rejected_past", "rejected_jump", "plans_rejected",
+                   "plans_resumed"),
 }
 
 
