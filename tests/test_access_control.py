@@ -41,6 +41,7 @@ from schemas import topics
 from schemas.examples import examples
 from schemas.robot import FingerVelocityCommand, JointTorqueCommand
 from schemas.system import EpisodeResetReply, EpisodeResetRequest
+from tests.processes import stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 TIME_STEP = 1e-3  # [s] sim step (services.sim.world.TIME_STEP)
@@ -340,10 +341,5 @@ def test_real_sim_does_not_move_for_a_stray_publisher(
     finally:
         stray.close()
         legit.close()
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_process(proc)
         log.close()

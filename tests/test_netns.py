@@ -24,6 +24,7 @@ from pathlib import Path
 import pytest
 
 from common.bus import Credentials, Deployment
+from tests.processes import stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -155,12 +156,6 @@ def test_stack_split_over_two_namespaces(two_hosts, tmp_path: Path) -> None:
         assert report["n_states"] > 200 and report["last_stamp"] > 0.2, detail  # A -> B
     finally:
         for proc in reversed(procs):
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+            stop_process(proc)
         for f in logs.values():
             f.close()
