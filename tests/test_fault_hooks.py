@@ -15,7 +15,7 @@ from common.bus import Bus, BusConfig, TopicCounters
 from common.convert import matrix_from_pose, pose_from_matrix
 from common.faults import for_service, parse_fault
 from models import grasp_object
-from models.params import CAMERA, HAND, SCENARIO
+from models.params import CAMERA, SCENARIO
 from models.robot import Robot
 from models.rotations import homogeneous, rot_x, rotation_angle_between
 from schemas import topics
@@ -24,10 +24,10 @@ from schemas.perception import CameraPoseMeasurement
 from services.estimator.ekf import FilterConfig, ObjectPoseFilter, Outcome
 from services.sim.core import SimConfig, SimCore
 from services.sim.node import OCCLUSION_COLOUR, NodeConfig, SimNode
-from services.sim.world import World
 from services.vision.detector import MarkerPoseEstimator, to_gray
 from services.vision.node import NodeConfig as VisionConfig
 from services.vision.node import VisionNode, false_measurement, intrinsics_of
+from tests.processes import render_frame_from_b
 
 SCALE = 0.5  # 512^2 images: markers still detected, rendering cheap
 
@@ -158,16 +158,7 @@ def test_false_measurement_jumps_5_to_50_cm_seeded() -> None:
 @pytest.fixture(scope="module")
 def rendered():
     """One 512^2 frame of the object from (6.1b) and its truth H_c^o."""
-    world = World()
-    try:
-        world.reset(np.asarray(SCENARIO.q0_b), np.asarray(HAND.q_h0),
-                    grasp_object.random_object_pose(1))
-        image = world.render(CAMERA.scaled(SCALE))
-        truth = (np.linalg.inv(world.transform_camera_to_base())
-                 @ world.transform_object_to_base())
-    finally:
-        world.close()
-    return image, truth
+    return render_frame_from_b(SCALE)
 
 
 def test_vision_node_replaces_every_second_detection_in_the_window(

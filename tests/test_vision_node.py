@@ -10,29 +10,19 @@ import pytest
 
 from common.bus import Bus, BusConfig
 from common.convert import matrix_from_pose
-from models import grasp_object
-from models.params import CAMERA, HAND, SCENARIO
+from models.params import CAMERA
 from schemas import topics
 from schemas.image import CameraImage
-from services.sim.world import World
 from services.vision.node import NodeConfig, VisionNode
+from tests.processes import render_frame_from_b
 
 INTRINSICS = CAMERA.scaled(0.5)
 
 
 @pytest.fixture(scope="module")
 def rendered():
-    """One 512^2 sim frame of the object from (6.1b) and its truth H_c^o."""
-    world = World()
-    try:
-        world.reset(np.asarray(SCENARIO.q0_b), np.asarray(HAND.q_h0),
-                    grasp_object.random_object_pose(1))
-        image = world.render(INTRINSICS)
-        truth = (np.linalg.inv(world.transform_camera_to_base())
-                 @ world.transform_object_to_base())
-    finally:
-        world.close()
-    return image, truth
+    """One 512^2 frame of the object from (6.1b) and its truth H_c^o."""
+    return render_frame_from_b(0.5)
 
 
 def _image(pixels: np.ndarray, stamp: float, encoding: str = "bgr8",
