@@ -246,6 +246,12 @@ class _Pattern:
         self.n += nr * nc
         return s
 
+    def node_blocks(self, r0: int, rows_per_node: int, n: int) -> list[slice]:
+        """One (rows_per_node x 7) block per node k on the joint columns 14 k..14 k + 6,
+        the rows stacked from r0."""
+        return [self.block(r0 + rows_per_node * k, 14 * k, rows_per_node, 7)
+                for k in range(n)]
+
     def diag(self, r0: int, c0: int, m: int) -> slice:
         self.rows.append(np.arange(m) + r0)
         self.cols.append(np.arange(m) + c0)
@@ -341,15 +347,13 @@ class SegmentQP:
         r += 7 * n
         self._img = []
         if image:
-            for k in range(n):
-                self._img.append(pat.block(r + 2 * k, 14 * k, 2, 7))
+            self._img = pat.node_blocks(r, 2, n)  # (4.36) linearised: d(u, v)/dq per node
             self._img_idx = np.concatenate([np.arange(b.start, b.stop) for b in self._img])
             rows.image = slice(r, r + 2 * n)
             r += 2 * n
         self._trk = []
         if track:
-            for k in range(n):
-                self._trk.append(pat.block(r + 6 * k, 14 * k, 6, 7))
+            self._trk = pat.node_blocks(r, 6, n)  # hand-pose tracking rows per node
             rows.track = slice(r, r + 6 * n)
             r += 6 * n
         self.m = r
