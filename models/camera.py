@@ -30,8 +30,10 @@ __all__ = [
     "TRANSFORM_OPENCV_TO_OPENGL",
     "backproject",
     "depth_from_zbuffer",
+    "image_margin",
     "opengl_projection_matrix",
     "project",
+    "project_jacobian",
     "project_points",
     "pybullet_view_matrix",
     "transform_opencv_to_opengl",
@@ -61,6 +63,45 @@ def project(points_camera: ArrayLike, intrinsics: CameraIntrinsics) -> FloatArra
     u = np.where(in_front, intrinsics.fx * x / z_safe + intrinsics.cx, np.nan)
     v = np.where(in_front, intrinsics.fy * y / z_safe + intrinsics.cy, np.nan)
     return np.stack((u, v), axis=-1)
+
+
+def project_jacobian(points_camera: ArrayLike, intrinsics: CameraIntrinsics
+                     ) -> tuple[FloatArray, FloatArray]:
+    """Pixels (3.5) of camera-frame points and their derivative d(u, v)/d p_c [px/m].
+
+    ``points_camera`` (N, 3) or (3,) -> pixels (N, 2) and Jacobians (N, 2, 3) (or (2,)
+    and (2, 3)); with p_c = (x, y, z): du/dp_c = (fx / z, 0, -fx x / z^2) and
+    dv/dp_c = (0, fy / z, -fy y / z^2). Rows with z <= 0 give NaN in both.
+    """
+    pts = np.asarray(points_camera, dtype=float)
+    if pts.shape[-1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
+    uv = project(pts, intrinsics)
+    x, y, z = pts[..., 0], pts[..., 1], pts[..., 2]
+    z_safe = np.where(z > 0.0, z, np.nan)
+    jac = np.zeros(pts.shape[:-1] + (2, 3))
+    jac[..., 0, 0] = intrinsics.fx / z_safe
+    jac[..., 0, 2] = -intrinsics.fx * x / z_safe**2
+    jac[..., 1, 1] = intrinsics.fy / z_safe
+    jac[..., 1, 2] = -intrinsics.fy * y / z_safe**2
+    jac[..., 0, 1] = np.where(z > 0.0, 0.0, np.nan)
+    jac[..., 1, 0] = np.where(z > 0.0, 0.0, np.nan)
+    return uv, jac
+
+
+def image_margin(pixels: ArrayLike, image_min: ArrayLike, image_max: ArrayLike
+                 ) -> FloatArray | float:
+    """Signed distance [px] of pixels (N, 2) or (2,) to the image bounds (4.36).
+
+    min(u - u_min, u_max - u, v - v_min, v_max - v): positive inside, negative outside,
+    NaN for a NaN pixel (a point behind the camera). Returns (N,) or a float.
+    """
+    uv = np.asarray(pixels, dtype=float)
+    if uv.shape[-1] != 2:
+        raise ValueError(f"pixels must have shape (N, 2), got {uv.shape}")
+    lo, hi = np.asarray(image_min, dtype=float), np.asarray(image_max, dtype=float)
+    m = np.min(np.concatenate([uv - lo, hi - uv], axis=-1), axis=-1)
+    return float(m) if m.ndim == 0 else m
 
 
 def project_points(

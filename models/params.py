@@ -236,6 +236,12 @@ class Limits:
     grasp_point_tol: tuple[float, ...] = (0.0005, 0.0005, 0.0005)  # [m] (4.23)
     hand_origin_tol: tuple[float, ...] = (0.0005, 0.0005, 0.0005)  # [m] (4.26)
 
+    @property
+    def tau_rated(self) -> tuple[float, ...]:
+        """[N m] the hardware's rated joint torques: Table A.8 holds 0.4 x these, so
+        tau_rated = tau_max / 0.4 (the sim's and controller's saturation)."""
+        return tuple(v / 0.4 for v in self.tau_max)
+
 
 # --------------------------------------------------------------------------------------
 # Chapter 6: start and goal states
@@ -267,6 +273,9 @@ KALMAN = KalmanParams()
 ARM_CONTROL = ArmControlParams()
 HAND_CONTROL = HandControlParams()
 LIMITS = Limits()
+#: [N m] rated joint torques (Table A.8 / 0.4), the actuators' saturation
+TAU_RATED = np.asarray(LIMITS.tau_rated)
+TAU_RATED.setflags(write=False)
 SCENARIO = Scenario()
 
 

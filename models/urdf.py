@@ -11,7 +11,7 @@ import hashlib
 from pathlib import Path
 from xml.sax.saxutils import escape
 
-from common.files import write_atomic
+from models.files import write_atomic
 from models.robot_description import (
     Box,
     ConvexMesh,

@@ -261,3 +261,34 @@ def test_principal_point_shift_moves_the_image(client):
     c1, e1, _, _ = render_sphere_centroids(client, shifted, H_wc, positions)
     np.testing.assert_allclose(c1 - c0, np.broadcast_to([-31.0, 23.0], c0.shape), atol=0.35)
     assert np.abs(c1 - e1).max() < 0.35
+
+
+def test_project_jacobian_matches_finite_differences():
+    from models.camera import project_jacobian
+
+    rng = np.random.default_rng(3)
+    pts = rng.uniform([-0.2, -0.2, 0.3], [0.2, 0.2, 1.0], size=(20, 3))
+    uv, jac = project_jacobian(pts, CAMERA)
+    np.testing.assert_allclose(uv, project(pts, CAMERA))
+    h = 1e-7
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = h
+        fd = (project(pts + d, CAMERA) - project(pts - d, CAMERA)) / (2 * h)
+        np.testing.assert_allclose(jac[:, :, k], fd, rtol=1e-6, atol=1e-3)
+    uv1, jac1 = project_jacobian(pts[0], CAMERA)
+    assert uv1.shape == (2,) and jac1.shape == (2, 3)
+    _, jac_behind = project_jacobian([0.0, 0.0, -1.0], CAMERA)
+    assert np.all(np.isnan(jac_behind))
+
+
+def test_image_margin_signs_and_shapes():
+    from models.camera import image_margin
+
+    lo, hi = (0.0, 0.0), (1024.0, 1024.0)
+    assert image_margin([512.0, 100.0], lo, hi) == 100.0
+    assert image_margin([-5.0, 500.0], lo, hi) == -5.0
+    assert image_margin([500.0, 1030.0], lo, hi) == -6.0
+    m = image_margin(np.array([[10.0, 20.0], [1000.0, 512.0]]), lo, hi)
+    np.testing.assert_allclose(m, [10.0, 24.0])
+    assert np.isnan(image_margin([np.nan, np.nan], lo, hi))

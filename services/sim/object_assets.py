@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.files import write_atomic
+from models.files import write_atomic
 from models import grasp_object as obj
 
 TILE_PX = 256  # texture pixels per atlas tile
