@@ -34,26 +34,10 @@ CasADi versions of the same expressions (SX / MX in, SX / MX out), built from th
 code: :func:`joints_to_grasp_casadi`, :func:`grasp_to_joints_casadi`,
 :func:`feasibility_casadi`, :func:`feasibility_of_grasp_casadi`.
 
-Interpretations where the thesis is ambiguous (see also each function):
-
-* (2.35) is used as printed, ``q = -2 atan((-e1 + sqrt(D)) / (e2 - e3))``. It is the
-  larger of the two roots (the larger proximal angle, i.e. the largest angle between
-  the proximal links) as long as ``e3 - e2 > 0``. Since e1 sin q + e2 cos q + e3 =
-  |C1 - P(q)|^2 - s_C^2 with P(q) the distal joint for proximal angle q, e3 - e2 < 0
-  only if C1 lies within s_C of the distal joint at q_h2 = 180 deg (below the palm);
-  on the Table A.8 box e3 - e2 >= 0.034 m^2. Checked (``HandError`` otherwise).
-* (2.36) is evaluated with ``atan2`` of both components of (2.23b) / (2.24b) instead of
-  the printed ``arcsin`` of the y component alone. Both agree whenever the distal term
-  ``cos(q_h2 + q_h3 - theta) > 0``, which holds on the whole grasp box (z_G >= 0.16 m
-  > h1 + h2); ``atan2`` stays correct beyond it.
-* (2.44) writes the norm of a cross product, which is never negative; the meant quantity
-  (and the one used in (2.45)) is the signed component along ``x_h``,
-  ``e_x . (e_z,h2 x e_z,h6) = sin(q_h2 + q_h3 + q_h6 + q_h7) = sin(alpha)``.
-* (2.45) enforces only ``sin(alpha) >= 0``, i.e. ``alpha in [0, 180 deg]``; the
-  thesis' upper bound of 90 deg is not contained in (2.46). We keep the thesis' exact
-  five entries; on the feasible part of the grasp box alpha stays below 53 deg.
-* The forward kinematics use the planar model of the thesis, i.e. ``q_h1``, ``q_h4``,
-  ``q_h5`` of the argument are ignored (assumed at their initial values).
+Readings where the thesis is ambiguous ((2.35) larger root, (2.36) with ``atan2``,
+(2.44) as the signed ``x_h`` component, (2.45)-(2.46) as printed, planar forward
+kinematics ignoring ``q_h1``, ``q_h4``, ``q_h5``) are listed with their reasons in
+``docs/models.md`` ("Readings of the hand model").
 """
 
 from __future__ import annotations
