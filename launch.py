@@ -4,7 +4,7 @@
 [--mode lockstep|realtime] [--camera-scale S] [--result PATH] [--rrd PATH] [--viewer]
 [--inject FAULT@T ...]``
 
-Every service runs as its own OS process (``common.supervisor``) in one Zenoh namespace;
+Every service runs as its own OS process (``launcher.supervisor``) in one Zenoh namespace;
 this process listens on a loopback port that all services connect to. The task:
 reset the episode -> observe until the estimate is valid -> offline plan query ->
 execute (the controller tracks the plan; the planner streams online updates when it
@@ -35,8 +35,8 @@ from common.bus import Bus, BusConfig, BusError, QueryError, stack_deployment
 from common.convert import matrix_from_pose, pose_from_matrix
 from common.faults import KINDS, Fault, FaultSpecError, for_service, parse_fault
 from common.recording import Recorder, merge_recordings, verify_recording
-from common.run_report import log_trajectory, write_plots
-from common.supervisor import ServiceSpec, Supervisor
+from launcher.report import log_trajectory, write_plots
+from launcher.supervisor import ServiceSpec, Supervisor
 from models import grasp_object, hand
 from models.params import CAMERA, LIMITS, SCENARIO
 from models.robot import Robot

@@ -7,7 +7,7 @@ import signal
 import time
 from pathlib import Path
 
-from common.supervisor import ServiceSpec, Supervisor
+from launcher.supervisor import ServiceSpec, Supervisor
 
 
 def _exists(pid: int) -> bool:

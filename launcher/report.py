@@ -1,6 +1,6 @@
 """What a run shows: the plan and its updates in the Rerun recording, and PNG plots.
 
-Used by launch.py, which observes the bus: the offline plan and every online update
+Used by the launcher, which observes the bus: the offline plan and every online update
 (joint curves and the 3D hand path), estimates and measurements, torque commands,
 and the timeline of Kalman and trajectory updates (as Fig. 6.13). Plots follow the
 thesis' figures: joint position / velocity / acceleration per segment (Figs. 6.2-6.4,
