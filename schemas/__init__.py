@@ -11,6 +11,7 @@ from schemas.planning import (
     Plan,
     PlanOptions,
     PlanRequest,
+    RevisionAck,
     SolverStats,
     TrajectoryUpdate,
 )
@@ -25,6 +26,7 @@ __all__ = [
     "DecodeError", "EncodeError", "Envelope", "EpisodeResetReply", "EpisodeResetRequest",
     "FingerVelocityCommand", "GraspInfo", "GroundTruth", "ImageHeader", "JointState",
     "JointTorqueCommand", "MESSAGE_TYPES", "MoveRequest", "ObjectPoseEstimate", "Plan",
-    "PlanOptions", "PlanRequest", "Pose", "SCHEMA_VERSION", "SchemaError", "SolverStats", "Status",
+    "PlanOptions", "PlanRequest",
+    "RevisionAck", "Pose", "SCHEMA_VERSION", "SchemaError", "SolverStats", "Status",
     "TrajectoryUpdate", "decode", "encode",
 ]

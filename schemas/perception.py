@@ -57,11 +57,15 @@ class ObjectPoseEstimate(WireModel):
     where the rotation error is a small rotation vector in the base frame; it must be
     symmetric. The envelope's ``valid`` flag says whether the filter is initialised.
     Velocities are optional (a constant-velocity filter publishes them).
+    ``measurement_stamp`` is the image stamp [s sim] of the newest vision measurement
+    the filter used (None before the first one): the link from an estimate back to
+    the image it rests on.
     """
 
     pose_obj_in_base: Pose
     covariance: Cov6
     age_of_last_measurement: NonNegFloat  # [s] sim time since the last vision update
+    measurement_stamp: FiniteFloat | None = None  # [s] sim time of that measurement's image
     linear_velocity: Vec3 | None = None  # [m/s] in base
     angular_velocity: Vec3 | None = None  # [rad/s] in base
 

@@ -132,6 +132,26 @@ class TrajectoryUpdate(WireModel):
         return self
 
 
+class RevisionAck(WireModel):
+    """The controller's answer to a plan or an update: which revisions it holds.
+
+    Published at once after every plan or update the controller handled (the planner's
+    online loop bases its next update on ``accepted``). ``revision`` is the one just
+    handled, ``result`` what became of it and ``reason`` the named rejection reason
+    (``stale``, ``out_of_order``, ``duplicate``, ``past``, ``non_finite``,
+    ``malformed``, ``jump``, ...; empty when accepted). ``accepted`` is the newest
+    accepted revision (pending or applied), ``active`` the one being executed, ``seen``
+    the newest received; None for none (e.g. a controller restarted without a plan).
+    """
+
+    revision: NonNegInt
+    result: Literal["accepted", "rejected"]
+    reason: str = ""
+    accepted: NonNegInt | None = None
+    active: NonNegInt | None = None
+    seen: NonNegInt | None = None
+
+
 class MoveRequest(WireModel):
     """Ask the planner for a rest-to-rest joint move ``q0`` -> ``q_goal`` (no grasp), e.g.
     to an observation pose when the object is not in view from the start state."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from schemas.image import CameraImage
 from schemas.perception import CameraPoseMeasurement, GroundTruth, ObjectPoseEstimate
-from schemas.planning import MoveRequest, Plan, PlanRequest, TrajectoryUpdate
+from schemas.planning import MoveRequest, Plan, PlanRequest, RevisionAck, TrajectoryUpdate
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
 from schemas.types import WireModel
@@ -23,6 +23,7 @@ MESSAGE_TYPES: dict[str, type] = {
         MoveRequest,
         Plan,
         TrajectoryUpdate,
+        RevisionAck,
         JointTorqueCommand,
         FingerVelocityCommand,
         Clock,

@@ -23,7 +23,7 @@ from enum import StrEnum
 
 from schemas.image import CameraImage
 from schemas.perception import CameraPoseMeasurement, GroundTruth, ObjectPoseEstimate
-from schemas.planning import MoveRequest, Plan, PlanRequest, TrajectoryUpdate
+from schemas.planning import MoveRequest, Plan, PlanRequest, RevisionAck, TrajectoryUpdate
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
 
@@ -130,6 +130,11 @@ UPDATE = TopicSpec(
     "planner/update", TrajectoryUpdate, None, priority=Priority.INTERACTIVE_HIGH,
     express=True, description="online trajectory update",
 )
+REVISION_ACK = TopicSpec(
+    "controller/revision_ack", RevisionAck, None, priority=Priority.INTERACTIVE_HIGH,
+    express=True, description="which plan revisions the controller accepted, one per plan "
+    "or update it handled (the online loop's feedback)",
+)
 TORQUE = TopicSpec(
     "controller/torque", JointTorqueCommand, 1000.0, priority=Priority.REAL_TIME,
     express=True, description="arm torque command per sim step",
@@ -147,7 +152,7 @@ TOPICS: dict[str, TopicSpec] = {
     t.key: t
     for t in (
         JOINT_STATE, IMAGE, CLOCK, TRUTH, CAMERA_POSE, OBJECT_POSE,
-        PLAN, UPDATE, TORQUE, FINGER_VELOCITY, STATUS,
+        PLAN, UPDATE, REVISION_ACK, TORQUE, FINGER_VELOCITY, STATUS,
     )
 }
 

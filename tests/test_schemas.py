@@ -40,6 +40,7 @@ from schemas import (
     PlanOptions,
     PlanRequest,
     Pose,
+    RevisionAck,
     SchemaError,
     SolverStats,
     Status,
@@ -147,7 +148,8 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
     CameraPoseMeasurement: camera_poses(),
     ObjectPoseEstimate: st.builds(
         ObjectPoseEstimate, pose_obj_in_base=poses, covariance=covariances(),
-        age_of_last_measurement=nonneg, linear_velocity=st.none() | vec(3),
+        age_of_last_measurement=nonneg, measurement_stamp=st.none() | finite,
+        linear_velocity=st.none() | vec(3),
         angular_velocity=st.none() | vec(3)),
     PlanRequest: st.builds(
         PlanRequest, request_id=name, q0=vec(7), pose_obj_in_base=poses,
@@ -164,6 +166,11 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
             objective=st.none() | finite), max_size=3),
         grasp=st.none() | st.builds(GraspInfo, phi_g=finite, q_G=vec(4))),
     TrajectoryUpdate: updates(),
+    RevisionAck: st.builds(
+        RevisionAck, revision=st.integers(0, 10**6),
+        result=st.sampled_from(["accepted", "rejected"]), reason=st.text(max_size=20),
+        accepted=st.none() | st.integers(0, 10**6), active=st.none() | st.integers(0, 10**6),
+        seen=st.none() | st.integers(0, 10**6)),
     JointTorqueCommand: st.builds(JointTorqueCommand, tau=vec(7),
                                   step=st.integers(0, 2**62)),
     FingerVelocityCommand: st.builds(FingerVelocityCommand, qd_h=vec(7)),
@@ -484,11 +491,11 @@ def test_image_blob_length_must_match_header() -> None:
 
 def test_topic_registry_is_consistent() -> None:
     """Every topic carries a registered type; keys are unique; QoS follows the contract."""
-    assert len(topics.TOPICS) == 11
+    assert len(topics.TOPICS) == 12
     for spec in topics.TOPICS.values():
         assert MESSAGE_TYPES[spec.msg_type.__name__] is spec.msg_type
         assert spec.rate_hz is None or spec.rate_hz > 0
-    must_not_drop = (topics.IMAGE, topics.PLAN, topics.UPDATE, topics.TORQUE,
+    must_not_drop = (topics.IMAGE, topics.PLAN, topics.UPDATE, topics.REVISION_ACK, topics.TORQUE,
                      topics.FINGER_VELOCITY, topics.CAMERA_POSE)
     for spec in must_not_drop:
         assert spec.congestion is topics.Congestion.BLOCK, spec.key
