@@ -1,14 +1,16 @@
-"""What a run shows: the plan and its updates in the Rerun recording, and PNG plots.
+"""What a run shows: the plan and its updates in the Rerun recording, PNG plots, and the
+merged recording of every process.
 
-Used by the launcher, which observes the bus: the offline plan and every online update
-(joint curves and the 3D hand path), estimates and measurements, torque commands,
-and the timeline of Kalman and trajectory updates (as Fig. 6.13). Plots follow the
-thesis' figures: joint position / velocity / acceleration per segment (Figs. 6.2-6.4,
-6.7-6.12, offline vs updated), finger joints (Figs. 6.5-6.6), update timeline (6.13).
+The launcher observes the bus: the offline plan and every online update (joint curves
+and the 3D hand path), estimates and measurements, torque commands, and the timeline of
+Kalman and trajectory updates (as Fig. 6.13). Plots follow the thesis' figures: joint
+position / velocity / acceleration per segment (Figs. 6.2-6.4, 6.7-6.12, offline vs
+updated), finger joints (Figs. 6.5-6.6), update timeline (6.13).
 """
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import matplotlib
@@ -18,10 +20,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import rerun as rr  # noqa: E402
 
-from common.recording import Recorder  # noqa: E402
+from common.recording import Recorder, merge_recordings, verify_recording  # noqa: E402
+from launcher.observer import Observer  # noqa: E402
 from models.robot import Robot  # noqa: E402
 from schemas.planning import BSplineSegment  # noqa: E402
 from services.controller.reference import PolySegment  # noqa: E402
+
+log = logging.getLogger(__name__)
 
 ROBOT_SEGMENTS = ("approach", "grasp", "retreat")
 
@@ -117,3 +122,32 @@ def write_plots(out_dir: Path, plans: list[tuple[str, list[BSplineSegment]]],
     plt.close(fig)
     written.append(path)
     return written
+
+
+def write_report(run_dir: Path, obs: Observer, rec: Recorder, robot: Robot, result: dict,
+                 rrd_path: str | None = None) -> None:
+    """The run's plots, the plan in the recording, and the merged, verified ``run.rrd``
+    (at ``rrd_path``, default ``run_dir/run.rrd``); their paths go into ``result``."""
+    with obs.lock:
+        plans = list(obs.plans)
+        updates = list(obs.traj_updates)
+        events = {"Kalman measurement": list(obs.measurements),
+                  "trajectory update": [u.valid_from for _, u in updates]}
+    grasp_plans = [p for p in plans if any(s.name == "approach" for s in p.segments)]
+    labelled = [("offline", grasp_plans[0].segments)] if grasp_plans else []
+    labelled += [(f"update_{u.revision}", u.segments) for _, u in updates]
+    try:
+        result["plots"] = [str(p) for p in write_plots(run_dir / "plots", labelled, events)]
+    except Exception as exc:  # plots must not spoil the result of a run
+        log.warning("plots failed: %s", exc)
+    if not rec.enabled:
+        return
+    for label, segs in labelled:
+        log_trajectory(rec, robot, segs, label)
+    rec.close()
+    parts = sorted((run_dir / "rrd").glob("*.rrd"))
+    out = Path(rrd_path) if rrd_path else run_dir / "run.rrd"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if merge_recordings(parts, out):
+        result["rrd"] = str(out)
+        result["rrd_verified"] = verify_recording(out)

@@ -19,11 +19,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from launcher.errors import SupervisorError
+
+__all__ = ["ServiceSpec", "Supervisor", "SupervisorError"]
+
 log = logging.getLogger(__name__)
-
-
-class SupervisorError(Exception):
-    """A service could not be started or kept running."""
 
 
 @dataclass(frozen=True)

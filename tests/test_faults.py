@@ -16,24 +16,26 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import launch  # noqa: E402
+from launcher.cli import parse_inject  # noqa: E402
+from launcher.processes import SERVICES, free_port, process_table  # noqa: E402
+from launcher.viewer import start_viewer  # noqa: E402
 
 
 def test_parse_inject() -> None:
-    f = launch.parse_inject("kill:vision@4.0")
+    f = parse_inject("kill:vision@4.0")
     assert (f.kind, f.target, f.t0, f.service) == ("kill", "vision", 4.0, "launch")
     for bad in ("kill:vision", "kill:nobody@1", "boom:vision@1", "kill:vision@-1",
                 "kill:vision@x", "drop:1.5@1-2", "occlude:3@1-2", "drop@3-2"):
         with pytest.raises(argparse.ArgumentTypeError):
-            launch.parse_inject(bad)
+            parse_inject(bad)
 
 
 def test_service_faults_are_handed_to_the_service_that_carries_them_out() -> None:
     args = argparse.Namespace(mode="lockstep", camera_scale=0.5, camera_rate=10.0,
-                              rrd_dir=None, inject=[launch.parse_inject(s) for s in (
+                              rrd_dir=None, inject=[parse_inject(s) for s in (
                                   "kill:vision@4", "drop:0.5@3-6", "false@2-3",
                                   "update_duplicate@0")])
-    table = {s.name: s.args for s in launch.process_table("r", 7447, args)}
+    table = {s.name: s.args for s in process_table("r", 7447, args)}
     assert table["sim"][-2:] == ("--fault", "drop:0.5@3-6")
     assert table["vision"][-2:] == ("--fault", "false:0.5@2-3")
     assert table["planner"][-2:] == ("--fault", "update_duplicate@0")
@@ -52,7 +54,7 @@ def _launch(tmp_path: Path, *inject: str, seed: int = 0) -> tuple[dict, int]:
 
 
 def _restarts(**counts: int) -> dict:
-    return {s: counts.get(s, 0) for s in launch.SERVICES}
+    return {s: counts.get(s, 0) for s in SERVICES}
 
 
 @pytest.mark.timeout(300)
@@ -169,7 +171,7 @@ def test_viewer_without_display_is_a_grpc_server(monkeypatch: pytest.MonkeyPatch
 
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    proc, url = launch.start_viewer(launch._free_port())
+    proc, url = start_viewer(free_port())
     try:
         assert proc.poll() is None and url.startswith("rerun+http://127.0.0.1:")
         stream = rr.RecordingStream("dyngrasp-test", recording_id="viewer-test")

@@ -1,4 +1,4 @@
-"""The one-screen summary of ``make run`` (launch.summary)."""
+"""The one-screen summary of ``make run`` (launcher.summary)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import launch  # noqa: E402
+from launcher.summary import summary  # noqa: E402
 
 
 def test_summary_of_a_success_names_the_figures() -> None:
@@ -21,7 +21,7 @@ def test_summary_of_a_success_names_the_figures() -> None:
          "unsafe_commands": 0, "restarts": {"sim": 0, "vision": 1}, "faults_injected": [
              {"fault": "kill:vision@4"}], "wall_s": 49.5, "rrd": "/x/run.rrd",
          "rrd_verified": True}
-    text = launch.summary(r, Path("/x/result.json"))
+    text = summary(r, Path("/x/result.json"))
     assert text.startswith("grasp SUCCEEDED")
     for part in ("lifted 0.475 m", "4.00 / 0.50 / 4.00 s", "|G - g| at finger closing 0.09 mm",
                  "144 Kalman updates, 27 trajectory updates", "{'vision': 1}",
@@ -31,7 +31,7 @@ def test_summary_of_a_success_names_the_figures() -> None:
 
 
 def test_summary_of_an_early_failure_has_no_holes() -> None:
-    text = launch.summary({"success": False, "reason": "timed out waiting for heartbeats"},
+    text = summary({"success": False, "reason": "timed out waiting for heartbeats"},
                           Path("r.json"))
     assert text.startswith("grasp FAILED: timed out waiting for heartbeats")
     assert "lifted - m" not in text and "lifted -" in text

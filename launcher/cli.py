@@ -1,0 +1,103 @@
+"""Start and supervise the dyngrasp stack, run one grasp, evaluate it, write the result.
+
+``python launch.py [--q0 a|b] [--seed N | --object x,y,z,alpha,beta,gamma]
+[--mode lockstep|realtime] [--camera-scale S] [--result PATH] [--rrd PATH] [--viewer]
+[--inject FAULT@T ...]``
+
+The command line of :func:`launcher.run.run`. Exit code 0 only if the grasp succeeded:
+at the end of segment 3 the object is held between the fingers (contacts on both
+fingertips) and lifted at least 5 cm above its support (``launcher.evaluation``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from common.faults import KINDS, Fault, FaultSpecError, parse_fault
+from launcher.evaluation import write_result
+from launcher.run import run
+from launcher.summary import summary
+from models import grasp_object
+
+
+def parse_inject(text: str) -> Fault:
+    """One ``--inject`` spec (grammar of common/faults.py) -> Fault."""
+    try:
+        return parse_fault(text)
+    except FaultSpecError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def parse_object(text: str) -> np.ndarray:
+    """'x,y,z,alpha,beta,gamma' (m, deg as in (6.3)) -> H_0^o."""
+    vals = [float(v) for v in text.split(",")]
+    if len(vals) != 6:
+        raise argparse.ArgumentTypeError("--object needs x,y,z,alpha,beta,gamma")
+    a, b, g = np.deg2rad(vals[3:])
+    return grasp_object.transform_object_to_base(vals[:3], a, b, g)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The options of ``python launch.py``."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--q0", choices=("a", "b"), default="a", help="start state (6.1a)/(6.1b)")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--seed", type=int, default=0, help="object pose seed (6.3)")
+    group.add_argument("--object", type=parse_object, default=None,
+                       help="x,y,z [m],alpha,beta,gamma [deg] as in (6.3)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--camera-scale", type=float, default=1.0)
+    p.add_argument("--camera-rate", type=float, default=10.0, help="[Hz sim time]")
+    p.add_argument("--out", default="runs", help="folder of the run folders")
+    p.add_argument("--result", default=None, help="result file (default runs/<id>/result.json)")
+    p.add_argument("--startup-timeout", type=float, default=120.0, help="[s wall]")
+    p.add_argument("--observe-timeout", type=float, default=60.0, help="[s wall]")
+    p.add_argument("--plan-timeout", type=float, default=60.0, help="[s wall]")
+    p.add_argument("--execute-timeout", type=float, default=300.0, help="[s wall]")
+    p.add_argument("--no-rrd", action="store_true", help="do not write a Rerun recording")
+    p.add_argument("--rrd", default=None, help="the merged recording (default "
+                   "runs/<id>/run.rrd)")
+    p.add_argument("--viewer", action="store_true",
+                   help="stream the recording live to a Rerun viewer (spawned; headless "
+                        "machines get a gRPC server to `rerun --connect` to)")
+    p.add_argument("--plan-lead", type=float, default=3.0,
+                   help="[s sim] the plan starts this long after it was requested")
+    p.add_argument("--look-after", type=float, default=2.0,
+                   help="[s sim] without a valid estimate by then, move to the observation "
+                        "pose (6.1a)")
+    p.add_argument("--no-observation-move", action="store_true",
+                   help="fail instead of moving to the observation pose (thesis behaviour)")
+    p.add_argument("--settle", type=float, default=0.5, help="[s sim] after the plan's end")
+    p.add_argument("--inject", nargs="+", type=parse_inject, default=[], metavar="FAULT@T",
+                   help="faults at episode sim times, KIND[:ARG]@T0[-T1], e.g. "
+                        "kill:vision@4.0 drop:0.5@3-6 (kinds: "
+                        f"{', '.join(KINDS)}; see common/faults.py)")
+    return p
+
+
+def _interrupt(*_: object) -> None:
+    raise KeyboardInterrupt
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse the options, run one grasp, write the result file, print the summary.
+
+    Returns the exit code: 0 if the grasp succeeded, 1 if not, 130 if interrupted."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s launch %(message)s")
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        result = run(args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    path = Path(args.result) if args.result else Path(args.out) / result["run_id"] / "result.json"
+    write_result(path, result)
+    print(summary(result, path))
+    return 0 if result.get("success") else 1

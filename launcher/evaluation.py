@@ -1,0 +1,170 @@
+"""Judging the grasp from the sim's truth, the run's figures, and the result file.
+
+The truth is only read here, after the episode (never fed back into the loop). Success:
+at the end of segment 3 the object is held between the fingers (contacts on both
+fingertips) and lifted at least ``LIFT_SUCCESS`` above its support.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.convert import matrix_from_pose
+from launcher.fault_injector import FaultInjector
+from launcher.observer import Observer
+from launcher.supervisor import Supervisor
+from models import grasp_object, hand
+from models.robot import Robot
+from models.rotations import rotation_angle_between
+
+LIFT_SUCCESS = 0.05  # [m] lift above the support that counts as success
+FINGERTIPS = {"sdh2_finger_1_distal_link", "sdh2_finger_3_distal_link"}
+
+
+def evaluate(obs: Observer) -> dict:
+    """Success and errors from the sim's truth (never fed back into the loop)."""
+    with obs.lock:
+        truth = obs.truth[1] if obs.truth else None
+        first = obs.first_truth
+    if truth is None or first is None:
+        return {"success": False, "reason": "no truth received"}
+    H_end = matrix_from_pose(truth.pose_obj_in_base)
+    H_start = matrix_from_pose(first.pose_obj_in_base)
+    lift = float(H_end[2, 3] - H_start[2, 3])
+    links = {c.link for c in truth.contacts}
+    held = FINGERTIPS <= links
+    return {"success": bool(held and lift >= LIFT_SUCCESS), "lift_height_m": lift,
+            "held_between_fingers": held, "contact_links": sorted(links)}
+
+
+def _nearest(log_: list, t: float):
+    """Entry of a (stamp, ...) log nearest to t, or None."""
+    if not log_:
+        return None
+    return min(log_, key=lambda e: abs(e[0] - t))
+
+
+def grasp_errors(obs: Observer, robot: Robot, t_grasp: float) -> dict:
+    """Estimate error and |G - g| (hand grasp point vs object grasp point, (4.9)) at the
+    moment the fingers start closing, from the logged streams and the sim's truth."""
+    with obs.lock:
+        est, truth, state = (_nearest(obs.estimate_log, t_grasp),
+                             _nearest(obs.truth_log, t_grasp), _nearest(obs.state_log, t_grasp))
+    out: dict = {}
+    if est is not None and truth is not None:
+        H_e, H_t = est[1], truth[1]
+        out["estimate_error_at_grasp"] = {
+            "translation_mm": float(np.linalg.norm(H_e[:3, 3] - H_t[:3, 3]) * 1e3),
+            "rotation_deg": float(np.rad2deg(rotation_angle_between(H_e[:3, :3],
+                                                                    H_t[:3, :3])))}
+    if state is not None and truth is not None:
+        H_h = robot.fk(state[1], "hand")
+        G = H_h[:3, :3] @ hand.finger_points(state[2])["G"] + H_h[:3, 3]
+        g = truth[1][:3, :3] @ grasp_object.GRASP_POINT_OBJECT + truth[1][:3, 3]
+        out["grasp_point_error_mm"] = float(np.linalg.norm(G - g) * 1e3)
+    return out
+
+
+def t1_counts(obs: Observer, plan) -> dict:
+    """Vision measurements (poses with status ok, i.e. Kalman measurement candidates) and
+    trajectory updates whose stamps fall in the approach segment T1 of ``plan``."""
+    t1 = next((s for s in plan.segments if s.name == "approach"), None)
+    if t1 is None:
+        return {}
+    a, b = t1.t_start, t1.t_start + t1.duration
+    with obs.lock:
+        meas = sum(a <= t <= b for t in obs.measurements)
+        upd = len({u.revision for _, u in obs.traj_updates if a <= u.valid_from <= b})
+    return {"n_measurements_T1": int(meas), "n_traj_updates_T1": int(upd)}
+
+
+def update_wall_stats(obs: Observer) -> dict:
+    """Median and p95 of the planner's wall time per online update (IK + QP +
+    re-interpolation, ``TrajectoryUpdate.compute_wall_ms``) [ms]."""
+    with obs.lock:
+        walls = list({u.revision: w for _, u in obs.traj_updates
+                      if (w := getattr(u, "compute_wall_ms", None)) is not None}.values())
+    if not walls:
+        return {"n": 0, "median": None, "p95": None}
+    return {"n": len(walls), "median": float(np.median(walls)),
+            "p95": float(np.percentile(walls, 95))}
+
+
+def estimate_error(H_est: np.ndarray, first) -> dict:
+    """Error of an estimate H_0^o against the object's initial true pose [mm, deg]."""
+    H_start = matrix_from_pose(first.pose_obj_in_base)
+    return {
+        "translation_mm": float(np.linalg.norm(H_est[:3, 3] - H_start[:3, 3]) * 1e3),
+        "rotation_deg": float(np.rad2deg(rotation_angle_between(H_est[:3, :3],
+                                                                H_start[:3, :3]))),
+    }
+
+
+def plan_durations(plan) -> dict:
+    """T1, T2, T3 [s]: the durations of the approach, grasp and retreat segments."""
+    durations = {s.name: s.duration for s in plan.segments}
+    return {"T1": durations.get("approach"), "T2": durations.get("grasp"),
+            "T3": durations.get("retreat")}
+
+
+def judge_episode(obs: Observer, robot: Robot, plan, H_est: np.ndarray,
+                  faults_injected: list[dict]) -> dict:
+    """The result fields of an executed plan: success from the truth (with the injected
+    faults as the reason of a failure), the estimate error at planning and at the grasp,
+    |G - g|, the object's initial pose and the counts during T1."""
+    out = evaluate(obs)
+    if not out["success"] and faults_injected:
+        out["reason"] = ("grasp failed after the injected fault(s) "
+                         + ", ".join(f["fault"] for f in faults_injected)
+                         + (" (the restarted controller could not resume the "
+                            "plan: the arm is held)"
+                            if any(f["service"] == "controller" for f in faults_injected)
+                            else ""))
+    with obs.lock:
+        first = obs.first_truth
+    if first is not None:
+        out["estimate_error_at_plan"] = estimate_error(H_est, first)
+        out["object_pose"] = {"position": list(first.pose_obj_in_base.position),
+                              "quat_wxyz": list(first.pose_obj_in_base.quat_wxyz)}
+    t_grasp = next(s.t_start for s in plan.segments if s.name == "grasp")
+    out.update(grasp_errors(obs, robot, t_grasp))
+    out.update(t1_counts(obs, plan))
+    return out
+
+
+def run_counters(obs: Observer, sup: Supervisor, faults: FaultInjector,
+                 t_wall0: float) -> dict:
+    """The result fields every run has, however it ended: restarts, update and Kalman
+    counts, online update times, wall time since ``t_wall0`` [s], the services' counters,
+    unsafe commands, the faults and the supervisor's events."""
+    with obs.lock:
+        statuses = {k: v.model_dump() for k, v in obs.statuses.items()}
+    out: dict = {"restarts": sup.restarts()}
+    # distinct revisions (injected update faults send copies of the same ones)
+    out["n_traj_updates"] = len({u.revision for _, u in obs.traj_updates})
+    out["n_traj_update_messages"] = len(obs.traj_updates)
+    out["online_update_wall_ms"] = update_wall_stats(obs)
+    out["wall_s"] = time.monotonic() - t_wall0
+    est_counters = statuses.get("estimator", {}).get("counters", {})
+    out["n_kf_updates"] = est_counters.get("measurements_accepted")
+    out["n_traj_updates_accepted"] = statuses.get("controller", {}).get(
+        "counters", {}).get("updates_accepted")
+    sim_counters = statuses.get("sim", {}).get("counters", {})
+    out["deadline_misses"] = sim_counters.get("deadline_misses")
+    out["service_counters"] = {k: v.get("counters", {}) for k, v in statuses.items()}
+    out["unsafe_commands"] = obs.unsafe_commands
+    out["faults_injected"] = faults.injected
+    out["faults_pending"] = [f.spec() for f in faults.pending]
+    out["supervisor_events"] = [{"wall_time": w, "service": n, "event": e}
+                                for w, n, e in sup.events]
+    return out
+
+
+def write_result(path: Path, result: dict) -> None:
+    """The result file: ``result`` as indented JSON (values JSON lacks as strings)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2, default=str) + "\n")

@@ -1,0 +1,147 @@
+"""The observer: what the launcher watches on the bus, and what it records of it.
+
+It keeps the newest status of each service, estimate, joint state and the sim's truth
+(truth only for evaluation, never fed back into the loop), logs of them for the
+evaluation, the plans and online updates, and counts torque commands that are not finite
+or exceed the rated torques. With a recorder it logs the timeline of Kalman
+measurements and trajectory updates (as Fig. 6.13), the torques against their limits and
+the image-bounds margin (4.36) of the estimated object.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.bus import Bus
+from common.convert import matrix_from_pose
+from common.recording import Recorder
+from models.camera import image_margin, project
+from models.params import CAMERA, LIMITS, TAU_RATED
+from models.robot import Robot
+from schemas import topics
+
+#: [s sim] the evaluation logs keep at most one entry per this period
+LOG_PERIOD = 0.05
+
+
+@dataclass
+class Observer:
+    """What the launcher watches on the bus (truth only for evaluation, never fed back)."""
+
+    statuses: dict[str, object] = field(default_factory=dict)
+    estimate: tuple[float, bool, object] | None = None  # (stamp, valid, msg)
+    state: tuple[float, object] | None = None
+    truth: tuple[float, object] | None = None
+    first_truth: object | None = None
+    measurements: list[float] = field(default_factory=list)  # stamps of vision poses
+    traj_updates: list[tuple[float, object]] = field(default_factory=list)
+    plans: list[object] = field(default_factory=list)
+    estimate_log: list[tuple[float, np.ndarray]] = field(default_factory=list)
+    truth_log: list[tuple[float, np.ndarray]] = field(default_factory=list)
+    state_log: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
+    unsafe_commands: int = 0
+    rec: Recorder | None = None
+    robot: Robot | None = None  # for the image-bounds margin in the recording
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def attach(self, bus: Bus) -> None:
+        """Subscribe to the topics the launcher watches."""
+        bus.subscribe(topics.STATUS, self._on_status)
+        bus.subscribe(topics.OBJECT_POSE, self._on_estimate)
+        bus.subscribe(topics.JOINT_STATE, self._on_state)
+        bus.subscribe(topics.TRUTH, self._on_truth)
+        bus.subscribe(topics.CAMERA_POSE, self._on_measurement)
+        bus.subscribe(topics.PLAN, lambda env, m: self.plans.append(m))
+        bus.subscribe(topics.UPDATE, self._on_update)
+        bus.subscribe(topics.TORQUE, self._on_torque)
+
+    def _on_update(self, env, msg) -> None:
+        with self.lock:
+            self.traj_updates.append((env.stamp, msg))
+        if self.rec is not None:
+            self.rec.time(msg.valid_from)
+            self.rec.scalars("plots/timeline/trajectory_update", 2.0)  # as Fig. 6.13
+
+    def image_margin_px(self, H_obj_in_base: np.ndarray, q: np.ndarray) -> float | None:
+        """Margin (4.36) of the estimated object origin's projection (3.5) to the image
+        bounds at joints q [rad] [px, full resolution]; < 0 outside, None behind the
+        camera or without a robot model."""
+        if self.robot is None:
+            return None
+        H_c = self.robot.fk(np.asarray(q), "camera")
+        p_c = H_c[:3, :3].T @ (H_obj_in_base[:3, 3] - H_c[:3, 3])
+        if p_c[2] <= 0.0:
+            return None
+        return float(image_margin(project(p_c, CAMERA), LIMITS.image_min, LIMITS.image_max))
+
+    def clear_episode(self) -> None:
+        """Forget what was seen before the episode reset."""
+        with self.lock:
+            self.first_truth = None
+            self.estimate = None
+            for log_ in (self.measurements, self.traj_updates, self.plans, self.estimate_log,
+                         self.truth_log, self.state_log):
+                log_.clear()
+
+    def _on_measurement(self, env, msg) -> None:
+        if msg.status == "ok":
+            with self.lock:
+                self.measurements.append(msg.image_stamp)
+            if self.rec is not None:
+                self.rec.time(msg.image_stamp)
+                self.rec.scalars("plots/timeline/kalman_measurement", 1.0)  # as Fig. 6.13
+
+    def _on_torque(self, env, msg) -> None:
+        tau = np.asarray(msg.tau)
+        if not np.all(np.isfinite(tau)) or np.any(np.abs(tau) > TAU_RATED):
+            with self.lock:
+                self.unsafe_commands += 1
+        if self.rec is not None and msg.step % 10 == 0:  # 100 Hz of the 1 kHz commands
+            self.rec.time(env.stamp)
+            self.rec.scalars("plots/torque/tau_over_limit", tau / np.asarray(LIMITS.tau_max))
+
+    def _on_status(self, _env, msg) -> None:
+        with self.lock:
+            self.statuses[msg.service] = msg
+
+    def _on_estimate(self, env, msg) -> None:
+        with self.lock:
+            self.estimate = (env.stamp, env.valid, msg)
+            if env.valid and (not self.estimate_log
+                              or env.stamp - self.estimate_log[-1][0] >= LOG_PERIOD):
+                H = matrix_from_pose(msg.pose_obj_in_base)
+                self.estimate_log.append((env.stamp, H))
+                if self.rec is not None:
+                    self.rec.time(env.stamp)  # (vision and estimator log the poses)
+                    margin = (None if self.state is None
+                              else self.image_margin_px(H, np.asarray(self.state[1].q)))
+                    if margin is not None:
+                        self.rec.scalars("plots/image_bounds_margin_px", margin)
+
+    def _on_state(self, env, msg) -> None:
+        with self.lock:
+            self.state = (env.stamp, msg)
+            if not self.state_log or env.stamp - self.state_log[-1][0] >= LOG_PERIOD:
+                self.state_log.append((env.stamp, np.asarray(msg.q), np.asarray(msg.q_h)))
+
+    def _on_truth(self, env, msg) -> None:
+        with self.lock:
+            self.truth = (env.stamp, msg)
+            if self.first_truth is None:
+                self.first_truth = msg
+            if not self.truth_log or env.stamp - self.truth_log[-1][0] >= LOG_PERIOD:
+                self.truth_log.append((env.stamp, matrix_from_pose(msg.pose_obj_in_base)))
+
+    def sim_time(self) -> float:
+        """[s] stamp of the newest joint state, -1 before the first."""
+        with self.lock:
+            return -1.0 if self.state is None else self.state[0]
+
+    def valid_estimate_after(self, t_min: float) -> bool:
+        """Whether the newest estimate is valid and stamped after ``t_min`` [s sim]."""
+        with self.lock:
+            return (self.estimate is not None and bool(self.estimate[1])
+                    and self.estimate[0] > t_min)

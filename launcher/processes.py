@@ -1,0 +1,61 @@
+"""The process table: which services a run starts, and their command lines."""
+
+from __future__ import annotations
+
+import argparse
+import socket
+
+from common.bus import stack_deployment
+from common.faults import Fault, for_service
+from launcher.supervisor import ServiceSpec
+
+#: the services of the stack, one OS process each
+SERVICES = ("sim", "vision", "estimator", "planner", "controller")
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[ServiceSpec]:
+    """The services of one run, as data.
+
+    Secured unless ``args.access_control`` is false: the launcher's session is the Zenoh
+    router that enforces ``deploy/access_control.json5`` and every service is a client of
+    it, authenticated with its own per-run credentials (``common.bus.stack_deployment``,
+    docs/deployment.md). Unsecured, every service is a peer that also listens on an
+    OS-chosen loopback port, so that gossip connects the peers directly (one hop).
+    """
+    deployment = stack_deployment(run_id) if getattr(args, "access_control", True) else None
+
+    def common_for(service: str) -> tuple[str, ...]:
+        head = ("--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}")
+        if deployment is None:
+            return (*head, "--listen", "tcp/127.0.0.1:0")
+        return (*head, *deployment.cli_args(service))
+
+    rrd: tuple[str, ...] = ()
+    if args.rrd_dir is not None:  # every service logs into the run's recording
+        rrd = ("--rrd-dir", str(args.rrd_dir), "--recording-id", run_id)
+        if getattr(args, "viewer_url", None):
+            rrd = (*rrd, "--viewer", args.viewer_url)
+    sim = (*common_for("sim"), "--mode", args.mode, "--camera-scale", str(args.camera_scale),
+           "--camera-rate", str(args.camera_rate), *rrd)
+    injected = list(getattr(args, "inject", None) or [])
+    return [
+        ServiceSpec("sim", "services.sim", (*sim, *fault_args(injected, "sim"))),
+        ServiceSpec("vision", "services.vision",
+                    (*common_for("vision"), *rrd, *fault_args(injected, "vision"))),
+        ServiceSpec("estimator", "services.estimator", (*common_for("estimator"), *rrd)),
+        ServiceSpec("planner", "services.planner",
+                    (*common_for("planner"), *rrd, *fault_args(injected, "planner"))),
+        ServiceSpec("controller", "services.controller", (*common_for("controller"), *rrd)),
+    ]
+
+
+def fault_args(injected: list[Fault], service: str) -> tuple[str, ...]:
+    """``--fault SPEC`` arguments of the faults a service carries out itself."""
+    return tuple(a for f in for_service(injected, service) for a in ("--fault", f.spec()))

@@ -1,0 +1,82 @@
+"""One run: start the stack, carry out one episode, judge it, report, stop the stack.
+
+Every service runs as its own OS process (``launcher.supervisor``) in one Zenoh
+namespace; the launcher's session listens on a loopback port that all services connect
+to. The task: reset the episode -> observe until the estimate is valid -> offline plan
+query -> execute (the controller tracks the plan; the planner streams online updates
+when it has them) -> evaluate against the sim's truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+import uuid
+from pathlib import Path
+
+from common.bus import Bus, BusConfig, BusError, QueryError, stack_deployment
+from common.recording import Recorder
+from launcher.episode import execute, observe_and_plan, reset_episode, wait_for_services
+from launcher.errors import LaunchError
+from launcher.evaluation import judge_episode, plan_durations, run_counters
+from launcher.fault_injector import FaultInjector
+from launcher.observer import Observer
+from launcher.processes import free_port, process_table
+from launcher.report import write_report
+from launcher.supervisor import Supervisor
+from launcher.viewer import has_display, start_viewer
+from models.robot import Robot
+
+log = logging.getLogger(__name__)
+
+
+def run(args: argparse.Namespace) -> dict:
+    """One episode with the options of the command line; returns the result dictionary."""
+    run_id = f"run-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:4]}"
+    run_dir = Path(args.out) / run_id if args.result is None else Path(args.result).parent
+    run_dir.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    result: dict = {"run_id": run_id, "mode": args.mode, "q0": args.q0, "seed": args.seed,
+                    "camera_scale": args.camera_scale, "success": False}
+    args.rrd_dir = None if args.no_rrd else run_dir / "rrd"
+    viewer, args.viewer_url = None, None
+    if getattr(args, "viewer", False) and args.rrd_dir is not None:
+        viewer, args.viewer_url = start_viewer(free_port())
+    sup = Supervisor(process_table(run_id, port, args), run_dir / "logs")
+    rec = Recorder("launch", args.rrd_dir, run_id, args.viewer_url)
+    robot = Robot()
+    obs = Observer(rec=rec if rec.enabled else None, robot=robot)
+    t_wall0 = time.monotonic()
+    faults = FaultInjector(list(getattr(args, "inject", None) or []), sup, obs, t_wall0)
+
+    deployment = stack_deployment(run_id) if getattr(args, "access_control", True) else None
+    with Bus(BusConfig.loopback(run_id, "launch", listen_port=port,
+                                **({} if deployment is None
+                                   else deployment.router_options("launch")))) as bus:
+        obs.attach(bus)
+        sup.start()
+        try:
+            wait_for_services(obs, args.startup_timeout)
+            log.info("all services up after %.1f s", time.monotonic() - t_wall0)
+            reset_episode(bus, obs, args)
+            faults.start()  # fault times are sim times of this episode
+            plan, H_est = observe_and_plan(bus, obs, args, run_id, result, faults.lost)
+            result.update(plan_durations(plan))
+            execute(obs, plan, args, result["offline_plan_wall_s"], faults.lost)
+            result.update(judge_episode(obs, robot, plan, H_est, faults.injected))
+        except (LaunchError, QueryError, BusError) as exc:
+            result["reason"] = str(exc)
+            log.error("%s", exc)
+        finally:
+            faults.stop()
+            result.update(run_counters(obs, sup, faults, t_wall0))
+            sup.stop()
+            result["alive_after_stop"] = [n for n, a in sup.alive().items() if a]
+    write_report(run_dir, obs, rec, robot, result, args.rrd)
+    if viewer is not None:
+        result["viewer_url"] = args.viewer_url
+        if not has_display():
+            viewer.terminate()  # a headless server holds no window the user looks at
+            viewer.wait(10)
+    return result
