@@ -31,6 +31,7 @@ from services.estimator.ekf import (
     state_rate,
     transition,
 )
+from services.estimator.ekf.model import quat_of_rotation
 
 DT = 1e-3  # [s] joint-state period
 SIGMA_POS = 2e-3  # [m] vision-like position noise (per axis)
@@ -398,8 +399,6 @@ def test_sign_flipping_measurement_quaternions(robot: Robot, angle: float) -> No
     the flipped ones fail the gate (innovation ~ 2; checked by disabling it). At a
     half-turn, w ~ 0 (where a w >= 0 convention would flip): handled too.
     """
-    from services.estimator.ekf import _quat_of_rotation
-
     motion = Motion(robot, scale=0.05, rotation_object_to_camera=rot_x(angle))
     filt = ObjectPoseFilter(REALISTIC, robot)
     rng = np.random.default_rng(9)
@@ -410,7 +409,7 @@ def test_sign_flipping_measurement_quaternions(robot: Robot, angle: float) -> No
         filt.on_joint_state(t, *motion.joint(t))
         if k % 33 == 0:
             H = _noisy(motion.object_to_camera(t), rng)
-            q = _quat_of_rotation(H[:3, :3])  # what the filter measures
+            q = quat_of_rotation(H[:3, :3])  # what the filter measures
             reference = q if reference is None else reference
             signs.add(float(np.sign(q @ reference)))
             assert filt.on_measurement(t, H) in (Outcome.INITIALISED, Outcome.ACCEPTED)
@@ -441,14 +440,12 @@ def test_bad_input_raises_estimator_error(robot: Robot) -> None:
 
 def test_scalar_quaternion_of_rotation_matches_rotations_module() -> None:
     """The filter's fast (3.10a) equals models.rotations.quat_from_matrix up to sign."""
-    from services.estimator.ekf import _quat_of_rotation
-
     rng = np.random.default_rng(10)
     axes = [rng.normal(size=3) for _ in range(200)] + [np.eye(3)[i] for i in range(3)]
     angles = list(rng.uniform(-np.pi, np.pi, 200)) + [np.pi] * 3  # incl. half-turns
     for axis, angle in zip(axes, angles, strict=True):
         R = matrix_from_quat(quat_from_axis_angle(axis, angle))
-        q = _quat_of_rotation(R)
+        q = quat_of_rotation(R)
         np.testing.assert_allclose(quat_align_sign(q, quat_from_matrix(R)),
                                    quat_from_matrix(R), atol=1e-12)
 
@@ -482,7 +479,7 @@ def test_composed_replay_equals_step_by_step_replay(robot: Robot, hold: str) -> 
         assert comp.counters == seq.counters
         assert len(comp._history) == len(seq._history)
         for a, b in zip(seq._history, comp._history, strict=True):
-            ObjectPoseFilter._materialise(b)
+            b.materialise()
             assert a.t == b.t
             np.testing.assert_allclose(b.x, a.x, rtol=0, atol=1e-12)
             np.testing.assert_allclose(b.P, a.P, rtol=0, atol=1e-12 * np.abs(a.P).max())

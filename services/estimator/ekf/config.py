@@ -1,0 +1,90 @@
+"""Tuning and bookkeeping settings of the object-pose EKF (defaults: Table A.5)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from scipy.stats import chi2
+
+from models.params import KALMAN
+from services.estimator.errors import EstimatorError
+
+__all__ = ["FilterConfig"]
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Tuning and bookkeeping of :class:`ObjectPoseFilter` (defaults: Table A.5)."""
+
+    #: R_k: 7 entries [quat (4) [-], d (3) [m^2]] or 6 [rotvec (3) [rad^2], d (3) [m^2]].
+    r_diag: tuple[float, ...] = KALMAN.r_diag
+    #: Q_k: [w_omega (3) [(rad/s)^2], w_v (3) [(m/s)^2]] per step of ``nominal_dt``.
+    q_diag: tuple[float, ...] = KALMAN.q_diag
+    nominal_dt: float = 1e-3  # [s] T_a at which q_diag is the per-step covariance
+    #: P_0: "identity" (thesis, E_7) or "measurement" (R_k of the first measurement).
+    initial_covariance: Literal["identity", "measurement"] = "identity"
+    input_hold: Literal["average", "zoh"] = "average"
+    gate_probability: float = 0.999  # chi-square quantile of the innovation gate
+    gate_dof: int = 6
+    #: distance gate on the innovation: position [m] and rotation angle [rad]
+    #: (math.inf: off); see docs/estimator.md
+    gate_translation: float = 0.03
+    gate_rotation: float = math.radians(10.0)
+    #: then re-initialise from the newest measurement, if the rejected ones agree
+    max_consecutive_rejections: int = 5
+    #: re-initialise when the newest rejected pose agrees (within the distance gate)
+    #: with at least ``reinit_support - 1`` of the last ``max_consecutive_rejections``
+    #: rejected ones: good measurements interleaved with false ones still re-start a
+    #: filter that locked onto a false first measurement
+    reinit_support: int = 3
+    #: the estimate is valid only after this many accepted measurements since the last
+    #: (re-)initialisation (1: as the thesis, valid from the first measurement); a
+    #: single false detection then never yields a valid estimate
+    min_confirmations: int = 1
+    max_age: float = 1.0  # [s] newest accepted measurement older than this: invalid
+    history_horizon: float = 0.5  # [s] oldest measurement delay that can be applied
+    max_pending: int = 8  # measurements waiting for joint states to catch up
+    #: replay of the inputs after a delayed measurement: "composed" (closed form,
+    #: vectorised, exact; :func:`~.history.compose_replay`) or "sequential"
+    #: (one filterpy predict per stored step)
+    replay: Literal["composed", "sequential"] = "composed"
+    composed_min_steps: int = 8  # shorter replays run step by step (cheaper there)
+    camera_frame: str = "camera"
+
+    def __post_init__(self) -> None:
+        if len(self.r_diag) not in (6, 7) or not all(v > 0 and math.isfinite(v)
+                                                     for v in self.r_diag):
+            raise EstimatorError(f"r_diag needs 6 or 7 positive entries, got {self.r_diag}")
+        if len(self.q_diag) != 6 or not all(v >= 0 and math.isfinite(v) for v in self.q_diag):
+            raise EstimatorError(f"q_diag needs 6 non-negative entries, got {self.q_diag}")
+        if self.initial_covariance not in ("identity", "measurement"):
+            raise EstimatorError("initial_covariance must be 'identity' or 'measurement', "
+                                 f"got {self.initial_covariance!r}")
+        if self.input_hold not in ("average", "zoh"):
+            raise EstimatorError(f"input_hold must be 'average' or 'zoh', got {self.input_hold!r}")
+        if not 0.0 < self.gate_probability <= 1.0:
+            raise EstimatorError(f"gate_probability must be in (0, 1], got {self.gate_probability}")
+        if self.gate_dof < 1:
+            raise EstimatorError(f"gate_dof must be >= 1, got {self.gate_dof}")
+        for name in ("nominal_dt", "max_age", "history_horizon", "gate_translation",
+                     "gate_rotation"):
+            if not getattr(self, name) > 0:
+                raise EstimatorError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.replay not in ("composed", "sequential"):
+            raise EstimatorError(f"replay must be 'composed' or 'sequential', got {self.replay!r}")
+        if self.max_consecutive_rejections < 1 or self.max_pending < 0:
+            raise EstimatorError("max_consecutive_rejections >= 1 and max_pending >= 0 required")
+        if not 1 <= self.reinit_support <= self.max_consecutive_rejections:
+            raise EstimatorError("reinit_support must be in [1, max_consecutive_rejections], "
+                                 f"got {self.reinit_support}")
+        if self.min_confirmations < 1:
+            raise EstimatorError(f"min_confirmations must be >= 1, got {self.min_confirmations}")
+
+    @property
+    def gate_threshold(self) -> float:
+        """Squared Mahalanobis distance above which a measurement is rejected."""
+        if self.gate_probability >= 1.0:
+            return math.inf
+        return float(chi2.ppf(self.gate_probability, self.gate_dof))
