@@ -1,14 +1,16 @@
-"""The controller node over real Zenoh with mocked sim and planner peers."""
+"""The controller node on the in-memory bus (synchronous delivery, the same wire
+format) with mocked sim and planner peers. Over real Zenoh it runs in
+tests/test_online_revisions.py, tests/test_controller_recording.py and
+tests/test_malformed.py."""
 
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
 
-from common.bus import Bus, BusConfig
+from common.bus import MemoryNetwork
 from models.params import HAND, SCENARIO
 from models.robot import Robot
 from schemas import topics
@@ -22,9 +24,9 @@ Q1 = Q0 + np.deg2rad([10.0, 5.0, 0.0, 10.0, 0.0, -5.0, 10.0])
 
 
 @pytest.fixture
-def peers(free_port: int, namespace: str):
-    ctl_bus = Bus(BusConfig.loopback(namespace, "controller", listen_port=free_port))
-    peer_bus = Bus(BusConfig.loopback(namespace, "sim", connect_ports=(free_port,)))
+def peers():
+    net = MemoryNetwork()
+    ctl_bus, peer_bus = net.bus("controller"), net.bus("sim")
     node = ControllerNode(ctl_bus, ControllerCore(Robot()), status_period=0.05)
     got = {"tau": [], "finger": [], "status": []}
     cond = threading.Condition()
@@ -42,9 +44,8 @@ def peers(free_port: int, namespace: str):
     pubs = {t.key: peer_bus.publisher(t) for t in (topics.JOINT_STATE, topics.PLAN,
                                                    topics.UPDATE)}
     assert pubs[topics.JOINT_STATE.key].wait_for_subscribers(5.0)
-    time.sleep(0.3)
     yield node, pubs, got, cond, peer_bus
-    node.stop()
+    node.close()
     peer_bus.close()
     ctl_bus.close()
 
@@ -77,7 +78,6 @@ def test_plan_tracked_and_bad_updates_rejected(peers) -> None:
     node, pubs, got, cond, _ = peers
     plan = joint_move_plan(Q0, Q1, 0.0, 1.0, revision=3)
     pubs[topics.PLAN.key].put(plan, stamp=0.0)
-    time.sleep(0.2)
     _state(pubs, 0.1)
     seg = plan.segments[0]
     good = update_from(seg, Q1 + 0.005, 0.5, base_revision=3, revision=4)
@@ -85,7 +85,6 @@ def test_plan_tracked_and_bad_updates_rejected(peers) -> None:
     past = update_from(seg, Q1, 0.05, base_revision=4, revision=6)
     for u in (good, good, stale, past):
         pubs[topics.UPDATE.key].put(u, stamp=0.1)
-    time.sleep(0.3)
     c = node.core.reference.counters
     assert c["updates_accepted"] == 1
     assert c["rejected_duplicate"] == 1 and c["rejected_stale"] == 1
@@ -104,15 +103,13 @@ def test_plan_tracked_and_bad_updates_rejected(peers) -> None:
 def test_garbage_is_counted_and_time_reversal_drops_the_plan(peers) -> None:
     node, pubs, got, cond, peer_bus = peers
     pubs[topics.PLAN.key].put(joint_move_plan(Q0, Q1, 0.0, 1.0), stamp=0.0)
-    time.sleep(0.2)
-    peer_bus.session.put(peer_bus.key(topics.UPDATE.key), b"DGRP\x00\x01junk")
+    peer_bus.put_raw(topics.UPDATE.key, b"DGRP\x00\x01junk")
     _state(pubs, 0.5)
     _state(pubs, 0.0)  # a new episode
     _wait(cond, got, "tau", 2)
-    time.sleep(0.2)
     counters = node.bus.counters()[node.bus.key(topics.UPDATE.key)]
     assert counters.decode_errors == 1
-    assert node.counters["episodes"] == 1
+    assert node.core.counters["episodes"] == 1
     assert node.core.reference.robot is None
 
 
@@ -127,17 +124,36 @@ def test_a_restarted_controller_joins_a_plan_under_way_only_near_it(peers) -> No
     t_now = 1.0  # mid-move: the reference moves fast here
     q_ref, _ = plan_state_at(plan, t_now)
     _state(pubs, t_now, q=Q0)  # the arm is elsewhere: refused
-    time.sleep(0.2)
     pubs[topics.PLAN.key].put(plan, stamp=t_now)
-    time.sleep(0.3)
     assert node.core.reference.robot is None
-    assert node.counters["plans_resumed"] == 0 and node.core.counters["plans_rejected"] == 1
+    assert node.core.counters["plans_resumed"] == 0 and node.core.counters["plans_rejected"] == 1
     _state(pubs, t_now + 1e-3, q=q_ref)  # the arm is at the reference: joined
-    time.sleep(0.2)
     pubs[topics.PLAN.key].put(plan.model_copy(update={"revision": 5}), stamp=t_now)
-    time.sleep(0.3)
-    assert node.counters["plans_resumed"] == 1 and node.core.reference.revision == 5
+    assert node.core.counters["plans_resumed"] == 1 and node.core.reference.revision == 5
     # with a plan, a plan in the past is refused again
     pubs[topics.PLAN.key].put(plan.model_copy(update={"revision": 6}), stamp=t_now)
-    time.sleep(0.3)
     assert node.core.reference.revision == 5 and node.core.counters["plans_rejected"] == 2
+
+
+def test_plan_acceptance_policy_as_a_pure_function() -> None:
+    """plan_decision: a plan from now on is taken; one in the past only by a controller
+    without a plan and only within RESUME_TOLERANCE of the measured state."""
+    from services.controller.acceptance import RESUME_TOLERANCE, plan_decision
+    from services.controller.reference import plan_state_at
+
+    plan = joint_move_plan(Q0, Q1, 1.0, 2.0, revision=2)
+    zero = np.zeros(7)
+    assert plan_decision(plan, None, False, None, None).accept
+    assert plan_decision(plan, 1.0, True, Q0, zero).accept  # starts now
+    assert not plan_decision(plan.model_copy(update={"segments": []}), 0.0, False, Q0,
+                             zero).accept
+    q_ref, qd_ref = plan_state_at(plan, 2.0)
+    held = plan_decision(plan, 2.0, True, q_ref, qd_ref)  # has a plan: never joins
+    assert not held.accept and "starts at" in held.reason
+    joined = plan_decision(plan, 2.0, False, q_ref, qd_ref)
+    assert joined.accept and joined.resumed
+    near = q_ref + 0.9 * RESUME_TOLERANCE[0]
+    assert plan_decision(plan, 2.0, False, near, qd_ref).resumed
+    far = plan_decision(plan, 2.0, False, q_ref + 2.0 * RESUME_TOLERANCE[0], qd_ref)
+    assert not far.accept and "cannot be resumed" in far.reason
+    assert not plan_decision(plan, 2.0, False, None, None).accept  # no joint state

@@ -41,7 +41,7 @@ def test_controller_records_torques_at_50_hz(tmp_path, free_port, namespace) -> 
             time.sleep(0.001)
         time.sleep(0.3)
     finally:
-        node.stop()
+        node.close()
         peer.close()
         ctl_bus.close()
     rec.close()

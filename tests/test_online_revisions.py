@@ -107,7 +107,7 @@ def _run(planner: OfflinePlanner, port: int, namespace: str, faults: list[str] =
                    {**ref.counters, **ctl.core.counters}, ref.accepted_revision)
     finally:
         node.close()
-        ctl.stop()
+        ctl.close()
         peer.close()
         ctl_bus.close()
         node_bus.close()

@@ -1,7 +1,10 @@
 """The controller core: reference + control laws + safety, one call per joint state.
 
 ``ControllerCore.on_joint_state(t, q, qd, q_h)`` returns the arm torque for this step
-and, every 20 ms, a finger velocity set-point. Pure of any bus.
+and, every 20 ms, a finger velocity set-point. Pure of any bus. Sim time running
+backwards is a new episode: the plan is dropped (counted as ``episodes``). Plans are
+offered with :meth:`ControllerCore.offer_plan`, which applies the acceptance policy of
+:mod:`services.controller.acceptance`.
 
 Safety (architecture "Failure is a state"): without a plan, or when the plan has ended
 and no goal hold is wanted, the arm is held by gravity compensation + damping; a
@@ -17,13 +20,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from models.params import HAND_CONTROL, LIMITS
+from models.params import HAND_CONTROL, TAU_RATED
 from models.robot import Robot
 from schemas.planning import Plan, TrajectoryUpdate
+from services.controller.acceptance import PlanDecision, plan_decision, revision_counters
 from services.controller.law import ComputedTorque, FingerPI
 from services.controller.reference import PlanReferenceError, Reference, UpdateRejectedError
 
-TAU_RATED = np.asarray(LIMITS.tau_max) / 0.4  # [N m] rated torques (Table A.8 / 0.4)
 PARKED = (0, 3, 4)
 FINGER_PERIOD = HAND_CONTROL.period  # [s]
 
@@ -57,10 +60,32 @@ class ControllerCore:
         self.counters: dict[str, int] = {
             "ticks": 0, "hold_ticks": 0, "non_finite": 0, "torque_saturated": 0,
             "plans_rejected": 0, "updates_rejected": 0, "finger_commands": 0,
+            "episodes": 0, "plans_resumed": 0,
         }
         self.last_tracking_error = np.zeros(7)  # [rad]
 
     # --------------------------------------------------------------- inputs
+    @property
+    def has_plan(self) -> bool:
+        """Whether a plan is tracked (without one the arm is held)."""
+        return self.reference.robot is not None
+
+    def offer_plan(self, plan: Plan, now: float | None, q: np.ndarray | None,
+                   qd: np.ndarray | None) -> PlanDecision:
+        """Take ``plan`` at sim time ``now`` [s] if the acceptance policy
+        (:func:`services.controller.acceptance.plan_decision`) allows it, with the
+        measured q [rad], qd [rad/s]; refusals count as ``plans_rejected``, joins of a
+        plan under way as ``plans_resumed``. A plan the reference cannot use raises
+        ``ControllerError``."""
+        decision = plan_decision(plan, now, self.has_plan, q, qd)
+        if not decision.accept:
+            self.counters["plans_rejected"] += 1
+            return decision
+        if decision.resumed:
+            self.counters["plans_resumed"] += 1
+        self.set_plan(plan)
+        return decision
+
     def set_plan(self, plan: Plan) -> None:
         """Start tracking a new offline plan (integral states cleared)."""
         try:
@@ -87,10 +112,20 @@ class ControllerCore:
         self._last_t = None
         self._next_finger_t = 0.0
 
+    def status_counters(self) -> dict[str, int]:
+        """The core's and the reference's counters and the revision feedback
+        (``revision_accepted``, ``revision_active``, ``revision_seen``; -1: none)."""
+        ref = self.reference
+        return {**self.counters, **ref.counters,
+                **revision_counters(ref.accepted_revision, ref.revision, ref.seen_revision)}
+
     # ------------------------------------------------------------- one tick
     def on_joint_state(self, t: float, q: np.ndarray, qd: np.ndarray,
                        q_h: np.ndarray) -> Command:
         """Torque for the step at sim time t [s] and, when due, a finger set-point."""
+        if self._last_t is not None and t < self._last_t - 1e-9:
+            self.reset()  # sim time ran backwards: a new episode
+            self.counters["episodes"] += 1
         self.counters["ticks"] += 1
         dt = 1e-3 if self._last_t is None else min(max(t - self._last_t, 0.0), 0.01)
         self._last_t = t

@@ -2,10 +2,11 @@
 
 Every joint state (1 kHz, stamp t_k) is answered at once with the torque for step
 k = round(t_k / 1 ms); finger set-points go out every 20 ms of sim time. Plans and
-online updates arrive on their topics. When sim time runs backwards (a new episode)
-the plan is dropped and the arm held until a new plan arrives. A heartbeat thread
-reports the counters and a stale joint-state stream (no state for ``state_timeout``
-wall seconds) as ``degraded``.
+online updates arrive on their topics and are judged by the core (acceptance policy:
+:mod:`services.controller.acceptance`). When sim time runs backwards (a new episode)
+the core drops the plan and the arm is held until a new plan arrives. A heartbeat
+thread reports the counters and a stale joint-state stream (no state for
+``state_timeout`` wall seconds) as ``degraded``.
 
 Revision feedback: the status (``status/controller``) is also published at once after
 every plan or update it handled, with the counters ``revision_accepted`` (newest
@@ -22,11 +23,12 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Any
 
 import numpy as np
 
-from common.bus import Bus
+from common.bus import BusLike
+from common.node import Heartbeat, WaitingNode
+from common.recording import Recorder
 from models.params import LIMITS
 from schemas import topics
 from schemas.envelope import Envelope
@@ -34,32 +36,23 @@ from schemas.planning import Plan, TrajectoryUpdate
 from schemas.robot import FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import Status
 from services.controller.core import ControllerCore, ControllerError
-from services.controller.reference import PlanReferenceError, resume_mismatch
+
+__all__ = ["TIME_STEP", "ControllerNode"]
 
 log = logging.getLogger(__name__)
 TIME_STEP = 1e-3  # [s] the sim's physics step
-#: a plan under way is joined after a restart only this close to the measured state:
-#: (position [rad], velocity [rad/s]); further off, the arm stays held
-RESUME_TOLERANCE = (0.05, 0.5)
 
 
-def revision_counters(accepted: int | None, active: int | None, seen: int | None
-                      ) -> dict[str, int]:
-    """The revision feedback as status counters (-1: none)."""
-    return {"revision_accepted": -1 if accepted is None else accepted,
-            "revision_active": -1 if active is None else active,
-            "revision_seen": -1 if seen is None else seen}
-
-
-class ControllerNode:
+class ControllerNode(WaitingNode):
     """Subscribes joint states, plans and updates; publishes torques and finger commands."""
 
-    def __init__(self, bus: Bus, core: ControllerCore, status_period: float = 0.5,
-                 state_timeout: float = 0.2, recorder: Any = None,
+    def __init__(self, bus: BusLike, core: ControllerCore, status_period: float = 0.5,
+                 state_timeout: float = 0.2, recorder: Recorder | None = None,
                  record_period: float = 0.02) -> None:
+        super().__init__()
         self.bus, self.core = bus, core
-        # Rerun (common.recording.Recorder or None): torques vs limits every
-        # record_period [s sim] (50 Hz), buffered in the 1 kHz path, sent by the heartbeat
+        # Rerun: torques vs limits every record_period [s sim] (50 Hz), buffered in the
+        # 1 kHz path, sent by the heartbeat
         self.recorder = recorder if recorder is not None and recorder.enabled else None
         self.record_period = record_period
         self._rec_buf: list[tuple[float, np.ndarray, np.ndarray]] = []
@@ -68,27 +61,22 @@ class ControllerNode:
         self._lock = threading.Lock()
         self._pub_tau = bus.publisher(topics.TORQUE)
         self._pub_finger = bus.publisher(topics.FINGER_VELOCITY)
-        self._pub_status = bus.publisher(topics.STATUS.resolve(service="controller"))
         self._last_stamp: float | None = None
         self._last_state_wall = time.monotonic()
         self.state_timeout = state_timeout
-        self.counters = {"episodes": 0, "compute_us_max": 0, "plans_resumed": 0}
+        self.counters = {"compute_us_max": 0}
         self._last_q: np.ndarray | None = None  # [rad] newest measured joints
         self._last_qd: np.ndarray | None = None  # [rad/s]
+        self.heartbeat = Heartbeat(bus, "controller", self.status,
+                                   lambda: self._last_stamp or 0.0, status_period)
         bus.subscribe(topics.JOINT_STATE, self._on_state)
         bus.subscribe(topics.PLAN, self._on_plan)
         bus.subscribe(topics.UPDATE, self._on_update)
-        self._stop = threading.Event()
-        self._status_period = status_period
-        self._heartbeat = threading.Thread(target=self._beat, daemon=True)
-        self._heartbeat.start()
+        self.heartbeat.start(also=self._flush_recording)
 
     def _on_state(self, env: Envelope, msg: JointState) -> None:
         t0 = time.perf_counter()
         with self._lock:
-            if self._last_stamp is not None and env.stamp < self._last_stamp - 1e-9:
-                self.core.reset()
-                self.counters["episodes"] += 1
             self._last_stamp = env.stamp
             self._last_state_wall = time.monotonic()
             self._last_q, self._last_qd = np.asarray(msg.q), np.asarray(msg.qd)
@@ -107,38 +95,17 @@ class ControllerNode:
 
     def _on_plan(self, _env: Envelope, plan: Plan) -> None:
         with self._lock:
-            now = self._last_stamp
-            starts = [s.t_start for s in plan.segments]
-            if not starts or (now is not None and min(starts) < now - 1e-6
-                              and not self._can_resume(plan, now)):
-                # a plan that starts in the past would make the reference jump
-                self.core.counters["plans_rejected"] += 1
-                log.warning("plan %d rejected: starts at %s, now %s", plan.revision,
-                            min(starts) if starts else None, now)
-                return
             try:
-                self.core.set_plan(plan)
+                decision = self.core.offer_plan(plan, self._last_stamp, self._last_q,
+                                                self._last_qd)
             except ControllerError as exc:
                 log.warning("plan rejected: %s", exc)
+            else:
+                if not decision.accept:
+                    log.warning("plan %d rejected: %s", plan.revision, decision.reason)
+                elif decision.resumed:
+                    log.warning("plan %d %s", plan.revision, decision.reason)
         self._feedback()
-
-    def _can_resume(self, plan: Plan, now: float) -> bool:
-        """A restarted controller (no plan yet) joins a plan already under way when its
-        reference at ``now`` is where the arm is (``RESUME_TOLERANCE``): the planner
-        re-sends the current reference after a restart. Counted as ``plans_resumed``."""
-        if self.core.reference.robot is not None or self._last_q is None:
-            return False
-        try:
-            why = resume_mismatch(plan, now, self._last_q, self._last_qd, RESUME_TOLERANCE)
-        except (PlanReferenceError, ValueError) as exc:
-            why = str(exc)
-        if why is not None:
-            log.warning("plan %d cannot be resumed: %s", plan.revision, why)
-            return False
-        self.counters["plans_resumed"] += 1
-        log.warning("plan %d resumed at t = %.3f s (it started at %.3f s)", plan.revision,
-                    now, min(s.t_start for s in plan.segments))
-        return True
 
     def _on_update(self, _env: Envelope, update: TrajectoryUpdate) -> None:
         with self._lock:
@@ -151,32 +118,18 @@ class ControllerNode:
 
     def _feedback(self) -> None:
         """The status at once: the planner learns the accepted revision (module doc)."""
-        try:
-            self._pub_status.put(self.status(), stamp=self._last_stamp or 0.0)
-        except Exception:  # feedback is best effort; the heartbeat repeats it
-            log.exception("revision feedback failed")
+        self.heartbeat.publish()
 
     def status(self) -> Status:
         """The heartbeat message."""
         with self._lock:
-            ref = self.core.reference
-            counters = {**self.core.counters, **ref.counters, **self.counters,
-                        **revision_counters(ref.accepted_revision, ref.revision,
-                                            ref.seen_revision)}
+            counters = {**self.core.status_counters(), **self.counters}
             stale = time.monotonic() - self._last_state_wall > self.state_timeout
-            no_plan = self.core.reference.robot is None
+            no_plan = not self.core.has_plan
         state = "degraded" if stale or no_plan else "ok"
         message = "; ".join(m for m, on in (("joint states stale", stale),
                                             ("no plan: holding", no_plan)) if on)
         return Status(service="controller", state=state, message=message, counters=counters)
-
-    def _beat(self) -> None:
-        while not self._stop.wait(self._status_period):
-            try:
-                self._pub_status.put(self.status(), stamp=self._last_stamp or 0.0)
-            except Exception:  # the heartbeat must never kill the node
-                log.exception("heartbeat failed")
-            self._flush_recording()
 
     def _flush_recording(self) -> None:
         """Send the buffered torques [N m] with their limits (Table A.8) and the
@@ -212,8 +165,8 @@ class ControllerNode:
         except Exception:  # logging must never break the controller
             log.exception("recording failed")
 
-    def stop(self) -> None:
-        """End the heartbeat thread (and flush the recording)."""
-        self._stop.set()
-        self._heartbeat.join(timeout=2.0)
+    def close(self) -> None:
+        """End the heartbeat thread and flush the recording."""
+        self.stop()
+        self.heartbeat.stop()
         self._flush_recording()

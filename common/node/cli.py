@@ -1,0 +1,36 @@
+"""The command line every service shares, parsed once.
+
+``--run-id``, ``--listen``, ``--connect`` (the bus), ``--rrd-dir``, ``--recording-id``,
+``--viewer`` (the run's Rerun recording), ``--fault`` (injected faults, grammar of
+:mod:`common.faults`) and the deployment options (:func:`common.bus.add_deployment_arguments`).
+Each service adds only its own flags to :func:`service_parser`'s parser.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from common.bus import BusConfig, add_deployment_arguments, deployment_options
+from common.faults import add_fault_argument
+
+__all__ = ["bus_config", "service_parser"]
+
+
+def service_parser(description: str) -> argparse.ArgumentParser:
+    """A parser with the shared service flags (module docstring)."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--run-id", required=True, help="namespace of this run")
+    p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
+    p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect")
+    p.add_argument("--rrd-dir", default=None, help="directory of the run's .rrd files")
+    p.add_argument("--recording-id", default="dyngrasp", help="the run's Rerun recording id")
+    p.add_argument("--viewer", default=None, help="Rerun viewer gRPC address to stream to")
+    add_fault_argument(p)
+    add_deployment_arguments(p)
+    return p
+
+
+def bus_config(args: argparse.Namespace, service: str) -> BusConfig:
+    """The bus of ``service`` from the parsed shared flags."""
+    return BusConfig(run_id=args.run_id, source=service, listen=tuple(args.listen),
+                     connect=tuple(args.connect), **deployment_options(args))
