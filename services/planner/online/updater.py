@@ -1,0 +1,275 @@
+"""The schedule of Sec. 4.5 on a plan: segment 1 in a loop, segments 2 and 3 once."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from models.robot import Robot
+from schemas.planning import Plan, TrajectoryUpdate
+from services.planner.errors import IKError
+from services.planner.ik import solve_hand_ik
+from services.planner.interpolate import segment_message, segment_spline, spline_of
+from services.planner.online.config import OnlineConfig
+from services.planner.online.linearise import twist
+from services.planner.online.qp import QPResult, SegmentQP
+from services.planner.online.segment import SegState
+from services.planner.online.verify import verify_segments
+
+__all__ = ["OnlineUpdater", "UpdateOutcome"]
+
+
+@dataclass
+class UpdateOutcome:
+    """What one update computed; ``segments`` is the whole new reference when ok."""
+
+    ok: bool
+    kind: str  # "approach" or "grasp_retreat"
+    reason: str = ""
+    failure: str = ""  # "", "ik", "qp", "horizon", "verify"
+    valid_from: float = float("nan")
+    segments: dict[str, SegState] = field(default_factory=dict)
+    changed: tuple[str, ...] = ()
+    ddt: float = 0.0
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    margins: dict[str, float] = field(default_factory=dict)
+    pose: np.ndarray | None = None
+    deviation: float = float("nan")  # max |dxi| of the (last) QP [rad, rad/s, rad/s^2, s]
+    qp_method: str = ""  # "kkt" (condensed equality optimum) or "osqp" (an inequality active)
+
+
+def _dev(res: QPResult) -> float:
+    return float(max(np.abs(res.dq).max(), np.abs(res.dqd).max(), np.abs(res.du).max(),
+                     abs(res.ddt)))
+
+
+class OnlineUpdater:
+    """Updates of a plan for a changed object pose (Sec. 4.5); pure computation.
+
+    Mapping of a pose change onto the segments (documented choice): the grasp frame is
+    rigid on the object, so a change Delta H = H_new H_ref^-1 moves every hand pose of
+    the plan rigidly: H_h,new = Delta H H_h(q*). The grasp angle, the grasp state and
+    the finger trajectory (4.19) are kept (the thesis does not re-plan them online).
+
+    - approach (4.68) over [t_act + dt', T1]: x_S from the current reference (4.69),
+      x_T = [IK(Delta H H_h(q*_N)), qd*_N] (velocities kept), du_0 = du_N = 0;
+    - grasp (once): x_S = the new approach end, x_T = [IK(Delta H H_h(q*_NG)), qd*_NG],
+      plus linearised tracking J_h dq_k = twist(Delta H H_h(q*_k), H_h(q*_k)) at the
+      interior nodes ((4.24)-(4.26) linearised; beyond the thesis' (4.68)), T2 fixed
+      (d(dt) = 0: the fingers keep their timing);
+    - retreat (once): x_S = the new grasp end, x_T unchanged (the thesis).
+    """
+
+    SEGMENTS = ("approach", "grasp", "retreat", "fingers")
+
+    def __init__(self, robot: Robot | None = None, config: OnlineConfig | None = None,
+                 n_approach: int = 20, n_grasp: int = 10, n_retreat: int = 20) -> None:
+        self.robot = robot or Robot()
+        self.config = cfg = config or OnlineConfig()
+        self.model = self.robot.model
+        self.data = self.model.createData()
+        self.n = {"approach": n_approach, "grasp": n_grasp, "retreat": n_retreat}
+        self.qp = {
+            "approach": SegmentQP(n_approach + 1, image=True, weights=cfg.weights,
+                                  image_margin=cfg.image_margin),
+            # the swing's velocity peaks sit between nodes: a wider qd margin (6 %)
+            "grasp": SegmentQP(n_grasp + 1, track=True, weights=cfg.weights,
+                               margins=(0.005, 0.06, 0.02)),
+            "retreat": SegmentQP(n_retreat + 1, weights=cfg.weights),
+        }
+        self.segments: dict[str, SegState] = {}
+        self.pose_approach: np.ndarray | None = None  # pose segment 1 was made for
+        self.pose_grasp: np.ndarray | None = None  # pose segments 2, 3 were made for
+        self.t1_start = 0.0  # [s] start of the offline approach
+
+    # ------------------------------------------------------------------ state
+    def reset(self, plan: Plan, transform_object_to_base: np.ndarray) -> None:
+        """Start from an offline plan made for H_0^o."""
+        self.segments = {s.name: SegState(s.name, s.t_start, s.duration, spline_of(s))
+                         for s in plan.segments}
+        H = np.asarray(transform_object_to_base, dtype=float).copy()
+        self.pose_approach, self.pose_grasp = H, H.copy()
+        self.t1_start = self.segments["approach"].t_start
+
+    def commit(self, out: UpdateOutcome) -> None:
+        """Adopt an update (after it was published)."""
+        if not out.ok:
+            raise ValueError("cannot commit a failed update")
+        self.segments = dict(out.segments)
+        if out.kind == "approach":
+            self.pose_approach = out.pose
+        else:
+            self.pose_grasp = self.pose_approach.copy()
+
+    @property
+    def grasp_pending(self) -> bool:
+        """Segments 2, 3 were made for another pose than segment 1's end."""
+        return (self.pose_approach is not None
+                and not np.array_equal(self.pose_approach, self.pose_grasp))
+
+    def approach_open(self, t_act: float) -> bool:
+        """The loop condition of Sec. 4.5: t_act < 0.9 T1 (from the plan's start)."""
+        a = self.segments["approach"]
+        return t_act < self.t1_start + self.config.stop_fraction * (a.t_end - self.t1_start)
+
+    def message(self, out: UpdateOutcome, base_revision: int, revision: int
+                ) -> TrajectoryUpdate:
+        """The wire update: every segment of the new reference (shifted times included)
+        and the wall time of its IK + QP + re-interpolation (``compute_wall_ms``)."""
+        segs = [segment_message(n, out.segments[n].t_start, out.segments[n].duration,
+                                out.segments[n].spline)
+                for n in self.SEGMENTS if n in out.segments]
+        wall = out.timings_ms.get("update")  # IK + QP + re-interpolation [ms]
+        return TrajectoryUpdate(base_revision=base_revision, revision=revision,
+                                valid_from=float(out.valid_from), segments=segs,
+                                compute_wall_ms=None if wall is None else float(wall))
+
+    # ------------------------------------------------------------------ helpers
+    def _ik(self, target: np.ndarray, seed: np.ndarray) -> np.ndarray:
+        return solve_hand_ik(self.robot, target, seed, seed, max_iter=self.config.ik_max_iter,
+                             extra_seeds=0)
+
+    @staticmethod
+    def _nodes(seg: SegState, t0: float, n: int) -> tuple[np.ndarray, ...]:
+        t = np.linspace(t0, seg.t_end, n + 1)
+        q, qd, u = seg.sample(t)
+        return q, qd, u, (seg.t_end - t0) / n
+
+    def _shifted(self, segs: dict[str, SegState], after: str, shift: float
+                 ) -> dict[str, SegState]:
+        out = dict(segs)
+        if shift == 0.0:
+            return out
+        order = {"approach": ("grasp", "retreat", "fingers"), "grasp": ("retreat",)}[after]
+        for name in order:
+            if name in out:
+                s = out[name]
+                out[name] = SegState(name, s.t_start + shift, s.duration, s.spline)
+        return out
+
+    # ------------------------------------------------------------------ updates
+    def update_approach(self, transform_object_to_base: np.ndarray, t_act: float,
+                        verify: bool = True) -> UpdateOutcome:
+        """Segment 1 over [t_act + dt', T1] for the new pose (4.68), (4.69)."""
+        t0, c0 = time.perf_counter(), time.thread_time()
+        cfg = self.config
+        H_new = np.asarray(transform_object_to_base, dtype=float)
+        out = UpdateOutcome(False, "approach", pose=H_new.copy())
+        a = self.segments["approach"]
+        # before the plan has started, the whole approach is updated from its start
+        vf = out.valid_from = max(t_act + cfg.dt_prime, a.t_start)
+        if vf > a.t_end - cfg.min_horizon:
+            out.failure, out.reason = "horizon", "approach horizon too short"
+            return out
+        N = self.n["approach"]
+        q, qd, u, dt = self._nodes(a, vf, N)  # x*, u* re-sampled (Sec. 4.5)
+        dH = H_new @ np.linalg.inv(self.pose_approach)
+        target = dH @ self.robot.fk(q[:, -1], "hand")
+        t1 = time.perf_counter()
+        try:
+            q_end = self._ik(target, q[:, -1])
+        except IKError as exc:
+            out.failure, out.reason = "ik", str(exc)
+            out.timings_ms["ik"] = (time.perf_counter() - t1) * 1e3
+            return out
+        t2 = time.perf_counter()
+        dx_end = np.concatenate([q_end - q[:, -1], np.zeros(7)])
+        res = self.qp["approach"].solve(self.model, self.data, q, qd, u, dt, np.zeros(14),
+                                        dx_end, fix_u_end=True, ddt_max=cfg.ddt_max,
+                                        object_position=H_new[:3, 3])
+        t3 = time.perf_counter()
+        out.timings_ms.update(ik=(t2 - t1) * 1e3, qp=(t3 - t2) * 1e3)
+        if not res.ok:
+            out.failure, out.reason = "qp", f"OSQP: {res.status}"
+            return out
+        duration = (a.t_end - vf) + N * res.ddt
+        spline = segment_spline(q + res.dq, qd + res.dqd, u + res.du, duration)  # Sec. 4.4
+        segs = self._shifted(self.segments, "approach", N * res.ddt)
+        segs["approach"] = SegState("approach", vf, duration, spline)
+        out.segments, out.changed, out.ddt = segs, ("approach",), res.ddt
+        out.deviation, out.qp_method = _dev(res), res.method
+        t4 = time.perf_counter()
+        out.timings_ms["interp"] = (t4 - t3) * 1e3
+        out.timings_ms["update"] = (t4 - t0) * 1e3
+        out.timings_ms["update_cpu"] = (time.thread_time() - c0) * 1e3  # this thread's CPU
+        out.ok = True
+        if verify:
+            self._verify(out, H_new[:3, 3])
+        return out
+
+    def update_grasp_retreat(self, t_act: float, verify: bool = True) -> UpdateOutcome:
+        """Segments 2 and 3 once, for the pose of the current segment 1 (Sec. 4.5)."""
+        t0, c0 = time.perf_counter(), time.thread_time()
+        cfg = self.config
+        out = UpdateOutcome(False, "grasp_retreat", pose=self.pose_approach.copy())
+        g, r, a = self.segments["grasp"], self.segments["retreat"], self.segments["approach"]
+        vf = out.valid_from = t_act + cfg.dt_prime
+        if vf > g.t_start:
+            out.failure, out.reason = "horizon", "the grasp has started"
+            return out
+        Ng, Nr = self.n["grasp"], self.n["retreat"]
+        q, qd, u, dt = self._nodes(g, g.t_start, Ng)
+        qa, qda, _ = a.sample(np.array([a.t_end]))
+        dx_start = np.concatenate([qa[:, 0] - q[:, 0], qda[:, 0] - qd[:, 0]])
+        dH = self.pose_approach @ np.linalg.inv(self.pose_grasp)
+        twists = np.zeros((6, Ng + 1))
+        for k in range(Ng + 1):
+            H = self.robot.fk(q[:, k], "hand")
+            twists[:, k] = twist(dH @ H, H)
+        t1 = time.perf_counter()
+        try:
+            q_end = self._ik(dH @ self.robot.fk(q[:, -1], "hand"), q[:, -1])
+        except IKError as exc:
+            out.failure, out.reason = "ik", str(exc)
+            return out
+        t2 = time.perf_counter()
+        dx_end = np.concatenate([q_end - q[:, -1], np.zeros(7)])
+        res = self.qp["grasp"].solve(self.model, self.data, q, qd, u, dt, dx_start, dx_end,
+                                     fix_u_end=True, ddt_max=0.0, twists=twists,
+                                     track_tol=np.asarray(cfg.track_tol))
+        if not res.ok:
+            out.failure, out.reason = "qp", f"OSQP (grasp): {res.status}"
+            return out
+        g_new = SegState("grasp", g.t_start, g.duration,
+                         segment_spline(q + res.dq, qd + res.dqd, u + res.du, g.duration))
+        q3, qd3, u3, dt3 = self._nodes(r, r.t_start, Nr)
+        dx3 = np.concatenate([q_end - q3[:, 0], np.zeros(7)])
+        res3 = self.qp["retreat"].solve(self.model, self.data, q3, qd3, u3, dt3, dx3,
+                                        np.zeros(14), fix_u_end=False, ddt_max=cfg.ddt_max)
+        t3 = time.perf_counter()
+        out.timings_ms.update(ik=(t2 - t1) * 1e3, qp=(t3 - t2) * 1e3)
+        if not res3.ok:
+            out.failure, out.reason = "qp", f"OSQP (retreat): {res3.status}"
+            return out
+        d3 = r.duration + Nr * res3.ddt
+        r_new = SegState("retreat", r.t_start, d3,
+                         segment_spline(q3 + res3.dq, qd3 + res3.dqd, u3 + res3.du, d3))
+        segs = dict(self.segments)
+        segs["grasp"], segs["retreat"] = g_new, r_new
+        out.segments, out.changed, out.ddt = segs, ("grasp", "retreat"), res3.ddt
+        out.deviation = max(_dev(res), _dev(res3))
+        out.qp_method = f"{res.method}+{res3.method}"
+        t4 = time.perf_counter()
+        out.timings_ms["interp"] = (t4 - t3) * 1e3
+        out.timings_ms["update"] = (t4 - t0) * 1e3
+        out.timings_ms["update_cpu"] = (time.thread_time() - c0) * 1e3
+        out.ok = True
+        if verify:
+            self._verify(out, None)
+        return out
+
+    # ------------------------------------------------------------------ verification
+    def _verify(self, out: UpdateOutcome, object_position: np.ndarray | None) -> None:
+        """Re-check joint, velocity and full-RNEA torque limits (and the image for the
+        approach) of the changed segments from valid-from on, at ``verify_rate_hz``."""
+        t0 = time.perf_counter()
+        m = verify_segments(self.robot, out.segments, out.changed, out.valid_from,
+                            self.config.verify_rate_hz, object_position)
+        out.margins = m
+        out.timings_ms["verify"] = (time.perf_counter() - t0) * 1e3
+        bad = [k for k, v in m.items() if not (np.isfinite(v) and v >= 0.0)]
+        if bad:
+            out.ok, out.failure = False, "verify"
+            out.reason = "verification failed: " + ", ".join(f"{k} {m[k]:.3g}" for k in bad)

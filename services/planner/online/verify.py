@@ -1,0 +1,61 @@
+"""Re-check of an online update's limits on its splines (Sec. 4.5)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from models.params import CAMERA, LIMITS
+from models.robot import Robot
+from services.planner.online.linearise import frame_id
+from services.planner.online.segment import SegState
+
+__all__ = ["verify_segments"]
+
+
+def verify_segments(robot: Robot, segments: dict[str, SegState], names: tuple[str, ...],
+                    t_from: float, rate_hz: float = 250.0,
+                    object_position: np.ndarray | None = None) -> dict[str, float]:
+    """Worst margins (positive = inside Table A.8) of ``names`` on a grid from t_from.
+
+    Torques by the full inverse dynamics D qdd + C qd + g (RNEA), as the offline
+    verifier (``services.planner.verify``); image bounds (4.36) of the object origin
+    when ``object_position`` is given (approach only).
+    """
+    q_max, qd_max = np.asarray(LIMITS.q_max), np.asarray(LIMITS.qd_max)
+    tau_max = np.asarray(LIMITS.tau_max)
+    model, data = robot.model, robot.data
+    m = {"joint": np.inf, "velocity": np.inf, "torque": np.inf, "finite": 0.0}
+    for name in names:
+        s = segments[name]
+        a = max(t_from, s.t_start)
+        n = max(int(np.ceil((s.t_end - a) * rate_hz)) + 1, 2)
+        t = np.linspace(a, s.t_end, n)
+        q, qd, qdd = s.sample(t)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(qdd))):
+            m["finite"] = -1.0
+            return m
+        m["joint"] = min(m["joint"], float(np.min(q_max[:, None] - np.abs(q))))
+        m["velocity"] = min(m["velocity"], float(np.min(qd_max[:, None] - np.abs(qd))))
+        tau = np.empty((n, 7))
+        for i in range(n):
+            tau[i] = pin.rnea(model, data, q[:, i], qd[:, i], qdd[:, i])
+        m["torque"] = min(m["torque"], float(np.min(tau_max[None, :] - np.abs(tau))))
+        if name == "approach" and object_position is not None:
+            fid = frame_id(model, "camera")
+            R = np.empty((n, 3, 3))
+            d = np.empty((n, 3))
+            for i in range(n):
+                pin.forwardKinematics(model, data, q[:, i])
+                H = pin.updateFramePlacement(model, data, fid)
+                R[i], d[i] = H.rotation, H.translation
+            p_c = np.einsum("nji,nj->ni", R, object_position[None, :] - d)  # R' (d_o - d_c)
+            if np.any(p_c[:, 2] <= 0.0):
+                img = -np.inf
+            else:
+                uv = np.stack([CAMERA.fx * p_c[:, 0] / p_c[:, 2] + CAMERA.cx,
+                               CAMERA.fy * p_c[:, 1] / p_c[:, 2] + CAMERA.cy], axis=1)
+                img = float(min(np.min(uv - np.asarray(LIMITS.image_min)),
+                                np.min(np.asarray(LIMITS.image_max) - uv)))
+            m["image"] = img
+    return m
