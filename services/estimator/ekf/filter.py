@@ -358,8 +358,7 @@ class ObjectPoseFilter:
                         transform_object_to_camera=H_co, covariance=cov, age=age,
                         valid=(age <= self.config.max_age
                                and self._confirmations >= self.config.min_confirmations),
-                        state=x.copy(),
-                        state_covariance=P.copy())
+                        state=x.copy())
 
     def reset(self) -> None:
         """Forget everything (a new episode); counters are kept."""

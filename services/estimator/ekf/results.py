@@ -23,11 +23,6 @@ class Outcome(StrEnum):
     STALE = "stale"  # older than the history or than the last applied measurement
     DEFERRED = "deferred"  # newer than the newest joint state: applied later
 
-    @property
-    def accepted(self) -> bool:
-        """True when the measurement went into the state."""
-        return self in (Outcome.INITIALISED, Outcome.ACCEPTED, Outcome.REINITIALISED)
-
 
 @dataclass(frozen=True)
 class Estimate:
@@ -40,4 +35,3 @@ class Estimate:
     age: float  # [s] now minus the stamp of the newest accepted measurement
     valid: bool  # initialised and age <= max_age
     state: FloatArray  # 7 [r_c^o, d_c^o]
-    state_covariance: FloatArray  # 7x7
