@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from common.bus import Bus, BusConfig, TopicCounters
+from common.bus import Bus, BusConfig, MemoryNetwork
 from common.convert import matrix_from_pose, pose_from_matrix
 from common.faults import for_service, parse_fault
 from models import grasp_object
@@ -32,49 +32,6 @@ from tests.processes import render_frame_from_b
 SCALE = 0.5  # 512^2 images: markers still detected, rendering cheap
 
 
-# ---------------------------------------------------------------------- a fake bus
-class _Sink:
-    def __init__(self) -> None:
-        self.messages: list[tuple[float, object]] = []
-
-    def put(self, msg: object, *, stamp: float, valid: bool = True) -> int:
-        self.messages.append((stamp, msg))
-        return len(self.messages) - 1
-
-    def close(self) -> None:
-        pass
-
-
-class _Sub:
-    counters = TopicCounters()
-
-
-class _Qbl:
-    errors = 0
-
-
-class FakeBus:
-    """In-process stand-in for :class:`common.bus.Bus`: records what is published."""
-
-    def __init__(self) -> None:
-        self.sinks: dict[str, _Sink] = {}
-
-    def key(self, suffix: str) -> str:
-        return f"fake/{suffix}"
-
-    def publisher(self, topic) -> _Sink:
-        return self.sinks.setdefault(topic.key, _Sink())
-
-    def subscribe(self, topic, callback) -> _Sub:
-        return _Sub()
-
-    def queryable(self, spec, handler) -> _Qbl:
-        return _Qbl()
-
-    def counters(self) -> dict[str, TopicCounters]:
-        return {}
-
-
 def _faults(*specs: str, service: str) -> list:
     return for_service([parse_fault(s) for s in specs], service)
 
@@ -91,10 +48,13 @@ def sim_core():
 def _sim_images(core: SimCore, faults: list, steps: int) -> tuple[SimNode, list]:
     """Run a fresh node for ``steps`` steps (realtime: no waiting for torques)."""
     core.reset(np.asarray(SCENARIO.q0_b), grasp_object.random_object_pose(1))
-    bus = FakeBus()
-    node = SimNode(bus, core, NodeConfig(mode="realtime", camera_rate=20.0), faults=faults)
+    net = MemoryNetwork()
+    images: list = []
+    net.bus("vision").subscribe(topics.IMAGE, lambda env, img: images.append((env.stamp, img)))
+    node = SimNode(net.bus("sim"), core, NodeConfig(mode="realtime", camera_rate=20.0),
+                   faults=faults)
     node.run(max_steps=steps)
-    return node, bus.sinks[topics.IMAGE.key].messages
+    return node, images
 
 
 # ---------------------------------------------------------------------- sim: drop

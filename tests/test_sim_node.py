@@ -1,4 +1,6 @@
-"""The simulation node over real Zenoh on loopback, with a mocked controller peer."""
+"""The simulation node with a mocked controller peer: over real Zenoh on loopback
+(``stack``) and on the in-memory bus (``memory_stack``: synchronous delivery, the same
+wire format, so malformed input is counted the same way)."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from common.bus import Bus, BusConfig
+from common.bus import Bus, BusConfig, MemoryBus, MemoryNetwork
 from models.params import SCENARIO
 from models.robot import Robot
 from schemas import topics
@@ -60,6 +62,18 @@ def stack(free_port: int, namespace: str):
     core.close()
 
 
+@pytest.fixture
+def memory_stack():
+    net = MemoryNetwork()
+    sim_bus, ctl_bus = net.bus("sim"), net.bus("controller")
+    core = SimCore(SimConfig(camera_scale=0.25))
+    node = SimNode(sim_bus, core, NodeConfig(lockstep_deadline=0.02, camera_rate=20.0))
+    ctl = MockController(ctl_bus)
+    yield node, core, ctl, ctl_bus, sim_bus
+    node.close()
+    core.close()
+
+
 def _run(node: SimNode, steps: int) -> None:
     node.run(max_steps=steps)
 
@@ -88,7 +102,7 @@ def test_watchdog_through_the_node(stack) -> None:
     _run(node, 50)
     ctl.enabled.clear()
     node.config.lockstep_deadline = 0.002
-    node.config.status_period = 0.0
+    node.heartbeat.period = 0.0
     _run(node, 100)
     assert node.counters["deadline_misses"] >= 90
     assert core.holding
@@ -117,18 +131,17 @@ def test_episode_reset_by_query(stack) -> None:
     assert np.abs(core.arm_state().q - SCENARIO.q0_b).max() < 1e-2
 
 
-def test_malformed_commands_are_counted_not_fatal(stack) -> None:
+def test_malformed_commands_are_counted_not_fatal(memory_stack) -> None:
     """Garbage bytes and out-of-limit torques on the command keys: counted, sim goes on."""
-    node, core, ctl, ctl_bus, sim_bus = stack
-    key = ctl_bus.key(topics.TORQUE.key)
+    node, core, ctl, ctl_bus, sim_bus = memory_stack
     ctl.enabled.clear()
-    ctl_bus.session.put(key, b"\x00garbage")
+    ctl_bus.put_raw(topics.TORQUE.key, b"\x00garbage")
     ctl.pub.put(JointTorqueCommand(tau=[1000.0] * 7, step=0), stamp=0.0)
-    time.sleep(0.3)
     node.config.lockstep_deadline = 0.002
     _run(node, 5)
     counters = sim_bus.counters()[sim_bus.key(topics.TORQUE.key)]
-    assert counters.decode_errors >= 1
+    assert counters.decode_errors == 1 and counters.decode_errors_by_reason == {"truncated": 1}
+    assert node.status().counters["torque_decode_errors_truncated"] == 1
     assert core.counters["torque_rejected"] == 1
     ctl.enabled.set()
     node.config.lockstep_deadline = 0.05
@@ -150,13 +163,13 @@ def test_realtime_mode_is_paced_to_the_wall_clock(stack) -> None:
     assert node.counters["deadline_misses"] <= 3  # <= 1 %: a loaded machine may miss one
 
 
-def test_rerun_recording_of_the_sim_verifies(free_port: int, namespace: str, tmp_path) -> None:
+def test_rerun_recording_of_the_sim_verifies(tmp_path) -> None:
     """The sim's Rerun file (URDF, joint transforms, images, truth) passes `rerun rrd verify`."""
     from common.recording import Recorder, verify_recording
 
     core = SimCore(SimConfig(camera_scale=0.25))
     rec = Recorder("sim", tmp_path, "test-recording")
-    with Bus(BusConfig.loopback(namespace, "sim", listen_port=free_port)) as bus:
+    with MemoryBus(BusConfig(run_id="memory", source="sim")) as bus:
         node = SimNode(bus, core, NodeConfig(lockstep_deadline=0.001, camera_rate=20.0), rec)
         node.run(max_steps=120)
     rec.close()
@@ -166,15 +179,14 @@ def test_rerun_recording_of_the_sim_verifies(free_port: int, namespace: str, tmp
     assert verify_recording(path)
 
 
-def test_drop_fault_over_the_bus(stack) -> None:
+def test_drop_fault_over_the_bus(memory_stack) -> None:
     """drop:0.5@0-1 with the mock controller: every second frame is not published, and
     the heartbeat counts them."""
     from common.faults import parse_fault
 
-    node, core, ctl, _, _ = stack
+    node, core, ctl, _, _ = memory_stack
     node.faults = [parse_fault("drop:0.5@0-1")]
     _run(node, 300)  # frames at 0, 0.05, ..., 0.25 s
-    time.sleep(0.3)
     assert [round(env.stamp, 3) for env, _ in ctl.images] == [0.0, 0.1, 0.2]
     assert node.counters["frames_dropped_fault"] == 3
     beats = [s for s in ctl.statuses if s.service == "sim"]

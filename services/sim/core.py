@@ -17,13 +17,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models import grasp_object
-from models.params import HAND, LIMITS, SCENARIO, CameraIntrinsics
+from models.params import HAND, LIMITS, SCENARIO, TAU_RATED, CameraIntrinsics
 from services.sim.sdh2 import SDH2Error, SDH2VelocityController
 from services.sim.world import TIME_STEP, Contact, World
 
-# Rated joint torques of the iiwa 14 [N m]: Table A.8 lists 0.4 times these. A command
-# beyond the rated torque is a bad command (rejected); within it, it is applied.
-TAU_RATED = np.asarray(LIMITS.tau_max) / 0.4
+# A torque command beyond the rated torques TAU_RATED (Table A.8 / 0.4) is a bad
+# command (rejected); within them, it is applied.
 HOLD_KP = np.array([800.0, 800.0, 600.0, 600.0, 300.0, 200.0, 100.0])  # [N m/rad]
 HOLD_KD = np.array([60.0, 60.0, 40.0, 40.0, 20.0, 12.0, 6.0])  # [N m s/rad]
 

@@ -20,9 +20,9 @@ model and the true pose) in a flat grey, counted as ``frames_occluded_fault``.
 
 Malformed commands (undecodable bytes, a wrong type or schema version) are dropped and
 counted by the bus; the heartbeat carries them per topic and reason
-(``torque_decode_errors``, ``torque_decode_errors_<reason>``, the same for
-``finger_velocity``) and the undecodable or failed reset queries
-(``reset_request_errors``).
+(``torque_decode_errors``, ``torque_decode_errors_<reason>``, ``torque_received``,
+``torque_gaps``, ``torque_callback_errors``, the same for ``finger_velocity``) and
+the undecodable or failed reset queries (``reset_request_errors``).
 """
 
 from __future__ import annotations
@@ -36,9 +36,10 @@ from dataclasses import dataclass
 import numpy as np
 import rerun as rr
 
-from common.bus import Bus, TopicCounters
+from common.bus import BusLike
 from common.convert import matrix_from_pose, pose_from_matrix
 from common.faults import Fault, FractionPicker, active
+from common.node import Heartbeat, subscription_counters
 from common.recording import Recorder
 from models import grasp_object
 from models.robot_description import finger_joint_values
@@ -74,21 +75,11 @@ class NodeConfig:
     status_period: float = 0.5  # [s wall]
     realtime_max_lag_steps: int = 50  # realtime: oldest command step still accepted
     record_rate: float = 50.0  # [Hz sim time] joint transforms into the Rerun recording
+    max_steps: int | None = None  # run() ends after this many steps (None: on stop())
 
     def __post_init__(self) -> None:
         if self.mode not in ("lockstep", "realtime"):
             raise SimError(f"mode must be 'lockstep' or 'realtime', got {self.mode!r}")
-
-
-def decode_counters(name: str, c: TopicCounters | None) -> dict[str, int]:
-    """Heartbeat counters of one subscription: received, decode errors per reason."""
-    if c is None:
-        return {f"{name}_received": 0, f"{name}_decode_errors": 0}
-    out = {f"{name}_received": c.received, f"{name}_decode_errors": c.decode_errors,
-           f"{name}_callback_errors": c.callback_errors}
-    out.update({f"{name}_decode_errors_{reason}": n
-                for reason, n in c.decode_errors_by_reason.items()})
-    return out
 
 
 def _every(rate: float) -> int:
@@ -99,7 +90,7 @@ def _every(rate: float) -> int:
 class SimNode:
     """Publishes the cell's state, takes commands and resets, runs the clock."""
 
-    def __init__(self, bus: Bus, core: SimCore, config: NodeConfig | None = None,
+    def __init__(self, bus: BusLike, core: SimCore, config: NodeConfig | None = None,
                  recorder: Recorder | None = None, faults: list[Fault] | None = None) -> None:
         self.bus = bus
         self.core = core
@@ -115,7 +106,8 @@ class SimNode:
         self._pub_image = bus.publisher(topics.IMAGE)
         self._pub_clock = bus.publisher(topics.CLOCK)
         self._pub_truth = bus.publisher(topics.TRUTH)
-        self._pub_status = bus.publisher(topics.STATUS.resolve(service="sim"))
+        self.heartbeat = Heartbeat(bus, "sim", self.status, lambda: self.core.time,
+                                   self.config.status_period)
         self._cond = threading.Condition()
         self._torque: JointTorqueCommand | None = None  # newest, guarded by _cond
         self._finger: FingerVelocityCommand | None = None
@@ -129,7 +121,6 @@ class SimNode:
         self._cam_every = _every(self.config.camera_rate)
         self._truth_every = _every(self.config.truth_rate)
         self._clock_every = _every(self.config.clock_rate)
-        self._last_status = 0.0
 
     # ------------------------------------------------------------ recording
     def _log_static(self) -> None:
@@ -293,19 +284,15 @@ class SimNode:
             else:
                 time.sleep(max(0.0, -lag))
 
-    def _publish_status(self, force: bool = False) -> None:
-        now = time.monotonic()
-        if not force and now - self._last_status < self.config.status_period:
-            return
-        self._last_status = now
+    def status(self) -> Status:
+        """The heartbeat: core and node counters, the command keys' decode counters."""
         counters = {**self.core.counters, **self.counters}
         for name, sub in (("torque", self._sub_torque), ("finger_velocity", self._sub_finger)):
-            counters.update(decode_counters(name, sub.counters))
+            counters.update(subscription_counters(sub.counters, f"{name}_"))
         counters["reset_request_errors"] = self._qbl_reset.errors
         state = "degraded" if self.core.holding else "ok"
         msg = "holding: no torque commands" if self.core.holding else ""
-        self._pub_status.put(Status(service="sim", state=state, message=msg, counters=counters),
-                             stamp=self.core.time)
+        return Status(service="sim", state=state, message=msg, counters=counters)
 
     # ------------------------------------------------------------------ run
     def step_once(self, wall_target: float | None = None) -> None:
@@ -314,10 +301,12 @@ class SimNode:
         self._publish_outputs()
         self._take_commands(time.monotonic() if wall_target is None else wall_target)
         self.core.step()
-        self._publish_status()
+        self.heartbeat.beat()
 
     def run(self, max_steps: int | None = None) -> None:
-        """Loop until ``stop()`` or ``max_steps`` steps."""
+        """Loop until ``stop()`` or ``max_steps`` steps (default ``config.max_steps``)."""
+        if max_steps is None:
+            max_steps = self.config.max_steps
         start_wall = time.monotonic()
         start_step = self.core.step_index
         resets = self.core.counters["resets"]
@@ -329,10 +318,14 @@ class SimNode:
             if self.core.counters["resets"] != resets:  # a new episode: re-anchor the clock
                 resets = self.core.counters["resets"]
                 start_wall, start_step = time.monotonic(), self.core.step_index
-        self._publish_status(force=True)
+        self.heartbeat.beat(force=True)
 
     def stop(self) -> None:
         """Ask the loop to end after the current step."""
         self._stop.set()
         with self._cond:
             self._cond.notify_all()
+
+    def close(self) -> None:
+        """End the loop (the core stays open: its owner closes it)."""
+        self.stop()

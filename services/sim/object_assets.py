@@ -14,8 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from models.files import write_atomic
 from models import grasp_object as obj
+from models.files import write_atomic
 
 TILE_PX = 256  # texture pixels per atlas tile
 MARKER_PX = 204  # black square inside a tile: 6 cells of 34 px for a 4x4 dictionary
