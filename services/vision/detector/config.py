@@ -42,9 +42,8 @@ class DetectorConfig:
     corner_noise_px: float = 0.4  # [px] assumed corner noise (1 sigma) for the covariance
     max_translation_std: float = 0.003  # [m] worst accepted predicted 1-sigma of t_c^o
     max_rotation_std: float = float(np.deg2rad(2.0))  # [rad] same for the rotation
-    # with two or more markers the pose cannot flip (no planar ambiguity of a single
-    # square); the limits are looser so that the start poses (6.1a/b) at ~0.8 m, where
-    # two markers give 2-3.5 mm sigma, yield an estimate (errors measured 0.3-3.3 mm)
+    # two or more markers cannot flip (no planar ambiguity of a single square): looser
+    # limits, so that the start poses (6.1a/b) yield an estimate (docs/vision.md)
     max_translation_std_multi: float = 0.005  # [m]
     max_rotation_std_multi: float = float(np.deg2rad(3.0))  # [rad]
     #: the two limits above hold for a camera of this focal length [px] (Table A.4); a
