@@ -1,4 +1,6 @@
-"""The estimator node over real Zenoh on loopback, with mocked sim and vision peers."""
+"""The estimator node with mocked sim and vision peers: over real Zenoh on loopback
+(``stack``) and on the in-memory bus (``memory_stack``: synchronous delivery, the same
+wire format)."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from common.bus import Bus, BusConfig
+from common.bus import Bus, BusConfig, BusLike, MemoryBus, MemoryNetwork
 from common.convert import matrix_from_pose, pose_from_matrix
 from models.params import SCENARIO
 from models.robot import Robot
@@ -26,8 +28,9 @@ CONFIG = FilterConfig(max_age=0.3)
 class Peer:
     """Fake sim (joint states) and fake vision (camera poses); records the estimates."""
 
-    def __init__(self, bus: Bus, robot: Robot) -> None:
+    def __init__(self, bus: BusLike, robot: Robot, pause: float = 1.0) -> None:
         self.bus = bus
+        self.pause = pause  # scales the waits for Zenoh's delivery (0: in-memory bus)
         self.robot = robot
         self.q0 = np.asarray(SCENARIO.q0_a)
         self.A = np.deg2rad([5, 4, 5, 6, 5, 8, 10])
@@ -58,8 +61,8 @@ class Peer:
             q, qd = self.joint(k * DT)
             self.pub_state.put(JointState(q=q, qd=qd, tau_measured=[0.0] * 7, q_h=[0.0] * 7,
                                           qd_h=[0.0] * 7), stamp=k * DT)
-            time.sleep(0.0005)
-        time.sleep(0.1)
+            time.sleep(0.0005 * self.pause)
+        time.sleep(0.1 * self.pause)
 
     def send_pose(self, stamp: float, H: np.ndarray | None) -> None:
         if H is None:
@@ -68,7 +71,7 @@ class Peer:
             msg = CameraPoseMeasurement(status="ok", pose_obj_in_cam=pose_from_matrix(H),
                                         marker_ids=[1, 2], n_points=8, image_stamp=stamp)
         self.pub_pose.put(msg, stamp=stamp)
-        time.sleep(0.1)
+        time.sleep(0.1 * self.pause)
 
     def last(self):
         with self.lock:
@@ -97,6 +100,15 @@ def stack(free_port: int, namespace: str, robot: Robot):
     est_bus.close()
 
 
+@pytest.fixture
+def memory_stack(robot: Robot):
+    net = MemoryNetwork()
+    node = EstimatorNode(net.bus("estimator"), ObjectPoseFilter(CONFIG, robot),
+                         NodeConfig(publish_rate=100.0, status_period=0.05))
+    yield node, Peer(net.bus("peer"), robot, pause=0.0)
+    node.close()
+
+
 def test_valid_flag_transitions(stack) -> None:
     """Invalid before the first measurement, valid after it, invalid past max_age."""
     node, peer = stack
@@ -120,11 +132,11 @@ def test_valid_flag_transitions(stack) -> None:
     assert st.state == "degraded" and st.counters["measurements_accepted"] == 1
 
 
-def test_malformed_bytes_are_counted_not_fatal(stack) -> None:
-    node, peer = stack
+def test_malformed_bytes_are_counted_not_fatal(memory_stack) -> None:
+    node, peer = memory_stack
     peer.send_states(0, 50)
     for topic in (topics.JOINT_STATE, topics.CAMERA_POSE):
-        peer.bus.session.put(peer.bus.key(topic.key), b"\x00garbage")
+        peer.bus.put_raw(topic.key, b"\x00garbage")
     peer.send_pose(-5.0, peer.object_to_camera(0.0))  # well-formed but far too old
     peer.send_pose(0.049, peer.object_to_camera(0.049))
     peer.send_states(50, 100)
@@ -134,8 +146,7 @@ def test_malformed_bytes_are_counted_not_fatal(stack) -> None:
     assert st.counters["measurements_stale"] == 1
     assert st.counters["measurements_accepted"] == 1
     assert peer.last()[0].valid
-    node.publish_status(force=True)
-    time.sleep(0.2)
+    node.heartbeat.publish()
     assert any(s.service == "estimator" and s.counters.get("joint_state_decode_errors") == 1
                for s in peer.statuses)
 
@@ -175,12 +186,9 @@ def test_delayed_measurement_through_the_node(stack, robot: Robot) -> None:
     assert np.abs(naive.estimate().transform_object_to_base - expected).max() > 1e-3
 
 
-def test_time_reversal_starts_a_new_episode(free_port: int, namespace: str) -> None:
+def test_time_reversal_starts_a_new_episode() -> None:
     """Sim time running backwards resets the filter; old-episode measurements are dropped."""
-    from common.bus import Bus, BusConfig
-    from services.estimator.node import EstimatorNode
-
-    with Bus(BusConfig.loopback(namespace, "estimator", listen_port=free_port)) as bus:
+    with MemoryBus(BusConfig(run_id="memory", source="estimator")) as bus:
         node = EstimatorNode(bus)
         from schemas.robot import JointState
 
@@ -231,13 +239,12 @@ def test_false_detections_are_gated_and_counted(stack) -> None:
     assert st.counters["measurements_accepted"] == 4
 
 
-def test_rerun_recording_of_the_estimator_verifies(free_port: int, namespace: str,
-                                                   robot: Robot, tmp_path) -> None:
+def test_rerun_recording_of_the_estimator_verifies(robot: Robot, tmp_path) -> None:
     """Estimated pose, covariance traces and gate decisions go into estimator.rrd."""
     from common.recording import Recorder, verify_recording
 
     rec = Recorder("estimator", tmp_path, "test-recording")
-    with Bus(BusConfig.loopback(namespace, "estimator", listen_port=free_port)) as bus:
+    with MemoryBus(BusConfig(run_id="memory", source="estimator")) as bus:
         node = EstimatorNode(bus, ObjectPoseFilter(CONFIG, robot), recorder=rec)
         peer = Peer(bus, robot)
 

@@ -2,14 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
-import logging
 import math
-import signal
 import sys
 
-from common.bus import Bus, BusConfig, add_deployment_arguments, deployment_options
-from common.recording import Recorder
+from common.node import ServiceContext, run_service, service_parser
 from services.estimator.ekf import FilterConfig, ObjectPoseFilter
 from services.estimator.node import EstimatorNode, NodeConfig
 
@@ -18,13 +14,21 @@ def _floats(text: str) -> tuple[float, ...]:
     return tuple(float(v) for v in text.split(","))
 
 
+def build(ctx: ServiceContext) -> EstimatorNode:
+    """The estimator node of the parsed command line."""
+    args = ctx.args
+    config = FilterConfig(r_diag=args.r_diag, q_diag=args.q_diag, max_age=args.max_age,
+                          gate_probability=args.gate, gate_translation=args.gate_translation,
+                          gate_rotation=math.radians(args.gate_rotation),
+                          min_confirmations=args.confirmations)
+    return EstimatorNode(ctx.bus, ObjectPoseFilter(config), NodeConfig(publish_rate=args.rate),
+                         ctx.recorder)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse the command line, open the bus, run until SIGINT/SIGTERM."""
     defaults = FilterConfig()
-    p = argparse.ArgumentParser(description="dyngrasp object pose estimator (EKF, Sec. 3.2)")
-    p.add_argument("--run-id", required=True, help="namespace of this run")
-    p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
-    p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect")
+    p = service_parser("dyngrasp object pose estimator (EKF, Sec. 3.2)")
     p.add_argument("--rate", type=float, default=100.0, help="publish rate [Hz sim time]")
     p.add_argument("--max-age", type=float, default=defaults.max_age,
                    help="estimate invalid when the last measurement is older [s]")
@@ -42,28 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--confirmations", type=int, default=3,
                    help="accepted measurements since (re-)initialisation before the "
                         "estimate is valid (1: as the thesis)")
-    p.add_argument("--rrd-dir", default=None, help="write the Rerun recording here")
-    p.add_argument("--recording-id", default="dyngrasp")
-    p.add_argument("--viewer", default=None, help="Rerun viewer gRPC address to stream to")
-    add_deployment_arguments(p)
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO,
-                        format="%(asctime)s estimator %(levelname)s %(message)s")
-    config = FilterConfig(r_diag=args.r_diag, q_diag=args.q_diag, max_age=args.max_age,
-                          gate_probability=args.gate, gate_translation=args.gate_translation,
-                          gate_rotation=math.radians(args.gate_rotation),
-                          min_confirmations=args.confirmations)
-    bus_config = BusConfig(run_id=args.run_id, source="estimator", listen=tuple(args.listen),
-                           connect=tuple(args.connect), **deployment_options(args))
-    with Bus(bus_config) as bus:
-        recorder = Recorder("estimator", args.rrd_dir, args.recording_id, args.viewer)
-        node = EstimatorNode(bus, ObjectPoseFilter(config), NodeConfig(publish_rate=args.rate),
-                             recorder)
-        signal.signal(signal.SIGTERM, lambda *_: node.stop())
-        signal.signal(signal.SIGINT, lambda *_: node.stop())
-        node.run()
-        recorder.close()
-    return 0
+    return run_service("estimator", p, build, argv)
 
 
 if __name__ == "__main__":

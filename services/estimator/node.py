@@ -5,8 +5,8 @@ Inputs: ``JOINT_STATE`` (prediction at the joint-state rate) and ``CAMERA_POSE``
 estimate). Output: ``OBJECT_POSE`` at ``publish_rate`` in sim time (on the joint-state
 grid), with the envelope ``valid`` flag; before the first measurement a placeholder
 (identity pose, covariance ``1e6 E``, age = time since the first joint state) goes out
-with ``valid=False`` so that consumers see the stream is alive. A heartbeat on
-``STATUS/estimator`` carries the counters. The sim's truth topic is never subscribed.
+with ``valid=False`` so that consumers see the stream is alive. While the node runs, a
+heartbeat on ``STATUS/estimator`` carries the counters. The sim's truth topic is never subscribed.
 
 Zenoh callbacks run on Zenoh threads; one lock serialises them around the filter.
 Malformed messages are counted by the bus (decode errors, in the heartbeat per topic
@@ -27,14 +27,14 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass
 
 import numpy as np
 import rerun as rr
 
-from common.bus import Bus, TopicCounters
+from common.bus import BusLike
 from common.convert import matrix_from_pose, pose_from_matrix
+from common.node import Heartbeat, WaitingNode, subscription_counters
 from common.recording import Recorder
 from models import grasp_object
 from schemas import topics
@@ -53,15 +53,6 @@ GATE_CODES = {Outcome.ACCEPTED: 1.0, Outcome.GATED: 0.0, Outcome.STALE: -1.0,
               Outcome.INITIALISED: 2.0, Outcome.REINITIALISED: 2.0}
 
 
-def decode_counters(name: str, c: TopicCounters) -> dict[str, int]:
-    """Heartbeat counters of one subscription: received, gaps, decode errors per reason."""
-    out = {f"{name}_received": c.received, f"{name}_decode_errors": c.decode_errors,
-           f"{name}_gaps": c.gaps, f"{name}_callback_errors": c.callback_errors}
-    out.update({f"{name}_decode_errors_{reason}": n
-                for reason, n in c.decode_errors_by_reason.items()})
-    return out
-
-
 @dataclass
 class NodeConfig:
     """Timing of the node."""
@@ -75,11 +66,12 @@ class NodeConfig:
             raise EstimatorError(f"publish_rate must be > 0, got {self.publish_rate}")
 
 
-class EstimatorNode:
+class EstimatorNode(WaitingNode):
     """Feeds the filter from the bus and publishes its estimate."""
 
-    def __init__(self, bus: Bus, filt: ObjectPoseFilter | None = None,
+    def __init__(self, bus: BusLike, filt: ObjectPoseFilter | None = None,
                  config: NodeConfig | None = None, recorder: Recorder | None = None) -> None:
+        super().__init__()
         self.bus = bus
         self.filter = filt or ObjectPoseFilter()
         self.config = config or NodeConfig()
@@ -97,13 +89,12 @@ class EstimatorNode:
         self._next_publish: float | None = None
         self._first_stamp: float | None = None
         self._last_stamp: float | None = None
-        self._stop = threading.Event()
-        self._last_status = 0.0
         self.counters = {"published": 0, "published_valid": 0, "no_detection": 0,
                          "joint_states_rejected": 0, "measurements_rejected": 0,
                          "episodes": 0, "measurements_from_old_episode": 0}
         self._pub = bus.publisher(topics.OBJECT_POSE)
-        self._pub_status = bus.publisher(topics.STATUS.resolve(service=SERVICE))
+        self.heartbeat = Heartbeat(bus, SERVICE, self.status, lambda: self.filter.time or 0.0,
+                                   self.config.status_period)
         self._sub_state = bus.subscribe(topics.JOINT_STATE, self._on_joint_state)
         self._sub_pose = bus.subscribe(topics.CAMERA_POSE, self._on_camera_pose)
 
@@ -205,7 +196,7 @@ class EstimatorNode:
             counters = {**self.filter.counters, **self.counters}
             est = self.filter.estimate()
         for name, sub in (("joint_state", self._sub_state), ("camera_pose", self._sub_pose)):
-            counters.update(decode_counters(name, sub.counters))
+            counters.update(subscription_counters(sub.counters, f"{name}_"))
         if est is None:
             state, message = "starting", "waiting for the first measurement"
         elif est.valid:
@@ -214,25 +205,14 @@ class EstimatorNode:
             state, message = "degraded", f"last measurement {est.age:.3f} s old"
         return Status(service=SERVICE, state=state, message=message, counters=counters)
 
-    def publish_status(self, force: bool = False) -> None:
-        """Publish the heartbeat if ``status_period`` [s wall] has passed (or ``force``)."""
-        now = time.monotonic()
-        if not force and now - self._last_status < self.config.status_period:
-            return
-        self._last_status = now
-        self._pub_status.put(self.status(), stamp=self.filter.time or 0.0)
-
     # ------------------------------------------------------------ run
-    def run(self, max_wall: float | None = None) -> None:
-        """Heartbeat loop until :meth:`stop` (callbacks do the work)."""
-        start = time.monotonic()
-        while not self._stop.is_set():
-            self.publish_status()
-            if max_wall is not None and time.monotonic() - start >= max_wall:
-                break
-            self._stop.wait(min(0.05, self.config.status_period))
-        self.publish_status(force=True)
+    def run(self) -> None:
+        """Heartbeat until :meth:`stop` (the callbacks do the work)."""
+        self.heartbeat.start()
+        super().run()
 
-    def stop(self) -> None:
-        """Ask :meth:`run` to return."""
-        self._stop.set()
+    def close(self) -> None:
+        """End the heartbeat, send the last one."""
+        self.stop()
+        self.heartbeat.stop()
+        self.heartbeat.publish()
