@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from models.camera import project
 from models.grasp_object import GRASP_POINT_OBJECT, random_object_pose, transform_object_to_base
 from models.hand import finger_points, joints_to_grasp
 from models.params import CAMERA, LIMITS, SCENARIO
@@ -107,7 +108,7 @@ def test_approach(planner: OfflinePlanner, outcomes, seed: int) -> None:
         H = planner.robot.fk(q[:, k], "camera")
         p = H[:3, :3].T @ (d_o - H[:3, 3])
         assert p[2] > 0
-        px.append([CAMERA.fx * p[0] / p[2] + CAMERA.cx, CAMERA.fy * p[1] / p[2] + CAMERA.cy])
+        px.append(project(p, CAMERA))
     px = np.array(px)
     assert np.all(px >= -1e-3) and np.all(px <= 1024 + 1e-3)  # (4.36)
     assert np.all(np.abs(np.diff(px, axis=0)) <= 50 + 1e-3)  # (4.37)

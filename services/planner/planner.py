@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models.bspline import CubicBSpline
+from models.camera import image_margin, project
 from models.hand import finger_points, joints_to_grasp
 from models.params import CAMERA, HAND, LIMITS, SCENARIO
 from models.robot import Robot
@@ -89,14 +90,6 @@ class PlanOutcome:
     object_pose: np.ndarray | None = None
     grasp_point: np.ndarray | None = None
     rotation_grasp: np.ndarray | None = None
-
-
-def _in_image(p_c: np.ndarray) -> bool:
-    """(4.34)-(4.36) for a point in the camera frame (z > 0)."""
-    u = CAMERA.fx * p_c[0] / p_c[2] + CAMERA.cx
-    v = CAMERA.fy * p_c[1] / p_c[2] + CAMERA.cy
-    return bool(LIMITS.image_min[0] <= u <= LIMITS.image_max[0]
-                and LIMITS.image_min[1] <= v <= LIMITS.image_max[1])
 
 
 def _rec(res: SolveResult, build: float, reason: str = "") -> ProblemRecord:
@@ -281,7 +274,8 @@ class OfflinePlanner:
         # (4.44e) at k = 0 needs the object in view from the start pose: check it first
         H_c0 = self.robot.fk(q0, "camera")
         p_c0 = H_c0[:3, :3].T @ (H_o[:3, 3] - H_c0[:3, 3])
-        if p_c0[2] <= cfg.camera_min_depth or not _in_image(p_c0):
+        in_image = image_margin(project(p_c0, CAMERA), LIMITS.image_min, LIMITS.image_max) >= 0.0
+        if p_c0[2] <= cfg.camera_min_depth or not in_image:
             return fail("4.44", "object origin not in the image at the start pose (4.36), "
                         "k = 0: (4.44) is infeasible for any grasp")
         phis = [phi_opt] + [min(phi_opt + d, np.deg2rad(110.0)) for d in self.phi_search]

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
+from models.camera import image_margin, project
 from models.hand import finger_points
 from models.params import CAMERA, LIMITS, Limits
 from services.planner.grasp import rot_x
@@ -104,21 +105,20 @@ def verify_plan(planner: object, outcome: object, limits: Limits = LIMITS,
     R_gg = outcome.rotation_grasp @ rot_x(np.pi) @ np.diag([-1.0, -1.0, 1.0])  # type: ignore
     p_G0 = finger_points(planner.q_h0)["G"]  # type: ignore[attr-defined]
     sx2, sy2 = cfg.funnel_sigma2
-    img, depth, fun = np.inf, np.inf, np.inf
+    p_c = np.empty((len(t), 3))  # the object origin in the camera frame (4.35)
+    fun = np.inf
     for i in range(len(t)):
         frames = robot.fk_all(q[i])
         H_c, H_h = frames["camera"], frames["hand"]
-        p_c = H_c[:3, :3].T @ (d_o - H_c[:3, 3])
-        depth = min(depth, float(p_c[2]))
-        if p_c[2] > 0:
-            u = CAMERA.fx * p_c[0] / p_c[2] + CAMERA.cx
-            v = CAMERA.fy * p_c[1] / p_c[2] + CAMERA.cy
-            img = min(img, u - limits.image_min[0], limits.image_max[0] - u,
-                      v - limits.image_min[1], limits.image_max[1] - v)
+        p_c[i] = H_c[:3, :3].T @ (d_o - H_c[:3, 3])
         p = R_gg.T @ (H_h[:3, 3] + H_h[:3, :3] @ p_G0 - d_g)
         f = cfg.funnel_height * (1 - np.exp(-0.5 * (p[0] ** 2 / sx2 + p[1] ** 2 / sy2)))
         fun = min(fun, float(p[2] - f))
-    m["image"], m["camera_depth"], m["funnel"] = img, depth, fun
+    # (4.36) at the samples in front of the camera (behind it: NaN, counted by the depth)
+    margin = image_margin(project(p_c, CAMERA), limits.image_min, limits.image_max)
+    front = ~np.isnan(margin)
+    img = float(np.min(margin[front])) if np.any(front) else np.inf
+    m["image"], m["camera_depth"], m["funnel"] = img, float(np.min(p_c[:, 2])), fun
     # grasp: G against g (soft, reported)
     t, q, _, _ = sampled["grasp"]
     t_h, qh, qdh, qddh = sample_segment(splines["fingers"], T2)

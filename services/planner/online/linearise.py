@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
+from models.camera import project_jacobian
 from models.params import CAMERA
 from models.robot import FRAMES
 
@@ -76,7 +77,8 @@ def pixel_jacobians(R_c: np.ndarray, d_c: np.ndarray, J_c: np.ndarray, d_o: np.n
     (n, 2, 7) [px/rad] for n camera poses.
 
     p_c = R_c' (d_o - d_c) (4.35); with the camera twist [v; w] = J_c qd in the base
-    frame, d p_c / dt = R_c' ([d_o - d_c]_x w - v).
+    frame, d p_c / dt = R_c' ([d_o - d_c]_x w - v); the pixel and d(u, v)/d p_c by
+    ``models.camera.project_jacobian`` (NaN for a node with the origin behind the camera).
     """
     r = d_o[None, :] - d_c  # (n, 3)
     p_c = np.einsum("nji,nj->ni", R_c, r)  # R_c' r
@@ -85,11 +87,7 @@ def pixel_jacobians(R_c: np.ndarray, d_c: np.ndarray, J_c: np.ndarray, d_o: np.n
     skew[:, 1, 0], skew[:, 1, 2] = r[:, 2], -r[:, 0]
     skew[:, 2, 0], skew[:, 2, 1] = -r[:, 1], r[:, 0]
     dp_dq = np.einsum("nji,njk->nik", R_c, skew @ J_c[:, 3:] - J_c[:, :3])
-    x, y, z = p_c[:, 0], p_c[:, 1], p_c[:, 2]
-    pix = np.stack([CAMERA.fx * x / z + CAMERA.cx, CAMERA.fy * y / z + CAMERA.cy], axis=1)
-    dpix = np.zeros((len(r), 2, 3))
-    dpix[:, 0, 0], dpix[:, 0, 2] = CAMERA.fx / z, -CAMERA.fx * x / z**2
-    dpix[:, 1, 1], dpix[:, 1, 2] = CAMERA.fy / z, -CAMERA.fy * y / z**2
+    pix, dpix = project_jacobian(p_c, CAMERA)
     return pix, dpix @ dp_dq
 
 

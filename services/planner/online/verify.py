@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
+from models.camera import image_margin, project
 from models.params import CAMERA, LIMITS
 from models.robot import Robot
 from services.planner.online.linearise import frame_id
@@ -50,12 +51,7 @@ def verify_segments(robot: Robot, segments: dict[str, SegState], names: tuple[st
                 H = pin.updateFramePlacement(model, data, fid)
                 R[i], d[i] = H.rotation, H.translation
             p_c = np.einsum("nji,nj->ni", R, object_position[None, :] - d)  # R' (d_o - d_c)
-            if np.any(p_c[:, 2] <= 0.0):
-                img = -np.inf
-            else:
-                uv = np.stack([CAMERA.fx * p_c[:, 0] / p_c[:, 2] + CAMERA.cx,
-                               CAMERA.fy * p_c[:, 1] / p_c[:, 2] + CAMERA.cy], axis=1)
-                img = float(min(np.min(uv - np.asarray(LIMITS.image_min)),
-                                np.min(np.asarray(LIMITS.image_max) - uv)))
-            m["image"] = img
+            margin = image_margin(project(p_c, CAMERA), LIMITS.image_min, LIMITS.image_max)
+            # a sample behind the camera (NaN pixel) fails the check
+            m["image"] = -np.inf if np.any(np.isnan(margin)) else float(np.min(margin))
     return m
