@@ -1,4 +1,6 @@
-"""The vision node over real Zenoh on loopback, with a mocked sim and a mocked estimator."""
+"""The vision node with a mocked sim and a mocked estimator: over real Zenoh on loopback
+(``stack``) and on the in-memory bus (``memory_stack``: synchronous delivery to the
+node's mailbox, the same wire format)."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from common.bus import Bus, BusConfig
+from common.bus import Bus, BusConfig, BusLike, MemoryNetwork
 from common.convert import matrix_from_pose
 from models.params import CAMERA
 from schemas import topics
@@ -35,7 +37,7 @@ def _image(pixels: np.ndarray, stamp: float, encoding: str = "bgr8",
 class MockEstimator:
     """Collects every CameraPoseMeasurement and every vision heartbeat."""
 
-    def __init__(self, bus: Bus) -> None:
+    def __init__(self, bus: BusLike) -> None:
         self.poses: list = []
         self.statuses: list = []
         self._cond = threading.Condition()
@@ -71,6 +73,16 @@ def stack(free_port: int, namespace: str):
         bus.close()
 
 
+@pytest.fixture
+def memory_stack():
+    net = MemoryNetwork()
+    node = VisionNode(net.bus("vision"), config=NodeConfig(status_period=0.1))
+    estimator = MockEstimator(net.bus("estimator"))
+    sim_bus = net.bus("sim")
+    yield node, sim_bus.publisher(topics.IMAGE), estimator, sim_bus
+    node.close()
+
+
 def test_pose_with_stamps_carried_through(stack, rendered) -> None:
     """A rendered image gives an ok pose stamped with the image's exposure time."""
     node, pub, est, _ = stack
@@ -86,8 +98,8 @@ def test_pose_with_stamps_carried_through(stack, rendered) -> None:
     assert msg.reprojection_rms_px is not None and msg.reprojection_rms_px < 1.5
 
 
-def test_blank_image_is_no_detection(stack) -> None:
-    node, pub, est, _ = stack
+def test_blank_image_is_no_detection(memory_stack) -> None:
+    node, pub, est, _ = memory_stack
     pub.put(_image(np.zeros((512, 512, 3), np.uint8), 0.5), stamp=0.5)
     env, msg = est.wait(1)[0]
     assert msg.status == "no_detection"
@@ -96,12 +108,12 @@ def test_blank_image_is_no_detection(stack) -> None:
     assert node.counters["no_detection"] == 1 and node.counters["detections"] == 0
 
 
-def test_garbage_and_odd_images_are_counted_not_fatal(stack, rendered) -> None:
+def test_garbage_and_odd_images_are_counted_not_fatal(memory_stack, rendered) -> None:
     """Garbage bytes are decode errors; a tiny image is a bad image; an rgb8 one works."""
-    node, pub, est, sim_bus = stack
+    node, pub, est, sim_bus = memory_stack
     pixels, _ = rendered
-    sim_bus.session.put(sim_bus.key(topics.IMAGE.key), b"\x00garbage")
-    sim_bus.session.put(sim_bus.key(topics.IMAGE.key), b"")
+    sim_bus.put_raw(topics.IMAGE.key, b"\x00garbage")
+    sim_bus.put_raw(topics.IMAGE.key, b"")
     pub.put(_image(np.zeros((8, 8, 3), np.uint8), 1.0), stamp=1.0)
     est.wait(1)
     pub.put(_image(np.ascontiguousarray(pixels[:, :, ::-1]), 2.0, encoding="rgb8"), stamp=2.0)

@@ -21,9 +21,9 @@ Thin I/O around :class:`services.vision.detector.MarkerPoseEstimator`:
 * a heartbeat :class:`~schemas.system.Status` on ``status/vision`` every
   ``status_period`` [s wall] with counters: images, detections, no_detection,
   dropped, bad_images, false_detections_injected, decode_errors (and per reason,
-  ``decode_errors_<reason>``, e.g. ``decode_errors_schema_version``), received, and
-  processing times (receive -> published) [us]: last, median and p95 over the last
-  200 images.
+  ``decode_errors_<reason>``, e.g. ``decode_errors_schema_version``), received, gaps,
+  callback_errors (of the image key), and processing times (receive -> published)
+  [us]: last, median and p95 over the last 200 images.
 * injected fault ``false[:p]@t0-t1`` (``--fault``, :mod:`common.faults`), judged at
   the image's exposure time: a fraction p of the successful detections is replaced
   by a false one, its position moved 5-50 cm in a random direction from the measured
@@ -48,9 +48,10 @@ from dataclasses import dataclass
 import numpy as np
 import rerun as rr
 
-from common.bus import Bus
+from common.bus import BusLike
 from common.convert import matrix_from_pose, pose_from_matrix
 from common.faults import Fault, FractionPicker, active
+from common.node import Heartbeat, WaitingNode, subscription_counters
 from common.recording import Recorder
 from models.params import CameraIntrinsics
 from schemas import topics
@@ -135,16 +136,17 @@ def false_measurement(msg: CameraPoseMeasurement, rng: np.random.Generator,
                                                           quat_wxyz=pose.quat_wxyz)})
 
 
-class VisionNode:
+class VisionNode(WaitingNode):
     """Subscribes to images, estimates on a worker thread, publishes measurements.
 
     ``VisionNode(bus)`` starts working at once; ``close()`` stops the worker and sends a
     last heartbeat.
     """
 
-    def __init__(self, bus: Bus, estimator: MarkerPoseEstimator | None = None,
+    def __init__(self, bus: BusLike, estimator: MarkerPoseEstimator | None = None,
                  config: NodeConfig | None = None, recorder: Recorder | None = None,
                  faults: list[Fault] | None = None) -> None:
+        super().__init__()
         self.bus = bus
         self.estimator = estimator or MarkerPoseEstimator()
         self.config = config or NodeConfig()
@@ -156,16 +158,15 @@ class VisionNode:
                          "bad_images": 0, "false_detections_injected": 0}
         self._times_us: deque[int] = deque(maxlen=self.config.timing_window)
         self._pub_pose = bus.publisher(topics.CAMERA_POSE)
-        self._pub_status = bus.publisher(topics.STATUS.resolve(service="vision"))
-        self._image_key = bus.key(topics.IMAGE.key)
+        self._last_stamp = 0.0
+        self.heartbeat = Heartbeat(bus, "vision", self.status, lambda: self._last_stamp,
+                                   self.config.status_period)
         self._cond = threading.Condition()
         self._pending: tuple[CameraImage, float] | None = None
         self._stop = threading.Event()
-        self._last_status = 0.0
-        self._last_stamp = 0.0
+        self._sub = bus.subscribe(topics.IMAGE, self._on_image)
         self._worker = threading.Thread(target=self._run, name="vision worker", daemon=True)
         self._worker.start()
-        self._sub = bus.subscribe(topics.IMAGE, self._on_image)
 
     # ------------------------------------------------------------ callbacks
     def _on_image(self, _env: Envelope, image: CameraImage) -> None:
@@ -188,7 +189,7 @@ class VisionNode:
                     self._process(*item)
                 except Exception:  # never let one image end the worker
                     log.exception("vision: processing an image failed")
-            self.publish_status()
+            self.heartbeat.beat()
 
     def _process(self, image: CameraImage, received: float) -> None:
         msg, result = measure(self.estimator, image, self.config.min_image_side)
@@ -256,12 +257,7 @@ class VisionNode:
         """Counters of the heartbeat (processing times in [us])."""
         with self._cond:
             out = dict(self.counters)
-        image_counters = self.bus.counters().get(self._image_key)
-        out["decode_errors"] = image_counters.decode_errors if image_counters else 0
-        out["received"] = image_counters.received if image_counters else 0
-        if image_counters is not None:
-            out.update({f"decode_errors_{reason}": n
-                        for reason, n in image_counters.decode_errors_by_reason.items()})
+        out.update(subscription_counters(self._sub.counters))
         times = np.asarray(self._times_us, dtype=float)
         if times.size:
             out["processing_us_last"] = int(times[-1])
@@ -269,23 +265,19 @@ class VisionNode:
             out["processing_us_p95"] = int(np.percentile(times, 95))
         return out
 
-    def publish_status(self, force: bool = False, state: str | None = None) -> None:
-        """Send a heartbeat if ``status_period`` passed (or ``force``)."""
-        now = time.monotonic()
-        if not force and now - self._last_status < self.config.status_period:
-            return
-        self._last_status = now
+    def status(self, state: str | None = None) -> Status:
+        """The heartbeat message ("starting" until the first image, then "ok")."""
         counters = self.status_counters()
         if state is None:
             state = "ok" if counters["images"] else "starting"
-        self._pub_status.put(Status(service="vision", state=state, counters=counters),
-                             stamp=self._last_stamp)
+        return Status(service="vision", state=state, counters=counters)
 
     def close(self) -> None:
         """Stop the worker, send a last heartbeat ("stopping")."""
+        self.stop()
         self._sub.close()
         self._stop.set()
         with self._cond:
             self._cond.notify_all()
         self._worker.join(timeout=5.0)
-        self.publish_status(force=True, state="stopping")
+        self.heartbeat.publish(self.status(state="stopping"))
