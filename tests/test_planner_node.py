@@ -1,4 +1,6 @@
-"""The planner node over real Zenoh on loopback, with a mocked client peer."""
+"""The planner node on the in-memory bus (the same wire format; queries answered in the
+asking thread) with a mocked client peer. Over real Zenoh it runs in
+tests/test_online_node.py, tests/test_online_revisions.py and tests/test_malformed.py."""
 
 from __future__ import annotations
 
@@ -9,13 +11,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from common.bus import Bus, BusConfig
+from common.bus import BusLike, MemoryNetwork
 from models.grasp_object import random_object_pose
 from models.params import LIMITS, SCENARIO
 from schemas import topics
 from schemas.planning import MoveRequest, Plan, PlanOptions, PlanRequest
 from schemas.types import Pose
-from services.planner.interpolate import trajectory_of
 from services.planner.node import PlannerNode
 from services.planner.planner import OfflinePlanner
 
@@ -28,7 +29,7 @@ def _pose(H: np.ndarray) -> Pose:
 class MockClient:
     """Asks for plans and records what arrives on planner/plan."""
 
-    def __init__(self, bus: Bus) -> None:
+    def __init__(self, bus: BusLike) -> None:
         self.bus = bus
         self.published: list[Plan] = []
         self.got = threading.Event()
@@ -49,16 +50,12 @@ def planner() -> OfflinePlanner:
 
 
 @pytest.fixture
-def stack(planner: OfflinePlanner, free_port: int, namespace: str):
-    node_bus = Bus(BusConfig.loopback(namespace, "planner", listen_port=free_port))
-    client_bus = Bus(BusConfig.loopback(namespace, "client", connect_ports=(free_port,)))
-    node = PlannerNode(node_bus, planner)
-    client = MockClient(client_bus)
-    time.sleep(0.3)
+def stack(planner: OfflinePlanner):
+    net = MemoryNetwork()
+    node = PlannerNode(net.bus("planner"), planner)
+    client = MockClient(net.bus("client"))
     yield node, client
     node.close()
-    client_bus.close()
-    node_bus.close()
 
 
 def test_plan_by_query(stack) -> None:

@@ -1,46 +1,37 @@
-"""``python -m services.planner``: run the planner node.
+"""``python -m services.planner``: run the planner node (offline plans and the online
+update loop of Sec. 4.5).
 
-On top of the options of ``services.planner.node.main`` (``--run-id``, ``--listen``,
-``--connect``, ...) the online loop takes:
+Besides the shared service flags (``common.node.cli``):
 
 - ``--fault SPEC`` (repeated; grammar of ``common.faults``): the planner's kinds
   (``update_fail``, ``update_stale``, ``update_reorder``, ``update_duplicate``) are
   applied by ``services.planner.online_node``; other kinds are ignored here;
 - ``--rrd-dir DIR --recording-id ID [--viewer URL]``: log each plan's funnel and each
-  online update's joint curves into ``DIR/planner.rrd`` of the run's Rerun recording
-  (as the sim does).
+  online update's joint curves into ``DIR/planner.rrd`` of the run's Rerun recording.
 """
 
 from __future__ import annotations
 
-import argparse
+import logging
+import sys
 
-from common.faults import add_fault_argument, for_service
-from common.recording import Recorder
-from services.planner import online_node
-from services.planner.node import main as node_main
+from common.node import ServiceContext, run_service, service_parser
+from services.planner.node import PlannerNode
+
+log = logging.getLogger(__name__)
+
+
+def build(ctx: ServiceContext) -> PlannerNode:
+    """The planner node (its solvers are built here, several seconds)."""
+    node = PlannerNode(ctx.bus, recorder=ctx.recorder, faults=ctx.faults)
+    log.info("planner ready (solver build %s s)", node.planner.build_time_s)
+    return node
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Parse the online-loop options, hand the rest to the planner node's ``main``."""
-    ap = argparse.ArgumentParser(add_help=False)
-    add_fault_argument(ap)
-    ap.add_argument("--rrd-dir", default=None, help="directory of the run's .rrd files")
-    ap.add_argument("--recording-id", default=None, help="the run's Rerun recording id")
-    ap.add_argument("--viewer", default=None, help="Rerun viewer gRPC address to stream to")
-    args, rest = ap.parse_known_args(argv)
-    online_node.DEFAULTS["faults"] = for_service(args.fault, "planner")
-    recorder = None
-    if args.rrd_dir is not None:
-        recorder = Recorder("planner", args.rrd_dir, args.recording_id or "dyngrasp",
-                            args.viewer)
-    online_node.DEFAULTS["recorder"] = recorder
-    try:
-        return node_main(rest)
-    finally:
-        if recorder is not None:
-            recorder.close()
+    """Parse the command line, open the bus, serve until SIGINT/SIGTERM."""
+    return run_service("planner", service_parser("dyngrasp planner node"), build, argv)
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

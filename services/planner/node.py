@@ -12,16 +12,16 @@ the heartbeat.
 
 from __future__ import annotations
 
-import argparse
 import logging
-import signal
 import threading
 import time
 
 import numpy as np
 import rerun as rr
 
-from common.bus import Bus, BusConfig, add_deployment_arguments, deployment_options
+from common.bus import BusLike
+from common.faults import Fault
+from common.node import Heartbeat, WaitingNode
 from common.recording import Recorder
 from models.params import LIMITS, SCENARIO
 from schemas import topics
@@ -37,40 +37,45 @@ from services.planner.messages import (
     pose_to_matrix,
     solver_stats_of,
 )
-from services.planner.online_node import DEFAULTS, OnlineUpdateLoop
+from services.planner.online_node import OnlineUpdateLoop
 from services.planner.planner import OfflinePlanner
 
-__all__ = ["PlannerNode", "main"]
+__all__ = ["DEFAULT_DEADLINE_S", "START_MARGIN_S", "PlannerNode", "funnel_surface_in_base",
+           "outside_joint_limits"]
 
 log = logging.getLogger(__name__)
 DEFAULT_DEADLINE_S = 30.0  # [s] when the request gives none (query timeout: 60 s)
 START_MARGIN_S = 0.5  # [s sim] a late plan starts this long after the newest sim time seen
 
 
-class PlannerNode:
-    """Answers plan requests with ``OfflinePlanner``; one request at a time."""
+class PlannerNode(WaitingNode):
+    """Answers plan requests with ``OfflinePlanner``; one request at a time.
 
-    def __init__(self, bus: Bus, planner: OfflinePlanner | None = None,
-                 online: bool = True, recorder: Recorder | None = None) -> None:
+    ``faults`` (the planner's injected kinds) and ``recorder`` (the funnel of each plan,
+    the curves of each online update) are handed to the online loop."""
+
+    def __init__(self, bus: BusLike, planner: OfflinePlanner | None = None,
+                 online: bool = True, recorder: Recorder | None = None,
+                 faults: list[Fault] | None = None, status_period: float = 0.5) -> None:
+        super().__init__()
         self.bus = bus
-        self.recorder = recorder
+        self.recorder = recorder if recorder is not None and recorder.enabled else None
         self.planner = planner or OfflinePlanner(PlannerConfig())
         self.revision = 0
         self.counters = {"requests": 0, "plans": 0, "failures": 0, "moves": 0,
                          "move_failures": 0}
         self._lock = threading.Lock()
         self._rev_lock = threading.Lock()
-        self.online = (OnlineUpdateLoop(bus, self._next_revision,
+        self.online = (OnlineUpdateLoop(bus, self._next_revision, faults=faults,
+                                        recorder=self.recorder,
                                         publish_plan=self._publish_plan) if online else None)
         self._pub = bus.publisher(topics.PLAN)
-        self._pub_status = bus.publisher(topics.STATUS.resolve(service="planner"))
+        self.heartbeat = Heartbeat(bus, "planner", self.status, lambda: 0.0, status_period)
         self._sim_time = -np.inf  # [s] sim time of the newest estimate seen
         self._sub_clock = bus.subscribe(topics.OBJECT_POSE, self._on_estimate_stamp)
         self._qbl = bus.queryable(topics.PLAN_REQUEST, self.handle)
         self._qbl_move = bus.queryable(topics.MOVE_REQUEST, self.handle_move)
-        self._stop = threading.Event()
-        self._beat = threading.Thread(target=self._heartbeat, daemon=True)
-        self._beat.start()
+        self.heartbeat.start()  # the node is up only once its solvers exist
 
     def _publish_plan(self, plan: Plan, stamp: float) -> None:
         """Publish a plan to the controller (also used by the online loop's re-send)."""
@@ -91,17 +96,12 @@ class PlannerNode:
             self.revision += 1
             return self.revision
 
-    def _heartbeat(self, period: float = 0.5) -> None:
-        """Status at ``period`` [s wall]: the node is up only once its solvers exist."""
-        while not self._stop.wait(period):
-            busy = self._lock.locked()
-            try:
-                self._pub_status.put(Status(
-                    service="planner", state="ok", message="planning" if busy else "",
-                    counters={**self.counters, **(self.online.counters if self.online
-                                                  else {})}), stamp=0.0)
-            except Exception:  # never let the heartbeat kill the node
-                log.exception("heartbeat failed")
+    def status(self) -> Status:
+        """The heartbeat: the node's and the online loop's counters."""
+        busy = self._lock.locked()
+        return Status(service="planner", state="ok", message="planning" if busy else "",
+                      counters={**self.counters,
+                                **(self.online.counters if self.online else {})})
 
     def handle(self, envelope: Envelope, request: PlanRequest) -> Plan:
         """Plan for one request; never raises for a bad pose or an infeasible problem."""
@@ -186,7 +186,9 @@ class PlannerNode:
             return plan
 
     def close(self) -> None:
-        self._stop.set()
+        """Stop the heartbeat, the queryables and the online loop."""
+        self.stop()
+        self.heartbeat.stop()
         self._qbl.close()
         self._qbl_move.close()
         if self.online is not None:
@@ -220,31 +222,3 @@ def funnel_surface_in_base(rotation_grasp: np.ndarray, grasp_point: np.ndarray,
             z = z_top - z_top * np.exp(-0.5 * (x ** 2 / sx2 + y ** 2 / sy2))
             lines.append((R_gg @ np.vstack([x, y, z])).T + grasp_point)
     return lines
-
-
-def _interrupt(*_: object) -> None:
-    raise KeyboardInterrupt
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run the planner node until interrupted."""
-    ap = argparse.ArgumentParser(description="dyngrasp offline planner node")
-    ap.add_argument("--run-id", required=True)
-    ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect")
-    ap.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
-    add_deployment_arguments(ap)
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO)
-    signal.signal(signal.SIGTERM, _interrupt)
-    config = BusConfig(run_id=args.run_id, source="planner", listen=tuple(args.listen),
-                       connect=tuple(args.connect), **deployment_options(args))
-    with Bus(config) as bus:
-        node = PlannerNode(bus, recorder=DEFAULTS.get("recorder"))
-        log.info("planner ready (solver build %s s)", node.planner.build_time_s)
-        try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
-        node.close()
-    return 0

@@ -40,13 +40,13 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import pinocchio as pin
 
-from common.bus import Bus
+from common.bus import BusLike
 from common.faults import Fault, active
+from common.recording import Recorder
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.perception import ObjectPoseEstimate
@@ -56,15 +56,10 @@ from services.planner.interpolate import segment_message
 from services.planner.messages import pose_to_matrix
 from services.planner.online import OnlineUpdater, SegState, UpdateOutcome
 
-__all__ = ["DEFAULTS", "OnlineUpdateLoop"]
+__all__ = ["OnlineUpdateLoop", "log_update_curves"]
 
 log = logging.getLogger(__name__)
 
-#: Process-wide defaults of the loop, set from the planner's command line
-#: (``services/planner/__main__.py``) because ``PlannerNode`` builds the loop itself:
-#: ``faults`` (list of planner ``Fault``) and ``recorder`` (a ``common.recording``
-#: Recorder or None).
-DEFAULTS: dict[str, Any] = {"faults": [], "recorder": None}
 HISTORY = 64  # revisions whose state is kept for a rollback
 
 
@@ -93,19 +88,22 @@ class OnlineUpdateLoop:
             up once).
         min_change: (position [m], rotation [rad]) below which an estimate is taken
             as unchanged (EKF jitter must not stream updates).
+        faults: the planner's injected faults (module docstring).
+        recorder: each update's joint curves go into it (None or disabled: not logged).
+        publish_plan: re-sends the reference to a restarted controller.
     """
 
-    def __init__(self, bus: Bus, next_revision: Callable[[], int],
+    def __init__(self, bus: BusLike, next_revision: Callable[[], int],
                  updater: OnlineUpdater | None = None,
                  min_change: tuple[float, float] = (2e-4, np.deg2rad(0.05)),
-                 faults: list[Fault] | None = None, recorder: Any = None,
+                 faults: list[Fault] | None = None, recorder: Recorder | None = None,
                  publish_plan: Callable[[Plan, float], None] | None = None) -> None:
         self.updater = updater or OnlineUpdater()
         self.publish_plan = publish_plan  # re-sends the reference to a restarted controller
         self.next_revision = next_revision
         self.min_change = min_change
-        self.faults: list[Fault] = list(DEFAULTS["faults"] if faults is None else faults)
-        self.recorder = DEFAULTS["recorder"] if recorder is None else recorder
+        self.faults: list[Fault] = list(faults or [])
+        self.recorder = recorder
         self.counters = {"updates_published": 0, "updates_failed_ik": 0,
                          "updates_failed_qp": 0, "updates_failed_verify": 0,
                          "updates_failed_horizon": 0, "updates_failed_fault": 0,
@@ -280,7 +278,7 @@ class OnlineUpdateLoop:
     def _resend(self, t_act: float, min_period: float = 1.0) -> None:
         """The controller restarted without a plan: send it the reference it had (the
         revision it last accepted) as a new plan revision, which the controller joins
-        when the arm is still near it (services.controller.node); at most once per
+        when the arm is still near it (services.controller.acceptance); at most once per
         ``min_period`` [s wall], and only while the reference has not ended."""
         rev_old, self._resend_from = self._resend_from, None
         if self.publish_plan is None or self._plan is None:
@@ -340,7 +338,7 @@ class OnlineUpdateLoop:
     def _record(self, out: UpdateOutcome, msg: TrajectoryUpdate, t_act: float) -> None:
         """Each update's joint curves into the Rerun recording (when recording)."""
         rec = self.recorder
-        if rec is None or not getattr(rec, "enabled", False):
+        if rec is None or not rec.enabled:
             return
         try:
             log_update_curves(rec, out, msg.revision, t_act)
@@ -362,7 +360,7 @@ class OnlineUpdateLoop:
         self._thread.join(timeout=2.0)
 
 
-def log_update_curves(rec: Any, out: UpdateOutcome, revision: int, t_act: float,
+def log_update_curves(rec: Recorder, out: UpdateOutcome, revision: int, t_act: float,
                       rate_hz: float = 50.0) -> None:
     """The changed segments of one update as joint curves q_i(t) [rad] (4.63a) at
     ``rate_hz`` from valid-from on, under ``plots/update/<segment>/q<i>``, one series
