@@ -4,28 +4,18 @@ The pure core of the estimator service (Sec. 3.2): no bus, no threads. It implem
 (3.16)-(3.23) on top of :class:`filterpy.kalman.ExtendedKalmanFilter` (filterpy does the
 predict and update algebra); the model and Jacobians are in
 :mod:`services.estimator.ekf.model`, the measurement-replay history in
-:mod:`services.estimator.ekf.history`. What the filter does beyond the thesis, and why
-(see docs/estimator.md):
+:mod:`services.estimator.ekf.history`. Beyond the thesis (why: docs/estimator.md):
 
-* input hold over a step: mean of both ends (``input_hold="average"``) or the thesis'
-  zero-order hold (``"zoh"``);
-* Q_k (Table A.5) per step of ``nominal_dt``, scaled by ``nominal_dt / T_a`` for other
-  step lengths; R_k (3.21a) from 7 or 6 entries (:func:`~.model.measurement_covariance`);
-* the measured quaternion is aligned with the state (q.r >= 0) before every update and
-  the state re-normalised and its covariance projected on the tangent space after it;
-* two innovation gates, either one rejects: chi-square on ``y^T S^-1 y``
-  (``gate_probability``, ``gate_dof``) and a distance gate (``gate_translation`` [m],
-  ``gate_rotation`` [rad]); ``gate_probability = 1`` turns both off. Rejected
-  measurements re-initialise the filter from the newest one when at least
-  ``reinit_support`` of the last ``max_consecutive_rejections`` agree with it; with
-  ``min_confirmations`` > 1 an estimate is valid only after that many accepted ones;
-* time alignment: a measurement stamped at exposure is applied at its stamp (q
-  interpolated between joint states) and the later inputs are replayed (``replay``);
-  older than ``history_horizon`` or than the last applied measurement: stale; newer
-  than the newest joint state: deferred;
-* output (3.23) with the camera pose of the newest joint state, 6x6 covariance
-  ``J P J^T`` (:func:`~.model.output_jacobian`); valid once initialised and while the
-  newest accepted measurement is at most ``max_age`` old.
+* the held input over a step is the mean of both ends, or the thesis' zero-order hold;
+  Q_k is per step of ``nominal_dt`` and scaled by ``nominal_dt / T_a``;
+* the measured quaternion is aligned with the state (q.r >= 0) before every update,
+  the state re-normalised and P projected on the tangent space after it;
+* two innovation gates (chi-square and distance), either one rejects; consistent
+  rejections re-initialise the filter; ``min_confirmations`` delays validity;
+* a measurement is applied at its exposure stamp (q interpolated between joint
+  states) and the later inputs are replayed; too old: stale; too new: deferred;
+* output (3.23) at the newest joint state with the 6x6 covariance ``J P J^T``; valid
+  while the newest accepted measurement is at most ``max_age`` old.
 """
 
 from __future__ import annotations
@@ -137,14 +127,15 @@ class ObjectPoseFilter:
         qd = _vector(qd, "qd")
         if not math.isfinite(stamp):
             raise EstimatorError(f"stamp must be finite, got {stamp}")
-        if self._history and stamp <= self._history.stamps[-1]:
+        stamps = self._history.stamps
+        if stamps and stamp <= stamps[-1]:
             self.counters["joint_states_stale"] += 1
             return
         u, H0c = self.camera_input(q, qd)
         self.counters["joint_states"] += 1
         entry = Entry(stamp, q, qd, u, None, None)
-        if self._history:
-            prev = self._history[-1]
+        if stamps:
+            prev = self._history.entries[-1]
             if prev.x is not None:
                 entry.x, entry.P = self._predict(prev, entry)
                 self.counters["predictions"] += 1

@@ -166,7 +166,8 @@ def compose_replay(entries: list[Entry], i: int, nominal_dt: float, q_diag: Floa
     packed = []
     for j in range(i + 1, len(entries)):
         e = entries[j]
-        e.step_from(entries[j - 1], input_hold)
+        if e.packed is None:
+            e.step_from(entries[j - 1], input_hold)
         packed.append(e.packed)
     n = len(packed)
     steps = np.array(packed)  # (n, 20): A_j (16), held v_c (3), T_a
