@@ -1,9 +1,13 @@
-"""Errors of the shared runtime helpers."""
+"""Errors of the shared runtime helpers: every one derives from :class:`CommonError`."""
 
 from __future__ import annotations
 
 
-class BusError(Exception):
+class CommonError(Exception):
+    """Base of every error raised by :mod:`common`."""
+
+
+class BusError(CommonError):
     """Base of every error raised by :mod:`common.bus`."""
 
 
@@ -13,3 +17,7 @@ class BusConfigError(BusError):
 
 class QueryError(BusError):
     """A query got no usable reply: timeout, error reply, or undecodable reply."""
+
+
+class FaultSpecError(CommonError, ValueError):
+    """A fault spec does not follow ``KIND[:ARG]@T0[-T1]`` (:mod:`common.faults`)."""

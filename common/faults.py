@@ -24,8 +24,14 @@ take their own kinds from a repeated ``--fault SPEC`` argument and ask
 
 from __future__ import annotations
 
+import argparse
 import math
 from dataclasses import dataclass
+
+from common.errors import FaultSpecError
+
+__all__ = ["KINDS", "SERVICES", "Fault", "FaultSpecError", "FractionPicker", "active",
+           "add_fault_argument", "for_service", "parse_fault"]
 
 SERVICES = ("sim", "vision", "estimator", "planner", "controller")
 
@@ -41,10 +47,6 @@ KINDS: dict[str, tuple[str, bool, float | None]] = {
     "update_reorder": ("planner", False, None),
     "update_duplicate": ("planner", False, None),
 }
-
-
-class FaultSpecError(ValueError):
-    """A fault spec does not follow ``KIND[:ARG]@T0[-T1]``."""
 
 
 @dataclass(frozen=True)
@@ -132,6 +134,7 @@ class FractionPicker:
         self.acc = 0.0
 
     def reset(self) -> None:
+        """Start over (a new episode)."""
         self.acc = 0.0
 
     def hit(self, fraction: float | None, default: float = 0.5) -> bool:
@@ -143,9 +146,8 @@ class FractionPicker:
         return True
 
 
-def add_fault_argument(parser) -> None:  # argparse.ArgumentParser
+def add_fault_argument(parser: argparse.ArgumentParser) -> None:
     """The services' repeated ``--fault SPEC`` argument (list of Fault, default [])."""
-    import argparse
 
     def _parse(text: str) -> Fault:
         try:

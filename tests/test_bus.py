@@ -341,3 +341,64 @@ def test_blocking_images_survive_a_slow_subscriber(pair: tuple[Bus, Bus]) -> Non
     """With the registry's blocking QoS a slow consumer loses no image."""
     c = _burst_to_slow_subscriber(pair, topics.IMAGE, 40)
     assert (c.received, c.gaps) == (41, 0)
+
+
+# ---------------------------------------------------------------------- in-memory bus
+def test_memory_bus_satisfies_the_bus_protocol_and_counts_like_zenoh() -> None:
+    """MemoryBus: the same wire format and counters as Bus, delivered synchronously;
+    template topics subscribe to their wildcard; malformed bytes and gaps are counted."""
+    from common.bus import BusLike, MemoryNetwork
+    from common.bus.memory import key_matches
+
+    net = MemoryNetwork()
+    a, b = net.bus("sim"), net.bus("controller")
+    assert isinstance(a, BusLike)
+    assert all(callable(getattr(Bus, name)) for name in
+               ("key", "publisher", "subscribe", "queryable", "query", "counters", "close"))
+    assert key_matches("dyngrasp/r/status/*", "dyngrasp/r/status/sim")
+    assert not key_matches("dyngrasp/r/status/*", "dyngrasp/r/status/sim/x")
+    states, beats = Inbox(), Inbox()
+    b.subscribe(topics.JOINT_STATE, states)
+    b.subscribe(topics.STATUS, beats)
+    pub = a.publisher(topics.JOINT_STATE)
+    assert pub.has_subscribers() and pub.wait_for_subscribers(0.0)
+    js = examples()[JointState]
+    pub.put(js, stamp=0.001)
+    assert len(states) == 1 and states.items[0][0].source == "sim"
+    a.publisher(topics.STATUS.resolve(service="sim")).put(examples()[Status], stamp=0.0)
+    assert len(beats) == 1
+    b.put_raw(topics.JOINT_STATE.key, b"\x00garbage")
+    a.put_raw(topics.JOINT_STATE.key, encode(js, stamp=0.0, seq=5, source="sim"))
+    c = b.counters()[b.key(topics.JOINT_STATE.key)]
+    assert (c.received, c.decode_errors, c.gaps) == (2, 1, 4)
+    assert c.decode_errors_by_reason == {"truncated": 1}
+    with pytest.raises(BusError):
+        pub.put(examples()[Clock], stamp=0.0)
+    b.close()
+    pub.put(js, stamp=0.002)  # nobody listens any more
+    assert len(states) == 2 and not pub.has_subscribers()
+
+
+def test_memory_bus_queries_answer_errors_like_zenoh() -> None:
+    from common.bus import MemoryNetwork
+
+    net = MemoryNetwork()
+    server, client = net.bus("sim"), net.bus("launch")
+    with pytest.raises(QueryError, match="no queryable"):
+        client.query(topics.RESET, EpisodeResetRequest(start_state="a"))
+    seen = []
+
+    def handler(env, req):
+        seen.append(req)
+        if req.seed == 13:
+            raise RuntimeError("unlucky")
+        return EpisodeResetReply(ok=True, message="new episode")
+
+    qbl = server.queryable(topics.RESET, handler)
+    _, reply = client.query(topics.RESET, EpisodeResetRequest(start_state="a", seed=1))
+    assert reply.ok and len(seen) == 1
+    with pytest.raises(QueryError, match="handler failed: RuntimeError: unlucky"):
+        client.query(topics.RESET, EpisodeResetRequest(start_state="a", seed=13))
+    with pytest.raises(QueryError, match="bad request"):
+        client.query_raw(topics.RESET, b"junk")
+    assert qbl.errors == 2

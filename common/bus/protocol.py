@@ -5,7 +5,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 from common.bus.config import BusConfig
 from common.bus.endpoints import Publisher, Queryable, Subscription, TopicCounters
@@ -15,6 +15,7 @@ from schemas.topics import QuerySpec, TopicSpec
 __all__ = ["BusLike"]
 
 
+@runtime_checkable
 class BusLike(Protocol):
     """Namespaced, typed pub/sub and queries (see :class:`common.bus.session.Bus`)."""
 
