@@ -14,7 +14,7 @@ Cox-de Boor basis, not SciPy; ``tests/test_bspline.py`` checks the result agains
 Parameter and time: a spline is defined over its own parameter s in
 [knots[p], knots[-p-1]], and derivatives are with respect to s. To follow the thesis,
 fit in normalised time s = t' = t / T (4.55) with times ``t_k / T`` and end derivatives
-``T * dQ/dt``; :class:`PiecewiseTrajectory` maps absolute time onto each spline's
+``T * dQ/dt``; ``models.trajectory.Segment`` maps absolute time onto the spline's
 parameter and scales the derivatives by (domain length / duration)^k, i.e. by 1/T^k
 for a spline over [0, 1] (4.62)-(4.63). Fitting directly in absolute time (times in [s],
 derivatives per second) is equally valid: averaging knots commute with affine time
@@ -23,13 +23,12 @@ maps, so both give the same curve.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["CubicBSpline", "PiecewiseTrajectory", "averaged_knots", "fit_through_nodes"]
+__all__ = ["CubicBSpline", "averaged_knots", "fit_through_nodes"]
 
 FloatArray = NDArray[np.float64]
 
@@ -252,103 +251,3 @@ def fit_through_nodes(
     A[N + 2], rhs[N + 2] = B[N], Q2[N]
     P = np.linalg.solve(A, rhs)  # (4.61)
     return CubicBSpline(knots, P[:, 0] if scalar else P, p)
-
-
-@dataclass(frozen=True)
-class _Segment:
-    t_start: float
-    duration: float
-    spline: CubicBSpline
-
-
-class PiecewiseTrajectory:
-    """Whole-timeline reference from consecutive splines (4.62)-(4.63).
-
-    ``segments`` is a sequence of ``(t_start, duration, spline)`` [s]; segment i covers
-    the half-open interval [t_start, t_start + duration) (the last one is closed), and
-    absolute time t maps linearly onto the spline's parameter domain (for a spline over
-    [0, 1]: t' = (t - t_start) / duration, (4.55), (4.63)). Segments must be in time
-    order and must not overlap. Before the first segment the trajectory holds the first
-    segment's start value, after the last the last segment's end value, and in a gap
-    between segments the previous end value, each with zero derivatives: (4.63a) for
-    the robot, (4.63b) for the hand (one segment over the grasp window).
-    """
-
-    def __init__(self, segments: Sequence[tuple[float, float, CubicBSpline]]) -> None:
-        if len(segments) == 0:
-            raise ValueError("need at least one segment")
-        segs = [_Segment(float(t0), float(T), spl) for t0, T, spl in segments]
-        for seg in segs:
-            if not seg.duration > 0.0:
-                raise ValueError(f"segment durations must be > 0, got {seg.duration}")
-        tol = 1e-9 * max(1.0, abs(segs[-1].t_start + segs[-1].duration))
-        for prev, nxt in zip(segs[:-1], segs[1:], strict=True):
-            if nxt.t_start < prev.t_start + prev.duration - tol:
-                raise ValueError("segments must be in time order and must not overlap")
-        dims = {seg.spline.control_points.shape[1:] for seg in segs}
-        if len(dims) != 1:
-            raise ValueError("all segment splines must have the same value dimension")
-        self._segments = segs
-
-    @property
-    def segments(self) -> list[tuple[float, float, CubicBSpline]]:
-        """The segments as (t_start, duration, spline)."""
-        return [(s.t_start, s.duration, s.spline) for s in self._segments]
-
-    @property
-    def t_start(self) -> float:
-        """Start time [s] of the first segment."""
-        return self._segments[0].t_start
-
-    @property
-    def t_end(self) -> float:
-        """End time [s] of the last segment."""
-        last = self._segments[-1]
-        return last.t_start + last.duration
-
-    def evaluate(self, t: ArrayLike, derivative: int = 0) -> FloatArray:
-        """d^k/dt^k of the trajectory at absolute time(s) ``t`` [s] (4.63).
-
-        Scalar t -> (dim,), t of shape (M,) -> (M, dim) (dim dropped for scalar curves).
-        """
-        t_arr = np.asarray(t, dtype=float)
-        t_flat = np.atleast_1d(t_arr).ravel()
-        if np.any(np.isnan(t_flat)):
-            raise ValueError("time must not be NaN")
-        first = self._segments[0].spline
-        out = np.zeros((t_flat.size,) + first.control_points.shape[1:])
-        done = np.zeros(t_flat.size, dtype=bool)
-        segs = self._segments
-        # Hold before the first segment.
-        before = t_flat < segs[0].t_start
-        if derivative == 0 and np.any(before):
-            out[before] = first.evaluate(first.domain[0])
-        done |= before
-        for i, seg in enumerate(segs):
-            t_end = seg.t_start + seg.duration
-            is_last = i == len(segs) - 1
-            inside = (t_flat >= seg.t_start) & ((t_flat <= t_end) if is_last else (t_flat < t_end))
-            inside &= ~done
-            a, b = seg.spline.domain
-            rate = (b - a) / seg.duration  # ds/dt
-            if np.any(inside):
-                s = a + (t_flat[inside] - seg.t_start) * rate
-                out[inside] = seg.spline.evaluate(np.clip(s, a, b), derivative) * rate**derivative
-            done |= inside
-            # Hold the end value in the gap up to the next segment (or forever, if last).
-            t_next = np.inf if is_last else segs[i + 1].t_start
-            hold = (t_flat >= t_end) & (t_flat < t_next) & ~done
-            if derivative == 0 and np.any(hold):
-                out[hold] = seg.spline.evaluate(b)
-            done |= hold
-        return out[0] if t_arr.ndim == 0 else out.reshape(t_arr.shape + out.shape[1:])
-
-    def position_velocity_acceleration(
-        self, t: ArrayLike
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """(C, dC/dt, d^2C/dt^2) at absolute time(s) ``t`` [s] (4.62)-(4.63)."""
-        return self.evaluate(t, 0), self.evaluate(t, 1), self.evaluate(t, 2)
-
-    def __call__(self, t: ArrayLike, derivative: int = 0) -> FloatArray:
-        """Shorthand for :meth:`evaluate`."""
-        return self.evaluate(t, derivative)

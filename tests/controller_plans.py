@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from models.bspline import fit_through_nodes
+from models.trajectory import Segment
 from schemas.planning import BSplineSegment, Plan, TrajectoryUpdate
 
 
@@ -40,9 +41,7 @@ def update_from(plan_seg: BSplineSegment, q_new_end: np.ndarray, valid_from: flo
                 base_revision: int, revision: int, n: int = 40) -> TrajectoryUpdate:
     """An update from ``valid_from`` that starts with the old segment's position,
     velocity and acceleration there and blends (quintic Hermite) to a new rest end."""
-    from services.controller.reference import PolySegment
-
-    old = PolySegment.from_message(plan_seg)
+    old = Segment.from_message(plan_seg)
     p0, v0, a0 = old.evaluate(valid_from)
     t_end = plan_seg.t_start + plan_seg.duration
     T = t_end - valid_from

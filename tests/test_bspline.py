@@ -1,4 +1,6 @@
-"""Tests of models/bspline.py: cubic interpolation with end derivatives (4.47)-(4.63)."""
+"""Tests of models/bspline.py: cubic interpolation with end derivatives (4.47)-(4.61).
+
+The time scaling (4.55) and the timeline (4.62)-(4.63): tests/test_trajectory.py."""
 
 from __future__ import annotations
 
@@ -6,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import BSpline, make_interp_spline
 
-from models.bspline import CubicBSpline, PiecewiseTrajectory, averaged_knots, fit_through_nodes
+from models.bspline import CubicBSpline, averaged_knots, fit_through_nodes
 
 
 def random_problem(n_intervals: int, dim: int = 3, seed: int = 0, uniform: bool = False):
@@ -175,108 +177,3 @@ def test_domain_checks_and_extrapolation():
     )
     with pytest.raises(ValueError):
         spl.evaluate(0.5, derivative=-1)
-
-
-# ---------------------------------------------------------------- time scaling (4.55)
-def test_time_scaling_derivatives_scale_with_one_over_T():
-    """Fit in t' = t / T with T dQ/dt (4.55): d^k/dt^k = T^-k d^k/dt'^k, and the result
-    equals a spline fitted directly in absolute time."""
-    T, t0 = 2.5, 1.0
-    t_abs = t0 + T * np.array([0.0, 0.1, 0.35, 0.6, 0.8, 1.0])
-    rng = np.random.default_rng(500)
-    Q = rng.normal(size=(6, 2))
-    Qd0, QdN = rng.normal(size=2), rng.normal(size=2)  # per second
-    spl_norm = fit_through_nodes((t_abs - t0) / T, Q, T * Qd0, T * QdN)
-    spl_abs = fit_through_nodes(t_abs, Q, Qd0, QdN)
-    traj = PiecewiseTrajectory([(t0, T, spl_norm)])
-    t = np.linspace(t0, t0 + T, 41)
-    for order in range(4):
-        np.testing.assert_allclose(
-            traj.evaluate(t, order),
-            spl_norm.evaluate((t - t0) / T, order) / T**order,
-            rtol=1e-12,
-            atol=1e-12,
-        )
-        np.testing.assert_allclose(
-            traj.evaluate(t, order), spl_abs.evaluate(t, order), rtol=1e-8, atol=1e-8
-        )
-    np.testing.assert_allclose(traj.evaluate(t_abs[0], 1), Qd0, atol=1e-9)
-    np.testing.assert_allclose(traj.evaluate(t_abs[-1], 1), QdN, atol=1e-9)
-
-
-# ---------------------------------------------------------------- timeline (4.63)
-def _three_segments():
-    """Robot timeline [0, T1], [T1, T1 + T2], [T1 + T2, T] joined with C1 node data."""
-    T1, T2, T3 = 4.0, 0.5, 3.0
-    rng = np.random.default_rng(600)
-    dim = 2
-    joints = rng.normal(size=(4, dim))  # values at 0, T1, T1 + T2, T
-    rates = np.vstack((np.zeros(dim), rng.normal(size=(2, dim)), np.zeros(dim)))  # per s
-    segs = []
-    t_start = 0.0
-    for i, T in enumerate((T1, T2, T3)):
-        s = np.linspace(0.0, 1.0, 6)
-        mid = rng.normal(size=(4, dim))
-        Q = np.vstack((joints[i], mid, joints[i + 1]))
-        segs.append((t_start, T, fit_through_nodes(s, Q, T * rates[i], T * rates[i + 1])))
-        t_start += T
-    return PiecewiseTrajectory(segs), (T1, T2, T3), joints, rates
-
-
-def test_piecewise_robot_timeline_463a():
-    traj, (T1, T2, T3), joints, rates = _three_segments()
-    T = T1 + T2 + T3
-    assert traj.t_start == 0.0 and traj.t_end == pytest.approx(T)
-    # Segment boundaries: values and first derivatives continuous, node values hit.
-    for k, tb in enumerate((0.0, T1, T1 + T2, T)):
-        for order, ref in ((0, joints[k]), (1, rates[k])):
-            np.testing.assert_allclose(traj.evaluate(tb, order), ref, atol=1e-9)
-            if 0.0 < tb < T:
-                np.testing.assert_allclose(traj.evaluate(tb - 1e-9, order), ref, atol=1e-6)
-    # Inside segment 2 the value comes from spline 2 at t' = (t - T1) / T2.
-    spl2 = traj.segments[1][2]
-    t = T1 + 0.3 * T2
-    np.testing.assert_allclose(traj.evaluate(t), spl2.evaluate(0.3), atol=1e-14)
-    np.testing.assert_allclose(traj.evaluate(t, 2), spl2.evaluate(0.3, 2) / T2**2, atol=1e-12)
-    # Hold before 0 and after T: constant value, zero derivatives.
-    np.testing.assert_allclose(traj.evaluate(-1.0), joints[0], atol=1e-10)
-    np.testing.assert_allclose(traj.evaluate(T + 5.0), joints[3], atol=1e-10)
-    pos, vel, acc = traj.position_velocity_acceleration(np.array([-1.0, T + 5.0]))
-    np.testing.assert_allclose(pos, [joints[0], joints[3]], atol=1e-10)
-    assert np.all(vel == 0.0) and np.all(acc == 0.0)
-    # Vectorised over t, same as one by one.
-    ts = np.linspace(-0.5, T + 0.5, 97)
-    stacked = np.array([traj.evaluate(x, 1) for x in ts])
-    np.testing.assert_array_equal(traj.evaluate(ts, 1), stacked)
-    assert traj.evaluate(ts).shape == (97, 2)
-
-
-def test_piecewise_hand_window_463b():
-    """Hand: one spline over [T1, T1 + T2], the start value before, the end value after."""
-    T1, T2 = 4.0, 0.5
-    s = np.linspace(0.0, 1.0, 8)
-    Q = np.column_stack((np.linspace(0.1, 0.9, 8) ** 2, np.sin(np.linspace(0.0, 3.0, 8))))
-    hand = PiecewiseTrajectory([(T1, T2, fit_through_nodes(s, Q, [0.0, 0.0], [0.0, 0.0]))])
-    t = np.array([0.0, 2.0, T1 - 1e-12])
-    np.testing.assert_allclose(hand.evaluate(t), np.broadcast_to(Q[0], (3, 2)), atol=1e-10)
-    np.testing.assert_array_equal(hand.evaluate(t, 1), np.zeros((3, 2)))
-    np.testing.assert_allclose(hand.evaluate(T1 + T2), Q[-1], atol=1e-10)
-    np.testing.assert_allclose(hand.evaluate([T1 + T2 + 1e-9, 9.0]), [Q[-1], Q[-1]], atol=1e-10)
-    np.testing.assert_array_equal(hand.evaluate(9.0, 2), np.zeros(2))
-    np.testing.assert_allclose(hand.evaluate(T1 + s[3] * T2), Q[3], atol=1e-10)
-
-
-def test_piecewise_gap_holds_previous_end_and_validation():
-    s = np.linspace(0.0, 1.0, 4)
-    a = fit_through_nodes(s, np.arange(4.0)[:, None], [0.0], [0.0])
-    b = fit_through_nodes(s, 10.0 + np.arange(4.0)[:, None], [0.0], [0.0])
-    traj = PiecewiseTrajectory([(0.0, 1.0, a), (2.0, 1.0, b)])
-    np.testing.assert_allclose(traj.evaluate(1.5), [3.0], atol=1e-10)
-    np.testing.assert_array_equal(traj.evaluate(1.5, 1), [0.0])
-    np.testing.assert_allclose(traj.evaluate(2.0), [10.0], atol=1e-10)
-    with pytest.raises(ValueError, match="overlap"):
-        PiecewiseTrajectory([(0.0, 1.0, a), (0.5, 1.0, b)])
-    with pytest.raises(ValueError):
-        PiecewiseTrajectory([(0.0, 0.0, a)])
-    with pytest.raises(ValueError):
-        PiecewiseTrajectory([])

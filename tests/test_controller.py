@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 
 from models import grasp_object
-from models.bspline import CubicBSpline, PiecewiseTrajectory
+from models.bspline import CubicBSpline
 from models.params import SCENARIO
 from models.robot import Robot
+from models.trajectory import Segment
 from schemas.planning import Plan
 from services.controller.core import ControllerCore, ControllerError
 from services.controller.law import ComputedTorque
-from services.controller.reference import PolySegment, Reference
+from services.controller.reference import Reference
 from services.sim.core import SimConfig, SimCore
 from tests.controller_plans import joint_move_plan, segment, smooth_nodes, update_from
 
@@ -30,13 +31,13 @@ def test_poly_segment_equals_bspline(robot: Robot) -> None:
     seg = joint_move_plan(Q0, Q1, 0.7, 3.0).segments[0]
     spline = CubicBSpline.from_knots_and_control_points(
         np.asarray(seg.knots), np.asarray(seg.control_points), 3)
-    traj = PiecewiseTrajectory([(seg.t_start, seg.duration, spline)])
-    poly = PolySegment.from_message(seg)
+    traj = Segment(seg.name, seg.t_start, seg.duration, spline)  # de Boor, vectorised
+    poly = Segment.from_message(seg)
     for t in np.random.default_rng(0).uniform(0.7, 3.7, 50):
         p, v, a = poly.evaluate(t)
-        np.testing.assert_allclose(p, traj.evaluate(t, 0), atol=1e-10)
-        np.testing.assert_allclose(v, traj.evaluate(t, 1), atol=1e-9)
-        np.testing.assert_allclose(a, traj.evaluate(t, 2), atol=1e-7)
+        np.testing.assert_allclose(p, traj.derivative(t, 0), atol=1e-10)
+        np.testing.assert_allclose(v, traj.derivative(t, 1), atol=1e-9)
+        np.testing.assert_allclose(a, traj.derivative(t, 2), atol=1e-7)
 
 
 def _reference(valid_plan: Plan) -> Reference:

@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 from common.bus import BusLike, MemoryNetwork
 from models.grasp_object import random_object_pose
 from models.params import LIMITS, SCENARIO
+from models.trajectory import Segment, Timeline
 from schemas import topics
 from schemas.planning import MoveRequest, Plan, PlanOptions, PlanRequest
 from schemas.types import Pose
@@ -72,11 +73,11 @@ def test_plan_by_query(stack) -> None:
     assert all(s.success for s in plan.solver_stats)
     assert plan.margins["torque"] > 0 and plan.margins["velocity"] > 0
     robot = [s for s in plan.segments if s.name != "fingers"]
-    traj = trajectory_of(robot)
+    traj = Timeline([Segment.from_message(s) for s in robot])
     T = traj.t_end
     assert T == pytest.approx(sum(s.duration for s in robot))
-    assert np.allclose(traj.evaluate(0.0)[:7], SCENARIO.q0_a, atol=1e-9)
-    assert np.allclose(traj.evaluate(T)[:7], SCENARIO.q_goal, atol=1e-9)
+    assert np.allclose(traj.evaluate(0.0)[0], SCENARIO.q0_a, atol=1e-9)
+    assert np.allclose(traj.evaluate(T)[0], SCENARIO.q_goal, atol=1e-9)
     assert client.got.wait(5.0)
     assert client.published[-1].revision == plan.revision
 
@@ -121,16 +122,17 @@ def test_move_to_the_observation_pose(stack) -> None:
         timeout=30.0)
     assert move.ok and [s.name for s in move.segments] == ["retreat"]
     assert move.solver_stats[0].problem == "4.46" and move.solver_stats[0].success
-    traj = trajectory_of(move.segments)
+    traj = Timeline([Segment.from_message(s) for s in move.segments])
     assert traj.t_start == pytest.approx(2.0)
     start, end = traj.evaluate(traj.t_start), traj.evaluate(traj.t_end)
-    assert np.allclose(start[:7], SCENARIO.q0_b, atol=1e-9)
-    assert np.allclose(end[:7], SCENARIO.q0_a, atol=1e-9)
-    assert np.allclose(start[7:14], 0.0, atol=1e-9) and np.allclose(end[7:14], 0.0, atol=1e-9)
+    assert np.allclose(start[0], SCENARIO.q0_b, atol=1e-9)
+    assert np.allclose(end[0], SCENARIO.q0_a, atol=1e-9)
+    assert np.allclose(start[1], 0.0, atol=1e-9) and np.allclose(end[1], 0.0, atol=1e-9)
     ts = np.linspace(traj.t_start, traj.t_end, 400)
-    X = np.array([traj.evaluate(t) for t in ts])
-    assert np.all(np.abs(X[:, :7]) <= np.asarray(LIMITS.q_max) + 1e-6)
-    assert np.all(np.abs(X[:, 7:14]) <= np.asarray(LIMITS.qd_max) * 1.01)
+    q = np.array([traj.evaluate(t)[0] for t in ts])
+    qd = np.array([traj.evaluate(t)[1] for t in ts])
+    assert np.all(np.abs(q) <= np.asarray(LIMITS.q_max) + 1e-6)
+    assert np.all(np.abs(qd) <= np.asarray(LIMITS.qd_max) * 1.01)
     assert client.got.wait(5.0) and client.published[-1].revision == move.revision
     assert node.counters["moves"] == 1
 

@@ -12,12 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from models.bspline import (
-    CubicBSpline,
-    PiecewiseTrajectory,
-    averaged_knots,
-    fit_through_nodes,
-)
+from models.bspline import CubicBSpline, averaged_knots, fit_through_nodes
+from models.trajectory import Segment
 from schemas.planning import BSplineSegment
 
 __all__ = [
@@ -25,7 +21,6 @@ __all__ = [
     "segment_message",
     "segment_spline",
     "spline_of",
-    "trajectory_of",
 ]
 
 
@@ -109,19 +104,10 @@ def segment_spline(q: np.ndarray, qd: np.ndarray, u: np.ndarray, duration: float
 def segment_message(name: str, t_start: float, duration: float,
                     spline: CubicBSpline) -> BSplineSegment:
     """The wire form of a segment: knots, control points, duration (4.63)."""
-    return BSplineSegment(
-        name=name, t_start=float(t_start), duration=float(duration), degree=spline.degree,
-        dim=spline.dim, knots=spline.knots.tolist(),
-        control_points=[list(map(float, row)) for row in spline.control_points],
-    )
+    return Segment(name, t_start, duration, spline).to_message()
 
 
 def spline_of(segment: BSplineSegment) -> CubicBSpline:
     """Rebuild the spline of a wire segment."""
     return CubicBSpline.from_knots_and_control_points(segment.knots, segment.control_points,
                                                       segment.degree)
-
-
-def trajectory_of(segments: list[BSplineSegment]) -> PiecewiseTrajectory:
-    """(4.63a) / (4.63b): the whole-timeline trajectory of consecutive segments."""
-    return PiecewiseTrajectory([(s.t_start, s.duration, spline_of(s)) for s in segments])

@@ -8,14 +8,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models.robot import Robot
+from models.trajectory import Segment
 from schemas.planning import Plan, TrajectoryUpdate
 from services.planner.errors import IKError
 from services.planner.ik import solve_hand_ik
-from services.planner.interpolate import segment_message, segment_spline, spline_of
+from services.planner.interpolate import segment_spline, spline_of
 from services.planner.online.config import OnlineConfig
 from services.planner.online.linearise import twist
 from services.planner.online.qp import QPResult, SegmentQP
-from services.planner.online.segment import SegState
 from services.planner.online.verify import verify_segments
 
 __all__ = ["OnlineUpdater", "UpdateOutcome"]
@@ -30,7 +30,7 @@ class UpdateOutcome:
     reason: str = ""
     failure: str = ""  # "", "ik", "qp", "horizon", "verify"
     valid_from: float = float("nan")
-    segments: dict[str, SegState] = field(default_factory=dict)
+    segments: dict[str, Segment] = field(default_factory=dict)
     changed: tuple[str, ...] = ()
     ddt: float = 0.0
     timings_ms: dict[str, float] = field(default_factory=dict)
@@ -79,7 +79,7 @@ class OnlineUpdater:
                                margins=(0.005, 0.06, 0.02)),
             "retreat": SegmentQP(n_retreat + 1, weights=cfg.weights),
         }
-        self.segments: dict[str, SegState] = {}
+        self.segments: dict[str, Segment] = {}
         self.pose_approach: np.ndarray | None = None  # pose segment 1 was made for
         self.pose_grasp: np.ndarray | None = None  # pose segments 2, 3 were made for
         self.t1_start = 0.0  # [s] start of the offline approach
@@ -87,7 +87,7 @@ class OnlineUpdater:
     # ------------------------------------------------------------------ state
     def reset(self, plan: Plan, transform_object_to_base: np.ndarray) -> None:
         """Start from an offline plan made for H_0^o."""
-        self.segments = {s.name: SegState(s.name, s.t_start, s.duration, spline_of(s))
+        self.segments = {s.name: Segment(s.name, s.t_start, s.duration, spline_of(s))
                          for s in plan.segments}
         H = np.asarray(transform_object_to_base, dtype=float).copy()
         self.pose_approach, self.pose_grasp = H, H.copy()
@@ -118,9 +118,7 @@ class OnlineUpdater:
                 ) -> TrajectoryUpdate:
         """The wire update: every segment of the new reference (shifted times included)
         and the wall time of its IK + QP + re-interpolation (``compute_wall_ms``)."""
-        segs = [segment_message(n, out.segments[n].t_start, out.segments[n].duration,
-                                out.segments[n].spline)
-                for n in self.SEGMENTS if n in out.segments]
+        segs = [out.segments[n].to_message() for n in self.SEGMENTS if n in out.segments]
         wall = out.timings_ms.get("update")  # IK + QP + re-interpolation [ms]
         return TrajectoryUpdate(base_revision=base_revision, revision=revision,
                                 valid_from=float(out.valid_from), segments=segs,
@@ -132,21 +130,21 @@ class OnlineUpdater:
                              extra_seeds=0)
 
     @staticmethod
-    def _nodes(seg: SegState, t0: float, n: int) -> tuple[np.ndarray, ...]:
+    def _nodes(seg: Segment, t0: float, n: int) -> tuple[np.ndarray, ...]:
         t = np.linspace(t0, seg.t_end, n + 1)
         q, qd, u = seg.sample(t)
         return q, qd, u, (seg.t_end - t0) / n
 
-    def _shifted(self, segs: dict[str, SegState], after: str, shift: float
-                 ) -> dict[str, SegState]:
+    @staticmethod
+    def _shifted(segs: dict[str, Segment], shift: float) -> dict[str, Segment]:
+        """The segments with those after the approach started ``shift`` [s] later."""
         out = dict(segs)
         if shift == 0.0:
             return out
-        order = {"approach": ("grasp", "retreat", "fingers"), "grasp": ("retreat",)}[after]
-        for name in order:
+        for name in ("grasp", "retreat", "fingers"):
             if name in out:
                 s = out[name]
-                out[name] = SegState(name, s.t_start + shift, s.duration, s.spline)
+                out[name] = Segment(name, s.t_start + shift, s.duration, s.spline)
         return out
 
     # ------------------------------------------------------------------ updates
@@ -186,8 +184,8 @@ class OnlineUpdater:
             return out
         duration = (a.t_end - vf) + N * res.ddt
         spline = segment_spline(q + res.dq, qd + res.dqd, u + res.du, duration)  # Sec. 4.4
-        segs = self._shifted(self.segments, "approach", N * res.ddt)
-        segs["approach"] = SegState("approach", vf, duration, spline)
+        segs = self._shifted(self.segments, N * res.ddt)
+        segs["approach"] = Segment("approach", vf, duration, spline)
         out.segments, out.changed, out.ddt = segs, ("approach",), res.ddt
         out.deviation, out.qp_method = _dev(res), res.method
         t4 = time.perf_counter()
@@ -232,7 +230,7 @@ class OnlineUpdater:
         if not res.ok:
             out.failure, out.reason = "qp", f"OSQP (grasp): {res.status}"
             return out
-        g_new = SegState("grasp", g.t_start, g.duration,
+        g_new = Segment("grasp", g.t_start, g.duration,
                          segment_spline(q + res.dq, qd + res.dqd, u + res.du, g.duration))
         q3, qd3, u3, dt3 = self._nodes(r, r.t_start, Nr)
         dx3 = np.concatenate([q_end - q3[:, 0], np.zeros(7)])
@@ -244,7 +242,7 @@ class OnlineUpdater:
             out.failure, out.reason = "qp", f"OSQP (retreat): {res3.status}"
             return out
         d3 = r.duration + Nr * res3.ddt
-        r_new = SegState("retreat", r.t_start, d3,
+        r_new = Segment("retreat", r.t_start, d3,
                          segment_spline(q3 + res3.dq, qd3 + res3.dqd, u3 + res3.du, d3))
         segs = dict(self.segments)
         segs["grasp"], segs["retreat"] = g_new, r_new

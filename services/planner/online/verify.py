@@ -8,13 +8,13 @@ import pinocchio as pin
 from models.camera import image_margin, project
 from models.params import CAMERA, LIMITS
 from models.robot import Robot
+from models.trajectory import Segment
 from services.planner.online.linearise import frame_id
-from services.planner.online.segment import SegState
 
 __all__ = ["verify_segments"]
 
 
-def verify_segments(robot: Robot, segments: dict[str, SegState], names: tuple[str, ...],
+def verify_segments(robot: Robot, segments: dict[str, Segment], names: tuple[str, ...],
                     t_from: float, rate_hz: float = 250.0,
                     object_position: np.ndarray | None = None) -> dict[str, float]:
     """Worst margins (positive = inside Table A.8) of ``names`` on a grid from t_from.
