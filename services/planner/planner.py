@@ -3,7 +3,7 @@
 Order of solution (Sec. 4): (4.7) -> (4.13) -> (4.17) -> (4.19) -> (4.30) -> (4.44),
 (4.46), then B-spline interpolation (4.47)-(4.63) and an independent verification
 (``services.planner.verify``). Every solver is built once in ``OfflinePlanner.__init__``
-with the pose as a parameter (MEASURED.md) and reused for every request.
+with the pose as a parameter and reused for every request.
 
 Reliability additions (each switchable in ``PlannerConfig``; the thesis' path is the
 first attempt of every request):
@@ -28,7 +28,7 @@ from models.hand import finger_points, joints_to_grasp
 from models.params import CAMERA, HAND, LIMITS, SCENARIO
 from models.robot import Robot
 from services.planner.config import PlannerConfig
-from services.planner.errors import IKError, ProblemFailedError
+from services.planner.errors import IKError
 from services.planner.grasp import (
     GraspCandidate,
     GraspStateProblem,
@@ -371,11 +371,3 @@ class OfflinePlanner:
         out.splines = {k: segment_spline(v["q"], v["qd"], v["u"], T[k])
                        for k, v in out.nodes.items()}
         return True
-
-
-def plan_or_raise(planner: OfflinePlanner, H_o: np.ndarray, **kw: object) -> PlanOutcome:
-    """``planner.plan`` that raises ``ProblemFailedError`` on failure (for scripts)."""
-    out = planner.plan(H_o, **kw)  # type: ignore[arg-type]
-    if not out.success:
-        raise ProblemFailedError(out.failed_problem or "?", out.reason)
-    return out

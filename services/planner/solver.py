@@ -3,8 +3,8 @@
 ``NlpProblem`` is what a builder returns (symbols, cost, constraints, default bounds);
 it never runs IPOPT. ``NlpSolver`` wraps ``casadi.nlpsol('ipopt')`` (MUMPS), built once
 per problem shape with the pose as a parameter, and returns a ``SolveResult`` with the
-status, iteration count and wall time of each solve (MEASURED.md: construction is the
-expensive part, so it is done once and reused).
+status, iteration count and wall time of each solve (construction is the expensive
+part, so it is done once and reused; docs/benchmarks.md: one-time build 6.0 s).
 """
 
 from __future__ import annotations
@@ -131,7 +131,3 @@ class NlpSolver:
             objective=float(sol["f"]), w=w, lam_g=np.asarray(sol["lam_g"]).ravel(),
             lam_x=np.asarray(sol["lam_x"]).ravel(), max_violation=viol,
         )
-
-    def constraint_values(self, w: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """g(w, p) of the problem, for checks."""
-        return np.asarray(self._g_fun(w, p)).ravel()
