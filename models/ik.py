@@ -36,8 +36,9 @@ from models.params import ARM, LIMITS
 __all__ = ["FRAMES", "IKError", "Unreachable", "all_solutions", "arm_angle",
            "feasible_arm_angles", "solve"]
 
-#: [m] shoulder point S in the base frame, upper arm |E - S|, forearm |W - E|, |W - o_7|
-S_BASE = np.array([0.0, 0.0, ARM.l0 + ARM.l1])
+#: [m] shoulder point S = [0, 0, S_Z] in the base frame, upper arm |E - S|, forearm
+#: |W - E|, |W - o_7|
+S_Z = ARM.l0 + ARM.l1
 L_SE = ARM.l2 + ARM.l3
 L_EW = ARM.l4 + ARM.l5
 L_W7 = ARM.l6
@@ -79,7 +80,6 @@ _H_FRAME_7 = {name: np.linalg.inv(H) for name, H in _H_7_FRAME.items()}
 #: the frames fixed to link 7 whose pose the IK accepts
 FRAMES: tuple[str, ...] = tuple(_H_7_FRAME)
 
-_EYE3 = np.eye(3)
 # The joints come from 10 entries e of R = R_0^3 and M = R_4^7 Rx(pi/2):
 #   e = [R12, R21, M21, M12, R02, -R20, -M01, M10, R22, M11],
 #   q1, q3, q5, q7 = atan2(e[0:4], e[4:8]) (base branch),
@@ -88,8 +88,8 @@ _EYE3 = np.eye(3)
 # K_c cos psi + K_1: R = R^o Rot(u3, psi) and M' = (R_0^7 Rx(pi/2))' R^o Rot(u3, psi) R_3^4,
 # i.e. blocks of B = [R^o ; R_0^7' R^o] Rot(u3, psi) [I, R_3^4] (6 x 6): R[i, j] = B[i, j],
 # M[i, j] = s_j B[3 + p_j, 3 + i] with (p, s) = ((0, +), (2, +), (1, -)) from Rx(pi/2):
-_E_ROW = [1, 2, 5, 4, 0, 2, 5, 3, 2, 5]
-_E_COL = [2, 1, 5, 4, 2, 0, 3, 4, 2, 4]
+_E_ROW = np.array([1, 2, 5, 4, 0, 2, 5, 3, 2, 5])
+_E_COL = np.array([2, 1, 5, 4, 2, 0, 3, 4, 2, 4])
 _E_SIGN = np.array([1.0, 1.0, 1.0, -1.0, 1.0, -1.0, -1.0, 1.0, 1.0, 1.0])
 #: the 8 branches, in the order of ``all_solutions``' rows: (sign q4, sign q2, sign q6);
 #: the entries above give the base branch (-1, +1, -1)
@@ -159,8 +159,9 @@ def _link7_target(target: object, frame: str) -> np.ndarray:
     if not math.isfinite(a + b + c + x + d + e + f + y + g + h + i + z + sum(last)) and (
             not np.isfinite(H).all()):
         raise IKError(f"target must be finite, got {rows}")
-    R = H[:3, :3]
-    err = float(np.abs(R.T @ R - _EYE3).max())
+    err = max(abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0),
+              abs(c * c + f * f + i * i - 1.0), abs(a * b + d * e + g * h),
+              abs(a * c + d * f + g * i), abs(b * c + e * f + h * i))  # |R'R - I|
     det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
     if err > ORTHONORMAL_TOL or det < 0.0:
         raise IKError(f"target rotation is not orthonormal with det +1 "
@@ -178,9 +179,9 @@ def _elbow(d: float) -> float:
     return 2.0 * math.atan2(math.sqrt(max(one_minus_c, 0.0)), math.sqrt(max(one_plus_c, 0.0)))
 
 
-def _reference_shoulder(x_sw: np.ndarray, q4_abs: float) -> np.ndarray:
+def _reference_shoulder(x_sw: tuple[float, float, float], q4_abs: float) -> np.ndarray:
     """R^o = Rz(q1) Ry(q2) with q3 = 0, q4 = -|q4| reaching W - S = x_sw (Table A.1)."""
-    x, y, z = x_sw.tolist()
+    x, y, z = x_sw
     q1 = math.atan2(y, x)
     q2 = math.atan2(math.hypot(x, y), z) - math.atan2(L_EW * math.sin(q4_abs),
                                                       L_SE + L_EW * math.cos(q4_abs))
@@ -199,14 +200,15 @@ def _shoulder_rotation(q: np.ndarray) -> np.ndarray:
         [-s2 * c3, s2 * s3, c2]])
 
 
-def _psi(r03: np.ndarray, q4: float, r_ref: np.ndarray, u: np.ndarray) -> float:
+def _psi(r03: np.ndarray, q4: float, r_ref: np.ndarray, u: tuple[float, float, float]
+         ) -> float:
     """Arm angle [rad] of shoulder r03 with elbow angle q4: the angle of the rotation about
     u nearest (Frobenius) to r03 R_ref', R_ref = R^o for q4 <= 0 and R^o Rz(pi) for q4 > 0
     (the same elbow point on both q4 branches)."""
     if q4 > 0.0:
         r_ref = r_ref * (-1.0, -1.0, 1.0)
     (a, b, c), (d, e, f), (g, h, i) = (r03 @ r_ref.T).tolist()
-    x, y, z = u.tolist()
+    x, y, z = u
     twice_sin = x * (h - f) + y * (c - g) + z * (d - b)
     u_rel_u = x * (a * x + b * y + c * z) + y * (d * x + e * y + f * z) + z * (
         g * x + h * y + i * z)
@@ -219,26 +221,27 @@ class _Arm:
 
     def __init__(self, target: object, frame: str) -> None:
         H7 = _link7_target(target, frame)
-        R7 = H7[:3, :3]
-        x_sw = H7[:3, 3] - L_W7 * R7[:, 2] - S_BASE
-        d = math.sqrt(float(x_sw @ x_sw))
+        (_, _, zx, px), (_, _, zy, py), (_, _, zz, pz), _ = H7.tolist()
+        x_sw = (px - L_W7 * zx, py - L_W7 * zy, pz - L_W7 * zz - S_Z)
+        d = math.sqrt(x_sw[0] ** 2 + x_sw[1] ** 2 + x_sw[2] ** 2)
         if d > R_OUT or d < R_IN:
             where = "beyond the reach" if d > R_OUT else "inside the joint-4-limited reach"
             dist = max(d - R_OUT, R_IN - d)
             raise Unreachable(f"wrist point {where}: |W - S| = {d:.4f} m, shell "
                               f"[{R_IN:.4f}, {R_OUT:.4f}] m, {dist:.4g} m outside", dist)
         self.q4_abs = q4_abs = _elbow(d)
-        self.u = x_sw / d
+        self.u = (x_sw[0] / d, x_sw[1] / d, x_sw[2] / d)
         self.r_ref = r_ref = _reference_shoulder(x_sw, q4_abs)
         c4, s4 = math.cos(q4_abs), math.sin(q4_abs)
         a, c = L_EW * s4 / d, (L_SE + L_EW * c4) / d  # u3 = [a, 0, c]
-        k = np.array([[[0.0, -c, 0.0], [c, 0.0, -a], [0.0, a, 0.0]],
-                      [[1.0 - a * a, 0.0, -a * c], [0.0, 1.0, 0.0], [-a * c, 0.0, 1.0 - c * c]],
-                      [[a * a, 0.0, a * c], [0.0, 0.0, 0.0], [a * c, 0.0, c * c]]])
+        ac = a * c
+        k = np.array([0.0, -c, 0.0, c, 0.0, -a, 0.0, a, 0.0,  # K_s = [u3]x
+                      1.0 - a * a, 0.0, -ac, 0.0, 1.0, 0.0, -ac, 0.0, 1.0 - c * c,  # I - u3 u3'
+                      a * a, 0.0, ac, 0.0, 0.0, 0.0, ac, 0.0, c * c]).reshape(3, 3, 3)
         # [I, R_3^4] with R_3^4 = Rx(pi/2) Rz(-|q4|)
-        right = np.array([[1.0, 0.0, 0.0, c4, s4, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0, -1.0],
-                          [0.0, 0.0, 1.0, -s4, c4, 0.0]])
-        blocks = np.concatenate([r_ref, R7.T @ r_ref]) @ k @ right  # (3, 6, 6)
+        right = np.array([1.0, 0.0, 0.0, c4, s4, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0,
+                          0.0, 0.0, 1.0, -s4, c4, 0.0]).reshape(3, 6)
+        blocks = np.concatenate([r_ref, H7[:3, :3].T @ r_ref]) @ k @ right  # (3, 6, 6)
         self.coef = blocks[:, _E_ROW, _E_COL] * _E_SIGN
         self._c_sin, self._c_cos, self._c_one = self.coef[:, :, None]
 
@@ -335,8 +338,9 @@ def arm_angle(q: object) -> float:
     from the reference plane (q3 = 0), the inverse of ``all_solutions``' parameter."""
     q = _joint_vector(q, "q")
     r03 = _shoulder_rotation(q)
-    x_sw = r03 @ (-L_EW * math.sin(q[3]), 0.0, L_SE + L_EW * math.cos(q[3]))
-    u = x_sw / math.sqrt(float(x_sw @ x_sw))
+    x_sw = tuple((r03 @ (-L_EW * math.sin(q[3]), 0.0, L_SE + L_EW * math.cos(q[3]))).tolist())
+    d = math.sqrt(x_sw[0] ** 2 + x_sw[1] ** 2 + x_sw[2] ** 2)
+    u = (x_sw[0] / d, x_sw[1] / d, x_sw[2] / d)
     return _psi(r03, float(q[3]), _reference_shoulder(x_sw, abs(float(q[3]))), u)
 
 
