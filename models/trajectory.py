@@ -115,8 +115,8 @@ class Segment:
             vals = self.derivative(t)
             n = N_JOINTS
             return vals[:, 0:n].T, vals[:, n:2 * n].T, vals[:, 2 * n:3 * n].T
-        return tuple(self.derivative(t, k).reshape(np.size(t), -1).T  # type: ignore[return-value]
-                     for k in range(3))
+        pos, vel, acc = (self.derivative(t, k).reshape(np.size(t), -1).T for k in range(3))
+        return pos, vel, acc
 
     # ------------------------------------------------------------------ one time, 1 kHz
     @cached_property
