@@ -58,7 +58,7 @@ def examples() -> dict[type, object]:
              grasp=GraspInfo(phi_g=0.3, q_G=[0.0, -0.5, 0.5, 0.0])),
         TrajectoryUpdate(base_revision=1, revision=2, valid_from=0.5,
                          segments=[_segment("grasp")]),
-        RevisionAck(revision=3, result="rejected", reason="stale", accepted=2, active=2,
+        RevisionAck(handled=3, result="rejected", reason="stale", accepted=2, active=2,
                     seen=3),
         JointTorqueCommand(tau=[0.0, 10.0, 0.0, -5.0, 0.0, 1.0, 0.0], step=42),
         FingerVelocityCommand(qd_h=[0.1] * 7),

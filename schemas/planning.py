@@ -135,21 +135,29 @@ class TrajectoryUpdate(WireModel):
 class RevisionAck(WireModel):
     """The controller's answer to a plan or an update: which revisions it holds.
 
-    Published at once after every plan or update the controller handled (the planner's
-    online loop bases its next update on ``accepted``). ``revision`` is the one just
-    handled, ``result`` what became of it and ``reason`` the named rejection reason
-    (``stale``, ``out_of_order``, ``duplicate``, ``past``, ``non_finite``,
-    ``malformed``, ``jump``, ...; empty when accepted). ``accepted`` is the newest
-    accepted revision (pending or applied), ``active`` the one being executed, ``seen``
-    the newest received; None for none (e.g. a controller restarted without a plan).
+    Published at once after every plan or update the controller handled (``handled``
+    is that revision, ``result`` what became of it, ``reason`` the named rejection
+    reason: ``stale``, ``out_of_order``, ``duplicate``, ``past``, ``non_finite``,
+    ``malformed``, ``jump``, ``plan_in_past``, ``plan_unusable``; empty when accepted),
+    and with every heartbeat as a ``report`` (``handled`` None), so that a restarted
+    controller is seen before it handles anything. ``accepted`` is the newest accepted
+    revision (pending or applied), ``active`` the one being executed, ``seen`` the
+    newest received; None for none. The planner's online loop bases its next update on
+    ``accepted``.
     """
 
-    revision: NonNegInt
-    result: Literal["accepted", "rejected"]
+    result: Literal["accepted", "rejected", "report"]
+    handled: NonNegInt | None = None
     reason: str = ""
     accepted: NonNegInt | None = None
     active: NonNegInt | None = None
     seen: NonNegInt | None = None
+
+    @model_validator(mode="after")
+    def _handled_iff_answer(self) -> RevisionAck:
+        if (self.handled is None) != (self.result == "report"):
+            raise ValueError("an answer names the revision it handled; a report names none")
+        return self
 
 
 class MoveRequest(WireModel):

@@ -28,7 +28,7 @@ def peers():
     net = MemoryNetwork()
     ctl_bus, peer_bus = net.bus("controller"), net.bus("sim")
     node = ControllerNode(ctl_bus, ControllerCore(Robot()), status_period=0.05)
-    got = {"tau": [], "finger": [], "status": []}
+    got = {"tau": [], "finger": [], "status": [], "ack": []}
     cond = threading.Condition()
 
     def keep(kind):
@@ -41,6 +41,7 @@ def peers():
     peer_bus.subscribe(topics.TORQUE, keep("tau"))
     peer_bus.subscribe(topics.FINGER_VELOCITY, keep("finger"))
     peer_bus.subscribe(topics.STATUS, keep("status"))
+    peer_bus.subscribe(topics.REVISION_ACK, keep("ack"))
     pubs = {t.key: peer_bus.publisher(t) for t in (topics.JOINT_STATE, topics.PLAN,
                                                    topics.UPDATE)}
     assert pubs[topics.JOINT_STATE.key].wait_for_subscribers(5.0)
@@ -72,6 +73,10 @@ def test_answers_each_state_with_the_step_torque_and_holds_without_plan(peers) -
     np.testing.assert_allclose(got["tau"][0][1].tau, robot.gravity(Q0), atol=1e-9)
     _wait(cond, got, "status", 1)
     assert any("no plan" in s.message for _, s in got["status"])
+    _wait(cond, got, "ack", 1)
+    report = got["ack"][0][1]
+    assert (report.result, report.handled, report.accepted, report.seen) == (
+        "report", None, None, None)
 
 
 def test_plan_tracked_and_bad_updates_rejected(peers) -> None:
@@ -90,7 +95,13 @@ def test_plan_tracked_and_bad_updates_rejected(peers) -> None:
     assert c["rejected_duplicate"] == 1 and c["rejected_stale"] == 1
     assert c["rejected_past"] == 1
     assert node.core.counters["updates_rejected"] == 3
-    # the status (published at once after each update) carries the revision feedback
+    # one typed acknowledgement per plan and update, at once, with the named reason
+    answers = [(a.handled, a.result, a.reason, a.accepted, a.seen)
+               for _, a in got["ack"] if a.result != "report"]
+    assert answers == [(3, "accepted", "", 3, 3), (4, "accepted", "", 4, 4),
+                       (4, "rejected", "duplicate", 4, 4), (5, "rejected", "stale", 4, 5),
+                       (6, "rejected", "past", 4, 6)]
+    # the status (published at once after each update) keeps the figures for observers
     with cond:
         assert cond.wait_for(lambda: any(s.counters.get("revision_seen") == 6
                                          for _, s in got["status"]), timeout=5.0)

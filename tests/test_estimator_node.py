@@ -163,6 +163,8 @@ def test_delayed_measurement_through_the_node(stack, robot: Robot) -> None:
     peer.send_states(300, 320)
     env, msg = peer.last()
     assert env.valid and node.filter.counters["measurements_accepted"] == 2
+    # the estimate names the image it rests on (exposure 0.15 s), not its arrival
+    assert msg.measurement_stamp == pytest.approx(0.15)
     # reference: the same data through the filter, measurements applied on time
     ref = ObjectPoseFilter(CONFIG, robot)
     for k in range(0, 320):

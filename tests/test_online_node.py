@@ -15,8 +15,7 @@ from models.grasp_object import random_object_pose
 from models.params import SCENARIO
 from schemas import topics
 from schemas.perception import ObjectPoseEstimate
-from schemas.planning import Plan, PlanOptions, PlanRequest, TrajectoryUpdate
-from schemas.system import Status
+from schemas.planning import Plan, PlanOptions, PlanRequest, RevisionAck, TrajectoryUpdate
 from schemas.types import Pose
 from services.controller.reference import Reference
 from services.planner.node import PlannerNode
@@ -101,7 +100,7 @@ def test_a_restarted_controller_gets_its_reference_again(planner, free_port, nam
     plans: list[Plan] = []
     peer.subscribe(topics.PLAN, lambda env, m: plans.append(m))
     pub = peer.publisher(topics.OBJECT_POSE)
-    status = peer.publisher(topics.STATUS.resolve(service="controller"))
+    acks = peer.publisher(topics.REVISION_ACK)
     try:
         time.sleep(0.3)
         H = random_object_pose(0)
@@ -111,14 +110,13 @@ def test_a_restarted_controller_gets_its_reference_again(planner, free_port, nam
         assert plan.ok
         cov = np.eye(6).ravel().tolist()
 
-        def feedback(accepted: int) -> None:
-            status.put(Status(service="controller", state="ok", counters={
-                "revision_accepted": accepted, "revision_active": accepted,
-                "revision_seen": accepted}), stamp=1.5)
+        def feedback(accepted: int | None) -> None:
+            acks.put(RevisionAck(result="report", accepted=accepted, active=accepted,
+                                 seen=accepted), stamp=1.5)
             time.sleep(0.1)
 
         feedback(plan.revision)
-        feedback(-1)  # restarted
+        feedback(None)  # restarted
         pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(H), covariance=cov,
                                    age_of_last_measurement=0.0), stamp=1.5)
         deadline = time.monotonic() + 5.0
@@ -133,7 +131,7 @@ def test_a_restarted_controller_gets_its_reference_again(planner, free_port, nam
             np.testing.assert_allclose(a.control_points, b.control_points, atol=1e-12)
         assert node.online.counters["plans_resent"] == 1
         assert node.online._base_revision == resent.revision
-        feedback(-1)  # still without a plan: only a new restart re-sends
+        feedback(None)  # still without a plan: only a new restart re-sends
         pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(H), covariance=cov,
                                    age_of_last_measurement=0.0), stamp=1.6)
         time.sleep(0.5)

@@ -141,6 +141,16 @@ def updates(draw: st.DrawFn) -> TrajectoryUpdate:
                             segments=draw(st.lists(segments(), min_size=1, max_size=3)))
 
 
+@st.composite
+def revision_acks(draw: st.DrawFn) -> RevisionAck:
+    revision = st.none() | st.integers(0, 10**6)
+    result = draw(st.sampled_from(["accepted", "rejected", "report"]))
+    return RevisionAck(result=result,
+                       handled=None if result == "report" else draw(st.integers(0, 10**6)),
+                       reason=draw(st.text(max_size=20)), accepted=draw(revision),
+                       active=draw(revision), seen=draw(revision))
+
+
 STRATEGIES: dict[type, st.SearchStrategy] = {
     JointState: st.builds(JointState, q=vec(7), qd=vec(7), tau_measured=vec(7),
                           q_h=vec(7), qd_h=vec(7)),
@@ -166,11 +176,7 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
             objective=st.none() | finite), max_size=3),
         grasp=st.none() | st.builds(GraspInfo, phi_g=finite, q_G=vec(4))),
     TrajectoryUpdate: updates(),
-    RevisionAck: st.builds(
-        RevisionAck, revision=st.integers(0, 10**6),
-        result=st.sampled_from(["accepted", "rejected"]), reason=st.text(max_size=20),
-        accepted=st.none() | st.integers(0, 10**6), active=st.none() | st.integers(0, 10**6),
-        seen=st.none() | st.integers(0, 10**6)),
+    RevisionAck: revision_acks(),
     JointTorqueCommand: st.builds(JointTorqueCommand, tau=vec(7),
                                   step=st.integers(0, 2**62)),
     FingerVelocityCommand: st.builds(FingerVelocityCommand, qd_h=vec(7)),
@@ -487,6 +493,14 @@ def test_image_blob_length_must_match_header() -> None:
 
 
 # ---------------------------------------------------------------- registry
+
+
+def test_a_revision_ack_names_what_it_handled_unless_it_is_a_report() -> None:
+    assert RevisionAck(result="report", accepted=3).handled is None
+    with pytest.raises(ValueError, match="handled"):
+        RevisionAck(result="accepted")
+    with pytest.raises(ValueError, match="handled"):
+        RevisionAck(result="report", handled=4)
 
 
 def test_topic_registry_is_consistent() -> None:

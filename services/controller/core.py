@@ -22,7 +22,7 @@ import numpy as np
 
 from models.params import HAND_CONTROL, TAU_RATED
 from models.robot import Robot
-from schemas.planning import Plan, TrajectoryUpdate
+from schemas.planning import Plan, RevisionAck, TrajectoryUpdate
 from services.controller.acceptance import PlanDecision, plan_decision, revision_counters
 from services.controller.law import ComputedTorque, FingerPI
 from services.controller.reference import PlanReferenceError, Reference, UpdateRejectedError
@@ -32,7 +32,12 @@ FINGER_PERIOD = HAND_CONTROL.period  # [s]
 
 
 class ControllerError(Exception):
-    """Base error of the controller service."""
+    """Base error of the controller service; ``reason`` names why a plan or an update
+    was refused (the ``reason`` of :class:`schemas.planning.RevisionAck`)."""
+
+    def __init__(self, message: str, reason: str = "") -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 @dataclass
@@ -92,7 +97,7 @@ class ControllerCore:
             self.reference.set_plan(plan)
         except PlanReferenceError as exc:
             self.counters["plans_rejected"] += 1
-            raise ControllerError(str(exc)) from exc
+            raise ControllerError(str(exc), reason="plan_unusable") from exc
         self.law.reset()
         self.finger.reset()
 
@@ -102,7 +107,7 @@ class ControllerCore:
             self.reference.add_update(update, now)
         except UpdateRejectedError as exc:
             self.counters["updates_rejected"] += 1
-            raise ControllerError(str(exc)) from exc
+            raise ControllerError(str(exc), reason=exc.reason) from exc
 
     def reset(self) -> None:
         """Forget the plan (a new episode)."""
@@ -118,6 +123,15 @@ class ControllerCore:
         ref = self.reference
         return {**self.counters, **ref.counters,
                 **revision_counters(ref.accepted_revision, ref.revision, ref.seen_revision)}
+
+    def revision_ack(self, handled: int | None = None, reason: str = "") -> RevisionAck:
+        """The revision feedback: the answer to revision ``handled`` (refused for
+        ``reason`` when not empty) or, with ``handled`` None, the periodic report."""
+        ref = self.reference
+        result = "report" if handled is None else ("rejected" if reason else "accepted")
+        return RevisionAck(result=result, handled=handled, reason=reason,
+                           accepted=ref.accepted_revision, active=ref.revision,
+                           seen=ref.seen_revision)
 
     # ------------------------------------------------------------- one tick
     def on_joint_state(self, t: float, q: np.ndarray, qd: np.ndarray,

@@ -8,14 +8,16 @@ the core drops the plan and the arm is held until a new plan arrives. A heartbea
 thread reports the counters and a stale joint-state stream (no state for
 ``state_timeout`` wall seconds) as ``degraded``.
 
-Revision feedback: the status (``status/controller``) is also published at once after
-every plan or update it handled, with the counters ``revision_accepted`` (newest
-accepted revision, pending or applied), ``revision_active`` (the one being executed)
-and ``revision_seen`` (newest received), -1 for none. The planner's online loop bases
-its next update on ``revision_accepted`` (so one rejected update does not make every
-later one stale). Rejections are counted by reason: ``rejected_duplicate``,
-``rejected_out_of_order``, ``rejected_stale``, ``rejected_past``,
-``rejected_non_finite``, ``rejected_malformed``, ``rejected_jump``.
+Revision feedback: a typed ``RevisionAck`` on ``controller/revision_ack`` at once after
+every plan or update it handled (the revision, accepted or rejected with its named
+reason, and the revisions accepted, active and seen), and as a ``report`` with every
+heartbeat, so that the planner sees a restarted controller before it handles anything.
+The planner's online loop bases its next update on ``accepted`` (so one rejected update
+does not make every later one stale). The heartbeat's counters keep the same figures
+(``revision_accepted``, ``revision_active``, ``revision_seen``, -1 for none) and the
+rejections by reason (``rejected_duplicate``, ``rejected_out_of_order``,
+``rejected_stale``, ``rejected_past``, ``rejected_non_finite``, ``rejected_malformed``,
+``rejected_jump``) for the observer.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from common.recording import Recorder
 from models.params import LIMITS
 from schemas import topics
 from schemas.envelope import Envelope
-from schemas.planning import Plan, TrajectoryUpdate
+from schemas.planning import Plan, RevisionAck, TrajectoryUpdate
 from schemas.robot import FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import Status
 from services.controller.core import ControllerCore, ControllerError
@@ -61,6 +63,7 @@ class ControllerNode(WaitingNode):
         self._lock = threading.Lock()
         self._pub_tau = bus.publisher(topics.TORQUE)
         self._pub_finger = bus.publisher(topics.FINGER_VELOCITY)
+        self._pub_ack = bus.publisher(topics.REVISION_ACK)
         self._last_stamp: float | None = None
         self._last_state_wall = time.monotonic()
         self.state_timeout = state_timeout
@@ -72,7 +75,7 @@ class ControllerNode(WaitingNode):
         bus.subscribe(topics.JOINT_STATE, self._on_state)
         bus.subscribe(topics.PLAN, self._on_plan)
         bus.subscribe(topics.UPDATE, self._on_update)
-        self.heartbeat.start(also=self._flush_recording)
+        self.heartbeat.start(also=self._beat)
 
     def _on_state(self, env: Envelope, msg: JointState) -> None:
         t0 = time.perf_counter()
@@ -94,31 +97,46 @@ class ControllerNode(WaitingNode):
         self.counters["compute_us_max"] = max(self.counters["compute_us_max"], us)
 
     def _on_plan(self, _env: Envelope, plan: Plan) -> None:
+        reason = ""
         with self._lock:
             try:
                 decision = self.core.offer_plan(plan, self._last_stamp, self._last_q,
                                                 self._last_qd)
             except ControllerError as exc:
                 log.warning("plan rejected: %s", exc)
+                reason = exc.reason
             else:
                 if not decision.accept:
                     log.warning("plan %d rejected: %s", plan.revision, decision.reason)
+                    reason = "plan_in_past"
                 elif decision.resumed:
                     log.warning("plan %d %s", plan.revision, decision.reason)
-        self._feedback()
+            ack = self.core.revision_ack(plan.revision, reason)
+        self._feedback(ack)
 
     def _on_update(self, _env: Envelope, update: TrajectoryUpdate) -> None:
+        reason = ""
         with self._lock:
             now = self._last_stamp or 0.0
             try:
                 self.core.add_update(update, now)
             except ControllerError as exc:
                 log.info("update %d rejected: %s", update.revision, exc)
-        self._feedback()
+                reason = exc.reason or "rejected"
+            ack = self.core.revision_ack(update.revision, reason)
+        self._feedback(ack)
 
-    def _feedback(self) -> None:
-        """The status at once: the planner learns the accepted revision (module doc)."""
+    def _feedback(self, ack: RevisionAck) -> None:
+        """The revision feedback at once (module doc), and the status with it."""
+        self._pub_ack.put(ack, stamp=self._last_stamp or 0.0)
         self.heartbeat.publish()
+
+    def _beat(self) -> None:
+        """With every heartbeat: the revision report and the recording."""
+        with self._lock:
+            ack = self.core.revision_ack()
+        self._pub_ack.put(ack, stamp=self._last_stamp or 0.0)
+        self._flush_recording()
 
     def status(self) -> Status:
         """The heartbeat message."""

@@ -5,7 +5,8 @@ Inputs: ``JOINT_STATE`` (prediction at the joint-state rate) and ``CAMERA_POSE``
 estimate). Output: ``OBJECT_POSE`` at ``publish_rate`` in sim time (on the joint-state
 grid), with the envelope ``valid`` flag; before the first measurement a placeholder
 (identity pose, covariance ``1e6 E``, age = time since the first joint state) goes out
-with ``valid=False`` so that consumers see the stream is alive. While the node runs, a
+with ``valid=False`` so that consumers see the stream is alive. Each estimate carries
+``measurement_stamp``, the image stamp of the newest measurement the filter used. While the node runs, a
 heartbeat on ``STATUS/estimator`` carries the counters. The sim's truth topic is never subscribed.
 
 Zenoh callbacks run on Zenoh threads; one lock serialises them around the filter.
@@ -157,7 +158,8 @@ class EstimatorNode(WaitingNode):
         else:
             pose = pose_from_matrix(est.transform_object_to_base)
             msg = ObjectPoseEstimate(pose_obj_in_base=pose, covariance=est.covariance,
-                                     age_of_last_measurement=est.age)
+                                     age_of_last_measurement=est.age,
+                                     measurement_stamp=est.measurement_stamp)
             valid = est.valid
         self._pub.put(msg, stamp=stamp, valid=valid)
         self.counters["published"] += 1

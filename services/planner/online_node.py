@@ -16,11 +16,11 @@ revision it modifies, a new revision from the node's counter and ``compute_wall_
 reference and is counted. Only the newest estimate is processed (older ones are
 skipped and counted).
 
-Revision feedback: the controller's status (``status/controller``, published at once
-after each update it handled) carries ``revision_accepted`` (newest accepted) and
-``revision_seen`` (newest received). The loop keeps the state (segments and poses)
-of each revision it published and builds optimistically on its own newest one; when
-the feedback shows that a revision of that chain was handled but not accepted (or
+Revision feedback: the controller's ``RevisionAck`` (``controller/revision_ack``, at once
+after each plan or update it handled, and as a periodic report) carries ``accepted``
+(newest accepted) and ``seen`` (newest received). The loop keeps the state (segments and
+poses) of each revision it published and builds optimistically on its own newest one;
+when the feedback shows that a revision of that chain was handled but not accepted (or
 that the controller accepted a revision off the chain), the loop rolls back to the
 controller's accepted revision and bases the next update on it (``updates_rebased``).
 So one rejected update costs at most the updates already in flight.
@@ -50,8 +50,7 @@ from common.recording import Recorder
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.perception import ObjectPoseEstimate
-from schemas.planning import Plan, TrajectoryUpdate
-from schemas.system import Status
+from schemas.planning import Plan, RevisionAck, TrajectoryUpdate
 from services.planner.interpolate import segment_message
 from services.planner.messages import pose_to_matrix
 from services.planner.online import OnlineUpdater, SegState, UpdateOutcome
@@ -129,8 +128,7 @@ class OnlineUpdateLoop:
         self._resent_wall = -np.inf  # [s monotonic] of the last re-send
         self._stop = False
         self._sub = bus.subscribe(topics.OBJECT_POSE, self._on_pose)
-        self._sub_ctl = bus.subscribe(topics.STATUS.resolve(service="controller"),
-                                      self._on_controller_status)
+        self._sub_ack = bus.subscribe(topics.REVISION_ACK, self._on_revision_ack)
         self._thread = threading.Thread(target=self._run, daemon=True, name="online-update")
         self._thread.start()
 
@@ -159,11 +157,9 @@ class OnlineUpdateLoop:
             self._latest = (env.stamp, H)
             self._cv.notify()
 
-    def _on_controller_status(self, _env: Envelope, msg: Status) -> None:
-        c = msg.counters
-        if "revision_accepted" not in c:
-            return
-        accepted, seen = int(c["revision_accepted"]), int(c.get("revision_seen", -1))
+    def _on_revision_ack(self, _env: Envelope, ack: RevisionAck) -> None:
+        accepted = -1 if ack.accepted is None else ack.accepted
+        seen = -1 if ack.seen is None else ack.seen
         with self._fb_lock:
             before = self._feedback
             self._feedback = (accepted, seen)

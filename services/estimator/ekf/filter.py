@@ -347,6 +347,7 @@ class ObjectPoseFilter:
         age = max(0.0, now - self._last_accepted_t)
         return Estimate(stamp=entry.t, transform_object_to_base=H_0o,
                         transform_object_to_camera=H_co, covariance=cov, age=age,
+                        measurement_stamp=self._last_accepted_t,
                         valid=(age <= self.config.max_age
                                and self._confirmations >= self.config.min_confirmations),
                         state=x.copy())

@@ -33,5 +33,6 @@ class Estimate:
     transform_object_to_camera: FloatArray  # 4x4 H_c^o
     covariance: FloatArray  # 6x6 over [position in base [m], rotation vector in base [rad]]
     age: float  # [s] now minus the stamp of the newest accepted measurement
+    measurement_stamp: float  # [s] image stamp of that measurement (the newest one used)
     valid: bool  # initialised and age <= max_age
     state: FloatArray  # 7 [r_c^o, d_c^o]
