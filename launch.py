@@ -7,7 +7,6 @@ from __future__ import annotations
 import sys
 
 from launcher.cli import main
-from launcher.processes import process_table  # noqa: F401 (tests/test_access_control.py)
 
 if __name__ == "__main__":
     sys.exit(main())

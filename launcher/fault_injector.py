@@ -27,7 +27,7 @@ class FaultInjector:
     controller -- meanwhile the sim holds (watchdog / missed lockstep deadlines); the
     restarted controller reports that it has no plan, the planner's online loop re-sends
     the reference it had, and the controller joins it if the arm is still near it
-    (services.controller.node.RESUME_TOLERANCE), else it holds the arm and the grasp
+    (services.controller.acceptance.RESUME_TOLERANCE), else it holds the arm and the grasp
     fails safely; sim -- the physics state lives in the sim process, so the episode
     cannot go on: the run is ended as lost.
     """

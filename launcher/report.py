@@ -23,8 +23,8 @@ import rerun as rr  # noqa: E402
 from common.recording import Recorder, merge_recordings, verify_recording  # noqa: E402
 from launcher.observer import Observer  # noqa: E402
 from models.robot import Robot  # noqa: E402
+from models.trajectory import Segment  # noqa: E402
 from schemas.planning import BSplineSegment  # noqa: E402
-from services.controller.reference import PolySegment  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +36,7 @@ def sample_segments(segments: list[BSplineSegment], period: float = 0.01
     """name -> (t, position, velocity, acceleration) sampled every ``period`` [s]."""
     out = {}
     for seg in segments:
-        poly = PolySegment.from_message(seg)
+        poly = Segment.from_message(seg)
         ts = np.arange(poly.t_start, poly.t_end + 1e-9, period)
         samples = [poly.evaluate(t) for t in ts]
         out[seg.name] = (ts, *(np.array([s[k] for s in samples]) for k in range(3)))

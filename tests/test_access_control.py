@@ -153,18 +153,18 @@ def test_credentials_are_random_and_private(tmp_path: Path) -> None:
 def test_launch_process_table_is_secured_by_default() -> None:
     import argparse
 
-    import launch
+    from launcher.processes import process_table
 
     args = argparse.Namespace(mode="lockstep", camera_scale=0.5, camera_rate=10.0,
                               rrd_dir=None, inject=[])
     run_id = f"acl-table-{os.getpid()}"
-    table = {s.name: s.args for s in launch.process_table(run_id, 7447, args)}
+    table = {s.name: s.args for s in process_table(run_id, 7447, args)}
     dep = stack_deployment(run_id)
     for name, argv in table.items():
         assert argv[argv.index("--zenoh-mode") + 1] == "client"
         assert argv[argv.index("--zenoh-auth") + 1] == str(dep.credentials.auth_file(name))
         assert "--listen" not in argv
-    plain = launch.process_table("r", 7447, argparse.Namespace(**vars(args),
+    plain = process_table("r", 7447, argparse.Namespace(**vars(args),
                                                                access_control=False))
     assert all("--zenoh-auth" not in s.args and "--listen" in s.args for s in plain)
 

@@ -17,6 +17,7 @@ from models.params import LIMITS, SCENARIO
 from models.trajectory import Segment, Timeline
 from schemas import topics
 from schemas.planning import MoveRequest, Plan, PlanOptions, PlanRequest
+from schemas.robot import Clock
 from schemas.types import Pose
 from services.planner.node import PlannerNode
 from services.planner.planner import OfflinePlanner
@@ -149,13 +150,14 @@ def test_a_late_plan_starts_after_the_newest_sim_time(stack) -> None:
     """Solving took longer than the requester allowed: the plan (from rest) starts
     START_MARGIN_S after the newest sim time the planner has seen, never in the past;
     after an episode reset (time back at 0) the requested start is kept."""
-    node, _ = stack
+    node, client = stack
     from services.planner.node import START_MARGIN_S
 
-    node._sim_time = 10.0
+    clock = client.bus.publisher(topics.CLOCK)
+    clock.put(Clock(t=10.0, step=10000, mode="lockstep"), stamp=10.0)  # sim time from the clock
     assert node.start_time(4.0) == pytest.approx(10.0 + START_MARGIN_S)
     assert node.start_time(12.0) == pytest.approx(12.0)
-    node._on_estimate_stamp(type("E", (), {"stamp": 0.2})(), None)  # a new episode
+    clock.put(Clock(t=0.2, step=200, mode="lockstep"), stamp=0.2)  # a new episode
     assert node.start_time(3.0) == pytest.approx(3.0)
 
 

@@ -45,7 +45,6 @@ ROBOT_SEGMENTS = ("approach", "grasp", "retreat")
 REJECT_REASONS = ("duplicate", "out_of_order", "stale", "past", "non_finite", "malformed",
                   "jump")
 
-PolySegment = Segment  # alias for launcher (issue 11), remove when importers move
 
 
 class PlanReferenceError(ValueError):

@@ -6,8 +6,9 @@ estimate). Output: ``OBJECT_POSE`` at ``publish_rate`` in sim time (on the joint
 grid), with the envelope ``valid`` flag; before the first measurement a placeholder
 (identity pose, covariance ``1e6 E``, age = time since the first joint state) goes out
 with ``valid=False`` so that consumers see the stream is alive. Each estimate carries
-``measurement_stamp``, the image stamp of the newest measurement the filter used. While the node runs, a
-heartbeat on ``STATUS/estimator`` carries the counters. The sim's truth topic is never subscribed.
+``measurement_stamp``, the image stamp of the newest measurement the filter used.
+While the node runs, a heartbeat on ``STATUS/estimator`` carries the counters. The
+sim's truth topic is never subscribed.
 
 Zenoh callbacks run on Zenoh threads; one lock serialises them around the filter.
 Malformed messages are counted by the bus (decode errors, in the heartbeat per topic

@@ -7,7 +7,7 @@ Successful plans are also published on ``planner/plan``. The solvers are built o
 at start-up (several seconds), never per request. With ``online=True`` (default) the
 online update loop of Sec. 4.5 (``services.planner.online_node``) then streams
 ``TrajectoryUpdate``s on ``planner/update`` for the newest plan; its counters are in
-the heartbeat.
+the heartbeat. Sim time (when a late plan can start) comes from ``sim/clock``.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from models.params import LIMITS, SCENARIO
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.planning import MoveRequest, Plan, PlanRequest
+from schemas.robot import Clock
 from schemas.system import Status
 from services.planner.config import PlannerConfig
 from services.planner.grasp import rot_x
@@ -70,9 +71,10 @@ class PlannerNode(WaitingNode):
                                         recorder=self.recorder,
                                         publish_plan=self._publish_plan) if online else None)
         self._pub = bus.publisher(topics.PLAN)
-        self.heartbeat = Heartbeat(bus, "planner", self.status, lambda: 0.0, status_period)
-        self._sim_time = -np.inf  # [s] sim time of the newest estimate seen
-        self._sub_clock = bus.subscribe(topics.OBJECT_POSE, self._on_estimate_stamp)
+        self._sim_time = -np.inf  # [s] the newest sim time of the clock topic
+        self.heartbeat = Heartbeat(bus, "planner", self.status,
+                                   lambda: max(self._sim_time, 0.0), status_period)
+        self._sub_clock = bus.subscribe(topics.CLOCK, self._on_clock)
         self._qbl = bus.queryable(topics.PLAN_REQUEST, self.handle)
         self._qbl_move = bus.queryable(topics.MOVE_REQUEST, self.handle_move)
         self.heartbeat.start()  # the node is up only once its solvers exist
@@ -81,8 +83,8 @@ class PlannerNode(WaitingNode):
         """Publish a plan to the controller (also used by the online loop's re-send)."""
         self._pub.put(plan, stamp=stamp)
 
-    def _on_estimate_stamp(self, env: Envelope, _msg: object) -> None:
-        self._sim_time = env.stamp  # the newest, not the largest: a reset restarts at 0
+    def _on_clock(self, _env: Envelope, clock: Clock) -> None:
+        self._sim_time = clock.t  # [s] the newest, not the largest: a reset restarts at 0
 
     def start_time(self, requested: float) -> float:
         """When a plan from rest can start [s sim]: the requested time, or later when

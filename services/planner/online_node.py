@@ -47,13 +47,13 @@ import pinocchio as pin
 from common.bus import BusLike
 from common.faults import Fault, active
 from common.recording import Recorder
+from models.trajectory import Segment
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.perception import ObjectPoseEstimate
 from schemas.planning import Plan, RevisionAck, TrajectoryUpdate
-from services.planner.interpolate import segment_message
 from services.planner.messages import pose_to_matrix
-from services.planner.online import OnlineUpdater, SegState, UpdateOutcome
+from services.planner.online import OnlineUpdater, UpdateOutcome
 
 __all__ = ["OnlineUpdateLoop", "log_update_curves"]
 
@@ -66,7 +66,7 @@ HISTORY = 64  # revisions whose state is kept for a rollback
 class _Snapshot:
     """The updater's reference at one revision (what a rollback restores)."""
 
-    segments: dict[str, SegState]
+    segments: dict[str, Segment]
     pose_approach: np.ndarray
     pose_grasp: np.ndarray
 
@@ -287,8 +287,7 @@ class OnlineUpdateLoop:
         rev = self.next_revision()
         plan = self._plan.model_copy(update={
             "revision": rev, "request_id": f"{self._plan.request_id}-resume",
-            "segments": [segment_message(st.name, st.t_start, st.duration, st.spline)
-                         for st in snap.segments.values()]})
+            "segments": [st.to_message() for st in snap.segments.values()]})
         up = self.updater
         up.segments = dict(snap.segments)
         up.pose_approach, up.pose_grasp = snap.pose_approach.copy(), snap.pose_grasp.copy()

@@ -16,16 +16,13 @@ Modules:
 - ``verify``: ``verify_segments``, the re-check of an update's limits.
 """
 
-from models.trajectory import Segment
 from services.planner.online.config import OnlineConfig, QPWeights
 from services.planner.online.kkt import EqualityKKT
 from services.planner.online.qp import QPResult, SegmentQP
 from services.planner.online.updater import OnlineUpdater, UpdateOutcome
 from services.planner.online.verify import verify_segments
 
-SegState = Segment  # alias for online_node (issue 11), remove when importers move
-
 __all__ = [
-    "EqualityKKT", "OnlineConfig", "OnlineUpdater", "QPResult", "QPWeights", "SegState",
+    "EqualityKKT", "OnlineConfig", "OnlineUpdater", "QPResult", "QPWeights",
     "SegmentQP", "UpdateOutcome", "verify_segments",
 ]
