@@ -22,11 +22,11 @@ import numpy as np
 
 from bench.report import emit
 from common.bus import Bus, BusConfig
+from models.params import TIME_STEP
 from schemas import topics
 from schemas.robot import JointTorqueCommand
 from services.sim.core import SimConfig, SimCore
 from services.sim.node import NodeConfig, SimNode
-from services.sim.world import TIME_STEP
 
 
 def _controller(run_id: str, port: int) -> None:

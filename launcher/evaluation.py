@@ -19,10 +19,10 @@ from launcher.observer import Observer
 from launcher.supervisor import Supervisor
 from models import grasp_object, hand
 from models.robot import Robot
+from models.robot_description import FINGERTIP_LINKS
 from models.rotations import rotation_angle_between
 
 LIFT_SUCCESS = 0.05  # [m] lift above the support that counts as success
-FINGERTIPS = {"sdh2_finger_1_distal_link", "sdh2_finger_3_distal_link"}
 
 
 def evaluate(obs: Observer) -> dict:
@@ -36,7 +36,7 @@ def evaluate(obs: Observer) -> dict:
     H_start = matrix_from_pose(first.pose_obj_in_base)
     lift = float(H_end[2, 3] - H_start[2, 3])
     links = {c.link for c in truth.contacts}
-    held = FINGERTIPS <= links
+    held = set(FINGERTIP_LINKS) <= links
     return {"success": bool(held and lift >= LIFT_SUCCESS), "lift_height_m": lift,
             "held_between_fingers": held, "contact_links": sorted(links)}
 

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from models.errors import ModelError
+
 __all__ = ["CubicBSpline", "averaged_knots", "fit_through_nodes"]
 
 FloatArray = NDArray[np.float64]
@@ -120,22 +122,22 @@ class CubicBSpline:
         ctrl = np.array(self.control_points, dtype=float)
         p = int(self.degree)
         if p < 0:
-            raise ValueError(f"degree must be >= 0, got {p}")
+            raise ModelError(f"degree must be >= 0, got {p}")
         if knots.ndim != 1 or ctrl.ndim not in (1, 2):
-            raise ValueError("knots must be 1-D and control_points 1-D or 2-D")
+            raise ModelError("knots must be 1-D and control_points 1-D or 2-D")
         n = ctrl.shape[0]
         if n < p + 1:
-            raise ValueError(f"need at least degree + 1 = {p + 1} control points, got {n}")
+            raise ModelError(f"need at least degree + 1 = {p + 1} control points, got {n}")
         if len(knots) != n + p + 1:
-            raise ValueError(
+            raise ModelError(
                 f"need len(knots) = n_control_points + degree + 1 = {n + p + 1}, got {len(knots)}"
             )
         if not np.all(np.isfinite(knots)) or not np.all(np.isfinite(ctrl)):
-            raise ValueError("knots and control points must be finite")
+            raise ModelError("knots and control points must be finite")
         if np.any(np.diff(knots) < 0.0):
-            raise ValueError("knots must be non-decreasing (4.51)")
+            raise ModelError("knots must be non-decreasing (4.51)")
         if not knots[p] < knots[n]:
-            raise ValueError("the spline domain [knots[p], knots[n]] is empty")
+            raise ModelError("the spline domain [knots[p], knots[n]] is empty")
         knots.setflags(write=False)
         ctrl.setflags(write=False)
         object.__setattr__(self, "knots", knots)
@@ -170,7 +172,7 @@ class CubicBSpline:
         parameters within a relative 1e-9 of an end are clamped onto it.
         """
         if derivative < 0:
-            raise ValueError(f"derivative order must be >= 0, got {derivative}")
+            raise ModelError(f"derivative order must be >= 0, got {derivative}")
         s_arr = np.asarray(s, dtype=float)
         scalar = s_arr.ndim == 0
         s_flat = np.atleast_1d(s_arr).ravel()
@@ -178,7 +180,7 @@ class CubicBSpline:
         if not extrapolate:
             tol = _DOMAIN_TOL * max(b - a, abs(a), abs(b))
             if np.any(s_flat < a - tol) or np.any(s_flat > b + tol) or np.any(np.isnan(s_flat)):
-                raise ValueError(f"parameter outside the spline domain [{a}, {b}]")
+                raise ModelError(f"parameter outside the spline domain [{a}, {b}]")
             s_flat = np.clip(s_flat, a, b)
         if derivative > self.degree:
             out = np.zeros((s_flat.size, self.dim))
@@ -223,11 +225,11 @@ def fit_through_nodes(
     scalar = Q.ndim == 1
     Q2 = Q.reshape(Q.shape[0], -1)
     if s.ndim != 1 or len(s) < 2:
-        raise ValueError("need at least two node times")
+        raise ModelError("need at least two node times")
     if Q2.shape[0] != len(s):
-        raise ValueError(f"{len(s)} times but {Q2.shape[0]} values")
+        raise ModelError(f"{len(s)} times but {Q2.shape[0]} values")
     if np.any(np.diff(s) <= 0.0) or not np.all(np.isfinite(s)):
-        raise ValueError("node times must be finite and strictly increasing")
+        raise ModelError("node times must be finite and strictly increasing")
     dim = Q2.shape[1]
     D0 = np.broadcast_to(np.asarray(d_start, dtype=float).reshape(-1), (dim,))
     DN = np.broadcast_to(np.asarray(d_end, dtype=float).reshape(-1), (dim,))

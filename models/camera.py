@@ -24,6 +24,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from models.errors import ModelError
 from models.params import CameraIntrinsics
 
 __all__ = [
@@ -56,7 +57,7 @@ def project(points_camera: ArrayLike, intrinsics: CameraIntrinsics) -> FloatArra
     """
     pts = np.asarray(points_camera, dtype=float)
     if pts.shape[-1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
+        raise ModelError(f"points must have shape (N, 3), got {pts.shape}")
     x, y, z = pts[..., 0], pts[..., 1], pts[..., 2]
     in_front = z > 0.0
     z_safe = np.where(in_front, z, 1.0)
@@ -75,7 +76,7 @@ def project_jacobian(points_camera: ArrayLike, intrinsics: CameraIntrinsics
     """
     pts = np.asarray(points_camera, dtype=float)
     if pts.shape[-1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
+        raise ModelError(f"points must have shape (N, 3), got {pts.shape}")
     uv = project(pts, intrinsics)
     x, y, z = pts[..., 0], pts[..., 1], pts[..., 2]
     z_safe = np.where(z > 0.0, z, np.nan)
@@ -98,7 +99,7 @@ def image_margin(pixels: ArrayLike, image_min: ArrayLike, image_max: ArrayLike
     """
     uv = np.asarray(pixels, dtype=float)
     if uv.shape[-1] != 2:
-        raise ValueError(f"pixels must have shape (N, 2), got {uv.shape}")
+        raise ModelError(f"pixels must have shape (N, 2), got {uv.shape}")
     lo, hi = np.asarray(image_min, dtype=float), np.asarray(image_max, dtype=float)
     m = np.min(np.concatenate([uv - lo, hi - uv], axis=-1), axis=-1)
     return float(m) if m.ndim == 0 else m
@@ -116,7 +117,7 @@ def project_points(
     """
     H = np.asarray(transform_object_to_camera, dtype=float)
     if H.shape not in ((4, 4), (3, 4)):
-        raise ValueError(f"transform must be 4x4 or 3x4, got {H.shape}")
+        raise ModelError(f"transform must be 4x4 or 3x4, got {H.shape}")
     pts = np.asarray(points_object, dtype=float)
     pts_c = pts @ H[:3, :3].T + H[:3, 3]
     return project(pts_c, intrinsics)
@@ -130,7 +131,7 @@ def backproject(px: ArrayLike, depth: ArrayLike, intrinsics: CameraIntrinsics) -
     """
     uv = np.asarray(px, dtype=float)
     if uv.shape[-1] != 2:
-        raise ValueError(f"pixels must have shape (N, 2), got {uv.shape}")
+        raise ModelError(f"pixels must have shape (N, 2), got {uv.shape}")
     z = np.broadcast_to(np.asarray(depth, dtype=float), uv.shape[:-1])
     x = (uv[..., 0] - intrinsics.cx) / intrinsics.fx * z
     y = (uv[..., 1] - intrinsics.cy) / intrinsics.fy * z
@@ -162,14 +163,14 @@ def opengl_projection_matrix(
       (no GL context in DIRECT mode).
     """
     if not 0.0 < near < far:
-        raise ValueError(f"need 0 < near < far, got near={near}, far={far}")
+        raise ModelError(f"need 0 < near < far, got near={near}, far={far}")
     W, H = float(intrinsics.width), float(intrinsics.height)
     if renderer == "tiny":
         off_u, off_v = 0.0, 1.0
     elif renderer == "opengl":
         off_u, off_v = 0.5, 0.5
     else:
-        raise ValueError(f"renderer must be 'tiny' or 'opengl', got {renderer!r}")
+        raise ModelError(f"renderer must be 'tiny' or 'opengl', got {renderer!r}")
     P = np.zeros((4, 4))
     P[0, 0] = 2.0 * intrinsics.fx / W
     P[0, 2] = 1.0 - 2.0 * (intrinsics.cx + off_u) / W
@@ -191,7 +192,7 @@ def pybullet_view_matrix(transform_camera_to_world_opencv: ArrayLike) -> list[fl
     """
     H = np.asarray(transform_camera_to_world_opencv, dtype=float)
     if H.shape != (4, 4):
-        raise ValueError(f"expected a 4x4 camera pose, got shape {H.shape}")
+        raise ModelError(f"expected a 4x4 camera pose, got shape {H.shape}")
     R, d = H[:3, :3], H[:3, 3]
     V = np.eye(4)
     V[:3, :3] = TRANSFORM_OPENCV_TO_OPENGL @ R.T

@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from models.errors import ModelError
 from models.params import HAND
 
 __all__ = [
@@ -76,7 +77,7 @@ Q_H4_0_RAD = float(HAND.q_h0[3])
 Q_H5_0_RAD = float(HAND.q_h0[4])
 
 
-class HandError(Exception):
+class HandError(ModelError):
     """Base class of every error raised by the SDH2 grasp kinematics."""
 
 

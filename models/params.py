@@ -265,6 +265,9 @@ class Scenario:
 
 
 GRAVITY = (0.0, 0.0, -9.81)  # [m/s^2] along -z of frame 0
+#: [s] the physics and control step: the controller runs at 1 kHz (Sec. 5), the sim steps
+#: once per command, and the step index k of a message is round(stamp / TIME_STEP)
+TIME_STEP = 1e-3
 
 ARM = ArmGeometry()
 HAND = HandParams()

@@ -14,6 +14,7 @@ import numpy as np
 import pinocchio as pin
 
 from models.checks import finite_vector
+from models.errors import ModelError
 from models.params import GRAVITY, HAND
 from models.robot_description import ARM_JOINTS, FINGER_JOINTS
 from models.urdf import urdf_path
@@ -30,7 +31,7 @@ FRAMES: dict[str, str] = {
 }
 
 
-class RobotError(ValueError):
+class RobotError(ModelError):
     """Bad input to the robot model (wrong shape, NaN, unknown frame)."""
 
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from models.errors import ModelError
 from models.hand import fingertip_geometry
 from models.params import ARM, ARM_BODIES, CAMERA_BODY, HAND, HAND_BODY, LIMITS, RigidBody
 
@@ -50,6 +51,8 @@ FINGER_THICKNESS = 0.02
 # Finger 2 sits opposite fingers 1 and 3 on the same circle about z_h: the SDH2 finger
 # bases form an equilateral triangle (l1 = r cos 60 deg, b1 = r sin 60 deg).
 FINGER_BASE_RADIUS = float(np.hypot(HAND.l1, HAND.b1))
+#: the distal links of the two grasping fingers 1 and 3 (their contacts hold the object)
+FINGERTIP_LINKS = ("sdh2_finger_1_distal_link", "sdh2_finger_3_distal_link")
 
 
 @dataclass(frozen=True)
@@ -273,5 +276,5 @@ def finger_joint_values(q_h: np.ndarray | list[float]) -> dict[str, float]:
     """URDF finger joint values [rad] for the model's 7 finger coordinates q_h (Sec. 2.3)."""
     q_h = np.asarray(q_h, dtype=float)
     if q_h.shape != (7,):
-        raise ValueError(f"q_h must have 7 entries, got shape {q_h.shape}")
+        raise ModelError(f"q_h must have 7 entries, got shape {q_h.shape}")
     return {name: float(q_h[k]) for name, k in FINGER_JOINTS}

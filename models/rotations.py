@@ -33,6 +33,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from models.errors import ModelError
+
 __all__ = [
     "homogeneous",
     "invert_homogeneous",
@@ -93,7 +95,7 @@ def invert_homogeneous(H: ArrayLike) -> FloatArray:
     """Inverse H_j^i = [[R^T, -R^T d], [0^T, 1]] of H_i^j = [[R, d], [0^T, 1]] (2.3)."""
     H = np.asarray(H, dtype=float)
     if H.shape != (4, 4):
-        raise ValueError(f"expected a 4x4 homogeneous transform, got shape {H.shape}")
+        raise ModelError(f"expected a 4x4 homogeneous transform, got shape {H.shape}")
     R_T = H[:3, :3].T
     out = np.eye(4)
     out[:3, :3] = R_T
@@ -114,7 +116,7 @@ def quat_from_axis_angle(axis: ArrayLike, angle: float) -> FloatArray:
     n = np.asarray(axis, dtype=float).reshape(3)
     norm = np.linalg.norm(n)
     if norm == 0.0:
-        raise ValueError("rotation axis must be non-zero")
+        raise ModelError("rotation axis must be non-zero")
     half = 0.5 * angle
     return np.concatenate(([np.cos(half)], np.sin(half) * n / norm))
 
@@ -145,7 +147,7 @@ def quat_normalize(q: ArrayLike) -> FloatArray:
     q = np.asarray(q, dtype=float)
     norm = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(norm == 0.0) or not np.all(np.isfinite(norm)):
-        raise ValueError("cannot normalise a zero or non-finite quaternion")
+        raise ModelError("cannot normalise a zero or non-finite quaternion")
     return q / norm
 
 
@@ -206,7 +208,7 @@ def quat_from_matrix(R: ArrayLike) -> FloatArray:
     """
     R = np.asarray(R, dtype=float)
     if R.shape[-2:] != (3, 3):
-        raise ValueError(f"expected (..., 3, 3) rotation matrices, got shape {R.shape}")
+        raise ModelError(f"expected (..., 3, 3) rotation matrices, got shape {R.shape}")
     r11, r12, r13 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
     r21, r22, r23 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
     r31, r32, r33 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]

@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from models.bspline import CubicBSpline
+from models.errors import ModelError
 from schemas.planning import BSplineSegment
 
 __all__ = ["N_JOINTS", "Segment", "Timeline", "TrajectoryError"]
@@ -48,7 +49,7 @@ N_JOINTS = 7  # joints of the arm, and of the hand
 _ORDER_TOL = 1e-9  # relative slack of the time order of a timeline's segments
 
 
-class TrajectoryError(ValueError):
+class TrajectoryError(ModelError):
     """A segment or timeline that cannot be used (not cubic, not finite, overlapping)."""
 
 

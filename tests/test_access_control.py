@@ -36,7 +36,7 @@ from common.bus import (
     stack_deployment,
 )
 from common.errors import BusConfigError
-from models.params import LIMITS
+from models.params import LIMITS, TIME_STEP
 from schemas import topics
 from schemas.examples import examples
 from schemas.robot import FingerVelocityCommand, JointTorqueCommand
@@ -44,7 +44,6 @@ from schemas.system import EpisodeResetReply, EpisodeResetRequest
 from tests.processes import stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
-TIME_STEP = 1e-3  # [s] sim step (services.sim.world.TIME_STEP)
 
 pytestmark = pytest.mark.timeout(90)
 

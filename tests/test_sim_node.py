@@ -11,14 +11,13 @@ import numpy as np
 import pytest
 
 from common.bus import Bus, BusConfig, MemoryBus, MemoryNetwork
-from models.params import SCENARIO
+from models.params import SCENARIO, TIME_STEP
 from models.robot import Robot
 from schemas import topics
 from schemas.robot import JointTorqueCommand
 from schemas.system import EpisodeResetRequest
 from services.sim.core import SimConfig, SimCore
 from services.sim.node import NodeConfig, SimNode
-from services.sim.world import TIME_STEP
 
 
 class MockController:

@@ -31,7 +31,7 @@ import numpy as np
 from common.bus import BusLike
 from common.node import Heartbeat, WaitingNode
 from common.recording import Recorder
-from models.params import LIMITS
+from models.params import LIMITS, TIME_STEP
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.planning import Plan, RevisionAck, TrajectoryUpdate
@@ -39,10 +39,9 @@ from schemas.robot import FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import Status
 from services.controller.core import ControllerCore, ControllerError
 
-__all__ = ["TIME_STEP", "ControllerNode"]
+__all__ = ["ControllerNode"]
 
 log = logging.getLogger(__name__)
-TIME_STEP = 1e-3  # [s] the sim's physics step
 
 
 class ControllerNode(WaitingNode):

@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models import grasp_object
-from models.params import HAND, LIMITS, SCENARIO, TAU_RATED, CameraIntrinsics
+from models.params import HAND, LIMITS, SCENARIO, TAU_RATED, TIME_STEP, CameraIntrinsics
 from services.sim.sdh2 import SDH2Error, SDH2VelocityController
-from services.sim.world import TIME_STEP, Contact, World
+from services.sim.world import Contact, World
 
 # A torque command beyond the rated torques TAU_RATED (Table A.8 / 0.4) is a bad
 # command (rejected); within them, it is applied.

@@ -42,6 +42,7 @@ from common.faults import Fault, FractionPicker, active
 from common.node import Heartbeat, subscription_counters
 from common.recording import Recorder
 from models import grasp_object
+from models.params import TIME_STEP
 from models.robot_description import finger_joint_values
 from models.urdf import urdf_path
 from schemas import topics
@@ -52,7 +53,6 @@ from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueC
 from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
 from services.sim.camera import paint_over_points
 from services.sim.core import CommandError, SimCore, SimError, start_configuration
-from services.sim.world import TIME_STEP
 
 log = logging.getLogger(__name__)
 

@@ -21,16 +21,14 @@ import pybullet as pb
 from scipy.spatial.transform import Rotation
 
 from models import grasp_object as obj
-from models.params import GRAVITY, CameraIntrinsics
-from models.robot_description import ARM_JOINTS, FINGER_JOINTS
+from models.params import GRAVITY, TIME_STEP, CameraIntrinsics
+from models.robot_description import ARM_JOINTS, FINGER_JOINTS, FINGERTIP_LINKS
 from models.urdf import urdf_path
 from services.sim.camera import Backend, Renderer
 from services.sim.object_assets import write_assets
 from services.sim.sdh2 import ACTIVE_JOINTS, MAX_TORQUE, PARKED_POSITIONS
 
-TIME_STEP = 1e-3  # [s] physics step
 SUPPORT_HALF_EXTENTS = (0.15, 0.01, 0.15)  # [m] in the object frame (x_o, y_o, z_o)
-FINGERTIP_LINKS = ("sdh2_finger_1_distal_link", "sdh2_finger_3_distal_link")
 
 
 def _pose_to_matrix(position, quat_xyzw) -> np.ndarray:
