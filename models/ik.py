@@ -31,6 +31,7 @@ import math
 
 import numpy as np
 
+from models.errors import ModelError
 from models.params import ARM, LIMITS
 
 __all__ = ["FRAMES", "IKError", "Unreachable", "all_solutions", "arm_angle",
@@ -126,7 +127,7 @@ _ENDS = np.array([-np.pi, np.pi])
 _EIGHT = np.arange(8)
 
 
-class IKError(ValueError):
+class IKError(ModelError):
     """Bad input to the inverse kinematics (shape, NaN, not a rotation, unknown frame)."""
 
 

@@ -9,6 +9,7 @@ import pinocchio as pin
 import pytest
 
 from models import ik
+from models.errors import ModelError
 from models.params import ARM, LIMITS
 from models.robot import Robot
 
@@ -178,7 +179,7 @@ def test_unreachable_far_target_carries_distance() -> None:
         expected = np.linalg.norm(W - (0.0, 0.0, ARM.l0 + ARM.l1)) - l_reach
         with pytest.raises(ik.Unreachable) as info:
             ik.solve(target, "hand")
-        assert isinstance(info.value, ValueError)
+        assert isinstance(info.value, ValueError) and isinstance(info.value, ModelError)
         assert info.value.distance == pytest.approx(expected, abs=1e-12)
         assert info.value.limit_violation == 0.0
 
