@@ -30,6 +30,8 @@ Thesis errata (derived and tested here, see ``tests/test_rotations.py``):
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -207,6 +209,8 @@ def quat_from_matrix(R: ArrayLike) -> FloatArray:
     is canonicalised to w >= 0. Broadcasts: ``(..., 3, 3) -> (..., 4)``.
     """
     R = np.asarray(R, dtype=float)
+    if R.shape == (3, 3):
+        return _quat_from_one_matrix(R)
     if R.shape[-2:] != (3, 3):
         raise ModelError(f"expected (..., 3, 3) rotation matrices, got shape {R.shape}")
     r11, r12, r13 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
@@ -235,15 +239,38 @@ def quat_from_matrix(R: ArrayLike) -> FloatArray:
     return np.where(q[..., :1] < 0.0, -q, q)
 
 
-def rotation_angle_between(Ra: ArrayLike, Rb: ArrayLike) -> float:
-    """Angle [rad] in [0, pi] of the relative rotation Ra^T Rb (geodesic distance).
+def _quat_from_one_matrix(R: FloatArray) -> FloatArray:
+    """:func:`quat_from_matrix` of one (3, 3) matrix in scalar arithmetic (the same
+    Shepperd cases; ~10x faster than the broadcasting form for a single rotation)."""
+    (r11, r12, r13), (r21, r22, r23), (r31, r32, r33) = R.tolist()
+    trace = r11 + r22 + r33
+    cand = (1.0 + trace, 1.0 + r11 - r22 - r33, 1.0 - r11 + r22 - r33, 1.0 - r11 - r22 + r33)
+    k = max(range(4), key=cand.__getitem__)
+    s = 2.0 * math.sqrt(max(cand[k], 0.0))
+    if k == 0:
+        q = (0.25 * s, (r32 - r23) / s, (r13 - r31) / s, (r21 - r12) / s)
+    elif k == 1:
+        q = ((r32 - r23) / s, 0.25 * s, (r12 + r21) / s, (r13 + r31) / s)
+    elif k == 2:
+        q = ((r13 - r31) / s, (r12 + r21) / s, 0.25 * s, (r23 + r32) / s)
+    else:
+        q = ((r21 - r12) / s, (r13 + r31) / s, (r23 + r32) / s, 0.25 * s)
+    n = math.sqrt(sum(c * c for c in q))
+    sign = -1.0 if q[0] < 0.0 else 1.0
+    return np.array([sign * c / n for c in q])
 
-    Computed as 2 atan2(|v|, |w|) from the quaternion of Ra^T Rb, accurate near 0 and pi
-    (unlike arccos((trace - 1) / 2)).
+
+def rotation_angle_between(Ra: ArrayLike, Rb: ArrayLike) -> float:
+    """Angle [rad] in [0, pi] of the relative rotation R = Ra^T Rb (geodesic distance).
+
+    atan2(|vee(R - R^T)| / 2, (trace R - 1) / 2): sin and cos of the angle, accurate
+    near 0 and pi (unlike arccos((trace - 1) / 2) alone).
     """
-    rel = np.asarray(Ra, dtype=float).T @ np.asarray(Rb, dtype=float)
-    q = quat_from_matrix(rel)
-    return float(2.0 * np.arctan2(np.linalg.norm(q[1:]), abs(q[0])))
+    R = np.asarray(Ra, dtype=float).T @ np.asarray(Rb, dtype=float)
+    (r11, r12, r13), (r21, r22, r23), (r31, r32, r33) = R.tolist()
+    sin_angle = 0.5 * math.hypot(r32 - r23, r13 - r31, r21 - r12)
+    cos_angle = 0.5 * (r11 + r22 + r33 - 1.0)
+    return math.atan2(sin_angle, cos_angle)
 
 
 # --------------------------------------------------------------------------------------

@@ -31,7 +31,6 @@ from services.estimator.ekf import (
     state_rate,
     transition,
 )
-from services.estimator.ekf.model import quat_of_rotation
 
 DT = 1e-3  # [s] joint-state period
 SIGMA_POS = 2e-3  # [m] vision-like position noise (per axis)
@@ -394,10 +393,10 @@ def test_validity_before_first_measurement_and_after_age_limit(robot: Robot) -> 
 def test_sign_flipping_measurement_quaternions(robot: Robot, angle: float) -> None:
     """Measured quaternions flip sign from image to image; the filter aligns them.
 
-    R_c^o = R_x(angle). At -pi/2, |w| ~ |x|: Shepperd's largest-component choice in
-    the measurement (3.10a) flips the sign from image to image; without the alignment
-    the flipped ones fail the gate (innovation ~ 2; checked by disabling it). At a
-    half-turn, w ~ 0 (where a w >= 0 convention would flip): handled too.
+    R_c^o = R_x(angle). At a half-turn w ~ 0, and the measurement (3.10a)
+    (``models.rotations.quat_from_matrix``, w >= 0) flips the sign from image to image;
+    without the alignment the flipped ones fail the gate (innovation ~ 2). At -pi/2
+    (|w| ~ |x|, where a largest-component sign would flip): handled too.
     """
     motion = Motion(robot, scale=0.05, rotation_object_to_camera=rot_x(angle))
     filt = ObjectPoseFilter(REALISTIC, robot)
@@ -409,11 +408,11 @@ def test_sign_flipping_measurement_quaternions(robot: Robot, angle: float) -> No
         filt.on_joint_state(t, *motion.joint(t))
         if k % 33 == 0:
             H = _noisy(motion.object_to_camera(t), rng)
-            q = quat_of_rotation(H[:3, :3])  # what the filter measures
+            q = quat_from_matrix(H[:3, :3])  # what the filter measures
             reference = q if reference is None else reference
             signs.add(float(np.sign(q @ reference)))
             assert filt.on_measurement(t, H) in (Outcome.INITIALISED, Outcome.ACCEPTED)
-    if angle == -np.pi / 2:
+    if angle == np.pi:
         assert signs == {-1.0, 1.0}  # flips really happen
     e_pos, e_rot = _errors(filt.estimate().transform_object_to_base,
                            motion.transform_object_to_base)
@@ -436,18 +435,6 @@ def test_bad_input_raises_estimator_error(robot: Robot) -> None:
         ObjectPoseFilter(FilterConfig(camera_frame="nose"), robot)
     filt.on_joint_state(0.0, [0.0] * 7, [0.0] * 7)
     assert filt.counters["joint_states_stale"] == 1
-
-
-def test_scalar_quaternion_of_rotation_matches_rotations_module() -> None:
-    """The filter's fast (3.10a) equals models.rotations.quat_from_matrix up to sign."""
-    rng = np.random.default_rng(10)
-    axes = [rng.normal(size=3) for _ in range(200)] + [np.eye(3)[i] for i in range(3)]
-    angles = list(rng.uniform(-np.pi, np.pi, 200)) + [np.pi] * 3  # incl. half-turns
-    for axis, angle in zip(axes, angles, strict=True):
-        R = matrix_from_quat(quat_from_axis_angle(axis, angle))
-        q = quat_of_rotation(R)
-        np.testing.assert_allclose(quat_align_sign(q, quat_from_matrix(R)),
-                                   quat_from_matrix(R), atol=1e-12)
 
 
 @pytest.mark.parametrize("hold", ["average", "zoh"])

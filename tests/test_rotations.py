@@ -305,3 +305,22 @@ def test_object_in_moving_camera_rate():
     dq = (r_co(t + h) - r_co(t - h)) / (2 * h)
     np.testing.assert_allclose(quat_rate_world(r_co(t), -w_c), dq, atol=1e-9)
     np.testing.assert_allclose(0.5 * omega_matrix_world(-w_c) @ r_co(t), dq, atol=1e-9)
+
+
+def test_one_matrix_and_a_batch_give_the_same_quaternion_and_angle() -> None:
+    """The scalar path of quat_from_matrix (one 3x3) equals the broadcasting one, and
+    rotation_angle_between is the rotation-vector norm of Ra^T Rb, half turns included."""
+    from scipy.spatial.transform import Rotation
+
+    from models.rotations import quat_from_matrix, rotation_angle_between
+
+    rots = Rotation.random(300, random_state=7)
+    R = rots.as_matrix()
+    half_turns = Rotation.from_rotvec(np.pi * np.eye(3)).as_matrix()
+    R = np.concatenate([R, half_turns, np.eye(3)[None]])
+    batch = quat_from_matrix(R)
+    one = np.array([quat_from_matrix(r) for r in R])
+    np.testing.assert_allclose(one, batch, atol=1e-15)
+    for a, b in zip(R[:-1], R[1:], strict=True):
+        expected = np.linalg.norm(Rotation.from_matrix(a.T @ b).as_rotvec())
+        assert rotation_angle_between(a, b) == pytest.approx(expected, abs=1e-9)

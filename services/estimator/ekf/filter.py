@@ -28,17 +28,20 @@ from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import ArrayLike, NDArray
 
 from models.robot import Robot
-from models.rotations import homogeneous, matrix_from_quat
+from models.rotations import (
+    homogeneous,
+    matrix_from_quat,
+    quat_from_matrix,
+    rotation_angle_between,
+)
 from services.estimator.ekf.config import FilterConfig
 from services.estimator.ekf.history import Entry, History, compose_replay
 from services.estimator.ekf.model import (
     E3,
     E7,
-    angle_between,
     measurement_covariance,
     output_jacobian,
     project_to_tangent,
-    quat_of_rotation,
     xi_left,
 )
 from services.estimator.ekf.results import Estimate, Outcome
@@ -205,7 +208,7 @@ class ObjectPoseFilter:
         else:
             entry = base
             H0c = self.robot.fk(entry.q, self.config.camera_frame)
-        y = np.concatenate((quat_of_rotation(H_co[:3, :3]), H0c[:3, :3] @ H_co[:3, 3]))
+        y = np.concatenate((quat_from_matrix(H_co[:3, :3]), H0c[:3, :3] @ H_co[:3, 3]))
         self._last_measurement_t = stamp
         if entry.x is None:
             outcome = Outcome.INITIALISED
@@ -270,10 +273,10 @@ class ObjectPoseFilter:
         self._rejected.append(transform_object_to_base)
         del self._rejected[:-cfg.max_consecutive_rejections]
         newest = self._rejected[-1]
-        support = sum(
+        support = sum(  # the newest counts itself
             1 for H in self._rejected
             if np.linalg.norm(H[:3, 3] - newest[:3, 3]) <= cfg.gate_translation
-            and angle_between(H[:3, :3], newest[:3, :3]) <= cfg.gate_rotation)  # incl. newest
+            and rotation_angle_between(H[:3, :3], newest[:3, :3]) <= cfg.gate_rotation)
         return support >= cfg.reinit_support
 
     # ------------------------------------------------------------------ prediction

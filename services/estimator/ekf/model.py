@@ -27,8 +27,6 @@ Pure functions, testable on their own. State, input and frames (0 base, c camera
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -36,12 +34,10 @@ from models.rotations import omega_matrix_world
 
 __all__ = [
     "XI_LEFT_BASIS",
-    "angle_between",
     "measurement_covariance",
     "noise_jacobian",
     "output_jacobian",
     "project_to_tangent",
-    "quat_of_rotation",
     "state_rate",
     "transition",
     "xi_left",
@@ -160,32 +156,3 @@ def project_to_tangent(x: FloatArray, P: FloatArray) -> None:
     P[:] = 0.5 * (P + P.T)
 
 
-def angle_between(R_a: FloatArray, R_b: FloatArray) -> float:
-    """Angle [rad] of the rotation between two rotation matrices, from the trace."""
-    c = 0.5 * (float(np.trace(R_a.T @ R_b)) - 1.0)
-    return math.acos(max(-1.0, min(1.0, c)))
-
-
-def quat_of_rotation(R: FloatArray) -> FloatArray:
-    """Unit quaternion [w, x, y, z] of one rotation matrix (3.10a), Shepperd's method.
-
-    A scalar fast path of :func:`models.rotations.quat_from_matrix` (that one
-    broadcasts; see docs/estimator.md); the sign is fixed later by the alignment.
-    """
-    (r11, r12, r13), (r21, r22, r23), (r31, r32, r33) = R.tolist()
-    trace = r11 + r22 + r33
-    k = max(range(4), key=(trace, r11, r22, r33).__getitem__)
-    if k == 0:
-        s = 2.0 * math.sqrt(max(1.0 + trace, 0.0))
-        q = (0.25 * s, (r32 - r23) / s, (r13 - r31) / s, (r21 - r12) / s)
-    elif k == 1:
-        s = 2.0 * math.sqrt(max(1.0 + r11 - r22 - r33, 0.0))
-        q = ((r32 - r23) / s, 0.25 * s, (r12 + r21) / s, (r13 + r31) / s)
-    elif k == 2:
-        s = 2.0 * math.sqrt(max(1.0 - r11 + r22 - r33, 0.0))
-        q = ((r13 - r31) / s, (r12 + r21) / s, 0.25 * s, (r23 + r32) / s)
-    else:
-        s = 2.0 * math.sqrt(max(1.0 - r11 - r22 + r33, 0.0))
-        q = ((r21 - r12) / s, (r13 + r31) / s, (r23 + r32) / s, 0.25 * s)
-    out = np.array(q)
-    return out / np.linalg.norm(out)

@@ -25,12 +25,12 @@ each marker left out in turn, and the accepted one with the lowest RMS error win
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
+from models.rotations import rotation_angle_between
 from services.vision.detector.config import DetectorConfig
 from services.vision.detector.pnp import pose_std, reprojection_rms, solve_pnp_candidates
 
@@ -69,21 +69,9 @@ class PoseResult:
         return self.status == "ok"
 
 
-def _angle_between(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    """Angle [rad] of Ra^T Rb, ``atan2(|vee(skew)|, (trace - 1) / 2)``: accurate everywhere.
-
-    Equals :func:`models.rotations.rotation_angle_between`, without its quaternion
-    (cheaper; see docs/vision.md).
-    """
-    R = Ra.T @ Rb
-    s = 0.5 * math.hypot(R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1])
-    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
-    return math.atan2(s, c)
-
-
 def _distinct(a: np.ndarray, b: np.ndarray, angle: float, distance: float) -> bool:
     """Whether two poses H_c^o differ by more than ``angle`` [rad] or ``distance`` [m]."""
-    return (_angle_between(a[:3, :3], b[:3, :3]) > angle
+    return (rotation_angle_between(a[:3, :3], b[:3, :3]) > angle
             or float(np.linalg.norm(a[:3, 3] - b[:3, 3])) > distance)
 
 
