@@ -27,7 +27,7 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(PY) -m ruff check .
 
-# The benchmarks of docs/benchmarks.md (about 65 minutes on 2 cores; not part of CI).
+# The benchmarks of docs/benchmarks.md (about 75 minutes on 2 cores; not part of CI).
 bench: $(STAMP)
 	$(PY) -m bench.transport --json bench/results/transport.json
 	$(PY) -m bench.transport --acl --json bench/results/transport_acl.json
@@ -38,6 +38,7 @@ bench: $(STAMP)
 	$(PY) -m bench.estimator --n 10 --seed 0 --json bench/results/estimator.json
 	$(PY) -m bench.controller --json bench/results/controller.json
 	$(PY) -m bench.online_update --n 200 --seed 0 --json bench/results/online_update.json
+	$(PY) -m bench.ik --n 10000 --seed 1 --json bench/results/ik.json
 	$(PY) -m bench.offline_planning --n 200 --seed 0 --q0 a --json bench/results/offline_planning_a_n200.json
 	$(PY) -m bench.e2e --n 20 --seed 0 --q0 a --json bench/results/e2e_a.json
 	$(PY) -m bench.e2e --n 20 --seed 0 --q0 b --json bench/results/e2e_b.json
