@@ -104,3 +104,55 @@ def test_the_checker_finds_each_kind_of_violation(source: str, module: str,
     assert len(found) == len(expected), found
     for kind, v in zip(expected, found, strict=True):
         assert kind in v
+
+
+def import_graph() -> dict[str, set[str]]:
+    """module -> the project modules it imports (a package import names its __init__)."""
+    modules = {module_name(f): f for f in project_modules()}
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        targets = set()
+        for _, imported in imported_modules(path):
+            parts = imported.split(".")
+            while parts and ".".join(parts) not in modules:
+                parts.pop()  # 'from pkg.mod import name' names pkg.mod, not pkg.mod.name
+            if parts and ".".join(parts) != name:
+                targets.add(".".join(parts))
+        graph[name] = targets
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import cycles of ``graph`` (each as a closed path), by depth-first search."""
+    found, state, stack = [], {}, []
+
+    def visit(node: str) -> None:
+        state[node] = "open"
+        stack.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == "open":
+                found.append(stack[stack.index(nxt):] + [nxt])
+            elif nxt not in state:
+                visit(nxt)
+        stack.pop()
+        state[node] = "done"
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node)
+    return found
+
+
+def test_no_import_cycles() -> None:
+    """No two modules import each other, directly or round a loop, not even inside a
+    function (a lazy import that hides a cycle counts); a package's __init__ that
+    re-exports its own modules is not a cycle."""
+    graph = import_graph()
+    for pkg in graph:  # __init__ re-exports: drop the edges from a package into itself
+        graph[pkg] = {t for t in graph[pkg] if not t.startswith(pkg + ".")}
+    assert not cycles(graph), cycles(graph)
+
+
+def test_the_cycle_finder_finds_a_loop() -> None:
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == [["a", "b", "c", "a"]]
+    assert cycles({"a": {"b"}, "b": set()}) == []

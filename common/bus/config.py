@@ -10,7 +10,6 @@ are opt-in (see :mod:`common.bus.security`).
 from __future__ import annotations
 
 import json
-import os
 import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -90,13 +89,6 @@ class BusConfig:
     def with_source(self, source: str) -> BusConfig:
         """The same bus for another process name."""
         return replace(self, source=source)
-
-    def with_credentials(self, auth_file: str | os.PathLike[str]) -> BusConfig:
-        """The same bus authenticating with a credentials file of
-        :class:`common.bus.security.Credentials`."""
-        from common.bus.security import Credentials  # security builds on this module
-
-        return replace(self, **Credentials.load(auth_file))
 
     @property
     def secured(self) -> bool:

@@ -48,7 +48,7 @@ class Credentials:
     """Zenoh usrpwd credentials of one stack, as files in one private directory.
 
     ``<user>.json`` holds ``{"user", "password"}`` of one service
-    (:meth:`BusConfig.with_credentials`, ``--zenoh-auth``); ``dictionary.txt`` holds a
+    (:meth:`Credentials.load`, ``--zenoh-auth``); ``dictionary.txt`` holds a
     ``user:password`` line per user and goes to the router only, which is the one
     session that checks passwords. Passwords are random (``secrets``), files mode
     0600, the directory 0700; passwords never go on a command line (``ps`` shows it).
