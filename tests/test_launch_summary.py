@@ -22,7 +22,8 @@ def test_summary_of_a_success_names_the_figures() -> None:
              {"fault": "kill:vision@4"}], "wall_s": 49.5, "rrd": "/x/run.rrd",
          "rrd_verified": True}
     text = summary(r, Path("/x/result.json"))
-    assert text.startswith("grasp SUCCEEDED")
+    # a success that needed a restart after an injected fault says so on its first line
+    assert text.splitlines()[0] == "grasp SUCCEEDED (with 1 restarts, 1 injected faults)"
     for part in ("lifted 0.475 m", "4.00 / 0.50 / 4.00 s", "|G - g| at finger closing 0.09 mm",
                  "144 Kalman updates, 27 trajectory updates", "{'vision': 1}",
                  "kill:vision@4", "result: /x/result.json", "recording: /x/run.rrd"):
@@ -35,3 +36,18 @@ def test_summary_of_an_early_failure_has_no_holes() -> None:
                           Path("r.json"))
     assert text.startswith("grasp FAILED: timed out waiting for heartbeats")
     assert "lifted - m" not in text and "lifted -" in text
+    assert "None" not in text
+
+
+def test_first_line_names_every_kind_of_trouble_of_a_success() -> None:
+    """Deadline misses, saturation, failed and rejected updates, an observation move:
+    each makes the first line, none of them hides behind SUCCEEDED."""
+    r = {"success": True, "deadline_misses": 4, "unsafe_commands": 0, "observation_move": True,
+         "service_counters": {"controller": {"torque_saturated": 3, "updates_rejected": 2},
+                              "planner": {"updates_failed_ik": 1, "updates_failed_qp": 5}}}
+    first = summary(r, Path("r.json")).splitlines()[0]
+    assert first == ("grasp SUCCEEDED (with 4 deadline misses, 3 saturated torques, "
+                     "6 failed online updates, 2 rejected online updates, "
+                     "observation move first)")
+    clean = summary({"success": True, "deadline_misses": 0}, Path("r.json"))
+    assert clean.splitlines()[0] == "grasp SUCCEEDED"

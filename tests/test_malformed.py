@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 import uuid
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -30,8 +31,8 @@ from schemas.envelope import SCHEMA_VERSION
 from schemas.examples import examples
 from schemas.image import CameraImage
 from schemas.perception import CameraPoseMeasurement, ObjectPoseEstimate
-from schemas.planning import Plan, PlanRequest, TrajectoryUpdate
-from schemas.robot import FingerVelocityCommand, JointState, JointTorqueCommand
+from schemas.planning import Plan, PlanRequest, RevisionAck, TrajectoryUpdate
+from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetRequest, Status
 from schemas.wire import FRAME_VERSION, MAGIC, PREFIX, decode, encode
 
@@ -184,7 +185,7 @@ class Stack:
 
     def hit(self, service: str, suffix: str, msg_type: type) -> None:
         """Every malformed payload for ``msg_type`` on one key of ``service``."""
-        for k, payload in enumerate(malformed_payloads(msg_type, seed=hash(suffix) % 1000)):
+        for k, payload in enumerate(malformed_payloads(msg_type, seed=zlib.crc32(suffix.encode()))):
             self.put(service, suffix, payload)
             if k % 4 == 3:
                 time.sleep(0.01)
@@ -294,10 +295,12 @@ def test_estimator_survives_and_counts(stack: Stack) -> None:
 
 @pytest.mark.timeout(200)
 def test_planner_survives(stack: Stack) -> None:
-    """Object-pose key and the plan queryable: alive and heartbeating; every bad plan
-    request is answered with an error naming its reason, none is planned.
-    (The planner's heartbeat carries no decode counters: see the report.)"""
+    """Object-pose, clock and revision-ack keys and the plan queryable: alive and
+    heartbeating; every bad plan request is answered with an error naming its reason,
+    none is planned. (The planner's heartbeat carries no decode counters: see the report.)"""
     stack.hit("planner", topics.OBJECT_POSE.key, ObjectPoseEstimate)
+    stack.hit("planner", topics.CLOCK.key, Clock)
+    stack.hit("planner", topics.REVISION_ACK.key, RevisionAck)
     valid = _frame(EXAMPLES[PlanRequest])
     for payload, reason in ((_with_version(valid, SCHEMA_VERSION + 1), "schema_version"),
                             (valid[:20], "truncated"), (b"\x00" * 32, "magic"),
