@@ -34,8 +34,8 @@ import numpy as np
 from models.errors import ModelError
 from models.params import ARM, LIMITS
 
-__all__ = ["FRAMES", "IKError", "Unreachable", "all_solutions", "arm_angle",
-           "feasible_arm_angles", "solve"]
+__all__ = ["FRAMES", "IKError", "R_IN", "R_OUT", "Unreachable", "all_solutions", "arm_angle",
+           "feasible_arm_angles", "solve", "wrist_distance"]
 
 #: [m] shoulder point S = [0, 0, S_Z] in the base frame, upper arm |E - S|, forearm
 #: |W - E|, |W - o_7|
@@ -103,26 +103,62 @@ _FLIP = np.stack([_B[:, 1] < 0, (_B[:, 1] < 0) ^ (_B[:, 0] > 0),
 _FLIP_PI = np.pi * _FLIP.T  # (4, 8)
 _SIGN_26 = _B[:, [1, 2]].T.astype(float)  # (2, 8)
 _SIGN_4 = _B[:, 0].astype(float)
-_TAN_MAX = Q_MAX[0::2]
-_COS_MIN = np.cos(Q_MAX[[1, 5]])
+_CODE_WEIGHT = 2.0 ** np.arange(10)
 # Feasibility code of a piece of arm angles, from the base branch's joints at its middle:
 # bit j (0..3) |q_{2j+1}| <= q_max, bit 4 + j |q_{2j+1}| >= pi - q_max (the joint turned
 # by pi within its limit), bits 8, 9 cos q2, cos q6 >= cos q_max. Branch b needs _NEED[b].
-_CODE_THRESHOLD = np.concatenate([_TAN_MAX, _TAN_MAX - np.pi, -_COS_MIN])[:, None]
-_CODE_WEIGHT = 2.0 ** np.arange(10)
 _NEED = ((~_FLIP) * 2 ** np.arange(4) + _FLIP * 2 ** np.arange(4, 8)).sum(axis=1)[:, None]
 _NEED += 2**8 + 2**9
-# [a; b; k] = coef @ _ROOT_MAP + _ROOT_SHIFT: a sin psi + b cos psi + k = 0 where joint
-# 2j+1 of the base branch is at theta = +q_max (column j) or -q_max (column 4 + j),
-# N cos(theta) - D sin(theta) = 0, and where cos q2, cos q6 = cos q_max (columns 8, 9)
-_ROOT_MAP = np.zeros((10, 10))
 _J4 = np.arange(4)
-_ROOT_MAP[_J4, _J4] = _ROOT_MAP[_J4, _J4 + 4] = np.cos(_TAN_MAX)
-_ROOT_MAP[_J4 + 4, _J4] = -np.sin(_TAN_MAX)
-_ROOT_MAP[_J4 + 4, _J4 + 4] = np.sin(_TAN_MAX)
-_ROOT_MAP[8, 8] = _ROOT_MAP[9, 9] = 1.0
-_ROOT_SHIFT = np.zeros((3, 10))
-_ROOT_SHIFT[2, 8:] = -_COS_MIN
+
+
+class _Limits:
+    """The tables of one set of joint limits q_max [rad] (Table A.8, optionally shrunk).
+
+    ``r_in`` [m]: the inner radius of the reach shell set by the joint-4 limit;
+    ``code_threshold``: the thresholds of the feasibility code (above);
+    [a; b; k] = coef @ ``root_map`` + ``root_shift``: a sin psi + b cos psi + k = 0 where
+    joint 2j+1 of the base branch is at theta = +q_max (column j) or -q_max (column
+    4 + j), N cos(theta) - D sin(theta) = 0, and where cos q2, cos q6 = cos q_max
+    (columns 8, 9).
+    """
+
+    def __init__(self, q_max: np.ndarray) -> None:
+        self.q_max = q_max
+        self.r_in = float(np.sqrt(L_SE**2 + L_EW**2 + 2.0 * L_SE * L_EW * np.cos(q_max[3])))
+        tan_max, cos_min = q_max[0::2], np.cos(q_max[[1, 5]])
+        self.code_threshold = np.concatenate([tan_max, tan_max - np.pi, -cos_min])[:, None]
+        m = np.zeros((10, 10))
+        m[_J4, _J4] = m[_J4, _J4 + 4] = np.cos(tan_max)
+        m[_J4 + 4, _J4] = -np.sin(tan_max)
+        m[_J4 + 4, _J4 + 4] = np.sin(tan_max)
+        m[8, 8] = m[9, 9] = 1.0
+        self.root_map = m
+        self.root_shift = np.zeros((3, 10))
+        self.root_shift[2, 8:] = -cos_min
+
+
+_FULL = _Limits(Q_MAX)
+_SHRUNK: dict[float, _Limits] = {0.0: _FULL}
+
+
+def _limits(margin: object) -> _Limits:
+    """The tables for the limits q_max (1 - margin), margin in [0, 0.5] (cached)."""
+    try:
+        m = float(margin)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise IKError(f"margin must be a number in [0, 0.5], got {margin!r}") from None
+    if not 0.0 <= m <= 0.5:
+        raise IKError(f"margin must be a number in [0, 0.5], got {margin!r}")
+    lim = _SHRUNK.get(m)
+    if lim is None:
+        if len(_SHRUNK) > 64:  # a handful of margins in practice; bound the cache
+            _SHRUNK.clear()
+            _SHRUNK[0.0] = _FULL
+        lim = _SHRUNK[m] = _Limits(Q_MAX * (1.0 - m))
+    return lim
+
+
 _ENDS = np.array([-np.pi, np.pi])
 _EIGHT = np.arange(8)
 
@@ -170,6 +206,18 @@ def _link7_target(target: object, frame: str) -> np.ndarray:
     if max(abs(last[0]), abs(last[1]), abs(last[2]), abs(last[3] - 1.0)) > ORTHONORMAL_TOL:
         raise IKError(f"target's last row must be [0, 0, 0, 1], got {last}")
     return H @ H_frame_7
+
+
+def wrist_distance(target: object, frame: str = "hand") -> float:
+    """|W - S| [m] of a target: the wrist point W = p_7 - l6 z_7 from the shoulder S
+    (reachable only within [R_IN, R_OUT]; R_OUT - |W - S| is the margin to full stretch).
+
+    Raises:
+        IKError: bad target or frame.
+    """
+    H7 = _link7_target(target, frame)
+    return math.sqrt((H7[0, 3] - L_W7 * H7[0, 2]) ** 2 + (H7[1, 3] - L_W7 * H7[1, 2]) ** 2
+                     + (H7[2, 3] - L_W7 * H7[2, 2] - S_Z) ** 2)
 
 
 def _elbow(d: float) -> float:
@@ -220,16 +268,18 @@ class _Arm:
     """What one target fixes: |q4|, the S-W axis u, R^o and the coefficients (3, 10) of
     the 10 entries e(psi) = coef' [sin psi, cos psi, 1] of the base branch."""
 
-    def __init__(self, target: object, frame: str) -> None:
+    def __init__(self, target: object, frame: str, limits: _Limits = _FULL) -> None:
+        self.lim = limits
         H7 = _link7_target(target, frame)
         (_, _, zx, px), (_, _, zy, py), (_, _, zz, pz), _ = H7.tolist()
         x_sw = (px - L_W7 * zx, py - L_W7 * zy, pz - L_W7 * zz - S_Z)
         d = math.sqrt(x_sw[0] ** 2 + x_sw[1] ** 2 + x_sw[2] ** 2)
-        if d > R_OUT or d < R_IN:
+        r_in = limits.r_in
+        if d > R_OUT or d < r_in:
             where = "beyond the reach" if d > R_OUT else "inside the joint-4-limited reach"
-            dist = max(d - R_OUT, R_IN - d)
+            dist = max(d - R_OUT, r_in - d)
             raise Unreachable(f"wrist point {where}: |W - S| = {d:.4f} m, shell "
-                              f"[{R_IN:.4f}, {R_OUT:.4f}] m, {dist:.4g} m outside", dist)
+                              f"[{r_in:.4f}, {R_OUT:.4f}] m, {dist:.4g} m outside", dist)
         self.q4_abs = q4_abs = _elbow(d)
         self.u = (x_sw[0] / d, x_sw[1] / d, x_sw[2] / d)
         self.r_ref = r_ref = _reference_shoulder(x_sw, q4_abs)
@@ -271,7 +321,7 @@ class _Arm:
         roots of the same equations. Between two roots no joint crosses a limit, so the
         middle of a piece decides it.
         """
-        a, b, k = self.coef @ _ROOT_MAP + _ROOT_SHIFT
+        a, b, k = self.coef @ self.lim.root_map + self.lim.root_shift
         s = -k / np.maximum(np.hypot(a, b), 1e-300)
         real = np.abs(s) <= 1.0
         base = np.arcsin(s[real])
@@ -280,7 +330,7 @@ class _Arm:
         bounds = np.sort(np.concatenate([_ENDS, np.mod(roots + np.pi, _TWO_PI) - np.pi]))
         e = self.entries(0.5 * (bounds[1:] + bounds[:-1]) + center)
         big = np.abs(np.arctan2(e[0:4], e[4:8]))
-        code = _CODE_WEIGHT @ (np.concatenate([big, -big, -e[8:10]]) <= _CODE_THRESHOLD)
+        code = _CODE_WEIGHT @ (np.concatenate([big, -big, -e[8:10]]) <= self.lim.code_threshold)
         return bounds, (code.astype(np.int64) & _NEED) == _NEED
 
 
@@ -295,9 +345,10 @@ def _merge(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.array([iv for iv in out if iv[1] > iv[0]]).reshape(-1, 2)
 
 
-def feasible_arm_angles(target: object, frame: str = "hand"
+def feasible_arm_angles(target: object, frame: str = "hand", margin: float = 0.0
                         ) -> dict[tuple[int, int, int], np.ndarray]:
-    """Arm-angle intervals [rad] in which each branch respects the joint limits.
+    """Arm-angle intervals [rad] in which each branch respects the joint limits
+    q_max (1 - ``margin``).
 
     Keys: the 8 ``BRANCHES`` (sign q4, sign q2, sign q6); values: (k, 2) sorted [lo, hi]
     within [-pi, pi] (an interval across psi = +-pi comes as two pieces ending there).
@@ -306,14 +357,16 @@ def feasible_arm_angles(target: object, frame: str = "hand"
         Unreachable: the wrist point is outside the reach shell.
         IKError: bad target or frame.
     """
-    bounds, ok = _Arm(target, frame).pieces(0.0)
+    bounds, ok = _Arm(target, frame, _limits(margin)).pieces(0.0)
     return {branch: _merge(bounds[:-1][m], bounds[1:][m])
             for branch, m in zip(BRANCHES, ok, strict=True)}
 
 
-def all_solutions(target: object, frame: str = "hand", arm_angle: float = 0.0) -> np.ndarray:
-    """Every joint vector (k, 7), k <= 8, within the limits with H_0^frame = ``target`` at
-    arm angle ``arm_angle`` [rad]; rows in the order of ``BRANCHES``.
+def all_solutions(target: object, frame: str = "hand", arm_angle: float = 0.0,
+                  margin: float = 0.0) -> np.ndarray:
+    """Every joint vector (k, 7), k <= 8, within the limits q_max (1 - ``margin``) with
+    H_0^frame = ``target`` at arm angle ``arm_angle`` [rad]; rows in the order of
+    ``BRANCHES``.
 
     Raises:
         Unreachable: the wrist point is outside the reach shell.
@@ -322,9 +375,10 @@ def all_solutions(target: object, frame: str = "hand", arm_angle: float = 0.0) -
     psi = float(arm_angle)
     if not math.isfinite(psi):
         raise IKError(f"arm_angle must be finite, got {arm_angle}")
-    q = _Arm(target, frame).joints(np.full(8, psi))
-    keep = (np.abs(q) <= Q_MAX + LIMIT_TOL).all(axis=1)
-    return np.minimum(np.maximum(q[keep], -Q_MAX), Q_MAX)
+    lim = _limits(margin)
+    q = _Arm(target, frame, lim).joints(np.full(8, psi))
+    keep = (np.abs(q) <= lim.q_max + LIMIT_TOL).all(axis=1)
+    return np.minimum(np.maximum(q[keep], -lim.q_max), lim.q_max)
 
 
 def _joint_vector(q: object, name: str) -> np.ndarray:
@@ -347,13 +401,16 @@ def arm_angle(q: object) -> float:
 
 def _limit_violation(arm: _Arm) -> float:
     """Least over branches and arm angles (every 0.25 deg) of max_j(|q_j| - q_max_j)."""
-    excess = [(np.abs(arm.joints(np.full(8, psi))) - Q_MAX).max(axis=1).min()
+    excess = [(np.abs(arm.joints(np.full(8, psi))) - arm.lim.q_max).max(axis=1).min()
               for psi in np.linspace(-np.pi, np.pi, 1441)]
     return float(min(excess))
 
 
-def solve(target: object, frame: str = "hand", q_ref: object = None) -> np.ndarray:
-    """The joint vector (7,) within the limits with H_0^frame = ``target`` nearest ``q_ref``.
+def solve(target: object, frame: str = "hand", q_ref: object = None,
+          margin: float = 0.0) -> np.ndarray:
+    """The joint vector (7,) within the limits q_max (1 - ``margin``) with H_0^frame =
+    ``target`` nearest ``q_ref``. ``margin`` (relative, in [0, 0.5]) keeps every joint
+    that fraction of its range inside the limits of Table A.8 (a reach margin).
 
     For every branch the arm angle is the feasible one nearest to psi_ref, the arm angle
     of q_ref's shoulder about the target's S-W axis; of the 8 branches the solution
@@ -363,10 +420,10 @@ def solve(target: object, frame: str = "hand", q_ref: object = None) -> np.ndarr
     Raises:
         Unreachable: outside the reach (``distance`` > 0) or no arm angle respects the
             limits (``distance`` 0, ``limit_violation`` > 0).
-        IKError: bad target, frame or q_ref.
+        IKError: bad target, frame, q_ref or margin.
     """
     q_near = _ZERO7 if q_ref is None else _joint_vector(q_ref, "q_ref")
-    arm = _Arm(target, frame)
+    arm = _Arm(target, frame, _limits(margin))
     psi_ref = 0.0 if q_ref is None else _psi(
         _shoulder_rotation(q_near), float(q_near[3]), arm.r_ref, arm.u)
     bounds, ok = arm.pieces(psi_ref)
@@ -381,4 +438,5 @@ def solve(target: object, frame: str = "hand", q_ref: object = None) -> np.ndarr
     q = arm.joints(nearest[pick] + psi_ref)
     dist = np.where(feasible, ((q - q_near) ** 2).sum(axis=1), np.inf)
     # a psi at a piece end puts its joint on the limit up to rounding
-    return np.minimum(np.maximum(q[int(dist.argmin())], -Q_MAX), Q_MAX)
+    q_max = arm.lim.q_max
+    return np.minimum(np.maximum(q[int(dist.argmin())], -q_max), q_max)

@@ -52,6 +52,17 @@ class PlannerConfig:
         funnel_margin: (4.43) as s_z >= funnel_margin [m] at all nodes but the last.
         funnel_midpoints: also impose (4.43) at the interval midpoints (cubic Hermite of
             the node states); False = nodes only, as printed.
+        reach_select: (4.7) among the reachable grasp angles: the grasp angle with
+            the largest s_zg^2 whose hand pose (4.10) (of the (4.13) candidates, in
+            their order) the closed-form IK reaches with ``reach_margin``; False =
+            thesis ((4.7) as printed, an unreachable optimum fails or falls back).
+        reach_margin: relative joint-limit margin of that reachability test and of the
+            grasp pose's IK (q_max (1 - margin)); the swing nodes use ``margin_q``.
+        reach_stretch_m: the grasp pose's wrist point must also stay this far [m] short
+            of full stretch (|W - S| <= 0.82 m - this): the swing (4.30) moves the
+            wrist outward, and from a nearly stretched arm it leaves the reach or
+            (4.30) becomes infeasible (measured: start poses with |W - S| >= 0.794 m).
+        reach_step_deg: grid of grasp angles searched by ``reach_select`` [deg].
         max_attempts: at most this many passes (4.17) -> (4.46) per request.
         max_iter, tol, max_wall_time: IPOPT settings per problem.
     """
@@ -76,6 +87,10 @@ class PlannerConfig:
     margin_finger_acc: float = 0.06
     funnel_margin: float = 0.001
     funnel_midpoints: bool = True
+    reach_select: bool = True
+    reach_margin: float = 0.02
+    reach_stretch_m: float = 0.04
+    reach_step_deg: float = 1.0
     max_attempts: int = 8
     max_iter: int = 300
     tol: float = 1e-6
@@ -88,11 +103,13 @@ class PlannerConfig:
         attempt, effort from k = 1, no acceleration pinning), with the two finger fixes
         that this object needs for (4.19) to be feasible at all."""
         return cls(grasp_fallback=False, match_junction_acceleration=False, sign_417="max",
-                   effort_from_zero=False, funnel_midpoints=False, funnel_margin=0.0)
+                   effort_from_zero=False, funnel_midpoints=False, funnel_margin=0.0,
+                   reach_select=False)
 
     @classmethod
     def thesis(cls) -> PlannerConfig:
         """The thesis' formulation as printed: no fallback, no junction acceleration."""
         return cls(grasp_fallback=False, match_junction_acceleration=False, sign_417="max",
                    finger_reach_fraction=None, finger_y_tol=0.0,
-                   effort_from_zero=False, funnel_midpoints=False, funnel_margin=0.0)
+                   effort_from_zero=False, funnel_midpoints=False, funnel_margin=0.0,
+                   reach_select=False)

@@ -8,4 +8,16 @@ class PlannerError(Exception):
 
 
 class IKError(PlannerError):
-    """The numerical inverse kinematics of a hand pose did not converge."""
+    """The inverse kinematics of a hand pose found no solution.
+
+    ``distance`` [m]: how far the wrist point lies outside the reach shell (0 inside it
+    or unknown); ``limit_violation`` [rad]: inside the shell, the least joint-limit
+    excess of any solution (``models.ik.Unreachable``); NaN when unknown (the numerical
+    IK did not converge).
+    """
+
+    def __init__(self, message: str, distance: float = float("nan"),
+                 limit_violation: float = float("nan")) -> None:
+        super().__init__(message)
+        self.distance = float(distance)
+        self.limit_violation = float(limit_violation)

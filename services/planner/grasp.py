@@ -35,6 +35,7 @@ __all__ = [
     "finger_reach",
     "s_zgh",
     "build_grasp_state_nlp",
+    "grasp_angles_by_preference",
     "grasp_candidates",
     "optimal_grasp_angle",
     "rot_x",
@@ -71,6 +72,25 @@ def optimal_grasp_angle(rotation_object_to_base: np.ndarray) -> tuple[float, flo
     vals = [(a * np.sin(p) + b * np.cos(p)) ** 2 for p in cands]
     phi = float(cands[int(np.argmax(vals))])
     return phi, float(-(a * np.sin(phi) + b * np.cos(phi)))
+
+
+def grasp_angles_by_preference(rotation_object_to_base: np.ndarray, step: float
+                               ) -> list[float]:
+    """The grasp angles phi_g [rad] of (4.7c) in the order of (4.7a): the optimum of
+    ``optimal_grasp_angle`` first, then a grid of ``step`` [rad] over [0, 110 deg] by
+    decreasing s_zg^2 (ties: the angle nearer the optimum first).
+
+    The first reachable one is (4.7) with the reachability of the hand pose (4.10) as
+    an extra constraint (``OfflinePlanner``); the grid resolves it to ``step``.
+    """
+    R = np.asarray(rotation_object_to_base, dtype=float)
+    a, b = R[2, 0], R[2, 1]
+    phi_opt, _ = optimal_grasp_angle(R)
+    lo, hi = PHI_G_RANGE
+    grid = np.linspace(lo, hi, int(np.ceil((hi - lo) / step)) + 1)
+    value = (a * np.sin(grid) + b * np.cos(grid)) ** 2
+    order = np.lexsort((np.abs(grid - phi_opt), -np.round(value, 12)))
+    return [phi_opt] + [float(grid[i]) for i in order if abs(grid[i] - phi_opt) > 1e-9]
 
 
 def transform_hand_to_camera(robot: Robot | None = None) -> np.ndarray:

@@ -1,8 +1,16 @@
-"""Numerical inverse kinematics of a hand pose (4.24) with pinocchio (damped least squares).
+"""Inverse kinematics of a hand pose (4.24): closed form (``hand_ik``) and numerical.
 
-The 7-DoF arm is redundant: the solution nearest to a reference configuration is
-taken by a null-space step towards it, seeded from that reference. Joint limits are
-kept by clipping each step into the limits shrunk by ``limit_margin``.
+``hand_ik`` is the planner's IK everywhere (offline grasp selection and swing nodes,
+online updates): the exact closed-form solution of ``models.ik`` (arm angle, Shimizu
+2008; docs/ik.md) nearest a reference configuration, inside the joint limits shrunk
+by a relative margin, or an ``IKError`` when the pose is out of reach.
+
+``solve_hand_ik`` is the numerical damped-least-squares IK (pinocchio) the planner
+used before; kept for comparison (``bench.ik``) and for frames or refinements the
+closed form does not cover. The 7-DoF arm is redundant: the solution nearest to a
+reference configuration is taken by a null-space step towards it, seeded from that
+reference. Joint limits are kept by clipping each step into the limits shrunk by
+``limit_margin``.
 """
 
 from __future__ import annotations
@@ -10,11 +18,38 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
+from models import ik as closed_form
 from models.params import LIMITS
 from models.robot import FRAMES, Robot
 from services.planner.errors import IKError
 
-__all__ = ["solve_hand_ik"]
+__all__ = ["hand_ik", "solve_hand_ik"]
+
+
+def hand_ik(target: np.ndarray, q_ref: np.ndarray | None, margin: float = 0.0,
+            frame: str = "hand", stretch_margin: float = 0.0) -> np.ndarray:
+    """q (7,) [rad] with H_0^frame(q) = ``target`` (4x4, base frame) exactly, nearest
+    ``q_ref`` (``models.ik.solve``), with every joint inside q_max (1 - ``margin``) and
+    the wrist at least ``stretch_margin`` [m] short of full stretch
+    (|W - S| <= R_OUT - stretch_margin).
+
+    Raises:
+        IKError: out of reach (``distance`` [m] outside the reach shell, or
+            ``limit_violation`` [rad] of the least-violating solution) or a bad target.
+    """
+    try:
+        if stretch_margin > 0.0:
+            d = closed_form.wrist_distance(target, frame)
+            if d > closed_form.R_OUT - stretch_margin:
+                raise IKError(f"{frame} pose within the stretch margin: |W - S| = {d:.4f} m > "
+                              f"{closed_form.R_OUT:.3f} - {stretch_margin:.3f} m",
+                              max(d - closed_form.R_OUT, 0.0), 0.0)
+        return closed_form.solve(target, frame, q_ref, margin)
+    except closed_form.Unreachable as exc:
+        raise IKError(f"{frame} pose out of reach: {exc}", exc.distance,
+                      exc.limit_violation) from exc
+    except closed_form.IKError as exc:
+        raise IKError(f"bad IK target: {exc}") from exc
 
 
 def pose_error(robot: Robot, q: np.ndarray, target: np.ndarray, frame: str) -> np.ndarray:

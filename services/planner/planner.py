@@ -8,9 +8,12 @@ with the pose as a parameter and reused for every request.
 Reliability additions (each switchable in ``PlannerConfig``; the thesis' path is the
 first attempt of every request):
 
-- tilt search: when the hand pose of the optimal grasp angle (4.7) is out of reach
-  (no IK), the next larger grasp angles are tried (``phi_search_deg``): (4.7) with the
-  reachability of (4.24) as an extra constraint;
+- reachable grasp angle (``reach_select``): (4.7) among the grasp angles whose hand
+  pose (4.10) the closed-form IK (``services.planner.ik.hand_ik``) reaches with a joint
+  margin, (4.13) deciding g / g~ at each angle; one pass, no retry needed;
+- tilt search: when a downstream problem fails (or, without ``reach_select``, the hand
+  pose of (4.7) is out of reach), the next larger grasp angles are tried
+  (``phi_search_deg``);
 - fallback: when a downstream problem fails, the other sign of (4.17) and the other
   grasp frame (g / g~, (4.13)) are tried.
 """
@@ -18,7 +21,7 @@ first attempt of every request):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -34,12 +37,13 @@ from services.planner.grasp import (
     GraspStateProblem,
     choose_grasp,
     finger_reach,
+    grasp_angles_by_preference,
     grasp_candidates,
     optimal_grasp_angle,
     rot_x,
     transform_hand_to_camera,
 )
-from services.planner.ik import solve_hand_ik
+from services.planner.ik import hand_ik
 from services.planner.interpolate import segment_spline
 from services.planner.nlp import (
     RobotModels,
@@ -85,7 +89,8 @@ class PlanOutcome:
     nodes: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # seg -> q, qd, u
     splines: dict[str, object] = field(default_factory=dict)
     verification: object | None = None
-    attempts: int = 0
+    attempts: int = 0  # passes (4.17) -> (4.46) run (a grasp skipped as unreachable: none)
+    unreachable_grasps: int = 0  # (phi_g, g / g~) skipped: (4.10) or (4.24) out of reach
     wall_time_s: float = 0.0
     object_pose: np.ndarray | None = None
     grasp_point: np.ndarray | None = None
@@ -180,9 +185,9 @@ class OfflinePlanner:
         """IK of (4.24) at every node (guess; endpoints (4.30c)), then (4.30)."""
         poses, P_G, D_h = self.swing_targets(cand, Xh)
         qs = [q_s2]
-        try:
+        try:  # closed form, each node nearest the previous one (continuous branch)
             for H in poses[1:]:
-                qs.append(solve_hand_ik(self.robot, H, qs[-1], qs[-1]))
+                qs.append(hand_ik(H, qs[-1], self.config.margin_q))
         except IKError as exc:
             return None, f"IK of the swing poses (4.24): {exc}", None
         q = np.array(qs).T
@@ -248,16 +253,17 @@ class OfflinePlanner:
     # ------------------------------------------------------------------ pipeline
     def plan(self, transform_object_to_base: np.ndarray, q0: np.ndarray | None = None,
              q_goal: np.ndarray | None = None, deadline: float | None = None,
-             verify: bool = True) -> PlanOutcome:
+             verify: bool = True, one_pass: bool = False) -> PlanOutcome:
         """Run Sec. 4.1-4.4 for the object pose H_0^o; never raises for an infeasible pose.
 
         ``deadline`` is an absolute ``time.perf_counter()`` value; past it no further
-        problem is started and the outcome fails with reason "deadline".
+        problem is started and the outcome fails with reason "deadline". ``one_pass``:
+        no retry loop for this request (``grasp_fallback`` off): one grasp, one attempt.
         """
         from services.planner.verify import verify_plan  # local: verify imports this module
 
         t_start = time.perf_counter()
-        cfg = self.config
+        cfg = replace(self.config, grasp_fallback=False) if one_pass else self.config
         H_o = np.asarray(transform_object_to_base, dtype=float)
         q0 = np.asarray(SCENARIO.q0_a if q0 is None else q0, dtype=float)
         q_goal = np.asarray(SCENARIO.q_goal if q_goal is None else q_goal, dtype=float)
@@ -278,47 +284,96 @@ class OfflinePlanner:
         if p_c0[2] <= cfg.camera_min_depth or not in_image:
             return fail("4.44", "object origin not in the image at the start pose (4.36), "
                         "k = 0: (4.44) is infeasible for any grasp")
-        phis = [phi_opt] + [min(phi_opt + d, np.deg2rad(110.0)) for d in self.phi_search]
+        tried: set[tuple[float, bool, str]] = set()
+        variants = ["max", "min"] if cfg.sign_417 == "auto" else [cfg.sign_417]
+        last = ["4.30", "no attempt"]  # problem, reason of the last failure
+
+        def attempt(phi: float, cand: GraspCandidate, variant: str, stretch: float = 0.0
+                    ) -> str | None:
+            """One pass (4.17) -> (4.46) (+ verification): "ok", "no_ik" (the grasp pose
+            (4.10) is out of reach), "unreachable" (a swing pose (4.24) is), "failed" or
+            None (out of attempts)."""
+            tried.add((phi, cand.flipped, variant))
+            try:
+                q_s2 = hand_ik(cand.transform_hand_to_base, q0, cfg.reach_margin,
+                               stretch_margin=stretch)
+            except IKError as exc:
+                last[:] = ["4.30", f"grasp pose unreachable (4.24): {exc}"]
+                out.unreachable_grasps += 1
+                return "no_ik"
+            if out.attempts >= cfg.max_attempts:
+                return None
+            out.attempts += 1
+            if not self._attempt(out, H_o, q0, q_goal, phi, cand, q_s2, variant):
+                last[:] = [out.failed_problem or "?", out.reason]
+                if out.failed_problem == "4.30" and out.records["4.30"].status == "ik_failed":
+                    out.attempts -= 1  # a swing pose out of reach: no attempt, a skip
+                    out.unreachable_grasps += 1
+                    return "unreachable"
+                return "failed"
+            out.phi_g, out.flipped = phi, cand.flipped
+            if verify:
+                out.verification = verify_plan(self, out)
+                if not out.verification.ok:
+                    last[:] = ["verification", out.verification.summary()]
+                    return "failed"
+            return "ok"
+
+        def done() -> PlanOutcome:
+            out.success, out.failed_problem, out.reason = True, None, ""
+            out.wall_time_s = time.perf_counter() - t_start
+            return out
+
+        phi_base = phi_opt
+        if cfg.reach_select:
+            # (4.7)-(4.13) among the reachable grasps: the first grasp angle (by s_zg^2)
+            # and candidate (by (4.13)) whose hand poses (4.10), (4.24) have an IK
+            # solution; an unreachable grasp is skipped, it is no attempt
+            step = np.deg2rad(cfg.reach_step_deg)
+            records["4.7"] = ProblemRecord("4.7", True, "closed_form_reachable")
+            result: str | None = "unreachable"
+            for phi in grasp_angles_by_preference(H_o[:3, :3], step):
+                for cand in choose_grasp(grasp_candidates(H_o, phi, self.hand_to_camera),
+                                         cfg.grasp_choice):
+                    if deadline is not None and time.perf_counter() > deadline:
+                        return fail(last[0], "deadline")
+                    result = attempt(phi, cand, variants[0], cfg.reach_stretch_m)
+                    if result not in ("unreachable", "no_ik"):
+                        break
+                if result not in ("unreachable", "no_ik"):
+                    break
+            if result == "ok":
+                return done()
+            if result in ("unreachable", "no_ik") and not cfg.grasp_fallback:
+                records["4.7"] = ProblemRecord("4.7", False, "closed_form_reachable")
+                return fail("4.7", "no grasp angle in [0, 110 deg] with reachable hand poses "
+                            f"(4.10), (4.24), g or g~ (4.13); last: {last[1]}")
+            # none with the stretch margin (the retries go on without it), or it failed
+            phi_base = phi if result not in ("unreachable", "no_ik") else phi_opt
+            if phi_base == phi_opt:
+                tried.clear()
+        if not cfg.grasp_fallback and tried:
+            return fail(last[0], last[1])  # one pass: no retry
+        phis = [phi_base] + [min(phi_base + d, np.deg2rad(110.0)) for d in self.phi_search]
         if not cfg.grasp_fallback:
-            phis = phis[:1]
-        last_problem, last_reason = "4.30", "no attempt"
+            phis, variants = phis[:1], variants[:1]
         for phi in dict.fromkeys(phis):
             ordered = choose_grasp(grasp_candidates(H_o, phi, self.hand_to_camera),
                                    cfg.grasp_choice)  # (4.13)
-            if not cfg.grasp_fallback:
-                ordered = ordered[:1]
-            for cand in ordered:
-                if deadline is not None and time.perf_counter() > deadline:
-                    return fail(last_problem, "deadline")
-                try:
-                    q_s2 = solve_hand_ik(self.robot, cand.transform_hand_to_base, q0, q0)
-                except IKError as exc:
-                    last_problem, last_reason = "4.30", f"grasp pose unreachable (4.24): {exc}"
-                    continue
-                variants = ["max", "min"] if cfg.sign_417 == "auto" else [cfg.sign_417]
-                if not cfg.grasp_fallback:
-                    variants = variants[:1]
+            for cand in ordered if cfg.grasp_fallback else ordered[:1]:
                 for variant in variants:
-                    if out.attempts >= cfg.max_attempts:
-                        return fail(last_problem, f"{last_reason} (after {out.attempts} attempts)")
-                    out.attempts += 1
-                    ok = self._attempt(out, H_o, q0, q_goal, phi, cand, q_s2, variant)
-                    if ok:
-                        out.phi_g, out.flipped = phi, cand.flipped
-                        if verify:
-                            out.verification = verify_plan(self, out)
-                            if not out.verification.ok:
-                                last_problem = "verification"
-                                last_reason = out.verification.summary()
-                                continue
-                        out.success = True
-                        out.failed_problem, out.reason = None, ""
-                        out.wall_time_s = time.perf_counter() - t_start
-                        return out
-                    last_problem, last_reason = out.failed_problem or "?", out.reason
+                    if (phi, cand.flipped, variant) in tried:
+                        continue
                     if deadline is not None and time.perf_counter() > deadline:
-                        return fail(last_problem, "deadline")
-        return fail(last_problem, last_reason)
+                        return fail(last[0], "deadline")
+                    result = attempt(phi, cand, variant)
+                    if result is None:
+                        return fail(last[0], f"{last[1]} (after {out.attempts} attempts)")
+                    if result == "ok":
+                        return done()
+                    if result == "no_ik":
+                        break  # the grasp pose itself: the other variant cannot help
+        return fail(last[0], last[1])
 
     def _attempt(self, out: PlanOutcome, H_o: np.ndarray, q0: np.ndarray, q_goal: np.ndarray,
                  phi: float, cand: GraspCandidate, q_s2: np.ndarray, variant: str) -> bool:
