@@ -349,9 +349,10 @@ class OfflinePlanner:
                 return fail("4.7", "no grasp angle in [0, 110 deg] with reachable hand poses "
                             f"(4.10), (4.24), g or g~ (4.13); last: {last[1]}")
             # none with the stretch margin (the retries go on without it), or it failed
-            phi_base = phi if result not in ("unreachable", "no_ik") else phi_opt
-            if phi_base == phi_opt:
-                tried.clear()
+            if result in ("unreachable", "no_ik"):
+                tried.clear()  # retried below without the stretch margin
+            else:
+                phi_base = phi
         if not cfg.grasp_fallback and tried:
             return fail(last[0], last[1])  # one pass: no retry
         phis = [phi_base] + [min(phi_base + d, np.deg2rad(110.0)) for d in self.phi_search]
