@@ -6,6 +6,11 @@ A problem counts as solved when IPOPT reports ``Solve_Succeeded`` (the thesis' s
 bit) in the attempt the planner finally returned; ``all_solved`` needs all six, and
 ``verified`` additionally the 1 kHz verification of the interpolated plan.
 
+``--one-pass``: every pose is first planned without the retry loop
+(``OfflinePlanner.plan(one_pass=True)``: one grasp, one attempt); only a pose that fails
+is planned again with the retries. Both rates are reported (``one_pass`` and the rows'
+``one_pass_*`` fields beside the default figures, which are then after retries).
+
     python -m bench.offline_planning --n 1000 --seed 0 --q0 a --json bench/results/offline_a.json
 """
 
@@ -80,7 +85,7 @@ def scatter_matrix(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def run(n: int, seed: int, q0_name: str, config: PlannerConfig) -> dict:
+def run(n: int, seed: int, q0_name: str, config: PlannerConfig, one_pass: bool = False) -> dict:
     q0 = np.asarray(SCENARIO.q0_a if q0_name == "a" else SCENARIO.q0_b)
     t_build = time.perf_counter()
     planner = OfflinePlanner(config)
@@ -88,9 +93,20 @@ def run(n: int, seed: int, q0_name: str, config: PlannerConfig) -> dict:
     rows = []
     t0 = time.perf_counter()
     ok_count = 0
+    first: dict[str, object] = {}
     for i in range(n):
         s = seed + i
-        out = planner.plan(random_object_pose(s), q0=q0)
+        if one_pass:
+            out = planner.plan(random_object_pose(s), q0=q0, one_pass=True)
+            first = {"one_pass_verified": bool(out.success),
+                     "one_pass_failed_problem": out.failed_problem,
+                     "one_pass_reason": out.reason[:200], "one_pass_wall_s": out.wall_time_s,
+                     "one_pass_solved": {p: bool(p in out.records and out.records[p].success)
+                                         for p in PROBLEMS}}
+            if not out.success:
+                out = planner.plan(random_object_pose(s), q0=q0)
+        else:
+            out = planner.plan(random_object_pose(s), q0=q0)
         solved = {p: bool(p in out.records and out.records[p].success) for p in PROBLEMS}
         all_solved = all(solved.values())
         ok_count += int(out.success)
@@ -99,6 +115,7 @@ def run(n: int, seed: int, q0_name: str, config: PlannerConfig) -> dict:
             "verified": bool(out.success), "failed_problem": out.failed_problem,
             "reason": out.reason[:200], "wall_s": out.wall_time_s, "attempts": out.attempts,
             "phi_g_deg": float(np.degrees(out.phi_g)) if out.success else None,
+            "unreachable_grasps": out.unreachable_grasps, **first,
             "T1": out.durations[0], "T3": out.durations[2],
             "margins": ({k: float(v) for k, v in out.verification.margins.items()}
                         if out.verification is not None else None),
@@ -118,8 +135,24 @@ def run(n: int, seed: int, q0_name: str, config: PlannerConfig) -> dict:
     for r in rows:
         if not r["verified"]:
             fails[str(r["failed_problem"])] = fails.get(str(r["failed_problem"]), 0) + 1
+    summary_one_pass = None
+    if one_pass:
+        fails1: dict[str, int] = {}
+        for r in rows:
+            if not r["one_pass_verified"]:
+                key = str(r["one_pass_failed_problem"])
+                fails1[key] = fails1.get(key, 0) + 1
+        summary_one_pass = {
+            "verified_rate": sum(r["one_pass_verified"] for r in rows) / n,
+            "verified": sum(r["one_pass_verified"] for r in rows),
+            "problems": {p: sum(r["one_pass_solved"][p] for r in rows) for p in PROBLEMS},
+            "failures_by_problem": fails1,
+            "wall_s": _quantiles([r["one_pass_wall_s"] for r in rows]),
+            "retried": sum(not r["one_pass_verified"] for r in rows),
+        }
     return {
-        "n": n, "seed": seed, "q0": q0_name, "machine_note": "2 cores, shared with other "
+        "n": n, "seed": seed, "q0": q0_name, "one_pass": summary_one_pass,
+        "machine_note": "2 cores, shared with other "
         "processes; wall times are wall clock of the whole plan incl. verification",
         "config": {k: (list(v) if isinstance(v, tuple) else v)
                                                         for k, v in vars(config).items()},
@@ -134,6 +167,12 @@ def run(n: int, seed: int, q0_name: str, config: PlannerConfig) -> dict:
         "attempts_mean": float(np.mean([r["attempts"] for r in rows])),
         "rows": rows,
     }
+
+
+def _quantiles(x: list[float]) -> dict[str, float]:
+    a = np.asarray(x, dtype=float)
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
+            "max": float(a.max()), "mean": float(a.mean())}
 
 
 def print_table(result: dict) -> None:
@@ -151,6 +190,12 @@ def print_table(result: dict) -> None:
     print(f"plan wall time [s]: median {w['median']:.3f}  p95 {w['p95']:.3f}  max {w['max']:.3f}")
     if result["failures_by_problem"]:
         print(f"failures by problem: {result['failures_by_problem']}")
+    o = result.get("one_pass")
+    if o:
+        print(f"one pass (no retries): {o['verified']}/{result['n']} verified "
+              f"({100 * o['verified_rate']:.1f} %), failures {o['failures_by_problem']}; "
+              f"the figures above are after retries of the {o['retried']} that failed; "
+              f"one-pass wall [s] median {o['wall_s']['median']:.3f} p95 {o['wall_s']['p95']:.3f}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -164,10 +209,13 @@ def main(argv: list[str] | None = None) -> int:
                     default="default",
                     help="thesis: every problem as printed; thesis-robot: robot problems "
                          "and pipeline as printed, finger fixes kept")
+    ap.add_argument("--one-pass", action="store_true",
+                    help="plan each pose once without the retry loop first; retry only the "
+                         "failures; report both rates")
     args = ap.parse_args(argv)
     cfg = {"default": PlannerConfig, "thesis": PlannerConfig.thesis,
            "thesis-robot": PlannerConfig.thesis_robot}[args.variant]()
-    result = run(args.n, args.seed, args.q0, cfg)
+    result = run(args.n, args.seed, args.q0, cfg, one_pass=args.one_pass)
     print_table(result)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
