@@ -11,10 +11,16 @@ Reported: wall times in ms (median, p95, max), the same update's CPU time of the
 computing thread (``update_cpu_ms``: less sensitive to other load on the machine), the
 load average, IK convergence rate, QP success rate and which path solved the QP
 (``qp_methods``: "kkt" = the condensed equality optimum met every inequality, "osqp" =
-an inequality was active), verification pass rate. Every IK failure is re-tried
-offline from 64 random seeds (``ik_failures``): a target that none of them reaches is
-counted as unreachable, and ``ik_converged_rate_reachable`` is the rate over the
-others (``ik_converged_rate`` stays the rate over all updates).
+an inequality was active), verification pass rate.
+
+Reach: before each update the moved grasp pose at the old grasp angle is classified
+by the exact closed-form IK (``models.ik.solve``, full joint limits): ``ik_unreachable``
+counts the targets out of reach. The update's own IK is the closed form within the
+QP's joint bounds; when it has no solution the grasp angle is re-selected
+(``updates_regrasped``, by reachable / unreachable target). Reported separately:
+``unreachable_absorbed`` (out-of-reach targets whose update still succeeded by
+re-selection), ``failed_on_reachable`` (updates of reachable targets that failed, by
+reason) and ``failed_on_unreachable``.
 """
 
 from __future__ import annotations
@@ -28,10 +34,8 @@ import warnings
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from models import ik as closed_form
 from models.grasp_object import random_object_pose
-from models.params import LIMITS
-from services.planner.errors import IKError
-from services.planner.ik import solve_hand_ik
 from services.planner.messages import outcome_to_plan
 from services.planner.online import OnlineUpdater
 from services.planner.planner import OfflinePlanner
@@ -64,6 +68,11 @@ def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
     methods: dict[str, int] = {}
     ik_failures: list[dict[str, object]] = []
     ik_ok = ik_n = qp_ok = qp_n = ver_ok = gr_ok = gr_n = 0
+    unreachable = absorbed = 0
+    regrasped = {"reachable": 0, "unreachable": 0}
+    failed_reach: dict[str, int] = {}
+    failed_unreach: dict[str, int] = {}
+    regrasp_change_deg: list[float] = []
     failures: dict[str, int] = {}
     for i in range(n):
         H, plan = plans[i % len(plans)]
@@ -75,10 +84,23 @@ def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
         Hn[:3, 3] = H[:3, 3] + d / np.linalg.norm(d) * rng.uniform(0, 0.03)
         T1 = up.segments["approach"].duration
         t_act = rng.uniform(0.0, 0.85 * T1)
+        reachable = _reachable(up, H, Hn)
+        phi_old = up.phi_approach
         out = up.update_approach(Hn, t_act)
         ik_n += 1
+        unreachable += int(not reachable)
+        key = "reachable" if reachable else "unreachable"
+        if out.regrasped:
+            regrasped[key] += 1
+            regrasp_change_deg.append(float(np.degrees(abs(out.phi_g - phi_old))))
+        if not out.ok:
+            book = failed_reach if reachable else failed_unreach
+            book[out.failure] = book.get(out.failure, 0) + 1
+        elif not reachable:
+            absorbed += 1
         if out.failure == "ik":
-            ik_failures.append(_diagnose_ik(up, H, Hn, t_act, out.reason))
+            ik_failures.append({"t_act": float(t_act), "reason": out.reason,
+                                "reachable": reachable})
         if out.qp_method:
             methods[out.qp_method] = methods.get(out.qp_method, 0) + 1
         if out.failure != "ik":
@@ -107,7 +129,6 @@ def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
             else:
                 failures["grasp_retreat_" + o2.failure] = (
                     failures.get("grasp_retreat_" + o2.failure, 0) + 1)
-    unreachable = sum(1 for f in ik_failures if not f["reachable"])
     return {
         "n": n, "seed": seed, "plans": len(plans),
         "load_average_1_5_15": {"before": list(load_before), "after": list(os.getloadavg())},
@@ -117,6 +138,11 @@ def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
         "ik_converged_rate": ik_ok / max(ik_n, 1),
         "ik_converged_rate_reachable": ik_ok / max(ik_n - unreachable, 1),
         "ik_unreachable": unreachable, "ik_failures": ik_failures,
+        "updates_regrasped": sum(regrasped.values()), "updates_regrasped_by_target": regrasped,
+        "unreachable_absorbed": absorbed,
+        "unreachable_absorbed_rate": absorbed / unreachable if unreachable else None,
+        "failed_on_reachable": failed_reach, "failed_on_unreachable": failed_unreach,
+        "regrasp_change_deg": _stats(regrasp_change_deg),
         "qp_solved_rate": qp_ok / max(qp_n, 1),
         "verified_rate": ver_ok / max(n, 1),
         "grasp_retreat_ok_rate": gr_ok / max(gr_n, 1),
@@ -125,25 +151,16 @@ def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
     }
 
 
-def _diagnose_ik(up: OnlineUpdater, H: np.ndarray, Hn: np.ndarray, t_act: float,
-                 reason: str, n_seeds: int = 64) -> dict[str, object]:
-    """Why the update's IK failed: is the moved hand pose reachable from any seed?"""
+def _reachable(up: OnlineUpdater, H: np.ndarray, Hn: np.ndarray) -> bool:
+    """Is the moved grasp pose at the old grasp angle reachable (closed form, exact)?"""
     a = up.segments["approach"]
     q_end = a.sample(np.array([a.t_end]))[0][:, 0]
     target = Hn @ np.linalg.inv(H) @ up.robot.fk(q_end, "hand")
-    q_max = np.asarray(LIMITS.q_max)
-    rng = np.random.default_rng(0)
-    reachable = False
-    for _ in range(n_seeds):
-        seed = rng.uniform(-0.98 * q_max, 0.98 * q_max)
-        try:
-            solve_hand_ik(up.robot, target, seed, seed, max_iter=300, extra_seeds=0)
-        except IKError:
-            continue
-        reachable = True
-        break
-    return {"t_act": float(t_act), "reason": reason, "reachable": reachable,
-            "seed_limit_ratio": float(np.max(np.abs(q_end) / q_max))}
+    try:
+        closed_form.solve(target, "hand", q_end)
+    except closed_form.Unreachable:
+        return False
+    return True
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from models import ik as closed_form
 from models.grasp_object import random_object_pose
 from services.controller.reference import Reference
 from services.planner.messages import outcome_to_plan
@@ -192,7 +193,12 @@ def test_agrees_with_an_offline_resolve(offline: OfflinePlanner, plan0) -> None:
     change = np.abs(q_re - q_nom).max()
     assert change > 1e-3
     assert np.abs(q_on - q_re).max() <= 0.75 * change
-    assert np.abs(q_on[-1] - q_re[-1]).max() < 1e-3
+    # the same hand pose, the redundancy resolved from different references (the
+    # closed-form IK nearest the old end online, nearest q0 offline): the elbow q4 is
+    # the same, the arm angle differs slightly (measured 0.0096 rad in q3)
+    assert abs(q_on[-1][3] - q_re[-1][3]) < 1e-6
+    assert abs(closed_form.arm_angle(q_on[-1]) - closed_form.arm_angle(q_re[-1])) < 0.02
+    assert np.abs(q_on[-1] - q_re[-1]).max() < 0.02
     e_on = up.robot.fk(q_on[-1], "hand")[:3, 3]
     e_re = up.robot.fk(q_re[-1], "hand")[:3, 3]
     assert np.linalg.norm(e_on - e_re) < 1e-3

@@ -55,7 +55,7 @@ from schemas.planning import Plan, RevisionAck, TrajectoryUpdate
 from services.planner.messages import pose_to_matrix
 from services.planner.online import OnlineUpdater, UpdateOutcome
 
-__all__ = ["OnlineUpdateLoop", "log_update_curves"]
+__all__ = ["OnlineUpdateLoop", "log_regrasp", "log_update_curves"]
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +69,14 @@ class _Snapshot:
     segments: dict[str, Segment]
     pose_approach: np.ndarray
     pose_grasp: np.ndarray
+    phi_approach: float  # [rad] grasp angles of segment 1 and of segments 2, 3
+    phi_grasp: float
+
+    def restore(self, up: OnlineUpdater) -> None:
+        """Put this state back into the updater."""
+        up.segments = dict(self.segments)
+        up.pose_approach, up.pose_grasp = self.pose_approach.copy(), self.pose_grasp.copy()
+        up.phi_approach, up.phi_grasp = self.phi_approach, self.phi_grasp
 
 
 def pose_change(H_a: np.ndarray, H_b: np.ndarray) -> tuple[float, float]:
@@ -107,7 +115,8 @@ class OnlineUpdateLoop:
                          "updates_failed_qp": 0, "updates_failed_verify": 0,
                          "updates_failed_horizon": 0, "updates_failed_fault": 0,
                          "estimates_skipped": 0, "update_ms_max": 0,
-                         "updates_rebased": 0, "revision_feedback": 0,
+                         "updates_rebased": 0, "updates_regrasped": 0,
+                         "revision_feedback": 0,
                          "fault_stale_copies": 0, "fault_duplicates": 0,
                          "fault_reordered": 0, "plans_resent": 0}
         self.last_update_ms: list[float] = []
@@ -174,7 +183,8 @@ class OnlineUpdateLoop:
     # ------------------------------------------------------------------ revisions
     def _snapshot(self) -> _Snapshot:
         up = self.updater
-        return _Snapshot(dict(up.segments), up.pose_approach.copy(), up.pose_grasp.copy())
+        return _Snapshot(dict(up.segments), up.pose_approach.copy(), up.pose_grasp.copy(),
+                         up.phi_approach, up.phi_grasp)
 
     def _chain(self, head: int) -> list[int]:
         """head, its base, ... back to the plan revision (what the head builds on)."""
@@ -198,10 +208,7 @@ class OnlineUpdateLoop:
         broken = accepted not in chain or any(accepted < x <= seen for x in chain)
         if not broken:
             return False  # the controller has not handled the newest ones yet
-        snap = self._history[accepted]
-        up = self.updater
-        up.segments = dict(snap.segments)
-        up.pose_approach, up.pose_grasp = snap.pose_approach.copy(), snap.pose_grasp.copy()
+        self._history[accepted].restore(self.updater)
         self._base_revision = accepted
         self._held = None  # built on the abandoned chain
         self.counters["updates_rebased"] += 1
@@ -266,6 +273,10 @@ class OnlineUpdateLoop:
                 self._history.pop(old)
         self._base_revision = rev
         self.counters["updates_published"] += 1
+        if out.regrasped:
+            self.counters["updates_regrasped"] += 1
+            log.info("online update rev %d: grasp angle re-selected, phi_g = %.2f deg (%s)",
+                     rev, np.degrees(out.phi_g), out.ik_reason)
         ms = out.timings_ms.get("update", 0.0)
         self.last_update_ms.append(ms)
         self.counters["update_ms_max"] = max(self.counters["update_ms_max"], int(ms))
@@ -288,9 +299,7 @@ class OnlineUpdateLoop:
         plan = self._plan.model_copy(update={
             "revision": rev, "request_id": f"{self._plan.request_id}-resume",
             "segments": [st.to_message() for st in snap.segments.values()]})
-        up = self.updater
-        up.segments = dict(snap.segments)
-        up.pose_approach, up.pose_grasp = snap.pose_approach.copy(), snap.pose_grasp.copy()
+        snap.restore(self.updater)
         self._history[rev] = snap
         self._parent[rev] = rev_old
         self._base_revision = rev
@@ -376,3 +385,18 @@ def log_update_curves(rec: Recorder, out: UpdateOutcome, revision: int, t_act: f
     rec.log("plots/update/events", rr.TextLog(
         f"update rev {revision} ({out.kind}) valid from {out.valid_from:.3f} s, "
         f"{out.timings_ms.get('update', float('nan')):.2f} ms"))
+    if out.regrasped:
+        log_regrasp(rec, out, revision, t_act)
+
+
+def log_regrasp(rec: Recorder, out: UpdateOutcome, revision: int, t_act: float) -> None:
+    """A re-selected grasp angle: the scalar ``plots/planner/regrasp_phi_g`` [deg] at
+    t_act and a warning event in ``plots/update/events`` with the reason."""
+    import rerun as rr
+
+    rec.time(float(t_act))
+    rec.scalars("plots/planner/regrasp_phi_g", float(np.degrees(out.phi_g)))
+    rec.log("plots/update/events", rr.TextLog(
+        f"update rev {revision}: grasp angle re-selected, phi_g = "
+        f"{np.degrees(out.phi_g):.2f} deg (moved grasp pose out of reach: {out.ik_reason})",
+        level=rr.TextLogLevel.WARN))

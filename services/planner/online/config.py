@@ -33,7 +33,12 @@ class OnlineConfig:
             a penalty (``QPWeights.track``): the kept velocities at the swing's ends
             (thesis) make exact rigid tracking infeasible for a rotated pose.
         verify_rate_hz: grid of the re-check of an update's limits [Hz].
-        ik_max_iter: iterations of the DLS IK (one seed: the old end state).
+        ik_margin: relative joint-limit margin of the closed-form IK of the moved grasp
+            pose (q_max (1 - margin)); the QP's joint bounds use the same 0.5 %.
+        regrasp: re-select phi_g when the moved grasp pose is out of reach (the update
+            is not dropped); False = thesis (the update fails, the old end is kept).
+        regrasp_step_deg, regrasp_max_deg: the re-selection tests grasp angles in
+            steps of this [deg] up to this far [deg] from the current one.
     """
 
     dt_prime: float = 0.1
@@ -43,5 +48,8 @@ class OnlineConfig:
     image_margin: float = 20.0
     track_tol: tuple[float, ...] = (0.005, 0.005, 0.005, 0.05, 0.05, 0.05)
     verify_rate_hz: float = 250.0
-    ik_max_iter: int = 60
+    ik_margin: float = 0.005
+    regrasp: bool = True
+    regrasp_step_deg: float = 0.5
+    regrasp_max_deg: float = 30.0
     weights: QPWeights = field(default_factory=QPWeights)

@@ -11,11 +11,12 @@ from models.robot import Robot
 from models.trajectory import Segment
 from schemas.planning import Plan, TrajectoryUpdate
 from services.planner.errors import IKError
-from services.planner.ik import solve_hand_ik
+from services.planner.ik import hand_ik
 from services.planner.interpolate import segment_spline, spline_of
 from services.planner.online.config import OnlineConfig
 from services.planner.online.linearise import twist
 from services.planner.online.qp import QPResult, SegmentQP
+from services.planner.online.regrasp import hand_motion, plan_grasp, reselect
 from services.planner.online.verify import verify_segments
 
 __all__ = ["OnlineUpdater", "UpdateOutcome"]
@@ -38,6 +39,9 @@ class UpdateOutcome:
     pose: np.ndarray | None = None
     deviation: float = float("nan")  # max |dxi| of the (last) QP [rad, rad/s, rad/s^2, s]
     qp_method: str = ""  # "kkt" (condensed equality optimum) or "osqp" (an inequality active)
+    phi_g: float = float("nan")  # [rad] the grasp angle the new reference is made for
+    regrasped: bool = False  # phi_g re-selected: the moved grasp pose was out of reach
+    ik_reason: str = ""  # why the IK at the old phi_g failed (when regrasped)
 
 
 def _dev(res: QPResult) -> float:
@@ -52,6 +56,12 @@ class OnlineUpdater:
     rigid on the object, so a change Delta H = H_new H_ref^-1 moves every hand pose of
     the plan rigidly: H_h,new = Delta H H_h(q*). The grasp angle, the grasp state and
     the finger trajectory (4.19) are kept (the thesis does not re-plan them online).
+
+    The IK is the closed form (``services.planner.ik.hand_ik``, exact, within the QP's
+    joint bounds). When the moved grasp pose is out of reach, the grasp angle phi_g is
+    re-selected (``regrasp.reselect``: the nearest angle whose poses at T1 and at the
+    swing's end are reachable) and every hand pose moves with Delta of
+    ``regrasp.hand_motion`` instead of the object motion alone (``regrasped``).
 
     - approach (4.68) over [t_act + dt', T1]: x_S from the current reference (4.69),
       x_T = [IK(Delta H H_h(q*_N)), qd*_N] (velocities kept), du_0 = du_N = 0;
@@ -82,6 +92,8 @@ class OnlineUpdater:
         self.segments: dict[str, Segment] = {}
         self.pose_approach: np.ndarray | None = None  # pose segment 1 was made for
         self.pose_grasp: np.ndarray | None = None  # pose segments 2, 3 were made for
+        self.phi_approach = self.phi_grasp = float("nan")  # [rad] their grasp angles
+        self.flipped = False  # g or g~ (4.8) of the plan
         self.t1_start = 0.0  # [s] start of the offline approach
 
     # ------------------------------------------------------------------ state
@@ -92,6 +104,11 @@ class OnlineUpdater:
         H = np.asarray(transform_object_to_base, dtype=float).copy()
         self.pose_approach, self.pose_grasp = H, H.copy()
         self.t1_start = self.segments["approach"].t_start
+        a = self.segments["approach"]
+        q_end = a.sample(np.array([a.t_end]))[0][:, 0]
+        grasp = plan_grasp(H, self.robot.fk(q_end, "hand"))  # None: no re-selection
+        self.phi_approach = self.phi_grasp = float("nan") if grasp is None else grasp.phi_g
+        self.flipped = False if grasp is None else grasp.flipped
 
     def commit(self, out: UpdateOutcome) -> None:
         """Adopt an update (after it was published)."""
@@ -100,14 +117,18 @@ class OnlineUpdater:
         self.segments = dict(out.segments)
         if out.kind == "approach":
             self.pose_approach = out.pose
+            self.phi_approach = out.phi_g
         else:
             self.pose_grasp = self.pose_approach.copy()
+            self.phi_grasp = self.phi_approach
 
     @property
     def grasp_pending(self) -> bool:
         """Segments 2, 3 were made for another pose than segment 1's end."""
         return (self.pose_approach is not None
-                and not np.array_equal(self.pose_approach, self.pose_grasp))
+                and (not np.array_equal(self.pose_approach, self.pose_grasp)
+                     or not np.array_equal(self.phi_approach, self.phi_grasp,
+                                           equal_nan=True)))
 
     def approach_open(self, t_act: float) -> bool:
         """The loop condition of Sec. 4.5: t_act < 0.9 T1 (from the plan's start)."""
@@ -125,9 +146,42 @@ class OnlineUpdater:
                                 compute_wall_ms=None if wall is None else float(wall))
 
     # ------------------------------------------------------------------ helpers
-    def _ik(self, target: np.ndarray, seed: np.ndarray) -> np.ndarray:
-        return solve_hand_ik(self.robot, target, seed, seed, max_iter=self.config.ik_max_iter,
-                             extra_seeds=0)
+    def _ik(self, target: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+        """Closed-form IK nearest q_ref within the QP's joint bounds (``ik_margin``)."""
+        return hand_ik(target, q_ref, self.config.ik_margin)
+
+    def _motion(self, H_new: np.ndarray, phi_new: float, H_old: np.ndarray,
+                phi_old: float) -> np.ndarray:
+        """Delta of the plan's hand poses (``regrasp.hand_motion``; the object motion
+        H_new H_old^-1 when phi_g is unchanged or unknown)."""
+        if not np.isfinite(phi_old) or phi_new == phi_old:
+            return H_new @ np.linalg.inv(H_old)
+        return hand_motion(H_new, phi_new, H_old, phi_old, self.flipped)
+
+    def _swing_end(self) -> tuple[np.ndarray, np.ndarray]:
+        """q at the swing's end (T1 + T2) of segments 2, 3 and its hand pose moved to the
+        pose and grasp angle of segment 1 (what the grasp update will aim at)."""
+        g = self.segments["grasp"]
+        q_t2 = g.sample(np.array([g.t_end]))[0][:, 0]
+        dH = self._motion(self.pose_approach, self.phi_approach, self.pose_grasp,
+                          self.phi_grasp)
+        return q_t2, dH @ self.robot.fk(q_t2, "hand")
+
+    def _regrasp(self, out: UpdateOutcome, H_new: np.ndarray, q_end: np.ndarray
+                 ) -> np.ndarray | None:
+        """Re-select phi_g for the moved object (``regrasp.reselect``); fills ``out``;
+        the new approach end, or None when no grasp angle qualifies."""
+        cfg, phi = self.config, self.phi_approach
+        if not (cfg.regrasp and np.isfinite(phi)):
+            return None
+        q_t2, hand_t2 = self._swing_end()
+        sel = reselect(H_new, phi, self.flipped, self.pose_approach,
+                       self.robot.fk(q_end, "hand"), q_end, hand_t2, q_t2, cfg.ik_margin,
+                       np.deg2rad(cfg.regrasp_step_deg), np.deg2rad(cfg.regrasp_max_deg))
+        if sel is None:
+            return None
+        out.phi_g, out.regrasped = sel.phi_g, True
+        return sel.q_end
 
     @staticmethod
     def _nodes(seg: Segment, t0: float, n: int) -> tuple[np.ndarray, ...]:
@@ -163,15 +217,22 @@ class OnlineUpdater:
             return out
         N = self.n["approach"]
         q, qd, u, dt = self._nodes(a, vf, N)  # x*, u* re-sampled (Sec. 4.5)
+        out.phi_g = self.phi_approach
         dH = H_new @ np.linalg.inv(self.pose_approach)
         target = dH @ self.robot.fk(q[:, -1], "hand")
         t1 = time.perf_counter()
         try:
             q_end = self._ik(target, q[:, -1])
+            if self.config.regrasp:  # the swing's end at this grasp must be reachable too
+                q_t2, hand_t2 = self._swing_end()
+                self._ik(dH @ hand_t2, q_t2)
         except IKError as exc:
-            out.failure, out.reason = "ik", str(exc)
-            out.timings_ms["ik"] = (time.perf_counter() - t1) * 1e3
-            return out
+            out.ik_reason = str(exc)
+            q_end = self._regrasp(out, H_new, q[:, -1])
+            if q_end is None:
+                out.failure, out.reason = "ik", f"{exc}; no grasp angle re-selected"
+                out.timings_ms["ik"] = (time.perf_counter() - t1) * 1e3
+                return out
         t2 = time.perf_counter()
         dx_end = np.concatenate([q_end - q[:, -1], np.zeros(7)])
         res = self.qp["approach"].solve(self.model, self.data, q, qd, u, dt, np.zeros(14),
@@ -211,7 +272,9 @@ class OnlineUpdater:
         q, qd, u, dt = self._nodes(g, g.t_start, Ng)
         qa, qda, _ = a.sample(np.array([a.t_end]))
         dx_start = np.concatenate([qa[:, 0] - q[:, 0], qda[:, 0] - qd[:, 0]])
-        dH = self.pose_approach @ np.linalg.inv(self.pose_grasp)
+        dH = self._motion(self.pose_approach, self.phi_approach, self.pose_grasp,
+                          self.phi_grasp)
+        out.phi_g = self.phi_approach
         twists = np.zeros((6, Ng + 1))
         for k in range(Ng + 1):
             H = self.robot.fk(q[:, k], "hand")

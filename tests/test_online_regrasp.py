@@ -1,0 +1,139 @@
+"""Re-selection of the grasp angle online (issue 12 part 3): a moved object whose grasp
+pose at the old phi_g is out of reach is absorbed by the nearest reachable phi_g
+instead of dropping the update; counted and recorded by the online loop."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from common.bus import MemoryNetwork
+from common.recording import Recorder, verify_recording
+from models import ik as closed_form
+from models.grasp_object import PHI_G_RANGE, random_object_pose
+from schemas import topics
+from schemas.perception import ObjectPoseEstimate
+from schemas.types import Pose
+from services.planner.grasp import grasp_candidates, transform_hand_to_camera
+from services.planner.messages import outcome_to_plan
+from services.planner.online import OnlineConfig, OnlineUpdater
+from services.planner.online.regrasp import hand_motion, plan_grasp
+from services.planner.online_node import OnlineUpdateLoop
+from services.planner.planner import OfflinePlanner
+
+T_START = 2.0
+#: [m] the object moved this far along x (away from the base): the grasp pose at the
+#: plan's phi_g = 0 leaves the reach, a steeper one stays in it (measured on seed 0)
+FAR = 0.10
+
+
+@pytest.fixture(scope="module")
+def plan0():
+    planner = OfflinePlanner()
+    H = random_object_pose(0)
+    out = planner.plan(H)
+    assert out.success
+    return H, outcome_to_plan(out, "t", 1, T_START), out
+
+
+def _far(H: np.ndarray) -> np.ndarray:
+    Hn = H.copy()
+    Hn[0, 3] += FAR
+    return Hn
+
+
+def _end_hand(up: OnlineUpdater, segs=None) -> tuple[np.ndarray, np.ndarray]:
+    a = (segs or up.segments)["approach"]
+    q = a.sample(np.array([a.t_end]))[0][:, 0]
+    return q, up.robot.fk(q, "hand")
+
+
+def test_plan_grasp_recovers_phi_and_frame() -> None:
+    H = random_object_pose(3)
+    for phi in (0.0, 0.3, 1.2):
+        for cand in grasp_candidates(H, phi, transform_hand_to_camera()):
+            g = plan_grasp(H, cand.transform_hand_to_base)
+            assert g is not None and g.flipped == cand.flipped
+            assert g.phi_g == pytest.approx(phi, abs=1e-9)
+            # same angle: the hand poses move with the object alone
+            Hn = H.copy()
+            Hn[:3, 3] += [0.01, -0.02, 0.005]
+            assert np.allclose(hand_motion(Hn, phi, H, phi, cand.flipped),
+                               Hn @ np.linalg.inv(H), atol=1e-12)
+    off = np.eye(4)
+    off[:3, 3] = [0.5, 0.0, 0.3]
+    assert plan_grasp(H, off) is None
+
+
+def test_out_of_reach_target_is_absorbed_by_reselection(plan0) -> None:
+    H, plan, outcome = plan0
+    up = OnlineUpdater()
+    up.reset(plan, H)
+    assert up.phi_approach == pytest.approx(outcome.phi_g, abs=1e-9)
+    Hn = _far(H)
+    q_end, hand = _end_hand(up)
+    with pytest.raises(closed_form.Unreachable):  # the old phi_g: out of reach
+        closed_form.solve(Hn @ np.linalg.inv(H) @ hand, "hand", q_end)
+    out = up.update_approach(Hn, T_START + 1.0)
+    assert out.ok and out.regrasped and out.failure == ""
+    lo, hi = PHI_G_RANGE
+    assert lo <= out.phi_g <= hi and out.phi_g != pytest.approx(outcome.phi_g)
+    assert "out of reach" in out.ik_reason
+    # the new approach ends in the grasp at the new phi_g of the moved object (4.10)
+    g = plan_grasp(Hn, _end_hand(up, out.segments)[1], tol=1e-6)
+    assert g is not None and g.phi_g == pytest.approx(out.phi_g, abs=1e-6)
+    # the nearest: one step nearer the old phi_g, the grasp at T1 or the swing's end
+    # (T1 + T2) is out of reach
+    step = np.deg2rad(up.config.regrasp_step_deg)
+    nearer = out.phi_g - np.sign(out.phi_g - outcome.phi_g) * step
+    dH = hand_motion(Hn, nearer, H, outcome.phi_g, up.flipped)
+    g2 = up.segments["grasp"]
+    q_t2 = g2.sample(np.array([g2.t_end]))[0][:, 0]
+    with pytest.raises(closed_form.Unreachable):
+        for target, q_ref in ((dH @ hand, q_end), (dH @ up.robot.fk(q_t2, "hand"), q_t2)):
+            closed_form.solve(target, "hand", q_ref, margin=up.config.ik_margin)
+    up.commit(out)
+    # segments 2, 3 are now due for the new grasp angle (their QP is a separate step;
+    # after a re-selection of several degrees it is often infeasible: docs/benchmarks.md)
+    assert up.grasp_pending and up.phi_approach == out.phi_g
+    assert up.phi_grasp == pytest.approx(outcome.phi_g, abs=1e-9)
+
+
+def test_without_reselection_the_update_fails(plan0) -> None:
+    H, plan, _ = plan0
+    up = OnlineUpdater(config=OnlineConfig(regrasp=False))
+    up.reset(plan, H)
+    out = up.update_approach(_far(H), T_START + 1.0)
+    assert not out.ok and out.failure == "ik" and not out.regrasped
+
+
+def _pose(H: np.ndarray) -> Pose:
+    x, y, z, w = Rotation.from_matrix(H[:3, :3]).as_quat()
+    return Pose(position=H[:3, 3].tolist(), quat_wxyz=[w, x, y, z])
+
+
+def test_loop_counts_and_records_the_reselection(plan0, tmp_path) -> None:
+    H, plan, _ = plan0
+    net = MemoryNetwork()
+    rec = Recorder("planner", tmp_path, "regrasp-test")
+    rev = iter(range(2, 100))
+    loop = OnlineUpdateLoop(net.bus("planner"), lambda: next(rev), recorder=rec)
+    pub = net.bus("estimator").publisher(topics.OBJECT_POSE)
+    try:
+        loop.start(plan, H)
+        pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(_far(H)),
+                                   covariance=np.eye(6).ravel().tolist(),
+                                   age_of_last_measurement=0.0), stamp=T_START + 1.0)
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and loop.counters["updates_published"] < 1:
+            time.sleep(0.02)
+    finally:
+        loop.close()
+        rec.close()
+    assert loop.counters["updates_published"] == 1
+    assert loop.counters["updates_regrasped"] == 1
+    assert loop.counters["updates_failed_ik"] == 0
+    assert verify_recording(tmp_path / "planner.rrd")
