@@ -17,7 +17,8 @@ Reach: before each update the moved grasp pose at the old grasp angle is classif
 by the exact closed-form IK (``models.ik.solve``, full joint limits): ``ik_unreachable``
 counts the targets out of reach. The update's own IK is the closed form within the
 QP's joint bounds; when it has no solution the grasp angle is re-selected
-(``updates_regrasped``, by reachable / unreachable target). Reported separately:
+(``updates_regrasped``, by reachable / unreachable target; after each re-selection
+segments 2, 3 are updated too: ``grasp_retreat_after_regrasp``). Reported separately:
 ``unreachable_absorbed`` (out-of-reach targets whose update still succeeded by
 re-selection), ``failed_on_reachable`` (updates of reachable targets that failed, by
 reason) and ``failed_on_unreachable``.
@@ -73,6 +74,7 @@ def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
     failed_reach: dict[str, int] = {}
     failed_unreach: dict[str, int] = {}
     regrasp_change_deg: list[float] = []
+    after_regrasp = {"n": 0, "ok": 0}  # segments 2, 3 updated after a re-selection
     failures: dict[str, int] = {}
     for i in range(n):
         H, plan = plans[i % len(plans)]
@@ -118,11 +120,14 @@ def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
             ver_ok += 1
         else:
             failures[out.failure] = failures.get(out.failure, 0) + 1
-        if out.ok and i % 5 == 0:
+        if out.ok and (i % 5 == 0 or out.regrasped):  # after each re-selection too
             up.commit(out)
             t0 = time.perf_counter()
             o2 = up.update_grasp_retreat(0.9 * T1 - up.config.dt_prime)
             gr_n += 1
+            if out.regrasped:
+                after_regrasp["n"] += 1
+                after_regrasp["ok"] += int(o2.ok)
             if o2.ok:
                 gr_ok += 1
                 gr.append((time.perf_counter() - t0) * 1e3 - o2.timings_ms.get("verify", 0.0))
@@ -143,6 +148,7 @@ def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
         "unreachable_absorbed_rate": absorbed / unreachable if unreachable else None,
         "failed_on_reachable": failed_reach, "failed_on_unreachable": failed_unreach,
         "regrasp_change_deg": _stats(regrasp_change_deg),
+        "grasp_retreat_after_regrasp": after_regrasp,
         "qp_solved_rate": qp_ok / max(qp_n, 1),
         "verified_rate": ver_ok / max(n, 1),
         "grasp_retreat_ok_rate": gr_ok / max(gr_n, 1),

@@ -250,3 +250,43 @@ def test_bad_frame_q_ref_and_arm_angle_raise(robot: Robot) -> None:
     target[0, 3] = np.inf
     with pytest.raises(ik.IKError, match="finite"):
         ik.solve(target)
+
+
+def test_margin_keeps_every_joint_inside_the_shrunk_limits(robot: Robot) -> None:
+    """solve(margin=m): exact pose, every |q_j| <= (1 - m) q_max_j; a target that needs a
+    joint in the outer band is reachable without the margin and Unreachable with it."""
+    rng = np.random.default_rng(RNG_SEED + 7)
+    m = 0.05
+    n_band = 0
+    for q in _random_q(rng, 200):
+        target = robot.fk(q, "hand")
+        q_full = ik.solve(target, "hand", q)
+        _assert_reaches(robot, q_full, target, "hand")
+        try:
+            q_m = ik.solve(target, "hand", q, margin=m)
+        except ik.Unreachable as exc:
+            n_band += 1
+            assert exc.distance >= 0.0
+            if exc.distance > 0.0:  # |q4| beyond the shrunk joint-4 limit for any psi
+                assert abs(q_full[3]) > (1.0 - m) * Q_MAX[3]
+                continue
+            # no branch and arm angle stays inside the shrunk limits (sampled check)
+            sols = [ik.all_solutions(target, "hand", psi, margin=m)
+                    for psi in np.linspace(-np.pi, np.pi, 721)]
+            assert all(len(s) == 0 for s in sols)
+            continue
+        _assert_reaches(robot, q_m, target, "hand")
+        assert np.all(np.abs(q_m) <= (1.0 - m) * Q_MAX + 1e-12)
+    assert 0 < n_band < 200
+    with pytest.raises(ik.IKError, match="margin"):
+        ik.solve(robot.fk(np.zeros(7), "hand"), margin=0.9)
+
+
+def test_wrist_distance_is_the_shoulder_wrist_length(robot: Robot) -> None:
+    rng = np.random.default_rng(RNG_SEED + 8)
+    for q in _random_q(rng, 20):
+        d = ik.wrist_distance(robot.fk(q, "hand"))
+        # law of cosines on the elbow (Table A.1: upper arm 0.42 m, forearm 0.40 m)
+        expected = np.sqrt(0.42**2 + 0.40**2 + 2 * 0.42 * 0.40 * np.cos(q[3]))
+        assert d == pytest.approx(expected, abs=1e-12)
+        assert ik.R_IN - 1e-12 <= d <= ik.R_OUT + 1e-12

@@ -13,6 +13,7 @@ from services.planner.grasp import (
     GraspStateProblem,
     choose_grasp,
     finger_reach,
+    grasp_angles_by_preference,
     grasp_candidates,
     optimal_grasp_angle,
     s_zgh,
@@ -97,3 +98,16 @@ def test_the_two_signs_order_the_height(grasp_state: GraspStateProblem, robot: R
     phi, _ = optimal_grasp_angle(H[:3, :3])
     R = grasp_candidates(H, phi, transform_hand_to_camera(robot))[0].transform_hand_to_base[:3, :3]
     assert grasp_state.solve(R, "max").s_zgh > grasp_state.solve(R, "min").s_zgh
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_grasp_angles_by_preference_follow_s_zg(seed: int) -> None:
+    """(4.7) order: the optimum first, then the grid by non-increasing s_zg^2, all in
+    [0, 110 deg], every grid angle once."""
+    R = random_object_pose(seed)[:3, :3]
+    phis = grasp_angles_by_preference(R, np.deg2rad(1.0))
+    assert phis[0] == optimal_grasp_angle(R)[0]
+    assert len(phis) >= 111 and len(set(np.round(phis, 12))) == len(phis)
+    assert all(PHI_G_RANGE[0] <= p <= PHI_G_RANGE[1] for p in phis)
+    s2 = [(R @ rotation_object_to_grasp(p))[2, 2] ** 2 for p in phis]
+    assert all(a >= b - 1e-12 for a, b in zip(s2, s2[1:], strict=False))
