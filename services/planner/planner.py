@@ -21,7 +21,7 @@ first attempt of every request):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 import numpy as np
 
@@ -53,55 +53,12 @@ from services.planner.nlp import (
     build_swing_nlp,
     hermite_guess,
 )
+from services.planner.outcome import PlanOutcome, ProblemRecord, record_of
 from services.planner.solver import NlpSolver, SolveResult
 
 __all__ = ["OfflinePlanner", "PlanOutcome", "ProblemRecord", "PROBLEMS"]
 
 PROBLEMS = ("4.7", "4.17", "4.19", "4.30", "4.44", "4.46")
-
-
-@dataclass
-class ProblemRecord:
-    """One problem's outcome in a planning attempt."""
-
-    problem: str
-    success: bool
-    status: str
-    iterations: int = 0
-    solve_time_s: float = 0.0
-    build_time_s: float = 0.0
-    objective: float | None = None
-    reason: str = ""
-
-
-@dataclass
-class PlanOutcome:
-    """Everything one plan request produced (pure data; the node turns it into messages)."""
-
-    success: bool
-    records: dict[str, ProblemRecord]
-    failed_problem: str | None = None
-    reason: str = ""
-    phi_g: float = float("nan")
-    flipped: bool = False
-    q_G: np.ndarray | None = None
-    durations: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    nodes: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # seg -> q, qd, u
-    splines: dict[str, object] = field(default_factory=dict)
-    verification: object | None = None
-    attempts: int = 0  # passes (4.17) -> (4.46) run (a grasp skipped as unreachable: none)
-    unreachable_grasps: int = 0  # (phi_g, g / g~) skipped: (4.10) or (4.24) out of reach
-    wall_time_s: float = 0.0
-    object_pose: np.ndarray | None = None
-    grasp_point: np.ndarray | None = None
-    rotation_grasp: np.ndarray | None = None
-
-
-def _rec(res: SolveResult, build: float, reason: str = "") -> ProblemRecord:
-    ok = res.success and not reason
-    why = reason or ("" if res.success else f"IPOPT: {res.status}")
-    return ProblemRecord(res.problem, ok, res.status, res.iterations, res.wall_time_s, build,
-                         res.objective, why)
 
 
 class OfflinePlanner:
@@ -383,13 +340,14 @@ class OfflinePlanner:
         rec = out.records
         out.failed_problem, out.reason = None, ""
         gs = self.grasp_state.solve(cand.transform_hand_to_base[:3, :3], variant)  # (4.17)
-        rec["4.17"] = _rec(gs.result, self.grasp_state.solvers[variant].build_time_s, gs.reason)
+        build = self.grasp_state.solvers[variant].build_time_s
+        rec["4.17"] = record_of(gs.result, build, gs.reason)
         if not rec["4.17"].success or gs.q_h is None:
             out.failed_problem, out.reason = "4.17", rec["4.17"].reason
             return False
         out.q_G = gs.q_G
         res_h, Xh = self.solve_fingers(gs.q_h)  # (4.19)
-        rec["4.19"] = _rec(res_h, self.build_time_s["4.19"])
+        rec["4.19"] = record_of(res_h, self.build_time_s["4.19"])
         if not res_h.success:
             out.failed_problem, out.reason = "4.19", rec["4.19"].reason
             return False
@@ -399,14 +357,14 @@ class OfflinePlanner:
             rec["4.30"] = ProblemRecord("4.30", False, "ik_failed", reason=why)
             out.failed_problem, out.reason = "4.30", why
             return False
-        rec["4.30"] = _rec(res2, self.build_time_s["4.30"])
+        rec["4.30"] = record_of(res2, self.build_time_s["4.30"])
         U2 = self.swing.nlp.block(res2.w, "U")
         # (4.44), (4.46) are attempted from whatever (4.30) returned (as in Sec. 6.3)
         match = cfg.match_junction_acceleration
         res1 = self.solve_approach(cand, H_o, q0, X2[:, 0], U2[:, 0] if match else None)
-        rec["4.44"] = _rec(res1, self.build_time_s["4.44"])
+        rec["4.44"] = record_of(res1, self.build_time_s["4.44"])
         res3 = self.solve_retreat(X2[:, -1], U2[:, -1] if match else None, q_goal)
-        rec["4.46"] = _rec(res3, self.build_time_s["4.46"])
+        rec["4.46"] = record_of(res3, self.build_time_s["4.46"])
         a, r = self.approach.nlp, self.retreat.nlp
         X1, U1, T1 = a.block(res1.w, "X"), a.block(res1.w, "U"), float(a.block(res1.w, "T")[0])
         X3, U3, T3 = r.block(res3.w, "X"), r.block(res3.w, "U"), float(r.block(res3.w, "T")[0])
