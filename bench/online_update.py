@@ -31,12 +31,14 @@ import json
 import os
 import time
 import warnings
+from dataclasses import replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from models import ik as closed_form
 from models.grasp_object import random_object_pose
+from services.planner.config import PlannerConfig
 from services.planner.messages import outcome_to_plan
 from services.planner.online import OnlineUpdater
 from services.planner.planner import OfflinePlanner
@@ -50,10 +52,16 @@ def _stats(x: list[float]) -> dict[str, float]:
             "max": float(a.max()), "n": int(a.size)}
 
 
-def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
-    """The bench; returns the JSON-able result."""
+def run(n: int, seed: int, n_plans: int = 3, reach_stretch_m: float | None = None
+        ) -> dict[str, object]:
+    """The bench; returns the JSON-able result. ``reach_stretch_m``: the plans' grasp
+    selection keeps the wrist this far from full stretch (None: the planner default;
+    0: grasps as near the reach as the joint margin allows, as before issue 12)."""
     warnings.filterwarnings("ignore", category=PendingDeprecationWarning)
-    planner = OfflinePlanner()
+    cfg = PlannerConfig()
+    if reach_stretch_m is not None:
+        cfg = replace(cfg, reach_stretch_m=reach_stretch_m)
+    planner = OfflinePlanner(cfg)
     plans = []
     s = seed
     while len(plans) < n_plans and s < seed + 20:
@@ -135,7 +143,8 @@ def run(n: int, seed: int, n_plans: int = 3) -> dict[str, object]:
                 failures["grasp_retreat_" + o2.failure] = (
                     failures.get("grasp_retreat_" + o2.failure, 0) + 1)
     return {
-        "n": n, "seed": seed, "plans": len(plans),
+        "n": n, "seed": seed, "plans": len(plans), "reach_stretch_m": cfg.reach_stretch_m,
+        "plan_phi_g_deg": [float(np.degrees(p.grasp.phi_g)) for _, p in plans if p.grasp],
         "load_average_1_5_15": {"before": list(load_before), "after": list(os.getloadavg())},
         "qp_ms": _stats(qp), "update_ms": _stats(upd), "update_cpu_ms": _stats(cpu),
         "ik_ms": _stats(ik), "qp_methods": methods,
@@ -174,8 +183,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--reach-stretch", type=float, default=None,
+                    help="[m] the plans' stretch margin (default: the planner's; 0: grasps "
+                         "near the reach, where moved targets leave it)")
     args = ap.parse_args(argv)
-    res = run(args.n, args.seed)
+    res = run(args.n, args.seed, reach_stretch_m=args.reach_stretch)
     text = json.dumps(res, indent=2)
     print(text)
     if args.json:
