@@ -94,6 +94,7 @@ class OnlineUpdater:
         self.pose_grasp: np.ndarray | None = None  # pose segments 2, 3 were made for
         self.phi_approach = self.phi_grasp = float("nan")  # [rad] their grasp angles
         self.flipped = False  # g or g~ (4.8) of the plan
+        self._swing_end_cache: tuple[object, tuple, tuple[np.ndarray, np.ndarray]] | None = None
         self.t1_start = 0.0  # [s] start of the offline approach
 
     # ------------------------------------------------------------------ state
@@ -160,12 +161,20 @@ class OnlineUpdater:
 
     def _swing_end(self) -> tuple[np.ndarray, np.ndarray]:
         """q at the swing's end (T1 + T2) of segments 2, 3 and its hand pose moved to the
-        pose and grasp angle of segment 1 (what the grasp update will aim at)."""
+        pose and grasp angle of segment 1 (what the grasp update will aim at); cached
+        on the state it depends on (the node may restore any earlier state)."""
         g = self.segments["grasp"]
+        key = (g.t_start, self.pose_approach.tobytes(), self.phi_approach,
+               self.pose_grasp.tobytes(), self.phi_grasp)
+        c = self._swing_end_cache
+        if c is not None and c[0] is g.spline and c[1] == key:
+            return c[2]
         q_t2 = g.sample(np.array([g.t_end]))[0][:, 0]
         dH = self._motion(self.pose_approach, self.phi_approach, self.pose_grasp,
                           self.phi_grasp)
-        return q_t2, dH @ self.robot.fk(q_t2, "hand")
+        value = (q_t2, dH @ self.robot.fk(q_t2, "hand"))
+        self._swing_end_cache = (g.spline, key, value)
+        return value
 
     def _regrasp(self, out: UpdateOutcome, H_new: np.ndarray, q_end: np.ndarray
                  ) -> np.ndarray | None:
