@@ -17,11 +17,12 @@ Reach: before each update the moved grasp pose at the old grasp angle is classif
 by the exact closed-form IK (``models.ik.solve``, full joint limits): ``ik_unreachable``
 counts the targets out of reach. The update's own IK is the closed form within the
 QP's joint bounds; when it has no solution the grasp angle is re-selected
-(``updates_regrasped``, by reachable / unreachable target; after each re-selection
-segments 2, 3 are updated too: ``grasp_retreat_after_regrasp``). Reported separately:
-``unreachable_absorbed`` (out-of-reach targets whose update still succeeded by
-re-selection), ``failed_on_reachable`` (updates of reachable targets that failed, by
-reason) and ``failed_on_unreachable``.
+(``updates_regrasped``, by reachable / unreachable target). As in the online loop, a
+re-selected approach counts only together with the update of segments 2, 3 computed at
+once (``grasp_retreat_after_regrasp``; failing, the whole update fails as
+``regrasp_swing``). Reported separately: ``unreachable_absorbed`` (out-of-reach targets
+whose update still succeeded by re-selection), ``failed_on_reachable`` (updates of
+reachable targets that failed, by reason) and ``failed_on_unreachable``.
 """
 
 from __future__ import annotations
@@ -77,7 +78,7 @@ def run(n: int, seed: int, n_plans: int = 3, reach_stretch_m: float | None = Non
     methods: dict[str, int] = {}
     ik_failures: list[dict[str, object]] = []
     ik_ok = ik_n = qp_ok = qp_n = ver_ok = gr_ok = gr_n = 0
-    unreachable = absorbed = 0
+    unreachable = absorbed = ik_ok_reachable = 0
     regrasped = {"reachable": 0, "unreachable": 0}
     failed_reach: dict[str, int] = {}
     failed_unreach: dict[str, int] = {}
@@ -103,9 +104,18 @@ def run(n: int, seed: int, n_plans: int = 3, reach_stretch_m: float | None = Non
         if out.regrasped:
             regrasped[key] += 1
             regrasp_change_deg.append(float(np.degrees(abs(out.phi_g - phi_old))))
-        if not out.ok:
+        # a re-selected approach is published only with its swing update, computed at
+        # once (services.planner.online_node: otherwise the reference steps at T1)
+        failure = out.failure
+        if out.ok and out.regrasped:
+            up.commit(out)
+            swing = up.update_grasp_retreat(t_act)
+            after_regrasp["n"] += 1
+            after_regrasp["ok"] += int(swing.ok)
+            failure = "" if swing.ok else "regrasp_swing"
+        if failure:
             book = failed_reach if reachable else failed_unreach
-            book[out.failure] = book.get(out.failure, 0) + 1
+            book[failure] = book.get(failure, 0) + 1
         elif not reachable:
             absorbed += 1
         if out.failure == "ik":
@@ -115,6 +125,7 @@ def run(n: int, seed: int, n_plans: int = 3, reach_stretch_m: float | None = Non
             methods[out.qp_method] = methods.get(out.qp_method, 0) + 1
         if out.failure != "ik":
             ik_ok += 1
+            ik_ok_reachable += int(reachable)
             ik.append(out.timings_ms["ik"])
             qp_n += 1
         if "qp" in out.timings_ms:
@@ -128,14 +139,11 @@ def run(n: int, seed: int, n_plans: int = 3, reach_stretch_m: float | None = Non
             ver_ok += 1
         else:
             failures[out.failure] = failures.get(out.failure, 0) + 1
-        if out.ok and (i % 5 == 0 or out.regrasped):  # after each re-selection too
+        if out.ok and i % 5 == 0 and not out.regrasped:
             up.commit(out)
             t0 = time.perf_counter()
             o2 = up.update_grasp_retreat(0.9 * T1 - up.config.dt_prime)
             gr_n += 1
-            if out.regrasped:
-                after_regrasp["n"] += 1
-                after_regrasp["ok"] += int(o2.ok)
             if o2.ok:
                 gr_ok += 1
                 gr.append((time.perf_counter() - t0) * 1e3 - o2.timings_ms.get("verify", 0.0))
@@ -150,7 +158,7 @@ def run(n: int, seed: int, n_plans: int = 3, reach_stretch_m: float | None = Non
         "ik_ms": _stats(ik), "qp_methods": methods,
         "verify_ms": _stats(ver), "grasp_retreat_update_ms": _stats(gr),
         "ik_converged_rate": ik_ok / max(ik_n, 1),
-        "ik_converged_rate_reachable": ik_ok / max(ik_n - unreachable, 1),
+        "ik_converged_rate_reachable": ik_ok_reachable / max(ik_n - unreachable, 1),
         "ik_unreachable": unreachable, "ik_failures": ik_failures,
         "updates_regrasped": sum(regrasped.values()), "updates_regrasped_by_target": regrasped,
         "unreachable_absorbed": absorbed,

@@ -5,6 +5,7 @@ instead of dropping the update; counted and recorded by the online loop."""
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from models.grasp_object import PHI_G_RANGE, random_object_pose
 from schemas import topics
 from schemas.perception import ObjectPoseEstimate
 from schemas.types import Pose
+from services.planner.config import PlannerConfig
 from services.planner.grasp import grasp_candidates, transform_hand_to_camera
 from services.planner.messages import outcome_to_plan
 from services.planner.online import OnlineConfig, OnlineUpdater
@@ -115,25 +117,70 @@ def _pose(H: np.ndarray) -> Pose:
     return Pose(position=H[:3, 3].tolist(), quat_wxyz=[w, x, y, z])
 
 
-def test_loop_counts_and_records_the_reselection(plan0, tmp_path) -> None:
-    H, plan, _ = plan0
+@pytest.fixture(scope="module")
+def plan_near_reach():
+    """Seed 4 planned with no stretch margin (grasps as near the reach as the joint
+    margin allows): a 2 cm move along x leaves the reach at the plan's phi_g, and at the
+    re-selected one (3 deg) segments 2, 3 can be updated too (measured)."""
+    planner = OfflinePlanner(replace(PlannerConfig(), reach_stretch_m=0.0))
+    H = random_object_pose(4)
+    out = planner.plan(H)
+    assert out.success
+    return H, outcome_to_plan(out, "t", 1, T_START)
+
+
+def _run_loop(H: np.ndarray, plan, H_moved: np.ndarray, recorder=None,
+              expect_published: int = 1) -> OnlineUpdateLoop:
+    """One moved estimate through the online loop; returns it when it has settled."""
     net = MemoryNetwork()
-    rec = Recorder("planner", tmp_path, "regrasp-test")
     rev = iter(range(2, 100))
-    loop = OnlineUpdateLoop(net.bus("planner"), lambda: next(rev), recorder=rec)
+    loop = OnlineUpdateLoop(net.bus("planner"), lambda: next(rev), recorder=recorder)
     pub = net.bus("estimator").publisher(topics.OBJECT_POSE)
     try:
         loop.start(plan, H)
-        pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(_far(H)),
+        pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(H_moved),
                                    covariance=np.eye(6).ravel().tolist(),
                                    age_of_last_measurement=0.0), stamp=T_START + 1.0)
-        deadline = time.monotonic() + 20.0
-        while time.monotonic() < deadline and loop.counters["updates_published"] < 1:
+        c = loop.counters
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and not (
+                c["updates_published"] >= expect_published
+                or c["updates_failed_regrasp_swing"] or c["updates_failed_ik"]):
             time.sleep(0.02)
     finally:
         loop.close()
+    return loop
+
+
+def test_loop_publishes_a_reselection_with_its_swing_and_records_it(plan_near_reach,
+                                                                    tmp_path) -> None:
+    """The re-selected approach goes out together with segments 2, 3 for the new grasp
+    angle, so the reference does not step at T1; counted and in the recording."""
+    H, plan = plan_near_reach
+    H_moved = H.copy()
+    H_moved[0, 3] += 0.02
+    rec = Recorder("planner", tmp_path, "regrasp-test")
+    try:
+        loop = _run_loop(H, plan, H_moved, rec, expect_published=2)
+    finally:
         rec.close()
-    assert loop.counters["updates_published"] == 1
-    assert loop.counters["updates_regrasped"] == 1
-    assert loop.counters["updates_failed_ik"] == 0
+    c = loop.counters
+    assert c["updates_published"] == 2 and c["updates_regrasped"] == 1
+    assert c["updates_failed_regrasp_swing"] == 0 and c["updates_failed_ik"] == 0
+    segs = loop.updater.segments
+    a, g = segs["approach"], segs["grasp"]
+    q_a, qd_a, _ = a.sample(np.array([a.t_end]))
+    q_g, qd_g, _ = g.sample(np.array([g.t_start]))
+    np.testing.assert_allclose(q_a, q_g, atol=1e-6)  # no step of the reference at T1
+    np.testing.assert_allclose(qd_a, qd_g, atol=1e-5)
     assert verify_recording(tmp_path / "planner.rrd")
+
+
+def test_loop_drops_a_reselection_whose_swing_fails(plan0) -> None:
+    """10 cm away, the re-selected approach exists but segments 2, 3 cannot follow it:
+    nothing is published (the old, consistent reference stays), and it is counted."""
+    H, plan, _ = plan0
+    loop = _run_loop(H, plan, _far(H))
+    c = loop.counters
+    assert c["updates_failed_regrasp_swing"] == 1
+    assert c["updates_published"] == 0 and c["updates_regrasped"] == 0

@@ -116,6 +116,7 @@ class OnlineUpdateLoop:
                          "updates_failed_horizon": 0, "updates_failed_fault": 0,
                          "estimates_skipped": 0, "update_ms_max": 0,
                          "updates_rebased": 0, "updates_regrasped": 0,
+                         "updates_failed_regrasp_swing": 0,
                          "revision_feedback": 0,
                          "fault_stale_copies": 0, "fault_duplicates": 0,
                          "fault_reordered": 0, "plans_resent": 0}
@@ -259,11 +260,38 @@ class OnlineUpdateLoop:
             self.counters[f"updates_failed_{out.failure}"] += 1
             log.info("online update (%s) failed: %s", out.kind, out.reason)
             return
+        swing = self._swing_after_regrasp(out, t_act) if out.regrasped else None
+        if out.regrasped and swing is None:
+            return
+        for update in (out, swing):
+            if update is not None and not self._publish(update, t_act):
+                return
+
+    def _swing_after_regrasp(self, out: UpdateOutcome, t_act: float) -> UpdateOutcome | None:
+        """Segments 2 and 3 for an approach whose grasp angle was re-selected, computed
+        at once: published alone, such an approach would end where the old swing does
+        not start (a step of the reference at T1). None when that update fails: then
+        neither is published (counted as ``updates_failed_regrasp_swing``)."""
+        before = self._snapshot()
+        self.updater.commit(out)
+        swing = self.updater.update_grasp_retreat(t_act)
+        before.restore(self.updater)
+        if not swing.ok:
+            self.counters["updates_failed_regrasp_swing"] += 1
+            log.info("grasp angle re-selected to %.2f deg, but segments 2, 3 failed (%s): "
+                     "the update is dropped", np.degrees(out.phi_g), swing.reason)
+            return None
+        return swing
+
+    def _publish(self, out: UpdateOutcome, t_act: float) -> bool:
+        """Send one successful update on the current head, adopt it, count and record
+        it; False when it is refused before sending (non-finite control points)."""
+        up = self.updater
         if not all(np.all(np.isfinite(s.spline.control_points)) for s in out.segments.values()):
             self.counters["updates_failed_verify"] += 1
-            return
+            return False
         rev = self.next_revision()
-        msg = self.updater.message(out, self._base_revision, rev)
+        msg = up.message(out, self._base_revision, rev)
         self._emit(msg, t_act)
         up.commit(out)
         self._parent[rev] = self._base_revision
@@ -281,6 +309,7 @@ class OnlineUpdateLoop:
         self.last_update_ms.append(ms)
         self.counters["update_ms_max"] = max(self.counters["update_ms_max"], int(ms))
         self._record(out, msg, t_act)
+        return True
 
     def _resend(self, t_act: float, min_period: float = 1.0) -> None:
         """The controller restarted without a plan: send it the reference it had (the
