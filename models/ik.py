@@ -28,6 +28,7 @@ joint limits and its application to redundancy resolution"):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -173,13 +174,23 @@ class Unreachable(IKError):  # noqa: N818 (the name the issue asks for)
     ``distance`` [m]: how far W = p_7 - l6 z_7 lies outside the reach shell
     R_IN <= |W - S| <= R_OUT (0 when W is inside it); ``limit_violation`` [rad]: when W
     is inside it, the least over branches and arm angles (sampled every 0.25 deg) of the
-    largest joint-limit excess max_j(|q_j| - q_max_j), else 0.
+    largest joint-limit excess max_j(|q_j| - q_max_j), else 0. The sampling costs ~50 ms,
+    so it runs only when ``limit_violation`` is read (a failure in a search loop stays
+    as cheap as a solve).
     """
 
-    def __init__(self, message: str, distance: float, limit_violation: float = 0.0) -> None:
+    def __init__(self, message: str, distance: float,
+                 limit_violation: float | Callable[[], float] = 0.0) -> None:
         super().__init__(message)
         self.distance = float(distance)
-        self.limit_violation = float(limit_violation)
+        self._limit_violation = limit_violation
+
+    @property
+    def limit_violation(self) -> float:
+        """[rad] see the class docstring (computed on first access)."""
+        if callable(self._limit_violation):
+            self._limit_violation = float(self._limit_violation())
+        return float(self._limit_violation)
 
 
 def _link7_target(target: object, frame: str) -> np.ndarray:
@@ -432,9 +443,8 @@ def solve(target: object, frame: str = "hand", q_ref: object = None,
     pick = np.where(ok, np.abs(nearest), np.inf).argmin(axis=1)
     feasible = ok[_EIGHT, pick]
     if not feasible.any():
-        violation = _limit_violation(arm)
-        raise Unreachable(f"wrist point reachable but no arm angle respects the joint limits "
-                          f"(least excess {violation:.3g} rad)", 0.0, violation)
+        raise Unreachable("wrist point reachable but no arm angle respects the joint limits",
+                          0.0, lambda: _limit_violation(arm))
     q = arm.joints(nearest[pick] + psi_ref)
     dist = np.where(feasible, ((q - q_near) ** 2).sum(axis=1), np.inf)
     # a psi at a piece end puts its joint on the limit up to rounding

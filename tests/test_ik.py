@@ -211,6 +211,7 @@ def test_unreachable_by_joint_limits_only(robot: Robot) -> None:
             continue
         with pytest.raises(ik.Unreachable) as info:
             ik.solve(turned, "flange")
+        assert callable(info.value._limit_violation)  # not sampled (~50 ms) until read
         assert info.value.distance == 0.0 and info.value.limit_violation > 0.0
         found += 1
         if found == 3:

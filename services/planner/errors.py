@@ -11,9 +11,10 @@ class IKError(PlannerError):
     """The inverse kinematics of a hand pose found no solution.
 
     ``distance`` [m]: how far the wrist point lies outside the reach shell (0 inside it
-    or unknown); ``limit_violation`` [rad]: inside the shell, the least joint-limit
-    excess of any solution (``models.ik.Unreachable``); NaN when unknown (the numerical
-    IK did not converge).
+    or unknown); ``limit_violation`` [rad]: the least joint-limit excess of any solution
+    when known, else NaN (the closed form leaves it on ``__cause__``, a
+    ``models.ik.Unreachable`` that computes it on access; the numerical IK does not know
+    it).
     """
 
     def __init__(self, message: str, distance: float = float("nan"),

@@ -34,8 +34,9 @@ def hand_ik(target: np.ndarray, q_ref: np.ndarray | None, margin: float = 0.0,
     (|W - S| <= R_OUT - stretch_margin).
 
     Raises:
-        IKError: out of reach (``distance`` [m] outside the reach shell, or
-            ``limit_violation`` [rad] of the least-violating solution) or a bad target.
+        IKError: out of reach (``distance`` [m] outside the reach shell; for the
+            joint-limit excess read ``__cause__.limit_violation``, ~50 ms) or a bad
+            target.
     """
     try:
         if stretch_margin > 0.0:
@@ -45,9 +46,8 @@ def hand_ik(target: np.ndarray, q_ref: np.ndarray | None, margin: float = 0.0,
                               f"{closed_form.R_OUT:.3f} - {stretch_margin:.3f} m",
                               max(d - closed_form.R_OUT, 0.0), 0.0)
         return closed_form.solve(target, frame, q_ref, margin)
-    except closed_form.Unreachable as exc:
-        raise IKError(f"{frame} pose out of reach: {exc}", exc.distance,
-                      exc.limit_violation) from exc
+    except closed_form.Unreachable as exc:  # its limit_violation stays lazy (__cause__)
+        raise IKError(f"{frame} pose out of reach: {exc}", exc.distance) from exc
     except closed_form.IKError as exc:
         raise IKError(f"bad IK target: {exc}") from exc
 
