@@ -13,12 +13,10 @@ from __future__ import annotations
 import numpy as np
 
 from models.bspline import CubicBSpline, averaged_knots, fit_through_nodes
-from models.trajectory import Segment
 from schemas.planning import BSplineSegment
 
 __all__ = [
     "interpolate_nodes",
-    "segment_message",
     "segment_spline",
     "spline_of",
 ]
@@ -99,12 +97,6 @@ def segment_spline(q: np.ndarray, qd: np.ndarray, u: np.ndarray, duration: float
         fit = _UNIFORM[n] = _UniformFit(n)
     d0, dN = _end_derivatives(q, qd, u, duration)
     return fit.fit(np.vstack([q, qd, u]).T, d0, dN)
-
-
-def segment_message(name: str, t_start: float, duration: float,
-                    spline: CubicBSpline) -> BSplineSegment:
-    """The wire form of a segment: knots, control points, duration (4.63)."""
-    return Segment(name, t_start, duration, spline).to_message()
 
 
 def spline_of(segment: BSplineSegment) -> CubicBSpline:

@@ -6,9 +6,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from models.params import LIMITS
+from models.trajectory import Segment
 from schemas.planning import GraspInfo, Plan, PlanFailure, SolverStats
 from schemas.types import Pose
-from services.planner.interpolate import segment_message
 from services.planner.planner import PROBLEMS, PlanOutcome
 from services.planner.solver import SolveResult
 
@@ -69,10 +69,10 @@ def outcome_to_plan(outcome: PlanOutcome, request_id: str, revision: int,
                             outcome.reason, stats)
     T1, T2, T3 = outcome.durations
     segs = [
-        segment_message("approach", t_start, T1, outcome.splines["approach"]),
-        segment_message("grasp", t_start + T1, T2, outcome.splines["grasp"]),
-        segment_message("retreat", t_start + T1 + T2, T3, outcome.splines["retreat"]),
-        segment_message("fingers", t_start + T1, T2, outcome.splines["fingers"]),
+        Segment("approach", t_start, T1, outcome.splines["approach"]).to_message(),
+        Segment("grasp", t_start + T1, T2, outcome.splines["grasp"]).to_message(),
+        Segment("retreat", t_start + T1 + T2, T3, outcome.splines["retreat"]).to_message(),
+        Segment("fingers", t_start + T1, T2, outcome.splines["fingers"]).to_message(),
     ]
     margins = {}
     if outcome.verification is not None:

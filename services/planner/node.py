@@ -24,6 +24,7 @@ from common.faults import Fault
 from common.node import Heartbeat, WaitingNode
 from common.recording import Recorder
 from models.params import LIMITS, SCENARIO
+from models.trajectory import Segment
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.planning import MoveRequest, Plan, PlanRequest
@@ -31,7 +32,6 @@ from schemas.robot import Clock
 from schemas.system import Status
 from services.planner.config import PlannerConfig
 from services.planner.grasp import rot_x
-from services.planner.interpolate import segment_message
 from services.planner.messages import (
     failure_plan,
     outcome_to_plan,
@@ -178,8 +178,8 @@ class PlannerNode(WaitingNode):
                 return failure_plan(request.request_id, rev, "4.46",
                                     f"move not solved: {res.status}", stats)
             plan = Plan(revision=rev, request_id=request.request_id,
-                        segments=[segment_message("retreat", self.start_time(request.t_start),
-                                                  T, spline)],
+                        segments=[Segment("retreat", self.start_time(request.t_start), T,
+                                          spline).to_message()],
                         solver_stats=stats)
             if self.online is not None:
                 self.online.stop()

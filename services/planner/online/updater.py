@@ -82,12 +82,15 @@ class OnlineUpdater:
         self.data = self.model.createData()
         self.n = {"approach": n_approach, "grasp": n_grasp, "retreat": n_retreat}
         self.qp = {
+            # the joint bound of every QP is the one the IK keeps (cfg.ik_margin)
             "approach": SegmentQP(n_approach + 1, image=True, weights=cfg.weights,
-                                  image_margin=cfg.image_margin),
+                                  image_margin=cfg.image_margin,
+                                  margins=(cfg.ik_margin, 0.02, 0.02)),
             # the swing's velocity peaks sit between nodes: a wider qd margin (6 %)
             "grasp": SegmentQP(n_grasp + 1, track=True, weights=cfg.weights,
-                               margins=(0.005, 0.06, 0.02)),
-            "retreat": SegmentQP(n_retreat + 1, weights=cfg.weights),
+                               margins=(cfg.ik_margin, 0.06, 0.02)),
+            "retreat": SegmentQP(n_retreat + 1, weights=cfg.weights,
+                                 margins=(cfg.ik_margin, 0.02, 0.02)),
         }
         self.segments: dict[str, Segment] = {}
         self.pose_approach: np.ndarray | None = None  # pose segment 1 was made for
