@@ -63,7 +63,7 @@ def reset_episode(bus: Bus, obs: Observer, args: argparse.Namespace) -> None:
         raise LaunchError(f"episode reset refused: {reply.message}")
     # the new episode starts at sim time 0: wait until the streams show it
     wait_until(lambda: obs.sim_time() < t_before or t_before < 0.05, 10.0, "the reset")
-    obs.clear_episode()
+    obs.clear_episode(reply.episode)
 
 
 def request_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,

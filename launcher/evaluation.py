@@ -21,6 +21,7 @@ from models import grasp_object, hand
 from models.robot import Robot
 from models.robot_description import FINGERTIP_LINKS
 from models.rotations import rotation_angle_between
+from schemas.perception import UNSAFE_KINDS
 
 LIFT_SUCCESS = 0.05  # [m] lift above the support that counts as success
 
@@ -156,12 +157,30 @@ def run_counters(obs: Observer, sup: Supervisor, faults: FaultInjector,
     sim_counters = statuses.get("sim", {}).get("counters", {})
     out["deadline_misses"] = sim_counters.get("deadline_misses")
     out["service_counters"] = {k: v.get("counters", {}) for k, v in statuses.items()}
-    out["unsafe_commands"] = obs.unsafe_commands
+    out["unsafe_events"] = unsafe_events(obs)
     out["faults_injected"] = faults.injected
     out["faults_pending"] = [f.spec() for f in faults.pending]
     out["supervisor_events"] = [{"wall_time": w, "service": n, "event": e}
                                 for w, n, e in sup.events]
     return out
+
+
+#: the result file lists at most this many unsafe events (the counts are complete)
+MAX_LISTED_EVENTS = 50
+
+
+def unsafe_events(obs: Observer) -> dict:
+    """The episode's unsafe events from the sim's safety monitor: the total, the count of
+    each kind (every kind, zeros included) and the first ``MAX_LISTED_EVENTS`` events."""
+    with obs.lock:
+        events = sorted((m for _, m in obs.unsafe_events), key=lambda m: m.t_sim)
+    counts = dict.fromkeys(UNSAFE_KINDS, 0)
+    for m in events:
+        counts[m.kind] += 1
+    return {"total": len(events), "counts": counts,
+            "events": [{"kind": m.kind, "t_sim": m.t_sim,
+                        "detail": f"{m.where}: {m.value:.4g} (limit {m.limit:.4g})"}
+                       for m in events[:MAX_LISTED_EVENTS]]}
 
 
 def write_result(path: Path, result: dict) -> None:

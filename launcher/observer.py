@@ -2,10 +2,11 @@
 
 It keeps the newest status of each service, estimate, joint state and the sim's truth
 (truth only for evaluation, never fed back into the loop), logs of them for the
-evaluation, the plans and online updates, and counts torque commands that are not finite
-or exceed the rated torques. With a recorder it logs the timeline of Kalman
-measurements and trajectory updates (as Fig. 6.13), the torques against their limits and
-the image-bounds margin (4.36) of the estimated object.
+evaluation, the plans and online updates, and the unsafe events of the sim's safety
+monitor (``services/sim/safety.py``, from the physics' truth). With a recorder it logs
+the timeline of Kalman measurements and trajectory updates (as Fig. 6.13), the torques
+against their limits, the unsafe events and the image-bounds margin (4.36) of the
+estimated object.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from common.bus import Bus
 from common.convert import matrix_from_pose
 from common.recording import Recorder
 from models.camera import image_margin, project
-from models.params import CAMERA, LIMITS, TAU_RATED
+from models.params import CAMERA, LIMITS
 from models.robot import Robot
 from schemas import topics
 
@@ -42,7 +43,8 @@ class Observer:
     estimate_log: list[tuple[float, np.ndarray]] = field(default_factory=list)
     truth_log: list[tuple[float, np.ndarray]] = field(default_factory=list)
     state_log: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
-    unsafe_commands: int = 0
+    unsafe_events: list[tuple[float, object]] = field(default_factory=list)  # (stamp, msg)
+    episode: int | None = None  # the sim's episode being judged (None: any)
     rec: Recorder | None = None
     robot: Robot | None = None  # for the image-bounds margin in the recording
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -57,6 +59,7 @@ class Observer:
         bus.subscribe(topics.PLAN, lambda env, m: self.plans.append(m))
         bus.subscribe(topics.UPDATE, self._on_update)
         bus.subscribe(topics.TORQUE, self._on_torque)
+        bus.subscribe(topics.UNSAFE, self._on_unsafe)
 
     def _on_update(self, env, msg) -> None:
         with self.lock:
@@ -77,14 +80,17 @@ class Observer:
             return None
         return float(image_margin(project(p_c, CAMERA), LIMITS.image_min, LIMITS.image_max))
 
-    def clear_episode(self) -> None:
-        """Forget what was seen before the episode reset."""
+    def clear_episode(self, episode: int | None = None) -> None:
+        """Forget what was seen before the reset that began the sim's ``episode``."""
         with self.lock:
+            self.episode = episode
             self.first_truth = None
             self.estimate = None
             for log_ in (self.measurements, self.traj_updates, self.plans, self.estimate_log,
                          self.truth_log, self.state_log):
                 log_.clear()
+            self.unsafe_events[:] = [e for e in self.unsafe_events
+                                     if episode is not None and e[1].episode == episode]
 
     def _on_measurement(self, env, msg) -> None:
         if msg.status == "ok":
@@ -94,11 +100,17 @@ class Observer:
                 self.rec.time(msg.image_stamp)
                 self.rec.scalars("plots/timeline/kalman_measurement", 1.0)  # as Fig. 6.13
 
+    def _on_unsafe(self, env, msg) -> None:
+        with self.lock:
+            if self.episode is not None and msg.episode != self.episode:
+                return  # an event of the episode before the reset
+            self.unsafe_events.append((env.stamp, msg))
+        if self.rec is not None:
+            self.rec.time(msg.t_sim)
+            self.rec.scalars(f"plots/unsafe/{msg.kind}", 1.0)
+
     def _on_torque(self, env, msg) -> None:
         tau = np.asarray(msg.tau)
-        if not np.all(np.isfinite(tau)) or np.any(np.abs(tau) > TAU_RATED):
-            with self.lock:
-                self.unsafe_commands += 1
         if self.rec is not None and msg.step % 10 == 0:  # 100 Hz of the 1 kHz commands
             self.rec.time(env.stamp)
             self.rec.scalars("plots/torque/tau_over_limit", tau / np.asarray(LIMITS.tau_max))

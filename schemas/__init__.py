@@ -3,7 +3,13 @@
 from schemas.envelope import SCHEMA_VERSION, Envelope
 from schemas.errors import DecodeError, EncodeError, SchemaError
 from schemas.image import CameraImage, ImageHeader
-from schemas.perception import CameraPoseMeasurement, Contact, GroundTruth, ObjectPoseEstimate
+from schemas.perception import (
+    CameraPoseMeasurement,
+    Contact,
+    GroundTruth,
+    ObjectPoseEstimate,
+    UnsafeEvent,
+)
 from schemas.planning import (
     BSplineSegment,
     GraspInfo,
@@ -28,5 +34,5 @@ __all__ = [
     "JointTorqueCommand", "MESSAGE_TYPES", "MoveRequest", "ObjectPoseEstimate", "Plan",
     "PlanOptions", "PlanRequest",
     "RevisionAck", "Pose", "SCHEMA_VERSION", "SchemaError", "SolverStats", "Status",
-    "TrajectoryUpdate", "decode", "encode",
+    "TrajectoryUpdate", "UnsafeEvent", "decode", "encode",
 ]

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from schemas.image import CameraImage
-from schemas.perception import CameraPoseMeasurement, Contact, GroundTruth, ObjectPoseEstimate
+from schemas.perception import (
+    CameraPoseMeasurement,
+    Contact,
+    GroundTruth,
+    ObjectPoseEstimate,
+    UnsafeEvent,
+)
 from schemas.planning import (
     BSplineSegment,
     GraspInfo,
@@ -67,6 +73,8 @@ def examples() -> dict[type, object]:
         GroundTruth(pose_obj_in_base=_POSE, pose_cam_in_base=_POSE,
                     contacts=[Contact(link="sdh_finger_12", body="object", normal_force=2.5,
                                       position=[0.6, 0.01, 0.3])]),
+        UnsafeEvent(kind="torque_saturation", t_sim=5.12, where="joint 2", value=320.0,
+                    limit=320.0),
         EpisodeResetRequest(start_state="b", seed=7),
         EpisodeResetReply(ok=True, message="reset to b"),
     ]

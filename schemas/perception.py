@@ -90,6 +90,27 @@ class Contact(WireModel):
     position: Vec3  # [m] in base
 
 
+#: the kinds of unsafe event the sim's safety monitor counts (services/sim/safety.py)
+UNSAFE_KINDS = ("torque_saturation", "joint_position_limit", "joint_velocity_limit",
+                "torque_rate", "self_collision", "support_collision", "object_force",
+                "object_knocked")
+UnsafeKind = Literal["torque_saturation", "joint_position_limit", "joint_velocity_limit",
+                     "torque_rate", "self_collision", "support_collision", "object_force",
+                     "object_knocked"]
+
+
+class UnsafeEvent(WireModel):
+    """The onset of an unsafe condition seen by the sim's safety monitor, from the
+    physics' truth (evaluation only, never an input of the loop)."""
+
+    kind: UnsafeKind
+    t_sim: NonNegFloat  # [s] sim time the condition began
+    where: str = Field(min_length=1)  # "joint 4", "link_a|link_b", a link, "object"
+    value: FiniteFloat  # in the kind's SI unit (N m, rad, rad/s, N, m); 1 for a contact
+    limit: FiniteFloat
+    episode: NonNegInt = 0  # the sim's episode (resets so far), as in EpisodeResetReply
+
+
 class GroundTruth(WireModel):
     """Simulator truth, for evaluation and logging only: never an input of the loop."""
 

@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 from schemas.image import CameraImage
-from schemas.perception import CameraPoseMeasurement, GroundTruth, ObjectPoseEstimate
+from schemas.perception import (
+    CameraPoseMeasurement,
+    GroundTruth,
+    ObjectPoseEstimate,
+    UnsafeEvent,
+)
 from schemas.planning import MoveRequest, Plan, PlanRequest, RevisionAck, TrajectoryUpdate
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
@@ -29,6 +34,7 @@ MESSAGE_TYPES: dict[str, type] = {
         Clock,
         Status,
         GroundTruth,
+        UnsafeEvent,
         EpisodeResetRequest,
         EpisodeResetReply,
     )

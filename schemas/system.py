@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from schemas.types import Pose, Vec7, WireModel
+from schemas.types import NonNegInt, Pose, Vec7, WireModel
 
 
 class Status(WireModel):
@@ -41,3 +41,4 @@ class EpisodeResetReply(WireModel):
 
     ok: bool
     message: str = ""
+    episode: NonNegInt = 0  # the sim's episode count after the reset (UnsafeEvent.episode)

@@ -22,7 +22,12 @@ from dataclasses import dataclass, replace
 from enum import StrEnum
 
 from schemas.image import CameraImage
-from schemas.perception import CameraPoseMeasurement, GroundTruth, ObjectPoseEstimate
+from schemas.perception import (
+    CameraPoseMeasurement,
+    GroundTruth,
+    ObjectPoseEstimate,
+    UnsafeEvent,
+)
 from schemas.planning import MoveRequest, Plan, PlanRequest, RevisionAck, TrajectoryUpdate
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
@@ -115,6 +120,10 @@ TRUTH = TopicSpec(
     "sim/truth", GroundTruth, 100.0, congestion=Congestion.DROP, priority=Priority.DATA_LOW,
     description="ground truth, evaluation and logging only",
 )
+UNSAFE = TopicSpec(
+    "sim/unsafe", UnsafeEvent, None, priority=Priority.DATA_LOW,
+    description="onsets of unsafe conditions from the sim's safety monitor (evaluation only)",
+)
 CAMERA_POSE = TopicSpec(
     "vision/camera_pose", CameraPoseMeasurement, 30.0, priority=Priority.INTERACTIVE_LOW,
     express=True, description="object pose in the OpenCV camera frame, one per image",
@@ -151,7 +160,7 @@ STATUS = TopicSpec(
 TOPICS: dict[str, TopicSpec] = {
     t.key: t
     for t in (
-        JOINT_STATE, IMAGE, CLOCK, TRUTH, CAMERA_POSE, OBJECT_POSE,
+        JOINT_STATE, IMAGE, CLOCK, TRUTH, UNSAFE, CAMERA_POSE, OBJECT_POSE,
         PLAN, UPDATE, REVISION_ACK, TORQUE, FINGER_VELOCITY, STATUS,
     )
 }

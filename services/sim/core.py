@@ -18,6 +18,7 @@ import numpy as np
 
 from models import grasp_object
 from models.params import HAND, LIMITS, SCENARIO, TAU_RATED, TIME_STEP, CameraIntrinsics
+from services.sim.safety import SafetyEvent, SafetyMonitor, StepTruth
 from services.sim.sdh2 import SDH2Error, SDH2VelocityController
 from services.sim.world import Contact, World
 
@@ -43,6 +44,7 @@ class SimConfig:
     flexible_joints: bool = False  # motor-side dynamics (2.15)-(2.17)
     camera_scale: float = 1.0  # image size relative to 1024 x 1024 (intrinsics scaled)
     renderer: str = "egl"  # "egl" (default: 2x faster, corners within 0.35 px) | "tiny"
+    self_collision_every: int = 10  # [steps] self-collision check period (0: never)
 
     def intrinsics(self) -> CameraIntrinsics:
         from models.params import CAMERA
@@ -112,6 +114,8 @@ class SimCore:
             "steps": 0, "torque_accepted": 0, "torque_rejected": 0, "torque_stale": 0,
             "finger_accepted": 0, "finger_rejected": 0, "watchdog_holds": 0, "resets": 0,
         }
+        self.safety = SafetyMonitor()
+        self.safety_events: list[SafetyEvent] = []  # not yet taken by the node
         self.step_index = 0
         self.reset(start_configuration("a"), grasp_object.random_object_pose(0))
 
@@ -139,6 +143,8 @@ class SimCore:
         self.holding = False
         self.q_hold = q0.copy()
         self.tau_measured = np.zeros(7)
+        self.safety.reset(self.world.transform_object_to_base())
+        self.safety_events.clear()
         self.counters["resets"] += 1
 
     # ---------------------------------------------------------------- commands
@@ -189,8 +195,30 @@ class SimCore:
         self.tau_measured = np.asarray(tau_joint, dtype=float).copy()
         self.world.set_finger_velocity(self.hand.step(TIME_STEP))
         self.world.step()
+        self._monitor(q, qd, tau_d)
         self.step_index += 1
         self.counters["steps"] += 1
+
+    def _monitor(self, q: np.ndarray, qd: np.ndarray, tau_motor: np.ndarray) -> None:
+        """Feed the safety monitor what this step did: the state it started from, the
+        motor torque it was driven with, the contacts and the object pose after it."""
+        w, every = self.world, self.config.self_collision_every
+        truth = StepTruth(
+            t=self.time, q=q, qd=qd,
+            finger_motor_speed=float(np.max(np.abs(self.hand.velocity))),
+            tau_motor=np.asarray(tau_motor, dtype=float),
+            object_contacts=tuple((c.link, c.normal_force) for c in w.finger_contacts()),
+            object_on_support=w.object_on_support(),
+            support_links=w.support_contact_links(),
+            self_collisions=(w.self_collisions() if every and self.step_index % every == 0
+                             else None),
+            transform_object_to_base=w.transform_object_to_base())
+        self.safety_events.extend(self.safety.step(truth))
+
+    def take_safety_events(self) -> list[SafetyEvent]:
+        """The safety events since the last call (the node publishes them)."""
+        out, self.safety_events = self.safety_events, []
+        return out
 
     # ------------------------------------------------------------------ output
     def arm_state(self) -> ArmState:

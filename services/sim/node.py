@@ -48,11 +48,12 @@ from models.urdf import urdf_path
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.image import CameraImage
-from schemas.perception import Contact, GroundTruth
+from schemas.perception import Contact, GroundTruth, UnsafeEvent
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
 from services.sim.camera import paint_over_points
 from services.sim.core import CommandError, SimCore, SimError, start_configuration
+from services.sim.safety import safety_peak_counters
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +107,7 @@ class SimNode:
         self._pub_image = bus.publisher(topics.IMAGE)
         self._pub_clock = bus.publisher(topics.CLOCK)
         self._pub_truth = bus.publisher(topics.TRUTH)
+        self._pub_unsafe = bus.publisher(topics.UNSAFE)
         self.heartbeat = Heartbeat(bus, "sim", self.status, lambda: self.core.time,
                                    self.config.status_period)
         self._cond = threading.Condition()
@@ -194,7 +196,8 @@ class SimNode:
                 with self._cond:
                     self._torque = None
                     self._finger = None
-                reply = EpisodeResetReply(ok=True, message="new episode")
+                reply = EpisodeResetReply(ok=True, message="new episode",
+                                          episode=self.core.counters["resets"])
             except SimError as exc:
                 reply = EpisodeResetReply(ok=False, message=str(exc))
             answer.put(reply)
@@ -228,6 +231,13 @@ class SimNode:
                 contacts=[Contact(link=c.link, body="object", normal_force=max(0.0, c.normal_force),
                                   position=list(c.position)) for c in tr.contacts],
             ), stamp=t)
+
+    def _publish_unsafe(self) -> None:
+        """The safety monitor's new events, each stamped with the sim time it began."""
+        for e in self.core.take_safety_events():
+            self._pub_unsafe.put(UnsafeEvent(
+                kind=e.kind, t_sim=max(0.0, e.t), where=e.where, value=e.value,
+                limit=e.limit, episode=self.core.counters["resets"]), stamp=e.t)
 
     def _drop_frame(self, t: float) -> bool:
         """Whether the drop fault leaves out the frame at sim time t [s] (counted)."""
@@ -286,7 +296,9 @@ class SimNode:
 
     def status(self) -> Status:
         """The heartbeat: core and node counters, the command keys' decode counters."""
-        counters = {**self.core.counters, **self.counters}
+        counters = {**self.core.counters, **self.counters,
+                    **{f"unsafe_{k}": n for k, n in self.core.safety.counts.items()},
+                    **safety_peak_counters(self.core.safety.peaks)}
         for name, sub in (("torque", self._sub_torque), ("finger_velocity", self._sub_finger)):
             counters.update(subscription_counters(sub.counters, f"{name}_"))
         counters["reset_request_errors"] = self._qbl_reset.errors
@@ -301,6 +313,7 @@ class SimNode:
         self._publish_outputs()
         self._take_commands(time.monotonic() if wall_target is None else wall_target)
         self.core.step()
+        self._publish_unsafe()
         self.heartbeat.beat()
 
     def run(self, max_steps: int | None = None) -> None:

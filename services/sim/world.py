@@ -83,6 +83,8 @@ class World:
         pb.setJointMotorControlArray(self.robot, self.arm_joints, pb.VELOCITY_CONTROL,
                                      forces=[0.0] * 7, physicsClientId=c)
         self.camera_link = self.link_index["camera"]
+        self._link_names = {v: k for k, v in self.link_index.items()} | {-1: "iiwa_link_0"}
+        self._self_collision_pairs = self._monitored_link_pairs()
         self._build_object()
         self.applied_torque = np.zeros(7)
 
@@ -175,11 +177,51 @@ class World:
     def finger_contacts(self) -> list[Contact]:
         """Contacts between any hand link and the object."""
         out = []
-        names = {v: k for k, v in self.link_index.items()}
+        names = self._link_names
         for cp in pb.getContactPoints(self.robot, self.object, physicsClientId=self.client):
             out.append(Contact(link=names.get(cp[3], str(cp[3])), normal_force=float(cp[9]),
                                position=tuple(float(x) for x in cp[6])))
         return out
+
+    def support_contact_links(self) -> tuple[str, ...]:
+        """Robot links touching the support."""
+        cps = pb.getContactPoints(self.robot, self.support, physicsClientId=self.client)
+        return tuple(sorted({self._link_names.get(cp[3], str(cp[3])) for cp in cps}))
+
+    def self_collisions(self) -> tuple[tuple[str, str], ...]:
+        """Pairs of robot links in contact among the monitored pairs (neither neighbours
+        nor both in the hand, whose fingers may touch each other when they close)."""
+        c, out = self.client, []
+        for a, b in self._self_collision_pairs:
+            if pb.getClosestPoints(self.robot, self.robot, 0.0, a, b, physicsClientId=c):
+                out.append((self._link_names[a], self._link_names[b]))
+        return tuple(out)
+
+    def _monitored_link_pairs(self) -> list[tuple[int, int]]:
+        """Link pairs with collision shapes at least two joints apart in the tree, not both
+        in the hand (the hand link and its fingers)."""
+        c = self.client
+        parent = {j: pb.getJointInfo(self.robot, j, physicsClientId=c)[16]
+                  for j in range(pb.getNumJoints(self.robot, physicsClientId=c))}
+        parent[-1] = None
+
+        def chain(j: int) -> list[int]:
+            out = [j]
+            while parent[out[-1]] is not None:
+                out.append(parent[out[-1]])
+            return out
+
+        def joints_apart(a: int, b: int) -> int:
+            ca, cb = chain(a), chain(b)
+            common = next(x for x in ca if x in cb)
+            return ca.index(common) + cb.index(common)
+
+        hand = self.link_index["hand"]
+        in_hand = {j for j in parent if hand in chain(j)}
+        links = [j for j in parent
+                 if pb.getCollisionShapeData(self.robot, j, physicsClientId=c)]
+        return [(a, b) for i, a in enumerate(links) for b in links[i + 1:]
+                if joints_apart(a, b) >= 2 and not (a in in_hand and b in in_hand)]
 
     def object_on_support(self) -> bool:
         """True if the object touches the support."""
