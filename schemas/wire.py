@@ -38,6 +38,11 @@ MAGIC = b"DGRP"
 FRAME_VERSION = 1
 PREFIX = struct.Struct("<4sBBHI")
 MAX_HEADER_BYTES = 16 * 1024 * 1024
+#: What bad input data can raise below the explicit checks: ``ValueError`` (pydantic's
+#: ``ValidationError``, ``UnicodeDecodeError``, numpy shape errors), ``ArithmeticError``
+#: (overflow in a validator's arithmetic) and ``struct.error``. :func:`decode` turns
+#: these into :class:`DecodeError`; nothing else is a property of the frame.
+MALFORMED_ERRORS: tuple[type[Exception], ...] = (ValueError, ArithmeticError, struct.error)
 
 T = TypeVar("T")
 
@@ -135,15 +140,17 @@ def _parse_prefix(view: memoryview) -> tuple[str, int, int]:
 def decode(data: Any, expected_type: type[T] | None = None) -> tuple[Envelope, T]:
     """Decode a frame into ``(envelope, message)``.
 
-    With ``expected_type`` a frame of any other type is rejected. Every failure on any
-    input raises :class:`DecodeError` (never another exception). A decoded image's
-    pixels are a read-only view into ``data``.
+    With ``expected_type`` a frame of any other type is rejected. Every failure caused
+    by the input raises :class:`DecodeError`; an error of another kind (a bug in the
+    decoder or in a model, e.g. a ``TypeError`` or ``KeyError``) propagates, so that it
+    is not counted as a malformed frame. A decoded image's pixels are a read-only view
+    into ``data``.
     """
     try:
         return _decode(_as_view(data), expected_type)
     except DecodeError:
         raise
-    except Exception as exc:  # the contract: nothing but DecodeError escapes on any input
+    except MALFORMED_ERRORS as exc:  # bad data the explicit checks did not name
         raise DecodeError("invalid", f"{type(exc).__name__}: {exc}") from exc
 
 

@@ -8,6 +8,7 @@ import struct
 import subprocess
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import jsonschema
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from schemas import (
     MESSAGE_TYPES,
@@ -48,9 +49,12 @@ from schemas import (
     decode,
     encode,
     topics,
+    wire,
 )
+from schemas.envelope import Envelope
 from schemas.examples import examples
 from schemas.image import ENCODING_CHANNELS
+from schemas.planning import PlanFailure
 from schemas.wire import PREFIX
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -389,10 +393,11 @@ def reason_of(data: object, expected: type | None = JointState) -> str:
     return info.value.reason
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(st.binary(max_size=300))
 def test_random_bytes_raise_only_decode_error(data: bytes) -> None:
-    """Arbitrary bytes never raise anything but DecodeError."""
+    """Arbitrary bytes never raise anything but DecodeError (decode lets other errors
+    through, so this can fail)."""
     for expected in (None, JointState, CameraImage):
         try:
             decode(data, expected)
@@ -400,22 +405,7 @@ def test_random_bytes_raise_only_decode_error(data: bytes) -> None:
             pass
 
 
-@settings(max_examples=300, deadline=None)
-@given(data=st.data())
-def test_mutated_frames_raise_only_decode_error(data: st.DataObject) -> None:
-    """Valid frames with corrupted or inserted bytes decode or raise DecodeError only."""
-    cls = data.draw(st.sampled_from(list(MESSAGE_TYPES.values())))
-    raw = bytearray(frame(examples()[cls]))
-    for _ in range(data.draw(st.integers(1, 4))):
-        pos = data.draw(st.integers(0, len(raw) - 1))
-        raw[pos] = data.draw(st.integers(0, 255))
-    try:
-        decode(bytes(raw), cls)
-    except DecodeError:
-        pass
-
-
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=100, deadline=None, derandomize=True)
 @given(data=st.data())
 def test_truncated_frames_raise_decode_error(data: st.DataObject) -> None:
     """Every strict prefix of a valid frame is rejected with DecodeError."""
@@ -490,6 +480,330 @@ def test_image_blob_length_must_match_header() -> None:
     raw = frame(examples()[CameraImage])
     assert reason_of(raw[:-1], CameraImage) == "invalid"
     assert reason_of(raw + b"\x00", CameraImage) == "invalid"
+
+
+# ---------------------------------------------------------------- deterministic fuzzing
+#
+# Every case of the fuzz tests below is reproducible from the (seed, case) pair printed
+# in the test id and in every assertion message: ``fuzz_case(cls, seed, case)`` rebuilds
+# the mutated frame.
+
+FUZZ_ENV = {"stamp": 12.5, "seq": 7, "source": "fuzz-\u00e9", "valid": False}
+NONTRIVIAL_SEED = 20250611  # the random values of the non-trivial messages
+FUZZ_CASES = 400  # mutated frames per message type
+MUTATIONS = ("bit_flip", "truncate", "insert", "insert_json", "field_value")
+#: bytes "insert_json" draws from: whitespace, JSON punctuation, digits, letters
+JSON_BYTES = b' \t\n\r{}[]:,"\\-+.eE0123456789tfnulrsaxyz'
+#: what "field_value" puts in place of a JSON value (None: the key is removed)
+FIELD_VALUES: tuple[object, ...] = (0, 1, -1, 0.5, -2.5, 1e308, -1e308, 2**63, 2**70, "",
+                                    "ok", "a\u00e9", True, False, [], [0.0], {}, "__drop__")
+
+
+def _fuzz_seed(cls: type) -> int:
+    """The fixed seed of one message type's fuzz cases (stable across runs)."""
+    return zlib.crc32(cls.__name__.encode())
+
+
+def _rvec(rng: np.random.Generator, n: int, scale: float = 1.0) -> list[float]:
+    return rng.uniform(-scale, scale, n).tolist()
+
+
+def _rpose(rng: np.random.Generator) -> Pose:
+    q = rng.normal(size=4)
+    return Pose(position=_rvec(rng, 3), quat_wxyz=(q / np.linalg.norm(q)).tolist())
+
+
+def _rsegment(rng: np.random.Generator, name: str, dim: int) -> BSplineSegment:
+    degree, n_ctrl = 3, 6
+    return BSplineSegment(
+        name=name, t_start=float(rng.uniform(0.0, 5.0)), duration=float(rng.uniform(0.1, 3.0)),
+        degree=degree, dim=dim, knots=np.sort(rng.uniform(0.0, 1.0, n_ctrl + degree + 1)).tolist(),
+        control_points=rng.normal(size=(n_ctrl, dim)).tolist())
+
+
+def _rstats(rng: np.random.Generator, problem: str) -> SolverStats:
+    return SolverStats(problem=problem, success=False, status="Maximum_Iterations_Exceeded",
+                       iterations=int(rng.integers(1, 3000)), build_time_s=float(rng.uniform()),
+                       solve_time_s=float(rng.uniform()), objective=float(rng.normal()))
+
+
+def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
+    """One message of every type with random, non-default values in every field (a
+    field left at its default is named in :data:`LEFT_AT_DEFAULT`)."""
+    rng = np.random.default_rng(seed)
+    cov = rng.normal(size=(6, 6))
+    msgs: list[object] = [
+        JointState(q=_rvec(rng, 7, 3.0), qd=_rvec(rng, 7), tau_measured=_rvec(rng, 7, 200.0),
+                   q_h=_rvec(rng, 7), qd_h=_rvec(rng, 7)),
+        CameraImage.from_array(rng.integers(0, 256, (5, 7, 4), dtype=np.uint8),
+                               encoding="bgra8", exposure_stamp=float(rng.uniform(0, 9)),
+                               fx=612.25, fy=611.5, cx=float(rng.normal()), cy=-1.75),
+        CameraPoseMeasurement(status="ok", pose_obj_in_cam=_rpose(rng), marker_ids=[3, 17, 250],
+                              reprojection_rms_px=0.73, n_points=12, image_stamp=3.21),
+        ObjectPoseEstimate(pose_obj_in_base=_rpose(rng), covariance=cov @ cov.T,
+                           age_of_last_measurement=0.125, measurement_stamp=4.5,
+                           linear_velocity=_rvec(rng, 3), angular_velocity=_rvec(rng, 3)),
+        PlanRequest(request_id="req-\u00e97", q0=_rvec(rng, 7), pose_obj_in_base=_rpose(rng),
+                    options=PlanOptions(start_state="b", variant="4.30", nodes=73,
+                                        deadline_s=12.5),
+                    q_goal=_rvec(rng, 7), t_start=2.25),
+        MoveRequest(request_id="move-9", q0=_rvec(rng, 7), q_goal=_rvec(rng, 7), t_start=0.75),
+        Plan(revision=17, request_id="req-\u00e97",
+             segments=[_rsegment(rng, n, 7) for n in ("approach", "grasp", "retreat")]
+             + [_rsegment(rng, "fingers", 4)],
+             solver_stats=[_rstats(rng, "4.30"), _rstats(rng, "4.46")],
+             grasp=GraspInfo(phi_g=float(rng.normal()), q_G=_rvec(rng, 4)),
+             failure=PlanFailure(problem="4.30", reason="deadline",
+                                 solver_stats=[_rstats(rng, "4.7")]),
+             margins={"torque": 1.5, "velocity": -0.25}),
+        TrajectoryUpdate(base_revision=17, revision=19, valid_from=1.125,
+                         segments=[_rsegment(rng, "grasp", 7)], compute_wall_ms=3.75),
+        RevisionAck(result="rejected", handled=19, reason="stale", accepted=17, active=16,
+                    seen=19),
+        JointTorqueCommand(tau=_rvec(rng, 7, 300.0), step=2**40 + 3),
+        FingerVelocityCommand(qd_h=_rvec(rng, 7)),
+        Clock(t=float(rng.uniform(0, 100)), step=123457, mode="realtime"),
+        Status(service="planner", state="degraded", message="holding \u2013 \u00e4\u00f6",
+               counters={"requests": 3, "negative": -4, "big": 2**50}),
+        GroundTruth(pose_obj_in_base=_rpose(rng), pose_cam_in_base=_rpose(rng),
+                    contacts=[Contact(link="sdh_finger_12", body="object", normal_force=2.5,
+                                      position=_rvec(rng, 3)),
+                              Contact(link="sdh_thumb_3", body="table", normal_force=0.0,
+                                      position=_rvec(rng, 3))]),
+        EpisodeResetRequest(q0=_rvec(rng, 7), pose_obj_in_base=_rpose(rng), seed=-5),
+        EpisodeResetReply(ok=False, message="no such start state"),
+    ]
+    return {type(m): m for m in msgs}
+
+
+#: (type, field) pairs nontrivial_messages leaves at the default, and why
+LEFT_AT_DEFAULT = {(EpisodeResetRequest, "start_state")}  # exactly one of it and q0
+
+
+def _same(got: object, want: object, path: str) -> None:
+    """``got`` equals ``want`` field by field, with the same Python types throughout."""
+    assert type(got) is type(want), f"{path}: {type(got).__name__} != {type(want).__name__}"
+    if isinstance(want, CameraImage):
+        _same(got.header, want.header, f"{path}.header")
+        assert got.pixels.shape == want.pixels.shape and got.pixels.dtype == want.pixels.dtype
+        assert np.array_equal(got.pixels, want.pixels), f"{path}.pixels differ"
+    elif isinstance(want, BaseModel):
+        for name in type(want).model_fields:
+            _same(getattr(got, name), getattr(want, name), f"{path}.{name}")
+    elif isinstance(want, (list, dict)):
+        assert len(got) == len(want), f"{path}: length {len(got)} != {len(want)}"
+        if isinstance(want, dict):
+            assert got.keys() == want.keys(), f"{path}: keys differ"
+            for k in want:
+                _same(got[k], want[k], f"{path}[{k!r}]")
+        else:
+            for i, (a, b) in enumerate(zip(got, want, strict=True)):
+                _same(a, b, f"{path}[{i}]")
+    else:
+        assert got == want, f"{path}: {got!r} != {want!r}"
+
+
+def test_nontrivial_messages_leave_no_field_at_its_default() -> None:
+    """The round-trip messages set every optional field (else a lost field would hide)."""
+    msgs = nontrivial_messages()
+    assert set(msgs) == set(MESSAGE_TYPES.values())
+    for cls, msg in msgs.items():
+        if isinstance(msg, CameraImage):
+            continue
+        for field, info in cls.model_fields.items():
+            if info.is_required() or (cls, field) in LEFT_AT_DEFAULT:
+                continue
+            default = info.get_default(call_default_factory=True)
+            assert getattr(msg, field) != default, f"{cls.__name__}.{field} is the default"
+
+
+@pytest.mark.parametrize("cls", list(MESSAGE_TYPES.values()), ids=lambda c: c.__name__)
+def test_round_trip_field_by_field(cls: type) -> None:
+    """decode(encode(m)) == m field by field (values and types) for a message with
+    non-trivial values in every field, and the envelope comes back as sent."""
+    msg = nontrivial_messages()[cls]
+    env, got = decode(encode(msg, **FUZZ_ENV), cls)
+    _same(got, msg, cls.__name__)
+    assert env.model_dump() == {"schema_version": SCHEMA_VERSION, **FUZZ_ENV}
+
+
+def _split(data: bytes) -> tuple[bytes, bytes, bytes]:
+    """(prefix + type name, JSON header, blob) of a well-formed frame."""
+    _, _, tlen, _, hlen = PREFIX.unpack_from(data)
+    start = PREFIX.size + tlen
+    return data[:start], data[start:start + hlen], data[start + hlen:]
+
+
+def _join(head: bytes, header: bytes, blob: bytes) -> bytes:
+    """A frame from its parts with the header length fixed up."""
+    magic, fv, tlen, sv, _ = PREFIX.unpack_from(head)
+    return PREFIX.pack(magic, fv, tlen, sv, len(header)) + head[PREFIX.size:] + header + blob
+
+
+def _leaves(doc: object, path: tuple = ()) -> list[tuple]:
+    """Paths of every value in a parsed JSON document (containers included)."""
+    out = [path] if path else []
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            out += _leaves(v, (*path, k))
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            out += _leaves(v, (*path, i))
+    return out
+
+
+def _set_value(doc: dict, path: tuple, value: object) -> None:
+    """Put ``value`` at ``path`` ("__drop__": remove the key or list item)."""
+    parent = doc
+    for p in path[:-1]:
+        parent = parent[p]
+    if value == "__drop__":
+        del parent[path[-1]]
+    else:
+        parent[path[-1]] = value
+
+
+def _mutate(raw: bytes, kind: str, rng: np.random.Generator) -> bytes:
+    """One mutation of a valid frame (see MUTATIONS)."""
+    data = bytearray(raw)
+    if kind == "bit_flip":
+        for _ in range(int(rng.integers(1, 4))):
+            pos = int(rng.integers(len(data)))
+            data[pos] ^= 1 << int(rng.integers(8))
+        return bytes(data)
+    if kind == "truncate":
+        return bytes(data[:int(rng.integers(len(data)))])
+    if kind == "insert":
+        pos = int(rng.integers(len(data) + 1))
+        data[pos:pos] = rng.bytes(int(rng.integers(1, 5)))
+        return bytes(data)
+    head, header, blob = _split(raw)
+    if kind == "insert_json":
+        text = bytearray(header)
+        for _ in range(int(rng.integers(1, 4))):
+            pos = int(rng.integers(len(text) + 1))
+            text[pos:pos] = bytes([JSON_BYTES[int(rng.integers(len(JSON_BYTES)))]])
+        return _join(head, bytes(text), blob)
+    assert kind == "field_value", kind
+    doc = json.loads(header)
+    paths = _leaves(doc)
+    path = paths[int(rng.integers(len(paths)))]
+    value = FIELD_VALUES[int(rng.integers(len(FIELD_VALUES)))]
+    if isinstance(value, float) and rng.integers(2):
+        value = float(rng.normal() * 10.0 ** int(rng.integers(-3, 4)))
+    _set_value(doc, path, value)
+    return _join(head, json.dumps(doc, separators=(",", ":")).encode(), blob)
+
+
+def fuzz_case(cls: type, seed: int, case: int) -> tuple[str, bytes, bytes]:
+    """(mutation kind, original frame, mutated frame) of one fuzz case."""
+    rng = np.random.default_rng([seed, case])
+    msg = (examples() if case % 2 else nontrivial_messages())[cls]
+    raw = encode(msg, **FUZZ_ENV)
+    kind = MUTATIONS[int(rng.integers(len(MUTATIONS)))]
+    return kind, raw, _mutate(raw, kind, rng)
+
+
+def _carries(wire_value: object, decoded: object, path: str) -> None:
+    """Every value of the frame's JSON is in the decoded message (defaults aside)."""
+    if isinstance(wire_value, dict):
+        assert isinstance(decoded, dict), path
+        for k, v in wire_value.items():
+            assert k in decoded, f"{path}.{k} dropped"
+            _carries(v, decoded[k], f"{path}.{k}")
+    elif isinstance(wire_value, list):
+        assert isinstance(decoded, list) and len(decoded) == len(wire_value), path
+        for i, (a, b) in enumerate(zip(wire_value, decoded, strict=True)):
+            _carries(a, b, f"{path}[{i}]")
+    else:
+        assert wire_value == decoded, f"{path}: {wire_value!r} on the wire, {decoded!r} decoded"
+
+
+def check_decoded(data: bytes, original: bytes, cls: type | None, where: str) -> bool:
+    """A frame decodes with DecodeError, or to a message that is consistent: it survives
+    encode/decode unchanged, passes its schema's validation, carries the frame's values,
+    and equals the original message when the frame's content is the original's.
+    Returns whether the frame decoded."""
+    try:
+        env, msg = decode(data, cls)
+    except DecodeError:
+        return False
+    got_cls = type(msg)
+    env2, msg2 = decode(encode(msg, stamp=env.stamp, seq=env.seq, source=env.source,
+                               valid=env.valid), got_cls)
+    assert msg2 == msg and env2 == env, f"{where}: re-encoding changed the message"
+    _same(msg2, msg, f"{where}: re-encoded")
+    assert Envelope.model_validate(env.model_dump()) == env, f"{where}: envelope"
+    model = msg.header if isinstance(msg, CameraImage) else msg
+    assert type(model).model_validate(model.model_dump()) == model, f"{where}: validation"
+    assert type(model).model_validate_json(model.model_dump_json()) == model, where
+    _, header, _ = _split(data)
+    body = {**env.model_dump(exclude={"schema_version"}), "msg": model.model_dump(mode="json")}
+    _carries(json.loads(header), body, f"{where}: frame")
+    if data == original or _same_content(data, original):
+        _, want = decode(original, cls)
+        _same(msg, want, f"{where}: same content as the original")
+    return True
+
+
+def _same_content(data: bytes, original: bytes) -> bool:
+    """Whether two well-formed frames have the same prefix, JSON document and blob."""
+    (head_a, hdr_a, blob_a), (head_b, hdr_b, blob_b) = _split(data), _split(original)
+    return (head_a[:5] == head_b[:5] and head_a[6:8] == head_b[6:8]
+            and head_a[PREFIX.size:] == head_b[PREFIX.size:] and blob_a == blob_b
+            and json.loads(hdr_a) == json.loads(hdr_b))
+
+
+@pytest.mark.parametrize("cls, seed", [(c, _fuzz_seed(c)) for c in MESSAGE_TYPES.values()],
+                         ids=[f"{c.__name__}-seed{_fuzz_seed(c)}" for c in MESSAGE_TYPES.values()])
+def test_mutated_frames_are_rejected_or_consistent(cls: type, seed: int) -> None:
+    """FUZZ_CASES mutations (bit flips, truncation, byte insertion, JSON insertion and
+    field value changes) of valid frames, from the printed seed: each raises
+    DecodeError or decodes to a consistent message (:func:`check_decoded`); a strict
+    prefix of a frame is always rejected. Some field changes must decode (else the
+    decoded branch would go untested)."""
+    decoded = {k: 0 for k in MUTATIONS}
+    for case in range(FUZZ_CASES):
+        kind, raw, data = fuzz_case(cls, seed, case)
+        where = f"{cls.__name__} seed={seed} case={case} ({kind}; fuzz_case({cls.__name__}, " \
+                f"{seed}, {case}) rebuilds it)"
+        if kind == "truncate":
+            with pytest.raises(DecodeError):
+                decode(data, cls)
+            continue
+        decoded[kind] += check_decoded(data, raw, cls, where)
+    assert decoded["field_value"] + decoded["insert_json"] > 0, (seed, decoded)
+
+
+@pytest.mark.parametrize("error", [RuntimeError, TypeError, KeyError, AttributeError])
+def test_an_internal_error_is_not_turned_into_a_decode_error(
+        monkeypatch: pytest.MonkeyPatch, error: type[Exception]) -> None:
+    """A bug inside decode (here: the header model's validation raising a programming
+    error) propagates as itself; it is not counted as a malformed frame."""
+    class Broken:
+        @staticmethod
+        def model_validate_json(_data: bytes) -> None:
+            raise error("bug in a validator")
+
+    data = js_frame()
+    monkeypatch.setattr(wire, "_body_model", lambda _cls: Broken)
+    with pytest.raises(error, match="bug in a validator"):
+        decode(data, JointState)
+
+
+@pytest.mark.parametrize("error", [ValueError, OverflowError, struct.error])
+def test_bad_data_below_the_explicit_checks_is_a_decode_error(
+        monkeypatch: pytest.MonkeyPatch, error: type[Exception]) -> None:
+    """What bad data raises below the explicit checks (a ValueError, an overflow, a
+    struct error) is a DecodeError with reason ``invalid``."""
+    class Rejecting:
+        @staticmethod
+        def model_validate_json(_data: bytes) -> None:
+            raise error("bad value")
+
+    data = js_frame()
+    monkeypatch.setattr(wire, "_body_model", lambda _cls: Rejecting)
+    assert reason_of(data) == "invalid"
 
 
 # ---------------------------------------------------------------- registry
