@@ -17,7 +17,10 @@ does not make every later one stale). The heartbeat's counters keep the same fig
 (``revision_accepted``, ``revision_active``, ``revision_seen``, -1 for none) and the
 rejections by reason (``rejected_duplicate``, ``rejected_out_of_order``,
 ``rejected_stale``, ``rejected_past``, ``rejected_non_finite``, ``rejected_malformed``,
-``rejected_jump``) for the observer.
+``rejected_jump``) for the observer, and the decode counters of each subscribed key
+(:func:`common.node.subscription_counters` with the prefixes ``joint_state_``,
+``plan_``, ``update_``: ``..._received``, ``..._decode_errors``,
+``..._decode_errors_<reason>``, ``..._gaps``, ``..._callback_errors``).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import time
 import numpy as np
 
 from common.bus import BusLike
-from common.node import Heartbeat, WaitingNode
+from common.node import Heartbeat, WaitingNode, subscription_counters
 from common.recording import Recorder
 from models.params import LIMITS, TIME_STEP
 from schemas import topics
@@ -71,9 +74,10 @@ class ControllerNode(WaitingNode):
         self._last_qd: np.ndarray | None = None  # [rad/s]
         self.heartbeat = Heartbeat(bus, "controller", self.status,
                                    lambda: self._last_stamp or 0.0, status_period)
-        bus.subscribe(topics.JOINT_STATE, self._on_state)
-        bus.subscribe(topics.PLAN, self._on_plan)
-        bus.subscribe(topics.UPDATE, self._on_update)
+        #: heartbeat counter prefix -> subscription (its decode counters are reported)
+        self._subs = {"joint_state": bus.subscribe(topics.JOINT_STATE, self._on_state),
+                      "plan": bus.subscribe(topics.PLAN, self._on_plan),
+                      "update": bus.subscribe(topics.UPDATE, self._on_update)}
         self.heartbeat.start(also=self._beat)
 
     def _on_state(self, env: Envelope, msg: JointState) -> None:
@@ -137,10 +141,19 @@ class ControllerNode(WaitingNode):
         self._pub_ack.put(ack, stamp=self._last_stamp or 0.0)
         self._flush_recording()
 
+    def subscription_counters(self) -> dict[str, int]:
+        """The decode counters of the subscribed keys, as heartbeat counters."""
+        out: dict[str, int] = {}
+        for name, sub in self._subs.items():
+            out.update(subscription_counters(sub.counters, f"{name}_"))
+        return out
+
     def status(self) -> Status:
-        """The heartbeat message."""
+        """The heartbeat message: the core's and the node's counters and the decode
+        counters of the subscribed keys."""
+        subs = self.subscription_counters()
         with self._lock:
-            counters = {**self.core.status_counters(), **self.counters}
+            counters = {**self.core.status_counters(), **self.counters, **subs}
             stale = time.monotonic() - self._last_state_wall > self.state_timeout
             no_plan = not self.core.has_plan
         state = "degraded" if stale or no_plan else "ok"

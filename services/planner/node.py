@@ -8,6 +8,13 @@ at start-up (several seconds), never per request. With ``online=True`` (default)
 online update loop of Sec. 4.5 (``services.planner.online_node``) then streams
 ``TrajectoryUpdate``s on ``planner/update`` for the newest plan; its counters are in
 the heartbeat. Sim time (when a late plan can start) comes from ``sim/clock``.
+
+The heartbeat also carries the decode counters of each subscribed key
+(:func:`common.node.subscription_counters` with the prefixes ``clock_`` and, with the
+online loop, ``object_pose_`` and ``revision_ack_``: ``..._received``,
+``..._decode_errors``, ``..._decode_errors_<reason>``, ``..._gaps``,
+``..._callback_errors``) and the refused requests of each queryable
+(``plan_request_errors``, ``move_request_errors``: undecodable or failed).
 """
 
 from __future__ import annotations
@@ -19,9 +26,9 @@ import time
 import numpy as np
 import rerun as rr
 
-from common.bus import BusLike
+from common.bus import BusLike, Subscription
 from common.faults import Fault
-from common.node import Heartbeat, WaitingNode
+from common.node import Heartbeat, WaitingNode, subscription_counters
 from common.recording import Recorder
 from models.params import LIMITS, SCENARIO
 from models.trajectory import Segment
@@ -98,12 +105,30 @@ class PlannerNode(WaitingNode):
             self.revision += 1
             return self.revision
 
+    def subscriptions(self) -> dict[str, Subscription]:
+        """The node's subscriptions (the online loop's included), by counter prefix."""
+        subs: dict[str, Subscription] = {"clock": self._sub_clock}
+        if self.online is not None:
+            subs.update(object_pose=self.online._sub, revision_ack=self.online._sub_ack)
+        return subs
+
+    def subscription_counters(self) -> dict[str, int]:
+        """The decode counters of the subscribed keys and the refused requests of the
+        queryables, as heartbeat counters (module docstring)."""
+        out = {"plan_request_errors": self._qbl.errors,
+               "move_request_errors": self._qbl_move.errors}
+        for name, sub in self.subscriptions().items():
+            out.update(subscription_counters(sub.counters, f"{name}_"))
+        return out
+
     def status(self) -> Status:
-        """The heartbeat: the node's and the online loop's counters."""
+        """The heartbeat: the node's and the online loop's counters, and the decode
+        counters of the subscriptions and queryables."""
         busy = self._lock.locked()
         return Status(service="planner", state="ok", message="planning" if busy else "",
                       counters={**self.counters,
-                                **(self.online.counters if self.online else {})})
+                                **(self.online.counters if self.online else {}),
+                                **self.subscription_counters()})
 
     def handle(self, envelope: Envelope, request: PlanRequest) -> Plan:
         """Plan for one request; never raises for a bad pose or an infeasible problem."""
