@@ -1,10 +1,13 @@
 """Malformed input on every key each service takes, while the service runs as a real OS
 process (``python -m services.<name>``): random bytes, truncated frames, frames of
 another type, a known type with JSON of the wrong shape, an unknown type and a wrong
-schema version. Each service must stay alive, keep heartbeating, count the decode
-errors per reason (where its heartbeat reports them) and never accept the
-wrong-version message. The five services start once, together, each in its own
-namespace (no cross-talk), all connected to this test's Zenoh session."""
+schema version. Each service must stay alive, keep heartbeating, count in its
+heartbeat exactly the decode errors per reason that this test's own decoder gives for
+the payloads sent, never accept the wrong-version message, and still do its job with
+valid input afterwards. The payloads of a key come from a fixed seed (crc32 of the
+key, :func:`payload_seed`), named in every failure message. The five services start
+once, together, each in its own namespace (no cross-talk), all connected to this
+test's Zenoh session."""
 
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ import threading
 import time
 import uuid
 import zlib
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -28,13 +32,15 @@ import zenoh
 from common.bus import Bus, BusConfig
 from schemas import topics
 from schemas.envelope import SCHEMA_VERSION
+from schemas.errors import DecodeError
 from schemas.examples import examples
 from schemas.image import CameraImage
 from schemas.perception import CameraPoseMeasurement, ObjectPoseEstimate
-from schemas.planning import Plan, PlanRequest, RevisionAck, TrajectoryUpdate
+from schemas.planning import MoveRequest, Plan, PlanRequest, RevisionAck
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetRequest, Status
 from schemas.wire import FRAME_VERSION, MAGIC, PREFIX, decode, encode
+from tests.controller_plans import joint_move_plan, update_from
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVICES = ("sim", "vision", "estimator", "planner", "controller")
@@ -46,8 +52,8 @@ REASONS = ("magic", "truncated", "wrong_type", "invalid", "schema_version", "unk
            "frame_version")
 
 
-def _frame(msg: object) -> bytes:
-    return encode(msg, stamp=0.5, seq=0, source="stray")
+def _frame(msg: object, stamp: float = 0.5, seq: int = 0) -> bytes:
+    return encode(msg, stamp=stamp, seq=seq, source="stray")
 
 
 def _with_version(data: bytes, version: int) -> bytes:
@@ -88,6 +94,26 @@ def malformed_payloads(msg_type: type, seed: int = 0) -> list[bytes]:
     ]
 
 
+def payload_seed(suffix: str) -> int:
+    """The fixed seed of the malformed payloads for key ``suffix`` (crc32, not
+    ``hash()``, which changes from run to run)."""
+    return zlib.crc32(suffix.encode())
+
+
+def expected_reasons(msg_type: type, seed: int) -> dict[str, int]:
+    """How many of ``malformed_payloads(msg_type, seed)`` fail with each decode reason,
+    by this test's own decoder (the services run the same one)."""
+    out: Counter[str] = Counter()
+    for k, payload in enumerate(malformed_payloads(msg_type, seed)):
+        try:
+            decode(payload, msg_type)
+        except DecodeError as exc:
+            out[exc.reason] += 1
+        else:
+            raise AssertionError(f"payload {k} of seed {seed} decodes as {msg_type.__name__}")
+    return dict(out)
+
+
 # ---------------------------------------------------------------------- the processes
 def _free_port() -> int:
     with socket.socket() as s:
@@ -106,6 +132,7 @@ class Stack:
         self.logs = {s: tmp / f"{s}.log" for s in SERVICES}
         self.statuses: dict[str, list[Status]] = {s: [] for s in SERVICES}
         self.torques: list = []
+        self.seeds: dict[str, dict[str, int]] = {s: {} for s in SERVICES}  # key -> seed
         self._lock = threading.Lock()
         self._subs = [
             self.bus.session.declare_subscriber("dyngrasp/*/status/*", self._on_status),
@@ -143,10 +170,16 @@ class Stack:
 
     def query(self, service: str, suffix: str, payload: bytes) -> list[str]:
         """Error texts of the replies (an ok reply gives ``"ok"``)."""
-        out = []
+        return [r if isinstance(r, str) else "ok" for r in self.replies(service, suffix, payload)]
+
+    def replies(self, service: str, suffix: str, payload: bytes,
+                timeout: float = 10.0) -> list[str | bytes]:
+        """The replies to one query: the payload of an ok reply, the text of an error."""
+        out: list[str | bytes] = []
         for reply in self.bus.session.get(self.key(service, suffix), payload=payload,
-                                          timeout=10.0):
-            out.append("ok" if reply.ok is not None else reply.err.payload.to_string())
+                                          timeout=timeout):
+            out.append(reply.ok.payload.to_bytes() if reply.ok is not None
+                       else reply.err.payload.to_string())
         return out
 
     def wait_status(self, service: str, predicate=lambda st: True,
@@ -160,7 +193,8 @@ class Stack:
             if beats and predicate(beats[-1]):
                 return beats[-1]
             time.sleep(0.1)
-        raise AssertionError(f"{service}: no matching heartbeat within {timeout} s; last: "
+        raise AssertionError(f"{service}: no matching heartbeat within {timeout} s; "
+                             f"payload seeds {self.seeds[service]}; last: "
                              f"{beats[-1] if beats else None}\n{self.log_tail(service)}")
 
     def beats_after(self, service: str, t_wall: float, n: int = 2,
@@ -183,12 +217,32 @@ class Stack:
     def log_tail(self, service: str) -> str:
         return self.logs[service].read_text(errors="replace")[-3000:]
 
-    def hit(self, service: str, suffix: str, msg_type: type) -> None:
-        """Every malformed payload for ``msg_type`` on one key of ``service``."""
-        for k, payload in enumerate(malformed_payloads(msg_type, seed=zlib.crc32(suffix.encode()))):
+    def hit(self, service: str, suffix: str, msg_type: type) -> dict[str, int]:
+        """Every malformed payload for ``msg_type`` on one key of ``service``; returns
+        the decode errors by reason they must cause (:func:`expected_reasons`)."""
+        seed = payload_seed(suffix)
+        self.seeds[service][suffix] = seed
+        for k, payload in enumerate(malformed_payloads(msg_type, seed)):
             self.put(service, suffix, payload)
             if k % 4 == 3:
                 time.sleep(0.01)
+        return expected_reasons(msg_type, seed)
+
+    def wait_counted(self, service: str, expected: dict[str, dict[str, int]],
+                     timeout: float = 20.0) -> Status:
+        """Poll the heartbeat of ``service`` until ``<prefix>_decode_errors`` reaches
+        the expected total of each prefix, then check the totals and the counts per
+        reason exactly (``expected``: prefix -> reason -> count); the heartbeat."""
+        def reached(st: Status) -> bool:
+            return all(st.counters.get(f"{prefix}_decode_errors", 0) >= sum(by.values())
+                       for prefix, by in expected.items())
+
+        st = self.wait_status(service, reached, timeout)
+        for prefix, by in expected.items():
+            where = f"{service} {prefix}: payload seeds {self.seeds[service]}"
+            assert st.counters[f"{prefix}_decode_errors"] == sum(by.values()), where
+            assert _reasons(st.counters, f"{prefix}_decode_errors") == by, where
+        return st
 
     def close(self) -> None:
         for proc in self.procs.values():
@@ -293,52 +347,111 @@ def test_estimator_survives_and_counts(stack: Stack) -> None:
     stack.assert_alive("estimator")
 
 
+def _until(predicate, what: str, timeout: float = 10.0) -> None:
+    """Poll ``predicate()`` until it holds; fail after ``timeout`` [s wall]."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f"not within {timeout} s: {what}"
+        time.sleep(0.02)
+
+
 @pytest.mark.timeout(200)
-def test_planner_survives(stack: Stack) -> None:
-    """Object-pose, clock and revision-ack keys and the plan queryable: alive and
-    heartbeating; every bad plan request is answered with an error naming its reason,
-    none is planned. (The planner's heartbeat carries no decode counters: see the report.)"""
-    stack.hit("planner", topics.OBJECT_POSE.key, ObjectPoseEstimate)
-    stack.hit("planner", topics.CLOCK.key, Clock)
-    stack.hit("planner", topics.REVISION_ACK.key, RevisionAck)
+def test_planner_counts_and_still_plans(stack: Stack) -> None:
+    """Object-pose, clock and revision-ack keys: the heartbeat counts exactly the
+    decode errors per reason, nothing received; every bad plan or move request is
+    answered with an error naming its reason and counted, none is planned. Afterwards
+    each key takes a valid message and a valid move request is planned, answered and
+    published, starting after the sim time of the valid clock."""
+    expected = {name: stack.hit("planner", topic.key, topic.msg_type)
+                for name, topic in (("object_pose", topics.OBJECT_POSE), ("clock", topics.CLOCK),
+                                    ("revision_ack", topics.REVISION_ACK))}
     valid = _frame(EXAMPLES[PlanRequest])
     for payload, reason in ((_with_version(valid, SCHEMA_VERSION + 1), "schema_version"),
                             (valid[:20], "truncated"), (b"\x00" * 32, "magic"),
                             (_frame(EXAMPLES[Status]), "wrong_type")):
         errors = stack.query("planner", topics.PLAN_REQUEST.key, payload)
         assert len(errors) == 1 and reason in errors[0], (reason, errors)
-    move = getattr(topics, "MOVE_REQUEST", None)
-    if move is not None:
-        valid = _frame(EXAMPLES[move.request_type])
-        for payload, reason in ((_with_version(valid, SCHEMA_VERSION + 1), "schema_version"),
-                                (b"\x00" * 32, "magic")):
-            errors = stack.query("planner", move.key, payload)
-            assert len(errors) == 1 and reason in errors[0], (reason, errors)
-    st = stack.wait_status("planner")
-    assert st.counters["requests"] == 0
-    assert st.counters.get("updates_published", 0) == 0
+    valid = _frame(EXAMPLES[MoveRequest])
+    for payload, reason in ((_with_version(valid, SCHEMA_VERSION + 1), "schema_version"),
+                            (b"\x00" * 32, "magic")):
+        errors = stack.query("planner", topics.MOVE_REQUEST.key, payload)
+        assert len(errors) == 1 and reason in errors[0], (reason, errors)
+    st = stack.wait_counted("planner", expected)
+    assert st.counters["plan_request_errors"] == 4 and st.counters["move_request_errors"] == 2
+    for name in expected:
+        assert st.counters[f"{name}_received"] == 0, name
+    assert st.counters["requests"] == 0 and st.counters["moves"] == 0
+    assert st.counters["updates_published"] == 0 and st.counters["revision_feedback"] == 0
+
+    plans: list[Plan] = []
+    sub = stack.bus.session.declare_subscriber(
+        stack.key("planner", topics.PLAN.key),
+        lambda sample: plans.append(decode(sample.payload.to_bytes(), Plan)[1]))
+    try:
+        stack.put("planner", topics.CLOCK.key, _frame(Clock(t=2.0, step=2000, mode="lockstep")))
+        stack.put("planner", topics.OBJECT_POSE.key, _frame(EXAMPLES[ObjectPoseEstimate]))
+        stack.put("planner", topics.REVISION_ACK.key,
+                  _frame(RevisionAck(result="report", accepted=None)))
+        st = stack.wait_status("planner", lambda s: all(
+            s.counters[f"{name}_received"] == 1 for name in expected))
+        assert st.counters["revision_feedback"] == 1
+        request = EXAMPLES[MoveRequest].model_copy(update={"t_start": 1.0})
+        replies = stack.replies("planner", topics.MOVE_REQUEST.key, _frame(request),
+                                timeout=30.0)
+        assert len(replies) == 1 and isinstance(replies[0], bytes), replies
+        _, plan = decode(replies[0], Plan)
+        assert plan.ok and plan.request_id == request.request_id, plan.failure
+        assert plan.segments[0].t_start == pytest.approx(2.5)  # clock 2.0 + START_MARGIN_S
+        _until(lambda: plans, "the move plan published on planner/plan")
+        assert plans[0] == plan
+    finally:
+        sub.undeclare()
+    st = stack.wait_status("planner", lambda s: s.counters["moves"] == 1)
+    assert st.counters["plan_request_errors"] == 4 and st.counters["move_request_errors"] == 2
+    for name, by in expected.items():
+        assert st.counters[f"{name}_decode_errors"] == sum(by.values()), name
     stack.beats_after("planner", time.monotonic())
     stack.assert_alive("planner")
 
 
 @pytest.mark.timeout(200)
-def test_controller_survives(stack: Stack) -> None:
-    """Joint-state, plan and update keys: alive and heartbeating; no bad joint state
-    produced a torque (a wrong-version one would have); a valid one afterwards does.
-    (The controller's heartbeat carries no decode counters: see the report.)"""
-    stack.hit("controller", topics.JOINT_STATE.key, JointState)
-    stack.hit("controller", topics.PLAN.key, Plan)
-    stack.hit("controller", topics.UPDATE.key, TrajectoryUpdate)
-    time.sleep(1.0)
-    st = stack.wait_status("controller")
+def test_controller_counts_and_still_tracks(stack: Stack) -> None:
+    """Joint-state, plan and update keys: the heartbeat counts exactly the decode
+    errors per reason, nothing received; no bad joint state produced a torque (a
+    wrong-version one would have). Afterwards a valid joint state is answered with a
+    torque, a valid plan and update are accepted, and the plan is tracked."""
+    expected = {name: stack.hit("controller", topic.key, topic.msg_type)
+                for name, topic in (("joint_state", topics.JOINT_STATE),
+                                    ("plan", topics.PLAN), ("update", topics.UPDATE))}
+    st = stack.wait_counted("controller", expected)
+    for name in expected:
+        assert st.counters[f"{name}_received"] == 0, name
     assert st.counters["ticks"] == 0 and not stack.torques
-    assert st.counters.get("plans_rejected", 0) == 0 and st.counters.get(
-        "updates_rejected", 0) == 0
-    stack.put("controller", topics.JOINT_STATE.key, _frame(EXAMPLES[JointState]))
+    assert st.counters["plans_rejected"] == 0 and st.counters["updates_rejected"] == 0
+    assert st.counters["revision_seen"] == -1
+
+    state = EXAMPLES[JointState]
+    stack.put("controller", topics.JOINT_STATE.key, _frame(state, stamp=0.5, seq=0))
     st = stack.wait_status("controller", lambda s: s.counters["ticks"] == 1)
-    deadline = time.monotonic() + 5.0
-    while not stack.torques and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert len(stack.torques) == 1
+    assert st.counters["hold_ticks"] == 1 and st.counters["joint_state_received"] == 1
+    _until(lambda: stack.torques, "a torque for the valid joint state")
+    q0 = np.asarray(state.q)
+    plan = joint_move_plan(q0, q0 + 0.05, t_start=1.0, duration=1.0, revision=1)
+    stack.put("controller", topics.PLAN.key, _frame(plan, stamp=0.5))
+    st = stack.wait_status("controller", lambda s: s.counters["revision_accepted"] == 1)
+    assert st.counters["plan_received"] == 1 and st.counters["plans_rejected"] == 0
+    stack.put("controller", topics.JOINT_STATE.key, _frame(state, stamp=1.5, seq=1))
+    st = stack.wait_status("controller", lambda s: s.counters["ticks"] == 2)
+    assert st.counters["hold_ticks"] == 1  # the second tick tracked the plan
+    _until(lambda: len(stack.torques) == 2, "a torque for the second joint state")
+    update = update_from(plan.segments[0], q0 + 0.06, valid_from=1.6, base_revision=1,
+                         revision=2)
+    stack.put("controller", topics.UPDATE.key, _frame(update, stamp=1.5))
+    st = stack.wait_status("controller", lambda s: s.counters["revision_accepted"] == 2)
+    assert st.counters["update_received"] == 1 and st.counters["updates_rejected"] == 0
+    _, last = decode(stack.torques[-1].payload.to_bytes(), JointTorqueCommand)
+    assert last.step == 1500
+    for name, by in expected.items():
+        assert st.counters[f"{name}_decode_errors"] == sum(by.values()), name
     stack.beats_after("controller", time.monotonic())
     stack.assert_alive("controller")
