@@ -11,6 +11,7 @@ nothing, so the services can call it unconditionally.
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -101,8 +102,12 @@ def merge_recordings(parts: list[Path], out: Path) -> bool:
 
 
 def verify_recording(path: Path) -> bool:
-    """``rerun rrd verify``: the file loads and is correctly interpreted."""
+    """``rerun rrd verify``: the file loads and is correctly interpreted.
+
+    The command also exits with 0 for an empty or non-Rerun file, reporting "0 files
+    verified": the file counts as verified only when the command says it verified it."""
     rerun = Path(sys.executable).with_name("rerun")
     proc = subprocess.run([str(rerun), "rrd", "verify", str(path)], capture_output=True,
                           text=True, timeout=120)
-    return proc.returncode == 0
+    found = re.search(r"(\d+) files? verified without error", proc.stdout + proc.stderr)
+    return proc.returncode == 0 and found is not None and int(found.group(1)) == 1
