@@ -1,4 +1,8 @@
-"""The one-screen summary ``make run`` prints."""
+"""The one-screen summary ``make run`` prints.
+
+Every field of the result may be missing (a run that failed early has few): a missing
+value prints "-", never "None".
+"""
 
 from __future__ import annotations
 
@@ -7,33 +11,74 @@ from pathlib import Path
 
 
 def _fmt(value, spec: str = ".2f", unit: str = "") -> str:
-    return "-" if value is None else f"{value:{spec}}{unit}"
+    """``value`` formatted with ``spec`` and ``unit``; "-" when it is missing or is not a
+    number (a bool is not one)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return "-"
+    if spec.endswith("d") and not isinstance(value, int):
+        return "-"
+    return f"{value:{spec}}{unit}"
 
 
 def _yes_no(value) -> str:
     return "-" if value is None else ("yes" if value else "no")
 
 
+def _count(value) -> int:
+    """A counter of the result: the int, or 0 when missing or not an int."""
+    return value if isinstance(value, int) and not isinstance(value, bool) else 0
+
+
+def unsafe_kinds(unsafe: dict) -> list[tuple[str, int, float | None]]:
+    """(kind, count, sim time [s] of its first listed event or None) of every kind of
+    ``result["unsafe_events"]`` that happened, in the order of its counts."""
+    first: dict[str, float] = {}
+    for ev in unsafe.get("events") or []:
+        t = ev.get("t_sim") if isinstance(ev, dict) else None
+        if isinstance(t, int | float) and ev.get("kind") not in first:
+            first[ev.get("kind")] = float(t)
+    return [(kind, n, first.get(kind)) for kind, n in (unsafe.get("counts") or {}).items()
+            if _count(n) > 0]
+
+
+def unsafe_events_text(unsafe) -> str:
+    """The summary's "unsafe events" figure: "-" when the field is missing, the total,
+    and when it is not 0 the counts by kind with the sim time of each kind's first event,
+    e.g. "3 (torque_saturation 2 from 5.12 s, support_collision 1 from 7.80 s)"."""
+    if not isinstance(unsafe, dict) or _fmt(unsafe.get("total"), "d") == "-":
+        return "-"
+    total = unsafe["total"]
+    kinds = unsafe_kinds(unsafe)
+    if total <= 0 or not kinds:
+        return f"{total}"
+    parts = [f"{kind} {n}" + ("" if t is None else f" from {t:.2f} s")
+             for kind, n, t in kinds]
+    return f"{total} ({', '.join(parts)})"
+
+
 def caveats(result: dict) -> list[str]:
     """What went wrong on the way, even in a successful run (the summary's first line):
-    deadline misses, unsafe commands, restarts, saturated torques, failed or rejected
-    online updates, injected faults, an observation move (the start state did not do)."""
+    deadline misses, unsafe events (with their kinds), restarts, saturated torques,
+    failed or rejected online updates, injected faults, an observation move (the start
+    state did not do)."""
     r = result
     ctl = (r.get("service_counters") or {}).get("controller") or {}
     planner = (r.get("service_counters") or {}).get("planner") or {}
-    failed_updates = sum(v for k, v in planner.items()
-                         if k.startswith("updates_failed_") and isinstance(v, int))
-    restarts = sum(v for v in (r.get("restarts") or {}).values() if isinstance(v, int))
+    failed_updates = sum(_count(v) for k, v in planner.items()
+                         if k.startswith("updates_failed_"))
+    restarts = sum(_count(v) for v in (r.get("restarts") or {}).values())
+    unsafe = r.get("unsafe_events") if isinstance(r.get("unsafe_events"), dict) else {}
+    kinds = [kind for kind, _, _ in unsafe_kinds(unsafe)]
     counts = (
         (r.get("deadline_misses"), "deadline misses"),
-        (r.get("unsafe_commands"), "unsafe commands"),
+        (unsafe.get("total"), "unsafe events" + (f" ({', '.join(kinds)})" if kinds else "")),
         (restarts, "restarts"),
         (ctl.get("torque_saturated"), "saturated torques"),
         (failed_updates, "failed online updates"),
         (ctl.get("updates_rejected"), "rejected online updates"),
         (len(r.get("faults_injected") or []), "injected faults"),
     )
-    out = [f"{n} {what}" for n, what in counts if isinstance(n, int) and n > 0]
+    out = [f"{n} {what}" for n, what in counts if _count(n) > 0]
     if r.get("observation_move"):
         out.append("observation move first")
     return out
@@ -44,12 +89,15 @@ def summary(result: dict, path: Path) -> str:
     r = result
     est = r.get("estimate_error_at_grasp") or {}
     upd = r.get("online_update_wall_ms") or {}
-    restarts = {k: v for k, v in (r.get("restarts") or {}).items() if v}
+    restarts = {k: v for k, v in (r.get("restarts") or {}).items() if _count(v)}
+    faults = [f.get("fault") or "-" for f in r.get("faults_injected") or []]
+    problems = caveats(r)
     lines = [
         f"grasp {'SUCCEEDED' if r.get('success') else 'FAILED'}"
         + (f": {r['reason']}" if r.get("reason") else "")
-        + (f" (with {', '.join(caveats(r))})" if caveats(r) else ""),
-        f"  start (6.1{r.get('q0', '?')}), seed {_fmt(r.get('seed'), 'd')}, "
+        + (f" (with {', '.join(problems)})" if problems else ""),
+        f"  start {f'(6.1{q0})' if (q0 := r.get('q0')) else '-'}, "
+        f"seed {_fmt(r.get('seed'), 'd')}, "
         f"{r.get('mode') or '-'}, camera scale {_fmt(r.get('camera_scale'), 'g')}"
         + (", observation move first" if r.get("observation_move") else ""),
         f"  lifted {_fmt(r.get('lift_height_m'), '.3f', ' m')}, held between the fingers: "
@@ -63,15 +111,15 @@ def summary(result: dict, path: Path) -> str:
         f"{_fmt(r.get('n_traj_updates'), 'd')} trajectory "
         f"updates (median {_fmt(upd.get('median'), '.1f', ' ms')}, p95 "
         f"{_fmt(upd.get('p95'), '.1f', ' ms')})",
-        f"  deadline misses {_fmt(r.get('deadline_misses'), 'd')}, unsafe commands "
-        f"{_fmt(r.get('unsafe_commands'), 'd')}, restarts {restarts or 'none'}, faults "
-        f"{[f['fault'] for f in r.get('faults_injected') or []] or 'none'}",
+        f"  deadline misses {_fmt(r.get('deadline_misses'), 'd')}, unsafe events "
+        f"{unsafe_events_text(r.get('unsafe_events'))}, restarts {restarts or 'none'}, "
+        f"faults {faults or 'none'}",
         f"  wall {_fmt(r.get('wall_s'), '.1f', ' s')}",
         f"result: {path}",
     ]
     if r.get("rrd"):
-        lines.append(f"recording: {r['rrd']} (verified: {r.get('rrd_verified')}; open with "
-                     f"{Path(sys.executable).with_name('rerun')} {r['rrd']})")
+        lines.append(f"recording: {r['rrd']} (verified: {_yes_no(r.get('rrd_verified'))}; "
+                     f"open with {Path(sys.executable).with_name('rerun')} {r['rrd']})")
     if r.get("plots"):
         lines.append(f"plots: {Path(r['plots'][0]).parent}/")
     return "\n".join(lines)

@@ -1,53 +1,166 @@
-"""The one-screen summary of ``make run`` (launcher.summary)."""
+"""The one-screen summary of ``make run`` (launcher.summary): every field, the caveats of
+the first line, the unsafe events, and "-" (never "None") for whatever is missing."""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from launcher.summary import summary  # noqa: E402
+from launcher.summary import caveats, summary, unsafe_events_text  # noqa: E402
+from tests.fixtures import launch_recorded  # noqa: E402
+
+UNSAFE = {"total": 3, "counts": {"torque_saturation": 2, "support_collision": 1,
+                                 "object_force": 0},
+          "events": [{"kind": "torque_saturation", "t_sim": 5.123, "detail": "joint 2"},
+                     {"kind": "torque_saturation", "t_sim": 5.4, "detail": "joint 2"},
+                     {"kind": "support_collision", "t_sim": 7.8, "detail": "link 4"}]}
+
+
+def recorded(**changes: object) -> dict:
+    """The recorded run's result with ``changes``."""
+    r = launch_recorded.result()
+    r.update(changes)
+    return r
+
+
+def test_summary_of_the_recorded_run_prints_every_field() -> None:
+    r = recorded(unsafe_events=UNSAFE)
+    lines = summary(r, Path("runs/x/result.json")).splitlines()
+    rerun = Path(sys.executable).with_name("rerun")
+    assert lines == [
+        "grasp SUCCEEDED (with 4 deadline misses, 3 unsafe events (torque_saturation, "
+        "support_collision))",
+        "  start (6.1a), seed 2, lockstep, camera scale 0.5",
+        "  lifted 0.475 m, held between the fingers: yes",
+        "  T1 / T2 / T3 = 4.00 / 0.50 / 4.00 s, offline plan 1.91 s wall",
+        "  |G - g| at finger closing 0.70 mm; estimate error 0.54 mm / 0.32 deg",
+        "  186 Kalman updates, 49 trajectory updates (median 2.3 ms, p95 8.8 ms)",
+        "  deadline misses 4, unsafe events 3 (torque_saturation 2 from 5.12 s, "
+        "support_collision 1 from 7.80 s), restarts none, faults none",
+        "  wall 50.0 s",
+        "result: runs/x/result.json",
+        f"recording: run.rrd (verified: yes; open with {rerun} run.rrd)",
+        "plots: plots/",
+    ]
 
 
 def test_summary_of_a_success_names_the_figures() -> None:
-    r = {"success": True, "q0": "a", "seed": 2, "mode": "lockstep", "camera_scale": 1.0,
+    r = {"success": True, "q0": "b", "seed": 7, "mode": "realtime", "camera_scale": 1.0,
          "lift_height_m": 0.475, "held_between_fingers": True, "T1": 4.0, "T2": 0.5,
          "T3": 4.0, "offline_plan_wall_s": 0.93, "grasp_point_error_mm": 0.09,
          "estimate_error_at_grasp": {"translation_mm": 0.19, "rotation_deg": 0.14},
          "n_kf_updates": 144, "n_traj_updates": 27,
          "online_update_wall_ms": {"median": 2.0, "p95": 6.5}, "deadline_misses": 0,
-         "unsafe_commands": 0, "restarts": {"sim": 0, "vision": 1}, "faults_injected": [
+         "unsafe_events": {"total": 0, "counts": {}, "events": []},
+         "restarts": {"sim": 0, "vision": 1}, "faults_injected": [
              {"fault": "kill:vision@4"}], "wall_s": 49.5, "rrd": "/x/run.rrd",
-         "rrd_verified": True}
+         "rrd_verified": False, "observation_move": {"reason": "planner: (4.44e)"}}
     text = summary(r, Path("/x/result.json"))
     # a success that needed a restart after an injected fault says so on its first line
-    assert text.splitlines()[0] == "grasp SUCCEEDED (with 1 restarts, 1 injected faults)"
-    for part in ("lifted 0.475 m", "4.00 / 0.50 / 4.00 s", "|G - g| at finger closing 0.09 mm",
-                 "144 Kalman updates, 27 trajectory updates", "{'vision': 1}",
-                 "kill:vision@4", "result: /x/result.json", "recording: /x/run.rrd"):
+    assert text.splitlines()[0] == ("grasp SUCCEEDED (with 1 restarts, 1 injected faults, "
+                                    "observation move first)")
+    for part in ("start (6.1b), seed 7, realtime, camera scale 1, observation move first",
+                 "lifted 0.475 m", "4.00 / 0.50 / 4.00 s", "offline plan 0.93 s wall",
+                 "|G - g| at finger closing 0.09 mm", "estimate error 0.19 mm / 0.14 deg",
+                 "144 Kalman updates, 27 trajectory updates (median 2.0 ms, p95 6.5 ms)",
+                 "deadline misses 0, unsafe events 0, restarts {'vision': 1}, "
+                 "faults ['kill:vision@4']", "wall 49.5 s", "result: /x/result.json",
+                 "recording: /x/run.rrd (verified: no;"):
         assert part in text, part
     assert len(text.splitlines()) <= 12  # one screen
 
 
 def test_summary_of_an_early_failure_has_no_holes() -> None:
     text = summary({"success": False, "reason": "timed out waiting for heartbeats"},
-                          Path("r.json"))
-    assert text.startswith("grasp FAILED: timed out waiting for heartbeats")
-    assert "lifted - m" not in text and "lifted -" in text
+                   Path("r.json"))
+    assert text.startswith("grasp FAILED: timed out waiting for heartbeats\n")
+    assert "lifted - m" not in text and "lifted -," in text
+    assert "start -, seed -, -, camera scale -" in text
+    assert "unsafe events -," in text
+    assert "None" not in text and "?" not in text
+
+
+#: result field -> what the summary prints when it is missing
+MISSING = {
+    "q0": "start -,", "seed": "seed -,", "mode": "seed 2, -, camera", "camera_scale":
+    "camera scale -\n", "lift_height_m": "lifted -,", "held_between_fingers": "fingers: -\n",
+    "T1": "= - / 0.50", "T2": "4.00 / - / 4.00", "T3": "0.50 / - s",
+    "offline_plan_wall_s": "offline plan - wall", "grasp_point_error_mm": "closing -;",
+    "estimate_error_at_grasp": "estimate error - / -\n", "n_kf_updates": "  - Kalman",
+    "n_traj_updates": ", - trajectory", "online_update_wall_ms": "(median -, p95 -)",
+    "deadline_misses": "deadline misses -,", "unsafe_events": "unsafe events -,",
+    "restarts": "restarts none,", "faults_injected": "faults none\n", "wall_s": "wall -\n",
+    "rrd_verified": "(verified: -;",
+}
+
+
+@pytest.mark.parametrize("field", sorted(MISSING))
+@pytest.mark.parametrize("how", ["absent", "None"])
+def test_a_missing_field_prints_a_dash_never_none(field: str, how: str) -> None:
+    r = recorded(unsafe_events=UNSAFE)
+    if how == "absent":
+        del r[field]
+    else:
+        r[field] = None
+    text = summary(r, Path("r.json"))
     assert "None" not in text
+    assert MISSING[field] in text, text
+    assert len(text.splitlines()) == 11  # no line goes missing with its field
+
+
+@pytest.mark.parametrize("bad", ["12", 3.5, True, [1], {"a": 1}])
+def test_a_count_of_the_wrong_type_prints_a_dash(bad: object) -> None:
+    text = summary(recorded(n_kf_updates=bad, deadline_misses=bad, seed=bad), Path("r.json"))
+    assert "  - Kalman updates" in text and "deadline misses -," in text
+    assert "seed -," in text
+
+
+def test_unsafe_events_by_kind_with_the_time_of_the_first() -> None:
+    assert unsafe_events_text(UNSAFE) == ("3 (torque_saturation 2 from 5.12 s, "
+                                          "support_collision 1 from 7.80 s)")
+    # the events are capped (first ones only): a kind whose events were cut has no time
+    capped = {"total": 5, "counts": {"torque_rate": 4, "object_knocked": 1},
+              "events": [{"kind": "torque_rate", "t_sim": 1.0, "detail": ""}]}
+    assert unsafe_events_text(capped) == "5 (torque_rate 4 from 1.00 s, object_knocked 1)"
+    assert unsafe_events_text({"total": 0, "counts": {}, "events": []}) == "0"
+    for missing in (None, {}, {"total": None}, "3", {"total": "3"}):
+        assert unsafe_events_text(missing) == "-"
+
+
+def test_caveats_name_the_unsafe_kinds_and_ignore_the_old_field() -> None:
+    assert caveats({"unsafe_events": UNSAFE}) == [
+        "3 unsafe events (torque_saturation, support_collision)"]
+    assert caveats({"unsafe_events": {"total": 0, "counts": {"self_collision": 0},
+                                      "events": []}}) == []
+    assert caveats({"unsafe_events": {"total": 2}}) == ["2 unsafe events"]
+    # unsafe_commands went away (it could never be non-zero): no longer a caveat
+    assert caveats({"unsafe_commands": 5}) == []
+    assert "unsafe commands" not in summary({"unsafe_commands": 5}, Path("r.json"))
 
 
 def test_first_line_names_every_kind_of_trouble_of_a_success() -> None:
-    """Deadline misses, saturation, failed and rejected updates, an observation move:
-    each makes the first line, none of them hides behind SUCCEEDED."""
-    r = {"success": True, "deadline_misses": 4, "unsafe_commands": 0, "observation_move": True,
+    """Deadline misses, unsafe events, restarts, saturation, failed and rejected updates,
+    injected faults, an observation move: each makes the first line, none of them hides
+    behind SUCCEEDED."""
+    r = {"success": True, "deadline_misses": 4, "unsafe_events": UNSAFE,
+         "restarts": {"sim": 0, "planner": 2, "vision": 1}, "observation_move": True,
+         "faults_injected": [{"fault": "kill:planner@3", "service": "planner"}],
          "service_counters": {"controller": {"torque_saturated": 3, "updates_rejected": 2},
-                              "planner": {"updates_failed_ik": 1, "updates_failed_qp": 5}}}
+                              "planner": {"updates_failed_ik": 1, "updates_failed_qp": 5,
+                                          "updates_sent": 40}}}
     first = summary(r, Path("r.json")).splitlines()[0]
-    assert first == ("grasp SUCCEEDED (with 4 deadline misses, 3 saturated torques, "
-                     "6 failed online updates, 2 rejected online updates, "
-                     "observation move first)")
-    clean = summary({"success": True, "deadline_misses": 0}, Path("r.json"))
+    assert first == ("grasp SUCCEEDED (with 4 deadline misses, 3 unsafe events "
+                     "(torque_saturation, support_collision), 3 restarts, 3 saturated "
+                     "torques, 6 failed online updates, 2 rejected online updates, "
+                     "1 injected faults, observation move first)")
+    clean = summary({"success": True, "deadline_misses": 0, "restarts": {"sim": 0}},
+                    Path("r.json"))
     assert clean.splitlines()[0] == "grasp SUCCEEDED"
+    failed = summary({"success": False, "reason": "planner failed", "deadline_misses": 1},
+                     Path("r.json"))
+    assert failed.splitlines()[0] == "grasp FAILED: planner failed (with 1 deadline misses)"
