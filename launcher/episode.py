@@ -28,6 +28,46 @@ OBSERVATION_POSE = np.asarray(SCENARIO.q0_a)  # [rad] (6.1a): the (6.3) region i
 Abort = Callable[[], str | None]
 
 
+def segments_span(segments) -> tuple[float, float]:
+    """(start, end) [s sim] of a plan's or move's segments: the earliest start and the
+    latest end."""
+    return (min(seg.t_start for seg in segments),
+            max(seg.t_start + seg.duration for seg in segments))
+
+
+def at_pose(q: np.ndarray, q_goal: np.ndarray, tol: float = 0.01) -> bool:
+    """Whether every joint of ``q`` is within ``tol`` [rad] of ``q_goal``."""
+    return bool(np.all(np.abs(np.asarray(q) - np.asarray(q_goal)) < tol))
+
+
+def wants_observation_move(plan) -> bool:
+    """Whether a plan reply asks for the observation pose: the planner failed because
+    the object is outside the image at the start pose ((4.44e) infeasible at k = 0).
+    Any other failure is the episode's end, not a reason to move."""
+    return not plan.ok and plan.failure.problem == "4.44"
+
+
+def observation_move_record(why: str, segments) -> dict:
+    """The result file's ``observation_move``: why, start [s sim] and duration [s] of
+    the (4.46) move's ``segments`` and its goal (6.1a) [deg]."""
+    t_start, t_end = segments_span(segments)
+    return {"reason": why, "t_start": t_start, "duration": t_end - t_start,
+            "q_goal_deg": np.rad2deg(OBSERVATION_POSE).tolist()}
+
+
+def plan_refusal(plan, t_now: float) -> str | None:
+    """Why an offline plan reply cannot be executed at sim time ``t_now`` [s]: the
+    planner failed, or the plan starts before now (it arrived too late); None if it
+    can."""
+    if not plan.ok:
+        return f"planner failed at ({plan.failure.problem}): {plan.failure.reason}"
+    t_plan = segments_span(plan.segments)[0]
+    if t_now > t_plan:
+        return (f"the plan arrived at sim time {t_now:.2f} s, after its start "
+                f"{t_plan:.2f} s: raise --plan-lead")
+    return None
+
+
 def wait_until(predicate: Callable[[], bool], timeout: float, what: str,
                period: float = 0.05, abort: Abort | None = None) -> None:
     """Wait until predicate() holds; ``abort()`` returning a reason ends the wait early.
@@ -99,12 +139,10 @@ def move_to_observe(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: s
     if not move.ok:
         raise LaunchError(f"the observation move failed ({move.failure.problem}): "
                           f"{move.failure.reason}")
-    t_start = min(seg.t_start for seg in move.segments)  # later if the solve was late
-    t_end = max(seg.t_start + seg.duration for seg in move.segments)
+    t_end = segments_span(move.segments)[1]  # the start is later if the solve was late
     wait_until(lambda: obs.sim_time() > t_end + args.settle, args.execute_timeout,
                "the end of the observation move", abort=lost)
-    return {"reason": why, "t_start": t_start, "duration": t_end - t_start,
-            "q_goal_deg": np.rad2deg(OBSERVATION_POSE).tolist()}
+    return observation_move_record(why, move.segments)
 
 
 def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
@@ -122,8 +160,7 @@ def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: 
                "a valid object estimate or the end of the look window", abort=lost)
     why = None
     with obs.lock:
-        at_observation_pose = bool(np.all(np.abs(np.asarray(obs.state[1].q)
-                                                 - OBSERVATION_POSE) < 0.01))
+        at_observation_pose = at_pose(obs.state[1].q, OBSERVATION_POSE)
     if not obs.valid_estimate_after(0.0) and at_observation_pose:
         wait_until(lambda: obs.valid_estimate_after(0.0), args.observe_timeout,
                    "a valid object estimate", abort=lost)
@@ -131,7 +168,7 @@ def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: 
         why = f"no valid estimate within {args.look_after:g} s"
     else:
         plan, H_est, t_plan = request_plan(bus, obs, args, run_id, result)
-        if plan.ok or plan.failure.problem != "4.44":
+        if not wants_observation_move(plan):
             return checked_plan(plan, H_est, t_plan, obs)
         why = f"planner: {plan.failure.reason}"
     if args.no_observation_move:
@@ -147,16 +184,16 @@ def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: 
 def checked_plan(plan, H_est: np.ndarray, t_requested: float, obs: Observer):
     """(plan, H_est) if the plan succeeded and starts [s sim] after now, else
     :class:`LaunchError`."""
-    if not plan.ok:
-        raise LaunchError(f"planner failed at ({plan.failure.problem}): {plan.failure.reason}")
-    # the planner starts a late plan later than requested (the arm waits at rest)
-    t_plan = min(seg.t_start for seg in plan.segments)
-    if t_plan > t_requested + 1e-9:
-        log.info("the plan starts at %.2f s instead of %.2f s (solving took longer than "
-                 "--plan-lead)", t_plan, t_requested)
-    if obs.sim_time() > t_plan:
-        raise LaunchError(f"the plan arrived at sim time {obs.sim_time():.2f} s, after "
-                          f"its start {t_plan:.2f} s: raise --plan-lead")
+    t_now = obs.sim_time()
+    if plan.ok:
+        # the planner starts a late plan later than requested (the arm waits at rest)
+        t_plan = segments_span(plan.segments)[0]
+        if t_plan > t_requested + 1e-9:
+            log.info("the plan starts at %.2f s instead of %.2f s (solving took longer "
+                     "than --plan-lead)", t_plan, t_requested)
+    reason = plan_refusal(plan, t_now)
+    if reason:
+        raise LaunchError(reason)
     return plan, H_est
 
 
@@ -164,7 +201,7 @@ def execute(obs: Observer, plan, args: argparse.Namespace, offline_plan_wall_s: 
             lost: Abort) -> None:
     """Wait until ``--settle`` [s sim] after the plan's end (the planner published the
     plan to the controller itself, planner/plan), then a moment for the last truth."""
-    t_end = max(s.t_start + s.duration for s in plan.segments)
+    t_end = segments_span(plan.segments)[1]
     log.info("plan received (%.2f s wall), executing until t = %.2f s",
              offline_plan_wall_s, t_end)
     wait_until(lambda: obs.sim_time() > t_end + args.settle, args.execute_timeout,
