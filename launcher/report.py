@@ -78,13 +78,12 @@ def write_plots(out_dir: Path, plans: list[tuple[str, list[BSplineSegment]]],
         fig, axes = plt.subplots(7, 1, figsize=(9, 12), sharex=True)
         for label, data in sampled:
             style = "-" if label == "offline" else "--"
-            for name in ROBOT_SEGMENTS:
-                if name not in data:
-                    continue
+            names = [name for name in ROBOT_SEGMENTS if name in data]
+            for name in names:
                 t, *vals = data[name]
-                for j in range(7):
+                for j in range(7):  # one legend entry per plan, on its first segment
                     axes[j].plot(t, vals[k][:, j], style, lw=1.0,
-                                 label=f"{label}" if (name == "approach" and j == 0) else None)
+                                 label=label if (name == names[0] and j == 0) else None)
         for j, ax in enumerate(axes):
             ax.set_ylabel(f"q{j + 1} [{unit}]" if k == 0 else f"{j + 1} [{unit}]")
             ax.grid(alpha=0.3)
