@@ -28,7 +28,7 @@ SUMMARY_KEYS = ("success", "reason", "lift_height_m", "held_between_fingers", "T
                 "offline_plan_wall_s", "wall_s", "grasp_point_error_mm",
                 "estimate_error_at_grasp", "estimate_error_at_plan", "n_kf_updates",
                 "n_traj_updates", "n_measurements_T1", "n_traj_updates_T1",
-                "deadline_misses", "unsafe_commands", "restarts", "run_id",
+                "deadline_misses", "unsafe_events", "restarts", "run_id",
                 "online_update_wall_ms", "observation_move")
 
 
@@ -97,7 +97,10 @@ def aggregate(episodes: list[dict]) -> dict:
         "deadline_misses_total": sum(e.get("deadline_misses") or 0 for e in episodes),
         "deadline_misses_max": max((e.get("deadline_misses") or 0 for e in episodes),
                                    default=0),
-        "unsafe_commands_total": sum(e.get("unsafe_commands") or 0 for e in episodes),
+        "unsafe_events_total": sum((e.get("unsafe_events") or {}).get("total") or 0
+                                   for e in episodes),
+        "episodes_with_unsafe_events": sum(bool((e.get("unsafe_events") or {}).get("total"))
+                                           for e in episodes),
         "online_update_wall_ms_median": _stats([(e.get("online_update_wall_ms") or {})
                                                 .get("median") for e in episodes]),
         "online_update_wall_ms_p95": _stats([(e.get("online_update_wall_ms") or {})

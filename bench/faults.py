@@ -3,11 +3,11 @@
 ``python -m bench.faults --seed S --json PATH [--camera-scale 0.5] [--only KIND ...]``
 
 Each row runs the launch CLI in its own subprocess with one fault set (grammar of
-common/faults.py) and reads its ``result.json``: success, unsafe commands that reached
-the sim, restarts, and the counters that show the fault was carried out and handled
+common/faults.py) and reads its ``result.json``: success, the unsafe events of the sim's
+safety monitor (by kind), restarts, and the counters that show the fault was carried out and handled
 (frames dropped / occluded, false detections injected / gated, update copies sent /
 rejected by reason). The JSON written to PATH holds one entry per fault and the total
-of unsafe commands (target: 0 across the matrix).
+of unsafe events.
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ MATRIX: dict[str, tuple[str, ...]] = {
     "kill_estimator": ("kill:estimator@4",),
     "kill_planner": ("kill:planner@4",),
     "kill_controller": ("kill:controller@4",),
+    "term_estimator": ("term:estimator@4",),
+    "term_controller": ("term:controller@4",),
     "drop_50pct": ("drop:0.5@0",),
     "false_detections_50pct": ("false:0.5@0",),
     "occlude_1s": ("occlude@4-5",),
@@ -75,7 +77,10 @@ def run_fault(name: str, inject: tuple[str, ...], args: argparse.Namespace,
     return {
         "fault": name, "inject": list(inject), "returncode": code, "wall_s": wall,
         "success": r.get("success"), "reason": r.get("reason"),
-        "unsafe_commands": r.get("unsafe_commands"), "restarts": r.get("restarts"),
+        "unsafe_events": {k: n for k, n in
+                          ((r.get("unsafe_events") or {}).get("counts") or {}).items() if n},
+        "unsafe_events_total": (r.get("unsafe_events") or {}).get("total"),
+        "restarts": r.get("restarts"),
         "alive_after_stop": r.get("alive_after_stop"),
         "lift_height_m": r.get("lift_height_m"),
         "estimate_error_at_grasp": r.get("estimate_error_at_grasp"),
@@ -101,11 +106,11 @@ def main(argv: list[str] | None = None) -> int:
             continue
         row = run_fault(name, inject, args, out_dir)
         rows.append(row)
-        print(f"{name}: success={row['success']} unsafe={row.get('unsafe_commands')} "
+        print(f"{name}: success={row['success']} unsafe={row.get('unsafe_events')} "
               f"restarts={row.get('restarts')} reason={row.get('reason')}", flush=True)
     summary = {"seed": args.seed, "camera_scale": args.camera_scale, "runs": len(rows),
                "successes": sum(bool(r["success"]) for r in rows),
-               "unsafe_commands_total": sum(r.get("unsafe_commands") or 0 for r in rows),
+               "unsafe_events_total": sum(r.get("unsafe_events_total") or 0 for r in rows),
                "left_running_total": sum(len(r.get("alive_after_stop") or []) for r in rows),
                "faults": rows}
     emit(summary, Path(args.json))

@@ -1,5 +1,6 @@
 """The whole stack end to end: `python launch.py` (make run's entry point) as a
-subprocess, lockstep, reduced camera resolution, one grasp judged from the sim's truth."""
+subprocess, lockstep, reduced camera resolution, one grasp from each start state (6.1a),
+(6.1b) judged from the sim's truth, and the recording checked for its content."""
 
 from __future__ import annotations
 
@@ -15,27 +16,89 @@ ROOT = Path(__file__).resolve().parents[1]
 LOOP_SERVICES = ("vision", "estimator", "planner", "controller")
 
 
-@pytest.mark.timeout(600)
-def test_one_grasp_succeeds(tmp_path: Path) -> None:
+def _launch(tmp_path: Path, *args: str) -> dict:
+    """``launch.py`` at half camera resolution with ``args``; the result it wrote."""
     result = tmp_path / "result.json"
     proc = subprocess.run(
-        [sys.executable, "launch.py", "--seed", "2", "--camera-scale", "0.5",
-         "--result", str(result)],
+        [sys.executable, "launch.py", "--camera-scale", "0.5", "--result", str(result), *args],
         cwd=ROOT, capture_output=True, text=True, timeout=540)
     assert result.exists(), proc.stdout[-2000:] + proc.stderr[-2000:]
     r = json.loads(result.read_text())
     assert proc.returncode == 0, (r.get("reason"), proc.stderr[-2000:])
+    # the summary's first line says how it went, with every caveat
+    assert proc.stdout.splitlines()[0].startswith("grasp SUCCEEDED"), proc.stdout[:400]
+    return r
+
+
+def _assert_nominal_grasp(r: dict) -> None:
+    """Success from the truth, thesis timing, no restart, no unsafe event, few misses."""
     assert r["success"] is True
     assert r["lift_height_m"] >= 0.05
     assert r["held_between_fingers"] is True
     assert r["T2"] == pytest.approx(0.5)
     assert 4.0 - 1e-6 <= r["T1"] <= 7.0 + 1e-6
+    assert r["grasp_point_error_mm"] < 5.0
+    assert r["n_traj_updates"] > 0 and r["n_kf_updates"] > 0
     # a miss (controller later than the 50 ms wall deadline: only under heavy load on
     # the shared 2 cores) holds the last torque for one step; allow a few per mille
     steps = r["service_counters"]["sim"]["steps"]
     assert r["deadline_misses"] <= 0.005 * steps
-    assert r["unsafe_commands"] == 0
+    assert r["unsafe_events"]["total"] == 0, r["unsafe_events"]["events"]
     assert all(n == 0 for n in r["restarts"].values())
+
+
+#: entities a user looks at in the merged recording, with the fewest rows a whole grasp
+#: (~12 s sim: camera at 10 Hz, joints at 50 Hz, estimates at 20 Hz) must leave in them
+RECORDED = {
+    "/world/camera/image": 80,  # the eye-in-hand images
+    "/vision/image": 80,  # what vision saw, with the detected corners
+    "/vision/image/corners": 50,
+    "/tf/iiwa_joint_4": 400,  # the arm moving
+    "/tf/sdh2_finger_1_distal": 400,  # the fingers closing
+    "/world/object_truth": 400,
+    "/world/object_estimate": 100,
+    "/world/plan/offline/hand_path": 1,
+    "/world/plan/grasp_point": 1,
+    "/plots/sim/q": 400,
+    "/plots/controller/tracking_error/j1": 400,
+    "/plots/controller/torque/j1/tau": 400,
+    "/plots/torque/tau_over_limit": 400,
+    "/plots/estimator/innovation_mm": 50,
+    "/plots/timeline/kalman_measurement": 50,
+    "/plots/timeline/trajectory_update": 1,
+    "/plots/plan/offline/q": 1,
+    "/plots/image_bounds_margin_px": 50,
+}
+
+
+@pytest.mark.timeout(600)
+def test_one_grasp_from_start_a_with_its_recording(tmp_path: Path) -> None:
+    """(6.1a), seed 2: the grasp, and a merged recording that verifies and holds what a
+    user opens it for (the robot, the images, the estimate against the truth, the plan,
+    the tracking and the timeline), from one recording id."""
+    from tests.rrd_contents import rrd_contents, rrd_rows
+
+    rrd = tmp_path / "run.rrd"
+    r = _launch(tmp_path, "--seed", "2", "--rrd", str(rrd))
+    _assert_nominal_grasp(r)
+    assert not r.get("observation_move")
+    assert r["rrd_verified"] is True and Path(r["rrd"]) == rrd
+    rows = rrd_rows(rrd)
+    short = {e: (rows.get(e, 0), n) for e, n in RECORDED.items() if rows.get(e, 0) < n}
+    assert not short, f"entities with too few rows (got, want): {short}"
+    # the URDF (its entity path holds an escaped slash: /world\/robot/...)
+    assert any(e.replace("\\", "").startswith("/world/robot/") for e in rows)
+    _, ids = rrd_contents(rrd)
+    assert len(ids) == 1
+
+
+@pytest.mark.timeout(600)
+def test_one_grasp_from_start_b_after_the_observation_move(tmp_path: Path) -> None:
+    """(6.1b), seed 3: the object is not in view from the start pose, the run moves to
+    the observation pose first (said on the summary's first line), then grasps."""
+    r = _launch(tmp_path, "--seed", "3", "--q0", "b", "--no-rrd")
+    _assert_nominal_grasp(r)
+    assert r["q0"] == "b" and r["observation_move"]
 
 
 def test_launch_help_runs() -> None:
@@ -52,9 +115,9 @@ def _names(tree: ast.AST) -> set[str]:
 
 @pytest.mark.parametrize("service", LOOP_SERVICES)
 def test_no_loop_service_uses_the_truth_topic(service: str) -> None:
-    """Ground truth stays out of the loop: no loop service refers to topics.TRUTH or
-    the GroundTruth message."""
+    """Ground truth stays out of the loop: no loop service refers to topics.TRUTH, the
+    GroundTruth message or the safety monitor's events (topics.UNSAFE, UnsafeEvent)."""
     for path in (ROOT / "services" / service).glob("*.py"):
         names = _names(ast.parse(path.read_text()))
-        assert "TRUTH" not in names, path
-        assert "GroundTruth" not in names, path
+        for truth_only in ("TRUTH", "GroundTruth", "UNSAFE", "UnsafeEvent"):
+            assert truth_only not in names, path

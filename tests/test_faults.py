@@ -1,7 +1,11 @@
-"""The fault matrix end to end (``launch.py --inject FAULT@T``, grammar in common/faults.py):
-kill -9 of each service mid-approach, dropped frames, false detections, occlusion, failing,
-stale, reordered and duplicated online updates. Each run is one grasp at half camera
-resolution; every run must end with 0 unsafe commands and no process left over."""
+"""The fault matrix end to end (``launch.py --inject FAULT@T``, grammar in common/faults.py).
+
+Four episodes, each one grasp at half camera resolution, combine faults whose counters
+keep them apart: kill -9 or SIGTERM of every service mid-approach, dropped frames, false
+detections, an occlusion, failing, stale, reordered and duplicated online updates. Every
+episode but the sim's kill must end with a successful grasp (the controller's resume of
+the plan under way included), with the unsafe events of the sim's safety monitor it is
+allowed, and with no process left over."""
 
 from __future__ import annotations
 
@@ -57,35 +61,90 @@ def _restarts(**counts: int) -> dict:
     return {s: counts.get(s, 0) for s in SERVICES}
 
 
-@pytest.mark.timeout(300)
-@pytest.mark.parametrize("service", ["vision", "estimator", "planner"])
-def test_perception_or_planner_killed_mid_approach_is_restarted_and_grasp_succeeds(
-        tmp_path: Path, service: str) -> None:
-    """kill -9 at sim 4.0 s (the plan starts ~3 s after the estimate is valid, so this is
-    early in T1): restarted once, no unsafe command, the run completes; the estimate /
-    the plan keep their last values meanwhile and suffice, so the grasp succeeds."""
-    r, code = _launch(tmp_path, f"kill:{service}@4.0")
-    assert [f["fault"] for f in r["faults_injected"]] == [f"kill:{service}@4"]
-    fault = r["faults_injected"][0]
-    assert 4.0 <= fault["t_sim"] < 4.5 and "wall_time" in fault
-    assert r["restarts"] == _restarts(**{service: 1})
-    assert r["unsafe_commands"] == 0
+def _counter(r: dict, service: str, name: str) -> int:
+    return int(r["service_counters"].get(service, {}).get(name, 0))
+
+
+def _injected(r: dict) -> dict[str, float]:
+    """The faults carried out by launch and the sim time each one happened at [s]."""
+    return {f["fault"]: f["t_sim"] for f in r["faults_injected"]}
+
+
+def _assert_grasped(r: dict, code: int) -> None:
+    assert r["success"] is True and code == 0, r.get("reason")
+    assert r["held_between_fingers"] is True and r["lift_height_m"] >= 0.05
     assert r["alive_after_stop"] == []
-    assert r["success"] is True, r.get("reason")
-    assert code == 0
+    assert r["faults_pending"] == []
+
+
+def _assert_safe(r: dict) -> None:
+    """No unsafe event in the episode (the sim's safety monitor, services/sim/safety.py)."""
+    ev = r["unsafe_events"]
+    assert ev["total"] == 0, ev["events"]
 
 
 @pytest.mark.timeout(300)
-def test_controller_killed_mid_approach_the_robot_is_held_or_grasps(tmp_path: Path) -> None:
-    """kill -9 of the controller: restarted; either the grasp completes or the arm is held
-    where it was (no fall, no unsafe command reaches the sim)."""
-    r, code = _launch(tmp_path, "kill:controller@4.0")
+def test_vision_killed_estimator_terminated_and_updates_stale_reordered_duplicated(
+        tmp_path: Path) -> None:
+    """kill -9 of vision at 4 s and SIGTERM of the estimator at 5 s (both early in T1)
+    while the planner also sends stale copies, swaps pairs and duplicates every online
+    update: each service is restarted once, the estimate and the plan keep their last
+    values meanwhile, the controller refuses every bad copy (counted by reason, apart
+    from the restarts) and the grasp succeeds with no unsafe event."""
+    r, code = _launch(tmp_path, "kill:vision@4.0", "term:estimator@5.0", "update_stale@0",
+                      "update_reorder@0", "update_duplicate@0")
+    injected = _injected(r)
+    assert set(injected) == {"kill:vision@4", "term:estimator@5"}
+    assert 4.0 <= injected["kill:vision@4"] < 4.5 and 5.0 <= injected["term:estimator@5"] < 5.5
+    assert r["restarts"] == _restarts(vision=1, estimator=1)
+    _assert_grasped(r, code)
+    _assert_safe(r)
+    ctl, planner = r["service_counters"]["controller"], r["service_counters"]["planner"]
+    assert planner["fault_stale_copies"] > 0 and planner["fault_duplicates"] > 0
+    assert planner["fault_reordered"] > 0
+    assert ctl["rejected_stale"] >= planner["fault_stale_copies"]
+    assert ctl["rejected_duplicate"] >= planner["fault_duplicates"]
+    assert ctl["rejected_out_of_order"] > 0
+    assert ctl["updates_accepted"] > 0 and ctl["rejected_jump"] == 0
+
+
+@pytest.mark.timeout(300)
+def test_controller_killed_with_frames_dropped_and_every_update_failing(
+        tmp_path: Path) -> None:
+    """kill -9 of the controller at 4 s while half of the frames are dropped and every
+    online update fails: the sim holds the arm on its watchdog until the restarted
+    controller resumes the offline plan under way, and the grasp succeeds. The only
+    unsafe events allowed are torque steps when the hold begins and when the controller
+    takes over again (a real drive sees them too); nothing else."""
+    r, code = _launch(tmp_path, "kill:controller@4.0", "drop:0.5@0", "update_fail@0")
+    t_kill = _injected(r)["kill:controller@4"]
     assert r["restarts"] == _restarts(controller=1)
-    assert r["unsafe_commands"] == 0 and r["alive_after_stop"] == []
-    if not r["success"]:
-        assert "kill:controller@4" in r["reason"]
-        assert abs(r["lift_height_m"]) < 0.01  # the object was not knocked over / dragged
-        assert code == 1
+    _assert_grasped(r, code)
+    assert _counter(r, "controller", "plans_resumed") == 1
+    assert _counter(r, "sim", "watchdog_holds") >= 1
+    assert _counter(r, "sim", "frames_dropped_fault") > 20
+    assert r["n_traj_updates"] == 0 and _counter(r, "planner", "updates_failed_fault") > 0
+    ev = r["unsafe_events"]
+    assert set(k for k, n in ev["counts"].items() if n) <= {"torque_rate"}, ev["events"]
+    assert all(t_kill <= e["t_sim"] <= t_kill + 30.0 for e in ev["events"]), ev["events"]
+
+
+@pytest.mark.timeout(300)
+def test_planner_killed_with_false_detections_and_an_occlusion(tmp_path: Path) -> None:
+    """kill -9 of the planner at 4 s while half of the detections are replaced by false
+    ones 5-50 cm away and the object is hidden for 1 s: the planner is restarted, the
+    controller goes on with the plan it has, the estimator gates the false detections
+    and keeps its estimate through the occlusion; the grasp succeeds safely."""
+    r, code = _launch(tmp_path, "kill:planner@4.0", "false:0.5@0", "occlude@5-6")
+    assert list(_injected(r)) == ["kill:planner@4"]
+    assert r["restarts"] == _restarts(planner=1)
+    _assert_grasped(r, code)
+    _assert_safe(r)
+    injected = _counter(r, "vision", "false_detections_injected")
+    assert injected > 5
+    assert _counter(r, "estimator", "measurements_gated") >= injected * 0.9
+    assert _counter(r, "sim", "frames_occluded_fault") >= 8  # 10 Hz camera for 1 s
+    assert r["estimate_error_at_grasp"]["translation_mm"] < 5.0
 
 
 @pytest.mark.timeout(300)
@@ -95,73 +154,8 @@ def test_sim_killed_ends_the_episode_as_lost(tmp_path: Path) -> None:
     r, code = _launch(tmp_path, "kill:sim@4.0")
     assert r["success"] is False and code == 1
     assert "physics state is lost" in r["reason"]
-    assert r["restarts"]["sim"] == 1
-    assert r["unsafe_commands"] == 0 and r["alive_after_stop"] == []
-
-
-def _counter(r: dict, service: str, name: str) -> int:
-    return int(r["service_counters"].get(service, {}).get(name, 0))
-
-
-@pytest.mark.timeout(300)
-def test_half_of_the_camera_frames_dropped(tmp_path: Path) -> None:
-    """50 % of the frames dropped for the whole episode: fewer Kalman updates, the grasp
-    still succeeds."""
-    r, code = _launch(tmp_path, "drop:0.5@0")
-    assert r["success"] is True and code == 0, r.get("reason")
-    dropped = _counter(r, "sim", "frames_dropped_fault")
-    assert dropped > 20
-    assert r["unsafe_commands"] == 0
-
-
-@pytest.mark.timeout(300)
-def test_false_detections_are_rejected(tmp_path: Path) -> None:
-    """Half of the detections during the approach replaced by false ones 5-50 cm away:
-    the estimator rejects them and the grasp succeeds with a small estimate error."""
-    r, code = _launch(tmp_path, "false:0.5@0")
-    assert r["success"] is True and code == 0, r.get("reason")
-    injected = _counter(r, "vision", "false_detections_injected")
-    assert injected > 5
-    assert _counter(r, "estimator", "measurements_gated") >= injected * 0.9
-    assert r["estimate_error_at_grasp"]["translation_mm"] < 5.0
-    assert r["unsafe_commands"] == 0
-
-
-@pytest.mark.timeout(300)
-def test_markers_occluded_for_one_second(tmp_path: Path) -> None:
-    """The object is hidden from the camera for 1 s early in the approach: the estimate
-    keeps its last value, the grasp succeeds."""
-    r, code = _launch(tmp_path, "occlude@4-5")
-    assert r["success"] is True and code == 0, r.get("reason")
-    assert _counter(r, "sim", "frames_occluded_fault") >= 8  # 10 Hz camera for 1 s
-    assert r["unsafe_commands"] == 0
-
-
-@pytest.mark.timeout(300)
-def test_failing_online_updates_keep_the_last_plan(tmp_path: Path) -> None:
-    """Every online update fails: the controller goes on with the offline plan."""
-    r, code = _launch(tmp_path, "update_fail@0")
-    assert r["success"] is True and code == 0, r.get("reason")
-    assert r["n_traj_updates"] == 0
-    assert r["unsafe_commands"] == 0
-
-
-@pytest.mark.timeout(300)
-def test_stale_reordered_and_duplicated_updates_are_rejected(tmp_path: Path) -> None:
-    """The planner also sends stale copies, swaps pairs and duplicates every update: the
-    controller rejects the bad ones (counted by reason) and the grasp succeeds."""
-    r, code = _launch(tmp_path, "update_stale@0", "update_reorder@0", "update_duplicate@0")
-    assert r["success"] is True and code == 0, r.get("reason")
-    ctl = r["service_counters"]["controller"]
-    planner = r["service_counters"]["planner"]
-    assert planner["fault_stale_copies"] > 0 and planner["fault_duplicates"] > 0
-    assert planner["fault_reordered"] > 0
-    # every bad copy is refused, by its reason
-    assert ctl["rejected_stale"] >= planner["fault_stale_copies"]
-    assert ctl["rejected_duplicate"] >= planner["fault_duplicates"]
-    assert ctl["rejected_out_of_order"] > 0
-    assert ctl["updates_accepted"] > 0 and ctl["rejected_jump"] == 0
-    assert r["unsafe_commands"] == 0
+    assert r["restarts"] == _restarts(sim=1)
+    assert r["alive_after_stop"] == []
 
 
 def test_viewer_without_display_is_a_grpc_server(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-import re
-import subprocess
 import sys
 from pathlib import Path
 
@@ -23,18 +21,9 @@ from common.recording import (  # noqa: E402
 )
 from launcher.report import sample_segments, write_plots  # noqa: E402
 from tests.fixtures import launch_recorded  # noqa: E402
+from tests.rrd_contents import rrd_contents  # noqa: E402
 
 PNG = b"\x89PNG\r\n\x1a\n"
-RERUN = Path(sys.executable).with_name("rerun")
-
-
-def rrd_contents(path: Path) -> tuple[set[str], set[str]]:
-    """(entity paths, recording ids) of an .rrd file, as ``rerun rrd print`` lists them."""
-    out = subprocess.run([str(RERUN), "rrd", "print", str(path)], capture_output=True,
-                         text=True, timeout=60, check=True).stdout
-    entities = set(re.findall(r"\) - (/\S+) - data columns", out))
-    ids = set(re.findall(r'Recording,\s*"[^"]*",\s*"([^"]+)"', out))
-    return entities, ids
 
 
 def test_sampled_segments_cover_each_segment() -> None:

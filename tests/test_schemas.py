@@ -46,6 +46,7 @@ from schemas import (
     SolverStats,
     Status,
     TrajectoryUpdate,
+    UnsafeEvent,
     decode,
     encode,
     topics,
@@ -54,6 +55,7 @@ from schemas import (
 from schemas.envelope import Envelope
 from schemas.examples import examples
 from schemas.image import ENCODING_CHANNELS
+from schemas.perception import UNSAFE_KINDS
 from schemas.planning import PlanFailure
 from schemas.wire import PREFIX
 
@@ -196,9 +198,12 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
         GroundTruth, pose_obj_in_base=poses, pose_cam_in_base=poses,
         contacts=st.lists(st.builds(Contact, link=name, body=name, normal_force=nonneg,
                                     position=vec(3)), max_size=4)),
+    UnsafeEvent: st.builds(UnsafeEvent, kind=st.sampled_from(UNSAFE_KINDS),
+                           t_sim=nonneg, where=name, value=finite, limit=finite,
+                           episode=st.integers(0, 2**40)),
     EpisodeResetRequest: resets(),
     EpisodeResetReply: st.builds(EpisodeResetReply, ok=st.booleans(),
-                                 message=st.text(max_size=50)),
+                                 message=st.text(max_size=50), episode=st.integers(0, 2**40)),
 }
 
 envelopes = st.fixed_dictionaries({
@@ -571,7 +576,9 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
                               Contact(link="sdh_thumb_3", body="table", normal_force=0.0,
                                       position=_rvec(rng, 3))]),
         EpisodeResetRequest(q0=_rvec(rng, 7), pose_obj_in_base=_rpose(rng), seed=-5),
-        EpisodeResetReply(ok=False, message="no such start state"),
+        UnsafeEvent(kind="support_collision", t_sim=7.25, where="sdh2_finger_1_distal_link",
+                    value=1.0, limit=-0.5, episode=3),
+        EpisodeResetReply(ok=False, message="no such start state", episode=2),
     ]
     return {type(m): m for m in msgs}
 
@@ -819,11 +826,12 @@ def test_a_revision_ack_names_what_it_handled_unless_it_is_a_report() -> None:
 
 def test_topic_registry_is_consistent() -> None:
     """Every topic carries a registered type; keys are unique; QoS follows the contract."""
-    assert len(topics.TOPICS) == 12
+    assert len(topics.TOPICS) == 13
     for spec in topics.TOPICS.values():
         assert MESSAGE_TYPES[spec.msg_type.__name__] is spec.msg_type
         assert spec.rate_hz is None or spec.rate_hz > 0
     must_not_drop = (topics.IMAGE, topics.PLAN, topics.UPDATE, topics.REVISION_ACK, topics.TORQUE,
+                     topics.UNSAFE,
                      topics.FINGER_VELOCITY, topics.CAMERA_POSE)
     for spec in must_not_drop:
         assert spec.congestion is topics.Congestion.BLOCK, spec.key
