@@ -118,7 +118,7 @@ def judge_episode(obs: Observer, robot: Robot, plan, H_est: np.ndarray,
     faults as the reason of a failure), the estimate error at planning and at the grasp,
     |G - g|, the object's initial pose and the counts during T1."""
     out = evaluate(obs)
-    if not out["success"] and faults_injected:
+    if not out["success"] and faults_injected and out.get("reason") != "no truth received":
         out["reason"] = ("grasp failed after the injected fault(s) "
                          + ", ".join(f["fault"] for f in faults_injected)
                          + (" (the restarted controller could not resume the "
@@ -131,8 +131,9 @@ def judge_episode(obs: Observer, robot: Robot, plan, H_est: np.ndarray,
         out["estimate_error_at_plan"] = estimate_error(H_est, first)
         out["object_pose"] = {"position": list(first.pose_obj_in_base.position),
                               "quat_wxyz": list(first.pose_obj_in_base.quat_wxyz)}
-    t_grasp = next(s.t_start for s in plan.segments if s.name == "grasp")
-    out.update(grasp_errors(obs, robot, t_grasp))
+    t_grasp = next((s.t_start for s in plan.segments if s.name == "grasp"), None)
+    if t_grasp is not None:
+        out.update(grasp_errors(obs, robot, t_grasp))
     out.update(t1_counts(obs, plan))
     return out
 

@@ -237,3 +237,19 @@ def test_a_failure_after_injected_faults_names_them(robot: Robot) -> None:
     assert "reason" not in judged([])  # a plain failure: the figures say why
     held = judged([vision], links=FINGERTIP_LINKS)  # a success despite the fault
     assert held["success"] is True and "reason" not in held
+
+
+def test_no_truth_stays_the_reason_with_faults_and_a_plan_without_grasp(robot: Robot) -> None:
+    """Without any truth the reason says so even after injected faults (the fault did not
+    make the grasp fail: nothing can be judged); a plan without a grasp segment is judged
+    without the grasp-time errors instead of raising."""
+    from launcher.observer import Observer
+
+    plan, H_est = launch_recorded.plan(), launch_recorded.H_est()
+    out = judge_episode(Observer(), robot, plan, H_est,
+                        [{"fault": "kill:vision@4", "service": "vision"}])
+    assert out["reason"] == "no truth received"
+    no_grasp = plan.model_copy(update={"segments": [s for s in plan.segments
+                                                    if s.name != "grasp"]})
+    out = judge_episode(launch_recorded.observer(), robot, no_grasp, H_est, [])
+    assert "grasp_point_error_mm" not in out and "estimate_error_at_plan" in out
