@@ -19,7 +19,6 @@ from services.controller.node import ControllerNode
 from services.planner.messages import outcome_to_plan
 from services.planner.online import OnlineUpdater
 from services.planner.online_node import log_update_curves
-from services.planner.planner import OfflinePlanner
 from tests.controller_plans import joint_move_plan
 
 Q0 = np.asarray(SCENARIO.q0_a)
@@ -49,12 +48,11 @@ def test_controller_records_torques_at_50_hz(tmp_path, free_port, namespace) -> 
     assert verify_recording(tmp_path / "controller.rrd")
 
 
-def test_online_update_curves_are_recorded(tmp_path) -> None:
-    planner = OfflinePlanner()
+def test_online_update_curves_are_recorded(tmp_path, offline_planner, planned) -> None:
     H = random_object_pose(0)
-    out = planner.plan(H)
+    out = planned(0)
     assert out.success
-    up = OnlineUpdater(robot=planner.robot)
+    up = OnlineUpdater(robot=offline_planner.robot)
     up.reset(outcome_to_plan(out, "rec", 1, 0.0), H)
     H2 = H.copy()
     H2[:3, 3] += [0.01, 0.0, 0.0]

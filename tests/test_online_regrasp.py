@@ -5,7 +5,6 @@ instead of dropping the update; counted and recorded by the online loop."""
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,13 +17,11 @@ from models.grasp_object import PHI_G_RANGE, random_object_pose
 from schemas import topics
 from schemas.perception import ObjectPoseEstimate
 from schemas.types import Pose
-from services.planner.config import PlannerConfig
 from services.planner.grasp import grasp_candidates, transform_hand_to_camera
 from services.planner.messages import outcome_to_plan
 from services.planner.online import OnlineConfig, OnlineUpdater
 from services.planner.online.regrasp import hand_motion, plan_grasp
 from services.planner.online_node import OnlineUpdateLoop
-from services.planner.planner import OfflinePlanner
 
 T_START = 2.0
 #: [m] the object moved this far along x (away from the base): the grasp pose at the
@@ -33,10 +30,10 @@ FAR = 0.10
 
 
 @pytest.fixture(scope="module")
-def plan0():
-    planner = OfflinePlanner()
+def plan0(planned):
+    """Pose 0, its default plan as a message starting at ``T_START``, and the outcome."""
     H = random_object_pose(0)
-    out = planner.plan(H)
+    out = planned(0)
     assert out.success
     return H, outcome_to_plan(out, "t", 1, T_START), out
 
@@ -118,11 +115,11 @@ def _pose(H: np.ndarray) -> Pose:
 
 
 @pytest.fixture(scope="module")
-def plan_near_reach():
+def plan_near_reach(planner_with):
     """Seed 4 planned with no stretch margin (grasps as near the reach as the joint
     margin allows): a 2 cm move along x leaves the reach at the plan's phi_g, and at the
     re-selected one (3 deg) segments 2, 3 can be updated too (measured)."""
-    planner = OfflinePlanner(replace(PlannerConfig(), reach_stretch_m=0.0))
+    planner = planner_with(reach_stretch_m=0.0)
     H = random_object_pose(4)
     out = planner.plan(H)
     assert out.success

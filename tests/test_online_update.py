@@ -35,15 +35,17 @@ def perturbations(n: int, seed: int = 0, dp_max: float = 0.03, rot_max_deg: floa
                r / np.linalg.norm(r) * rng.uniform(0, rot_max_deg))
 
 
-@pytest.fixture(scope="module")
-def offline() -> OfflinePlanner:
-    return OfflinePlanner()
+@pytest.fixture
+def offline(offline_planner: OfflinePlanner) -> OfflinePlanner:
+    """The session's default planner (tests/conftest.py)."""
+    return offline_planner
 
 
 @pytest.fixture(scope="module")
-def plan0(offline: OfflinePlanner):
+def plan0(planned):
+    """Pose 0 and its default plan, starting at ``T_START``."""
     H = random_object_pose(0)
-    out = offline.plan(H)
+    out = planned(0)
     assert out.success
     return H, outcome_to_plan(out, "t", 1, T_START)
 

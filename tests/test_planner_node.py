@@ -46,9 +46,10 @@ class MockClient:
         return reply
 
 
-@pytest.fixture(scope="module")
-def planner() -> OfflinePlanner:
-    return OfflinePlanner()
+@pytest.fixture
+def planner(offline_planner: OfflinePlanner) -> OfflinePlanner:
+    """The session's default planner (tests/conftest.py)."""
+    return offline_planner
 
 
 @pytest.fixture

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from models.camera import project
-from models.grasp_object import GRASP_POINT_OBJECT, random_object_pose, transform_object_to_base
+from models.grasp_object import GRASP_POINT_OBJECT, transform_object_to_base
 from models.hand import finger_points, joints_to_grasp
 from models.params import CAMERA, LIMITS, SCENARIO
 from services.planner.config import PlannerConfig
@@ -21,14 +21,17 @@ SEEDS = (0, 1, 2)
 TOL = 1e-6
 
 
-@pytest.fixture(scope="module")
-def planner() -> OfflinePlanner:
-    return OfflinePlanner(PlannerConfig())
+@pytest.fixture
+def planner(offline_planner: OfflinePlanner) -> OfflinePlanner:
+    """The session's default planner (``PlannerConfig()``, tests/conftest.py)."""
+    assert offline_planner.config == PlannerConfig()
+    return offline_planner
 
 
 @pytest.fixture(scope="module")
-def outcomes(planner: OfflinePlanner) -> dict[int, PlanOutcome]:
-    return {s: planner.plan(random_object_pose(s)) for s in SEEDS}
+def outcomes(planned) -> dict[int, PlanOutcome]:
+    """The default plans of the poses ``SEEDS`` (copies of the session's)."""
+    return {s: planned(s) for s in SEEDS}
 
 
 def _g_block(nlp: NlpProblem, name: str) -> tuple[int, int]:

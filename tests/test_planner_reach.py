@@ -19,9 +19,10 @@ from services.planner.planner import OfflinePlanner
 GRASP_OUT, SWING_OUT = 10, 9
 
 
-@pytest.fixture(scope="module")
-def planner() -> OfflinePlanner:
-    return OfflinePlanner()
+@pytest.fixture
+def planner(offline_planner: OfflinePlanner) -> OfflinePlanner:
+    """The session's default planner (tests/conftest.py)."""
+    return offline_planner
 
 
 @pytest.mark.parametrize("seed", [GRASP_OUT, SWING_OUT])
@@ -43,12 +44,11 @@ def test_one_pass_takes_the_best_reachable_grasp(planner: OfflinePlanner, seed: 
     assert d <= closed_form.R_OUT - planner.config.reach_stretch_m + 1e-12
 
 
-def test_thesis_pipeline_fails_there(planner: OfflinePlanner) -> None:
+def test_thesis_pipeline_fails_there(planner_with) -> None:
     """The printed pipeline (one attempt at the (4.7) optimum) on the same pose: a typed
     failure of (4.30), the grasp pose out of reach (exact, closed-form IK)."""
-    thesis = OfflinePlanner.__new__(OfflinePlanner)
-    thesis.__dict__.update(planner.__dict__)
-    thesis.config = PlannerConfig(grasp_fallback=False, reach_select=False)
+    thesis = planner_with(grasp_fallback=False, reach_select=False)
+    assert thesis.config == PlannerConfig(grasp_fallback=False, reach_select=False)
     out = thesis.plan(random_object_pose(GRASP_OUT))
     assert not out.success and out.failed_problem == "4.30"
     assert "out of reach" in out.reason
