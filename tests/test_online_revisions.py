@@ -6,7 +6,6 @@ clock stays at 0, so nothing is "past")."""
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,8 +26,14 @@ from services.controller.node import ControllerNode
 from services.controller.reference import Reference
 from services.planner.node import PlannerNode
 from services.planner.planner import OfflinePlanner
+from tests.waiting import OnlineLoopProbe, wait_until
 
 T0 = 1.0  # [s sim] plan start
+
+
+def _rev(revision: int | None) -> int:
+    """A revision as the acks carry it (-1: none)."""
+    return -1 if revision is None else revision
 
 
 def _pose(H: np.ndarray) -> Pose:
@@ -64,9 +69,10 @@ class Run:
     accepted_revision: int | None = None
 
 
-@pytest.fixture(scope="module")
-def planner() -> OfflinePlanner:
-    return OfflinePlanner()
+@pytest.fixture
+def planner(offline_planner: OfflinePlanner) -> OfflinePlanner:
+    """The session's default planner (tests/conftest.py)."""
+    return offline_planner
 
 
 def _run(planner: OfflinePlanner, port: int, namespace: str, faults: list[str] = (),
@@ -80,29 +86,53 @@ def _run(planner: OfflinePlanner, port: int, namespace: str, faults: list[str] =
     ctl = ControllerNode(ctl_bus, ControllerCore(Robot()), status_period=0.05)
     if reference is not None:
         ctl.core.reference = reference
+    probe = OnlineLoopProbe(node.online)
     updates: list[TrajectoryUpdate] = []
+    up: set[str] = set()
     peer.subscribe(topics.UPDATE, lambda env, m: updates.append(m))
+    peer.subscribe(topics.STATUS, lambda env, st: up.add(st.service))
     pub = peer.publisher(topics.OBJECT_POSE)
+    ref = ctl.core.reference
+
+    def settled(n_sent: int) -> bool:
+        """The loop handled every estimate, the controller judged every update on the
+        wire, the peer got them all and the loop has the controller's newest ack."""
+        if not probe.idle(n_sent):
+            return False
+        n = probe.emitted()
+        judged = ref.counters["updates_accepted"] + sum(
+            v for k, v in ref.counters.items() if k.startswith("rejected_"))
+        seen = (_rev(ref.accepted_revision), _rev(ref.seen_revision))
+        return judged == n and len(updates) == n and probe.feedback() == seen
+
     try:
-        time.sleep(0.3)
+        # the planner is up (it beats only after declaring everything it serves); the
+        # controller is seen through the plan and the acks below
+        wait_until(lambda: "planner" in up, 10.0, "the planner's heartbeat",
+                   observe=lambda: set(up))
+        assert pub.wait_for_subscribers(10.0)
         H = random_object_pose(0)
         _, plan = peer.query(topics.PLAN_REQUEST, PlanRequest(
             request_id="rev", q0=list(SCENARIO.q0_a), pose_obj_in_base=_pose(H), t_start=T0,
             options=PlanOptions(deadline_s=30.0)), timeout=60.0)
         assert plan.ok
         T1 = next(s.duration for s in plan.segments if s.name == "approach")
-        deadline = time.monotonic() + 5.0
-        while ctl.core.reference.revision != plan.revision and time.monotonic() < deadline:
-            time.sleep(0.02)
+        wait_until(lambda: ref.revision == plan.revision and probe.feedback() is not None
+                   and probe.feedback()[0] == plan.revision, 10.0,
+                   "the plan accepted by the controller and acknowledged to the loop",
+                   observe=lambda: (ref.revision, probe.feedback()))
         cov = np.eye(6).ravel().tolist()
+        # one estimate per step, the next once the previous one's update was judged and
+        # its feedback is back at the loop (the pace of a real stream, without sleeping)
         for i, t in enumerate(np.arange(T0 + 0.2, T0 + window * T1, 0.1)):
             Hi = H.copy()
             Hi[:3, 3] += np.array([0.001, -0.0005, 0.0]) * (i + 1)
             pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(Hi), covariance=cov,
                                        age_of_last_measurement=0.0), stamp=float(t))
-            time.sleep(0.12)
-        time.sleep(0.6)
-        ref = ctl.core.reference
+            wait_until(lambda n=i + 1: settled(n), 10.0,
+                       f"estimate {i + 1} handled, its updates judged and acknowledged",
+                       observe=lambda: (probe.handed, probe.emitted(), dict(ref.counters),
+                                        len(updates), probe.feedback()))
         return Run(plan.revision, list(updates), dict(node.online.counters),
                    {**ref.counters, **ctl.core.counters}, ref.accepted_revision)
     finally:

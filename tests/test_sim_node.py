@@ -18,6 +18,7 @@ from schemas.robot import JointTorqueCommand
 from schemas.system import EpisodeResetRequest
 from services.sim.core import SimConfig, SimCore
 from services.sim.node import NodeConfig, SimNode
+from tests.waiting import wait_until
 
 
 class MockController:
@@ -53,7 +54,8 @@ def stack(free_port: int, namespace: str):
     ctl = MockController(ctl_bus)
     assert node._pub_state.wait_for_subscribers(5.0)
     assert ctl.pub.wait_for_subscribers(5.0)
-    time.sleep(0.2)
+    assert node._pub_image.wait_for_subscribers(5.0)
+    assert node.heartbeat._pub.wait_for_subscribers(5.0)
     yield node, core, ctl, ctl_bus, sim_bus
     node.stop()
     ctl_bus.close()
@@ -87,7 +89,9 @@ def test_lockstep_with_mock_controller(stack) -> None:
     assert node.counters["deadline_misses"] == 0
     assert core.counters["torque_accepted"] == 600
     assert np.abs(core.arm_state().q - q0).max() < 1e-3
-    time.sleep(0.2)
+    # the run is over, no frame comes after the last one: exact once all have arrived
+    wait_until(lambda: len(ctl.images) >= 600 // 50, 10.0, "the run's 12 camera frames",
+               observe=lambda: len(ctl.images))
     assert len(ctl.images) == 600 // 50
     env, img = ctl.images[1]
     assert img.pixels.shape == (256, 256, 3)
@@ -105,8 +109,9 @@ def test_watchdog_through_the_node(stack) -> None:
     _run(node, 100)
     assert node.counters["deadline_misses"] >= 90
     assert core.holding
-    time.sleep(0.3)
-    assert any(s.state == "degraded" and "holding" in s.message for s in ctl.statuses)
+    wait_until(lambda: any(s.state == "degraded" and "holding" in s.message
+                           for s in list(ctl.statuses)), 10.0, "a 'degraded: holding' status",
+               observe=lambda: [(s.state, s.message) for s in ctl.statuses[-3:]])
     ctl.enabled.set()
     node.config.lockstep_deadline = 0.05
     _run(node, 20)
@@ -118,7 +123,8 @@ def test_episode_reset_by_query(stack) -> None:
     worker = threading.Thread(target=_run, args=(node, 3000))
     worker.start()
     try:
-        time.sleep(0.3)
+        wait_until(lambda: core.time > 0.0, 10.0, "the sim stepping",
+                   observe=lambda: core.time)
         _, reply = ctl_bus.query(topics.RESET, EpisodeResetRequest(start_state="b", seed=4))
         assert reply.ok
         _, bad = ctl_bus.query(topics.RESET, EpisodeResetRequest(q0=[4.0] * 7))

@@ -17,6 +17,7 @@ from schemas import topics
 from schemas.image import CameraImage
 from services.vision.node import NodeConfig, VisionNode
 from tests.processes import render_frame_from_b
+from tests.waiting import wait_until
 
 INTRINSICS = CAMERA.scaled(0.5)
 
@@ -66,7 +67,7 @@ def stack(free_port: int, namespace: str):
     image_pub = sim_bus.publisher(topics.IMAGE)
     assert image_pub.wait_for_subscribers(5.0)
     assert node._pub_pose.wait_for_subscribers(5.0)
-    time.sleep(0.2)
+    assert node.heartbeat._pub.wait_for_subscribers(5.0)
     yield node, image_pub, estimator, sim_bus
     node.close()
     for bus in (sim_bus, est_bus, vision_bus):
@@ -120,12 +121,15 @@ def test_garbage_and_odd_images_are_counted_not_fatal(memory_stack, rendered) ->
     poses = est.wait(2)
     assert [m.status for _, m in poses] == ["no_detection", "ok"]
     assert [m.image_stamp for _, m in poses] == [1.0, 2.0]
-    time.sleep(0.3)
+    # a heartbeat sent after both images were counted (nothing else is sent)
+    beat = wait_until(lambda: next((s for s in reversed(est.statuses)
+                                    if s.counters.get("images", 0) >= 2), None),
+                      5.0, "a vision heartbeat counting both images",
+                      observe=lambda: [s.counters for s in est.statuses[-1:]])
     counters = node.status_counters()
     assert counters["decode_errors"] == 2
     assert counters["bad_images"] == 1 and counters["images"] == 2
     assert node._worker.is_alive()
-    beat = est.statuses[-1]
     assert beat.service == "vision" and beat.state == "ok"
     assert beat.counters["decode_errors"] == 2 and beat.counters["detections"] == 1
     assert "processing_us_p95" in beat.counters
@@ -138,11 +142,9 @@ def test_latest_wins_under_a_burst(stack, rendered) -> None:
     n = 12
     for k in range(n):
         pub.put(_image(pixels, 0.1 * (k + 1)), stamp=0.1 * (k + 1))
-    deadline = time.monotonic() + 10.0
-    while time.monotonic() < deadline:
-        if len(est.poses) + node.counters["dropped"] == n:
-            break
-        time.sleep(0.02)
+    wait_until(lambda: len(est.poses) + node.counters["dropped"] >= n, 10.0,
+               "every image of the burst answered or dropped",
+               observe=lambda: (len(est.poses), node.counters["dropped"]))
     stamps = [m.image_stamp for _, m in est.poses]
     assert len(stamps) + node.counters["dropped"] == n
     assert stamps == sorted(stamps)
@@ -162,11 +164,15 @@ def test_decode_errors_by_reason_in_the_heartbeat(stack, rendered) -> None:
     bad = frame[:6] + struct.pack("<H", 99) + frame[8:]
     sim_bus.session.put(sim_bus.key(topics.IMAGE.key), bad)
     sim_bus.session.put(sim_bus.key(topics.IMAGE.key), frame[:100])
-    time.sleep(0.3)
+    # then a good frame on the same path: once it is answered, the bad ones were handled
+    marker = encode(_image(pixels, 0.8), stamp=0.8, seq=1, source="stray")
+    sim_bus.session.put(sim_bus.key(topics.IMAGE.key), marker)
+    est.wait(1)
     counters = node.status_counters()
     assert counters["decode_errors_schema_version"] == 1
     assert counters["decode_errors_truncated"] == 1
-    assert counters["images"] == 0 and not est.poses
+    assert counters["images"] == 1  # the good one only
+    assert [m.image_stamp for _, m in est.poses] == [0.8]
 
 
 def test_rerun_recording_of_vision_verifies(free_port: int, namespace: str, rendered,
