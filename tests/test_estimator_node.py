@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from schemas.perception import CameraPoseMeasurement
 from schemas.robot import JointState
 from services.estimator.ekf import FilterConfig, ObjectPoseFilter
 from services.estimator.node import EstimatorNode, NodeConfig
+from tests.waiting import HandledCounter, wait_until
 
 DT = 1e-3
 CONFIG = FilterConfig(max_age=0.3)
@@ -30,7 +32,8 @@ class Peer:
 
     def __init__(self, bus: BusLike, robot: Robot, pause: float = 1.0) -> None:
         self.bus = bus
-        self.pause = pause  # scales the waits for Zenoh's delivery (0: in-memory bus)
+        self.pause = pause  # paces the joint-state stream (0: in-memory bus)
+        self.settle: Callable[[], None] = lambda: None  # waits until all is delivered
         self.robot = robot
         self.q0 = np.asarray(SCENARIO.q0_a)
         self.A = np.deg2rad([5, 4, 5, 6, 5, 8, 10])
@@ -61,8 +64,8 @@ class Peer:
             q, qd = self.joint(k * DT)
             self.pub_state.put(JointState(q=q, qd=qd, tau_measured=[0.0] * 7, q_h=[0.0] * 7,
                                           qd_h=[0.0] * 7), stamp=k * DT)
-            time.sleep(0.0005 * self.pause)
-        time.sleep(0.1 * self.pause)
+            time.sleep(0.0005 * self.pause)  # a stream, not a burst
+        self.settle()
 
     def send_pose(self, stamp: float, H: np.ndarray | None) -> None:
         if H is None:
@@ -71,7 +74,7 @@ class Peer:
             msg = CameraPoseMeasurement(status="ok", pose_obj_in_cam=pose_from_matrix(H),
                                         marker_ids=[1, 2], n_points=8, image_stamp=stamp)
         self.pub_pose.put(msg, stamp=stamp)
-        time.sleep(0.1 * self.pause)
+        self.settle()
 
     def last(self):
         with self.lock:
@@ -93,7 +96,18 @@ def stack(free_port: int, namespace: str, robot: Robot):
     assert peer.pub_state.wait_for_subscribers(5.0)
     assert peer.pub_pose.wait_for_subscribers(5.0)
     assert node._pub.wait_for_subscribers(5.0)
-    time.sleep(0.2)
+    assert node.heartbeat._pub.wait_for_subscribers(5.0)
+    states, poses = HandledCounter(node._sub_state), HandledCounter(node._sub_pose)
+
+    def delivered() -> bool:
+        """The node handled all that the peer sent and the peer got every estimate."""
+        return (states.n == peer.pub_state._seq and poses.n == peer.pub_pose._seq
+                and len(peer.estimates) == node.counters["published"])
+
+    peer.settle = lambda: wait_until(
+        delivered, 10.0, "the states and poses handled, the estimates received",
+        observe=lambda: (states.n, peer.pub_state._seq, poses.n, peer.pub_pose._seq,
+                         len(peer.estimates), node.counters["published"]))
     yield node, peer
     node.stop()
     peer_bus.close()

@@ -15,7 +15,7 @@ from typing import TypeVar
 
 import pytest
 
-__all__ = ["OnlineLoopProbe", "POLL_S", "wait_until"]
+__all__ = ["HandledCounter", "OnlineLoopProbe", "POLL_S", "wait_until"]
 
 T = TypeVar("T")
 
@@ -49,6 +49,32 @@ def wait_until(predicate: Callable[[], T], timeout: float = 10.0, what: str = "c
         time.sleep(poll)
 
 
+class HandledCounter:
+    """Counts the messages a node's ``Subscription`` has handed to the node: its
+    callback is wrapped, and ``n`` goes up once the callback has returned (the bus's
+    own ``received`` counter goes up before the callback runs)."""
+
+    def __init__(self, subscription) -> None:
+        self._n = 0
+        self._lock = threading.Lock()
+        inner = subscription._callback
+
+        def counted(env, msg) -> None:
+            try:
+                inner(env, msg)
+            finally:
+                with self._lock:
+                    self._n += 1
+
+        subscription._callback = counted
+
+    @property
+    def n(self) -> int:
+        """Messages handled so far."""
+        with self._lock:
+            return self._n
+
+
 class OnlineLoopProbe:
     """What a planner's ``OnlineUpdateLoop`` has handled, for waiting on it.
 
@@ -61,25 +87,17 @@ class OnlineLoopProbe:
 
     def __init__(self, loop) -> None:
         self.loop = loop
-        self.handed = 0
-        self._lock = threading.Lock()
-        sub = loop._sub
-        inner = sub._callback
+        self._handed = HandledCounter(loop._sub)
 
-        def counted(env, msg) -> None:
-            try:
-                inner(env, msg)
-            finally:
-                with self._lock:
-                    self.handed += 1
-
-        sub._callback = counted
+    @property
+    def handed(self) -> int:
+        """Estimates handed to the loop so far."""
+        return self._handed.n
 
     def idle(self, n: int) -> bool:
         """All of the ``n`` estimates sent so far handled and the worker waiting."""
-        with self._lock:
-            if self.handed < n:
-                return False
+        if self.handed < n:
+            return False
         with self.loop._cv:
             return self.loop._latest is None
 
