@@ -20,6 +20,7 @@ from services.planner.messages import outcome_to_plan
 from services.planner.online import OnlineUpdater
 from services.planner.online_node import log_update_curves
 from tests.controller_plans import joint_move_plan
+from tests.waiting import HandledCounter, wait_until
 
 Q0 = np.asarray(SCENARIO.q0_a)
 
@@ -32,13 +33,20 @@ def test_controller_records_torques_at_50_hz(tmp_path, free_port, namespace) -> 
     try:
         pub = peer.publisher(topics.JOINT_STATE)
         assert pub.wait_for_subscribers(5.0)
-        peer.publisher(topics.PLAN).put(joint_move_plan(Q0, Q0 + 0.05, 0.0, 0.5), stamp=0.0)
-        time.sleep(0.3)
+        plan_pub = peer.publisher(topics.PLAN)
+        assert plan_pub.wait_for_subscribers(5.0)
+        plan_pub.put(joint_move_plan(Q0, Q0 + 0.05, 0.0, 0.5), stamp=0.0)
+        wait_until(lambda: node.core.has_plan, 5.0, "the plan at the controller")
+        sub = next(s for s in ctl_bus._subscriptions if s.topic is topics.JOINT_STATE)
+        handled = HandledCounter(sub)
         for k in range(200):  # 0.2 s of sim time
             pub.put(JointState(q=Q0, qd=np.zeros(7), tau_measured=np.zeros(7), q_h=HAND.q_h0,
                                qd_h=np.zeros(7)), stamp=k * 1e-3)
-            time.sleep(0.001)
-        time.sleep(0.3)
+            time.sleep(0.001)  # a 1 kHz stream, not a burst
+        # every state handled (or dropped by the transport: a gap), then close() flushes
+        wait_until(lambda: handled.n + sub.counters.gaps == 200, 10.0,
+                   "the 200 joint states at the controller",
+                   observe=lambda: (handled.n, sub.counters))
     finally:
         node.close()
         peer.close()

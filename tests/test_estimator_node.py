@@ -100,8 +100,11 @@ def stack(free_port: int, namespace: str, robot: Robot):
     states, poses = HandledCounter(node._sub_state), HandledCounter(node._sub_pose)
 
     def delivered() -> bool:
-        """The node handled all that the peer sent and the peer got every estimate."""
-        return (states.n == peer.pub_state._seq and poses.n == peer.pub_pose._seq
+        """The node handled all that the peer sent (a joint state the transport dropped
+        under congestion, topics.JOINT_STATE, shows as a gap) and the peer got every
+        estimate."""
+        n_states = states.n + node._sub_state.counters.gaps
+        return (n_states == peer.pub_state._seq and poses.n == peer.pub_pose._seq
                 and len(peer.estimates) == node.counters["published"])
 
     peer.settle = lambda: wait_until(

@@ -4,7 +4,6 @@ publishes moving object estimates; a subscriber checks the streamed updates."""
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -20,6 +19,7 @@ from schemas.types import Pose
 from services.controller.reference import Reference
 from services.planner.node import PlannerNode
 from services.planner.planner import OfflinePlanner
+from tests.waiting import OnlineLoopProbe, wait_until
 
 
 def _pose(H: np.ndarray) -> Pose:
@@ -27,9 +27,19 @@ def _pose(H: np.ndarray) -> Pose:
     return Pose(position=H[:3, 3].tolist(), quat_wxyz=[w, x, y, z])
 
 
-@pytest.fixture(scope="module")
-def planner() -> OfflinePlanner:
-    return OfflinePlanner()
+@pytest.fixture
+def planner(offline_planner: OfflinePlanner) -> OfflinePlanner:
+    """The session's default planner (tests/conftest.py)."""
+    return offline_planner
+
+
+def _wait_for_planner(peer: Bus, pub) -> None:
+    """The planner node is up (it beats only after declaring what it serves) and its
+    estimate subscription matches ``pub``."""
+    up = threading.Event()
+    peer.subscribe(topics.STATUS, lambda env, st: up.set() if st.service == "planner" else None)
+    wait_until(up.is_set, 10.0, "the planner's heartbeat")
+    assert pub.wait_for_subscribers(10.0)
 
 
 def test_updates_stream_with_consistent_versions(planner, free_port, namespace) -> None:
@@ -42,8 +52,9 @@ def test_updates_stream_with_consistent_versions(planner, free_port, namespace) 
     peer.subscribe(topics.UPDATE, lambda env, m: (updates.append(m), got.set()))
     peer.subscribe(topics.PLAN, lambda env, m: plans.append(m))
     pub = peer.publisher(topics.OBJECT_POSE)
+    probe = OnlineLoopProbe(node.online)
     try:
-        time.sleep(0.3)
+        _wait_for_planner(peer, pub)
         H = random_object_pose(0)
         t0 = 1.0
         _, plan = peer.query(topics.PLAN_REQUEST, PlanRequest(
@@ -63,11 +74,11 @@ def test_updates_stream_with_consistent_versions(planner, free_port, namespace) 
             Hi[:3, 3] += np.array([0.001, -0.0005, 0.0]) * (i + 1)
             pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(Hi), covariance=cov,
                                        age_of_last_measurement=0.0), stamp=float(t))
-            time.sleep(0.03)
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and len(updates) < 3:
-            time.sleep(0.05)
-        time.sleep(0.5)
+            # the next estimate once this one is handled (the invalid one counts too)
+            wait_until(lambda n=i + 2: probe.idle(n), 10.0, f"estimate {i + 1} handled",
+                       observe=lambda: probe.handed)
+        wait_until(lambda: len(updates) == probe.emitted(), 10.0,
+                   "every published update received", observe=lambda: len(updates))
         assert len(updates) >= 3
         base = plan.revision
         for u in updates:  # a chain: each builds on the previous
@@ -101,8 +112,10 @@ def test_a_restarted_controller_gets_its_reference_again(planner, free_port, nam
     peer.subscribe(topics.PLAN, lambda env, m: plans.append(m))
     pub = peer.publisher(topics.OBJECT_POSE)
     acks = peer.publisher(topics.REVISION_ACK)
+    probe = OnlineLoopProbe(node.online)
     try:
-        time.sleep(0.3)
+        _wait_for_planner(peer, pub)
+        assert acks.wait_for_subscribers(10.0)
         H = random_object_pose(0)
         _, plan = peer.query(topics.PLAN_REQUEST, PlanRequest(
             request_id="re", q0=list(SCENARIO.q0_a), pose_obj_in_base=_pose(H), t_start=1.0,
@@ -111,17 +124,19 @@ def test_a_restarted_controller_gets_its_reference_again(planner, free_port, nam
         cov = np.eye(6).ravel().tolist()
 
         def feedback(accepted: int | None) -> None:
+            n = node.online.counters["revision_feedback"] + 1
             acks.put(RevisionAck(result="report", accepted=accepted, active=accepted,
                                  seen=accepted), stamp=1.5)
-            time.sleep(0.1)
+            wait_until(lambda: node.online.counters["revision_feedback"] >= n, 10.0,
+                       "the ack at the loop",
+                       observe=lambda: node.online.counters["revision_feedback"])
 
         feedback(plan.revision)
         feedback(None)  # restarted
         pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(H), covariance=cov,
                                    age_of_last_measurement=0.0), stamp=1.5)
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and len(plans) < 2:
-            time.sleep(0.05)
+        wait_until(lambda: len(plans) >= 2, 10.0, "the re-sent plan",
+                   observe=lambda: [p.request_id for p in plans])
         assert len(plans) == 2, plans
         resent = plans[-1]
         assert resent.revision > plan.revision and resent.request_id == "re-resume"
@@ -134,7 +149,9 @@ def test_a_restarted_controller_gets_its_reference_again(planner, free_port, nam
         feedback(None)  # still without a plan: only a new restart re-sends
         pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(H), covariance=cov,
                                    age_of_last_measurement=0.0), stamp=1.6)
-        time.sleep(0.5)
+        # once the loop has handled that estimate, a re-send would have been counted
+        wait_until(lambda: probe.idle(2), 10.0, "the second estimate handled",
+                   observe=lambda: probe.handed)
         assert node.online.counters["plans_resent"] == 1
     finally:
         node.close()

@@ -4,8 +4,6 @@ instead of dropping the update; counted and recorded by the online loop."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -22,6 +20,7 @@ from services.planner.messages import outcome_to_plan
 from services.planner.online import OnlineConfig, OnlineUpdater
 from services.planner.online.regrasp import hand_motion, plan_grasp
 from services.planner.online_node import OnlineUpdateLoop
+from tests.waiting import wait_until
 
 T_START = 2.0
 #: [m] the object moved this far along x (away from the base): the grasp pose at the
@@ -139,11 +138,9 @@ def _run_loop(H: np.ndarray, plan, H_moved: np.ndarray, recorder=None,
                                    covariance=np.eye(6).ravel().tolist(),
                                    age_of_last_measurement=0.0), stamp=T_START + 1.0)
         c = loop.counters
-        deadline = time.monotonic() + 30.0
-        while time.monotonic() < deadline and not (
-                c["updates_published"] >= expect_published
-                or c["updates_failed_regrasp_swing"] or c["updates_failed_ik"]):
-            time.sleep(0.02)
+        wait_until(lambda: (c["updates_published"] >= expect_published
+                            or c["updates_failed_regrasp_swing"] or c["updates_failed_ik"]),
+                   30.0, "the update published or failed", observe=lambda: dict(c))
     finally:
         loop.close()
     return loop
