@@ -227,9 +227,13 @@ def test_namespaces_do_not_cross_talk(free_port: int, namespace: str) -> None:
         pub = connected_publisher(theirs, topics.JOINT_STATE)
         for _ in range(5):
             pub.put(examples()[JointState], stamp=0.0)
-        assert wait_until(lambda: len(their_box) == 5)
-        time.sleep(0.2)
-        assert len(my_box) == 0
+        # then a marker on my key from the same session, on the same path after them
+        marker = Publisher(theirs.session, mine.key(topics.JOINT_STATE.key),
+                           topics.JOINT_STATE, "marker")
+        assert marker.wait_for_subscribers(5.0)
+        marker.put(examples()[JointState], stamp=1.0)
+        assert wait_until(lambda: len(their_box) == 5 and len(my_box) >= 1)
+        assert [env.source for env, _ in my_box.items] == ["marker"]
 
 
 def test_peers_find_each_other_through_one_listener(free_port: int, namespace: str) -> None:

@@ -6,7 +6,6 @@ generators draw the jumps."""
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -28,6 +27,7 @@ from services.vision.detector import MarkerPoseEstimator, to_gray
 from services.vision.node import NodeConfig as VisionConfig
 from services.vision.node import VisionNode, false_measurement, intrinsics_of
 from tests.processes import render_frame_from_b
+from tests.waiting import wait_until
 
 SCALE = 0.5  # 512^2 images: markers still detected, rendering cheap
 
@@ -154,7 +154,11 @@ def test_vision_node_replaces_every_second_detection_in_the_window(
                     stamp=t)
             with cond:  # one at a time: the mailbox is latest-wins
                 assert cond.wait_for(lambda k=k: len(poses) > k, 10.0)
-        time.sleep(0.3)
+        # one measurement per image: with all eight answered nothing more can come; then
+        # a heartbeat sent after the eighth was counted
+        wait_until(lambda: any(b.counters.get("images", 0) >= len(stamps) for b in beats),
+                   10.0, "a vision heartbeat counting all images",
+                   observe=lambda: [b.counters.get("images") for b in beats[-3:]])
     finally:
         node.close()
         peer_bus.close()

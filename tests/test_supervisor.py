@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 from pathlib import Path
 
 from launcher.supervisor import ServiceSpec, Supervisor
+from tests.waiting import wait_until
 
 
 def _exists(pid: int) -> bool:
@@ -25,15 +25,14 @@ def test_restart_after_kill_and_clean_stop(tmp_path: Path) -> None:
     try:
         first = sup.pid("a")
         sup.kill("a", signal.SIGKILL)
-        deadline = time.monotonic() + 5.0
-        while sup.restarts()["a"] == 0 and time.monotonic() < deadline:
-            time.sleep(0.02)
+        wait_until(lambda: sup.restarts()["a"] > 0, 5.0, "the restart of a",
+                   observe=sup.restarts)
         assert sup.restarts() == {"a": 1, "b": 0}
         assert sup.pid("a") != first
         assert all(sup.alive().values())
         pids = [sup.pid("a"), sup.pid("b")]
     finally:
         sup.stop(grace=2.0)
-    time.sleep(0.1)
-    assert not any(_exists(p) for p in pids)
+    wait_until(lambda: not any(_exists(p) for p in pids), 5.0, "both processes gone",
+               observe=lambda: [p for p in pids if _exists(p)])
     assert any(what == "restarted" for _, name, what in sup.events if name == "a")
