@@ -78,6 +78,15 @@ class Segment:
         """End [s] of the segment."""
         return self.t_start + self.duration
 
+    def offset(self, delta: ArrayLike) -> Segment:
+        """The segment moved by the constant ``delta`` in every channel: B-spline basis
+        functions sum to one (4.48), so adding delta to each control point adds delta to
+        the curve and leaves every derivative as it was."""
+        s = self.spline
+        moved = CubicBSpline(s.knots, s.control_points + np.asarray(delta, dtype=float),
+                             s.degree)
+        return Segment(self.name, self.t_start, self.duration, moved)
+
     # ------------------------------------------------------------------ wire form
     @classmethod
     def from_message(cls, msg: BSplineSegment) -> Segment:

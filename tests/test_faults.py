@@ -67,7 +67,7 @@ def _counter(r: dict, service: str, name: str) -> int:
 
 def _injected(r: dict) -> dict[str, float]:
     """The faults carried out by launch and the sim time each one happened at [s]."""
-    return {f["fault"]: f["t_sim"] for f in r["faults_injected"]}
+    return {f["fault"]: f["t_sim"] for f in r["faults_injected"] if "t_sim" in f}
 
 
 def _assert_grasped(r: dict, code: int) -> None:

@@ -12,6 +12,7 @@ from common.bus import MemoryNetwork
 from common.recording import Recorder, verify_recording
 from models import ik as closed_form
 from models.grasp_object import PHI_G_RANGE, random_object_pose
+from models.trajectory import Segment
 from schemas import topics
 from schemas.perception import ObjectPoseEstimate
 from schemas.types import Pose
@@ -126,12 +127,15 @@ def plan_near_reach(planner_with):
 
 
 def _run_loop(H: np.ndarray, plan, H_moved: np.ndarray, recorder=None,
-              expect_published: int = 1) -> OnlineUpdateLoop:
-    """One moved estimate through the online loop; returns it when it has settled."""
+              expect_published: int = 1, sent: list | None = None) -> OnlineUpdateLoop:
+    """One moved estimate through the online loop; returns it when it has settled. The
+    updates it put on the bus are appended to ``sent``."""
     net = MemoryNetwork()
     rev = iter(range(2, 100))
     loop = OnlineUpdateLoop(net.bus("planner"), lambda: next(rev), recorder=recorder)
     pub = net.bus("estimator").publisher(topics.OBJECT_POSE)
+    if sent is not None:
+        net.bus("controller").subscribe(topics.UPDATE, lambda _env, m: sent.append(m))
     try:
         loop.start(plan, H)
         pub.put(ObjectPoseEstimate(pose_obj_in_base=_pose(H_moved),
@@ -148,25 +152,37 @@ def _run_loop(H: np.ndarray, plan, H_moved: np.ndarray, recorder=None,
 
 def test_loop_publishes_a_reselection_with_its_swing_and_records_it(plan_near_reach,
                                                                     tmp_path) -> None:
-    """The re-selected approach goes out together with segments 2, 3 for the new grasp
-    angle, so the reference does not step at T1; counted and in the recording."""
+    """The re-selected approach goes out in ONE update with segments 2, 3 for the new
+    grasp angle, so the controller takes or refuses them together and the reference it
+    receives never steps at T1; counted and in the recording."""
     H, plan = plan_near_reach
     H_moved = H.copy()
     H_moved[0, 3] += 0.02
     rec = Recorder("planner", tmp_path, "regrasp-test")
+    sent: list = []
     try:
-        loop = _run_loop(H, plan, H_moved, rec, expect_published=2)
+        loop = _run_loop(H, plan, H_moved, rec, sent=sent)
+        wait_until(lambda: len(sent) >= 1, 10.0, "the update on the bus")
     finally:
         rec.close()
     c = loop.counters
-    assert c["updates_published"] == 2 and c["updates_regrasped"] == 1
+    assert c["updates_published"] == 1 and c["updates_regrasped"] == 1
     assert c["updates_failed_regrasp_swing"] == 0 and c["updates_failed_ik"] == 0
-    segs = loop.updater.segments
-    a, g = segs["approach"], segs["grasp"]
-    q_a, qd_a, _ = a.sample(np.array([a.t_end]))
-    q_g, qd_g, _ = g.sample(np.array([g.t_start]))
-    np.testing.assert_allclose(q_a, q_g, atol=1e-6)  # no step of the reference at T1
-    np.testing.assert_allclose(qd_a, qd_g, atol=1e-5)
+    (msg,) = sent
+    segs = {s.name: Segment.from_message(s) for s in msg.segments}
+    assert {"approach", "grasp", "retreat"} <= set(segs)
+    for mine in (loop.updater.segments, segs):  # the planner's own and the one sent
+        a, g = mine["approach"], mine["grasp"]
+        q_a, qd_a, _ = a.sample(np.array([a.t_end]))
+        q_g, qd_g, _ = g.sample(np.array([g.t_start]))
+        np.testing.assert_allclose(q_a, q_g, atol=1e-6)  # no step of the reference at T1
+        np.testing.assert_allclose(qd_a, qd_g, atol=1e-5)
+    # it takes over where the old reference is (the approach's valid-from), not later
+    old = {s.name: Segment.from_message(s) for s in plan.segments}["approach"]
+    q_old, qd_old, _ = old.sample(np.array([msg.valid_from]))
+    q_new, qd_new, _ = segs["approach"].sample(np.array([msg.valid_from]))
+    np.testing.assert_allclose(q_new, q_old, atol=1e-4)
+    np.testing.assert_allclose(qd_new, qd_old, atol=1e-3)
     assert verify_recording(tmp_path / "planner.rrd")
 
 
@@ -178,3 +194,40 @@ def test_loop_drops_a_reselection_whose_swing_fails(plan0) -> None:
     c = loop.counters
     assert c["updates_failed_regrasp_swing"] == 1
     assert c["updates_published"] == 0 and c["updates_regrasped"] == 0
+
+
+def test_a_reordered_update_with_no_successor_goes_out_late_not_never(plan0) -> None:
+    """``update_reorder`` holds an update back until the next one; when none follows
+    (the last update of a plan, the swing's) it goes out ``REORDER_HOLD_S`` later
+    instead of never: a lost swing update would leave the reference stepping at T1."""
+    from common.faults import parse_fault
+    from services.planner.online_node import REORDER_HOLD_S
+
+    H, plan, _ = plan0
+    net = MemoryNetwork()
+    rev = iter(range(2, 100))
+    loop = OnlineUpdateLoop(net.bus("planner"), lambda: next(rev),
+                            faults=[parse_fault("update_reorder@0")])
+    pub = net.bus("estimator").publisher(topics.OBJECT_POSE)
+    sent: list = []
+    net.bus("controller").subscribe(topics.UPDATE, lambda _env, m: sent.append(m))
+    H_moved = H.copy()
+    H_moved[1, 3] += 0.002
+    est = ObjectPoseEstimate(pose_obj_in_base=_pose(H_moved),
+                             covariance=np.eye(6).ravel().tolist(), age_of_last_measurement=0.0)
+    c = loop.counters
+    try:
+        loop.start(plan, H)
+        pub.put(est, stamp=T_START + 1.0)
+        wait_until(lambda: c["fault_reordered"] == 1, 30.0, "the update held back",
+                   observe=lambda: dict(c))
+        assert sent == [] and c["updates_published"] == 1
+        # the same pose again (no new update) before and after the hold time
+        pub.put(est, stamp=T_START + 1.0 + 0.5 * REORDER_HOLD_S)
+        pub.put(est, stamp=T_START + 1.0 + 1.5 * REORDER_HOLD_S)
+        wait_until(lambda: len(sent) == 1, 10.0, "the held update released",
+                   observe=lambda: dict(c))
+    finally:
+        loop.close()
+    assert c["fault_released_late"] == 1 and c["updates_published"] == 1
+    assert sent[0].revision == 2

@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from models import ik as closed_form
 from models.grasp_object import random_object_pose
+from models.trajectory import Segment
 from services.controller.reference import Reference
 from services.planner.messages import outcome_to_plan
 from services.planner.online import OnlineConfig, OnlineUpdater, SegmentQP
@@ -270,3 +271,39 @@ def test_cached_interpolation_equals_the_general_fit() -> None:
         a, b = segment_spline(q, qd, u, 2.3), _fit(q, qd, u, 2.3)
         assert np.array_equal(a.knots, b.knots)
         assert np.abs(a.control_points - b.control_points).max() < 1e-12
+
+
+def test_the_wire_reference_of_an_approach_update_does_not_step_at_t1(planned) -> None:
+    """An approach update moves segment 1's end; until segments 2, 3 follow (a later
+    update, which may be lost), the message carries them moved by the same joint offset,
+    so the reference the controller gets is continuous at T1 in q, qd and qdd; the
+    updater keeps its own segments 2, 3 as planned (the base of their update)."""
+
+    H = random_object_pose(0)
+    plan = outcome_to_plan(planned(0), "t", 1, 0.0)
+    up = OnlineUpdater()
+    up.reset(plan, H)
+    H_moved = H.copy()
+    H_moved[:3, 3] += [0.004, -0.003, 0.002]
+    out = up.update_approach(H_moved, 0.5)
+    assert out.ok
+    a, g = out.segments["approach"], out.segments["grasp"]
+    gap = a.evaluate(a.t_end)[0] - g.evaluate(g.t_start)[0]
+    assert np.abs(gap).max() > 1e-3  # [rad] the update did open a step at T1
+    msg = up.message(out, 1, 2)
+    wire = {s.name: Segment.from_message(s) for s in msg.segments}
+    wa, wg, wr = wire["approach"], wire["grasp"], wire["retreat"]
+    end_a, start_g = wa.evaluate(wa.t_end), wg.evaluate(wg.t_start)
+    np.testing.assert_allclose(end_a[0], start_g[0], atol=1e-9)  # q: the step is closed
+    np.testing.assert_allclose(end_a[1], start_g[1], atol=1e-9)  # qd: was and stays equal
+    # every other channel and time of segments 2, 3 as planned, q moved by the offset
+    for name, seg in (("grasp", wg), ("retreat", wr)):
+        mine = out.segments[name]
+        t = np.linspace(mine.t_start, mine.t_end, 7)
+        q_w, qd_w, u_w = seg.sample(t)
+        q_m, qd_m, u_m = mine.sample(t)
+        np.testing.assert_allclose(q_w - q_m, np.repeat(gap[:, None], 7, axis=1), atol=1e-9)
+        np.testing.assert_allclose(qd_w, qd_m, atol=1e-12)
+        np.testing.assert_allclose(u_w, u_m, atol=1e-12)
+    np.testing.assert_array_equal(up.segments["grasp"].spline.control_points,
+                                  g.spline.control_points)  # the updater's own: unmoved

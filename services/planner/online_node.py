@@ -29,8 +29,10 @@ Injected faults (``common.faults``, planner kinds; active at the estimate's sim 
 t_act): ``update_fail`` (the update counts as failed, the previous reference stays),
 ``update_stale`` (each update is followed by a copy with a new revision on a base
 older than the plan: the controller must reject it as stale), ``update_reorder``
-(an update is held back and published after the next one), ``update_duplicate``
-(every update is published twice).
+(an update is held back and published after the next one, or after ``REORDER_HOLD_S``
+of sim time when no next one comes: reordered, not lost; the last update of a plan, the
+swing's, would otherwise never arrive and leave the reference stepping at T1),
+``update_duplicate`` (every update is published twice).
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ __all__ = ["OnlineUpdateLoop", "log_regrasp", "log_update_curves"]
 log = logging.getLogger(__name__)
 
 HISTORY = 64  # revisions whose state is kept for a rollback
+REORDER_HOLD_S = 0.2  # [s sim] update_reorder holds an update at most this long
 
 
 @dataclass(frozen=True)
@@ -119,7 +122,7 @@ class OnlineUpdateLoop:
                          "updates_failed_regrasp_swing": 0,
                          "revision_feedback": 0,
                          "fault_stale_copies": 0, "fault_duplicates": 0,
-                         "fault_reordered": 0, "plans_resent": 0}
+                         "fault_reordered": 0, "fault_released_late": 0, "plans_resent": 0}
         self.last_update_ms: list[float] = []
         self._pub = bus.publisher(topics.UPDATE)
         self._cv = threading.Condition()
@@ -133,6 +136,7 @@ class OnlineUpdateLoop:
         self._fb_lock = threading.Lock()
         self._feedback: tuple[int, int] | None = None  # (accepted, seen) of the controller
         self._held: TrajectoryUpdate | None = None  # update_reorder: sent after the next
+        self._held_since = 0.0  # [s sim] when it was held back
         self._plan: Plan | None = None
         self._resend_from: int | None = None  # revision to re-send (controller restarted)
         self._resent_wall = -np.inf  # [s monotonic] of the last re-send
@@ -234,6 +238,7 @@ class OnlineUpdateLoop:
                         self._active = True  # e.g. a rejected swing update is redone
                     if self._active:
                         self._step(t_act, H)
+                    self._release_held(t_act)
                 except Exception:  # the loop must survive a bug in one update
                     log.exception("online update raised")
 
@@ -260,18 +265,21 @@ class OnlineUpdateLoop:
             self.counters[f"updates_failed_{out.failure}"] += 1
             log.info("online update (%s) failed: %s", out.kind, out.reason)
             return
-        swing = self._swing_after_regrasp(out, t_act) if out.regrasped else None
-        if out.regrasped and swing is None:
+        if out.regrasped:
+            swing = self._swing_after_regrasp(out, t_act)
+            if swing is not None:
+                self._publish(swing, t_act, approach=out)
             return
-        for update in (out, swing):
-            if update is not None and not self._publish(update, t_act):
-                return
+        self._publish(out, t_act)
 
     def _swing_after_regrasp(self, out: UpdateOutcome, t_act: float) -> UpdateOutcome | None:
         """Segments 2 and 3 for an approach whose grasp angle was re-selected, computed
-        at once: published alone, such an approach would end where the old swing does
-        not start (a step of the reference at T1). None when that update fails: then
-        neither is published (counted as ``updates_failed_regrasp_swing``)."""
+        at once on top of it: the result holds the whole new reference (the re-selected
+        approach, the new swing and retreat) and goes out as ONE update, so that the
+        controller takes or refuses both together (published alone, such an approach
+        ends where the old swing does not start: a step of the reference at T1). None
+        when the swing fails: then nothing is published (counted as
+        ``updates_failed_regrasp_swing``)."""
         before = self._snapshot()
         self.updater.commit(out)
         swing = self.updater.update_grasp_retreat(t_act)
@@ -283,15 +291,25 @@ class OnlineUpdateLoop:
             return None
         return swing
 
-    def _publish(self, out: UpdateOutcome, t_act: float) -> bool:
+    def _publish(self, out: UpdateOutcome, t_act: float,
+                 approach: UpdateOutcome | None = None) -> bool:
         """Send one successful update on the current head, adopt it, count and record
-        it; False when it is refused before sending (non-finite control points)."""
+        it; False when it is refused before sending (non-finite control points).
+        ``approach``: the re-selected approach ``out`` (its swing) was computed on; it is
+        adopted first and the message is valid from its time (the whole reference of
+        ``out`` includes it)."""
         up = self.updater
         if not all(np.all(np.isfinite(s.spline.control_points)) for s in out.segments.values()):
             self.counters["updates_failed_verify"] += 1
             return False
         rev = self.next_revision()
         msg = up.message(out, self._base_revision, rev)
+        if approach is not None:
+            wall = (approach.timings_ms.get("update", 0.0) + out.timings_ms.get("update", 0.0))
+            msg = msg.model_copy(update={
+                "valid_from": float(min(approach.valid_from, out.valid_from)),
+                "compute_wall_ms": float(wall)})
+            up.commit(approach)
         self._emit(msg, t_act)
         up.commit(out)
         self._parent[rev] = self._base_revision
@@ -301,10 +319,10 @@ class OnlineUpdateLoop:
                 self._history.pop(old)
         self._base_revision = rev
         self.counters["updates_published"] += 1
-        if out.regrasped:
+        if approach is not None:
             self.counters["updates_regrasped"] += 1
             log.info("online update rev %d: grasp angle re-selected, phi_g = %.2f deg (%s)",
-                     rev, np.degrees(out.phi_g), out.ik_reason)
+                     rev, np.degrees(approach.phi_g), approach.ik_reason)
         ms = out.timings_ms.get("update", 0.0)
         self.last_update_ms.append(ms)
         self.counters["update_ms_max"] = max(self.counters["update_ms_max"], int(ms))
@@ -327,7 +345,7 @@ class OnlineUpdateLoop:
         rev = self.next_revision()
         plan = self._plan.model_copy(update={
             "revision": rev, "request_id": f"{self._plan.request_id}-resume",
-            "segments": [st.to_message() for st in snap.segments.values()]})
+            "segments": [st.to_message() for st in self.updater.continuous(snap.segments)]})
         snap.restore(self.updater)
         self._history[rev] = snap
         self._parent[rev] = rev_old
@@ -345,12 +363,20 @@ class OnlineUpdateLoop:
         self.counters["updates_failed_fault"] += 1
         return True
 
+    def _release_held(self, t_act: float) -> None:
+        """``update_reorder``: an update held back for ``REORDER_HOLD_S`` with no next one
+        to swap it with goes out late instead of never."""
+        if self._held is not None and t_act - self._held_since >= REORDER_HOLD_S:
+            msg, self._held = self._held, None
+            self._pub.put(msg, stamp=t_act)
+            self.counters["fault_released_late"] += 1
+
     def _emit(self, msg: TrajectoryUpdate, t_act: float) -> None:
         """Publish an update, with the injected wire faults applied (module docstring)."""
         if self._held is not None:  # update_reorder: the held one goes after this one
             batch, self._held = [msg, self._held], None
         elif active(self.faults, "update_reorder", t_act):
-            self._held = msg
+            self._held, self._held_since = msg, t_act
             self.counters["fault_reordered"] += 1
             return
         else:

@@ -44,6 +44,13 @@ class UpdateOutcome:
     ik_reason: str = ""  # why the IK at the old phi_g failed (when regrasped)
 
 
+def joint_offset(segment: Segment, dq: np.ndarray) -> np.ndarray:
+    """The control-point offset that moves a segment's joint positions by dq [rad]: on
+    the q channels only of a 21-channel (q, qd, u) segment (4.47)-(4.61)."""
+    dim = segment.spline.dim
+    return dq if dim == len(dq) else np.concatenate([dq, np.zeros(dim - len(dq))])
+
+
 def _dev(res: QPResult) -> float:
     return float(max(np.abs(res.dq).max(), np.abs(res.dqd).max(), np.abs(res.du).max(),
                      abs(res.ddt)))
@@ -142,12 +149,33 @@ class OnlineUpdater:
     def message(self, out: UpdateOutcome, base_revision: int, revision: int
                 ) -> TrajectoryUpdate:
         """The wire update: every segment of the new reference (shifted times included)
-        and the wall time of its IK + QP + re-interpolation (``compute_wall_ms``)."""
-        segs = [out.segments[n].to_message() for n in self.SEGMENTS if n in out.segments]
+        and the wall time of its IK + QP + re-interpolation (``compute_wall_ms``).
+
+        An approach update moves only the end position of segment 1 (its end velocity
+        and torque stay), so until segments 2, 3 are updated for it (Sec. 4.5) they would
+        start where segment 1 no longer ends: a step of the reference at T1 that the
+        controller meets whenever that later update is lost or refused (a planner
+        restart, a fault). The wire copy of segments 2, 3 is therefore moved by that
+        constant joint offset (``Segment.offset``: the step closes in q, qd and qdd; to
+        first order the swing follows the object); the updater keeps its own segments 2,
+        3 as planned, the base of their update."""
+        segs = [s.to_message() for s in self.continuous(out.segments)]
         wall = out.timings_ms.get("update")  # IK + QP + re-interpolation [ms]
         return TrajectoryUpdate(base_revision=base_revision, revision=revision,
                                 valid_from=float(out.valid_from), segments=segs,
                                 compute_wall_ms=None if wall is None else float(wall))
+
+    def continuous(self, segments: dict[str, Segment]) -> list[Segment]:
+        """The robot segments (and the fingers) in ``SEGMENTS`` order with segments 2, 3
+        moved to start where segment 1 ends (``message``)."""
+        out = dict(segments)
+        if "approach" in out and "grasp" in out:
+            a, g = out["approach"], out["grasp"]
+            gap = a.evaluate(a.t_end)[0] - g.evaluate(g.t_start)[0]  # [rad]
+            for name in ("grasp", "retreat"):
+                if name in out:
+                    out[name] = out[name].offset(joint_offset(out[name], gap))
+        return [out[n] for n in self.SEGMENTS if n in out]
 
     # ------------------------------------------------------------------ helpers
     def _ik(self, target: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
