@@ -112,16 +112,20 @@ def test_vision_killed_estimator_terminated_and_updates_stale_reordered_duplicat
 def test_controller_killed_with_frames_dropped_and_every_update_failing(
         tmp_path: Path) -> None:
     """kill -9 of the controller at 4 s while half of the frames are dropped and every
-    online update fails: the sim holds the arm on its watchdog until the restarted
-    controller resumes the offline plan under way, and the grasp succeeds. The only
-    unsafe events allowed are torque steps when the hold begins and when the controller
-    takes over again (a real drive sees them too); nothing else."""
+    online update fails: the sim holds the last torque (lockstep misses, or its watchdog
+    on a slow restart) until the restarted controller resumes the offline plan under
+    way, and the grasp succeeds. The only unsafe events allowed are torque steps when a
+    hold begins and when the controller takes over again (a real drive sees them too);
+    nothing else (measured: none)."""
     r, code = _launch(tmp_path, "kill:controller@4.0", "drop:0.5@0", "update_fail@0")
     t_kill = _injected(r)["kill:controller@4"]
     assert r["restarts"] == _restarts(controller=1)
     _assert_grasped(r, code)
     assert _counter(r, "controller", "plans_resumed") == 1
-    assert _counter(r, "sim", "watchdog_holds") >= 1
+    # lockstep: while no controller answers, each step waits its 50 ms deadline and
+    # holds the last torque (a miss); the sim's watchdog holds only after 50 ms of sim
+    # time without a command, which a quick restart does not reach
+    assert _counter(r, "sim", "deadline_misses") >= 1
     assert _counter(r, "sim", "frames_dropped_fault") > 20
     assert r["n_traj_updates"] == 0 and _counter(r, "planner", "updates_failed_fault") > 0
     ev = r["unsafe_events"]
