@@ -58,11 +58,12 @@ def unsafe_events_text(unsafe) -> str:
 
 def caveats(result: dict) -> list[str]:
     """What went wrong on the way, even in a successful run (the summary's first line):
-    deadline misses, unsafe events (with their kinds), restarts, saturated torques,
-    failed or rejected online updates, injected faults, an observation move (the start
-    state did not do)."""
+    deadline misses, realtime overruns, watchdog holds, stale or refused torque commands,
+    unsafe events (with their kinds), restarts, saturated torques, failed or rejected
+    online updates, injected faults, an observation move (the start state did not do)."""
     r = result
     ctl = (r.get("service_counters") or {}).get("controller") or {}
+    sim = (r.get("service_counters") or {}).get("sim") or {}
     planner = (r.get("service_counters") or {}).get("planner") or {}
     failed_updates = sum(_count(v) for k, v in planner.items()
                          if k.startswith("updates_failed_"))
@@ -71,6 +72,10 @@ def caveats(result: dict) -> list[str]:
     kinds = [kind for kind, _, _ in unsafe_kinds(unsafe)]
     counts = (
         (r.get("deadline_misses"), "deadline misses"),
+        (sim.get("realtime_overruns"), "realtime overruns"),
+        (sim.get("watchdog_holds"), "watchdog holds"),
+        (_count(sim.get("torque_stale")) + _count(sim.get("torque_rejected")),
+         "stale or refused torque commands"),
         (unsafe.get("total"), "unsafe events" + (f" ({', '.join(kinds)})" if kinds else "")),
         (restarts, "restarts"),
         (ctl.get("torque_saturated"), "saturated torques"),

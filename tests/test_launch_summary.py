@@ -152,9 +152,13 @@ def test_first_line_names_every_kind_of_trouble_of_a_success() -> None:
          "faults_injected": [{"fault": "kill:planner@3", "service": "planner"}],
          "service_counters": {"controller": {"torque_saturated": 3, "updates_rejected": 2},
                               "planner": {"updates_failed_ik": 1, "updates_failed_qp": 5,
-                                          "updates_sent": 40}}}
+                                          "updates_sent": 40},
+                              "sim": {"realtime_overruns": 15035, "watchdog_holds": 6,
+                                      "torque_stale": 33, "torque_rejected": 1,
+                                      "torque_accepted": 5857}}}
     first = summary(r, Path("r.json")).splitlines()[0]
-    assert first == ("grasp SUCCEEDED (with 4 deadline misses, 3 unsafe events "
+    assert first == ("grasp SUCCEEDED (with 4 deadline misses, 15035 realtime overruns, "
+                     "6 watchdog holds, 34 stale or refused torque commands, 3 unsafe events "
                      "(torque_saturation, support_collision), 3 restarts, 3 saturated "
                      "torques, 6 failed online updates, 2 rejected online updates, "
                      "1 injected faults, observation move first)")
