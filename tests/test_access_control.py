@@ -59,19 +59,38 @@ def wait_until(predicate: Callable[[], bool], timeout: float = 10.0) -> bool:
 
 
 class Inbox:
-    """Thread-safe (source, msg) list filled by a subscription."""
+    """Thread-safe (source, stamp, msg) list filled by a subscription."""
 
     def __init__(self) -> None:
-        self.items: list[tuple[str, object]] = []
+        self.items: list[tuple[str, float, object]] = []
         self._lock = threading.Lock()
 
     def __call__(self, env, msg) -> None:
         with self._lock:
-            self.items.append((env.source, msg))
+            self.items.append((env.source, env.stamp, msg))
 
     def sources(self) -> list[str]:
         with self._lock:
-            return [s for s, _ in self.items]
+            return [s for s, _, _ in self.items]
+
+    def stamps(self) -> list[float]:
+        with self._lock:
+            return [t for _, t, _ in self.items]
+
+    def clear(self) -> None:
+        with self._lock:
+            self.items.clear()
+
+
+def drain(pairs: list[tuple[object, Inbox, object]], stamp: float = 99.0) -> None:
+    """Each (publisher, inbox, msg): put msg stamped ``stamp`` and wait until the inbox
+    has it (one publisher delivers in order: all it sent before is in), then empty every
+    inbox, so that counting starts from zero with nothing in flight."""
+    for pub, inbox, msg in pairs:
+        pub.put(msg, stamp=stamp)
+        assert wait_until(lambda inbox=inbox: stamp in inbox.stamps())
+    for _, inbox, _ in pairs:
+        inbox.clear()
 
 
 def acl_rules() -> dict:
@@ -211,13 +230,32 @@ def test_stray_torque_publishers_are_refused(router: Bus, deployment: Deployment
                                        bus.publisher(topics.FINGER_VELOCITY))
         assert pubs["controller"][0].wait_for_subscribers(10.0)
         assert wait_until(lambda: len(list(stray_vision.session.info.routers_zid())) == 1)
-        time.sleep(0.3)  # let every declaration settle before the puts
+        # the paths are up: the controller's commands and a measurement of stray-vision
+        # (a key vision may publish) reach the sim; so a refused command is refused by
+        # the rules, not lost on a route still being declared
+        markers = Inbox()
+        sim.subscribe(topics.CAMERA_POSE, markers)
+        marker_pub = stray_vision.publisher(topics.CAMERA_POSE)
+        marker = examples()[topics.CAMERA_POSE.msg_type]
+
+        def probe() -> bool:
+            pubs["controller"][0].put(tau, stamp=0.0)
+            pubs["controller"][1].put(finger, stamp=0.0)
+            marker_pub.put(marker, stamp=0.0)
+            return bool(torques.sources() and fingers.sources() and markers.sources())
+
+        assert wait_until(probe)
+        drain([(pubs["controller"][0], torques, tau), (pubs["controller"][1], fingers, finger),
+               (marker_pub, markers, marker)])
         for _ in range(5):
             for tau_pub, finger_pub in pubs.values():
                 tau_pub.put(tau, stamp=0.0)
                 finger_pub.put(finger, stamp=0.0)
-        assert wait_until(lambda: len(torques.sources()) >= 5 and len(fingers.sources()) >= 5)
-        time.sleep(0.5)  # anything else would have arrived by now
+        # stray-vision's marker after its commands (a lower priority than the commands:
+        # they would have been routed first): once it is in, so would they be
+        marker_pub.put(marker, stamp=2.0)
+        assert wait_until(lambda: len(torques.sources()) >= 5 and len(fingers.sources()) >= 5
+                          and len(markers.sources()) >= 1)
         assert torques.sources() == ["controller"] * 5
         assert fingers.sources() == ["controller"] * 5
         # refused: the credential-less and the wrong-password sessions have no link
@@ -238,8 +276,13 @@ def test_queries_and_truth_follow_the_rules(router: Bus, deployment: Deployment,
         sim.queryable(topics.RESET, lambda env, req: EpisodeResetReply(ok=True,
                                                                        message=env.source))
         launch_truth, controller_truth = Inbox(), Inbox()
+        launch_unsafe, controller_unsafe = Inbox(), Inbox()
         router.subscribe(topics.TRUTH, launch_truth)
         controller.subscribe(topics.TRUTH, controller_truth)
+        router.subscribe(topics.UNSAFE, launch_unsafe)
+        controller.subscribe(topics.UNSAFE, controller_unsafe)
+        controller_status = Inbox()
+        controller.subscribe(topics.STATUS, controller_status)
         req = EpisodeResetRequest(start_state="a", seed=0)
         reply = None
         deadline = time.monotonic() + 10.0
@@ -252,13 +295,31 @@ def test_queries_and_truth_follow_the_rules(router: Bus, deployment: Deployment,
         with pytest.raises(QueryError):
             vision.query(topics.RESET, req, timeout=1.0)
         truth_pub = sim.publisher(topics.TRUTH)
+        unsafe_pub = sim.publisher(topics.UNSAFE)
+        status_pub = sim.publisher(topics.STATUS.resolve(service="sim"))
+        status = examples()[topics.STATUS.msg_type].model_copy(update={"service": "sim"})
         assert truth_pub.wait_for_subscribers(10.0)
-        time.sleep(0.3)
+        # the routes are up: launch gets the truth, the controller gets the sim's status
+        assert wait_until(lambda: (truth_pub.put(examples()[topics.TRUTH.msg_type], stamp=0.0)
+                                   or unsafe_pub.put(examples()[topics.UNSAFE.msg_type],
+                                                     stamp=0.0)
+                                   or status_pub.put(status, stamp=0.0)
+                                   or (launch_truth.sources() and launch_unsafe.sources()
+                                       and controller_status.sources())))
+        drain([(truth_pub, launch_truth, examples()[topics.TRUTH.msg_type]),
+               (unsafe_pub, launch_unsafe, examples()[topics.UNSAFE.msg_type]),
+               (status_pub, controller_status, status)])
+        assert controller_truth.sources() == [] and controller_unsafe.sources() == []
         for i in range(3):
             truth_pub.put(examples()[topics.TRUTH.msg_type], stamp=i * 1e-2)
-        assert wait_until(lambda: len(launch_truth.sources()) == 3)
-        time.sleep(0.3)
-        assert controller_truth.sources() == []
+            unsafe_pub.put(examples()[topics.UNSAFE.msg_type], stamp=i * 1e-2)
+        # a heartbeat after them (the lowest priority: truth and unsafe events would be
+        # routed first): once the controller has it, it would have had them too
+        status_pub.put(status, stamp=1.0)
+        assert wait_until(lambda: len(launch_truth.sources()) == 3
+                          and len(launch_unsafe.sources()) == 3
+                          and len(controller_status.sources()) >= 1)
+        assert controller_truth.sources() == [] and controller_unsafe.sources() == []
 
 
 # ---------------------------------------------------------------- the real sim
@@ -323,7 +384,9 @@ def test_real_sim_does_not_move_for_a_stray_publisher(
         # would swing it by tenths of a radian (the control below)
         assert np.abs(q1 - q0).max() < 3e-2, "a stray publisher moved the robot"
         assert wait_until(lambda: "sim" in statuses, 10.0)
-        time.sleep(1.1)  # one more heartbeat, after the stray phase
+        # a heartbeat made after the stray phase (its step count is past it)
+        steps_then = int(round(t1 / TIME_STEP))
+        assert wait_until(lambda: statuses["sim"].get("steps", 0) > steps_then, 10.0)
         assert statuses["sim"].get("torque_accepted", 0) == 0
         assert statuses["sim"].get("torque_received", 0) == 0  # the router dropped them all
         # control: the same torques with the controller's credentials move the arm
@@ -335,8 +398,7 @@ def test_real_sim_does_not_move_for_a_stray_publisher(
         with lock:
             _, q2 = states[-1]
         assert np.abs(q2 - q1).max() > 0.1, "the legitimate controller's torques had no effect"
-        time.sleep(1.1)
-        assert statuses["sim"].get("torque_accepted", 0) > 100
+        assert wait_until(lambda: statuses["sim"].get("torque_accepted", 0) > 100, 10.0)
     finally:
         stray.close()
         legit.close()
