@@ -142,7 +142,8 @@ def run_counters(obs: Observer, sup: Supervisor, faults: FaultInjector,
                  t_wall0: float) -> dict:
     """The result fields every run has, however it ended: restarts, update and Kalman
     counts, online update times, wall time since ``t_wall0`` [s], the services' counters,
-    unsafe commands, the faults and the supervisor's events."""
+    the unsafe events of the sim's safety monitor, the faults and the supervisor's
+    events."""
     with obs.lock:
         statuses = {k: v.model_dump() for k, v in obs.statuses.items()}
     out: dict = {"restarts": sup.restarts()}

@@ -300,12 +300,15 @@ def test_queries_and_truth_follow_the_rules(router: Bus, deployment: Deployment,
         status = examples()[topics.STATUS.msg_type].model_copy(update={"service": "sim"})
         assert truth_pub.wait_for_subscribers(10.0)
         # the routes are up: launch gets the truth, the controller gets the sim's status
-        assert wait_until(lambda: (truth_pub.put(examples()[topics.TRUTH.msg_type], stamp=0.0)
-                                   or unsafe_pub.put(examples()[topics.UNSAFE.msg_type],
-                                                     stamp=0.0)
-                                   or status_pub.put(status, stamp=0.0)
-                                   or (launch_truth.sources() and launch_unsafe.sources()
-                                       and controller_status.sources())))
+
+        def probe() -> bool:
+            truth_pub.put(examples()[topics.TRUTH.msg_type], stamp=0.0)
+            unsafe_pub.put(examples()[topics.UNSAFE.msg_type], stamp=0.0)
+            status_pub.put(status, stamp=0.0)
+            return bool(launch_truth.sources() and launch_unsafe.sources()
+                        and controller_status.sources())
+
+        assert wait_until(probe)
         drain([(truth_pub, launch_truth, examples()[topics.TRUTH.msg_type]),
                (unsafe_pub, launch_unsafe, examples()[topics.UNSAFE.msg_type]),
                (status_pub, controller_status, status)])

@@ -198,10 +198,14 @@ def test_loop_drops_a_reselection_whose_swing_fails(plan0) -> None:
 
 def test_a_reordered_update_with_no_successor_goes_out_late_not_never(plan0) -> None:
     """``update_reorder`` holds an update back until the next one; when none follows
-    (the last update of a plan, the swing's) it goes out ``REORDER_HOLD_S`` later
-    instead of never: a lost swing update would leave the reference stepping at T1."""
+    (the last update of a plan, the swing's) it goes out a little later instead of never,
+    still before its valid-from time: a controller at the releasing estimate's time
+    takes it."""
     from common.faults import parse_fault
-    from services.planner.online_node import REORDER_HOLD_S
+    from services.controller.reference import Reference
+    from services.planner.online_node import REORDER_HOLD_FRACTION
+
+    hold_s = REORDER_HOLD_FRACTION * OnlineConfig().dt_prime  # [s sim]
 
     H, plan, _ = plan0
     net = MemoryNetwork()
@@ -223,11 +227,17 @@ def test_a_reordered_update_with_no_successor_goes_out_late_not_never(plan0) -> 
                    observe=lambda: dict(c))
         assert sent == [] and c["updates_published"] == 1
         # the same pose again (no new update) before and after the hold time
-        pub.put(est, stamp=T_START + 1.0 + 0.5 * REORDER_HOLD_S)
-        pub.put(est, stamp=T_START + 1.0 + 1.5 * REORDER_HOLD_S)
+        pub.put(est, stamp=T_START + 1.0 + 0.5 * hold_s)
+        pub.put(est, stamp=T_START + 1.0 + 1.5 * hold_s)
         wait_until(lambda: len(sent) == 1, 10.0, "the held update released",
                    observe=lambda: dict(c))
     finally:
         loop.close()
     assert c["fault_released_late"] == 1 and c["updates_published"] == 1
     assert sent[0].revision == 2
+    t_release = T_START + 1.0 + 1.5 * hold_s
+    assert sent[0].valid_from > t_release
+    ref = Reference()
+    ref.set_plan(plan)
+    ref.add_update(sent[0], now=t_release)  # not "past": taken
+    assert ref.accepted_revision == 2

@@ -307,3 +307,22 @@ def test_the_wire_reference_of_an_approach_update_does_not_step_at_t1(planned) -
         np.testing.assert_allclose(u_w, u_m, atol=1e-12)
     np.testing.assert_array_equal(up.segments["grasp"].spline.control_points,
                                   g.spline.control_points)  # the updater's own: unmoved
+
+
+def test_a_wire_offset_that_would_leave_the_joint_bounds_is_refused(planned) -> None:
+    """Segments 2, 3 moved beyond q_max (shrunk by the IK margin) are not sent moved:
+    they go as planned, and it is counted."""
+    from services.planner.online.updater import joint_offset
+
+    H = random_object_pose(0)
+    up = OnlineUpdater()
+    up.reset(outcome_to_plan(planned(0), "t", 1, 0.0), H)
+    segs = dict(up.segments)
+    far = np.zeros(7)
+    far[0] = 3.0  # [rad] segment 1 ending 3 rad away: the moved swing passes 170 deg
+    segs["approach"] = segs["approach"].offset(joint_offset(segs["approach"], far))
+    sent = {s.name: s for s in up.continuous(segs)}
+    assert sent["grasp"] is segs["grasp"] and sent["retreat"] is segs["retreat"]
+    assert up.wire_offsets_refused == 1
+    near = {s.name: s for s in up.continuous(dict(up.segments))}  # no gap: moved by ~0
+    assert up.wire_offsets_refused == 1 and set(near) == set(up.segments)

@@ -59,23 +59,25 @@ def test_a_quiet_episode_has_no_events() -> None:
 
 
 def test_sustained_saturation_is_one_event_at_its_onset() -> None:
-    """9 ms at the rated torque: nothing; 10 ms: one event dated at the first saturated
-    step; 100 ms more: still one; a break and again: a second one."""
+    """Saturated from step 12 (t = 12 ms) on: nothing until it has lasted 10 ms (step 22),
+    then one event dated 12 ms; 100 ms more: still one; a break and again: a second."""
     m = SafetyMonitor()
     sat = np.zeros(7)
     sat[1] = -TAU_RATED[1]
-    ramp = [_truth(k, tau=sat * min(1.0, k / 5)) for k in range(6)]  # no torque-rate jump
-    assert _run(m, ramp) == [] or m.counts["torque_saturation"] == 0
-    short = [_truth(k, tau=sat) for k in range(6, 14)]
-    assert _run(m, short) == [] and m.counts["torque_saturation"] == 0  # 5..13: 9 ms
-    (e,) = _run(m, [_truth(14, tau=sat)] + [_truth(k, tau=sat) for k in range(15, 115)])
-    assert (e.kind, e.where, e.t) == ("torque_saturation", "joint 2", pytest.approx(0.005))
+    # up to the rated torque in steps of 1/12 of it (below the 10 % torque-step bound)
+    ramp = [_truth(k, tau=sat * k / 12) for k in range(12)]
+    assert _run(m, ramp) == []
+    for k in range(12, 22):  # saturated for 0 .. 9 ms
+        assert m.step(_truth(k, tau=sat)) == [], k
+    (e,) = m.step(_truth(22, tau=sat))  # 10 ms
+    assert (e.kind, e.where, e.t) == ("torque_saturation", "joint 2", pytest.approx(0.012))
     assert e.value == pytest.approx(-TAU_RATED[1]) and e.limit == pytest.approx(TAU_RATED[1])
-    relief = 0.9 * sat
-    _run(m, [_truth(115, tau=relief)])
-    again = _run(m, [_truth(k, tau=sat) for k in range(116, 130)])
-    assert [x.kind for x in again] == ["torque_saturation"]
-    assert m.counts["torque_saturation"] == 2
+    assert _run(m, [_truth(k, tau=sat) for k in range(23, 123)]) == []
+    relief = 0.95 * sat  # a 5 % step down: no torque-rate event either way
+    assert _run(m, [_truth(123, tau=relief)]) == []
+    again = _run(m, [_truth(k, tau=sat) for k in range(124, 136)])
+    assert [(x.kind, x.t) for x in again] == [("torque_saturation", pytest.approx(0.124))]
+    assert m.counts == {**dict.fromkeys(KINDS, 0), "torque_saturation": 2}
 
 
 def test_position_and_velocity_limits_with_their_tolerances() -> None:
@@ -127,7 +129,9 @@ def test_contacts_self_collision_support_and_object_force() -> None:
     impulse = [_truth(10, contacts=[("hand", big), ("iiwa_link_7", big)]), _truth(11)]
     assert _run(m, impulse) == []  # one step above the bound: an impulse, not a push
     push = [_truth(k, contacts=[("hand", big), ("iiwa_link_7", big)]) for k in range(20, 26)]
-    (e,) = _run(m, push)
+    for s in push[:5]:  # above the bound for 0 .. 4 ms
+        assert m.step(s) == []
+    (e,) = m.step(push[5])  # 5 ms
     assert (e.kind, e.t, e.value) == ("object_force", pytest.approx(0.020),
                                       pytest.approx(2 * big))
     assert m.peaks["object_force_n"] == pytest.approx(2 * big)
@@ -167,7 +171,7 @@ def test_object_knocked_before_the_grasp_but_not_by_the_grasp() -> None:
                             [0, 0, 1]])
     (e,) = _run(m, [_truth(0, H=rot)])
     assert e.kind == "object_knocked" and e.value == pytest.approx(0.06)
-    assert m.counts["object_knocked"] == 2
+    assert m.counts["object_knocked"] == 1  # the counts are the episode's
 
 
 def test_every_kind_is_counted_and_reported() -> None:

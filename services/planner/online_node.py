@@ -29,9 +29,10 @@ Injected faults (``common.faults``, planner kinds; active at the estimate's sim 
 t_act): ``update_fail`` (the update counts as failed, the previous reference stays),
 ``update_stale`` (each update is followed by a copy with a new revision on a base
 older than the plan: the controller must reject it as stale), ``update_reorder``
-(an update is held back and published after the next one, or after ``REORDER_HOLD_S``
-of sim time when no next one comes: reordered, not lost; the last update of a plan, the
-swing's, would otherwise never arrive and leave the reference stepping at T1),
+(an update is held back and published after the next one, or, when no next one comes
+within ``REORDER_HOLD_FRACTION`` of its lead time Delta t', late but still before its
+valid-from time, so that the controller can take it: reordered, not lost; the last
+update of a plan, the swing's, would otherwise never arrive),
 ``update_duplicate`` (every update is published twice).
 """
 
@@ -62,7 +63,7 @@ __all__ = ["OnlineUpdateLoop", "log_regrasp", "log_update_curves"]
 log = logging.getLogger(__name__)
 
 HISTORY = 64  # revisions whose state is kept for a rollback
-REORDER_HOLD_S = 0.2  # [s sim] update_reorder holds an update at most this long
+REORDER_HOLD_FRACTION = 0.3  # update_reorder holds an update at most this part of dt
 
 
 @dataclass(frozen=True)
@@ -122,7 +123,8 @@ class OnlineUpdateLoop:
                          "updates_failed_regrasp_swing": 0,
                          "revision_feedback": 0,
                          "fault_stale_copies": 0, "fault_duplicates": 0,
-                         "fault_reordered": 0, "fault_released_late": 0, "plans_resent": 0}
+                         "fault_reordered": 0, "fault_released_late": 0,
+                         "wire_offsets_refused": 0, "plans_resent": 0}
         self.last_update_ms: list[float] = []
         self._pub = bus.publisher(topics.UPDATE)
         self._cv = threading.Condition()
@@ -304,6 +306,7 @@ class OnlineUpdateLoop:
             return False
         rev = self.next_revision()
         msg = up.message(out, self._base_revision, rev)
+        self.counters["wire_offsets_refused"] = up.wire_offsets_refused
         if approach is not None:
             wall = (approach.timings_ms.get("update", 0.0) + out.timings_ms.get("update", 0.0))
             msg = msg.model_copy(update={
@@ -323,7 +326,8 @@ class OnlineUpdateLoop:
             self.counters["updates_regrasped"] += 1
             log.info("online update rev %d: grasp angle re-selected, phi_g = %.2f deg (%s)",
                      rev, np.degrees(approach.phi_g), approach.ik_reason)
-        ms = out.timings_ms.get("update", 0.0)
+        ms = out.timings_ms.get("update", 0.0) + (
+            0.0 if approach is None else approach.timings_ms.get("update", 0.0))
         self.last_update_ms.append(ms)
         self.counters["update_ms_max"] = max(self.counters["update_ms_max"], int(ms))
         self._record(out, msg, t_act)
@@ -364,9 +368,11 @@ class OnlineUpdateLoop:
         return True
 
     def _release_held(self, t_act: float) -> None:
-        """``update_reorder``: an update held back for ``REORDER_HOLD_S`` with no next one
-        to swap it with goes out late instead of never."""
-        if self._held is not None and t_act - self._held_since >= REORDER_HOLD_S:
+        """``update_reorder``: an update held back for ``REORDER_HOLD_FRACTION`` x dt'
+        with no next one to swap it with goes out late instead of never (still before its
+        valid-from time t_hold + dt', which the controller requires)."""
+        hold = REORDER_HOLD_FRACTION * self.updater.config.dt_prime  # [s sim]
+        if self._held is not None and t_act - self._held_since >= hold:
             msg, self._held = self._held, None
             self._pub.put(msg, stamp=t_act)
             self.counters["fault_released_late"] += 1

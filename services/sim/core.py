@@ -98,7 +98,7 @@ def start_configuration(name: str) -> np.ndarray:
 
 @dataclass
 class SimCore:
-    """One cell: physics, hand emulation, watchdog, counters."""
+    """One cell: physics, hand emulation, watchdog, counters (of the current episode)."""
 
     config: SimConfig = field(default_factory=SimConfig)
 
@@ -145,6 +145,11 @@ class SimCore:
         self.tau_measured = np.zeros(7)
         self.safety.reset(self.world.transform_object_to_base())
         self.safety_events.clear()
+        # the counters are the episode's (the warm-up before the first reset, with no
+        # controller yet, is not); ``resets`` counts the episodes
+        for name in self.counters:
+            if name != "resets":
+                self.counters[name] = 0
         self.counters["resets"] += 1
 
     # ---------------------------------------------------------------- commands

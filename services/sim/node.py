@@ -18,6 +18,11 @@ every run), counted as ``frames_dropped_fault``; ``occlude@t0-t1`` paints the bo
 box of the object (its two boxes, which hold the markers, projected with the camera
 model and the true pose) in a flat grey, counted as ``frames_occluded_fault``.
 
+The safety monitor's events (``services.sim.safety``) go out on ``sim/unsafe`` as they
+begin, stamped with their sim time and the episode. The core's and the node's counters
+are the current episode's (zeroed at each reset), the bus' decode counters the
+process'.
+
 Malformed commands (undecodable bytes, a wrong type or schema version) are dropped and
 counted by the bus; the heartbeat carries them per topic and reason
 (``torque_decode_errors``, ``torque_decode_errors_<reason>``, ``torque_received``,
@@ -193,6 +198,7 @@ class SimNode:
                     H = grasp_object.random_object_pose(req.seed or 0)
                 self.core.reset(q0, H)
                 self._drop_pick.reset()
+                self.counters = dict.fromkeys(self.counters, 0)  # the episode's, as the core's
                 with self._cond:
                     self._torque = None
                     self._finger = None

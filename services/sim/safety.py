@@ -109,12 +109,11 @@ class SafetyMonitor:
     limits: SafetyLimits = field(default_factory=SafetyLimits)
 
     def __post_init__(self) -> None:
-        self.counts = dict.fromkeys(KINDS, 0)
         self.reset(np.eye(4))
 
     def reset(self, transform_object_to_base: np.ndarray) -> None:
-        """A new episode with the object placed at H_0^o; the counts are kept (they are
-        the service's lifetime counters; per-episode figures come from the events)."""
+        """A new episode with the object placed at H_0^o: counts and peaks start again."""
+        self.counts = dict.fromkeys(KINDS, 0)
         self._H_placed = np.asarray(transform_object_to_base, dtype=float).copy()
         self._active: set[tuple[str, str]] = set()  # conditions currently true
         self._saturated_since = np.full(7, np.nan)

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from models.params import LIMITS
 from models.robot import Robot
 from models.trajectory import Segment
 from schemas.planning import Plan, TrajectoryUpdate
@@ -104,6 +105,7 @@ class OnlineUpdater:
         self.pose_grasp: np.ndarray | None = None  # pose segments 2, 3 were made for
         self.phi_approach = self.phi_grasp = float("nan")  # [rad] their grasp angles
         self.flipped = False  # g or g~ (4.8) of the plan
+        self.wire_offsets_refused = 0  # segments 2, 3 sent unmoved (``continuous``)
         self._swing_end_cache: tuple[object, tuple, tuple[np.ndarray, np.ndarray]] | None = None
         self.t1_start = 0.0  # [s] start of the offline approach
 
@@ -167,14 +169,23 @@ class OnlineUpdater:
 
     def continuous(self, segments: dict[str, Segment]) -> list[Segment]:
         """The robot segments (and the fingers) in ``SEGMENTS`` order with segments 2, 3
-        moved to start where segment 1 ends (``message``)."""
+        moved to start where segment 1 ends (``message``), unless the moved ones would
+        leave the joint bounds the updates keep (q_max shrunk by ``ik_margin``, sampled
+        every 10 ms): then they go as planned (counted as ``wire_offsets_refused``). The
+        offset changes no velocity or acceleration."""
         out = dict(segments)
         if "approach" in out and "grasp" in out:
             a, g = out["approach"], out["grasp"]
             gap = a.evaluate(a.t_end)[0] - g.evaluate(g.t_start)[0]  # [rad]
-            for name in ("grasp", "retreat"):
-                if name in out:
-                    out[name] = out[name].offset(joint_offset(out[name], gap))
+            moved = {name: out[name].offset(joint_offset(out[name], gap))
+                     for name in ("grasp", "retreat") if name in out}
+            q_bound = np.asarray(LIMITS.q_max) * (1.0 - self.config.ik_margin)
+            if all(np.all(np.abs(s.sample(np.linspace(
+                    s.t_start, s.t_end, max(2, int(s.duration / 0.01) + 1)))[0])
+                    <= q_bound[:, None]) for s in moved.values()):
+                out.update(moved)
+            else:
+                self.wire_offsets_refused += 1
         return [out[n] for n in self.SEGMENTS if n in out]
 
     # ------------------------------------------------------------------ helpers
