@@ -21,7 +21,7 @@ from services.planner.messages import outcome_to_plan
 from services.planner.online import OnlineConfig, OnlineUpdater
 from services.planner.online.regrasp import hand_motion, plan_grasp
 from services.planner.online_node import OnlineUpdateLoop
-from tests.waiting import wait_until
+from tests.waiting import OnlineLoopProbe, wait_until
 
 T_START = 2.0
 #: [m] the object moved this far along x (away from the base): the grasp pose at the
@@ -198,14 +198,12 @@ def test_loop_drops_a_reselection_whose_swing_fails(plan0) -> None:
 
 def test_a_reordered_update_with_no_successor_goes_out_late_not_never(plan0) -> None:
     """``update_reorder`` holds an update back until the next one; when none follows
-    (the last update of a plan, the swing's) it goes out a little later instead of never,
-    still before its valid-from time: a controller at the releasing estimate's time
-    takes it."""
+    (the last update of a plan, the swing's) it goes out ``REORDER_HOLD_S`` later
+    instead of never, as a delayed message would: past its valid-from time, so a
+    controller refuses it as past (and acks that, which lets the loop redo it)."""
     from common.faults import parse_fault
-    from services.controller.reference import Reference
-    from services.planner.online_node import REORDER_HOLD_FRACTION
-
-    hold_s = REORDER_HOLD_FRACTION * OnlineConfig().dt_prime  # [s sim]
+    from services.controller.reference import Reference, UpdateRejectedError
+    from services.planner.online_node import REORDER_HOLD_S
 
     H, plan, _ = plan0
     net = MemoryNetwork()
@@ -220,24 +218,28 @@ def test_a_reordered_update_with_no_successor_goes_out_late_not_never(plan0) -> 
     est = ObjectPoseEstimate(pose_obj_in_base=_pose(H_moved),
                              covariance=np.eye(6).ravel().tolist(), age_of_last_measurement=0.0)
     c = loop.counters
+    probe = OnlineLoopProbe(loop)
     try:
         loop.start(plan, H)
         pub.put(est, stamp=T_START + 1.0)
-        wait_until(lambda: c["fault_reordered"] == 1, 30.0, "the update held back",
+        wait_until(lambda: probe.idle(1), 30.0, "the first estimate handled",
                    observe=lambda: dict(c))
-        assert sent == [] and c["updates_published"] == 1
-        # the same pose again (no new update) before and after the hold time
-        pub.put(est, stamp=T_START + 1.0 + 0.5 * hold_s)
-        pub.put(est, stamp=T_START + 1.0 + 1.5 * hold_s)
+        assert c["fault_reordered"] == 1 and c["updates_published"] == 1 and sent == []
+        # the same pose again (no new update): before the hold time it stays held
+        pub.put(est, stamp=T_START + 1.0 + 0.5 * REORDER_HOLD_S)
+        wait_until(lambda: probe.idle(2), 10.0, "the second estimate handled",
+                   observe=lambda: dict(c))
+        assert sent == [] and c["fault_released_late"] == 0
+        pub.put(est, stamp=T_START + 1.0 + 1.5 * REORDER_HOLD_S)  # after it: released
         wait_until(lambda: len(sent) == 1, 10.0, "the held update released",
                    observe=lambda: dict(c))
     finally:
         loop.close()
     assert c["fault_released_late"] == 1 and c["updates_published"] == 1
     assert sent[0].revision == 2
-    t_release = T_START + 1.0 + 1.5 * hold_s
-    assert sent[0].valid_from > t_release
+    t_release = T_START + 1.0 + 1.5 * REORDER_HOLD_S
+    assert sent[0].valid_from < t_release  # late
     ref = Reference()
     ref.set_plan(plan)
-    ref.add_update(sent[0], now=t_release)  # not "past": taken
-    assert ref.accepted_revision == 2
+    with pytest.raises(UpdateRejectedError, match="past"):
+        ref.add_update(sent[0], now=t_release)

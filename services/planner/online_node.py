@@ -30,9 +30,9 @@ t_act): ``update_fail`` (the update counts as failed, the previous reference sta
 ``update_stale`` (each update is followed by a copy with a new revision on a base
 older than the plan: the controller must reject it as stale), ``update_reorder``
 (an update is held back and published after the next one, or, when no next one comes
-within ``REORDER_HOLD_FRACTION`` of its lead time Delta t', late but still before its
-valid-from time, so that the controller can take it: reordered, not lost; the last
-update of a plan, the swing's, would otherwise never arrive),
+within ``REORDER_HOLD_S``, late: past its valid-from time, as a delayed message would
+be; the controller refuses it as past and that feedback makes the loop redo it, where
+an update held forever, the last of a plan, would leave the loop waiting for it),
 ``update_duplicate`` (every update is published twice).
 """
 
@@ -63,7 +63,7 @@ __all__ = ["OnlineUpdateLoop", "log_regrasp", "log_update_curves"]
 log = logging.getLogger(__name__)
 
 HISTORY = 64  # revisions whose state is kept for a rollback
-REORDER_HOLD_FRACTION = 0.3  # update_reorder holds an update at most this part of dt
+REORDER_HOLD_S = 0.3  # [s sim] update_reorder holds an update at most this long
 
 
 @dataclass(frozen=True)
@@ -368,13 +368,13 @@ class OnlineUpdateLoop:
         return True
 
     def _release_held(self, t_act: float) -> None:
-        """``update_reorder``: an update held back for ``REORDER_HOLD_FRACTION`` x dt'
-        with no next one to swap it with goes out late instead of never (still before its
-        valid-from time t_hold + dt', which the controller requires)."""
-        hold = REORDER_HOLD_FRACTION * self.updater.config.dt_prime  # [s sim]
-        if self._held is not None and t_act - self._held_since >= hold:
+        """``update_reorder``: an update held back for ``REORDER_HOLD_S`` with no next one
+        to swap it with goes out late instead of never, as a delayed message would: past
+        its valid-from time, so the controller refuses it as past, and that feedback lets
+        the loop redo it (``_resync``) instead of waiting for it forever."""
+        if self._held is not None and t_act - self._held_since >= REORDER_HOLD_S:
             msg, self._held = self._held, None
-            self._pub.put(msg, stamp=t_act)
+            self._put_with_copies(msg, t_act)
             self.counters["fault_released_late"] += 1
 
     def _emit(self, msg: TrajectoryUpdate, t_act: float) -> None:
@@ -388,17 +388,21 @@ class OnlineUpdateLoop:
         else:
             batch = [msg]
         for m in batch:
+            self._put_with_copies(m, t_act)
+
+    def _put_with_copies(self, m: TrajectoryUpdate, t_act: float) -> None:
+        """Put one update, with the duplicate and stale copies of the faults."""
+        self._pub.put(m, stamp=t_act)
+        if active(self.faults, "update_duplicate", t_act):
             self._pub.put(m, stamp=t_act)
-            if active(self.faults, "update_duplicate", t_act):
-                self._pub.put(m, stamp=t_act)
-                self.counters["fault_duplicates"] += 1
-            if active(self.faults, "update_stale", t_act):
-                # a fresh revision on a base before the current plan: never current
-                old = max(self._plan_revision - 1, 0)
-                copy = m.model_copy(update={"revision": max(self.next_revision(), old + 1),
-                                            "base_revision": old})
-                self._pub.put(copy, stamp=t_act)
-                self.counters["fault_stale_copies"] += 1
+            self.counters["fault_duplicates"] += 1
+        if active(self.faults, "update_stale", t_act):
+            # a fresh revision on a base before the current plan: never current
+            old = max(self._plan_revision - 1, 0)
+            copy = m.model_copy(update={"revision": max(self.next_revision(), old + 1),
+                                        "base_revision": old})
+            self._pub.put(copy, stamp=t_act)
+            self.counters["fault_stale_copies"] += 1
 
     def _record(self, out: UpdateOutcome, msg: TrajectoryUpdate, t_act: float) -> None:
         """Each update's joint curves into the Rerun recording (when recording)."""
