@@ -81,10 +81,6 @@ class SafetyEvent:
     value: float  # SI unit of the kind (N m, rad, rad/s, N, m), or 1.0 for a contact
     limit: float
 
-    def detail(self) -> str:
-        """One line for a person: where, value against limit."""
-        return f"{self.where}: {self.value:.4g} (limit {self.limit:.4g})"
-
 
 @dataclass(frozen=True)
 class StepTruth:
