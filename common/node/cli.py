@@ -2,7 +2,8 @@
 
 ``--run-id``, ``--listen``, ``--connect`` (the bus), ``--rrd-dir``, ``--recording-id``,
 ``--viewer`` (the run's Rerun recording), ``--fault`` (injected faults, grammar of
-:mod:`common.faults`) and the deployment options (:func:`common.bus.add_deployment_arguments`).
+:mod:`common.faults`), ``--realism`` (the realism profile as JSON, :mod:`models.realism`;
+default: the ideal world) and the deployment options (:func:`common.bus.add_deployment_arguments`).
 Each service adds only its own flags to :func:`service_parser`'s parser.
 """
 
@@ -12,8 +13,17 @@ import argparse
 
 from common.bus import BusConfig, add_deployment_arguments, deployment_options
 from common.faults import add_fault_argument
+from models.realism import Realism, RealismError
 
-__all__ = ["bus_config", "service_parser"]
+__all__ = ["bus_config", "parse_realism", "service_parser"]
+
+
+def parse_realism(text: str) -> Realism:
+    """``--realism JSON`` -> Realism (``Realism.to_json``)."""
+    try:
+        return Realism.from_json(text)
+    except RealismError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def service_parser(description: str) -> argparse.ArgumentParser:
@@ -25,6 +35,8 @@ def service_parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--rrd-dir", default=None, help="directory of the run's .rrd files")
     p.add_argument("--recording-id", default="dyngrasp", help="the run's Rerun recording id")
     p.add_argument("--viewer", default=None, help="Rerun viewer gRPC address to stream to")
+    p.add_argument("--realism", type=parse_realism, default=Realism.ideal(),
+                   help="the realism profile as JSON (models.realism.Realism.to_json)")
     add_fault_argument(p)
     add_deployment_arguments(p)
     return p

@@ -14,7 +14,8 @@ def build(ctx: ServiceContext) -> SimNode:
     args = ctx.args
     core = SimCore(SimConfig(watchdog_timeout=args.watchdog,
                              flexible_joints=args.flexible_joints,
-                             camera_scale=args.camera_scale, renderer=args.renderer))
+                             camera_scale=args.camera_scale, renderer=args.renderer,
+                             realism=args.realism))
     ctx.cleanups.append(core.close)
     config = NodeConfig(mode=args.mode, lockstep_deadline=args.deadline,
                         camera_rate=args.camera_rate, max_steps=args.max_steps)

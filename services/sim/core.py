@@ -18,6 +18,7 @@ import numpy as np
 
 from models import grasp_object
 from models.params import HAND, LIMITS, SCENARIO, TAU_RATED, TIME_STEP, CameraIntrinsics
+from models.realism import EpisodeDraw, Realism
 from services.sim.safety import SafetyEvent, SafetyMonitor, StepTruth
 from services.sim.sdh2 import SDH2Error, SDH2VelocityController
 from services.sim.world import Contact, World
@@ -45,6 +46,7 @@ class SimConfig:
     camera_scale: float = 1.0  # image size relative to 1024 x 1024 (intrinsics scaled)
     renderer: str = "egl"  # "egl" (default: 2x faster, corners within 0.35 px) | "tiny"
     self_collision_every: int = 10  # [steps] self-collision check period (0: never)
+    realism: Realism = field(default_factory=Realism.ideal)  # effects on (models.realism)
 
     def intrinsics(self) -> CameraIntrinsics:
         from models.params import CAMERA
@@ -117,6 +119,7 @@ class SimCore:
         self.safety = SafetyMonitor()
         self.safety_events: list[SafetyEvent] = []  # not yet taken by the node
         self.step_index = 0
+        self.episode_draw: EpisodeDraw = self.config.realism.draw_episode(0)
         self.reset(start_configuration("a"), grasp_object.random_object_pose(0))
 
     # ---------------------------------------------------------------- episodes
@@ -125,13 +128,16 @@ class SimCore:
         """Sim time [s] of the current step."""
         return self.step_index * TIME_STEP
 
-    def reset(self, q0: np.ndarray, transform_object_to_base: np.ndarray) -> None:
-        """Start an episode: arm at rest at q0 [rad], fingers at q_h,0, object placed."""
+    def reset(self, q0: np.ndarray, transform_object_to_base: np.ndarray,
+              seed: int = 0) -> None:
+        """Start an episode: arm at rest at q0 [rad], fingers at q_h,0, object placed;
+        the realism profile's per-episode values drawn for ``seed`` (``episode_draw``)."""
         q0 = np.asarray(q0, dtype=float)
         if q0.shape != (7,) or not np.all(np.isfinite(q0)):
             raise SimError(f"q0 must be 7 finite angles, got {q0}")
         if np.any(np.abs(q0) > np.asarray(LIMITS.q_max)):
             raise SimError(f"q0 outside the joint limits: {np.rad2deg(q0)} deg")
+        self.episode_draw = self.config.realism.draw_episode(seed)
         self.world.reset(q0, np.asarray(HAND.q_h0), np.asarray(transform_object_to_base))
         self.hand.reset()
         if self.flex is not None:

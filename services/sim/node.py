@@ -196,7 +196,7 @@ class SimNode:
                     H = matrix_from_pose(req.pose_obj_in_base)
                 else:
                     H = grasp_object.random_object_pose(req.seed or 0)
-                self.core.reset(q0, H)
+                self.core.reset(q0, H, seed=req.seed or 0)
                 self._drop_pick.reset()
                 self.counters = dict.fromkeys(self.counters, 0)  # the episode's, as the core's
                 with self._cond:

@@ -1,0 +1,45 @@
+"""Object and estimation part of the realism profile (issue 13, items 3-5).
+
+Owner: the sim's grasp object (mass, friction, marker print positions), the estimator's
+noise model and the planner's online updates. Each field's source or reason is in
+docs/models.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ObjectDraw:
+    """Per-episode object values."""
+
+    mass_scale: float = 1.0  # [-]
+    friction_scale: float = 1.0  # [-]
+    marker_offsets_m: tuple[tuple[float, float], ...] = ()  # per marker (x, y) in its plane
+
+
+@dataclass(frozen=True)
+class ObjectRealism:
+    """Switches and values of the object, estimation and update effects."""
+
+    SWITCHES: ClassVar[tuple[str, ...]] = ("mass", "friction", "marker_print",
+                                           "online_updates")
+
+    mass: bool = True  # object mass perturbed
+    friction: bool = True  # object friction perturbed
+    marker_print: bool = True  # markers printed off their nominal positions
+    online_updates: bool = True  # the planner's online updates (Sec. 4.3); off: offline only
+
+    mass_range: tuple[float, float] = (0.9, 1.1)  # [-]
+    friction_range: tuple[float, float] = (0.8, 1.2)  # [-]
+
+    def draw(self, rng: np.random.Generator) -> ObjectDraw:
+        """This episode's object values (neutral for the effects that are off)."""
+        m = float(rng.uniform(*self.mass_range))
+        f = float(rng.uniform(*self.friction_range))
+        return ObjectDraw(mass_scale=m if self.mass else 1.0,
+                          friction_scale=f if self.friction else 1.0)
