@@ -7,8 +7,17 @@ or a wall-clock deadline has passed (a miss: the last command is held), or
 The controller learns k from the stamp: k = round(stamp / 1 ms).
 
 Images are rendered at the camera rate (sim time) and stamped with the exposure time;
-the clock and the truth go out at their own rates. Resets arrive through a queryable
-and are carried out by the loop thread between two steps (PyBullet is single-threaded).
+the clock and the truth go out at their own rates. With camera effects of the realism
+profile on (``SimCore.config.realism.camera``, :mod:`services.sim.camera_sensor`), the
+render at step k is the *mid-exposure* image (its ``exposure_stamp`` is t_k): it is
+blurred by the camera's twist (from the camera poses at steps k-1 and k) over the
+exposure time, distorted by the lens, lit with the episode's lighting gain and given
+shot and read noise from a generator seeded by the episode seed and k. With
+``latency`` on the finished image waits in a queue and goes out at the first step at
+or after t_k + T_e / 2 + delivery latency (exposure end plus readout and transfer), in
+step counts, so lockstep runs stay deterministic; a reset drops the queued frames.
+Resets arrive through a queryable and are carried out by the loop thread between two
+steps (PyBullet is single-threaded).
 All PyBullet work happens on the loop thread; Zenoh callbacks only hand data over.
 
 Injected faults (``--fault``, :mod:`common.faults`), judged at the sim time of the
@@ -33,9 +42,11 @@ the undecodable or failed reset queries (``reset_request_errors``).
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,6 +68,7 @@ from schemas.perception import Contact, GroundTruth, UnsafeEvent
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
 from services.sim.camera import paint_over_points
+from services.sim.camera_sensor import CameraMotion, CameraSensor, camera_twist, frame_rng
 from services.sim.core import CommandError, SimCore, SimError, start_configuration
 from services.sim.safety import safety_peak_counters
 
@@ -128,6 +140,13 @@ class SimNode:
         self._cam_every = _every(self.config.camera_rate)
         self._truth_every = _every(self.config.truth_rate)
         self._clock_every = _every(self.config.clock_rate)
+        cam = core.config.realism.camera
+        self._sensor = CameraSensor(cam) if cam.sensor_on else None
+        #: steps between a frame's render (mid-exposure) and its publication
+        self._latency_steps = (math.ceil((cam.exposure_time / 2 + cam.delivery_latency)
+                                         / TIME_STEP - 1e-9) if cam.latency else 0)
+        self._frames: deque[tuple[int, CameraImage]] = deque()  # (release step, image)
+        self._cam_prev: tuple[int, np.ndarray] | None = None  # (step, H_0^c) before a frame
 
     # ------------------------------------------------------------ recording
     def _log_static(self) -> None:
@@ -198,6 +217,8 @@ class SimNode:
                     H = grasp_object.random_object_pose(req.seed or 0)
                 self.core.reset(q0, H, seed=req.seed or 0)
                 self._drop_pick.reset()
+                self._frames.clear()
+                self._cam_prev = None
                 self.counters = dict.fromkeys(self.counters, 0)  # the episode's, as the core's
                 with self._cond:
                     self._torque = None
@@ -216,14 +237,22 @@ class SimNode:
         if self._clock_every and k % self._clock_every == 0:
             self._pub_clock.put(Clock(t=t, step=k, mode=self.config.mode), stamp=t)
         pixels = None
+        if (self._sensor is not None and self._cam_every and self.core.config.realism.camera.blur
+                and (k + 1) % self._cam_every == 0):
+            self._cam_prev = (k, core.world.transform_camera_to_base())
         if self._cam_every and k % self._cam_every == 0 and not self._drop_frame(t):
             intr = core.config.intrinsics()
             pixels = core.render()
             if active(self.faults, "occlude", t) is not None:
                 self._occlude(pixels)
+            if self._sensor is not None:
+                pixels = self._sense(pixels)
             img = CameraImage.from_array(pixels, encoding="bgr8", exposure_stamp=t,
                                          fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy)
-            self._pub_image.put(img, stamp=t)
+            self._frames.append((k + self._latency_steps, img))
+        while self._frames and self._frames[0][0] <= k:
+            img = self._frames.popleft()[1]
+            self._pub_image.put(img, stamp=img.header.exposure_stamp)
             self.counters["images"] += 1
         if self.rec.enabled:
             self._record(pixels)
@@ -244,6 +273,21 @@ class SimNode:
             self._pub_unsafe.put(UnsafeEvent(
                 kind=e.kind, t_sim=max(0.0, e.t), where=e.where, value=e.value,
                 limit=e.limit, episode=self.core.counters["resets"]), stamp=e.t)
+
+    def _sense(self, pixels: np.ndarray) -> np.ndarray:
+        """The camera's image of the render at the current step (sensor model)."""
+        core, k = self.core, self.core.step_index
+        motion = None
+        if core.config.realism.camera.blur and self._cam_prev is not None \
+                and self._cam_prev[0] == k - 1:
+            H_now = core.world.transform_camera_to_base()
+            v, omega = camera_twist(self._cam_prev[1], H_now, TIME_STEP)
+            H_co = np.linalg.inv(H_now) @ core.world.transform_object_to_base()
+            depth = float(np.clip(H_co[2, 3], 0.1, 5.0))  # [m] the object's, for the blur
+            motion = CameraMotion(v=v, omega=omega, depth=depth)
+        return self._sensor.apply(pixels, core.config.intrinsics(),
+                                  lighting_gain=core.episode_draw.camera.lighting_gain,
+                                  motion=motion, rng=frame_rng(core.episode_draw.seed, k))
 
     def _drop_frame(self, t: float) -> bool:
         """Whether the drop fault leaves out the frame at sim time t [s] (counted)."""

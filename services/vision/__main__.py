@@ -13,8 +13,10 @@ def build(ctx: ServiceContext) -> VisionNode:
     """The vision node of the parsed command line."""
     args = ctx.args
     estimator = MarkerPoseEstimator(config=DetectorConfig(max_rms_px=args.max_rms))
+    calibration = args.realism.camera.calibration_result(args.calibration_seed)
     config = NodeConfig(status_period=args.status_period, fault_seed=args.fault_seed,
-                        record_every=args.record_every)
+                        record_every=args.record_every,
+                        calibration=None if calibration.exact else calibration)
     return VisionNode(ctx.bus, estimator, config, ctx.recorder, faults=ctx.faults)
 
 
@@ -27,6 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--record-every", type=int, default=1,
                    help="log every n-th processed image into the recording")
     p.add_argument("--fault-seed", type=int, default=0, help="seed of injected false detections")
+    p.add_argument("--calibration-seed", type=int, default=0,
+                   help="seed of the camera calibration error (realism camera.calibration)")
     return run_service("vision", p, build, argv)
 
 

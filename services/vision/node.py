@@ -8,7 +8,10 @@ Thin I/O around :class:`services.vision.detector.MarkerPoseEstimator`:
   a stale pose is worth less than a fresh one, and the camera must never queue up
   behind a slow detector. Every replaced image is counted (``dropped``).
 * the worker converts the image to gray once, runs the estimator with the intrinsics
-  of the image header (so a scaled image works with its scaled intrinsics), and
+  of the image header (so a scaled image works with its scaled intrinsics) - or, with
+  a calibration (``NodeConfig.calibration``, :class:`models.realism.CameraCalibration`,
+  from the realism profile and ``--calibration-seed``), with the calibrated intrinsics
+  for that image size and the calibrated lens distortion - and
   publishes one :class:`~schemas.perception.CameraPoseMeasurement` on
   ``vision/camera_pose`` per processed image, stamped (envelope and ``image_stamp``)
   with the image's exposure time.
@@ -54,6 +57,7 @@ from common.faults import Fault, FractionPicker, active
 from common.node import Heartbeat, WaitingNode, subscription_counters
 from common.recording import Recorder
 from models.params import CameraIntrinsics
+from models.realism import CameraCalibration
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.image import CameraImage
@@ -79,12 +83,19 @@ class NodeConfig:
     false_jump: tuple[float, float] = (0.05, 0.50)  # [m] range of a false detection's jump
     record_every: int = 1  # log every n-th processed image into the recording
     record_width: int = 256  # [px] width of the logged image
+    #: what vision believes about the camera; None: the header's pinhole, no distortion
+    calibration: CameraCalibration | None = None
 
 
-def intrinsics_of(image: CameraImage) -> CameraIntrinsics:
-    """The pinhole intrinsics (3.4) carried in an image header."""
+def intrinsics_of(image: CameraImage,
+                  calibration: CameraCalibration | None = None) -> CameraIntrinsics:
+    """The pinhole intrinsics (3.4) carried in an image header, or what ``calibration``
+    gives for an image of that size."""
     h = image.header
-    return CameraIntrinsics(fx=h.fx, fy=h.fy, cx=h.cx, cy=h.cy, width=h.width, height=h.height)
+    fx, fy, cx, cy = h.fx, h.fy, h.cx, h.cy
+    if calibration is not None:
+        fx, fy, cx, cy = calibration.intrinsics(fx, fy, cx, cy, h.width)
+    return CameraIntrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=h.width, height=h.height)
 
 
 def measurement_from_result(result: PoseResult, image_stamp: float) -> CameraPoseMeasurement:
@@ -102,9 +113,11 @@ def measurement_from_result(result: PoseResult, image_stamp: float) -> CameraPos
     )
 
 
-def measure(estimator: MarkerPoseEstimator, image: CameraImage,
-            min_image_side: int = 16) -> tuple[CameraPoseMeasurement, PoseResult]:
-    """Gray once, estimate with the header's intrinsics, build the measurement.
+def measure(estimator: MarkerPoseEstimator, image: CameraImage, min_image_side: int = 16,
+            calibration: CameraCalibration | None = None,
+            ) -> tuple[CameraPoseMeasurement, PoseResult]:
+    """Gray once, estimate with the header's (or the calibrated) intrinsics and the
+    calibrated distortion, build the measurement.
 
     Never raises for a decoded image: an unusable one gives ``reason="bad_image"``.
     """
@@ -114,8 +127,9 @@ def measure(estimator: MarkerPoseEstimator, image: CameraImage,
         result = PoseResult("no_detection", reason="bad_image")
     else:
         try:
+            distortion = None if calibration is None else calibration.distortion_coeffs
             result = estimator.estimate_gray(to_gray(image.pixels, h.encoding),
-                                             intrinsics_of(image))
+                                             intrinsics_of(image, calibration), distortion)
         except (VisionError, ValueError) as exc:
             log.debug("image at %.3f s unusable: %s", stamp, exc)
             result = PoseResult("no_detection", reason="bad_image")
@@ -192,7 +206,8 @@ class VisionNode(WaitingNode):
             self.heartbeat.beat()
 
     def _process(self, image: CameraImage, received: float) -> None:
-        msg, result = measure(self.estimator, image, self.config.min_image_side)
+        msg, result = measure(self.estimator, image, self.config.min_image_side,
+                              self.config.calibration)
         injected = result.ok and self._inject_false(msg.image_stamp)
         if injected:
             msg = false_measurement(msg, self._rng, self.config.false_jump)

@@ -5,10 +5,17 @@
 no clock: ``services.vision.node`` feeds it. Pipeline: gray image once
 (:func:`~.markers.to_gray`), marker corners (:class:`~.markers.MarkerDetector`), PnP
 over all corners of all visible markers (:mod:`.pnp`), acceptance (:mod:`.acceptance`).
+
+Lens distortion: with ``distortion`` coefficients (k1, k2, p1, p2, k3) of OpenCV's
+Brown-Conrady model (a calibration result, :mod:`models.realism.camera`), the detected
+corners are undistorted onto the pinhole image of the same K before PnP, so (3.1)-(3.6)
+and the acceptance tests hold as for an ideal pinhole camera. The result's
+``corners_px`` stay the detected (distorted) ones, as seen in the image.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -65,34 +72,54 @@ class MarkerPoseEstimator:
         """Refined corners [px] (4, 2) of each map marker seen exactly once in ``gray``."""
         return self._markers.detect(gray)
 
-    def estimate(self, image_bgr: np.ndarray,
-                 intrinsics: CameraIntrinsics | None = None) -> PoseResult:
+    def estimate(self, image_bgr: np.ndarray, intrinsics: CameraIntrinsics | None = None,
+                 distortion: np.ndarray | None = None) -> PoseResult:
         """Pose of the object in the camera from a BGR (or gray) uint8 image.
 
-        ``intrinsics`` overrides the constructor's (e.g. those of an image header).
+        ``intrinsics`` overrides the constructor's (e.g. those of an image header);
+        ``distortion`` (k1, k2, p1, p2, k3): the lens' (None or zeros: a pinhole).
         Never raises for image content; a non-image raises :class:`VisionError`.
         """
-        return self.estimate_gray(to_gray(image_bgr), intrinsics)
+        return self.estimate_gray(to_gray(image_bgr), intrinsics, distortion)
 
-    def estimate_gray(self, gray: np.ndarray,
-                      intrinsics: CameraIntrinsics | None = None) -> PoseResult:
+    def estimate_gray(self, gray: np.ndarray, intrinsics: CameraIntrinsics | None = None,
+                      distortion: np.ndarray | None = None) -> PoseResult:
         """As :meth:`estimate` for an (H, W) uint8 gray image."""
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise VisionError(f"gray image must be (H, W) uint8, got {gray.shape} {gray.dtype}")
         detected = self._markers.detect(gray)
-        return self.estimate_from_corners(detected, intrinsics)
+        return self.estimate_from_corners(detected, intrinsics, distortion)
 
     def estimate_from_corners(self, corners_px: dict[int, np.ndarray],
-                              intrinsics: CameraIntrinsics | None = None) -> PoseResult:
+                              intrinsics: CameraIntrinsics | None = None,
+                              distortion: np.ndarray | None = None) -> PoseResult:
         """PnP (3.6) over all corners of the given markers, with the acceptance tests.
 
-        ``corners_px`` maps marker id -> (4, 2) corners [px]; ids not in the map are
-        ignored. An outlier marker is left out (:func:`~.acceptance.pose_from_markers`).
+        ``corners_px`` maps marker id -> (4, 2) corners [px] as detected; ids not in the
+        map are ignored. With ``distortion`` they are undistorted first (module
+        docstring). An outlier marker is left out (:func:`~.acceptance.pose_from_markers`).
         """
         K = (intrinsics or self.intrinsics).matrix()
         ids = sorted(m for m in corners_px if m in self.marker_corners_object)
         corners = {m: np.asarray(corners_px[m], dtype=float).reshape(4, 2) for m in ids}
         if not ids:
             return PoseResult("no_detection", reason="no_markers")
-        return pose_from_markers(corners, self.marker_corners_object,
-                                 self.marker_normal_object, K, self.config)
+        if distortion is None or not np.any(distortion):
+            return pose_from_markers(corners, self.marker_corners_object,
+                                     self.marker_normal_object, K, self.config)
+        pinhole = {m: undistort_px(c, K, distortion) for m, c in corners.items()}
+        result = pose_from_markers(pinhole, self.marker_corners_object,
+                                   self.marker_normal_object, K, self.config)
+        result.corners_px = corners
+        return result
+
+
+def undistort_px(points_px: np.ndarray, camera_matrix: np.ndarray,
+                 distortion: np.ndarray) -> FloatArray:
+    """(N, 2) pixels of a distorted image -> where the pinhole camera of the same K
+    (3.4) would see them (OpenCV's iterative inverse, run to 1e-10 convergence)."""
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
+    pts = np.ascontiguousarray(points_px, dtype=np.float64).reshape(-1, 1, 2)
+    K = np.asarray(camera_matrix, dtype=np.float64)
+    dist = np.asarray(distortion, dtype=np.float64).reshape(-1)
+    return cv2.undistortPoints(pts, K, dist, None, None, K, crit).reshape(-1, 2)
