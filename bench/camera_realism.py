@@ -1,7 +1,7 @@
 """Vision error vs distance with the realism camera on and off (issue 13, item 1).
 
 ``python -m bench.camera_realism [--distances 0.3 0.5 0.8] [--views 4] [--seed 0]
-[--renderer egl|tiny] [--json PATH]``
+[--offset-px PX] [--renderer egl|tiny] [--json PATH]``
 
 Each view places the object by ``random_object_pose`` (6.3) and a free camera (not the
 robot's: the arm is parked upright, out of view) at the given range from the markers'
@@ -101,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--distances", type=float, nargs="+", default=[0.3, 0.5, 0.8])
     p.add_argument("--views", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--offset-px", type=float, default=300.0,
+                   help="markers' centre from the principal point [px]")
     p.add_argument("--renderer", choices=("egl", "tiny"), default="egl")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
@@ -116,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         for d in args.distances:
             rows = [errors(img, truth, realism, args.seed * 100 + i, args.seed, estimator)
                     for i, (img, truth) in enumerate(views(world, renderer, d, args.views,
-                                                           args.seed))]
+                                                           args.seed, args.offset_px))]
             col = {k: np.array([r[k] for r in rows]) for k in rows[0]}
             summary[d] = {k: {"median_mm": float(np.nanmedian(v)), "max_mm": float(np.nanmax(v)),
                               "detected": int(np.sum(np.isfinite(v)))} for k, v in col.items()}

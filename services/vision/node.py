@@ -57,7 +57,7 @@ from common.faults import Fault, FractionPicker, active
 from common.node import Heartbeat, WaitingNode, subscription_counters
 from common.recording import Recorder
 from models.params import CameraIntrinsics
-from models.realism import CameraCalibration
+from models.realism.camera import CameraCalibration
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.image import CameraImage
