@@ -342,3 +342,33 @@ def test_sensor_blurs_only_with_motion() -> None:
     out = CameraSensor(cam).apply(img, K, motion=moving)
     assert not np.array_equal(out, img)
     assert abs(int(out.astype(int).sum()) - int(img.astype(int).sum())) < 0.01 * img.sum()
+
+
+@pytest.mark.parametrize("profile,seed", [("default", 2), ("ideal", 2), ("no_calibration", 0)])
+def test_vision_service_builds_its_calibration_from_the_profile(profile, seed) -> None:
+    """``--realism`` + ``--calibration-seed``: the calibration of the profile's camera;
+    the ideal camera gives None (the header's pinhole, today's path)."""
+    import argparse
+
+    from common.node.lifecycle import ServiceContext
+    from common.recording import Recorder
+    from services.vision.__main__ import build
+
+    realism = {"default": Realism.default(), "ideal": Realism.ideal(),
+               "no_calibration": Realism.default().without("camera.calibration")}[profile]
+    args = argparse.Namespace(max_rms=1.5, status_period=1.0, fault_seed=0, record_every=1,
+                              realism=realism, calibration_seed=seed)
+    ctx = ServiceContext("vision", args, MemoryNetwork().bus("vision"),
+                         Recorder("vision", None, ""), [])
+    node = build(ctx)
+    try:
+        got = node.config.calibration
+        if profile == "ideal":
+            assert got is None
+        else:
+            assert got == realism.camera.calibration_result(seed)
+        if profile == "no_calibration":
+            assert got.fx_factor == 1.0
+            assert got.distortion_coeffs == realism.camera.distortion_coeffs
+    finally:
+        node.close()
