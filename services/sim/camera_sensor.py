@@ -183,20 +183,25 @@ def expose(image: np.ndarray, gain: float, rng: np.random.Generator | None,
     ``rng`` None: no noise (only the gain, saturating at 255).
     """
     scale = full_well_e / 255.0  # [e- / DN]
-    mu = image.astype(np.float32) * np.float32(gain * scale)  # [e-]
+    mu = image.astype(np.float32)
+    mu *= np.float32(gain * scale)  # [e-]
     if rng is None:
         e = mu
     else:
         # shot N(mu, mu) and read N(0, sigma_r^2) are independent: one Gaussian draw
-        sigma = np.sqrt(mu + np.float32(read_noise_e**2))
-        e = mu + sigma * rng.standard_normal(mu.shape, dtype=np.float32)
+        sigma = mu + np.float32(read_noise_e**2)
+        np.sqrt(sigma, out=sigma)
+        e = rng.standard_normal(mu.shape, dtype=np.float32)
+        e *= sigma
+        e += mu
         low = mu < POISSON_EXACT_BELOW
         if np.any(low):
             n = int(np.count_nonzero(low))
             e[low] = (rng.poisson(mu[low]).astype(np.float32)
                       + np.float32(read_noise_e) * rng.standard_normal(n, dtype=np.float32))
-    dn = np.rint(np.clip(e, 0.0, full_well_e) / np.float32(scale))
-    return np.clip(dn, 0, 255).astype(np.uint8)
+    np.clip(e, 0.0, full_well_e, out=e)
+    # e >= 0 now, so the absolute value is a no-op; rounds to nearest, saturates at 255
+    return cv2.convertScaleAbs(e, alpha=1.0 / scale)
 
 
 # ------------------------------------------------------------------------ sensor

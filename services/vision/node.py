@@ -9,7 +9,7 @@ Thin I/O around :class:`services.vision.detector.MarkerPoseEstimator`:
   behind a slow detector. Every replaced image is counted (``dropped``).
 * the worker converts the image to gray once, runs the estimator with the intrinsics
   of the image header (so a scaled image works with its scaled intrinsics) - or, with
-  a calibration (``NodeConfig.calibration``, :class:`models.realism.CameraCalibration`,
+  a calibration (``NodeConfig.calibration``, :class:`models.realism.camera.CameraCalibration`,
   from the realism profile and ``--calibration-seed``), with the calibrated intrinsics
   for that image size and the calibrated lens distortion - and
   publishes one :class:`~schemas.perception.CameraPoseMeasurement` on
