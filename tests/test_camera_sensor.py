@@ -372,3 +372,30 @@ def test_vision_service_builds_its_calibration_from_the_profile(profile, seed) -
             assert got.distortion_coeffs == realism.camera.distortion_coeffs
     finally:
         node.close()
+
+
+def test_node_blurs_with_the_camera_twist_of_the_last_step() -> None:
+    """The node's sensor step uses the camera poses at steps k-1 and k and the object's
+    depth: a camera 1 mm to the side one step earlier (1 m/s) blurs as motion_blur says."""
+    net = MemoryNetwork()
+    realism = Realism.ideal().with_on("camera.blur")
+    core = SimCore(SimConfig(camera_scale=0.25, realism=realism))
+    node = SimNode(net.bus("sim"), core, NodeConfig(camera_rate=20.0))
+    try:
+        K = core.config.intrinsics()
+        H_now = core.world.transform_camera_to_base()
+        H_prev = H_now.copy()
+        H_prev[:3, 3] -= 0.001 * H_now[:3, 0]  # 1 mm along -x_c one step earlier
+        render = core.render()
+        assert node._sense(render) is render  # no earlier pose: no blur
+        node._cam_prev = (core.step_index - 1, H_prev)
+        out = node._sense(render)
+        H_co = np.linalg.inv(H_now) @ core.world.transform_object_to_base()
+        v, w = camera_twist(H_prev, H_now, TIME_STEP)
+        assert v[0] == pytest.approx(1.0, rel=1e-6)
+        expected = motion_blur(render, v, w, float(H_co[2, 3]), K, realism.camera.exposure_time,
+                               realism.camera.blur_tiles)
+        assert np.array_equal(out, expected) and not np.array_equal(out, render)
+    finally:
+        node.close()
+        core.close()
