@@ -10,8 +10,10 @@ from services.controller.node import ControllerNode
 
 
 def build(ctx: ServiceContext) -> ControllerNode:
-    """The controller node of the parsed command line."""
-    core = ControllerCore(flexible_joints=ctx.args.flexible_joints)
+    """The controller node of the parsed command line (the realism profile's robot part
+    decides the inner-loop model and the friction compensation)."""
+    core = ControllerCore.from_realism(ctx.args.realism.robot,
+                                       flexible_joints=ctx.args.flexible_joints)
     return ControllerNode(ctx.bus, core, recorder=ctx.recorder)
 
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models.params import HAND_CONTROL, TAU_RATED
+from models.realism.robot import JointFriction, RobotRealism
 from models.robot import Robot
 from schemas.planning import Plan, RevisionAck, TrajectoryUpdate
 from services.controller.acceptance import PlanDecision, plan_decision, revision_counters
@@ -55,10 +56,23 @@ class ControllerCore:
 
     robot: Robot = field(default_factory=Robot)
     flexible_joints: bool = False
+    friction: JointFriction | None = None  # nominal friction to compensate (law.py)
+
+    @classmethod
+    def from_realism(cls, realism: RobotRealism, robot: Robot | None = None,
+                     flexible_joints: bool = False) -> ControllerCore:
+        """The controller for a profile's robot part: the inner-loop model (2.19) when
+        its joints are flexible (or ``flexible_joints``), the nominal friction
+        compensated when ``friction_compensation`` is on."""
+        return cls(robot=robot if robot is not None else Robot(),
+                   flexible_joints=bool(flexible_joints or realism.flexible_joints),
+                   friction=(realism.nominal_friction() if realism.friction_compensation
+                             else None))
 
     def __post_init__(self) -> None:
         self.reference = Reference()
-        self.law = ComputedTorque(self.robot, flexible_joints=self.flexible_joints)
+        self.law = ComputedTorque(self.robot, flexible_joints=self.flexible_joints,
+                                  friction=self.friction)
         self.finger = FingerPI()
         self._last_t: float | None = None
         self._next_finger_t = 0.0

@@ -4,6 +4,14 @@
   thesis: tau_d = D(q) v + g(q), v = qdd_d - K1 (qd - qd_d) - K0 (q - q_d)
   - K_I int(q - q_d). With flexible joints and the torque loop (2.18) the closed loop is
   (2.19), so the inertia used is D(q) + (E + K_tau)^-1 B.
+- Friction compensation (issue 13; the thesis runs "eine Reibungskompensation" under
+  its controller, Sec. 5 and 6.1, without describing it): with a nominal friction model
+  (``models.realism.robot.JointFriction``, the profile's ``nominal_friction``) the
+  torque it predicts at the desired velocity qd_d is added while a plan is tracked
+  (feed-forward: no velocity noise fed back, no positive feedback if the model
+  over-estimates). With flexible joints the friction sits on the motor side and (2.18)
+  multiplies tau_d by E + K_tau there, so tau_f / (E + K_tau) is added: the motor torque
+  then carries tau_f. Holding (no plan) adds none (friction only helps to hold).
 - Hand: velocity feed-forward + PI on top of the SDH2's velocity interface (5.4)-(5.5):
   qd_h,s = qd_h,d + K_P e + K_I int e, e = q_h,d - q_h.
 - Hold (watchdog, no plan): gravity compensation + damping on the measured state.
@@ -17,6 +25,7 @@ import numpy as np
 import pinocchio as pin
 
 from models.params import ARM_CONTROL, HAND_CONTROL
+from models.realism.robot import JointFriction
 from models.robot import Robot
 
 # CHOSEN: anti-windup bound of the integral state int(q - q_d) [rad s]; the thesis
@@ -32,6 +41,7 @@ class ComputedTorque:
 
     robot: Robot
     flexible_joints: bool = False
+    friction: JointFriction | None = None  # the nominal model to compensate (or none)
     k0: np.ndarray = field(default_factory=lambda: np.asarray(ARM_CONTROL.k0))
     k1: np.ndarray = field(default_factory=lambda: np.asarray(ARM_CONTROL.k1))
     k_i: np.ndarray = field(default_factory=lambda: np.asarray(ARM_CONTROL.k_i))
@@ -41,6 +51,9 @@ class ComputedTorque:
         b = np.asarray(ARM_CONTROL.rotor_inertia_b)
         k_tau = np.asarray(ARM_CONTROL.k_tau)
         self._motor_inertia = np.diag(b / (1.0 + k_tau))  # (E + K_tau)^-1 B of (2.19)
+        # what of tau_d reaches the motor side as torque: E + K_tau with (2.18), else 1
+        self._friction_gain = 1.0 / (1.0 + k_tau) if self.flexible_joints else np.ones(7)
+        self.last_friction_compensation = np.zeros(7)  # [N m] added to tau_d last tick
         self._data = self.robot.model.createData()
 
     def reset(self) -> None:
@@ -59,7 +72,17 @@ class ComputedTorque:
                        np.asarray(v, dtype=float)).copy()
         if self.flexible_joints:
             tau += self._motor_inertia @ v
+        if self.friction is not None:
+            self.last_friction_compensation = self.friction_compensation(qd_d)
+            tau += self.last_friction_compensation
         return tau
+
+    def friction_compensation(self, qd_d: np.ndarray) -> np.ndarray:
+        """The torque added to tau_d for the nominal friction at qd_d [rad/s] (module
+        doc); zero without a friction model."""
+        if self.friction is None:
+            return np.zeros(7)
+        return self._friction_gain * self.friction.torque(np.asarray(qd_d, dtype=float))
 
     def hold(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """Gravity compensation + damping on the measured state."""

@@ -29,7 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--deadline", type=float, default=0.05, help="lockstep deadline [s wall]")
     p.add_argument("--camera-rate", type=float, default=10.0, help="[Hz sim time], 0: off")
     p.add_argument("--camera-scale", type=float, default=1.0, help="image size / 1024")
-    p.add_argument("--flexible-joints", action="store_true", help="motor-side dynamics")
+    p.add_argument("--flexible-joints", action="store_true",
+                   help="motor-side dynamics (also on with robot.flexible_joints)")
     p.add_argument("--renderer", choices=("egl", "tiny"), default="egl")
     p.add_argument("--watchdog", type=float, default=0.05, help="torque timeout [s sim]")
     p.add_argument("--max-steps", type=int, default=None)

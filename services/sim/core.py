@@ -8,6 +8,18 @@ Watchdog (architecture "Failure is a state"): when no valid torque command arriv
 longer than ``watchdog_timeout`` [s, sim time], the arm is held where it is by a PD law
 on top of the sim's own gravity torque, and ``holding`` is reported; the next valid
 command resumes torque mode.
+
+Robot and object realism (``SimConfig.realism``, issue 13; docs/models.md):
+
+* ``robot.flexible_joints`` turns the motor-side model (2.15)-(2.18) on (as the older
+  ``SimConfig.flexible_joints`` flag does);
+* ``robot.friction``: viscous + smoothed Coulomb joint friction, on the motor side with
+  flexible joints, else at the link (stepped implicitly, ``services.sim.friction``);
+* ``robot.inertia_mismatch``: the episode's draw scales the masses and inertias of the
+  arm links, the hand and the camera (the controller and the planner keep the nominal
+  model); ``object.mass`` / ``object.friction``: the object's mass and lateral friction.
+
+The per-episode values are applied at ``reset`` (nominal ones when an effect is off).
 """
 
 from __future__ import annotations
@@ -19,6 +31,7 @@ import numpy as np
 from models import grasp_object
 from models.params import HAND, LIMITS, SCENARIO, TAU_RATED, TIME_STEP, CameraIntrinsics
 from models.realism import EpisodeDraw, Realism
+from services.sim.friction import implicit_friction
 from services.sim.safety import SafetyEvent, SafetyMonitor, StepTruth
 from services.sim.sdh2 import SDH2Error, SDH2VelocityController
 from services.sim.world import Contact, World
@@ -47,6 +60,10 @@ class SimConfig:
     renderer: str = "egl"  # "egl" (default: 2x faster, corners within 0.35 px) | "tiny"
     self_collision_every: int = 10  # [steps] self-collision check period (0: never)
     realism: Realism = field(default_factory=Realism.ideal)  # effects on (models.realism)
+
+    def __post_init__(self) -> None:
+        # the profile's switch turns the motor-side model on; the older flag still does
+        self.flexible_joints = bool(self.flexible_joints or self.realism.robot.flexible_joints)
 
     def intrinsics(self) -> CameraIntrinsics:
         from models.params import CAMERA
@@ -89,6 +106,18 @@ def validate_torque(tau: np.ndarray | list[float]) -> np.ndarray:
     return t
 
 
+def inertial_scales(draw: EpisodeDraw) -> dict[str, tuple[float, float]]:
+    """(mass, inertia) multipliers per URDF link of the episode's robot draw (the hand's
+    and the camera's mass scale applies to their inertia too)."""
+    r = draw.robot
+    out = {f"iiwa_link_{i + 1}": (float(m), float(j))
+           for i, (m, j) in enumerate(zip(r.link_mass_scales, r.link_inertia_scales,
+                                          strict=True))}
+    out["hand"] = (r.hand_mass_scale, r.hand_mass_scale)
+    out["camera"] = (r.camera_mass_scale, r.camera_mass_scale)
+    return out
+
+
 def start_configuration(name: str) -> np.ndarray:
     """q0 of (6.1a) ('a') or (6.1b) ('b') [rad]."""
     if name == "a":
@@ -107,11 +136,14 @@ class SimCore:
     def __post_init__(self) -> None:
         self.world = World(renderer=self.config.renderer)
         self.hand = SDH2VelocityController()
+        robot = self.config.realism.robot
+        self.friction = robot.true_friction() if robot.friction else None
         self.flex = None
         if self.config.flexible_joints:
             from services.sim.flexible import FlexibleJoints
 
-            self.flex = FlexibleJoints()
+            self.flex = FlexibleJoints(friction=self.friction)
+        self.tau_friction = np.zeros(7)  # [N m] the friction torque of the last step
         self.counters: dict[str, int] = {
             "steps": 0, "torque_accepted": 0, "torque_rejected": 0, "torque_stale": 0,
             "finger_accepted": 0, "finger_rejected": 0, "watchdog_holds": 0, "resets": 0,
@@ -137,7 +169,9 @@ class SimCore:
             raise SimError(f"q0 must be 7 finite angles, got {q0}")
         if np.any(np.abs(q0) > np.asarray(LIMITS.q_max)):
             raise SimError(f"q0 outside the joint limits: {np.rad2deg(q0)} deg")
-        self.episode_draw = self.config.realism.draw_episode(seed)
+        self.episode_draw = draw = self.config.realism.draw_episode(seed)
+        self.world.set_inertial_scales(inertial_scales(draw))
+        self.world.set_object_scales(draw.object.mass_scale, draw.object.friction_scale)
         self.world.reset(q0, np.asarray(HAND.q_h0), np.asarray(transform_object_to_base))
         self.hand.reset()
         if self.flex is not None:
@@ -149,6 +183,7 @@ class SimCore:
         self.holding = False
         self.q_hold = q0.copy()
         self.tau_measured = np.zeros(7)
+        self.tau_friction = np.zeros(7)
         self.safety.reset(self.world.transform_object_to_base())
         self.safety_events.clear()
         # the counters are the episode's (the warm-up before the first reset, with no
@@ -201,7 +236,17 @@ class SimCore:
         q, qd = self.world.arm_state()
         hold = self._watchdog_torque(q, qd)
         tau_d = self.tau_command if hold is None else hold
-        tau_joint = tau_d if self.flex is None else self.flex.step(q, qd, tau_d, TIME_STEP)
+        if self.flex is not None:
+            tau_joint = self.flex.step(q, qd, tau_d, TIME_STEP)
+            if self.friction is not None:
+                self.tau_friction = self.flex.tau_friction.copy()
+        elif self.friction is not None:
+            inertia, bias = self.world.arm_dynamics(q, qd)
+            self.tau_friction = implicit_friction(
+                self.friction, qd, inertia, np.linalg.solve(inertia, tau_d - bias), TIME_STEP)
+            tau_joint = tau_d - self.tau_friction
+        else:
+            tau_joint = tau_d
         self.world.set_arm_torque(tau_joint)
         self.tau_measured = np.asarray(tau_joint, dtype=float).copy()
         self.world.set_finger_velocity(self.hand.step(TIME_STEP))

@@ -57,6 +57,13 @@ Values the thesis does not give (CHOSEN):
   loop (K0 = 1200).
 * d(tau_s)/dt is the exact derivative K (thetad - qd) of the model (the real robot
   forms it with a differentiating filter; we take the ideal filter).
+
+Motor-side friction (issue 13, optional ``friction``): B thetadd + K (theta - q) =
+tau_m - tau_f(thetad), tau_f of ``models.realism.robot.JointFriction`` evaluated at the
+motor velocity at the start of the step and held over it (explicit; dt f'(0) / B <= 0.05
+for the profile's values, ``services.sim.friction``). With (2.18) inserted it shifts the
+oscillator's equilibrium to e = K^-1 (tau_d - tau_f / (E + K_tau)): the torque loop
+rejects motor friction by the factor E + K_tau.
 """
 
 from __future__ import annotations
@@ -68,6 +75,7 @@ from scipy.linalg import expm
 
 from models.checks import finite_vector
 from models.params import ARM_CONTROL
+from models.realism.robot import JointFriction
 
 N_JOINTS = 7
 
@@ -114,10 +122,12 @@ class FlexibleJoints:
     k_tau: np.ndarray = field(default_factory=lambda: np.asarray(ARM_CONTROL.k_tau))
     d_tau: np.ndarray = field(default_factory=lambda: np.asarray(ARM_CONTROL.d_tau))
     eps: float = EPS
+    friction: JointFriction | None = None  # motor-side friction (module docstring)
     theta: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS))  # [rad]
     theta_dot: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS))  # [rad/s]
     tau_s: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS))  # last (2.15)
     tau_m: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS))  # last (2.18)
+    tau_friction: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS))  # last
     _cache: dict[float, np.ndarray] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
@@ -196,7 +206,8 @@ class FlexibleJoints:
         current state (it is what the torque sensors read now) and is the torque to apply
         to the links during the coming step. The motor torque (2.18) of this instant is
         kept in ``tau_m``. The motors are then advanced exactly under (2.16), (2.18)
-        with tau_d held and the link moving at ``qd`` (module docstring).
+        with tau_d (and the motor friction, if any, in ``tau_friction``) held and the
+        link moving at ``qd`` (module docstring).
         """
         q, qd, tau_d = _vec(q, "q"), _vec(qd, "qd"), _vec(tau_d, "tau_d")
         if not (np.isfinite(dt) and dt > 0.0):
@@ -210,7 +221,11 @@ class FlexibleJoints:
         self.tau_m = tau_d - self.k_tau * (tau_s - tau_d) - self.eps * self.d_tau * tau_s_dot
         self.tau_s = tau_s
         # (2.16) with (2.18): exact step of B e'' + c e' + (1 + K_tau) K e = (1 + K_tau) tau_d
-        e_ss = tau_d / K
+        if self.friction is None:
+            e_ss = tau_d / K
+        else:
+            self.tau_friction = self.friction.torque(self.theta_dot)
+            e_ss = (tau_d - self.tau_friction / (1.0 + self.k_tau)) / K
         ad = self._transition(dt)
         x = np.stack([e - e_ss, e_dot], axis=1)  # (7, 2)
         x_new = np.einsum("ijk,ik->ij", ad, x)

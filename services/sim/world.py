@@ -5,6 +5,12 @@ scene, applies arm torques and finger motor velocities, steps the physics (1 ms)
 reads back joint states, the object pose, finger-object contacts and camera images.
 No bus, no clock policy: ``services.sim.core`` owns those.
 
+Per-episode physics (the realism profile, issue 13): ``set_inertial_scales`` multiplies
+the mass and the principal moments of inertia of arm links, hand and camera by the
+episode's factors, ``set_object_scales`` the object's mass (and inertia) and lateral
+friction; both restore the nominal values for a factor 1 and touch PyBullet only when a
+factor changes (so a world that never leaves 1 runs exactly as without them).
+
 Physics choices: arm joints are in torque mode (PyBullet's default velocity motors are
 switched off with zero force), link damping is zero so the sim's rigid-body dynamics
 equal the model's (``models.robot``), URDF joint limits are enforced by PyBullet's
@@ -29,6 +35,8 @@ from services.sim.object_assets import write_assets
 from services.sim.sdh2 import ACTIVE_JOINTS, MAX_TORQUE, PARKED_POSITIONS
 
 SUPPORT_HALF_EXTENTS = (0.15, 0.01, 0.15)  # [m] in the object frame (x_o, y_o, z_o)
+#: URDF links whose inertial parameters the realism profile perturbs
+INERTIAL_LINKS = (*(f"iiwa_link_{i}" for i in range(1, 8)), "hand", "camera")
 
 
 def _pose_to_matrix(position, quat_xyzw) -> np.ndarray:
@@ -87,6 +95,17 @@ class World:
         self._self_collision_pairs = self._monitored_link_pairs()
         self._build_object()
         self.applied_torque = np.zeros(7)
+        self._movable = [j for j in range(pb.getNumJoints(self.robot, physicsClientId=c))
+                         if pb.getJointInfo(self.robot, j, physicsClientId=c)[2]
+                         != pb.JOINT_FIXED]
+        # nominal (mass [kg], principal inertia [kg m^2]) of the bodies that can be scaled
+        self.nominal_inertials: dict[str, tuple[float, tuple[float, ...]]] = {}
+        for name in INERTIAL_LINKS:
+            info = pb.getDynamicsInfo(self.robot, self.link_index[name], physicsClientId=c)
+            self.nominal_inertials[name] = (float(info[0]), tuple(map(float, info[2])))
+        self.inertial_scales: dict[str, tuple[float, float]] = {
+            n: (1.0, 1.0) for n in INERTIAL_LINKS}
+        self.object_scales = (1.0, 1.0)  # (mass, lateral friction) multipliers
 
     # ---------------------------------------------------------------- building
     def _build_object(self) -> None:
@@ -226,6 +245,62 @@ class World:
     def object_on_support(self) -> bool:
         """True if the object touches the support."""
         return bool(pb.getContactPoints(self.object, self.support, physicsClientId=self.client))
+
+    # ------------------------------------------------------- per-episode physics
+    def set_inertial_scales(self, scales: dict[str, tuple[float, float]]) -> None:
+        """(mass, inertia) multipliers per link of ``INERTIAL_LINKS`` (missing: 1, 1)."""
+        unknown = set(scales) - set(INERTIAL_LINKS)
+        if unknown:
+            raise ValueError(f"no inertial scaling for {sorted(unknown)}; valid: "
+                             f"{', '.join(INERTIAL_LINKS)}")
+        for name in INERTIAL_LINKS:
+            want = tuple(float(x) for x in scales.get(name, (1.0, 1.0)))
+            if want == self.inertial_scales[name]:
+                continue
+            mass, inertia = self.nominal_inertials[name]
+            pb.changeDynamics(self.robot, self.link_index[name], mass=mass * want[0],
+                              localInertiaDiagonal=[i * want[1] for i in inertia],
+                              physicsClientId=self.client)
+            self.inertial_scales[name] = want  # type: ignore[assignment]
+
+    def set_object_scales(self, mass_scale: float, friction_scale: float) -> None:
+        """The object's mass (and inertia, the same density scaled) and its lateral
+        friction, as multipliers of the nominal ``models.grasp_object`` values."""
+        want = (float(mass_scale), float(friction_scale))
+        if want == self.object_scales:
+            return
+        pb.changeDynamics(self.object, -1, mass=obj.mass() * want[0],
+                          localInertiaDiagonal=list(np.diag(obj.inertia_at_com()) * want[0]),
+                          lateralFriction=obj.FRICTION * want[1],
+                          physicsClientId=self.client)
+        self.object_scales = want
+
+    def arm_dynamics(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(D(q) [kg m^2] 7x7, C(q, qd) qd + g(q) [N m]) of the arm in the sim's own
+        model (fingers at their current angles, at rest)."""
+        pos, vel = self._full_state(q, qd)
+        c = self.client
+        m_full = np.asarray(pb.calculateMassMatrix(self.robot, pos, physicsClientId=c))
+        h_full = pb.calculateInverseDynamics(self.robot, pos, vel, [0.0] * len(pos),
+                                             physicsClientId=c)
+        idx = [self._movable.index(j) for j in self.arm_joints]
+        return m_full[np.ix_(idx, idx)], np.array([h_full[i] for i in idx])
+
+    def _full_state(self, q: np.ndarray, qd: np.ndarray) -> tuple[list[float], list[float]]:
+        """Positions and velocities of every movable joint: the arm's q, qd, the fingers'
+        current angles at rest."""
+        q_h, _ = self.finger_state()
+        fingers = dict(self.finger_joints)
+        pos, vel = [], []
+        for j in self._movable:
+            if j in self.arm_joints:
+                k = self.arm_joints.index(j)
+                pos.append(float(q[k]))
+                vel.append(float(qd[k]))
+            else:
+                pos.append(float(q_h[fingers[j]]))
+                vel.append(0.0)
+        return pos, vel
 
     # ---------------------------------------------------------------- actuation
     def set_arm_torque(self, tau: np.ndarray) -> None:
