@@ -292,3 +292,27 @@ def test_reset_and_constructor_reject_bad_input() -> None:
         FlexibleJoints(eps=float("nan"))
     with pytest.raises(ValueError):  # FlexibleJointError is a ValueError
         FlexibleJoints(d_tau=-np.ones(7))
+
+
+# ------------------------------------------------------- motor-side friction (issue 13)
+def test_motor_friction_steady_state_is_rejected_by_the_torque_loop() -> None:
+    """Link moving at the constant velocity v* = f^-1((E + K_tau) tau_d): the motor side
+    with friction settles at tau_s = tau_d - f(v*) / (E + K_tau) = 0, i.e. in steady
+    motion the torque loop (2.18) makes the motor carry E + K_tau times tau_d and the
+    friction takes all of it; without friction tau_s -> tau_d."""
+    from models.realism.robot import RobotRealism
+    from services.sim.friction import steady_velocity
+
+    friction = RobotRealism().true_friction()
+    tau_d = np.array([2.0, 1.5, 1.0, 0.8, 0.6, 0.3, 0.2])
+    v_star = steady_velocity(friction, (1.0 + np.asarray(ARM_CONTROL.k_tau)) * tau_d)
+    for fj, expected in ((FlexibleJoints(friction=friction), np.zeros(7)),
+                         (FlexibleJoints(), tau_d)):
+        fj.reset(Q0, qd=v_star)
+        q = Q0.copy()
+        for _ in range(3000):
+            tau_s = fj.step(q, v_star, tau_d, DT)
+            q = q + DT * v_star
+        np.testing.assert_allclose(tau_s, expected, atol=1e-6)
+        np.testing.assert_allclose(fj.theta_dot, v_star, atol=1e-9)
+    np.testing.assert_allclose(FlexibleJoints(friction=friction).tau_friction, 0.0)
