@@ -34,6 +34,8 @@ class ObjectRealism:
     marker_print: bool = True  # markers printed off their nominal positions
     online_updates: bool = True  # the planner's online updates (Sec. 4.3); off: offline only
 
+    # CHOSEN (docs/models.md): the object's mass (and inertia, same density) +-10 %, its
+    # lateral friction +-20 %; the sim applies both at reset (services.sim.world)
     mass_range: tuple[float, float] = (0.9, 1.1)  # [-]
     friction_range: tuple[float, float] = (0.8, 1.2)  # [-]
 

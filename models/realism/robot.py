@@ -77,7 +77,7 @@ class RobotRealism:
     SWITCHES: ClassVar[tuple[str, ...]] = ("flexible_joints", "friction",
                                            "friction_compensation", "inertia_mismatch")
 
-    flexible_joints: bool = True  # (2.15)-(2.17) in the sim, (2.18) in the controller
+    flexible_joints: bool = True  # (2.15)-(2.18) in the sim, (2.19) in the controller
     friction: bool = True  # viscous + Coulomb joint friction in the sim
     friction_compensation: bool = True  # the controller compensates its friction model
     inertia_mismatch: bool = True  # sim's masses/inertias differ from the controller's

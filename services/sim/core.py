@@ -19,7 +19,8 @@ Robot and object realism (``SimConfig.realism``, issue 13; docs/models.md):
   arm links, the hand and the camera (the controller and the planner keep the nominal
   model); ``object.mass`` / ``object.friction``: the object's mass and lateral friction.
 
-The per-episode values are applied at ``reset`` (nominal ones when an effect is off).
+Flexible joints and friction are fixed when the core is built; the per-episode values
+follow ``config.realism`` at every ``reset`` (nominal ones when an effect is off).
 """
 
 from __future__ import annotations

@@ -177,6 +177,7 @@ class FlexibleJoints:
         self.theta_dot = qd0.copy()
         self.tau_s = t0.copy()
         self.tau_m = t0.copy()
+        self.tau_friction = np.zeros(N_JOINTS)
 
     def _transition(self, dt: float) -> np.ndarray:
         """Per-joint exact 2x2 transition matrices exp(A dt) of the e-oscillator."""
