@@ -1,12 +1,20 @@
 """Start and supervise the dyngrasp stack, run one grasp, evaluate it, write the result.
 
-``python launch.py [--q0 a|b] [--seed N | --object x,y,z,alpha,beta,gamma]
+``python launch.py [--q0 a|b] [--seed N] [--object x,y,z,alpha,beta,gamma]
 [--mode lockstep|realtime] [--camera-scale S] [--result PATH] [--rrd PATH] [--viewer]
-[--inject FAULT@T ...]``
+[--inject FAULT@T ...] [--ideal | --realism] [--realism-off EFFECT ...]
+[--no-online-updates]``
 
 The command line of :func:`launcher.run.run`. Exit code 0 only if the grasp succeeded:
 at the end of segment 3 the object is held between the fingers (contacts on both
 fingertips) and lifted at least 5 cm above its support (``launcher.evaluation``).
+
+The realism profile (issue 13, :mod:`models.realism`): ``--ideal`` runs the world before
+issue 13 (every effect off), ``--realism`` the full profile; without either,
+``DEFAULT_PROFILE`` decides. ``--realism-off EFFECT ...`` then turns single effects
+off (names of ``Realism.switches()``), ``--no-online-updates`` is
+``--realism-off object.online_updates``. Every service gets the resulting profile
+(``--realism JSON``) and ``result.json`` reports it (``realism`` block).
 """
 
 from __future__ import annotations
@@ -21,9 +29,16 @@ import numpy as np
 
 from common.faults import KINDS, Fault, FaultSpecError, parse_fault
 from launcher.evaluation import write_result
+from launcher.profile import parse_effect, realism_profile
 from launcher.run import run
 from launcher.summary import summary
 from models import grasp_object
+from models.realism import Realism
+
+#: the profile of a run without --ideal / --realism: "ideal" or "realism". Still the
+#: ideal world while the effects of issue 13 are built and measured; flipping it to
+#: "realism" is the one-line change that makes the realism profile the default.
+DEFAULT_PROFILE = "ideal"
 
 
 def parse_inject(text: str) -> Fault:
@@ -47,10 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
     """The options of ``python launch.py``."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--q0", choices=("a", "b"), default="a", help="start state (6.1a)/(6.1b)")
-    group = p.add_mutually_exclusive_group()
-    group.add_argument("--seed", type=int, default=0, help="object pose seed (6.3)")
-    group.add_argument("--object", type=parse_object, default=None,
-                       help="x,y,z [m],alpha,beta,gamma [deg] as in (6.3)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="episode seed: the object pose (6.3) and the realism profile's "
+                        "per-episode draw (with --object only the latter)")
+    p.add_argument("--object", type=parse_object, default=None,
+                   help="x,y,z [m],alpha,beta,gamma [deg] as in (6.3)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--camera-scale", type=float, default=1.0)
     p.add_argument("--camera-rate", type=float, default=10.0, help="[Hz sim time]")
@@ -78,6 +94,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="faults at episode sim times, KIND[:ARG]@T0[-T1], e.g. "
                         "kill:vision@4.0 drop:0.5@3-6 (kinds: "
                         f"{', '.join(KINDS)}; see common/faults.py)")
+    realism = p.add_mutually_exclusive_group()
+    realism.add_argument("--ideal", dest="profile", action="store_const", const="ideal",
+                         help="the world before issue 13: every realism effect off"
+                              f"{' (the default)' if DEFAULT_PROFILE == 'ideal' else ''}")
+    realism.add_argument("--realism", dest="profile", action="store_const",
+                         const="realism",
+                         help="the full realism profile (docs/models.md)"
+                              f"{' (the default)' if DEFAULT_PROFILE == 'realism' else ''}")
+    p.add_argument("--realism-off", nargs="+", type=parse_effect, default=[],
+                   metavar="EFFECT", help="turn these effects off: "
+                   + ", ".join(Realism.switches()))
+    p.add_argument("--no-online-updates", action="store_true",
+                   help="offline plan only: the planner publishes no online updates "
+                        "(= --realism-off object.online_updates)")
+    p.set_defaults(profile=DEFAULT_PROFILE)
     return p
 
 
@@ -90,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
 
     Returns the exit code: 0 if the grasp succeeded, 1 if not, 130 if interrupted."""
     args = build_parser().parse_args(argv)
+    args.realism = realism_profile(args)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s launch %(message)s")
     signal.signal(signal.SIGTERM, _interrupt)
     try:

@@ -89,14 +89,19 @@ def wait_for_services(obs: Observer, timeout: float) -> None:
                "heartbeats of " + ", ".join(SERVICES))
 
 
+def reset_request(args: argparse.Namespace) -> EpisodeResetRequest:
+    """The reset of ``--object`` or of the (6.3) seed. The seed goes with an explicit
+    pose too: the sim draws the episode's realism values from it
+    (``Realism.draw_episode``)."""
+    pose = None if args.object is None else pose_from_matrix(args.object)
+    return EpisodeResetRequest(start_state=args.q0, pose_obj_in_base=pose,
+                               seed=int(args.seed))
+
+
 def reset_episode(bus: Bus, obs: Observer, args: argparse.Namespace) -> None:
     """Reset the sim to the start state and the object pose of ``--object`` or of the
     (6.3) seed, wait until the streams show the new episode, forget the old one."""
-    if args.object is not None:
-        req = EpisodeResetRequest(start_state=args.q0,
-                                  pose_obj_in_base=pose_from_matrix(args.object))
-    else:
-        req = EpisodeResetRequest(start_state=args.q0, seed=args.seed)
+    req = reset_request(args)
     t_before = obs.sim_time()
     _, reply = bus.query(topics.RESET, req)
     if not reply.ok:

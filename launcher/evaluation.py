@@ -18,6 +18,7 @@ from launcher.fault_injector import FaultInjector
 from launcher.observer import Observer
 from launcher.supervisor import Supervisor
 from models import grasp_object, hand
+from models.realism import Realism
 from models.robot import Robot
 from models.robot_description import FINGERTIP_LINKS
 from models.rotations import rotation_angle_between
@@ -183,6 +184,15 @@ def unsafe_events(obs: Observer) -> dict:
             "events": [{"kind": m.kind, "t_sim": m.t_sim,
                         "detail": f"{m.where}: {m.value:.4g} (limit {m.limit:.4g})"}
                        for m in events[:MAX_LISTED_EVENTS]]}
+
+
+def realism_block(profile: Realism, name: str, seed: int) -> dict:
+    """The result file's ``realism``: the profile's name ("realism", "ideal" or
+    "custom"), the effects that are on, every value of the profile and the episode's
+    draw for ``seed`` (what the sim drew: ``Realism.draw_episode`` depends on the seed
+    only)."""
+    return {"profile": name, "enabled": list(profile.enabled()),
+            "values": profile.to_dict(), "episode": profile.draw_episode(seed).to_dict()}
 
 
 def write_result(path: Path, result: dict) -> None:

@@ -7,6 +7,7 @@ import socket
 
 from common.bus import stack_deployment
 from common.faults import Fault, for_service
+from launcher.profile import realism_profile
 from launcher.supervisor import ServiceSpec
 
 #: the services of the stack, one OS process each
@@ -28,11 +29,16 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
     it, authenticated with its own per-run credentials (``common.bus.stack_deployment``,
     docs/deployment.md). Unsecured, every service is a peer that also listens on an
     OS-chosen loopback port, so that gossip connects the peers directly (one hop).
+
+    Every service gets the run's realism profile as ``--realism JSON``
+    (:func:`launcher.profile.realism_profile`).
     """
     deployment = stack_deployment(run_id) if getattr(args, "access_control", True) else None
 
+    realism = ("--realism", realism_profile(args).to_json())
+
     def common_for(service: str) -> tuple[str, ...]:
-        head = ("--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}")
+        head = ("--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}", *realism)
         if deployment is None:
             return (*head, "--listen", "tcp/127.0.0.1:0")
         return (*head, *deployment.cli_args(service))

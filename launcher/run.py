@@ -19,10 +19,11 @@ from common.bus import Bus, BusConfig, BusError, QueryError, stack_deployment
 from common.recording import Recorder
 from launcher.episode import execute, observe_and_plan, reset_episode, wait_for_services
 from launcher.errors import LaunchError
-from launcher.evaluation import judge_episode, plan_durations, run_counters
+from launcher.evaluation import judge_episode, plan_durations, realism_block, run_counters
 from launcher.fault_injector import FaultInjector
 from launcher.observer import Observer
 from launcher.processes import free_port, process_table
+from launcher.profile import profile_name, realism_profile
 from launcher.report import write_report
 from launcher.supervisor import Supervisor
 from launcher.viewer import has_display, start_viewer
@@ -39,6 +40,8 @@ def run(args: argparse.Namespace) -> dict:
     port = free_port()
     result: dict = {"run_id": run_id, "mode": args.mode, "q0": args.q0, "seed": args.seed,
                     "camera_scale": args.camera_scale, "success": False}
+    args.realism = realism_profile(args)
+    result["realism"] = realism_block(args.realism, profile_name(args.realism), args.seed)
     args.rrd_dir = None if args.no_rrd else run_dir / "rrd"
     viewer, args.viewer_url = None, None
     if getattr(args, "viewer", False) and args.rrd_dir is not None:

@@ -9,6 +9,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from models.realism import Realism
+
 
 def _fmt(value, spec: str = ".2f", unit: str = "") -> str:
     """``value`` formatted with ``spec`` and ``unit``; "-" when it is missing or is not a
@@ -89,6 +91,25 @@ def caveats(result: dict) -> list[str]:
     return out
 
 
+def realism_text(realism) -> str:
+    """The summary's realism profile: "-" when the result has none, else its name, how
+    many effects are on and the shorter of the two lists (so that nothing is hidden),
+    e.g. "realism (14 of 14 effects on)", "ideal (1 of 14 effects on:
+    object.online_updates)", "custom (12 of 14 effects on; off: camera.noise,
+    object.online_updates)"."""
+    if not isinstance(realism, dict) or not realism.get("profile"):
+        return "-"
+    on = [str(e) for e in realism.get("enabled") or []]
+    every = list(Realism.switches())
+    off = [e for e in every if e not in on]
+    text = f"{realism['profile']} ({len(on)} of {len(every)} effects on"
+    if off and len(on) <= len(off):
+        text += f": {', '.join(on)}" if on else ""
+    elif off:
+        text += f"; off: {', '.join(off)}"
+    return text + ")"
+
+
 def summary(result: dict, path: Path) -> str:
     """The one-screen summary of a run's ``result`` written to ``path``."""
     r = result
@@ -101,6 +122,7 @@ def summary(result: dict, path: Path) -> str:
         f"grasp {'SUCCEEDED' if r.get('success') else 'FAILED'}"
         + (f": {r['reason']}" if r.get("reason") else "")
         + (f" (with {', '.join(problems)})" if problems else ""),
+        f"  realism profile {realism_text(r.get('realism'))}",
         f"  start {f'(6.1{q0})' if (q0 := r.get('q0')) else '-'}, "
         f"seed {_fmt(r.get('seed'), 'd')}, "
         f"{r.get('mode') or '-'}, camera scale {_fmt(r.get('camera_scale'), 'g')}"

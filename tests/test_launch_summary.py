@@ -11,7 +11,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from launcher.summary import caveats, summary, unsafe_events_text  # noqa: E402
+from launcher.evaluation import realism_block  # noqa: E402
+from launcher.profile import PROFILES  # noqa: E402
+from launcher.summary import caveats, realism_text, summary, unsafe_events_text  # noqa: E402
 from tests.fixtures import launch_recorded  # noqa: E402
 
 UNSAFE = {"total": 3, "counts": {"torque_saturation": 2, "support_collision": 1,
@@ -22,8 +24,10 @@ UNSAFE = {"total": 3, "counts": {"torque_saturation": 2, "support_collision": 1,
 
 
 def recorded(**changes: object) -> dict:
-    """The recorded run's result with ``changes``."""
+    """The recorded run's result with ``changes`` (it ran in the world before issue 13:
+    the ideal profile)."""
     r = launch_recorded.result()
+    r.setdefault("realism", realism_block(PROFILES["ideal"], "ideal", r["seed"]))
     r.update(changes)
     return r
 
@@ -35,6 +39,7 @@ def test_summary_of_the_recorded_run_prints_every_field() -> None:
     assert lines == [
         "grasp SUCCEEDED (with 4 deadline misses, 3 unsafe events (torque_saturation, "
         "support_collision))",
+        "  realism profile ideal (1 of 14 effects on: object.online_updates)",
         "  start (6.1a), seed 2, lockstep, camera scale 0.5",
         "  lifted 0.475 m, held between the fingers: yes",
         "  T1 / T2 / T3 = 4.00 / 0.50 / 4.00 s, offline plan 1.91 s wall",
@@ -82,6 +87,7 @@ def test_summary_of_an_early_failure_has_no_holes() -> None:
     assert "lifted - m" not in text and "lifted -," in text
     assert "start -, seed -, -, camera scale -" in text
     assert "unsafe events -," in text
+    assert "realism profile -\n" in text
     assert "None" not in text and "?" not in text
 
 
@@ -95,7 +101,7 @@ MISSING = {
     "n_traj_updates": ", - trajectory", "online_update_wall_ms": "(median -, p95 -)",
     "deadline_misses": "deadline misses -,", "unsafe_events": "unsafe events -,",
     "restarts": "restarts none,", "faults_injected": "faults none\n", "wall_s": "wall -\n",
-    "rrd_verified": "(verified: -;",
+    "rrd_verified": "(verified: -;", "realism": "realism profile -\n",
 }
 
 
@@ -110,7 +116,7 @@ def test_a_missing_field_prints_a_dash_never_none(field: str, how: str) -> None:
     text = summary(r, Path("r.json"))
     assert "None" not in text
     assert MISSING[field] in text, text
-    assert len(text.splitlines()) == 11  # no line goes missing with its field
+    assert len(text.splitlines()) == 12  # no line goes missing with its field
 
 
 @pytest.mark.parametrize("bad", ["12", 3.5, True, [1], {"a": 1}])
@@ -168,3 +174,17 @@ def test_first_line_names_every_kind_of_trouble_of_a_success() -> None:
     failed = summary({"success": False, "reason": "planner failed", "deadline_misses": 1},
                      Path("r.json"))
     assert failed.splitlines()[0] == "grasp FAILED: planner failed (with 1 deadline misses)"
+
+
+def test_the_realism_profile_is_named_with_what_is_on_or_off() -> None:
+    every = len(PROFILES["realism"].switches())
+    assert realism_text(realism_block(PROFILES["realism"], "realism", 0)) == (
+        f"realism ({every} of {every} effects on)")
+    custom = PROFILES["realism"].without("camera.noise", "object.online_updates")
+    assert realism_text(realism_block(custom, "custom", 0)) == (
+        f"custom ({every - 2} of {every} effects on; off: camera.noise, "
+        "object.online_updates)")
+    assert realism_text(None) == realism_text({}) == "-"
+    text = summary(recorded(realism=realism_block(custom, "custom", 2)), Path("r.json"))
+    assert text.splitlines()[1] == (f"  realism profile custom ({every - 2} of {every} "
+                                    "effects on; off: camera.noise, object.online_updates)")
