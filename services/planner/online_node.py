@@ -34,6 +34,12 @@ within ``REORDER_HOLD_S``, late: past its valid-from time, as a delayed message 
 be; the controller refuses it as past and that feedback makes the loop redo it, where
 an update held forever, the last of a plan, would leave the loop waiting for it),
 ``update_duplicate`` (every update is published twice).
+
+Online updates off (``enabled=False``; the realism profile's ``object.online_updates``,
+``launch.py --no-online-updates``): the offline plan only. The loop still subscribes
+and counts, but computes and publishes nothing; the heartbeat shows
+``online_updates_enabled`` (1/0) and ``estimates_ignored_offline`` (valid estimates
+during an armed plan that would have been handled).
 """
 
 from __future__ import annotations
@@ -102,13 +108,16 @@ class OnlineUpdateLoop:
         faults: the planner's injected faults (module docstring).
         recorder: each update's joint curves go into it (None or disabled: not logged).
         publish_plan: re-sends the reference to a restarted controller.
+        enabled: False: no online updates at all, the offline plan only (module
+            docstring); ``set_enabled`` changes it.
     """
 
     def __init__(self, bus: BusLike, next_revision: Callable[[], int],
                  updater: OnlineUpdater | None = None,
                  min_change: tuple[float, float] = (2e-4, np.deg2rad(0.05)),
                  faults: list[Fault] | None = None, recorder: Recorder | None = None,
-                 publish_plan: Callable[[Plan, float], None] | None = None) -> None:
+                 publish_plan: Callable[[Plan, float], None] | None = None,
+                 enabled: bool = True) -> None:
         self.updater = updater or OnlineUpdater()
         self.publish_plan = publish_plan  # re-sends the reference to a restarted controller
         self.next_revision = next_revision
@@ -124,7 +133,9 @@ class OnlineUpdateLoop:
                          "revision_feedback": 0,
                          "fault_stale_copies": 0, "fault_duplicates": 0,
                          "fault_reordered": 0, "fault_released_late": 0,
-                         "wire_offsets_refused": 0, "plans_resent": 0}
+                         "wire_offsets_refused": 0, "plans_resent": 0,
+                         "online_updates_enabled": int(bool(enabled)),
+                         "estimates_ignored_offline": 0}
         self.last_update_ms: list[float] = []
         self._pub = bus.publisher(topics.UPDATE)
         self._cv = threading.Condition()
@@ -147,6 +158,16 @@ class OnlineUpdateLoop:
         self._sub_ack = bus.subscribe(topics.REVISION_ACK, self._on_revision_ack)
         self._thread = threading.Thread(target=self._run, daemon=True, name="online-update")
         self._thread.start()
+
+    @property
+    def enabled(self) -> bool:
+        """Whether the loop streams online updates (else: the offline plan only)."""
+        return bool(self.counters["online_updates_enabled"])
+
+    def set_enabled(self, enabled: bool) -> None:
+        """Turn the online updates on or off (off: nothing is computed or published)."""
+        with self._cv:
+            self.counters["online_updates_enabled"] = int(bool(enabled))
 
     # ------------------------------------------------------------------ inputs
     def start(self, plan: Plan, transform_object_to_base: np.ndarray) -> None:
@@ -233,6 +254,9 @@ class OnlineUpdateLoop:
                     return
                 t_act, H = self._latest
                 self._latest = None
+                if not self.enabled:  # the offline plan only: nothing to compute
+                    self.counters["estimates_ignored_offline"] += 1
+                    continue
                 try:
                     if self._resend_from is not None:
                         self._resend(t_act)
