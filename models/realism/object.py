@@ -12,6 +12,8 @@ from typing import ClassVar
 
 import numpy as np
 
+from models.grasp_object import MARKER_CENTRES
+
 
 @dataclass(frozen=True)
 class ObjectDraw:
@@ -19,7 +21,10 @@ class ObjectDraw:
 
     mass_scale: float = 1.0  # [-]
     friction_scale: float = 1.0  # [-]
-    marker_offsets_m: tuple[tuple[float, float], ...] = ()  # per marker (x, y) in its plane
+    #: per marker (sorted ids of ``models.grasp_object.MARKER_CENTRES``) the print
+    #: offset (dx_o, dz_o) [m] of its centre in its plane (the base's top face y_o =
+    #: const); () or zeros: printed at the nominal position
+    marker_offsets_m: tuple[tuple[float, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -36,10 +41,18 @@ class ObjectRealism:
 
     mass_range: tuple[float, float] = (0.9, 1.1)  # [-]
     friction_range: tuple[float, float] = (0.8, 1.2)  # [-]
+    #: [m] std of each marker centre's print offset per in-plane axis: printing and
+    #: gluing tolerance of a hand-glued paper marker (docs/models.md, issue 13)
+    marker_print_sigma: float = 0.3e-3
 
     def draw(self, rng: np.random.Generator) -> ObjectDraw:
         """This episode's object values (neutral for the effects that are off)."""
         m = float(rng.uniform(*self.mass_range))
         f = float(rng.uniform(*self.friction_range))
+        # drawn whether on or off, after mass and friction: their values do not change
+        offsets = rng.normal(0.0, self.marker_print_sigma, (len(MARKER_CENTRES), 2))
+        if not self.marker_print:
+            offsets = np.zeros_like(offsets)
         return ObjectDraw(mass_scale=m if self.mass else 1.0,
-                          friction_scale=f if self.friction else 1.0)
+                          friction_scale=f if self.friction else 1.0,
+                          marker_offsets_m=tuple((float(a), float(b)) for a, b in offsets))

@@ -5,10 +5,17 @@ OBJ mesh with UVs into one texture atlas: tile 0 is bare aluminium grey, tile k 
 ArUco marker k (``models.grasp_object``) inside its white quiet zone. Marker quads sit
 0.1 mm above the base's top face so they never z-fight with it. Collision uses the
 solid boxes of ``models.grasp_object.BOX_PARTS``, not this mesh.
+
+Marker print (realism ``object.marker_print``, issue 13): ``marker_offsets`` (per marker
+in sorted id order, (dx_o, dz_o) [m] in its plane, ``ObjectDraw.marker_offsets_m``)
+shifts each marker quad of the mesh; the texture is unchanged, the vision service keeps
+the nominal geometry of ``models.grasp_object``. ``write_episode_assets`` writes the
+mesh of one episode's draw for the sim to build its object from.
 """
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import cv2
@@ -59,8 +66,23 @@ def _box_faces(half: tuple[float, float, float], centre: tuple[float, float, flo
     return faces
 
 
-def obj_text() -> str:
-    """The OBJ document: box faces on the grey tile, marker quads on their tiles."""
+def printed_marker_centres(marker_offsets=None) -> dict[int, tuple[float, float]]:
+    """Marker id -> centre (x_o, z_o) [m] as printed: the nominal centre of
+    ``models.grasp_object.MARKER_CENTRES`` plus its offset (none or () : nominal)."""
+    ids = sorted(obj.MARKER_CENTRES)
+    offsets = np.zeros((len(ids), 2)) if not marker_offsets else np.asarray(
+        marker_offsets, dtype=float)
+    if offsets.shape != (len(ids), 2) or not np.all(np.isfinite(offsets)):
+        raise ValueError(f"marker_offsets needs ({len(ids)}, 2) finite values, "
+                         f"got shape {offsets.shape}")
+    return {mid: (obj.MARKER_CENTRES[mid][0] + float(dx), obj.MARKER_CENTRES[mid][1]
+                  + float(dz)) for mid, (dx, dz) in zip(ids, offsets, strict=True)}
+
+
+def obj_text(marker_offsets=None) -> str:
+    """The OBJ document: box faces on the grey tile, marker quads on their tiles, each
+    at its printed centre (``printed_marker_centres``; default: nominal)."""
+    centres = printed_marker_centres(marker_offsets)
     n_tiles = 1 + len(obj.MARKER_CENTRES)
     verts: list[np.ndarray] = []
     uvs: list[tuple[float, float]] = []
@@ -83,7 +105,7 @@ def obj_text() -> str:
     half_tile = obj.MARKER_SIZE / 2 * TILE_PX / MARKER_PX
     y = obj.TOP_OF_BASE_Y + LIFT
     for k, mid in enumerate(sorted(obj.MARKER_CENTRES), start=1):
-        x, z = obj.MARKER_CENTRES[mid]
+        x, z = centres[mid]
         # counter-clockwise seen from +y_o: (-x,+z) -> (+x,+z) -> (+x,-z) -> (-x,-z)
         corners = [np.array([x - half_tile, y, z + half_tile]),
                    np.array([x + half_tile, y, z + half_tile]),
@@ -100,15 +122,33 @@ def obj_text() -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_assets(directory: Path | None = None) -> tuple[Path, Path]:
-    """Write (if changed) and return (mesh path, texture path)."""
+def write_assets(directory: Path | None = None,
+                 marker_offsets=None) -> tuple[Path, Path]:
+    """Write (if changed) and return (mesh path, texture path); the markers at their
+    printed positions (``obj_text``; default: nominal)."""
     folder = directory or ASSET_DIR
     folder.mkdir(parents=True, exist_ok=True)
     mesh = folder / "grasp_object.obj"
     texture = folder / "grasp_object_atlas.png"
-    write_atomic(mesh, obj_text().encode())
+    write_atomic(mesh, obj_text(marker_offsets).encode())
     ok, png = cv2.imencode(".png", cv2.cvtColor(texture_atlas(), cv2.COLOR_RGB2BGR))
     if not ok:
         raise RuntimeError("could not encode the marker texture")
     write_atomic(texture, png.tobytes())
     return mesh, texture
+
+
+def write_episode_assets(draw, directory: Path | None = None) -> tuple[Path, Path]:
+    """The sim's object visual for one episode: (mesh, texture) with the markers where
+    the episode's draw (``models.realism.ObjectDraw``) printed them.
+
+    Nominal offsets (the effect off) give the files of ``write_assets(directory)``;
+    others a sub-folder ``print-<digest>`` of ``directory`` (default ``ASSET_DIR``) per
+    distinct set of offsets, so that a mesh file, once loaded by PyBullet, is never
+    rewritten under it."""
+    offsets = tuple(tuple(o) for o in draw.marker_offsets_m)
+    folder = directory or ASSET_DIR
+    if not any(v != 0.0 for o in offsets for v in o):
+        return write_assets(folder)
+    digest = hashlib.sha1(repr(offsets).encode()).hexdigest()[:12]
+    return write_assets(folder / f"print-{digest}", offsets)
