@@ -6,7 +6,7 @@ import math
 import sys
 
 from common.node import ServiceContext, run_service, service_parser
-from services.estimator.ekf import FilterConfig, ObjectPoseFilter
+from services.estimator.ekf import THESIS_FILTER_DT, FilterConfig, ObjectPoseFilter
 from services.estimator.node import EstimatorNode, NodeConfig
 
 
@@ -20,7 +20,9 @@ def build(ctx: ServiceContext) -> EstimatorNode:
     config = FilterConfig(r_diag=args.r_diag, q_diag=args.q_diag, max_age=args.max_age,
                           gate_probability=args.gate, gate_translation=args.gate_translation,
                           gate_rotation=math.radians(args.gate_rotation),
-                          min_confirmations=args.confirmations)
+                          min_confirmations=args.confirmations, nominal_dt=args.q_step,
+                          r_model=args.r_model, pixel_noise=args.pixel_noise,
+                          focal_px=args.focal_px, marker_baseline=args.marker_baseline)
     return EstimatorNode(ctx.bus, ObjectPoseFilter(config), NodeConfig(publish_rate=args.rate),
                          ctx.recorder)
 
@@ -35,7 +37,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--r-diag", type=_floats, default=defaults.r_diag,
                    help="R_k, 7 (quat, d) or 6 (rotvec [rad^2], d [m^2]) comma-separated")
     p.add_argument("--q-diag", type=_floats, default=defaults.q_diag,
-                   help="Q_k per 1 ms step: w_omega (3) [(rad/s)^2], w_v (3) [(m/s)^2]")
+                   help="Q_k per step of --q-step: w_omega (3) [(rad/s)^2], w_v (3) [(m/s)^2]")
+    p.add_argument("--q-step", type=float, default=defaults.nominal_dt,
+                   help="[s] the step at which --q-diag is the per-step covariance "
+                        f"(default {defaults.nominal_dt:g}; {THESIS_FILTER_DT:g}: Table A.5 "
+                        "at the thesis' 125 us filter task, i.e. 1/8 of the noise)")
+    p.add_argument("--r-model", choices=("constant", "distance"), default=defaults.r_model,
+                   help="R_k: constant (--r-diag) or growing with the distance (pinhole "
+                        "model: --pixel-noise, --focal-px, --marker-baseline)")
+    p.add_argument("--pixel-noise", type=float, default=defaults.pixel_noise,
+                   help="[px] image corner noise of --r-model distance")
+    p.add_argument("--focal-px", type=float, default=defaults.focal_px,
+                   help="[px] focal length of --r-model distance (scale it with "
+                        "--camera-scale)")
+    p.add_argument("--marker-baseline", type=float, default=defaults.marker_baseline,
+                   help="[m] extent of the marker pattern of --r-model distance")
     p.add_argument("--gate", type=float, default=defaults.gate_probability,
                    help="chi-square gate probability (1: no gating at all)")
     p.add_argument("--gate-translation", type=float, default=defaults.gate_translation,

@@ -6,9 +6,10 @@ One concept per module: :mod:`.model` (process and measurement model, Jacobians
 estimate), :mod:`.filter` (the filter on filterpy). Design notes: docs/estimator.md.
 """
 
-from services.estimator.ekf.config import FilterConfig
+from services.estimator.ekf.config import THESIS_FILTER_DT, FilterConfig, q_diag_for_step
 from services.estimator.ekf.filter import ObjectPoseFilter
 from services.estimator.ekf.model import (
+    distance_measurement_covariance,
     measurement_covariance,
     noise_jacobian,
     output_jacobian,
@@ -19,14 +20,17 @@ from services.estimator.ekf.results import Estimate, Outcome
 from services.estimator.errors import EstimatorError
 
 __all__ = [
+    "THESIS_FILTER_DT",
     "Estimate",
     "EstimatorError",
     "FilterConfig",
     "ObjectPoseFilter",
     "Outcome",
+    "distance_measurement_covariance",
     "measurement_covariance",
     "noise_jacobian",
     "output_jacobian",
+    "q_diag_for_step",
     "state_rate",
     "transition",
 ]

@@ -8,10 +8,27 @@ from typing import Literal
 
 from scipy.stats import chi2
 
-from models.params import KALMAN
+from models.params import CAMERA, KALMAN
 from services.estimator.errors import EstimatorError
 
-__all__ = ["FilterConfig"]
+__all__ = ["THESIS_FILTER_DT", "FilterConfig", "q_diag_for_step"]
+
+#: [s] the step of the thesis' filter: it ran in the TwinCAT task of 125 us (Sec. 6.1),
+#: so Table A.5's Q_k is the covariance of w per 125 us step
+THESIS_FILTER_DT = 125e-6
+
+
+def q_diag_for_step(q_diag: tuple[float, ...], from_dt: float,
+                    to_dt: float) -> tuple[float, ...]:
+    """Q_k per step of ``from_dt`` [s] as Q_k per step of ``to_dt``, for the same noise.
+
+    w is a white velocity noise: over a step T it moves the pose by ``T w`` (G_k =
+    T * ..., (3.19b)), so the pose variance added per step is ``T^2 Q_k(T)``. A random
+    walk's variance grows linearly with time, ``T^2 Q_k(T) = S T`` with a fixed spectral
+    density S: ``Q_k(T) = S / T``, hence ``Q_k(to) = Q_k(from) * from_dt / to_dt``.
+    Table A.5 at 125 us is ``q_diag_for_step(KALMAN.q_diag, THESIS_FILTER_DT, 1e-3)`` =
+    Q_k / 8 per 1 ms step; ``FilterConfig(nominal_dt=THESIS_FILTER_DT)`` is the same."""
+    return tuple(float(q) * from_dt / to_dt for q in q_diag)
 
 
 @dataclass(frozen=True)
@@ -52,6 +69,15 @@ class FilterConfig:
     replay: Literal["composed", "sequential"] = "composed"
     composed_min_steps: int = 8  # shorter replays run step by step (cheaper there)
     camera_frame: str = "camera"
+    #: R_k: "constant" (``r_diag`` for every measurement) or "distance" (the pinhole
+    #: model of :func:`~.model.distance_measurement_covariance`: the position variance
+    #: grows with z^2 across and z^4 along the optical axis; ``r_diag`` is then unused)
+    r_model: Literal["constant", "distance"] = "constant"
+    pixel_noise: float = 0.5  # [px] std of an image corner (r_model="distance")
+    focal_px: float = CAMERA.fx  # [px] focal length (Table A.4, full resolution)
+    #: [m] extent of the marker pattern: the spread of the marker centres of
+    #: models.grasp_object (0.14 m in x_o and in z_o)
+    marker_baseline: float = 0.14
 
     def __post_init__(self) -> None:
         if len(self.r_diag) not in (6, 7) or not all(v > 0 and math.isfinite(v)
@@ -79,6 +105,11 @@ class FilterConfig:
         if not 1 <= self.reinit_support <= self.max_consecutive_rejections:
             raise EstimatorError("reinit_support must be in [1, max_consecutive_rejections], "
                                  f"got {self.reinit_support}")
+        if self.r_model not in ("constant", "distance"):
+            raise EstimatorError(f"r_model must be 'constant' or 'distance', got {self.r_model!r}")
+        for name in ("pixel_noise", "focal_px", "marker_baseline"):
+            if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
+                raise EstimatorError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.min_confirmations < 1:
             raise EstimatorError(f"min_confirmations must be >= 1, got {self.min_confirmations}")
 

@@ -39,6 +39,7 @@ from services.estimator.ekf.history import Entry, History, compose_replay
 from services.estimator.ekf.model import (
     E3,
     E7,
+    distance_measurement_covariance,
     measurement_covariance,
     output_jacobian,
     project_to_tangent,
@@ -214,7 +215,7 @@ class ObjectPoseFilter:
             outcome = Outcome.INITIALISED
             self.counters["initialisations"] += 1
         else:
-            outcome = self._update(entry, y)
+            outcome = self._update(entry, y, H_co, H0c)
             if outcome is Outcome.GATED:
                 self.counters["measurements_gated"] += 1
                 if not self._reinitialise_after(H0c @ H_co):
@@ -224,7 +225,7 @@ class ObjectPoseFilter:
         if outcome is not Outcome.ACCEPTED:  # (re-)initialise: x_0 = y_k, P_0
             entry.x = y.copy()
             entry.P = (E7.copy() if self.config.initial_covariance == "identity"
-                       else measurement_covariance(self.config.r_diag, y[:4]))
+                       else self.measurement_covariance(y[:4], H_co, H0c))
             project_to_tangent(entry.x, entry.P)
         self._rejected.clear()
         self._last_accepted_t = stamp
@@ -233,13 +234,25 @@ class ObjectPoseFilter:
         self._replay(i)
         return outcome
 
-    def _update(self, entry: Entry, y: FloatArray) -> Outcome:
+    def measurement_covariance(self, quat: FloatArray, H_co: FloatArray,
+                               H0c: FloatArray) -> FloatArray:
+        """R_k of a measurement H_c^o taken from the camera pose H_0^c: ``r_diag``
+        (``r_model="constant"``) or the pinhole model at its depth (``"distance"``)."""
+        cfg = self.config
+        if cfg.r_model == "distance":
+            return distance_measurement_covariance(quat, H_co[:3, 3], H0c[:3, :3],
+                                                   cfg.pixel_noise, cfg.focal_px,
+                                                   cfg.marker_baseline)
+        return measurement_covariance(cfg.r_diag, quat)
+
+    def _update(self, entry: Entry, y: FloatArray, H_co: FloatArray,
+                H0c: FloatArray) -> Outcome:
         """Gate, then (3.22a-c) with filterpy; modifies ``entry`` in place when accepted."""
         x, P = entry.x, entry.P
         assert x is not None and P is not None
         if float(np.dot(y[:4], x[:4])) < 0.0:  # q and -q are the same rotation
             y[:4] = -y[:4]
-        R = measurement_covariance(self.config.r_diag, y[:4])
+        R = self.measurement_covariance(y[:4], H_co, H0c)
         innovation = y - x
         S = P + R  # C_k = E_7 (3.19c)
         d2 = float(innovation @ np.linalg.solve(S, innovation))

@@ -34,6 +34,7 @@ from models.rotations import omega_matrix_world
 
 __all__ = [
     "XI_LEFT_BASIS",
+    "distance_measurement_covariance",
     "measurement_covariance",
     "noise_jacobian",
     "output_jacobian",
@@ -123,6 +124,41 @@ def measurement_covariance(r_diag: ArrayLike, quat: ArrayLike) -> FloatArray:
     R = np.zeros((7, 7))
     R[:4, :4] = 0.25 * Xi @ np.diag(r[:3]) @ Xi.T + 0.25 * float(np.mean(r[:3])) * np.outer(q, q)
     R[4:, 4:] = np.diag(r[3:])
+    return R
+
+
+def pinhole_sigmas(depth: float, pixel_noise: float, focal_px: float,
+                   marker_baseline: float) -> tuple[float, float, float]:
+    """(lateral [m], axial [m], rotation [rad]) standard deviations of a marker-pattern
+    pose at ``depth`` [m] from the pinhole model (3.1)-(3.5), for an image point noise
+    ``pixel_noise`` [px], focal length ``focal_px`` [px] and a pattern of extent
+    ``marker_baseline`` [m]:
+
+    * lateral: a pixel is ``z / f`` metres at depth z, so ``z * s_px / f``;
+    * axial: the depth follows from the pattern's image size ``f b / z``, whose error
+      ``s_px`` moves it by ``z^2 s_px / (f b)``;
+    * rotation: two points a baseline apart, each off by ``z s_px / f``, tilt the
+      pattern by ``z s_px / (f b)`` (taken for all three axes).
+    """
+    z = max(float(depth), 1e-3)
+    lateral = z * pixel_noise / focal_px
+    return lateral, z * lateral / marker_baseline, lateral / marker_baseline
+
+
+def distance_measurement_covariance(quat: ArrayLike, t_co: ArrayLike,
+                                    rotation_camera_to_base: ArrayLike,
+                                    pixel_noise: float, focal_px: float,
+                                    baseline: float) -> FloatArray:
+    """R_k (3.21a) on [quaternion (4), d (3)] that grows with the distance: the sigmas of
+    :func:`pinhole_sigmas` at the depth ``t_co[2]`` [m] of the measurement H_c^o. The
+    position block is ``R_0^c diag(lat^2, lat^2, ax^2) (R_0^c)^T`` (the measured d is
+    ``R_0^c t_c^o``, the optical axis is the camera's z), the quaternion block that of
+    :func:`measurement_covariance` for an isotropic rotation variance ``rot^2``."""
+    lat, ax, rot = pinhole_sigmas(float(np.asarray(t_co, dtype=float)[2]), pixel_noise,
+                                  focal_px, baseline)
+    R = measurement_covariance((rot * rot,) * 3 + (1.0,) * 3, quat)
+    R0c = np.asarray(rotation_camera_to_base, dtype=float)
+    R[4:, 4:] = R0c @ np.diag([lat * lat, lat * lat, ax * ax]) @ R0c.T
     return R
 
 
