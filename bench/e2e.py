@@ -1,6 +1,8 @@
 """End-to-end benchmark: N full grasps (seeds S..S+N-1) through ``launch.py``.
 
-``python -m bench.e2e --n N --seed S --q0 a|b --json PATH [--camera-scale S]``
+``python -m bench.e2e --n N --seed S --q0 a|b --json PATH [--camera-scale S]
+[--ideal | --realism] [--realism-off EFFECT ...] [--no-online-updates]
+[--compare-updates]``
 
 Each episode runs the launch CLI in its own subprocess (a clean process tree per
 episode; the supervisor inside it stops every service) and reads its ``result.json``.
@@ -9,6 +11,12 @@ aggregates: wall time per episode, grasp-point error |G - g| and estimate error 
 grasp (median, p95), trajectory-update and Kalman-update counts (mean; the thesis reports
 about 30 Kalman updates and 17 trajectory updates during T1 on average) and the sim's
 deadline misses.
+
+``--ideal``, ``--realism``, ``--realism-off`` and ``--no-online-updates`` go to every
+episode's ``launch.py`` (the realism profile, issue 13). ``--compare-updates`` runs the
+same seeds twice, with and without the planner's online updates (Sec. 4.3), and writes
+both aggregates side by side (``compare``: median |G - g| at the finger closing, the
+success rate, the estimate error at planning and at the grasp).
 """
 
 from __future__ import annotations
@@ -22,6 +30,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from launcher.profile import parse_effect
 
 ROOT = Path(__file__).resolve().parents[1]
 SUMMARY_KEYS = ("success", "reason", "lift_height_m", "held_between_fingers", "T1", "T2", "T3",
@@ -54,6 +64,7 @@ def episode(seed: int, args: argparse.Namespace, out_dir: Path) -> dict:
            "--result", str(result_path)]
     if args.no_rrd:
         cmd.append("--no-rrd")
+    cmd += realism_args(args)
     t0 = time.monotonic()
     try:
         proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
@@ -73,10 +84,21 @@ def episode(seed: int, args: argparse.Namespace, out_dir: Path) -> dict:
     return out
 
 
+def realism_args(args: argparse.Namespace) -> list[str]:
+    """The realism options of ``launch.py`` for this benchmark's options."""
+    out = [] if args.profile is None else [f"--{args.profile}"]
+    if args.realism_off:
+        out += ["--realism-off", *args.realism_off]
+    if args.no_online_updates:
+        out.append("--no-online-updates")
+    return out
+
+
 def aggregate(episodes: list[dict]) -> dict:
     """Success rate and the statistics over the episodes."""
     ok = [e for e in episodes if e.get("success")]
     est = [e.get("estimate_error_at_grasp") or {} for e in episodes]
+    est_plan = [e.get("estimate_error_at_plan") or {} for e in episodes]
     return {
         "n": len(episodes),
         "successes": len(ok),
@@ -87,6 +109,10 @@ def aggregate(episodes: list[dict]) -> dict:
         "estimate_error_at_grasp_translation_mm": _stats([x.get("translation_mm")
                                                           for x in est]),
         "estimate_error_at_grasp_rotation_deg": _stats([x.get("rotation_deg") for x in est]),
+        "estimate_error_at_plan_translation_mm": _stats([x.get("translation_mm")
+                                                         for x in est_plan]),
+        "estimate_error_at_plan_rotation_deg": _stats([x.get("rotation_deg")
+                                                       for x in est_plan]),
         "T1_s": _stats([e.get("T1") for e in episodes]),
         "offline_plan_wall_s": _stats([e.get("offline_plan_wall_s") for e in episodes]),
         "n_kf_updates_mean": _mean([e.get("n_kf_updates") for e in episodes]),
@@ -113,7 +139,46 @@ def aggregate(episodes: list[dict]) -> dict:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+#: the figures ``--compare-updates`` puts side by side: (name, aggregate key, statistic)
+COMPARED = (("success_rate", "success_rate", None),
+            ("grasp_point_error_mm_median", "grasp_point_error_mm", "median"),
+            ("estimate_error_at_plan_translation_mm_median",
+             "estimate_error_at_plan_translation_mm", "median"),
+            ("estimate_error_at_plan_rotation_deg_median",
+             "estimate_error_at_plan_rotation_deg", "median"),
+            ("estimate_error_at_grasp_translation_mm_median",
+             "estimate_error_at_grasp_translation_mm", "median"),
+            ("estimate_error_at_grasp_rotation_deg_median",
+             "estimate_error_at_grasp_rotation_deg", "median"),
+            ("n_traj_updates_mean", "n_traj_updates_mean", None))
+
+
+def compare_updates(with_updates: dict, without: dict) -> dict:
+    """name -> {"online_updates": value, "offline_only": value} of ``COMPARED`` from the
+    two aggregates (``aggregate``) of the same seeds."""
+    def pick(agg: dict, key: str, stat: str | None):
+        value = agg.get(key)
+        return value.get(stat) if stat is not None and isinstance(value, dict) else value
+
+    return {name: {"online_updates": pick(with_updates, key, stat),
+                   "offline_only": pick(without, key, stat)}
+            for name, key, stat in COMPARED}
+
+
+def run_seeds(args: argparse.Namespace, out_dir: Path, label: str = "") -> list[dict]:
+    """The episodes of seeds S..S+N-1 with ``args`` (results under ``out_dir``)."""
+    episodes = []
+    for seed in range(args.seed, args.seed + args.n):
+        e = episode(seed, args, out_dir)
+        episodes.append(e)
+        print(f"{label}seed {seed}: success={e.get('success')} "
+              f"wall={e['episode_wall_s']:.1f} s |G-g|={e.get('grasp_point_error_mm')} "
+              f"reason={e.get('reason')}", flush=True)
+    return episodes
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The options of ``python -m bench.e2e``."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=4, help="episodes")
     p.add_argument("--seed", type=int, default=0, help="first seed")
@@ -125,23 +190,49 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="folder of the episodes' results "
                                                "(default: a temporary folder)")
     p.add_argument("--no-rrd", action="store_true", help="no Rerun recordings")
-    args = p.parse_args(argv)
+    profile = p.add_mutually_exclusive_group()
+    profile.add_argument("--ideal", dest="profile", action="store_const", const="ideal",
+                         help="launch.py --ideal: every realism effect off")
+    profile.add_argument("--realism", dest="profile", action="store_const",
+                         const="realism", help="launch.py --realism: the full profile")
+    p.add_argument("--realism-off", nargs="+", type=parse_effect, default=[],
+                   metavar="EFFECT", help="launch.py --realism-off EFFECT ...")
+    p.add_argument("--no-online-updates", action="store_true",
+                   help="launch.py --no-online-updates: the offline plan only")
+    p.add_argument("--compare-updates", action="store_true",
+                   help="run the seeds with and without online updates, side by side")
+    p.set_defaults(profile=None)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-e2e-"))
-    episodes = []
-    for seed in range(args.seed, args.seed + args.n):
-        e = episode(seed, args, out_dir)
-        episodes.append(e)
-        print(f"seed {seed}: success={e.get('success')} wall={e['episode_wall_s']:.1f} s "
-              f"|G-g|={e.get('grasp_point_error_mm')} reason={e.get('reason')}", flush=True)
-    report = {"config": {"n": args.n, "seed": args.seed, "q0": args.q0,
-                         "camera_scale": args.camera_scale, "mode": args.mode,
-                         "out": str(out_dir)},
-              **aggregate(episodes), "episodes": episodes}
+    config = {"n": args.n, "seed": args.seed, "q0": args.q0,
+              "camera_scale": args.camera_scale, "mode": args.mode, "out": str(out_dir),
+              "launch_realism_args": realism_args(args)}
+    if args.compare_updates:
+        on_args = argparse.Namespace(**{**vars(args), "no_online_updates": False})
+        off_args = argparse.Namespace(**{**vars(args), "no_online_updates": True})
+        on = run_seeds(on_args, out_dir / "online_updates", "online updates: ")
+        off = run_seeds(off_args, out_dir / "offline_only", "offline only: ")
+        agg_on, agg_off = aggregate(on), aggregate(off)
+        report = {"config": {**config, "compare_updates": True,
+                             "launch_realism_args": {
+                                 "online_updates": realism_args(on_args),
+                                 "offline_only": realism_args(off_args)}},
+                  "compare": compare_updates(agg_on, agg_off),
+                  "online_updates": {**agg_on, "episodes": on},
+                  "offline_only": {**agg_off, "episodes": off}}
+    else:
+        episodes = run_seeds(args, out_dir)
+        report = {"config": config, **aggregate(episodes), "episodes": episodes}
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=2, default=str) + "\n")
-    print(json.dumps({k: v for k, v in report.items() if k != "episodes"}, indent=2,
-                     default=str))
+    shown = (report["compare"] if args.compare_updates
+             else {k: v for k, v in report.items() if k != "episodes"})
+    print(json.dumps(shown, indent=2, default=str))
     return 0
 
 
