@@ -54,12 +54,19 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
     return [
         ServiceSpec("sim", "services.sim", (*sim, *fault_args(injected, "sim"))),
         ServiceSpec("vision", "services.vision",
-                    (*common_for("vision"), *rrd, *fault_args(injected, "vision"))),
+                    (*common_for("vision"), "--calibration-seed", str(calibration_seed(args)),
+                     *rrd, *fault_args(injected, "vision"))),
         ServiceSpec("estimator", "services.estimator", (*common_for("estimator"), *rrd)),
         ServiceSpec("planner", "services.planner",
                     (*common_for("planner"), *rrd, *fault_args(injected, "planner"))),
         ServiceSpec("controller", "services.controller", (*common_for("controller"), *rrd)),
     ]
+
+
+def calibration_seed(args: argparse.Namespace) -> int:
+    """Seed of the camera calibration vision works with (realism ``camera.calibration``):
+    the run's seed, so that one run is one calibrated camera, repeatably."""
+    return int(getattr(args, "seed", 0) or 0)
 
 
 def fault_args(injected: list[Fault], service: str) -> tuple[str, ...]:

@@ -8,11 +8,9 @@ import argparse
 
 from models.realism import Realism, RealismError
 
-#: the named profiles. "ideal" is the world before issue 13: every effect off, but the
-#: planner's online updates (Sec. 4.3), which ``Realism.ideal()`` switches off with
-#: every other switch, stay on, as they were before issue 13.
-PROFILES = {"realism": Realism.default(),
-            "ideal": Realism.ideal().with_on("object.online_updates")}
+#: the named profiles. "ideal" is the world before issue 13: every effect of the world
+#: off, the planner's online updates (Sec. 4.3, a pipeline switch) on.
+PROFILES = {"realism": Realism.default(), "ideal": Realism.ideal()}
 
 #: a namespace without the launcher's profile options gets the services' default world
 FALLBACK_PROFILE = "ideal"

@@ -112,3 +112,13 @@ def test_the_result_file_reports_the_profile_and_the_episode_draw(tmp_path) -> N
     assert got["episode"] != realism_block(profile, "custom", 5)["episode"]
     ideal = realism_block(PROFILES["ideal"], "ideal", 4)
     assert ideal["profile"] == "ideal" and ideal["enabled"] == ["object.online_updates"]
+
+
+def test_vision_gets_the_runs_calibration_seed() -> None:
+    """One run is one calibrated camera: vision's calibration error is drawn from the
+    run's seed (realism camera.calibration), and only vision gets it."""
+    for seed in ("0", "7"):
+        table = _table("--realism", "--seed", seed)
+        args = table["vision"]
+        assert args[args.index("--calibration-seed") + 1] == seed
+        assert all("--calibration-seed" not in a for n, a in table.items() if n != "vision")

@@ -82,9 +82,8 @@ def test_the_planner_service_reads_the_switch_from_its_profile() -> None:
     p = service_parser("x")
     off = Realism.default().without("object.online_updates")
     for profile, want in ((Realism.default(), True), (off, False),
-                          (Realism.ideal(), False)):
+                          (Realism.ideal(), True)):
         argv = ["--run-id", "r", "--realism", profile.to_json()]
-        assert online_updates_on(p.parse_args(argv), argv) is want
-    # no --realism: the thesis' planner with its online updates (the shared default
-    # profile Realism.ideal() has this switch off with every other one)
-    assert online_updates_on(p.parse_args(["--run-id", "r"]), ["--run-id", "r"]) is True
+        assert online_updates_on(p.parse_args(argv)) is want
+    # no --realism: the services' default (ideal) world keeps the thesis' online updates
+    assert online_updates_on(p.parse_args(["--run-id", "r"])) is True

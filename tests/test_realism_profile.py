@@ -7,12 +7,13 @@ import argparse
 import pytest
 
 from common.node.cli import parse_realism, service_parser
-from models.realism import Realism, RealismError
+from models.realism import PIPELINE_SWITCHES, Realism, RealismError
 
 
 def test_default_has_every_effect_on_and_ideal_none() -> None:
     assert Realism.default().enabled() == Realism.switches()
-    assert Realism.ideal().enabled() == ()
+    # the ideal world keeps the pipeline's online updates (a switch of the pipeline)
+    assert Realism.ideal().enabled() == PIPELINE_SWITCHES == ("object.online_updates",)
     assert len(set(Realism.switches())) == len(Realism.switches()) >= 10
 
 

@@ -10,8 +10,9 @@ thesis' lab (issue 13), each its own switch with its value and source.
 * ``object`` (:mod:`models.realism.object`): perturbed mass, friction and marker print
   positions; the estimator's noise model and the online-update switch.
 
-``Realism.default()`` is what ``make run``, ``launch.py`` and ``bench.e2e`` use;
-``Realism.ideal()`` (``--ideal``) is the world before issue 13 (every effect off).
+``Realism.default()`` is the full profile; ``Realism.ideal()`` (``--ideal``) is the world
+before issue 13: every effect of the world off, while the pipeline switches
+(``PIPELINE_SWITCHES``: the planner's online updates) stay as they were, on.
 Every effect has a name (``Realism.switches()``); ``without(*names)`` turns effects off
 one by one. The profile travels to every service as JSON (``to_json``/``from_json``).
 
@@ -35,6 +36,9 @@ from models.realism.robot import RobotDraw, RobotRealism
 
 __all__ = ["CameraDraw", "CameraRealism", "EpisodeDraw", "ObjectDraw", "ObjectRealism",
            "Realism", "RealismError", "RobotDraw", "RobotRealism"]
+
+#: switches of the pipeline rather than of the world: ``ideal()`` leaves them on
+PIPELINE_SWITCHES = ("object.online_updates",)
 
 #: salt of the per-episode generator, so its stream differs from the object-pose draw
 EPISODE_SALT = 0x5EA1
@@ -74,8 +78,9 @@ class Realism:
 
     @classmethod
     def ideal(cls) -> Realism:
-        """Every effect off: the noise-free, rigid, frictionless, exact world."""
-        return cls().without(*cls.switches())
+        """Every effect of the world off (the noise-free, rigid, frictionless, exact
+        world); the pipeline switches (``PIPELINE_SWITCHES``) stay on."""
+        return cls().without(*(s for s in cls.switches() if s not in PIPELINE_SWITCHES))
 
     @staticmethod
     def switches() -> tuple[str, ...]:

@@ -9,10 +9,8 @@ Besides the shared service flags (``common.node.cli``):
 - ``--rrd-dir DIR --recording-id ID [--viewer URL]``: log each plan's funnel and each
   online update's joint curves into ``DIR/planner.rrd`` of the run's Rerun recording;
 - ``--realism JSON``: with ``object.online_updates`` off the online loop publishes no
-  updates (the offline plan only; heartbeat ``online_updates_enabled`` 0). Without
-  ``--realism`` the online updates stay on: the services' default profile
-  (``Realism.ideal()``) has every switch off, this one included, but the planner
-  without a profile is the planner of the thesis, with its online updates.
+  updates (the offline plan only; heartbeat ``online_updates_enabled`` 0). The
+  services' default profile (``Realism.ideal()``) keeps them on, as the thesis does.
 """
 
 from __future__ import annotations
@@ -27,11 +25,9 @@ from services.planner.node import PlannerNode
 log = logging.getLogger(__name__)
 
 
-def online_updates_on(args: argparse.Namespace, argv: list[str]) -> bool:
-    """Whether the online loop streams updates: the profile's ``object.online_updates``
-    when ``--realism`` was given, else on (module docstring)."""
-    given = any(a == "--realism" or a.startswith("--realism=") for a in argv)
-    return bool(args.realism.object.online_updates) if given else True
+def online_updates_on(args: argparse.Namespace) -> bool:
+    """Whether the online loop streams updates: the profile's ``object.online_updates``."""
+    return bool(args.realism.object.online_updates)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -42,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
         """The planner node (its solvers are built here, several seconds)."""
         node = PlannerNode(ctx.bus, recorder=ctx.recorder, faults=ctx.faults)
         if node.online is not None:
-            node.online.set_enabled(online_updates_on(ctx.args, words))
+            node.online.set_enabled(online_updates_on(ctx.args))
             if not node.online.enabled:
                 log.info("online updates off (realism object.online_updates): "
                          "the offline plan only")
