@@ -164,7 +164,15 @@ def test_realtime_mode_is_paced_to_the_wall_clock(stack) -> None:
     t0 = time.monotonic()
     _run(node, 300)
     wall = time.monotonic() - t0
-    assert 0.28 < wall < 1.0  # never faster than the wall clock; slack for a loaded CI
+    # the same 300 physics steps unpaced: on a machine where a step costs more than its
+    # 1 ms (measured 1.1-1.6 ms on a slow day), realtime runs as fast as it can and the
+    # bound follows the machine; on a quick one it stays 1 s (slack for a loaded CI)
+    t1 = time.monotonic()
+    for _ in range(300):
+        core.step()
+    unpaced = time.monotonic() - t1
+    assert wall > 0.28  # never faster than the wall clock
+    assert wall < max(1.0, 4.0 * unpaced), (wall, unpaced)  # no pacing beyond the clock
     # fresh commands are used: the mock controller answers each state, but on a loaded
     # machine (2 cores, other processes) it misses many of the 1 ms slots (18 of 300 in
     # one loaded run); counted within this test (the counters are the episode's since
