@@ -42,6 +42,17 @@ def _wait_for_planner(peer: Bus, pub) -> None:
     assert pub.wait_for_subscribers(10.0)
 
 
+def _offline_plan(peer: Bus, request_id: str, t_start: float) -> tuple[np.ndarray, Plan]:
+    """The object of pose seed 0 and the planner's offline plan for it from (6.1a),
+    starting at ``t_start`` [s]; asserts the plan succeeded."""
+    H = random_object_pose(0)
+    _, plan = peer.query(topics.PLAN_REQUEST, PlanRequest(
+        request_id=request_id, q0=list(SCENARIO.q0_a), pose_obj_in_base=_pose(H),
+        t_start=t_start, options=PlanOptions(deadline_s=30.0)), timeout=60.0)
+    assert plan.ok
+    return H, plan
+
+
 def test_updates_stream_with_consistent_versions(planner, free_port, namespace) -> None:
     node_bus = Bus(BusConfig.loopback(namespace, "planner", listen_port=free_port))
     peer = Bus(BusConfig.loopback(namespace, "peer", connect_ports=(free_port,)))
@@ -55,12 +66,8 @@ def test_updates_stream_with_consistent_versions(planner, free_port, namespace) 
     probe = OnlineLoopProbe(node.online)
     try:
         _wait_for_planner(peer, pub)
-        H = random_object_pose(0)
         t0 = 1.0
-        _, plan = peer.query(topics.PLAN_REQUEST, PlanRequest(
-            request_id="on", q0=list(SCENARIO.q0_a), pose_obj_in_base=_pose(H), t_start=t0,
-            options=PlanOptions(deadline_s=30.0)), timeout=60.0)
-        assert plan.ok
+        H, plan = _offline_plan(peer, "on", t0)
         ref = Reference()
         ref.set_plan(plan)
         T1 = next(s.duration for s in plan.segments if s.name == "approach")
@@ -116,11 +123,7 @@ def test_a_restarted_controller_gets_its_reference_again(planner, free_port, nam
     try:
         _wait_for_planner(peer, pub)
         assert acks.wait_for_subscribers(10.0)
-        H = random_object_pose(0)
-        _, plan = peer.query(topics.PLAN_REQUEST, PlanRequest(
-            request_id="re", q0=list(SCENARIO.q0_a), pose_obj_in_base=_pose(H), t_start=1.0,
-            options=PlanOptions(deadline_s=30.0)), timeout=60.0)
-        assert plan.ok
+        H, plan = _offline_plan(peer, "re", 1.0)
         cov = np.eye(6).ravel().tolist()
 
         def feedback(accepted: int | None) -> None:

@@ -8,15 +8,13 @@ import numpy as np
 
 from common.bus import Bus, BusConfig
 from common.node.cli import service_parser
-from models.grasp_object import random_object_pose
-from models.params import SCENARIO
 from models.realism import Realism
 from schemas import topics
 from schemas.perception import ObjectPoseEstimate
-from schemas.planning import Plan, PlanOptions, PlanRequest, TrajectoryUpdate
+from schemas.planning import Plan, TrajectoryUpdate
 from services.planner.__main__ import online_updates_on
 from services.planner.node import PlannerNode
-from tests.test_online_node import _pose, _wait_for_planner
+from tests.test_online_node import _offline_plan, _pose, _wait_for_planner
 from tests.waiting import OnlineLoopProbe, wait_until
 
 
@@ -37,12 +35,8 @@ def test_with_online_updates_off_only_the_offline_plan_goes_out(
     probe = OnlineLoopProbe(node.online)
     try:
         _wait_for_planner(peer, pub)
-        H = random_object_pose(0)
         t0 = 1.0
-        _, plan = peer.query(topics.PLAN_REQUEST, PlanRequest(
-            request_id="off", q0=list(SCENARIO.q0_a), pose_obj_in_base=_pose(H),
-            t_start=t0, options=PlanOptions(deadline_s=30.0)), timeout=60.0)
-        assert plan.ok
+        H, plan = _offline_plan(peer, "off", t0)
         wait_until(lambda: len(plans) == 1, 10.0, "the plan to the controller")
         cov = np.eye(6).ravel().tolist()
         # the object drifts 2 mm per 0.1 s: with updates on, each estimate is an update
