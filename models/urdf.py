@@ -105,9 +105,14 @@ def urdf_text(description: RobotDescription | None = None) -> str:
     return "\n".join(out) + "\n"
 
 
-def urdf_path(directory: Path | None = None) -> Path:
-    """Write the URDF and meshes (if changed) and return the URDF's path."""
-    desc = build_description()
+def urdf_path(directory: Path | None = None,
+              description: RobotDescription | None = None) -> Path:
+    """Write the URDF and meshes (if changed) and return the URDF's path; the file is
+    named by its content's digest, so a path once loaded is never rewritten.
+
+    ``description`` (default: the full robot of ``build_description``) lets the sim
+    write a variant, e.g. with an episode's centres of mass (``services.sim``)."""
+    desc = description or build_description()
     text = urdf_text(desc)
     folder = directory or GENERATED_DIR
     folder.mkdir(parents=True, exist_ok=True)

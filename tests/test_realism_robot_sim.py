@@ -113,12 +113,13 @@ def test_inner_loop_model_tracks_the_flexible_sim(robot: Robot) -> None:
 def test_friction_compensation_reduces_the_tracking_error(robot: Robot) -> None:
     """Flexible sim with motor friction: compensating the nominal model (0.8 x true)
     cuts the tracking error at least in half (measured 0.71 -> 0.27 mrad); everything
-    of the robot part on (also the inertia mismatch) still tracks within 1 mrad
-    (measured 0.73, joint 6: the hand's mass error)."""
+    of the robot part on (also the inertia mismatch) still tracks within 1.5 mrad
+    (measured 1.01 at joint 6 and 0.73 at joint 7: the hand's mass and COM errors; 0.73
+    and 0.26 with the masses alone, before the COMs were perturbed)."""
     flex = IDEAL.with_on("robot.flexible_joints")
     sim = flex.with_on("robot.friction")
     without = _track(sim, flex, robot)
     with_comp = _track(sim, flex.with_on("robot.friction_compensation"), robot)
     assert with_comp < 0.5 * without
     on = IDEAL.with_on(*(f"robot.{s}" for s in IDEAL.robot.SWITCHES))
-    assert _track(on, on, robot) < 1e-3
+    assert _track(on, on, robot) < 1.5e-3

@@ -16,8 +16,10 @@ Robot and object realism (``SimConfig.realism``, issue 13; docs/models.md):
 * ``robot.friction``: viscous + smoothed Coulomb joint friction, on the motor side with
   flexible joints, else at the link (stepped implicitly, ``services.sim.friction``);
 * ``robot.inertia_mismatch``: the episode's draw scales the masses and inertias of the
-  arm links, the hand and the camera (the controller and the planner keep the nominal
-  model); ``object.mass`` / ``object.friction``: the object's mass and lateral friction;
+  arm links, the hand and the camera and moves their centres of mass (the robot body
+  is rebuilt from a URDF with the episode's COMs, ``World.set_com_offsets``; the
+  controller and the planner keep the nominal model); ``object.mass`` /
+  ``object.friction``: the object's mass and lateral friction;
   ``object.marker_print``: the rendered markers at the episode's print positions
   (``World.set_marker_offsets``; the vision service keeps the nominal geometry).
 
@@ -121,6 +123,17 @@ def inertial_scales(draw: EpisodeDraw) -> dict[str, tuple[float, float]]:
     return out
 
 
+def com_offsets(draw: EpisodeDraw) -> dict[str, tuple[float, float, float]]:
+    """COM offset [m] per URDF link (its inertial frame, link frame axes) of the
+    episode's robot draw (``World.set_com_offsets``)."""
+    r = draw.robot
+    out = {f"iiwa_link_{i + 1}": tuple(map(float, v))
+           for i, v in enumerate(r.link_com_offsets_m)}
+    out["hand"] = tuple(map(float, r.hand_com_offset_m))
+    out["camera"] = tuple(map(float, r.camera_com_offset_m))
+    return out  # type: ignore[return-value]
+
+
 def start_configuration(name: str) -> np.ndarray:
     """q0 of (6.1a) ('a') or (6.1b) ('b') [rad]."""
     if name == "a":
@@ -173,6 +186,7 @@ class SimCore:
         if np.any(np.abs(q0) > np.asarray(LIMITS.q_max)):
             raise SimError(f"q0 outside the joint limits: {np.rad2deg(q0)} deg")
         self.episode_draw = draw = self.config.realism.draw_episode(seed)
+        self.world.set_com_offsets(com_offsets(draw))  # rebuilds the robot if they change
         self.world.set_inertial_scales(inertial_scales(draw))
         self.world.set_object_scales(draw.object.mass_scale, draw.object.friction_scale)
         self.world.set_marker_offsets(draw.object.marker_offsets_m)

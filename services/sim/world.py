@@ -14,6 +14,10 @@ factor changes (so a world that never leaves 1 runs exactly as without them).
 (``object.marker_print``): PyBullet cannot swap a body's visual, so the object body is
 removed and created again around the episode's mesh (``object_assets``, one visual
 shape per distinct print, cached), with the same collision boxes, dynamics and state.
+``set_com_offsets`` moves the centres of mass of arm links, hand and camera
+(``robot.inertia_mismatch``): PyBullet cannot move an inertial frame either, so the
+robot body is loaded again from a URDF with the episode's COMs (``robot_assets``), with
+the same joint state, inertial scales and finger command.
 
 Physics choices: arm joints are in torque mode (PyBullet's default velocity motors are
 switched off with zero force), link damping is zero so the sim's rigid-body dynamics
@@ -24,8 +28,9 @@ emulation), parked joints are position motors.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pybullet as pb
@@ -37,11 +42,12 @@ from models.robot_description import ARM_JOINTS, FINGER_JOINTS, FINGERTIP_LINKS
 from models.urdf import urdf_path
 from services.sim.camera import Backend, Renderer
 from services.sim.object_assets import is_nominal_print, write_assets, write_print_assets
+from services.sim.robot_assets import COM_LINKS, ComOffsets, com_offsets_key, com_urdf_path
 from services.sim.sdh2 import ACTIVE_JOINTS, MAX_TORQUE, PARKED_POSITIONS
 
 SUPPORT_HALF_EXTENTS = (0.15, 0.01, 0.15)  # [m] in the object frame (x_o, y_o, z_o)
-#: URDF links whose inertial parameters the realism profile perturbs
-INERTIAL_LINKS = (*(f"iiwa_link_{i}" for i in range(1, 8)), "hand", "camera")
+#: URDF links whose inertial parameters (mass, inertia, COM) the realism profile perturbs
+INERTIAL_LINKS = COM_LINKS
 
 
 def _pose_to_matrix(position, quat_xyzw) -> np.ndarray:
@@ -77,7 +83,33 @@ class World:
         pb.setTimeStep(TIME_STEP, physicsClientId=c)
         pb.setGravity(*GRAVITY, physicsClientId=c)
         pb.setPhysicsEngineParameter(numSolverIterations=100, physicsClientId=c)
-        self.robot = pb.loadURDF(str(urdf_path()), useFixedBase=True,
+        self._load_robot(urdf_path())
+        #: per link of ``robot_assets.COM_LINKS`` the COM offset [m] the robot body has
+        self.com_offsets: ComOffsets = com_offsets_key(None)
+        self.robot_rebuilds = 0  # times the robot body was rebuilt for an episode's COMs
+        self._finger_command = np.zeros(7)  # [rad/s] the last finger velocity command
+        #: per marker (sorted ids) the print offset (dx_o, dz_o) [m] the object shows
+        self.marker_offsets: tuple[tuple[float, float], ...] = tuple(
+            (0.0, 0.0) for _ in obj.MARKER_CENTRES)
+        self.object_rebuilds = 0  # times the object body was rebuilt for a print
+        self._build_object()
+        self.applied_torque = np.zeros(7)
+        # nominal (mass [kg], principal inertia [kg m^2]) of the bodies that can be scaled
+        self.nominal_inertials: dict[str, tuple[float, tuple[float, ...]]] = {}
+        for name in INERTIAL_LINKS:
+            info = pb.getDynamicsInfo(self.robot, self.link_index[name], physicsClientId=c)
+            self.nominal_inertials[name] = (float(info[0]), tuple(map(float, info[2])))
+        self.inertial_scales: dict[str, tuple[float, float]] = {
+            n: (1.0, 1.0) for n in INERTIAL_LINKS}
+        self.object_scales = (1.0, 1.0)  # (mass, lateral friction) multipliers
+
+    # ---------------------------------------------------------------- building
+    def _load_robot(self, path: Path) -> None:
+        """Load the robot from the URDF ``path`` and set up what the world keeps about
+        it: body id, joint and link indices, damping, fingertip friction, torque mode,
+        camera link, link names, the monitored self-collision pairs."""
+        c = self.client
+        self.robot = pb.loadURDF(str(path), useFixedBase=True,
                                  flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
         joint_index: dict[str, int] = {}
         self.link_index: dict[str, int] = {}
@@ -100,25 +132,42 @@ class World:
         self.camera_link = self.link_index["camera"]
         self._link_names = {v: k for k, v in self.link_index.items()} | {-1: "iiwa_link_0"}
         self._self_collision_pairs = self._monitored_link_pairs()
-        #: per marker (sorted ids) the print offset (dx_o, dz_o) [m] the object shows
-        self.marker_offsets: tuple[tuple[float, float], ...] = tuple(
-            (0.0, 0.0) for _ in obj.MARKER_CENTRES)
-        self.object_rebuilds = 0  # times the object body was rebuilt for a print
-        self._build_object()
-        self.applied_torque = np.zeros(7)
         self._movable = [j for j in range(pb.getNumJoints(self.robot, physicsClientId=c))
                          if pb.getJointInfo(self.robot, j, physicsClientId=c)[2]
                          != pb.JOINT_FIXED]
-        # nominal (mass [kg], principal inertia [kg m^2]) of the bodies that can be scaled
-        self.nominal_inertials: dict[str, tuple[float, tuple[float, ...]]] = {}
-        for name in INERTIAL_LINKS:
-            info = pb.getDynamicsInfo(self.robot, self.link_index[name], physicsClientId=c)
-            self.nominal_inertials[name] = (float(info[0]), tuple(map(float, info[2])))
-        self.inertial_scales: dict[str, tuple[float, float]] = {
-            n: (1.0, 1.0) for n in INERTIAL_LINKS}
-        self.object_scales = (1.0, 1.0)  # (mass, lateral friction) multipliers
 
-    # ---------------------------------------------------------------- building
+    def set_com_offsets(self, offsets_m: Mapping[str, Sequence[float]] | None) -> None:
+        """Give the robot's bodies their episode's centres of mass: per link of
+        ``robot_assets.COM_LINKS`` an offset [m] in its inertial frame (link frame axes)
+        from the nominal COM (None, missing or zero: nominal). Realism
+        ``robot.inertia_mismatch``, issue 13.
+
+        ``changeDynamics`` cannot move an inertial frame, so the robot body is removed
+        and loaded again from a URDF with the moved COMs (``robot_assets``, one file per
+        distinct set of offsets), with the joint positions and velocities, the inertial
+        scales (``inertial_scales``) and the finger motor command it had. An arm torque
+        given since the last step is not carried over: PyBullet adds up the torques
+        commanded before a step and clears them after it, so the arm's torque is a
+        per-step command (``SimCore.step`` gives one before every step). The same
+        offsets as now touch nothing (an ideal world never rebuilds); a reset that
+        rebuilds was measured at 35 ms against 2.5 ms (``SimCore.reset``)."""
+        want = com_offsets_key(offsets_m)
+        if want == self.com_offsets:
+            return
+        c = self.client
+        states = pb.getJointStates(self.robot, self._movable, physicsClientId=c)
+        joints = dict(zip(self._movable, ((s[0], s[1]) for s in states), strict=True))
+        pb.removeBody(self.robot, physicsClientId=c)
+        self._load_robot(com_urdf_path(dict(zip(COM_LINKS, want, strict=True))))
+        for j, (pos, vel) in joints.items():  # the same tree: the same joint indices
+            pb.resetJointState(self.robot, j, pos, vel, physicsClientId=c)
+        scales, self.inertial_scales = self.inertial_scales, {
+            n: (1.0, 1.0) for n in INERTIAL_LINKS}
+        self.set_inertial_scales(scales)  # the new body starts nominal
+        self.set_finger_velocity(self._finger_command)
+        self.com_offsets = want
+        self.robot_rebuilds += 1
+
     def _build_object(self) -> None:
         c = self.client
         mesh, texture = write_assets()
@@ -369,6 +418,7 @@ class World:
     def set_finger_velocity(self, qd_h: np.ndarray) -> None:
         """Drive active finger joints at qd_h [rad/s] (bounded torque), hold parked ones."""
         c = self.client
+        self._finger_command = np.array(qd_h, dtype=float)
         for j, k in self.finger_joints:
             if k in ACTIVE_JOINTS:
                 pb.setJointMotorControl2(self.robot, j, pb.VELOCITY_CONTROL,
