@@ -75,3 +75,26 @@ def com_urdf_path(offsets_m: Mapping[str, Sequence[float]] | None,
     if is_nominal(key):
         return urdf_path()
     return urdf_path(directory or ASSET_DIR, com_description(key))
+
+
+def episode_description(key: ComOffsets, scales: Mapping[str, Sequence[float]],
+                        description: RobotDescription | None = None) -> RobotDescription:
+    """The description of the body the sim simulates in an episode: ``com_description``
+    of ``key``, and per link of ``COM_LINKS`` its mass and principal inertia multiplied
+    by ``scales[name]`` = (mass, inertia) (missing: 1, 1), the values the sim gives
+    PyBullet with ``changeDynamics`` (``World.set_inertial_scales``)."""
+    unknown = set(scales) - set(COM_LINKS)
+    if unknown:
+        raise ValueError(f"no inertial scaling for {sorted(unknown)}; "
+                         f"valid: {', '.join(COM_LINKS)}")
+    desc = com_description(key, description)
+    links = []
+    for link in desc.links:
+        s_mass, s_inertia = (float(x) for x in scales.get(link.name, (1.0, 1.0)))
+        if link.body is not None and (s_mass, s_inertia) != (1.0, 1.0):
+            body = dataclasses.replace(
+                link.body, mass=link.body.mass * s_mass,
+                inertia=tuple(i * s_inertia for i in link.body.inertia))
+            link = dataclasses.replace(link, body=body)
+        links.append(link)
+    return dataclasses.replace(desc, links=tuple(links))

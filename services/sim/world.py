@@ -42,7 +42,14 @@ from models.robot_description import ARM_JOINTS, FINGER_JOINTS, FINGERTIP_LINKS
 from models.urdf import urdf_path
 from services.sim.camera import Backend, Renderer
 from services.sim.object_assets import is_nominal_print, write_assets, write_print_assets
-from services.sim.robot_assets import COM_LINKS, ComOffsets, com_offsets_key, com_urdf_path
+from services.sim.own_model import OwnArmModel
+from services.sim.robot_assets import (
+    COM_LINKS,
+    ComOffsets,
+    com_offsets_key,
+    com_urdf_path,
+    episode_description,
+)
 from services.sim.sdh2 import ACTIVE_JOINTS, MAX_TORQUE, PARKED_POSITIONS
 
 SUPPORT_HALF_EXTENTS = (0.15, 0.01, 0.15)  # [m] in the object frame (x_o, y_o, z_o)
@@ -86,6 +93,7 @@ class World:
         self._load_robot(urdf_path())
         #: per link of ``robot_assets.COM_LINKS`` the COM offset [m] the robot body has
         self.com_offsets: ComOffsets = com_offsets_key(None)
+        self._own_model: OwnArmModel | None = None  # built at first use (own_model)
         self.robot_rebuilds = 0  # times the robot body was rebuilt for an episode's COMs
         self._finger_command = np.zeros(7)  # [rad/s] the last finger velocity command
         #: per marker (sorted ids) the print offset (dx_o, dz_o) [m] the object shows
@@ -166,6 +174,7 @@ class World:
         self.set_inertial_scales(scales)  # the new body starts nominal
         self.set_finger_velocity(self._finger_command)
         self.com_offsets = want
+        self._own_model = None
         self.robot_rebuilds += 1
 
     def _build_object(self) -> None:
@@ -368,6 +377,7 @@ class World:
                               localInertiaDiagonal=[i * want[1] for i in inertia],
                               physicsClientId=self.client)
             self.inertial_scales[name] = want  # type: ignore[assignment]
+            self._own_model = None
 
     def set_object_scales(self, mass_scale: float, friction_scale: float) -> None:
         """The object's mass (and inertia, the same density scaled) and its lateral
@@ -381,32 +391,21 @@ class World:
                           physicsClientId=self.client)
         self.object_scales = want
 
+    def own_model(self) -> OwnArmModel:
+        """The rigid-body model of the body PyBullet simulates now (nominal robot with
+        the episode's COM offsets and inertial scales), built when those change
+        (``services.sim.own_model``: PyBullet's own inverse dynamics can be stale)."""
+        if self._own_model is None:
+            self._own_model = OwnArmModel(
+                episode_description(self.com_offsets, self.inertial_scales))
+        return self._own_model
+
     def arm_dynamics(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(D(q) [kg m^2] 7x7, C(q, qd) qd + g(q) [N m]) of the arm in the sim's own
         model (fingers at their current angles, at rest)."""
-        pos, vel = self._full_state(q, qd)
-        c = self.client
-        m_full = np.asarray(pb.calculateMassMatrix(self.robot, pos, physicsClientId=c))
-        h_full = pb.calculateInverseDynamics(self.robot, pos, vel, [0.0] * len(pos),
-                                             physicsClientId=c)
-        idx = [self._movable.index(j) for j in self.arm_joints]
-        return m_full[np.ix_(idx, idx)], np.array([h_full[i] for i in idx])
-
-    def _full_state(self, q: np.ndarray, qd: np.ndarray) -> tuple[list[float], list[float]]:
-        """Positions and velocities of every movable joint: the arm's q, qd, the fingers'
-        current angles at rest."""
         q_h, _ = self.finger_state()
-        fingers = dict(self.finger_joints)
-        pos, vel = [], []
-        for j in self._movable:
-            if j in self.arm_joints:
-                k = self.arm_joints.index(j)
-                pos.append(float(q[k]))
-                vel.append(float(qd[k]))
-            else:
-                pos.append(float(q_h[fingers[j]]))
-                vel.append(0.0)
-        return pos, vel
+        return self.own_model().dynamics(np.asarray(q, dtype=float),
+                                         np.asarray(qd, dtype=float), q_h)
 
     # ---------------------------------------------------------------- actuation
     def set_arm_torque(self, tau: np.ndarray) -> None:
@@ -432,21 +431,7 @@ class World:
     def gravity_torque(self, q: np.ndarray) -> np.ndarray:
         """g(q) of the sim's own model [N m] (fingers at their current angles)."""
         q_h, _ = self.finger_state()
-        n = pb.getNumJoints(self.robot, physicsClientId=self.client)
-        movable = [j for j in range(n)
-                   if pb.getJointInfo(self.robot, j, physicsClientId=self.client)[2]
-                   != pb.JOINT_FIXED]
-        pos = []
-        for j in movable:
-            if j in self.arm_joints:
-                pos.append(float(q[self.arm_joints.index(j)]))
-            else:
-                k = dict(self.finger_joints)[j]
-                pos.append(float(q_h[k]))
-        zeros = [0.0] * len(pos)
-        tau = pb.calculateInverseDynamics(self.robot, pos, zeros, zeros,
-                                          physicsClientId=self.client)
-        return np.array([tau[movable.index(j)] for j in self.arm_joints])
+        return self.own_model().gravity(np.asarray(q, dtype=float), q_h)
 
     def step(self) -> None:
         """One physics step of TIME_STEP."""
