@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -33,6 +34,7 @@ __all__ = [
     "depth_from_zbuffer",
     "image_margin",
     "opengl_projection_matrix",
+    "pose_std",
     "project",
     "project_jacobian",
     "project_points",
@@ -208,3 +210,26 @@ def depth_from_zbuffer(zbuffer: ArrayLike, near: float, far: float) -> FloatArra
     """
     b = np.asarray(zbuffer, dtype=float)
     return far * near / (far - (far - near) * b)
+
+
+def pose_std(points_object: np.ndarray, transform_object_to_camera: np.ndarray,
+             camera_matrix: np.ndarray, noise_px: float) -> tuple[float, float]:
+    """First-order 1-sigma [m], [rad] of the PnP pose (3.6) for i.i.d. corner noise
+    ``noise_px`` [px].
+
+    Cov = noise^2 (J^T J)^-1 with J the Jacobian of the projections (3.1)-(3.5) with
+    respect to (rotation vector, translation); returns the square roots of the largest
+    eigenvalues of its translation and rotation blocks (inf if J is rank deficient).
+    """
+    H = np.asarray(transform_object_to_camera, dtype=float)
+    rvec = cv2.Rodrigues(H[:3, :3])[0]
+    _, jac = cv2.projectPoints(np.ascontiguousarray(points_object, dtype=np.float64), rvec,
+                               H[:3, 3].reshape(3, 1).copy(), camera_matrix, np.zeros(0))
+    J = jac[:, :6]
+    try:
+        cov = noise_px**2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return float("inf"), float("inf")
+    std_r = float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3]).max(), 0.0)))
+    std_t = float(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:]).max(), 0.0)))
+    return std_t, std_r

@@ -253,12 +253,39 @@ def test_detection_rate_from_start_pose_b_is_as_measured():
     assert rate == pytest.approx(RATE_IN_FOV_B, abs=0.05)
 
 
-@pytest.mark.xfail(strict=True, reason="from (6.1b) the flange hides marker 2 and the "
-                   "right fingertip marker 3 in ~26 % of the in-view poses (measured "
-                   "0.743); needs a marker layout / camera change, not a renderer one")
-def test_detection_rate_from_start_pose_b_in_view():
-    _, rate = _rates("b")
-    assert rate >= 0.95
+def test_a_view_is_found_for_every_pose_start_pose_b_misses():
+    """Issue 14 (this replaces the xfail "detection rate from (6.1b) in view >= 95 %",
+    measured 0.743: the fingers hide markers from (6.1b), a fact of the camera's place,
+    not of the renderer). For every (6.3) pose of RATE_SEEDS that (6.1b) sees with fewer
+    than two markers (the first 50: 26 s here), the planner's view for that pose
+    (``ViewPlanner.view_for_pose``, rough: checked for +-2 cm) shows all three markers
+    in the render, and vision accepts the pose from them within 1 mm of the truth."""
+    from services.planner.viewpoint import ViewPlanner
+    from services.vision.detector.pose import MarkerPoseEstimator
+
+    planner, vision = ViewPlanner(CAMERA), MarkerPoseEstimator()
+    q0 = np.asarray(START["b"])
+    w = World()
+    try:
+        missed = []
+        for seed in RATE_SEEDS[:50]:
+            place(w, "b", seed)
+            if len(detect(w.render(CAMERA))) < 2:
+                missed.append(seed)
+        assert len(missed) > 10  # the start view does miss poses (0.26 x 0.74 + 0.26)
+        for seed in missed:
+            H_ob = obj.random_object_pose(seed)
+            view = planner.view_for_pose(q0, H_ob, rough=True)
+            w.reset(view.q, np.asarray(HAND.q_h0), H_ob)
+            image = w.render(CAMERA)
+            assert set(detect(image)) == MARKER_IDS, f"seed {seed}"
+            result = vision.estimate(image)
+            assert result.ok, f"seed {seed}: {result.reason}"
+            H_oc = np.linalg.solve(w.transform_camera_to_base(), H_ob)
+            err = np.linalg.norm(result.transform_object_to_camera[:3, 3] - H_oc[:3, 3])
+            assert err < 1e-3, f"seed {seed}: {err * 1e3:.2f} mm"
+    finally:
+        w.close()
 
 
 # --------------------------------------------------------------------------- snapshot

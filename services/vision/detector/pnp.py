@@ -2,7 +2,8 @@
 
 All map markers lie in one plane, where EPnP alone is fragile (docs/vision.md), so the
 planar IPPE solutions (both branches of the planar ambiguity) and SQPnP are candidates
-too. Also the reprojection error (3.1)-(3.5) and the first-order pose covariance.
+too. Also the reprojection error (3.1)-(3.5); the first-order pose covariance
+(``pose_std``) lives in ``models.camera``, where the planner's view choice uses it too.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from models.camera import project_points
+from models.camera import pose_std, project_points  # pose_std: shared with the planner
 from models.params import CameraIntrinsics
 
 __all__ = ["PnPCandidate", "pose_std", "reprojection_rms", "solve_pnp_candidates"]
@@ -113,23 +114,3 @@ def solve_pnp_candidates(
     return out
 
 
-def pose_std(points_object: np.ndarray, transform_object_to_camera: np.ndarray,
-             camera_matrix: np.ndarray, noise_px: float) -> tuple[float, float]:
-    """First-order 1-sigma [m], [rad] of the PnP pose for i.i.d. corner noise ``noise_px``.
-
-    Cov = noise^2 (J^T J)^-1 with J the Jacobian of the projections (3.1)-(3.5) with
-    respect to (rotation vector, translation); returns the square roots of the largest
-    eigenvalues of its translation and rotation blocks (inf if J is rank deficient).
-    """
-    H = transform_object_to_camera
-    rvec = cv2.Rodrigues(H[:3, :3])[0]
-    _, jac = cv2.projectPoints(np.ascontiguousarray(points_object, dtype=np.float64), rvec,
-                               H[:3, 3].reshape(3, 1).copy(), camera_matrix, np.zeros(0))
-    J = jac[:, :6]
-    try:
-        cov = noise_px**2 * np.linalg.inv(J.T @ J)
-    except np.linalg.LinAlgError:
-        return float("inf"), float("inf")
-    std_r = float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3]).max(), 0.0)))
-    std_t = float(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:]).max(), 0.0)))
-    return std_t, std_r
