@@ -20,6 +20,8 @@ from schemas.planning import (
     RevisionAck,
     SolverStats,
     TrajectoryUpdate,
+    ViewReply,
+    ViewRequest,
 )
 from schemas.registry import MESSAGE_TYPES
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
@@ -34,5 +36,5 @@ __all__ = [
     "JointTorqueCommand", "MESSAGE_TYPES", "MoveRequest", "ObjectPoseEstimate", "Plan",
     "PlanOptions", "PlanRequest",
     "RevisionAck", "Pose", "SCHEMA_VERSION", "SchemaError", "SolverStats", "Status",
-    "TrajectoryUpdate", "UnsafeEvent", "decode", "encode",
+    "TrajectoryUpdate", "UnsafeEvent", "ViewReply", "ViewRequest", "decode", "encode",
 ]

@@ -7,7 +7,7 @@ from pydantic import Field, FiniteFloat
 from schemas.types import NonNegInt, WireModel
 
 #: Version of the message contract. Bump on any incompatible change of a message.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: "rough" measurements and estimates, view requests (issue 14)
 
 
 class Envelope(WireModel):

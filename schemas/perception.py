@@ -16,10 +16,17 @@ class CameraPoseMeasurement(WireModel):
     ``pose_obj_in_cam`` maps object to camera coordinates; its quaternion is Hamilton,
     scalar first [w, x, y, z]. When ``status`` is ``"no_detection"`` the pose and the
     reprojection error are None. ``image_stamp`` is the exposure time [s] of the image.
+
+    ``"rough"`` (issue 14): the markers seen fit a pose, but too few of them to trust it
+    (one marker far away: ambiguous or ill conditioned, (3.6)). ``pose_obj_in_cam`` is
+    the best candidate and ``alternatives`` the others that explain the corners almost
+    as well (the planar ambiguity of one square); never a measurement for the filter,
+    only a hint where to look from.
     """
 
-    status: Literal["ok", "no_detection"]
+    status: Literal["ok", "no_detection", "rough"]
     pose_obj_in_cam: Pose | None = None
+    alternatives: list[Pose] = Field(default_factory=list, max_length=4)
     marker_ids: list[NonNegInt] = Field(default_factory=list)
     reprojection_rms_px: NonNegFloat | None = None  # [px]
     n_points: NonNegInt = 0
@@ -27,10 +34,12 @@ class CameraPoseMeasurement(WireModel):
 
     @model_validator(mode="after")
     def _pose_iff_ok(self) -> CameraPoseMeasurement:
-        if self.status == "ok" and self.pose_obj_in_cam is None:
-            raise ValueError("status 'ok' requires pose_obj_in_cam")
+        if self.status in ("ok", "rough") and self.pose_obj_in_cam is None:
+            raise ValueError(f"status {self.status!r} requires pose_obj_in_cam")
         if self.status == "no_detection" and self.pose_obj_in_cam is not None:
             raise ValueError("status 'no_detection' must not carry a pose")
+        if self.status != "rough" and self.alternatives:
+            raise ValueError("only a 'rough' measurement carries alternatives")
         return self
 
 
@@ -59,12 +68,15 @@ class ObjectPoseEstimate(WireModel):
     Velocities are optional (a constant-velocity filter publishes them).
     ``measurement_stamp`` is the image stamp [s sim] of the newest vision measurement
     the filter used (None before the first one): the link from an estimate back to
-    the image it rests on.
+    the image it rests on. ``rough``: see the field.
     """
 
     pose_obj_in_base: Pose
     covariance: Cov6
     age_of_last_measurement: NonNegFloat  # [s] sim time since the last vision update
+    #: a rough pose (issue 14) from a "rough" measurement while the filter has none:
+    #: sent with ``valid=False``, a hint where to look from, never a grasp's input
+    rough: bool = False
     measurement_stamp: FiniteFloat | None = None  # [s] sim time of that measurement's image
     linear_velocity: Vec3 | None = None  # [m/s] in base
     angular_velocity: Vec3 | None = None  # [rad/s] in base

@@ -6,7 +6,17 @@ from typing import Literal
 
 from pydantic import Field, FiniteFloat, model_validator
 
-from schemas.types import NonNegFloat, NonNegInt, Pose, PosFloat, Vec4, Vec7, VecN, WireModel
+from schemas.types import (
+    NonNegFloat,
+    NonNegInt,
+    Pose,
+    PosFloat,
+    Vec3,
+    Vec4,
+    Vec7,
+    VecN,
+    WireModel,
+)
 
 
 class PlanOptions(WireModel):
@@ -168,3 +178,52 @@ class MoveRequest(WireModel):
     q0: Vec7  # [rad]
     q_goal: Vec7  # [rad]
     t_start: FiniteFloat = 0.0  # [s] sim time at which the move starts
+
+
+class ViewRequest(WireModel):
+    """Ask the planner for an observation view and the (4.46) move there (issue 14):
+    from ``q0`` [rad], to look at the object at ``pose_obj_in_base`` (``rough``: a rough
+    pose, the view must also see it off by its uncertainty), or, with no pose, the next
+    view of a search over the (6.3) region that the views ``q_taken`` [rad] (the current
+    one included) do not cover. ``reason`` is why the episode looks again (logged)."""
+
+    request_id: str = Field(min_length=1)
+    q0: Vec7  # [rad]
+    t_start: FiniteFloat = 0.0  # [s] sim time at which the move starts
+    pose_obj_in_base: Pose | None = None
+    rough: bool = False
+    q_taken: list[Vec7] = Field(default_factory=list, max_length=32)
+    reason: str = ""
+
+
+class ObservationView(WireModel):
+    """The view the planner chose (``services.planner.viewpoint.View``)."""
+
+    q_goal: Vec7  # [rad]
+    pose_cam_in_base: Pose  # H_0^c at q_goal
+    target_in_base: Vec3  # [m] the point looked at
+    source: Literal["pose", "search"]
+    markers_expected: list[NonNegInt] = Field(default_factory=list)  # for a pose
+    translation_std: NonNegFloat | None = None  # [m] predicted PnP 1-sigma
+    rotation_std: NonNegFloat | None = None  # [rad]
+    covers: NonNegInt = 0  # search: hypotheses of the region newly covered
+    move_time_bound_s: NonNegFloat  # [s] slowest joint at qd_max
+    distance_m: NonNegFloat  # camera to target
+    elevation_deg: FiniteFloat
+    azimuth_deg: FiniteFloat
+    roll_deg: FiniteFloat
+
+
+class ViewReply(WireModel):
+    """The move to the view (a ``Plan`` of one segment, published to the controller as
+    a move is) and the view; a typed failure (``plan.failure``, problem ``"view"`` when
+    no view passes) has no view."""
+
+    plan: Plan
+    view: ObservationView | None = None
+
+    @model_validator(mode="after")
+    def _view_iff_ok(self) -> ViewReply:
+        if self.plan.ok != (self.view is not None):
+            raise ValueError("a view goes with a plan, a failure has none")
+        return self

@@ -9,7 +9,15 @@ from schemas.perception import (
     ObjectPoseEstimate,
     UnsafeEvent,
 )
-from schemas.planning import MoveRequest, Plan, PlanRequest, RevisionAck, TrajectoryUpdate
+from schemas.planning import (
+    MoveRequest,
+    Plan,
+    PlanRequest,
+    RevisionAck,
+    TrajectoryUpdate,
+    ViewReply,
+    ViewRequest,
+)
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
 from schemas.types import WireModel
@@ -26,6 +34,8 @@ MESSAGE_TYPES: dict[str, type] = {
         ObjectPoseEstimate,
         PlanRequest,
         MoveRequest,
+        ViewRequest,
+        ViewReply,
         Plan,
         TrajectoryUpdate,
         RevisionAck,

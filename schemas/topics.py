@@ -28,7 +28,15 @@ from schemas.perception import (
     ObjectPoseEstimate,
     UnsafeEvent,
 )
-from schemas.planning import MoveRequest, Plan, PlanRequest, RevisionAck, TrajectoryUpdate
+from schemas.planning import (
+    MoveRequest,
+    Plan,
+    PlanRequest,
+    RevisionAck,
+    TrajectoryUpdate,
+    ViewReply,
+    ViewRequest,
+)
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
 
@@ -172,8 +180,13 @@ MOVE_REQUEST = QuerySpec(
     "planner/move_request", MoveRequest, Plan, 30.0,
     description="rest-to-rest joint move (4.46), e.g. to an observation pose",
 )
+VIEW_REQUEST = QuerySpec(
+    "planner/view_request", ViewRequest, ViewReply, 60.0,
+    description="observation view and the (4.46) move there (issue 14)",
+)
 RESET = QuerySpec(
     "sim/reset", EpisodeResetRequest, EpisodeResetReply, 10.0, description="episode reset"
 )
 
-QUERIES: dict[str, QuerySpec] = {q.key: q for q in (PLAN_REQUEST, MOVE_REQUEST, RESET)}
+QUERIES: dict[str, QuerySpec] = {q.key: q for q in (PLAN_REQUEST, MOVE_REQUEST, VIEW_REQUEST,
+                                                    RESET)}

@@ -16,7 +16,7 @@ from models.grasp_object import random_object_pose
 from models.params import LIMITS, SCENARIO
 from models.trajectory import Segment, Timeline
 from schemas import topics
-from schemas.planning import MoveRequest, Plan, PlanOptions, PlanRequest
+from schemas.planning import MoveRequest, Plan, PlanOptions, PlanRequest, ViewRequest
 from schemas.robot import Clock
 from schemas.types import Pose
 from services.planner.node import PlannerNode
@@ -145,6 +145,44 @@ def test_move_outside_the_joint_limits_is_refused(stack) -> None:
         request_id="bad", q0=list(SCENARIO.q0_b),
         q_goal=(np.asarray(LIMITS.q_max) * 1.1).tolist()), timeout=30.0)
     assert not move.ok and move.failure.problem == "request"
+
+
+def test_a_view_for_a_rough_pose_and_the_move_there(stack) -> None:
+    """Issue 14: a view request with a rough pose gets the view of the view planner and
+    the (4.46) move to it, published; the move ends at the view's joints at rest, and at
+    every sample the point looked at stays in the image. No pose: the search's view."""
+    node, client = stack
+    H_ob = random_object_pose(4)
+    _, reply = client.bus.query(topics.VIEW_REQUEST, ViewRequest(
+        request_id="look", q0=list(SCENARIO.q0_b), t_start=2.0, pose_obj_in_base=_pose(H_ob),
+        rough=True, reason="one marker"), timeout=60.0)
+    assert reply.plan.ok and reply.view is not None and reply.view.source == "pose"
+    assert reply.view.markers_expected == [1, 2, 3]
+    traj = Timeline([Segment.from_message(s) for s in reply.plan.segments])
+    assert traj.t_start == pytest.approx(2.0)
+    end = traj.evaluate(traj.t_end)
+    np.testing.assert_allclose(end[0], reply.view.q_goal, atol=1e-9)
+    np.testing.assert_allclose(end[1], 0.0, atol=1e-9)
+    path = np.array([traj.evaluate(t)[0] for t in np.linspace(traj.t_start, traj.t_end, 60)])
+    assert node.views.keeps_in_view(path, np.asarray(reply.view.target_in_base))
+    assert node.views.seen_markers(node.views.robot.fk(end[0], "camera"), H_ob) == (1, 2, 3)
+    assert client.got.wait(5.0) and client.published[-1].revision == reply.plan.revision
+    _, search = client.bus.query(topics.VIEW_REQUEST, ViewRequest(
+        request_id="search", q0=list(SCENARIO.q0_b), q_taken=[list(SCENARIO.q0_b)]),
+        timeout=60.0)
+    assert search.plan.ok and search.view.source == "search" and search.view.covers > 0
+    assert node.counters["views"] == 2
+
+
+def test_no_view_is_a_typed_failure(stack) -> None:
+    """An object out of reach: problem "view", no view, nothing published."""
+    node, client = stack
+    H = random_object_pose(0)
+    H[:3, 3] = (3.0, 0.0, 0.2)
+    _, reply = client.bus.query(topics.VIEW_REQUEST, ViewRequest(
+        request_id="far", q0=list(SCENARIO.q0_a), pose_obj_in_base=_pose(H)), timeout=60.0)
+    assert not reply.plan.ok and reply.plan.failure.problem == "view" and reply.view is None
+    assert node.counters["view_failures"] == 1 and not client.published
 
 
 def test_a_late_plan_starts_after_the_newest_sim_time(stack) -> None:

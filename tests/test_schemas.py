@@ -47,6 +47,8 @@ from schemas import (
     Status,
     TrajectoryUpdate,
     UnsafeEvent,
+    ViewReply,
+    ViewRequest,
     decode,
     encode,
     topics,
@@ -56,7 +58,7 @@ from schemas.envelope import Envelope
 from schemas.examples import examples
 from schemas.image import ENCODING_CHANNELS
 from schemas.perception import UNSAFE_KINDS
-from schemas.planning import PlanFailure
+from schemas.planning import ObservationView, PlanFailure
 from schemas.wire import PREFIX
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -126,7 +128,29 @@ def camera_poses(draw: st.DrawFn) -> CameraPoseMeasurement:
             marker_ids=draw(st.lists(st.integers(0, 1000), max_size=5)),
             reprojection_rms_px=draw(nonneg), n_points=draw(st.integers(0, 100)),
             image_stamp=draw(small))
+    if draw(st.booleans()):
+        return CameraPoseMeasurement(
+            status="rough", pose_obj_in_cam=draw(poses),
+            alternatives=draw(st.lists(poses, max_size=2)), image_stamp=draw(small))
     return CameraPoseMeasurement(status="no_detection", image_stamp=draw(small))
+
+
+@st.composite
+def view_replies(draw: st.DrawFn) -> ViewReply:
+    plan = Plan(revision=draw(st.integers(0, 1000)), request_id=draw(name),
+                segments=draw(st.lists(segments(), min_size=1, max_size=1)))
+    if draw(st.booleans()):
+        return ViewReply(plan=plan.model_copy(update={
+            "segments": [], "failure": PlanFailure(problem="view", reason="no view")}))
+    view = ObservationView(
+        q_goal=draw(vec(7)), pose_cam_in_base=draw(poses), target_in_base=draw(vec(3)),
+        source=draw(st.sampled_from(["pose", "search"])),
+        markers_expected=draw(st.lists(st.integers(0, 10), max_size=3)),
+        translation_std=draw(st.none() | nonneg), rotation_std=draw(st.none() | nonneg),
+        covers=draw(st.integers(0, 50)), move_time_bound_s=draw(nonneg),
+        distance_m=draw(nonneg), elevation_deg=draw(finite), azimuth_deg=draw(finite),
+        roll_deg=draw(finite))
+    return ViewReply(plan=plan, view=view)
 
 
 @st.composite
@@ -173,6 +197,10 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
                           nodes=st.integers(2, 500))),
     MoveRequest: st.builds(MoveRequest, request_id=name, q0=vec(7), q_goal=vec(7),
                            t_start=finite),
+    ViewRequest: st.builds(ViewRequest, request_id=name, q0=vec(7), t_start=finite,
+                           pose_obj_in_base=st.none() | poses, rough=st.booleans(),
+                           q_taken=st.lists(vec(7), max_size=3), reason=st.text(max_size=20)),
+    ViewReply: view_replies(),
     Plan: st.builds(
         Plan, revision=st.integers(0, 10**6), request_id=st.text(max_size=10),
         segments=st.lists(segments(), max_size=4),
@@ -543,16 +571,32 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
         CameraImage.from_array(rng.integers(0, 256, (5, 7, 4), dtype=np.uint8),
                                encoding="bgra8", exposure_stamp=float(rng.uniform(0, 9)),
                                fx=612.25, fy=611.5, cx=float(rng.normal()), cy=-1.75),
-        CameraPoseMeasurement(status="ok", pose_obj_in_cam=_rpose(rng), marker_ids=[3, 17, 250],
+        CameraPoseMeasurement(status="rough", pose_obj_in_cam=_rpose(rng),
+                              alternatives=[_rpose(rng)], marker_ids=[3, 17, 250],
                               reprojection_rms_px=0.73, n_points=12, image_stamp=3.21),
         ObjectPoseEstimate(pose_obj_in_base=_rpose(rng), covariance=cov @ cov.T,
                            age_of_last_measurement=0.125, measurement_stamp=4.5,
-                           linear_velocity=_rvec(rng, 3), angular_velocity=_rvec(rng, 3)),
+                           linear_velocity=_rvec(rng, 3), angular_velocity=_rvec(rng, 3),
+                           rough=True),
         PlanRequest(request_id="req-\u00e97", q0=_rvec(rng, 7), pose_obj_in_base=_rpose(rng),
                     options=PlanOptions(start_state="b", variant="4.30", nodes=73,
                                         deadline_s=12.5),
                     q_goal=_rvec(rng, 7), t_start=2.25),
         MoveRequest(request_id="move-9", q0=_rvec(rng, 7), q_goal=_rvec(rng, 7), t_start=0.75),
+        ViewRequest(request_id="view-3", q0=_rvec(rng, 7), t_start=1.25,
+                    pose_obj_in_base=_rpose(rng), rough=True, q_taken=[_rvec(rng, 7)],
+                    reason="one marker \u00e9"),
+        ViewReply(plan=Plan(revision=4, request_id="view-3",
+                            segments=[_rsegment(rng, "retreat", 21)],
+                            solver_stats=[_rstats(rng, "4.46")],
+                            grasp=GraspInfo(phi_g=0.5, q_G=_rvec(rng, 4)),
+                            margins={"torque": 0.5}),
+                  view=ObservationView(q_goal=_rvec(rng, 7), pose_cam_in_base=_rpose(rng),
+                                       target_in_base=_rvec(rng, 3), source="search",
+                                       markers_expected=[1, 3], translation_std=0.0015,
+                                       rotation_std=0.02, covers=7, move_time_bound_s=1.75,
+                                       distance_m=0.6, elevation_deg=55.0,
+                                       azimuth_deg=-20.0, roll_deg=20.0)),
         Plan(revision=17, request_id="req-\u00e97",
              segments=[_rsegment(rng, n, 7) for n in ("approach", "grasp", "retreat")]
              + [_rsegment(rng, "fingers", 4)],

@@ -5,7 +5,9 @@ Inputs: ``JOINT_STATE`` (prediction at the joint-state rate) and ``CAMERA_POSE``
 estimate). Output: ``OBJECT_POSE`` at ``publish_rate`` in sim time (on the joint-state
 grid), with the envelope ``valid`` flag; before the first measurement a placeholder
 (identity pose, covariance ``1e6 E``, age = time since the first joint state) goes out
-with ``valid=False`` so that consumers see the stream is alive. Each estimate carries
+with ``valid=False`` so that consumers see the stream is alive; after a ``"rough"``
+measurement (issue 14) that placeholder is the rough pose instead, flagged ``rough``
+(``services.estimator.rough``), still ``valid=False``. Each estimate carries
 ``measurement_stamp``, the image stamp of the newest measurement the filter used.
 While the node runs, a heartbeat on ``STATUS/estimator`` carries the counters. The
 sim's truth topic is never subscribed.
@@ -45,6 +47,7 @@ from schemas.perception import CameraPoseMeasurement, ObjectPoseEstimate
 from schemas.robot import JointState
 from schemas.system import Status
 from services.estimator.ekf import EstimatorError, ObjectPoseFilter, Outcome
+from services.estimator.rough import ROUGH_COVARIANCE, rough_pose
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +96,10 @@ class EstimatorNode(WaitingNode):
         self._last_stamp: float | None = None
         self.counters = {"published": 0, "published_valid": 0, "no_detection": 0,
                          "joint_states_rejected": 0, "measurements_rejected": 0,
-                         "episodes": 0, "measurements_from_old_episode": 0}
+                         "episodes": 0, "measurements_from_old_episode": 0,
+                         "rough_measurements": 0, "rough_rejected": 0, "published_rough": 0}
+        #: (image stamp [s], H_0^o) of the newest rough pose while the filter has none
+        self._rough: tuple[float, np.ndarray] | None = None
         self._pub = bus.publisher(topics.OBJECT_POSE)
         self.heartbeat = Heartbeat(bus, SERVICE, self.status, lambda: self.filter.time or 0.0,
                                    self.config.status_period)
@@ -106,6 +112,7 @@ class EstimatorNode(WaitingNode):
             if self._last_stamp is not None and env.stamp < self._last_stamp - 1e-9:
                 # sim time ran backwards: a new episode; forget the old object
                 self.filter.reset()
+                self._rough = None
                 self._first_stamp = self._next_publish = None
                 self._next_record = -float("inf")
                 self.counters["episodes"] += 1
@@ -128,6 +135,9 @@ class EstimatorNode(WaitingNode):
 
     def _on_camera_pose(self, _env: Envelope, msg: CameraPoseMeasurement) -> None:
         with self._lock:
+            if msg.status == "rough" and msg.pose_obj_in_cam is not None:
+                self._on_rough(msg)
+                return
             if msg.status != "ok" or msg.pose_obj_in_cam is None:
                 self.counters["no_detection"] += 1
                 return
@@ -147,9 +157,36 @@ class EstimatorNode(WaitingNode):
             if self.rec.enabled and outcome in GATE_CODES:
                 self._record_gate(msg.image_stamp, outcome)
 
+    def _on_rough(self, msg: CameraPoseMeasurement) -> None:
+        """Keep the rough pose of a ``"rough"`` measurement while the filter has no
+        estimate (``services.estimator.rough``); it never enters the filter."""
+        self.counters["rough_measurements"] += 1
+        if self.filter.initialised:
+            return
+        H0c = self.filter.camera_pose_at(msg.image_stamp)
+        if H0c is None:
+            self.counters["rough_rejected"] += 1
+            return
+        candidates = [matrix_from_pose(p) for p in (msg.pose_obj_in_cam, *msg.alternatives)]
+        H = rough_pose(candidates, H0c)
+        if H is None:
+            self.counters["rough_rejected"] += 1
+            return
+        self._rough = (msg.image_stamp, H)
+
     # ------------------------------------------------------------ outputs
     def _publish(self, stamp: float) -> None:
         est = self.filter.estimate(stamp)
+        if est is None and self._rough is not None:
+            t_rough, H_rough = self._rough
+            msg = ObjectPoseEstimate(pose_obj_in_base=pose_from_matrix(H_rough),
+                                     covariance=ROUGH_COVARIANCE,
+                                     age_of_last_measurement=max(stamp - t_rough, 0.0),
+                                     measurement_stamp=t_rough, rough=True)
+            self._pub.put(msg, stamp=stamp, valid=False)
+            self.counters["published"] += 1
+            self.counters["published_rough"] += 1
+            return
         if est is None:
             assert self._first_stamp is not None
             msg = ObjectPoseEstimate(pose_obj_in_base=pose_from_matrix(np.eye(4)),

@@ -5,14 +5,16 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from common.convert import pose_from_matrix
 from models.params import LIMITS
 from models.trajectory import Segment
-from schemas.planning import GraspInfo, Plan, PlanFailure, SolverStats
+from schemas.planning import GraspInfo, ObservationView, Plan, PlanFailure, SolverStats
 from schemas.types import Pose
 from services.planner.planner import PROBLEMS, PlanOutcome
 from services.planner.solver import SolveResult
+from services.planner.viewpoint import View
 
-__all__ = ["failure_plan", "outcome_to_plan", "pose_to_matrix", "solver_stats",
+__all__ = ["failure_plan", "outcome_to_plan", "pose_to_matrix", "solver_stats", "view_message",
            "solver_stats_of"]
 
 
@@ -82,3 +84,19 @@ def outcome_to_plan(outcome: PlanOutcome, request_id: str, revision: int,
         else np.zeros(4)
     return Plan(revision=revision, request_id=request_id, segments=segs, solver_stats=stats,
                 grasp=GraspInfo(phi_g=float(outcome.phi_g), q_G=q_G.tolist()), margins=margins)
+
+
+def view_message(view: View) -> ObservationView:
+    """The wire form of a chosen view (``services.planner.viewpoint.View``)."""
+    p = view.params
+    finite = np.isfinite(view.translation_std)
+    return ObservationView(
+        q_goal=view.q.tolist(),
+        pose_cam_in_base=pose_from_matrix(view.transform_camera_to_base),
+        target_in_base=np.asarray(view.target_in_base).tolist(), source=view.source,
+        markers_expected=list(view.markers_seen),
+        translation_std=float(view.translation_std) if finite else None,
+        rotation_std=float(view.rotation_std) if finite else None,
+        covers=view.covers, move_time_bound_s=view.move_time_s,
+        distance_m=p["distance_m"], elevation_deg=p["elevation_deg"],
+        azimuth_deg=p["azimuth_deg"], roll_deg=p["roll_deg"])

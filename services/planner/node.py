@@ -14,7 +14,16 @@ The heartbeat also carries the decode counters of each subscribed key
 online loop, ``object_pose_`` and ``revision_ack_``: ``..._received``,
 ``..._decode_errors``, ``..._decode_errors_<reason>``, ``..._gaps``,
 ``..._callback_errors``) and the refused requests of each queryable
-(``plan_request_errors``, ``move_request_errors``: undecodable or failed).
+(``plan_request_errors``, ``move_request_errors``, ``view_request_errors``:
+undecodable or failed).
+
+``planner/view_request`` (issue 14): a ``ViewRequest`` gets the observation view of
+``services.planner.viewpoint`` (for the object's pose, or the next view of the search
+over the (6.3) region) and the (4.46) move there, published like a move. For a pose,
+the move must keep the point looked at in the image at every sample of it (the rough
+estimate stays in view); else the next quickest view is tried (up to
+``VIEW_CANDIDATES``). The reply is a ``ViewReply``: the move and the view, or a typed
+failure (problem ``"view"``: no view passes; ``"4.46"``: no move to one).
 """
 
 from __future__ import annotations
@@ -30,11 +39,11 @@ from common.bus import BusLike, Subscription
 from common.faults import Fault
 from common.node import Heartbeat, WaitingNode, subscription_counters
 from common.recording import Recorder
-from models.params import LIMITS, SCENARIO
+from models.params import CAMERA, LIMITS, SCENARIO
 from models.trajectory import Segment
 from schemas import topics
 from schemas.envelope import Envelope
-from schemas.planning import MoveRequest, Plan, PlanRequest
+from schemas.planning import MoveRequest, Plan, PlanRequest, ViewReply, ViewRequest
 from schemas.robot import Clock
 from schemas.system import Status
 from services.planner.config import PlannerConfig
@@ -44,9 +53,11 @@ from services.planner.messages import (
     outcome_to_plan,
     pose_to_matrix,
     solver_stats_of,
+    view_message,
 )
 from services.planner.online_node import OnlineUpdateLoop
 from services.planner.planner import OfflinePlanner
+from services.planner.viewpoint import ViewError, ViewPlanner
 
 __all__ = ["DEFAULT_DEADLINE_S", "START_MARGIN_S", "PlannerNode", "funnel_surface_in_base",
            "outside_joint_limits"]
@@ -54,6 +65,8 @@ __all__ = ["DEFAULT_DEADLINE_S", "START_MARGIN_S", "PlannerNode", "funnel_surfac
 log = logging.getLogger(__name__)
 DEFAULT_DEADLINE_S = 30.0  # [s] when the request gives none (query timeout: 60 s)
 START_MARGIN_S = 0.5  # [s sim] a late plan starts this long after the newest sim time seen
+VIEW_CANDIDATES = 5  # views tried, quickest first, until a move keeps the object in view
+VIEW_PATH_SAMPLES = 25  # samples of a move checked for the object in view
 
 
 class PlannerNode(WaitingNode):
@@ -71,7 +84,9 @@ class PlannerNode(WaitingNode):
         self.planner = planner or OfflinePlanner(PlannerConfig())
         self.revision = 0
         self.counters = {"requests": 0, "plans": 0, "failures": 0, "moves": 0,
-                         "move_failures": 0}
+                         "move_failures": 0, "views": 0, "view_failures": 0,
+                         "view_moves_losing_sight": 0}
+        self.views = ViewPlanner(CAMERA)
         self._lock = threading.Lock()
         self._rev_lock = threading.Lock()
         self.online = (OnlineUpdateLoop(bus, self._next_revision, faults=faults,
@@ -84,6 +99,7 @@ class PlannerNode(WaitingNode):
         self._sub_clock = bus.subscribe(topics.CLOCK, self._on_clock)
         self._qbl = bus.queryable(topics.PLAN_REQUEST, self.handle)
         self._qbl_move = bus.queryable(topics.MOVE_REQUEST, self.handle_move)
+        self._qbl_view = bus.queryable(topics.VIEW_REQUEST, self.handle_view)
         self.heartbeat.start()  # the node is up only once its solvers exist
 
     def _publish_plan(self, plan: Plan, stamp: float) -> None:
@@ -116,7 +132,8 @@ class PlannerNode(WaitingNode):
         """The decode counters of the subscribed keys and the refused requests of the
         queryables, as heartbeat counters (module docstring)."""
         out = {"plan_request_errors": self._qbl.errors,
-               "move_request_errors": self._qbl_move.errors}
+               "move_request_errors": self._qbl_move.errors,
+               "view_request_errors": self._qbl_view.errors}
         for name, sub in self.subscriptions().items():
             out.update(subscription_counters(sub.counters, f"{name}_"))
         return out
@@ -212,12 +229,70 @@ class PlannerNode(WaitingNode):
             self._pub.put(plan, stamp=envelope.stamp)
             return plan
 
+    def handle_view(self, envelope: Envelope, request: ViewRequest) -> ViewReply:
+        """The observation view of the request and the (4.46) move there (module
+        docstring), published to the controller as a move is."""
+        with self._lock:
+            rev = self._next_revision()
+            q0 = np.asarray(request.q0, dtype=float)
+
+            def fail(problem: str, reason: str, stats=None) -> ViewReply:
+                self.counters["view_failures"] += 1
+                return ViewReply(plan=failure_plan(request.request_id, rev, problem, reason,
+                                                   stats))
+
+            bad = outside_joint_limits(q0=q0)
+            if bad is not None:
+                return fail("request", bad)
+            try:
+                if request.pose_obj_in_base is None:
+                    taken = [np.asarray(q, dtype=float) for q in request.q_taken] or [q0]
+                    views = [self.views.search_view(q0, taken)]
+                else:
+                    views = self.views.views_for_pose(
+                        q0, pose_to_matrix(request.pose_obj_in_base), rough=request.rough,
+                        limit=VIEW_CANDIDATES)
+            except ViewError as exc:
+                return fail("view", str(exc))
+            except Exception as exc:  # a bug must still produce a typed reply
+                log.exception("view choice raised")
+                return fail("planner", f"{type(exc).__name__}: {exc}")
+            stats, reason = [], "no view"
+            for view in views:
+                try:
+                    res, spline, T = self.planner.plan_move(q0, view.q)
+                except Exception as exc:
+                    log.exception("move planner raised")
+                    return fail("planner", f"{type(exc).__name__}: {exc}")
+                stats = [solver_stats_of(res, self.planner.build_time_s.get("4.46", 0.0))]
+                if spline is None:
+                    reason = f"move not solved: {res.status}"
+                    continue
+                if request.pose_obj_in_base is not None:
+                    path = spline.evaluate(np.linspace(*spline.domain, VIEW_PATH_SAMPLES))[:, :7]
+                    if not self.views.keeps_in_view(path, view.target_in_base):
+                        self.counters["view_moves_losing_sight"] += 1
+                        reason = "every move to a view loses the object from the image"
+                        continue
+                plan = Plan(revision=rev, request_id=request.request_id,
+                            segments=[Segment("retreat", self.start_time(request.t_start), T,
+                                              spline).to_message()],
+                            solver_stats=stats)
+                if self.online is not None:
+                    self.online.stop()
+                self.counters["views"] += 1
+                log.info("view (%s, %s): %s", view.source, request.reason or "-", view.params)
+                self._pub.put(plan, stamp=envelope.stamp)
+                return ViewReply(plan=plan, view=view_message(view))
+            return fail("4.46" if reason.startswith("move") else "view", reason, stats)
+
     def close(self) -> None:
         """Stop the heartbeat, the queryables and the online loop."""
         self.stop()
         self.heartbeat.stop()
         self._qbl.close()
         self._qbl_move.close()
+        self._qbl_view.close()
         if self.online is not None:
             self.online.close()
 

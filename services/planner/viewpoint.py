@@ -43,7 +43,7 @@ import numpy as np
 
 from models import grasp_object as obj
 from models import ik
-from models.camera import pose_std
+from models.camera import pose_std, project
 from models.params import LIMITS, SCENARIO, CameraIntrinsics
 from models.robot import Robot
 from models.visibility import HandOcclusion, MarkerView, marker_views
@@ -224,6 +224,12 @@ class ViewPlanner:
         """The quickest view that sees ``min_markers`` markers of the object at H_0^o
         well conditioned (module docstring); ``rough``: also for the pose shifted by
         +-``pose_uncertainty_m`` along base x and y. Raises ``ViewError``."""
+        return self.views_for_pose(q_now, transform_object_to_base, rough, limit=1)[0]
+
+    def views_for_pose(self, q_now: np.ndarray, transform_object_to_base: np.ndarray,
+                       rough: bool = False, limit: int = 5) -> list[View]:
+        """The ``limit`` quickest views of ``view_for_pose``, quickest first (the next
+        ones for when the move to the first loses the object, ``keeps_in_view``)."""
         cfg = self.config
         H_o = np.asarray(transform_object_to_base, dtype=float)
         q_now = np.asarray(q_now, dtype=float)
@@ -234,13 +240,13 @@ class ViewPlanner:
                 H[:2, 3] += cfg.pose_uncertainty_m * np.array([dx, dy])
                 poses.append(H)
         target = H_o[:3, :3] @ MARKER_CENTROID_OBJECT + H_o[:3, 3]
-        best: View | None = None
+        found: list[View] = []
         for params, H_cam in self._candidates(target, cfg.distances_m):
             q = self._joints(H_cam, q_now)
             if q is None:
                 continue
             t_move = self.move_time(q_now, q)
-            if best is not None and t_move > best.move_time_s + 1e-9:
+            if len(found) >= limit and t_move > found[-1].move_time_s + 1e-9:
                 continue
             seen = self.seen_markers(H_cam, H_o)
             if len(seen) < cfg.min_markers or any(
@@ -249,13 +255,29 @@ class ViewPlanner:
             std_t, std_r = self.predicted_std(H_cam, H_o, seen)
             if std_t > cfg.max_translation_std or std_r > math.radians(cfg.max_rotation_std_deg):
                 continue
-            view = View(q, H_cam, target, seen, std_t, std_r, t_move, "pose", params=params)
-            if best is None or (t_move, std_t) < (best.move_time_s, best.translation_std):
-                best = view
-        if best is None:
+            found.append(View(q, H_cam, target, seen, std_t, std_r, t_move, "pose",
+                              params=params))
+            found.sort(key=lambda v: (v.move_time_s, v.translation_std))
+            del found[limit:]
+        if not found:
             raise ViewError("no view within the joint limits sees "
                             f"{cfg.min_markers} markers of the object well conditioned")
-        return best
+        return found
+
+    def keeps_in_view(self, q_path: np.ndarray, target_in_base: np.ndarray,
+                      margin_px: float = 0.0) -> bool:
+        """Whether the point ``target_in_base`` [m] projects into the image (by
+        ``margin_px``) at every joint vector of ``q_path`` (N, 7): a move that keeps a
+        rough estimate in view (issue 14)."""
+        target = np.append(np.asarray(target_in_base, dtype=float), 1.0)
+        lo = margin_px
+        hi = np.array([self.intrinsics.width - 1.0, self.intrinsics.height - 1.0]) - margin_px
+        for q in np.asarray(q_path, dtype=float):
+            uv = project(np.linalg.solve(self.robot.fk(q, "camera"), target)[:3],
+                         self.intrinsics)  # NaN behind the camera
+            if not (np.all(uv >= lo) and np.all(uv <= hi)):
+                return False
+        return True
 
     def covered(self, transform_camera_to_base: np.ndarray,
                 hypotheses: Sequence[np.ndarray]) -> np.ndarray:

@@ -99,7 +99,16 @@ def intrinsics_of(image: CameraImage,
 
 
 def measurement_from_result(result: PoseResult, image_stamp: float) -> CameraPoseMeasurement:
-    """The wire message of one estimate (no pose and no error when there is no pose)."""
+    """The wire message of one estimate (no pose and no error when there is no pose; a
+    ``"rough"`` one with the candidates of a rejected but explained marker set)."""
+    if not result.ok and result.rough_candidates:
+        best, *others = result.rough_candidates
+        return CameraPoseMeasurement(
+            status="rough", pose_obj_in_cam=pose_from_matrix(best),
+            alternatives=[pose_from_matrix(H) for H in others],
+            marker_ids=list(result.marker_ids),
+            reprojection_rms_px=float(result.reprojection_rms_px or 0.0),
+            n_points=result.n_points, image_stamp=image_stamp)
     if not result.ok or result.transform_object_to_camera is None:
         return CameraPoseMeasurement(status="no_detection", marker_ids=list(result.marker_ids),
                                      n_points=result.n_points, image_stamp=image_stamp)
@@ -168,8 +177,8 @@ class VisionNode(WaitingNode):
         self.faults = list(faults or [])
         self._false_pick = FractionPicker()  # which detections are made false
         self._rng = np.random.default_rng(self.config.fault_seed)
-        self.counters = {"images": 0, "detections": 0, "no_detection": 0, "dropped": 0,
-                         "bad_images": 0, "false_detections_injected": 0}
+        self.counters = {"images": 0, "detections": 0, "no_detection": 0, "rough": 0,
+                         "dropped": 0, "bad_images": 0, "false_detections_injected": 0}
         self._times_us: deque[int] = deque(maxlen=self.config.timing_window)
         self._pub_pose = bus.publisher(topics.CAMERA_POSE)
         self._last_stamp = 0.0
@@ -217,6 +226,7 @@ class VisionNode(WaitingNode):
                 self.counters["detections"] += 1
             else:
                 self.counters["no_detection"] += 1
+                self.counters["rough"] += int(msg.status == "rough")
                 if result.reason == "bad_image":
                     self.counters["bad_images"] += 1
             self.counters["false_detections_injected"] += int(injected)

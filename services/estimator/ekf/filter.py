@@ -152,6 +152,21 @@ class ObjectPoseFilter:
             for p in ready:
                 self._apply(p.t, p.transform_object_to_camera)
 
+    def camera_pose_at(self, stamp: float) -> FloatArray | None:
+        """H_0^c at ``stamp`` [s] from the joint states kept (q interpolated between the
+        two around it), None outside them."""
+        stamps = self._history.stamps
+        if not stamps or not math.isfinite(stamp) or not stamps[0] <= stamp <= stamps[-1]:
+            return None
+        i = self._history.index_at(stamp)
+        base = self._history[i]
+        q = base.q
+        if stamp > base.t:
+            nxt = self._history[i + 1]
+            a = (stamp - base.t) / (nxt.t - base.t)
+            q = (1.0 - a) * base.q + a * nxt.q
+        return self.robot.fk(q, self.config.camera_frame)
+
     # ------------------------------------------------------------------ measurements
     def on_measurement(self, stamp: float, transform_object_to_camera: ArrayLike) -> Outcome:
         """Measurement update with the vision pose H_c^o = [R_c^o | t_c^o] (3.6) at ``stamp``.

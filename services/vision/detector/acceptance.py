@@ -18,6 +18,10 @@ of the markers are dropped; the lowest RMS reprojection error wins. The set is r
   for one marker, ``*_multi`` for several; both grow with ``std_reference_fx / fx`` for
   a scaled camera.
 
+An ``ambiguous`` or ``ill_conditioned`` set whose corners are explained keeps its
+candidates as ``rough_candidates`` (issue 14): vision sends them as a ``"rough"``
+measurement, a hint for the planner's view choice, never a pose for the filter.
+
 **Outlier marker**: a full set rejected for its reprojection error is tried again with
 each marker left out in turn, and the accepted one with the lowest RMS error wins
 (``rejected_ids``). The measurements behind the limits: docs/vision.md.
@@ -63,6 +67,10 @@ class PoseResult:
     translation_std: float | None = None  # [m] predicted 1-sigma of t_c^o (largest axis)
     rotation_std: float | None = None  # [rad] predicted 1-sigma of R_c^o (largest axis)
     rejected_ids: list[int] = field(default_factory=list)  # detected, left out as outliers
+    #: rejected as ``ambiguous`` or ``ill_conditioned`` with the corners well explained:
+    #: H_c^o of the best candidate and of the distinct rivals within ``max_rms_px``, a
+    #: rough pose for the planner's view choice (issue 14), never a measurement
+    rough_candidates: list[FloatArray] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -123,6 +131,9 @@ def solve_marker_set(ids: list[int], corners: dict[int, FloatArray],
         out.reason = "ambiguous"
     elif out.translation_std > max_translation_std or out.rotation_std > max_rotation_std:
         out.reason = "ill_conditioned"
+    if out.reason in ("ambiguous", "ill_conditioned"):
+        out.rough_candidates = [H] + [c.transform_object_to_camera for c in rivals
+                                      if c.rms_px <= cfg.max_rms_px][:3]
     else:
         out.status = "ok"
         out.transform_object_to_camera = H
