@@ -47,7 +47,7 @@ SUMMARY_KEYS = ("success", "reason", "lift_height_m", "held_between_fingers", "T
                 "estimate_error_at_grasp", "estimate_error_at_plan", "n_kf_updates",
                 "n_traj_updates", "n_measurements_T1", "n_traj_updates_T1",
                 "deadline_misses", "unsafe_events", "restarts", "run_id",
-                "online_update_wall_ms", "observation_move")
+                "online_update_wall_ms", "observation_moves")
 
 
 def _stats(values: list[float]) -> dict:
@@ -155,9 +155,12 @@ def aggregate(episodes: list[dict]) -> dict:
                                                 .get("median") for e in episodes]),
         "online_update_wall_ms_p95": _stats([(e.get("online_update_wall_ms") or {})
                                              .get("p95") for e in episodes]),
-        "observation_moves": sum(bool(e.get("observation_move")) for e in episodes),
-        "successes_after_observation_move": sum(bool(e.get("observation_move"))
-                                                and bool(e.get("success")) for e in episodes),
+        "episodes_with_observation_moves": sum(bool(e.get("observation_moves"))
+                                               for e in episodes),
+        "observation_moves_total": sum(len(e.get("observation_moves") or [])
+                                       for e in episodes),
+        "successes_after_observation_moves": sum(bool(e.get("observation_moves"))
+                                                 and bool(e.get("success")) for e in episodes),
         "failures": [{"seed": e["seed"], "reason": e.get("reason")} for e in episodes
                      if not e.get("success")],
     }

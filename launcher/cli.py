@@ -84,10 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plan-lead", type=float, default=3.0,
                    help="[s sim] the plan starts this long after it was requested")
     p.add_argument("--look-after", type=float, default=2.0,
-                   help="[s sim] without a valid estimate by then, move to the observation "
-                        "pose (6.1a)")
+                   help="[s sim] without a valid estimate by then (from the start or the "
+                        "last view), move to a view the planner chooses")
+    p.add_argument("--max-views", type=int, default=3,
+                   help="observation moves before 'object not found' (issue 14)")
     p.add_argument("--no-observation-move", action="store_true",
-                   help="fail instead of moving to the observation pose (thesis behaviour)")
+                   help="fail instead of moving to an observation view (thesis behaviour)")
     p.add_argument("--settle", type=float, default=0.5, help="[s sim] after the plan's end")
     p.add_argument("--inject", nargs="+", type=parse_inject, default=[], metavar="FAULT@T",
                    help="faults at episode sim times, KIND[:ARG]@T0[-T1], e.g. "

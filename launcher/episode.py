@@ -1,5 +1,5 @@
-"""The episode: reset, observe until the estimate is valid, plan (after an observation
-move when needed), and execute until the plan's end."""
+"""The episode: reset, observe until the estimate is valid, plan (after observation
+moves when needed, issue 14), and execute until the plan's end."""
 
 from __future__ import annotations
 
@@ -15,14 +15,11 @@ from common.convert import matrix_from_pose, pose_from_matrix
 from launcher.errors import LaunchError
 from launcher.observer import Observer
 from launcher.processes import SERVICES
-from models.params import SCENARIO
 from schemas import topics
-from schemas.planning import MoveRequest, PlanOptions, PlanRequest
+from schemas.planning import PlanOptions, PlanRequest, ViewReply, ViewRequest
 from schemas.system import EpisodeResetRequest
 
 log = logging.getLogger(__name__)
-
-OBSERVATION_POSE = np.asarray(SCENARIO.q0_a)  # [rad] (6.1a): the (6.3) region in view
 
 #: returns why the episode cannot go on, or None
 Abort = Callable[[], str | None]
@@ -35,24 +32,29 @@ def segments_span(segments) -> tuple[float, float]:
             max(seg.t_start + seg.duration for seg in segments))
 
 
-def at_pose(q: np.ndarray, q_goal: np.ndarray, tol: float = 0.01) -> bool:
-    """Whether every joint of ``q`` is within ``tol`` [rad] of ``q_goal``."""
-    return bool(np.all(np.abs(np.asarray(q) - np.asarray(q_goal)) < tol))
-
-
 def wants_observation_move(plan) -> bool:
-    """Whether a plan reply asks for the observation pose: the planner failed because
-    the object is outside the image at the start pose ((4.44e) infeasible at k = 0).
-    Any other failure is the episode's end, not a reason to move."""
+    """Whether a plan reply asks for another view: the planner failed because the object
+    is outside the image at the start pose ((4.44e) infeasible at k = 0). Any other
+    failure is the episode's end, not a reason to move."""
     return not plan.ok and plan.failure.problem == "4.44"
 
 
-def observation_move_record(why: str, segments) -> dict:
-    """The result file's ``observation_move``: why, start [s sim] and duration [s] of
-    the (4.46) move's ``segments`` and its goal (6.1a) [deg]."""
-    t_start, t_end = segments_span(segments)
-    return {"reason": why, "t_start": t_start, "duration": t_end - t_start,
-            "q_goal_deg": np.rad2deg(OBSERVATION_POSE).tolist()}
+def observation_move_record(why: str, reply: ViewReply) -> dict:
+    """One entry of the result file's ``observation_moves``: why, start [s sim] and
+    duration [s] of the (4.46) move, and the view chosen (joints [deg], camera position
+    and the point looked at [m], the view's parameters, what it expects to see)."""
+    t_start, t_end = segments_span(reply.plan.segments)
+    v = reply.view
+    assert v is not None
+    return {"reason": why, "source": v.source, "t_start": t_start,
+            "duration": t_end - t_start, "q_goal_deg": np.rad2deg(v.q_goal).tolist(),
+            "camera_position_m": list(v.pose_cam_in_base.position),
+            "target_m": list(v.target_in_base), "distance_m": v.distance_m,
+            "elevation_deg": v.elevation_deg, "azimuth_deg": v.azimuth_deg,
+            "roll_deg": v.roll_deg, "markers_expected": list(v.markers_expected),
+            "translation_std_mm": None if v.translation_std is None
+            else 1e3 * v.translation_std,
+            "covers": v.covers}
 
 
 def plan_refusal(plan, t_now: float) -> str | None:
@@ -128,62 +130,74 @@ def request_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
     return plan, matrix_from_pose(est.pose_obj_in_base), t_plan
 
 
-def move_to_observe(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
-                    why: str, lost: Abort) -> dict:
-    """Move the arm at rest to the observation pose (6.1a) with a (4.46) move and wait
-    until it has arrived: used when the object is not (well enough) in view from the
-    start state. Returns what was done, for the result file."""
+def move_to_view(bus: Bus, obs: Observer, args: argparse.Namespace, request_id: str,
+                 why: str, pose: np.ndarray | None, rough: bool,
+                 taken: list[np.ndarray], lost: Abort) -> dict:
+    """Ask the planner for an observation view (issue 14) of the object at H_0^o ``pose``
+    (``rough``: a rough pose), or without one the next view of the search over the (6.3)
+    region that the views ``taken`` miss; wait until its (4.46) move has ended. Returns
+    the result file's record of the move."""
     with obs.lock:
         q_now = np.asarray(obs.state[1].q)
     t_start = obs.sim_time() + args.plan_lead
-    log.info("object not usable from the start pose (%s): moving to the observation pose",
-             why)
-    _, move = bus.query(topics.MOVE_REQUEST, MoveRequest(
-        request_id=f"{run_id}-observe", q0=q_now, q_goal=OBSERVATION_POSE, t_start=t_start),
-        timeout=args.plan_timeout)
-    if not move.ok:
-        raise LaunchError(f"the observation move failed ({move.failure.problem}): "
-                          f"{move.failure.reason}")
-    t_end = segments_span(move.segments)[1]  # the start is later if the solve was late
+    log.info("looking again (%s): %s", why, "search" if pose is None else
+             ("rough pose" if rough else "estimate"))
+    _, reply = bus.query(topics.VIEW_REQUEST, ViewRequest(
+        request_id=request_id, q0=q_now, t_start=t_start,
+        pose_obj_in_base=None if pose is None else pose_from_matrix(pose), rough=rough,
+        q_taken=[q.tolist() for q in taken], reason=why), timeout=args.plan_timeout)
+    if not reply.plan.ok:
+        raise LaunchError(f"no observation view ({reply.plan.failure.problem}): "
+                          f"{reply.plan.failure.reason} (looking again because: {why})")
+    t_end = segments_span(reply.plan.segments)[1]  # the start is later if the solve was late
     wait_until(lambda: obs.sim_time() > t_end + args.settle, args.execute_timeout,
                "the end of the observation move", abort=lost)
-    return observation_move_record(why, move.segments)
+    return observation_move_record(why, reply)
 
 
 def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
                      result: dict, lost: Abort):
-    """Observe until the estimate is valid, then plan. When there is no valid estimate
-    within ``--look-after`` [s sim] or the planner finds the object outside the image at
-    the start pose ((4.44e) infeasible at k = 0), move to the observation pose first
-    (beyond the thesis, which assumes the object in view) and observe and plan again.
+    """Observe until the estimate is valid, then plan. Beyond the thesis, which assumes
+    the object in view (issue 14): without a valid estimate within ``--look-after`` [s
+    sim] of the start or of the last view, or when the planner finds the object outside
+    the image at the start pose ((4.44e) infeasible at k = 0), move to a view the planner
+    chooses (for the estimate, the rough pose, or by search) and observe and plan again,
+    at most ``--max-views`` times. The moves go to ``result["observation_moves"]``.
 
     Returns (plan, H_0^o of the estimate it was planned for)."""
-    def _estimate_by(t_sim: float) -> bool:
-        return obs.valid_estimate_after(0.0) or obs.sim_time() > t_sim
-
-    wait_until(lambda: _estimate_by(args.look_after), args.observe_timeout,
-               "a valid object estimate or the end of the look window", abort=lost)
-    why = None
+    moves: list[dict] = []
+    result["observation_moves"] = moves
     with obs.lock:
-        at_observation_pose = at_pose(obs.state[1].q, OBSERVATION_POSE)
-    if not obs.valid_estimate_after(0.0) and at_observation_pose:
-        wait_until(lambda: obs.valid_estimate_after(0.0), args.observe_timeout,
-                   "a valid object estimate", abort=lost)
-    if not obs.valid_estimate_after(0.0):
-        why = f"no valid estimate within {args.look_after:g} s"
-    else:
-        plan, H_est, t_plan = request_plan(bus, obs, args, run_id, result)
-        if not wants_observation_move(plan):
-            return checked_plan(plan, H_est, t_plan, obs)
-        why = f"planner: {plan.failure.reason}"
-    if args.no_observation_move:
-        raise LaunchError(f"object not usable from the start pose ({why}) and "
-                          "--no-observation-move is set")
-    result["observation_move"] = move_to_observe(bus, obs, args, run_id, why, lost)
-    t_arrived = obs.sim_time()
-    wait_until(lambda: obs.valid_estimate_after(t_arrived), args.observe_timeout,
-               "a valid object estimate at the observation pose", abort=lost)
-    return checked_plan(*request_plan(bus, obs, args, run_id, result), obs)
+        taken = [np.asarray(obs.state[1].q, dtype=float)]
+    t_look = 0.0  # [s sim] the current view's observation began
+
+    def _looked(t0: float) -> bool:
+        """A valid estimate since t0, or the look window after t0 is over."""
+        return obs.valid_estimate_after(t0) or obs.sim_time() > t0 + args.look_after
+
+    while True:
+        wait_until(lambda t0=t_look: _looked(t0), args.observe_timeout,
+                   "a valid object estimate or the end of the look window", abort=lost)
+        if obs.valid_estimate_after(t_look):
+            plan, H_est, t_plan = request_plan(bus, obs, args, run_id, result)
+            if not wants_observation_move(plan):
+                return checked_plan(plan, H_est, t_plan, obs)
+            why, pose, rough = f"planner: {plan.failure.reason}", H_est, False
+        else:
+            pose = obs.rough_estimate_after(t_look)
+            rough = pose is not None
+            why = (f"no valid estimate within {args.look_after:g} s"
+                   + (", a rough pose" if rough else ", no markers"))
+        if args.no_observation_move:
+            raise LaunchError(f"object not usable from the start pose ({why}) and "
+                              "--no-observation-move is set")
+        if len(moves) >= args.max_views:
+            raise LaunchError(f"object not found after {len(moves)} observation views "
+                              f"(last: {why})")
+        moves.append(move_to_view(bus, obs, args, f"{run_id}-view{len(moves) + 1}", why,
+                                  pose, rough, taken, lost))
+        taken.append(np.deg2rad(moves[-1]["q_goal_deg"]))
+        t_look = obs.sim_time()
 
 
 def checked_plan(plan, H_est: np.ndarray, t_requested: float, obs: Observer):

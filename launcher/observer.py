@@ -152,6 +152,17 @@ class Observer:
         with self.lock:
             return -1.0 if self.state is None else self.state[0]
 
+    def rough_estimate_after(self, t_min: float) -> np.ndarray | None:
+        """H_0^o of the newest estimate if it is a rough one (issue 14: invalid, flagged
+        ``rough``) stamped after ``t_min`` [s sim], else None."""
+        with self.lock:
+            if self.estimate is None:
+                return None
+            stamp, valid, msg = self.estimate
+            if valid or not getattr(msg, "rough", False) or stamp <= t_min:
+                return None
+            return matrix_from_pose(msg.pose_obj_in_base)
+
     def valid_estimate_after(self, t_min: float) -> bool:
         """Whether the newest estimate is valid and stamped after ``t_min`` [s sim]."""
         with self.lock:

@@ -86,8 +86,9 @@ def caveats(result: dict) -> list[str]:
         (len(r.get("faults_injected") or []), "injected faults"),
     )
     out = [f"{n} {what}" for n, what in counts if _count(n) > 0]
-    if r.get("observation_move"):
-        out.append("observation move first")
+    n_views = len(r.get("observation_moves") or [])
+    if n_views:
+        out.append(f"{n_views} observation move{'s' if n_views > 1 else ''} first")
     return out
 
 
@@ -136,7 +137,8 @@ def summary(result: dict, path: Path) -> str:
         f"  start {f'(6.1{q0})' if (q0 := r.get('q0')) else '-'}, "
         f"seed {_fmt(r.get('seed'), 'd')}, "
         f"{r.get('mode') or '-'}, camera scale {_fmt(r.get('camera_scale'), 'g')}"
-        + (", observation move first" if r.get("observation_move") else ""),
+        + "".join(f", looked again ({m.get('reason')}: {m.get('source')} view)"
+                  for m in r.get("observation_moves") or []),
         f"  lifted {_fmt(r.get('lift_height_m'), '.3f', ' m')}, held between the fingers: "
         f"{_yes_no(r.get('held_between_fingers'))}",
         f"  T1 / T2 / T3 = {_fmt(r.get('T1'))} / {_fmt(r.get('T2'))} / {_fmt(r.get('T3'))} s,"

@@ -84,7 +84,7 @@ def test_one_grasp_from_start_a_with_its_recording(tmp_path: Path) -> None:
     rrd = tmp_path / "run.rrd"
     r = _launch(tmp_path, "--seed", "2", "--rrd", str(rrd))
     _assert_nominal_grasp(r)
-    assert not r.get("observation_move")
+    assert r["observation_moves"] == []
     assert r["rrd_verified"] is True and Path(r["rrd"]) == rrd
     rows = rrd_rows(rrd)
     short = {e: (rows.get(e, 0), n) for e, n in RECORDED.items() if rows.get(e, 0) < n}
@@ -97,11 +97,15 @@ def test_one_grasp_from_start_a_with_its_recording(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(600)
 def test_one_grasp_from_start_b_after_the_observation_move(tmp_path: Path) -> None:
-    """(6.1b), seed 3: the object is not in view from the start pose, the run moves to
-    the observation pose first (said on the summary's first line), then grasps."""
+    """(6.1b), seed 3: from the start pose the fingers leave one marker in view, too far
+    to trust (issue 14): vision's rough pose gives the planner a view of all three, the
+    run moves there first (said on the summary's first line), then grasps."""
     r = _launch(tmp_path, "--seed", "3", "--q0", "b", "--no-rrd")
     _assert_nominal_grasp(r)
-    assert r["q0"] == "b" and r["observation_move"]
+    assert r["q0"] == "b"
+    [move] = r["observation_moves"]
+    assert move["source"] == "pose" and move["reason"].endswith("a rough pose")
+    assert move["markers_expected"] == [1, 2, 3]
 
 
 def test_launch_help_runs() -> None:

@@ -1,6 +1,7 @@
-"""The episode's decisions (launcher.episode) without processes: whether to move to the
-observation pose first, what is recorded of the move, and whether a plan reply can be
-executed; observe_and_plan end to end against a scripted planner on a fake bus."""
+"""The episode's decisions (launcher.episode) without processes: whether to look again
+from another view (issue 14), what is asked and recorded of each view, and whether a
+plan reply can be executed; observe_and_plan end to end against a scripted planner on a
+fake bus."""
 
 from __future__ import annotations
 
@@ -15,9 +16,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from common.convert import matrix_from_pose, pose_from_matrix  # noqa: E402
 from launcher.episode import (  # noqa: E402
-    OBSERVATION_POSE,
-    at_pose,
     checked_plan,
     observation_move_record,
     observe_and_plan,
@@ -29,7 +29,7 @@ from launcher.errors import LaunchError  # noqa: E402
 from launcher.observer import Observer  # noqa: E402
 from models.params import SCENARIO  # noqa: E402
 from schemas import topics  # noqa: E402
-from schemas.planning import Plan, PlanFailure  # noqa: E402
+from schemas.planning import ObservationView, Plan, PlanFailure, ViewReply  # noqa: E402
 from schemas.robot import JointState  # noqa: E402
 from tests.fixtures import launch_recorded  # noqa: E402
 
@@ -42,11 +42,23 @@ def failure(problem: str, reason: str = "infeasible") -> Plan:
                 failure=PlanFailure(problem=problem, reason=reason))
 
 
+OBSERVATION_Q = np.asarray(SCENARIO.q0_a)  # [rad] the scripted views' joints
+
+
 def move_reply(t_start: float, duration: float) -> Plan:
     """A (4.46) move reply with one segment over [t_start, t_start + duration] [s sim]."""
     seg = launch_recorded.plan().segments[0].model_copy(
         update={"t_start": t_start, "duration": duration})
-    return Plan(revision=1, request_id="r-observe", segments=[seg])
+    return Plan(revision=1, request_id="r-view", segments=[seg])
+
+
+def view_reply(t_start: float, duration: float, source: str = "pose") -> ViewReply:
+    """The planner's view reply: the move and the view (joints OBSERVATION_Q)."""
+    return ViewReply(plan=move_reply(t_start, duration), view=ObservationView(
+        q_goal=OBSERVATION_Q.tolist(), pose_cam_in_base=pose_from_matrix(np.eye(4)),
+        target_in_base=[0.7, 0.0, 0.25], source=source, markers_expected=[1, 2, 3],
+        translation_std=0.001, rotation_std=0.01, move_time_bound_s=duration,
+        distance_m=0.55, elevation_deg=65.0, azimuth_deg=-20.0, roll_deg=0.0))
 
 
 def joint_state(q) -> JointState:
@@ -55,39 +67,44 @@ def joint_state(q) -> JointState:
                       qd_h=zero)
 
 
-def observer(t: float, q, estimate_stamp: float | None) -> Observer:
-    """An Observer at sim time ``t`` [s] with joints ``q`` and, unless None, a valid
-    estimate (the recorded object pose) stamped ``estimate_stamp``."""
+def _recorded_pose():
+    return launch_recorded.observer().first_truth.pose_obj_in_base
+
+
+def observer(t: float, q, estimate_stamp: float | None, rough: bool = False) -> Observer:
+    """An Observer at sim time ``t`` [s] with joints ``q`` and, unless None, an estimate
+    (the recorded object pose) stamped ``estimate_stamp``: valid, or rough (invalid)."""
     obs = Observer()
     obs.state = (t, joint_state(q))
     if estimate_stamp is not None:
-        pose = launch_recorded.observer().first_truth.pose_obj_in_base
-        obs.estimate = (estimate_stamp, True, SimpleNamespace(pose_obj_in_base=pose))
+        obs.estimate = (estimate_stamp, not rough,
+                        SimpleNamespace(pose_obj_in_base=_recorded_pose(), rough=rough))
     return obs
 
 
 class ScriptedBus:
-    """Answers the plan queries from ``plans`` in turn and the move query with ``move``;
-    a move 'executes' at once: the arm is at its goal after the move's end and the
-    estimator has a newer valid estimate."""
+    """Answers the plan queries from ``plans`` in turn and the view queries with
+    ``view``; a move 'executes' at once: the arm is at the view's joints after the
+    move's end and, with ``sees``, the estimator has a newer valid estimate."""
 
-    def __init__(self, obs: Observer, plans: list[Plan], move: Plan | None = None,
-                 settle: float = 0.5) -> None:
-        self.obs, self.plans, self.move, self.settle = obs, list(plans), move, settle
+    def __init__(self, obs: Observer, plans: list[Plan], view: ViewReply | None = None,
+                 settle: float = 0.5, sees: bool = True) -> None:
+        self.obs, self.plans, self.view, self.settle = obs, list(plans), view, settle
+        self.sees = sees
         self.queries: list[tuple[str, object]] = []
 
     def query(self, spec, request, timeout: float | None = None):
         self.queries.append((spec.key, request))
         if spec is topics.PLAN_REQUEST:
             return None, self.plans.pop(0)
-        assert spec is topics.MOVE_REQUEST and self.move is not None
-        if self.move.ok:
-            t = segments_span(self.move.segments)[1] + self.settle + 0.01
-            _, _, est = self.obs.estimate or (0.0, True, SimpleNamespace(
-                pose_obj_in_base=launch_recorded.observer().first_truth.pose_obj_in_base))
-            self.obs.state = (t, joint_state(request.q_goal))
-            self.obs.estimate = (t + 0.01, True, est)
-        return None, self.move
+        assert spec is topics.VIEW_REQUEST and self.view is not None
+        if self.view.plan.ok:
+            t = segments_span(self.view.plan.segments)[1] + self.settle + 0.01
+            self.obs.state = (t, joint_state(self.view.view.q_goal))
+            if self.sees:
+                self.obs.estimate = (t + 0.01, True, SimpleNamespace(
+                    pose_obj_in_base=_recorded_pose(), rough=False))
+        return None, self.view
 
     def keys(self) -> list[str]:
         return [k for k, _ in self.queries]
@@ -95,7 +112,8 @@ class ScriptedBus:
 
 def args(**changes: object) -> argparse.Namespace:
     base = dict(q0="a", plan_lead=3.0, plan_timeout=1.0, observe_timeout=0.3,
-                execute_timeout=0.5, look_after=2.0, no_observation_move=False, settle=0.5)
+                execute_timeout=0.5, look_after=2.0, no_observation_move=False, settle=0.5,
+                max_views=3)
     return argparse.Namespace(**{**base, **changes})
 
 
@@ -105,23 +123,13 @@ def run(obs: Observer, bus: ScriptedBus, **changes: object):
     return plan, H_est, result
 
 
-PLAN_KEY, MOVE_KEY = topics.PLAN_REQUEST.key, topics.MOVE_REQUEST.key
+PLAN_KEY, VIEW_KEY = topics.PLAN_REQUEST.key, topics.VIEW_REQUEST.key
 
 
 # ------------------------------------------------------------------ pure decisions
 def test_segments_span_covers_every_segment() -> None:
     span = segments_span(launch_recorded.plan().segments)
     assert span == pytest.approx((PLAN_START, PLAN_START + 8.5), abs=1e-6)
-
-
-def test_at_pose_needs_every_joint_within_the_tolerance() -> None:
-    assert at_pose(OBSERVATION_POSE, OBSERVATION_POSE)
-    off = OBSERVATION_POSE.copy()
-    off[6] += 0.009
-    assert at_pose(off, OBSERVATION_POSE)
-    off[6] += 0.002  # 0.011 rad off in one joint
-    assert not at_pose(off, OBSERVATION_POSE)
-    assert not at_pose(np.asarray(SCENARIO.q0_b), OBSERVATION_POSE)
 
 
 def test_only_an_object_outside_the_image_asks_for_the_observation_pose() -> None:
@@ -132,10 +140,13 @@ def test_only_an_object_outside_the_image_asks_for_the_observation_pose() -> Non
 
 
 def test_the_observation_move_record() -> None:
-    rec = observation_move_record("planner: outside", move_reply(3.5, 2.0).segments)
-    assert rec["reason"] == "planner: outside"
+    rec = observation_move_record("planner: outside", view_reply(3.5, 2.0))
+    assert rec["reason"] == "planner: outside" and rec["source"] == "pose"
     assert rec["t_start"] == pytest.approx(3.5) and rec["duration"] == pytest.approx(2.0)
-    assert rec["q_goal_deg"] == pytest.approx(np.rad2deg(OBSERVATION_POSE).tolist())
+    assert rec["q_goal_deg"] == pytest.approx(np.rad2deg(OBSERVATION_Q).tolist())
+    assert rec["target_m"] == [0.7, 0.0, 0.25] and rec["markers_expected"] == [1, 2, 3]
+    assert rec["translation_std_mm"] == pytest.approx(1.0)
+    assert rec["elevation_deg"] == 65.0 and rec["azimuth_deg"] == -20.0
 
 
 def test_plan_refusal() -> None:
@@ -150,20 +161,20 @@ def test_plan_refusal() -> None:
 
 def test_checked_plan_raises_for_a_late_or_failed_plan() -> None:
     plan, H = launch_recorded.plan(), launch_recorded.H_est()
-    got, H_got = checked_plan(plan, H, PLAN_START, observer(1.0, OBSERVATION_POSE, None))
+    got, H_got = checked_plan(plan, H, PLAN_START, observer(1.0, OBSERVATION_Q, None))
     assert got is plan and H_got is H
     with pytest.raises(LaunchError, match="after its start"):
-        checked_plan(plan, H, PLAN_START, observer(3.5, OBSERVATION_POSE, None))
+        checked_plan(plan, H, PLAN_START, observer(3.5, OBSERVATION_Q, None))
     with pytest.raises(LaunchError, match=r"planner failed at \(4.44\)"):
-        checked_plan(failure("4.44"), H, 0.0, observer(1.0, OBSERVATION_POSE, None))
+        checked_plan(failure("4.44"), H, 0.0, observer(1.0, OBSERVATION_Q, None))
 
 
 # ---------------------------------------------------- observe_and_plan on a fake bus
 def test_a_plan_from_the_start_pose_needs_no_move() -> None:
-    obs = observer(0.5, OBSERVATION_POSE, 0.4)
+    obs = observer(0.5, SCENARIO.q0_a, 0.4)
     bus = ScriptedBus(obs, [launch_recorded.plan()])
     plan, H_est, result = run(obs, bus)
-    assert bus.keys() == [PLAN_KEY] and "observation_move" not in result
+    assert bus.keys() == [PLAN_KEY] and result["observation_moves"] == []
     assert plan.segments[0].t_start == pytest.approx(PLAN_START)
     req = bus.queries[0][1]
     assert req.t_start == pytest.approx(3.5) and req.options.start_state == "a"
@@ -171,42 +182,78 @@ def test_a_plan_from_the_start_pose_needs_no_move() -> None:
     assert result["offline_plan_wall_s"] >= 0.0
 
 
-def test_object_outside_the_image_moves_to_the_observation_pose_and_replans() -> None:
+def test_object_outside_the_image_looks_from_a_view_of_the_estimate_and_replans() -> None:
     obs = observer(0.5, SCENARIO.q0_b, 0.4)
     bus = ScriptedBus(obs, [failure("4.44", "object outside the image at k = 0"),
-                            launch_recorded.plan()], move=move_reply(1.0, 1.0))
+                            launch_recorded.plan()], view=view_reply(1.0, 1.0))
     plan, _, result = run(obs, bus, q0="b")
-    assert bus.keys() == [PLAN_KEY, MOVE_KEY, PLAN_KEY]
-    move = bus.queries[1][1]
-    assert np.asarray(move.q_goal) == pytest.approx(OBSERVATION_POSE)
-    assert np.asarray(move.q0) == pytest.approx(SCENARIO.q0_b)
+    assert bus.keys() == [PLAN_KEY, VIEW_KEY, PLAN_KEY]
+    view = bus.queries[1][1]
+    assert np.asarray(view.q0) == pytest.approx(SCENARIO.q0_b)
+    assert not view.rough and view.pose_obj_in_base is not None
+    np.testing.assert_allclose(matrix_from_pose(view.pose_obj_in_base),
+                               matrix_from_pose(_recorded_pose()), atol=1e-12)
+    assert view.t_start == pytest.approx(3.5) and len(view.q_taken) == 1
     # the second plan starts from where the move ended
-    assert np.asarray(bus.queries[2][1].q0) == pytest.approx(OBSERVATION_POSE)
-    assert result["observation_move"]["reason"] == (
-        "planner: object outside the image at k = 0")
-    assert result["observation_move"]["duration"] == pytest.approx(1.0)
+    assert np.asarray(bus.queries[2][1].q0) == pytest.approx(OBSERVATION_Q)
+    [move] = result["observation_moves"]
+    assert move["reason"] == "planner: object outside the image at k = 0"
+    assert move["duration"] == pytest.approx(1.0)
     assert plan.ok
 
 
-def test_no_estimate_in_the_look_window_moves_first() -> None:
+def test_no_markers_in_the_look_window_searches() -> None:
     obs = observer(2.1, SCENARIO.q0_b, None)  # past --look-after, nothing seen
-    bus = ScriptedBus(obs, [launch_recorded.plan()], move=move_reply(2.2, 0.2))
+    bus = ScriptedBus(obs, [launch_recorded.plan()], view=view_reply(2.2, 0.2, "search"))
     _, _, result = run(obs, bus, q0="b")
-    assert bus.keys() == [MOVE_KEY, PLAN_KEY]
-    assert result["observation_move"]["reason"] == "no valid estimate within 2 s"
+    assert bus.keys() == [VIEW_KEY, PLAN_KEY]
+    view = bus.queries[0][1]
+    assert view.pose_obj_in_base is None
+    np.testing.assert_allclose(view.q_taken, [SCENARIO.q0_b])
+    assert result["observation_moves"][0]["reason"] == "no valid estimate within 2 s, no markers"
+    assert result["observation_moves"][0]["source"] == "search"
 
 
-def test_at_the_observation_pose_it_waits_for_an_estimate_instead_of_moving() -> None:
-    obs = observer(2.1, OBSERVATION_POSE, None)
-    bus = ScriptedBus(obs, [launch_recorded.plan()], move=move_reply(2.2, 0.2))
-    with pytest.raises(LaunchError, match="timed out .* a valid object estimate"):
-        run(obs, bus)
-    assert bus.keys() == []
+def test_a_rough_pose_is_looked_at_never_planned_for() -> None:
+    """Only a rough (invalid) estimate in the look window: a view of the rough pose, no
+    plan request for it."""
+    obs = observer(2.1, SCENARIO.q0_b, 2.05, rough=True)
+    bus = ScriptedBus(obs, [launch_recorded.plan()], view=view_reply(2.2, 0.2))
+    _, _, result = run(obs, bus, q0="b")
+    assert bus.keys() == [VIEW_KEY, PLAN_KEY]
+    view = bus.queries[0][1]
+    assert view.rough and view.pose_obj_in_base is not None
+    assert result["observation_moves"][0]["reason"] == (
+        "no valid estimate within 2 s, a rough pose")
+
+
+class TickingObserver(Observer):
+    """Sim time advances by 0.5 s at every look at the clock (a sim that runs on)."""
+
+    def sim_time(self) -> float:
+        with self.lock:
+            t, state = self.state
+            self.state = (t + 0.5, state)
+            return t
+
+
+def test_the_object_not_found_after_max_views() -> None:
+    """Views that never give an estimate: after --max-views moves a clear failure, the
+    moves recorded; every request lists the views taken so far."""
+    obs = TickingObserver()
+    obs.state = (2.1, joint_state(SCENARIO.q0_b))
+    bus = ScriptedBus(obs, [], view=view_reply(2.2, 0.2, "search"), sees=False)
+    result: dict = {}
+    with pytest.raises(LaunchError, match="object not found after 2 observation views"):
+        observe_and_plan(bus, obs, args(q0="b", max_views=2), "run-x", result, lambda: None)
+    assert bus.keys() == [VIEW_KEY, VIEW_KEY]
+    assert [len(r.q_taken) for _, r in bus.queries] == [1, 2]
+    assert len(result["observation_moves"]) == 2
 
 
 def test_another_planner_failure_ends_the_episode_without_a_move() -> None:
     obs = observer(0.5, SCENARIO.q0_b, 0.4)
-    bus = ScriptedBus(obs, [failure("4.30", "QP infeasible")], move=move_reply(1.0, 1.0))
+    bus = ScriptedBus(obs, [failure("4.30", "QP infeasible")], view=view_reply(1.0, 1.0))
     with pytest.raises(LaunchError, match=r"planner failed at \(4.30\): QP infeasible"):
         run(obs, bus, q0="b")
     assert bus.keys() == [PLAN_KEY]
@@ -214,15 +261,15 @@ def test_another_planner_failure_ends_the_episode_without_a_move() -> None:
 
 def test_no_observation_move_fails_instead_of_moving() -> None:
     obs = observer(0.5, SCENARIO.q0_b, 0.4)
-    bus = ScriptedBus(obs, [failure("4.44", "outside")], move=move_reply(1.0, 1.0))
+    bus = ScriptedBus(obs, [failure("4.44", "outside")], view=view_reply(1.0, 1.0))
     with pytest.raises(LaunchError, match="--no-observation-move is set"):
         run(obs, bus, q0="b", no_observation_move=True)
     assert bus.keys() == [PLAN_KEY]
 
 
-def test_a_failed_observation_move_ends_the_episode() -> None:
+def test_no_view_ends_the_episode() -> None:
     obs = observer(0.5, SCENARIO.q0_b, 0.4)
     bus = ScriptedBus(obs, [failure("4.44", "outside")],
-                      move=failure("4.46", "joint limits"))
-    with pytest.raises(LaunchError, match=r"observation move failed \(4.46\): joint limits"):
+                      view=ViewReply(plan=failure("view", "no view sees 3 markers")))
+    with pytest.raises(LaunchError, match=r"no observation view \(view\): no view sees"):
         run(obs, bus, q0="b")

@@ -70,12 +70,14 @@ def test_summary_of_a_success_names_the_figures() -> None:
          "unsafe_events": {"total": 0, "counts": {}, "events": []},
          "restarts": {"sim": 0, "vision": 1}, "faults_injected": [
              {"fault": "kill:vision@4"}], "wall_s": 49.5, "rrd": "/x/run.rrd",
-         "rrd_verified": False, "observation_move": {"reason": "planner: (4.44e)"}}
+         "rrd_verified": False,
+         "observation_moves": [{"reason": "planner: (4.44e)", "source": "pose"}]}
     text = summary(r, Path("/x/result.json"))
     # a success that needed a restart after an injected fault says so on its first line
     assert text.splitlines()[0] == ("grasp SUCCEEDED (with 1 restarts, 1 injected faults, "
-                                    "observation move first)")
-    for part in ("start (6.1b), seed 7, realtime, camera scale 1, observation move first",
+                                    "1 observation move first)")
+    for part in ("start (6.1b), seed 7, realtime, camera scale 1, "
+                 "looked again (planner: (4.44e): pose view)",
                  "lifted 0.475 m", "4.00 / 0.50 / 4.00 s", "offline plan 0.93 s wall",
                  "|G - g| at finger closing 0.09 mm", "estimate error 0.19 mm / 0.14 deg",
                  "144 Kalman updates, 27 trajectory updates (median 2.0 ms, p95 6.5 ms)",
@@ -161,7 +163,8 @@ def test_first_line_names_every_kind_of_trouble_of_a_success() -> None:
     injected faults, an observation move: each makes the first line, none of them hides
     behind SUCCEEDED."""
     r = {"success": True, "deadline_misses": 4, "unsafe_events": UNSAFE,
-         "restarts": {"sim": 0, "planner": 2, "vision": 1}, "observation_move": True,
+         "restarts": {"sim": 0, "planner": 2, "vision": 1},
+         "observation_moves": [{"reason": "a", "source": "search"}, {"reason": "b"}],
          "faults_injected": [{"fault": "kill:planner@3", "service": "planner"}],
          "service_counters": {"controller": {"torque_saturated": 3, "updates_rejected": 2},
                               "planner": {"updates_failed_ik": 1, "updates_failed_qp": 5,
@@ -174,7 +177,7 @@ def test_first_line_names_every_kind_of_trouble_of_a_success() -> None:
                      "6 watchdog holds, 34 stale or refused torque commands, 3 unsafe events "
                      "(torque_saturation, support_collision), 3 restarts, 3 saturated "
                      "torques, 6 failed online updates, 2 rejected online updates, "
-                     "1 injected faults, observation move first)")
+                     "1 injected faults, 2 observation moves first)")
     clean = summary({"success": True, "deadline_misses": 0, "restarts": {"sim": 0}},
                     Path("r.json"))
     assert clean.splitlines()[0] == "grasp SUCCEEDED"

@@ -283,8 +283,32 @@ class PlannerNode(WaitingNode):
                 self.counters["views"] += 1
                 log.info("view (%s, %s): %s", view.source, request.reason or "-", view.params)
                 self._pub.put(plan, stamp=envelope.stamp)
+                self._record_view(plan.segments[0].t_start, view, request.reason)
                 return ViewReply(plan=plan, view=view_message(view))
             return fail("4.46" if reason.startswith("move") else "view", reason, stats)
+
+    def _record_view(self, t_start: float, view, reason: str) -> None:
+        """The chosen view in the recording (issue 14): its camera pose, the point looked
+        at and why, at the move's start."""
+        if self.recorder is None:
+            return
+        try:
+            n = self.counters["views"]
+            self.recorder.time(t_start)
+            self.recorder.transform(f"world/observation/view_{n}",
+                                    view.transform_camera_to_base)
+            self.recorder.log(f"world/observation/view_{n}/frame",
+                              rr.Arrows3D(vectors=np.eye(3) * 0.08,
+                                          colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)]))
+            self.recorder.log("world/observation/target",
+                              rr.Points3D([view.target_in_base], radii=0.01))
+            self.recorder.log("logs/planner/views", rr.TextLog(
+                f"view {n} ({view.source}): {reason or '-'}; "
+                + ", ".join(f"{k} {v:g}" for k, v in view.params.items())
+                + f"; expects markers {list(view.markers_seen)}, move >= "
+                f"{view.move_time_s:.2f} s"))
+        except Exception:  # the recording must never spoil a view
+            log.exception("view logging failed")
 
     def close(self) -> None:
         """Stop the heartbeat, the queryables and the online loop."""

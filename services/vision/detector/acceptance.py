@@ -131,12 +131,12 @@ def solve_marker_set(ids: list[int], corners: dict[int, FloatArray],
         out.reason = "ambiguous"
     elif out.translation_std > max_translation_std or out.rotation_std > max_rotation_std:
         out.reason = "ill_conditioned"
-    if out.reason in ("ambiguous", "ill_conditioned"):
-        out.rough_candidates = [H] + [c.transform_object_to_camera for c in rivals
-                                      if c.rms_px <= cfg.max_rms_px][:3]
     else:
         out.status = "ok"
         out.transform_object_to_camera = H
+    if out.reason in ("ambiguous", "ill_conditioned"):
+        out.rough_candidates = [H] + [c.transform_object_to_camera for c in rivals
+                                      if c.rms_px <= cfg.max_rms_px][:3]
     return out
 
 
