@@ -217,3 +217,22 @@ def test_funnel_surface_passes_through_the_grasp_point_and_opens_upwards() -> No
     local = (R_gg.T @ (lines[0] - g).T).T  # x = -0.6: z ~ z_G everywhere
     assert np.allclose(local[:, 2], cfg.funnel_height, atol=1e-3)
     assert np.allclose(local[:, 0], -0.6)
+
+
+def test_a_move_without_an_object_may_go_down_and_be_short(planner) -> None:
+    """plan_move drops the lift (4.45) and the retreat's 4 s: (6.1a) to a view of (6.3)
+    seed 12 lowers the hand (measured: the retreat problem as built hit its wall time in
+    every attempt), solves, and takes less than 4 s; it starts and ends at rest."""
+    from models.robot import Robot
+    from services.planner.planner import MOVE_T_MIN
+
+    q0 = np.asarray(SCENARIO.q0_a)
+    q_goal = np.array([-0.48, 0.51, 0.41, -0.62, 0.39, 1.86, 0.26])  # the view of seed 12
+    res, spline, T = planner.plan_move(q0, q_goal)
+    assert res.success and spline is not None
+    assert MOVE_T_MIN <= T < 4.0
+    robot = Robot()
+    s = np.linspace(*spline.domain, 50)
+    z = [robot.fk(q, "hand")[2, 3] for q in spline.evaluate(s)[:, :7]]
+    assert z[-1] < z[0] - 0.05  # the hand went down
+    np.testing.assert_allclose(spline.evaluate(s[[0, -1]])[:, 7:14], 0.0, atol=1e-6)

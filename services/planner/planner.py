@@ -59,6 +59,10 @@ from services.planner.solver import NlpSolver, SolveResult
 __all__ = ["OfflinePlanner", "PlanOutcome", "ProblemRecord", "PROBLEMS"]
 
 PROBLEMS = ("4.7", "4.17", "4.19", "4.30", "4.44", "4.46")
+#: [s] shortest rest-to-rest move (plan_move); the joint speed and torque bounds decide
+#: within it. CHOSEN: 1 s, a quarter of the retreat's 4 s (Table A.8, T3), which is for a
+#: lift with the object in the hand; an observation move only has to arrive.
+MOVE_T_MIN = 1.0
 
 
 class OfflinePlanner:
@@ -178,9 +182,19 @@ class OfflinePlanner:
         return self.approach.solve(p, self._pack(nlp, np.vstack([q, qd]), u, T0), lbx, ubx)
 
     def solve_retreat(self, x_start: np.ndarray, u_start: np.ndarray | None,
-                      q_goal: np.ndarray) -> SolveResult:
-        """(4.46) from x_2,N_G* (and u_2,N_G*) to [q_T, 0]."""
+                      q_goal: np.ndarray, lift: bool = True,
+                      t_min: float | None = None) -> SolveResult:
+        """(4.46) from x_2,N_G* (and u_2,N_G*) to [q_T, 0]. ``lift`` False drops the
+        hand's upward velocity (4.45) (its rows' lower bound -inf, no rebuild): a move
+        without an object in the hand may go down (an observation view, issue 14).
+        ``t_min`` [s] replaces the lower bound of T3 (Table A.8: 4 s), for a move."""
         nlp = self.retreat.nlp
+        lbg = None
+        if not lift:
+            lbg = nlp.lbg.copy()
+            for name, a, b in nlp.g_names:
+                if name == "vertical_velocity":
+                    lbg[a:b] = -np.inf
         N = self.config.n_retreat
         lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
         X, U = nlp.layout["X"], nlp.layout["U"]
@@ -188,18 +202,23 @@ class OfflinePlanner:
         if u_start is not None:
             self._fix(lbx, ubx, U[:, 0], u_start)
         self._fix(lbx, ubx, X[:, -1], np.concatenate([q_goal, np.zeros(7)]))
+        if t_min is not None:
+            lbx[nlp.layout["T"]] = t_min
         T0 = 4.5
         q, qd, u = hermite_guess(x_start[:7], x_start[7:], q_goal, np.zeros(7), T0, N + 1)
         return self.retreat.solve(np.zeros(0), self._pack(nlp, np.vstack([q, qd]), u, T0),
-                                  lbx, ubx)
+                                  lbx, ubx, lbg=lbg)
 
     def plan_move(self, q0: np.ndarray, q_goal: np.ndarray
                   ) -> tuple[SolveResult, CubicBSpline | None, float]:
         """A time-optimal rest-to-rest joint move q0 -> q_goal with the retreat problem
-        (4.46) (torque, velocity and joint bounds; no grasp). Returns the solve, the
-        21-channel spline (4.47)-(4.61) (None on failure) and the duration T [s]."""
+        (4.46) (torque, velocity and joint bounds; no grasp, so without the lift (4.45):
+        the hand may go down; and in T >= ``MOVE_T_MIN`` instead of the retreat's 4 s).
+        Returns the solve, the 21-channel spline (4.47)-(4.61) (None on failure) and the
+        duration T [s]."""
         x_start = np.concatenate([np.asarray(q0, dtype=float), np.zeros(7)])
-        res = self.solve_retreat(x_start, None, np.asarray(q_goal, dtype=float))
+        res = self.solve_retreat(x_start, None, np.asarray(q_goal, dtype=float), lift=False,
+                                 t_min=MOVE_T_MIN)
         nlp = self.retreat.nlp
         X, U = nlp.block(res.w, "X"), nlp.block(res.w, "U")
         T = float(nlp.block(res.w, "T")[0])

@@ -98,14 +98,18 @@ class NlpSolver:
 
     def solve(self, p: np.ndarray, w0: np.ndarray, lbx: np.ndarray | None = None,
               ubx: np.ndarray | None = None, lam_g0: np.ndarray | None = None,
-              lam_x0: np.ndarray | None = None) -> SolveResult:
-        """Solve with parameter ``p`` from ``w0``; bounds default to the problem's."""
+              lam_x0: np.ndarray | None = None, lbg: np.ndarray | None = None,
+              ubg: np.ndarray | None = None) -> SolveResult:
+        """Solve with parameter ``p`` from ``w0``; bounds (of w and of g) default to the
+        problem's."""
         nlp = self.nlp
         lbx = nlp.lbx if lbx is None else lbx
         ubx = nlp.ubx if ubx is None else ubx
+        lbg = nlp.lbg if lbg is None else lbg
+        ubg = nlp.ubg if ubg is None else ubg
         w0 = np.clip(np.asarray(w0, dtype=float).ravel(), lbx, ubx)
         args: dict[str, Any] = {"x0": w0, "p": p, "lbx": lbx, "ubx": ubx,
-                                "lbg": nlp.lbg, "ubg": nlp.ubg}
+                                "lbg": lbg, "ubg": ubg}
         if lam_g0 is not None:
             args["lam_g0"] = lam_g0
         if lam_x0 is not None:
@@ -118,8 +122,8 @@ class NlpSolver:
         w = np.asarray(sol["x"]).ravel()
         g = np.asarray(self._g_fun(w, p)).ravel()
         viol = max(
-            float(np.max(np.maximum(nlp.lbg - g, 0.0), initial=0.0)),
-            float(np.max(np.maximum(g - nlp.ubg, 0.0), initial=0.0)),
+            float(np.max(np.maximum(lbg - g, 0.0), initial=0.0)),
+            float(np.max(np.maximum(g - ubg, 0.0), initial=0.0)),
             float(np.max(np.maximum(lbx - w, 0.0), initial=0.0)),
             float(np.max(np.maximum(w - ubx, 0.0), initial=0.0)),
         )
