@@ -8,7 +8,9 @@ draw of seed S + i, the camera sensor model of the sim node) renders frames at
 ``--rate`` Hz of sim time with the arm at rest; vision (``services.vision.node.measure``
 with the profile's calibration) measures each; the estimator's filter takes the joint
 states and the accepted measurements (valid after its ``min_confirmations``), rough
-measurements give the estimator's rough pose (``services.estimator.rough``). Without a
+measurements give the estimator's rough pose (``services.estimator.rough``). The arm
+and the object are at rest, so each view is rendered once and every frame is the
+sensor model of that render with its own noise (the renders would be identical). Without a
 valid estimate within ``--look-after`` of the start or of the last view, the planner's
 view choice (``services.planner.viewpoint``: the rough pose's view, or the search's)
 and its (4.46) move (IPOPT, ``OfflinePlanner.plan_move``; the move must keep the point
@@ -80,8 +82,10 @@ class Observation:
         self.planner = planner or OfflinePlanner(PlannerConfig())
         self.planner_build_s = time.perf_counter() - t0
 
-    def _frame(self, t: float, k: int) -> CameraImage:
-        pixels = self.sim.render()
+    def _frame(self, render: np.ndarray, t: float, k: int) -> CameraImage:
+        """The camera's image at sim time t of frame k: the sensor model of the sim node
+        on the render (the arm at rest: the render is that of the view, taken once)."""
+        pixels = render
         if self.sensor is not None:
             draw = self.sim.episode_draw
             pixels = self.sensor.apply(pixels, self.intrinsics,
@@ -100,10 +104,12 @@ class Observation:
         n_frames = int(math.floor(a.look_after * a.rate + 1e-9)) + 1
         rough, statuses = None, {"ok": 0, "rough": 0, "no_detection": 0}
         zero = np.zeros(7)
+        render = self.sim.render()  # the arm and the object at rest: the same every frame
         for j in range(n_frames):
             t = t0 + j * period
             flt.on_joint_state(t, q, zero)
-            msg, _ = measure(self.vision, self._frame(t, k0 + j), calibration=self.calibration)
+            msg, _ = measure(self.vision, self._frame(render, t, k0 + j),
+                             calibration=self.calibration)
             statuses[msg.status] += 1
             flt.on_joint_state(t + 1e-3, q, zero)
             if msg.status == "ok":
