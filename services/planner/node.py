@@ -20,8 +20,8 @@ undecodable or failed).
 ``planner/view_request`` (issue 14): a ``ViewRequest`` gets the observation view of
 ``services.planner.viewpoint`` (for the object's pose, or the next view of the search
 over the (6.3) region) and the (4.46) move there, published like a move. For a pose,
-the move must keep the point looked at in the image at every sample of it (the rough
-estimate stays in view); else the next quickest view is tried (up to
+the point looked at, once in the image, must stay there at every later sample of the
+move (the rough estimate stays in view); else the next quickest view is tried (up to
 ``VIEW_CANDIDATES``). The reply is a ``ViewReply``: the move and the view, or a typed
 failure (problem ``"view"``: no view passes; ``"4.46"``: no move to one).
 """

@@ -266,18 +266,21 @@ class ViewPlanner:
 
     def keeps_in_view(self, q_path: np.ndarray, target_in_base: np.ndarray,
                       margin_px: float = 0.0) -> bool:
-        """Whether the point ``target_in_base`` [m] projects into the image (by
-        ``margin_px``) at every joint vector of ``q_path`` (N, 7): a move that keeps a
-        rough estimate in view (issue 14)."""
+        """Whether the point ``target_in_base`` [m], once it projects into the image (by
+        ``margin_px``) along the joint vectors ``q_path`` (N, 7), stays there to the end
+        (issue 14: a move that keeps a rough estimate in view; the markers' centroid of
+        a pose seen by one marker can start just outside the image)."""
         target = np.append(np.asarray(target_in_base, dtype=float), 1.0)
-        lo = margin_px
         hi = np.array([self.intrinsics.width - 1.0, self.intrinsics.height - 1.0]) - margin_px
+        seen = False
         for q in np.asarray(q_path, dtype=float):
             uv = project(np.linalg.solve(self.robot.fk(q, "camera"), target)[:3],
                          self.intrinsics)  # NaN behind the camera
-            if not (np.all(uv >= lo) and np.all(uv <= hi)):
+            inside = bool(np.all(uv >= margin_px) and np.all(uv <= hi))
+            if seen and not inside:
                 return False
-        return True
+            seen = seen or inside
+        return seen
 
     def covered(self, transform_camera_to_base: np.ndarray,
                 hypotheses: Sequence[np.ndarray]) -> np.ndarray:
