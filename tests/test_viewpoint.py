@@ -136,3 +136,18 @@ def test_the_search_finds_a_pose_the_start_view_misses(planner) -> None:
     with pytest.raises(ViewError, match="cover all"):
         planner.search_view(q0, [q0], hypotheses=[h for h, s in zip(hyps, seen0, strict=True)
                                                   if s])
+
+
+def test_a_move_keeps_the_target_once_it_is_in_view(planner) -> None:
+    """In view throughout, or coming into view and staying: kept; in view, out of it and
+    back: not kept; never in view: not kept."""
+    H_ob = obj.random_object_pose(4)
+    view = planner.view_for_pose(Q0["b"], H_ob)
+    q_in = view.q
+    q_out = q_in.copy()
+    q_out[0] += math.radians(90.0)  # the camera turned away about the base's axis
+    target = view.target_in_base
+    assert planner.keeps_in_view(np.array([q_in, q_in, q_in]), target)
+    assert planner.keeps_in_view(np.array([q_out, q_in, q_in]), target)
+    assert not planner.keeps_in_view(np.array([q_in, q_out, q_in]), target)
+    assert not planner.keeps_in_view(np.array([q_out, q_out]), target)
