@@ -14,7 +14,8 @@ sensor model of that render with its own noise (the renders would be identical).
 valid estimate within ``--look-after`` of the start or of the last view, the planner's
 view choice (``services.planner.viewpoint``: the rough pose's view, or the search's)
 and its (4.46) move (IPOPT, ``OfflinePlanner.plan_move``; the move must keep the point
-looked at in the image, as the planner node checks) are computed, and the arm is put at
+looked at in the image and the hand clear above it, as the planner node checks) are
+computed, and the arm is put at
 the view's joints (the move is not simulated: the move's duration T counts as sim
 time). At most ``--max-views`` views.
 
@@ -36,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.e2e import source_revision
 from common.convert import matrix_from_pose
 from models import grasp_object as obj
 from models.params import CAMERA, HAND, SCENARIO
@@ -137,11 +139,13 @@ class Observation:
             if spline is None:
                 reason = f"move not solved: {res.status}"
                 continue
-            if rough is not None:
-                path = spline.evaluate(np.linspace(*spline.domain, VIEW_PATH_SAMPLES))[:, :7]
-                if not self.views.keeps_in_view(path, view.target_in_base):
-                    reason = "every move to a view loses the object from the image"
-                    continue
+            path = spline.evaluate(np.linspace(*spline.domain, VIEW_PATH_SAMPLES))[:, :7]
+            if not self.views.clear_of_target(path, view.target_in_base):
+                reason = "every move to a view brings the hand too close to the object"
+                continue
+            if rough is not None and not self.views.keeps_in_view(path, view.target_in_base):
+                reason = "every move to a view loses the object from the image"
+                continue
             return view.q, T, {"source": view.source, "move_s": T,
                                "markers_expected": list(view.markers_seen), **view.params}
         raise ViewError(reason)
@@ -195,7 +199,7 @@ def report(args: argparse.Namespace, episodes: list[dict], build_s: float,
                    "camera_scale": args.camera_scale, "rate_hz": args.rate,
                    "look_after_s": args.look_after, "max_views": args.max_views,
                    "plan_lead_s": args.plan_lead, "settle_s": args.settle,
-                   "renderer": args.renderer},
+                   "renderer": args.renderer, **source_revision()},
         "n": len(episodes), "valid": len(valid),
         "valid_rate": len(valid) / len(episodes) if episodes else None,
         "moves_histogram": np.bincount(n_moves, minlength=args.max_views + 1).tolist(),

@@ -119,8 +119,11 @@ def request_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
 
     Returns (plan, H_0^o of the estimate, requested start [s sim])."""
     with obs.lock:
-        _, _, est = obs.estimate
+        _, valid, est = obs.estimate
         q_now = np.asarray(obs.state[1].q)
+    if not valid or getattr(est, "rough", False):  # a rough pose never starts a grasp
+        raise LaunchError("internal: a plan was about to be asked for an invalid or rough "
+                          "estimate")
     t_req = time.monotonic()
     t_plan = obs.sim_time() + args.plan_lead
     _, plan = bus.query(topics.PLAN_REQUEST, PlanRequest(

@@ -154,12 +154,15 @@ class Observer:
 
     def rough_estimate_after(self, t_min: float) -> np.ndarray | None:
         """H_0^o of the newest estimate if it is a rough one (issue 14: invalid, flagged
-        ``rough``) stamped after ``t_min`` [s sim], else None."""
+        ``rough``) from an image exposed after ``t_min`` [s sim], else None. The
+        estimator repeats a rough pose on every tick until its filter runs: an old one,
+        already looked at from a view that then saw nothing usable, does not count."""
         with self.lock:
             if self.estimate is None:
                 return None
-            stamp, valid, msg = self.estimate
-            if valid or not getattr(msg, "rough", False) or stamp <= t_min:
+            _, valid, msg = self.estimate
+            image = getattr(msg, "measurement_stamp", None)
+            if valid or not getattr(msg, "rough", False) or image is None or image <= t_min:
                 return None
             return matrix_from_pose(msg.pose_obj_in_base)
 

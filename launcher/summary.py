@@ -62,7 +62,7 @@ def caveats(result: dict) -> list[str]:
     """What went wrong on the way, even in a successful run (the summary's first line):
     deadline misses, realtime overruns, watchdog holds, stale or refused torque commands,
     unsafe events (with their kinds), restarts, saturated torques, failed or rejected
-    online updates, injected faults, an observation move (the start state did not do)."""
+    online updates, injected faults, observation moves (the start state did not do)."""
     r = result
     ctl = (r.get("service_counters") or {}).get("controller") or {}
     sim = (r.get("service_counters") or {}).get("sim") or {}

@@ -178,7 +178,7 @@ PLAN_REQUEST = QuerySpec(
 )
 MOVE_REQUEST = QuerySpec(
     "planner/move_request", MoveRequest, Plan, 30.0,
-    description="rest-to-rest joint move (4.46), e.g. to an observation pose",
+    description="rest-to-rest joint move (4.46) to given joints",
 )
 VIEW_REQUEST = QuerySpec(
     "planner/view_request", ViewRequest, ViewReply, 60.0,

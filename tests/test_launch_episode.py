@@ -71,14 +71,23 @@ def _recorded_pose():
     return launch_recorded.observer().first_truth.pose_obj_in_base
 
 
+def _rough_pose():
+    """A rough pose 3 cm off the recorded one (so a test can tell them apart)."""
+    H = matrix_from_pose(_recorded_pose())
+    H[0, 3] += 0.03
+    return pose_from_matrix(H)
+
+
 def observer(t: float, q, estimate_stamp: float | None, rough: bool = False) -> Observer:
     """An Observer at sim time ``t`` [s] with joints ``q`` and, unless None, an estimate
-    (the recorded object pose) stamped ``estimate_stamp``: valid, or rough (invalid)."""
+    stamped ``estimate_stamp`` (its image too): valid (the recorded object pose), or
+    rough (invalid, 3 cm off)."""
     obs = Observer()
     obs.state = (t, joint_state(q))
     if estimate_stamp is not None:
-        obs.estimate = (estimate_stamp, not rough,
-                        SimpleNamespace(pose_obj_in_base=_recorded_pose(), rough=rough))
+        obs.estimate = (estimate_stamp, not rough, SimpleNamespace(
+            pose_obj_in_base=_rough_pose() if rough else _recorded_pose(), rough=rough,
+            measurement_stamp=estimate_stamp))
     return obs
 
 
@@ -103,7 +112,7 @@ class ScriptedBus:
             self.obs.state = (t, joint_state(self.view.view.q_goal))
             if self.sees:
                 self.obs.estimate = (t + 0.01, True, SimpleNamespace(
-                    pose_obj_in_base=_recorded_pose(), rough=False))
+                    pose_obj_in_base=_recorded_pose(), rough=False, measurement_stamp=t))
         return None, self.view
 
     def keys(self) -> list[str]:
@@ -170,6 +179,16 @@ def test_checked_plan_raises_for_a_late_or_failed_plan() -> None:
 
 
 # ---------------------------------------------------- observe_and_plan on a fake bus
+class TickingObserver(Observer):
+    """Sim time advances by 0.5 s at every look at the clock (a sim that runs on)."""
+
+    def sim_time(self) -> float:
+        with self.lock:
+            t, state = self.state
+            self.state = (t + 0.5, state)
+            return t
+
+
 def test_a_plan_from_the_start_pose_needs_no_move() -> None:
     obs = observer(0.5, SCENARIO.q0_a, 0.4)
     bus = ScriptedBus(obs, [launch_recorded.plan()])
@@ -222,19 +241,30 @@ def test_a_rough_pose_is_looked_at_never_planned_for() -> None:
     _, _, result = run(obs, bus, q0="b")
     assert bus.keys() == [VIEW_KEY, PLAN_KEY]
     view = bus.queries[0][1]
-    assert view.rough and view.pose_obj_in_base is not None
+    assert view.rough
+    np.testing.assert_allclose(matrix_from_pose(view.pose_obj_in_base),
+                               matrix_from_pose(_rough_pose()), atol=1e-12)
     assert result["observation_moves"][0]["reason"] == (
         "no valid estimate within 2 s, a rough pose")
+    # the plan is asked for the valid estimate of the view, not the rough pose
+    plan_req = bus.queries[1][1]
+    np.testing.assert_allclose(matrix_from_pose(plan_req.pose_obj_in_base),
+                               matrix_from_pose(_recorded_pose()), atol=1e-12)
 
 
-class TickingObserver(Observer):
-    """Sim time advances by 0.5 s at every look at the clock (a sim that runs on)."""
-
-    def sim_time(self) -> float:
-        with self.lock:
-            t, state = self.state
-            self.state = (t + 0.5, state)
-            return t
+def test_a_rough_pose_already_looked_at_leads_to_the_search() -> None:
+    """A view of the rough pose that then sees nothing: the estimator still repeats the
+    old rough pose (its image before the view), so the next view is the search's."""
+    obs = TickingObserver()
+    obs.state = (2.1, joint_state(SCENARIO.q0_b))
+    obs.estimate = (2.05, False, SimpleNamespace(pose_obj_in_base=_rough_pose(), rough=True,
+                                                 measurement_stamp=2.0))
+    bus = ScriptedBus(obs, [], view=view_reply(2.2, 0.2), sees=False)
+    with pytest.raises(LaunchError, match="object not found after 2 observation views"):
+        observe_and_plan(bus, obs, args(q0="b", max_views=2), "run-x", {}, lambda: None)
+    first, second = (r for _, r in bus.queries)
+    assert first.rough and first.pose_obj_in_base is not None
+    assert second.pose_obj_in_base is None and not second.rough  # the search
 
 
 def test_the_object_not_found_after_max_views() -> None:

@@ -151,3 +151,16 @@ def test_a_move_keeps_the_target_once_it_is_in_view(planner) -> None:
     assert planner.keeps_in_view(np.array([q_out, q_in, q_in]), target)
     assert not planner.keeps_in_view(np.array([q_in, q_out, q_in]), target)
     assert not planner.keeps_in_view(np.array([q_out, q_out]), target)
+
+
+def test_a_move_must_keep_the_hand_clear_above_the_target(planner) -> None:
+    """The chosen view's joints are clear of its target; the same joints for a target
+    raised to just below the fingertips are not (the clearance is 0.15 m)."""
+    H_ob = obj.random_object_pose(4)
+    view = planner.view_for_pose(Q0["b"], H_ob)
+    path = np.array([Q0["b"], view.q])
+    assert planner.clear_of_target(path, view.target_in_base)
+    raised = np.asarray(view.target_in_base, dtype=float).copy()
+    hand_z = planner.robot.fk(view.q, "hand")[2, 3]
+    raised[2] = hand_z - 0.1
+    assert not planner.clear_of_target(path, raised)

@@ -21,8 +21,10 @@ undecodable or failed).
 ``services.planner.viewpoint`` (for the object's pose, or the next view of the search
 over the (6.3) region) and the (4.46) move there, published like a move. For a pose,
 the point looked at, once in the image, must stay there at every later sample of the
-move (the rough estimate stays in view); else the next quickest view is tried (up to
-``VIEW_CANDIDATES``). The reply is a ``ViewReply``: the move and the view, or a typed
+move (the rough estimate stays in view), and for any view the hand stays clear above
+it (``ViewPlanner.clear_of_target``); else the next quickest view is tried (up to
+``VIEW_CANDIDATES``, within ``VIEW_SOLVE_BUDGET_S``). The move is published only with a
+complete reply. The reply is a ``ViewReply``: the move and the view, or a typed
 failure (problem ``"view"``: no view passes; ``"4.46"``: no move to one).
 """
 
@@ -67,6 +69,8 @@ DEFAULT_DEADLINE_S = 30.0  # [s] when the request gives none (query timeout: 60 
 START_MARGIN_S = 0.5  # [s sim] a late plan starts this long after the newest sim time seen
 VIEW_CANDIDATES = 5  # views tried, quickest first, until a move keeps the object in view
 VIEW_PATH_SAMPLES = 25  # samples of a move checked for the object in view
+#: [s wall] move solves of one view request stop after this (query timeout: 60 s)
+VIEW_SOLVE_BUDGET_S = 30.0
 
 
 class PlannerNode(WaitingNode):
@@ -258,33 +262,41 @@ class PlannerNode(WaitingNode):
                 log.exception("view choice raised")
                 return fail("planner", f"{type(exc).__name__}: {exc}")
             stats, reason = [], "no view"
+            t_give_up = time.perf_counter() + VIEW_SOLVE_BUDGET_S
             for view in views:
+                if time.perf_counter() > t_give_up:
+                    reason += f" (gave up after {VIEW_SOLVE_BUDGET_S:g} s of move solves)"
+                    break
                 try:
                     res, spline, T = self.planner.plan_move(q0, view.q)
-                except Exception as exc:
-                    log.exception("move planner raised")
-                    return fail("planner", f"{type(exc).__name__}: {exc}")
-                stats = [solver_stats_of(res, self.planner.build_time_s.get("4.46", 0.0))]
-                if spline is None:
-                    reason = f"move not solved: {res.status}"
-                    continue
-                if request.pose_obj_in_base is not None:
+                    stats = [solver_stats_of(res, self.planner.build_time_s.get("4.46", 0.0))]
+                    if spline is None:
+                        reason = f"move not solved: {res.status}"
+                        continue
                     path = spline.evaluate(np.linspace(*spline.domain, VIEW_PATH_SAMPLES))[:, :7]
-                    if not self.views.keeps_in_view(path, view.target_in_base):
+                    if not self.views.clear_of_target(path, view.target_in_base):
+                        reason = "every move to a view brings the hand too close to the object"
+                        continue
+                    if request.pose_obj_in_base is not None and not self.views.keeps_in_view(
+                            path, view.target_in_base):
                         self.counters["view_moves_losing_sight"] += 1
                         reason = "every move to a view loses the object from the image"
                         continue
-                plan = Plan(revision=rev, request_id=request.request_id,
-                            segments=[Segment("retreat", self.start_time(request.t_start), T,
-                                              spline).to_message()],
-                            solver_stats=stats)
+                    plan = Plan(revision=rev, request_id=request.request_id,
+                                segments=[Segment("retreat", self.start_time(request.t_start),
+                                                  T, spline).to_message()],
+                                solver_stats=stats)
+                    reply = ViewReply(plan=plan, view=view_message(view))
+                except Exception as exc:  # a bug must still produce a typed reply
+                    log.exception("view move raised")
+                    return fail("planner", f"{type(exc).__name__}: {exc}")
                 if self.online is not None:
                     self.online.stop()
                 self.counters["views"] += 1
                 log.info("view (%s, %s): %s", view.source, request.reason or "-", view.params)
-                self._pub.put(plan, stamp=envelope.stamp)
+                self._pub.put(plan, stamp=envelope.stamp)  # the reply is complete: publish
                 self._record_view(plan.segments[0].t_start, view, request.reason)
-                return ViewReply(plan=plan, view=view_message(view))
+                return reply
             return fail("4.46" if reason.startswith("move") else "view", reason, stats)
 
     def _record_view(self, t_start: float, view, reason: str) -> None:

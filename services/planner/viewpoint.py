@@ -22,6 +22,10 @@ covered by the hand, tilted at most ``max_tilt``, big enough), and the predicted
 ``max_translation_std`` / ``max_rotation_std``: half of what vision accepts for several
 markers (``services/vision/detector/config.py``), so noise and blur leave a margin.
 
+**Moves.** A move to a view (the (4.46) joint move without the lift (4.45)) must keep
+the hand's frame and fingertips ``clearance_m`` above the target (``clear_of_target``),
+and for a pose, the target in the image once it is in it (``keeps_in_view``).
+
 **Choice.** Of the views that pass, the one the arm reaches first: the smallest
 max_i |q_i - q_now,i| / qd_max,i (the lower bound of the move's duration, Table A.8),
 then the smallest predicted translation 1-sigma.
@@ -40,12 +44,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import pinocchio as pin
 
 from models import grasp_object as obj
 from models import ik
 from models.camera import pose_std, project
 from models.params import LIMITS, SCENARIO, CameraIntrinsics
 from models.robot import Robot
+from models.robot_description import FINGERTIP_LINKS
 from models.visibility import HandOcclusion, MarkerView, marker_views
 from services.planner.errors import PlannerError
 
@@ -82,6 +88,7 @@ class ViewConfig:
     max_rotation_std_deg: float = 1.5  # [deg]
     ik_margin: float = 0.05  # [-] of each joint range kept inside the limits
     pose_uncertainty_m: float = 0.02  # [m] shift a rough pose is checked with
+    clearance_m: float = 0.15  # [m] the hand above the target along a move
     #: search: hypotheses over the (6.3) region
     search_grid: tuple[int, int] = (3, 5)  # positions along x and y
     search_betas_deg: tuple[float, ...] = (-15.0, 0.0, 15.0)
@@ -173,6 +180,10 @@ class ViewPlanner:
         self._noise_px = cfg.corner_noise_px * w / 1024.0
         self._max_tilt = math.radians(cfg.max_tilt_deg)
         self._corners = obj.marker_corners_object()
+        model = self.robot.model
+        self._data = model.createData()
+        #: frames that must stay clear above the target: h and the fingertips' links
+        self._clearance_frames = [model.getFrameId(n) for n in ("hand", *FINGERTIP_LINKS)]
 
     # ------------------------------------------------------------ evaluation
     def seen_markers(self, transform_camera_to_base: np.ndarray,
@@ -263,6 +274,19 @@ class ViewPlanner:
             raise ViewError("no view within the joint limits sees "
                             f"{cfg.min_markers} markers of the object well conditioned")
         return found
+
+    def clear_of_target(self, q_path: np.ndarray, target_in_base: np.ndarray) -> bool:
+        """Whether the fingertips (and the hand's frame h) stay ``clearance_m`` above the
+        point looked at along the joint vectors ``q_path`` (N, 7): a move without the
+        lift (4.45) may go down, and nothing else keeps it off the object and its
+        support (the candidate views themselves are 0.37 m or more above the target)."""
+        floor = float(np.asarray(target_in_base, dtype=float)[2]) + self.config.clearance_m
+        model, data = self.robot.model, self._data
+        for q in np.asarray(q_path, dtype=float):
+            pin.framesForwardKinematics(model, data, q)
+            if min(data.oMf[i].translation[2] for i in self._clearance_frames) < floor:
+                return False
+        return True
 
     def keeps_in_view(self, q_path: np.ndarray, target_in_base: np.ndarray,
                       margin_px: float = 0.0) -> bool:
