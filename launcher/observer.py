@@ -152,6 +152,20 @@ class Observer:
         with self.lock:
             return -1.0 if self.state is None else self.state[0]
 
+    def rough_estimate_after(self, t_min: float) -> np.ndarray | None:
+        """H_0^o of the newest estimate if it is a rough one (issue 14: invalid, flagged
+        ``rough``) from an image exposed after ``t_min`` [s sim], else None. The
+        estimator repeats a rough pose on every tick until its filter runs: an old one,
+        already looked at from a view that then saw nothing usable, does not count."""
+        with self.lock:
+            if self.estimate is None:
+                return None
+            _, valid, msg = self.estimate
+            image = getattr(msg, "measurement_stamp", None)
+            if valid or not getattr(msg, "rough", False) or image is None or image <= t_min:
+                return None
+            return matrix_from_pose(msg.pose_obj_in_base)
+
     def valid_estimate_after(self, t_min: float) -> bool:
         """Whether the newest estimate is valid and stamped after ``t_min`` [s sim]."""
         with self.lock:

@@ -14,7 +14,18 @@ The heartbeat also carries the decode counters of each subscribed key
 online loop, ``object_pose_`` and ``revision_ack_``: ``..._received``,
 ``..._decode_errors``, ``..._decode_errors_<reason>``, ``..._gaps``,
 ``..._callback_errors``) and the refused requests of each queryable
-(``plan_request_errors``, ``move_request_errors``: undecodable or failed).
+(``plan_request_errors``, ``move_request_errors``, ``view_request_errors``:
+undecodable or failed).
+
+``planner/view_request`` (issue 14): a ``ViewRequest`` gets the observation view of
+``services.planner.viewpoint`` (for the object's pose, or the next view of the search
+over the (6.3) region) and the (4.46) move there, published like a move. For a pose,
+the point looked at, once in the image, must stay there at every later sample of the
+move (the rough estimate stays in view), and for any view the hand stays clear above
+it (``ViewPlanner.clear_of_target``); else the next quickest view is tried (up to
+``VIEW_CANDIDATES``, within ``VIEW_SOLVE_BUDGET_S``). The move is published only with a
+complete reply. The reply is a ``ViewReply``: the move and the view, or a typed
+failure (problem ``"view"``: no view passes; ``"4.46"``: no move to one).
 """
 
 from __future__ import annotations
@@ -30,11 +41,11 @@ from common.bus import BusLike, Subscription
 from common.faults import Fault
 from common.node import Heartbeat, WaitingNode, subscription_counters
 from common.recording import Recorder
-from models.params import LIMITS, SCENARIO
+from models.params import CAMERA, LIMITS, SCENARIO
 from models.trajectory import Segment
 from schemas import topics
 from schemas.envelope import Envelope
-from schemas.planning import MoveRequest, Plan, PlanRequest
+from schemas.planning import MoveRequest, Plan, PlanRequest, ViewReply, ViewRequest
 from schemas.robot import Clock
 from schemas.system import Status
 from services.planner.config import PlannerConfig
@@ -44,9 +55,11 @@ from services.planner.messages import (
     outcome_to_plan,
     pose_to_matrix,
     solver_stats_of,
+    view_message,
 )
 from services.planner.online_node import OnlineUpdateLoop
 from services.planner.planner import OfflinePlanner
+from services.planner.viewpoint import ViewError, ViewPlanner
 
 __all__ = ["DEFAULT_DEADLINE_S", "START_MARGIN_S", "PlannerNode", "funnel_surface_in_base",
            "outside_joint_limits"]
@@ -54,6 +67,10 @@ __all__ = ["DEFAULT_DEADLINE_S", "START_MARGIN_S", "PlannerNode", "funnel_surfac
 log = logging.getLogger(__name__)
 DEFAULT_DEADLINE_S = 30.0  # [s] when the request gives none (query timeout: 60 s)
 START_MARGIN_S = 0.5  # [s sim] a late plan starts this long after the newest sim time seen
+VIEW_CANDIDATES = 5  # views tried, quickest first, until a move keeps the object in view
+VIEW_PATH_SAMPLES = 25  # samples of a move checked for the object in view
+#: [s wall] move solves of one view request stop after this (query timeout: 60 s)
+VIEW_SOLVE_BUDGET_S = 30.0
 
 
 class PlannerNode(WaitingNode):
@@ -71,7 +88,9 @@ class PlannerNode(WaitingNode):
         self.planner = planner or OfflinePlanner(PlannerConfig())
         self.revision = 0
         self.counters = {"requests": 0, "plans": 0, "failures": 0, "moves": 0,
-                         "move_failures": 0}
+                         "move_failures": 0, "views": 0, "view_failures": 0,
+                         "view_moves_losing_sight": 0}
+        self.views = ViewPlanner(CAMERA)
         self._lock = threading.Lock()
         self._rev_lock = threading.Lock()
         self.online = (OnlineUpdateLoop(bus, self._next_revision, faults=faults,
@@ -84,6 +103,7 @@ class PlannerNode(WaitingNode):
         self._sub_clock = bus.subscribe(topics.CLOCK, self._on_clock)
         self._qbl = bus.queryable(topics.PLAN_REQUEST, self.handle)
         self._qbl_move = bus.queryable(topics.MOVE_REQUEST, self.handle_move)
+        self._qbl_view = bus.queryable(topics.VIEW_REQUEST, self.handle_view)
         self.heartbeat.start()  # the node is up only once its solvers exist
 
     def _publish_plan(self, plan: Plan, stamp: float) -> None:
@@ -116,7 +136,8 @@ class PlannerNode(WaitingNode):
         """The decode counters of the subscribed keys and the refused requests of the
         queryables, as heartbeat counters (module docstring)."""
         out = {"plan_request_errors": self._qbl.errors,
-               "move_request_errors": self._qbl_move.errors}
+               "move_request_errors": self._qbl_move.errors,
+               "view_request_errors": self._qbl_view.errors}
         for name, sub in self.subscriptions().items():
             out.update(subscription_counters(sub.counters, f"{name}_"))
         return out
@@ -212,12 +233,102 @@ class PlannerNode(WaitingNode):
             self._pub.put(plan, stamp=envelope.stamp)
             return plan
 
+    def handle_view(self, envelope: Envelope, request: ViewRequest) -> ViewReply:
+        """The observation view of the request and the (4.46) move there (module
+        docstring), published to the controller as a move is."""
+        with self._lock:
+            rev = self._next_revision()
+            q0 = np.asarray(request.q0, dtype=float)
+
+            def fail(problem: str, reason: str, stats=None) -> ViewReply:
+                self.counters["view_failures"] += 1
+                return ViewReply(plan=failure_plan(request.request_id, rev, problem, reason,
+                                                   stats))
+
+            bad = outside_joint_limits(q0=q0)
+            if bad is not None:
+                return fail("request", bad)
+            try:
+                if request.pose_obj_in_base is None:
+                    taken = [np.asarray(q, dtype=float) for q in request.q_taken] or [q0]
+                    views = [self.views.search_view(q0, taken)]
+                else:
+                    views = self.views.views_for_pose(
+                        q0, pose_to_matrix(request.pose_obj_in_base), rough=request.rough,
+                        limit=VIEW_CANDIDATES)
+            except ViewError as exc:
+                return fail("view", str(exc))
+            except Exception as exc:  # a bug must still produce a typed reply
+                log.exception("view choice raised")
+                return fail("planner", f"{type(exc).__name__}: {exc}")
+            stats, reason = [], "no view"
+            t_give_up = time.perf_counter() + VIEW_SOLVE_BUDGET_S
+            for view in views:
+                if time.perf_counter() > t_give_up:
+                    reason += f" (gave up after {VIEW_SOLVE_BUDGET_S:g} s of move solves)"
+                    break
+                try:
+                    res, spline, T = self.planner.plan_move(q0, view.q)
+                    stats = [solver_stats_of(res, self.planner.build_time_s.get("4.46", 0.0))]
+                    if spline is None:
+                        reason = f"move not solved: {res.status}"
+                        continue
+                    path = spline.evaluate(np.linspace(*spline.domain, VIEW_PATH_SAMPLES))[:, :7]
+                    if not self.views.clear_of_target(path, view.target_in_base):
+                        reason = "every move to a view brings the hand too close to the object"
+                        continue
+                    if request.pose_obj_in_base is not None and not self.views.keeps_in_view(
+                            path, view.target_in_base):
+                        self.counters["view_moves_losing_sight"] += 1
+                        reason = "every move to a view loses the object from the image"
+                        continue
+                    plan = Plan(revision=rev, request_id=request.request_id,
+                                segments=[Segment("retreat", self.start_time(request.t_start),
+                                                  T, spline).to_message()],
+                                solver_stats=stats)
+                    reply = ViewReply(plan=plan, view=view_message(view))
+                except Exception as exc:  # a bug must still produce a typed reply
+                    log.exception("view move raised")
+                    return fail("planner", f"{type(exc).__name__}: {exc}")
+                if self.online is not None:
+                    self.online.stop()
+                self.counters["views"] += 1
+                log.info("view (%s, %s): %s", view.source, request.reason or "-", view.params)
+                self._pub.put(plan, stamp=envelope.stamp)  # the reply is complete: publish
+                self._record_view(plan.segments[0].t_start, view, request.reason)
+                return reply
+            return fail("4.46" if reason.startswith("move") else "view", reason, stats)
+
+    def _record_view(self, t_start: float, view, reason: str) -> None:
+        """The chosen view in the recording (issue 14): its camera pose, the point looked
+        at and why, at the move's start."""
+        if self.recorder is None:
+            return
+        try:
+            n = self.counters["views"]
+            self.recorder.time(t_start)
+            self.recorder.transform(f"world/observation/view_{n}",
+                                    view.transform_camera_to_base)
+            self.recorder.log(f"world/observation/view_{n}/frame",
+                              rr.Arrows3D(vectors=np.eye(3) * 0.08,
+                                          colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)]))
+            self.recorder.log("world/observation/target",
+                              rr.Points3D([view.target_in_base], radii=0.01))
+            self.recorder.log("logs/planner/views", rr.TextLog(
+                f"view {n} ({view.source}): {reason or '-'}; "
+                + ", ".join(f"{k} {v:g}" for k, v in view.params.items())
+                + f"; expects markers {list(view.markers_seen)}, move >= "
+                f"{view.move_time_s:.2f} s"))
+        except Exception:  # the recording must never spoil a view
+            log.exception("view logging failed")
+
     def close(self) -> None:
         """Stop the heartbeat, the queryables and the online loop."""
         self.stop()
         self.heartbeat.stop()
         self._qbl.close()
         self._qbl_move.close()
+        self._qbl_view.close()
         if self.online is not None:
             self.online.close()
 
