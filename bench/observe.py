@@ -46,7 +46,7 @@ from schemas.image import CameraImage
 from services.estimator.ekf import ObjectPoseFilter
 from services.estimator.rough import rough_pose
 from services.planner.config import PlannerConfig
-from services.planner.node import VIEW_CANDIDATES, VIEW_PATH_SAMPLES
+from services.planner.node import VIEW_CANDIDATES
 from services.planner.planner import OfflinePlanner
 from services.planner.viewpoint import ViewError, ViewPlanner
 from services.sim.camera_sensor import CameraSensor, frame_rng
@@ -139,12 +139,9 @@ class Observation:
             if spline is None:
                 reason = f"move not solved: {res.status}"
                 continue
-            path = spline.evaluate(np.linspace(*spline.domain, VIEW_PATH_SAMPLES))[:, :7]
-            if not self.views.clear_of_target(path, view.target_in_base):
-                reason = "every move to a view brings the hand too close to the object"
-                continue
-            if rough is not None and not self.views.keeps_in_view(path, view.target_in_base):
-                reason = "every move to a view loses the object from the image"
+            problem = self.views.move_problem(spline, view, rough is not None)
+            if problem is not None:
+                reason = problem
                 continue
             return view.q, T, {"source": view.source, "move_s": T,
                                "markers_expected": list(view.markers_seen), **view.params}

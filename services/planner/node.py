@@ -68,7 +68,6 @@ log = logging.getLogger(__name__)
 DEFAULT_DEADLINE_S = 30.0  # [s] when the request gives none (query timeout: 60 s)
 START_MARGIN_S = 0.5  # [s sim] a late plan starts this long after the newest sim time seen
 VIEW_CANDIDATES = 5  # views tried, quickest first, until a move keeps the object in view
-VIEW_PATH_SAMPLES = 25  # samples of a move checked for the object in view
 #: [s wall] move solves of one view request stop after this (query timeout: 60 s)
 VIEW_SOLVE_BUDGET_S = 30.0
 
@@ -89,7 +88,7 @@ class PlannerNode(WaitingNode):
         self.revision = 0
         self.counters = {"requests": 0, "plans": 0, "failures": 0, "moves": 0,
                          "move_failures": 0, "views": 0, "view_failures": 0,
-                         "view_moves_losing_sight": 0}
+                         "view_moves_refused": 0}
         self.views = ViewPlanner(CAMERA)
         self._lock = threading.Lock()
         self._rev_lock = threading.Lock()
@@ -273,14 +272,11 @@ class PlannerNode(WaitingNode):
                     if spline is None:
                         reason = f"move not solved: {res.status}"
                         continue
-                    path = spline.evaluate(np.linspace(*spline.domain, VIEW_PATH_SAMPLES))[:, :7]
-                    if not self.views.clear_of_target(path, view.target_in_base):
-                        reason = "every move to a view brings the hand too close to the object"
-                        continue
-                    if request.pose_obj_in_base is not None and not self.views.keeps_in_view(
-                            path, view.target_in_base):
-                        self.counters["view_moves_losing_sight"] += 1
-                        reason = "every move to a view loses the object from the image"
+                    problem = self.views.move_problem(spline, view,
+                                                      request.pose_obj_in_base is not None)
+                    if problem is not None:
+                        self.counters["view_moves_refused"] += 1
+                        reason = problem
                         continue
                     plan = Plan(revision=rev, request_id=request.request_id,
                                 segments=[Segment("retreat", self.start_time(request.t_start),

@@ -59,6 +59,7 @@ __all__ = ["View", "ViewConfig", "ViewError", "ViewPlanner", "camera_pose_lookin
            "search_hypotheses"]
 
 QD_MAX = np.asarray(LIMITS.qd_max)  # [rad/s]
+PATH_SAMPLES = 25  # samples of a move checked (move_problem)
 #: the markers' centroid in the object frame [m]
 MARKER_CENTROID_OBJECT = np.mean(np.concatenate(list(obj.marker_corners_object().values())),
                                  axis=0)
@@ -274,6 +275,17 @@ class ViewPlanner:
             raise ViewError("no view within the joint limits sees "
                             f"{cfg.min_markers} markers of the object well conditioned")
         return found
+
+    def move_problem(self, spline, view: View, for_pose: bool) -> str | None:
+        """Why the move ``spline`` (a (4.46) move's 21-channel spline, joints first) to
+        ``view`` is refused, or None: the hand too low (``clear_of_target``), or, for a
+        pose, the target lost from the image (``keeps_in_view``), at ``PATH_SAMPLES``."""
+        path = spline.evaluate(np.linspace(*spline.domain, PATH_SAMPLES))[:, :7]
+        if not self.clear_of_target(path, view.target_in_base):
+            return "every move to a view brings the hand too close to the object"
+        if for_pose and not self.keeps_in_view(path, view.target_in_base):
+            return "every move to a view loses the object from the image"
+        return None
 
     def clear_of_target(self, q_path: np.ndarray, target_in_base: np.ndarray) -> bool:
         """Whether the fingertips (and the hand's frame h) stay ``clearance_m`` above the
