@@ -164,3 +164,33 @@ def test_a_move_must_keep_the_hand_clear_above_the_target(planner) -> None:
     hand_z = planner.robot.fk(view.q, "hand")[2, 3]
     raised[2] = hand_z - 0.1
     assert not planner.clear_of_target(path, raised)
+
+
+def test_views_keep_links_5_and_7_apart_in_the_sim(planner) -> None:
+    """Every view chosen for (6.3) poses (and the search's first) has |q6| <= q6_max_deg,
+    and PyBullet's closest points of links 5 and 7 at the view are more than 3 mm apart
+    (at q6 = 114 deg, a view bench.e2e took before the bound, they overlap by 2.6 mm)."""
+    import pybullet as pb
+
+    from models.params import HAND
+    from services.sim.world import World
+
+    w = World(renderer="tiny")
+    try:
+        l5, l7 = w.link_index["iiwa_link_5"], w.link_index["iiwa_link_7"]
+
+        def gap(q: np.ndarray) -> float:
+            w.reset(q, np.asarray(HAND.q_h0), obj.random_object_pose(0))
+            pts = pb.getClosestPoints(w.robot, w.robot, 0.05, l5, l7, physicsClientId=w.client)
+            return min((p[8] for p in pts), default=0.05)
+
+        folded = np.deg2rad([58.7, 21.0, -29.0, -34.2, -37.5, 114.0, 151.5])
+        assert gap(folded) < 0.0  # the old search view of (6.1b) seed 6
+        views = [planner.view_for_pose(Q0[q0], obj.random_object_pose(seed), rough=True)
+                 for q0 in ("a", "b") for seed in range(4)]
+        views.append(planner.search_view(Q0["b"], [Q0["b"]]))
+        for v in views:
+            assert abs(v.q[5]) <= math.radians(planner.config.q6_max_deg) + 1e-12
+            assert gap(v.q) > 0.003, np.degrees(v.q)
+    finally:
+        w.close()

@@ -24,7 +24,9 @@ markers (``services/vision/detector/config.py``), so noise and blur leave a marg
 
 **Moves.** A move to a view (the (4.46) joint move without the lift (4.45)) must keep
 the hand's frame and fingertips ``clearance_m`` above the target (``clear_of_target``),
-and for a pose, the target in the image once it is in it (``keeps_in_view``).
+|q6| within ``q6_max_deg`` (or the start's own |q6|; links 5 and 7 of the model touch
+beyond, a self-collision), and for a pose, the target in the image once it is in it
+(``keeps_in_view``). A view itself has |q6| <= ``q6_max_deg``.
 
 **Choice.** Of the views that pass, the one the arm reaches first: the smallest
 max_i |q_i - q_now,i| / qd_max,i (the lower bound of the move's duration, Table A.8),
@@ -90,6 +92,11 @@ class ViewConfig:
     ik_margin: float = 0.05  # [-] of each joint range kept inside the limits
     pose_uncertainty_m: float = 0.02  # [m] shift a rough pose is checked with
     clearance_m: float = 0.15  # [m] the hand above the target along a move
+    #: [deg] largest |q6| of a view and of a move to it (beyond the start's own): links 5
+    #: and 7 of the model touch at |q6| = 111.8 deg (PyBullet closest points on the
+    #: generated URDF, 2026-12-20; 2.2 mm apart at 110 deg, 12.3 mm at 100 deg). CHOSEN:
+    #: 108 deg. A bench.e2e search move to q6 = 114 deg brushed them (docs/benchmarks.md).
+    q6_max_deg: float = 108.0
     #: search: hypotheses over the (6.3) region
     search_grid: tuple[int, int] = (3, 5)  # positions along x and y
     search_betas_deg: tuple[float, ...] = (-15.0, 0.0, 15.0)
@@ -209,9 +216,10 @@ class ViewPlanner:
 
     def _joints(self, H_cam: np.ndarray, q_now: np.ndarray) -> np.ndarray | None:
         try:
-            return ik.solve(H_cam, frame="camera", q_ref=q_now, margin=self.config.ik_margin)
+            q = ik.solve(H_cam, frame="camera", q_ref=q_now, margin=self.config.ik_margin)
         except ik.IKError:
             return None
+        return q if abs(q[5]) <= math.radians(self.config.q6_max_deg) else None
 
     @staticmethod
     def move_time(q_from: np.ndarray, q_to: np.ndarray) -> float:
@@ -281,6 +289,9 @@ class ViewPlanner:
         ``view`` is refused, or None: the hand too low (``clear_of_target``), or, for a
         pose, the target lost from the image (``keeps_in_view``), at ``PATH_SAMPLES``."""
         path = spline.evaluate(np.linspace(*spline.domain, PATH_SAMPLES))[:, :7]
+        q6_bound = max(math.radians(self.config.q6_max_deg), abs(path[0, 5]))
+        if np.any(np.abs(path[:, 5]) > q6_bound + 1e-9):
+            return "every move to a view folds the wrist into link 5 (|q6| too large)"
         if not self.clear_of_target(path, view.target_in_base):
             return "every move to a view brings the hand too close to the object"
         if for_pose and not self.keeps_in_view(path, view.target_in_base):
