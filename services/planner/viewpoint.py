@@ -93,8 +93,9 @@ class ViewConfig:
     pose_uncertainty_m: float = 0.02  # [m] shift a rough pose is checked with
     clearance_m: float = 0.15  # [m] the hand above the target along a move
     #: [deg] largest |q6| of a view and of a move to it (beyond the start's own): links 5
-    #: and 7 of the model touch at |q6| = 111.8 deg (PyBullet closest points on the
-    #: generated URDF, 2026-12-20; 2.2 mm apart at 110 deg, 12.3 mm at 100 deg). CHOSEN:
+    #: and 7 of the model touch between |q6| = 111.6 and 112.0 deg (an in-process probe
+    #: with PyBullet's closest points on the generated URDF, 2026-12-20: 2.2 mm apart at
+    #: 110 deg, 12.3 mm at 100 deg; tests/test_viewpoint.py checks 114 deg). CHOSEN:
     #: 108 deg. A bench.e2e search move to q6 = 114 deg brushed them (docs/benchmarks.md).
     q6_max_deg: float = 108.0
     #: search: hypotheses over the (6.3) region
