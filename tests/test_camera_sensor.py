@@ -25,8 +25,10 @@ from services.sim.camera_sensor import (
     CameraMotion,
     CameraSensor,
     Distortion,
+    bayer_mosaic,
     blur_kernel,
     camera_twist,
+    demosaic,
     expose,
     frame_rng,
     image_motion_px,
@@ -176,6 +178,43 @@ def test_noise_is_deterministic_per_seed_and_frame() -> None:
     assert np.array_equal(a, expose(flat, 1.0, frame_rng(3, 100), FW, READ))
     assert not np.array_equal(a, expose(flat, 1.0, frame_rng(3, 150), FW, READ))
     assert not np.array_equal(a, expose(flat, 1.0, frame_rng(4, 100), FW, READ))
+
+
+def test_mosaic_keeps_one_channel_per_photosite_and_demosaic_restores_flat_colour() -> None:
+    """R G / G B from the top-left pixel; a flat colour comes back exactly."""
+    rng = np.random.default_rng(4)
+    img = rng.integers(0, 256, (6, 8, 3), dtype=np.uint8)
+    raw = bayer_mosaic(img)
+    assert raw.shape == (6, 8)
+    assert np.array_equal(raw[0::2, 0::2], img[0::2, 0::2, 2])  # red
+    assert np.array_equal(raw[0::2, 1::2], img[0::2, 1::2, 1])  # green
+    assert np.array_equal(raw[1::2, 0::2], img[1::2, 0::2, 1])  # green
+    assert np.array_equal(raw[1::2, 1::2], img[1::2, 1::2, 0])  # blue
+    flat = np.empty((16, 16, 3), dtype=np.uint8)
+    flat[...] = (30, 120, 220)  # B G R
+    assert np.array_equal(demosaic(bayer_mosaic(flat))[2:-2, 2:-2], flat[2:-2, 2:-2])
+    # each photosite's own value survives the demosaicing
+    out = demosaic(raw)
+    assert np.array_equal(out[2:-2:2, 2:-2:2, 2], raw[2:-2:2, 2:-2:2])
+
+
+def test_colour_noise_is_drawn_per_photosite() -> None:
+    """Through the sensor, a photosite's own channel has the model's variance; a channel
+    interpolated from 4 neighbours a quarter of it, from 2 neighbours a half."""
+    cam = Realism.ideal().with_on("camera.noise").camera
+    flat = np.full((256, 256, 3), 128, dtype=np.uint8)
+    out = CameraSensor(cam).apply(flat, CAMERA.scaled(0.25), rng=frame_rng(5, 7))
+    inner = out.astype(float)[2:-2, 2:-2]  # starts on a red photosite
+    scale = cam.full_well_e / 255
+    var = (128 * scale + cam.read_noise_e**2) / scale**2 + 1 / 12
+    assert abs(inner[0::2, 0::2, 2].mean() - 128) < 0.05  # photosites: unbiased
+    assert abs(inner.mean() - 128) < 0.3  # OpenCV's integer interpolation rounds half up
+    assert abs(inner[0::2, 0::2, 2].var() / var - 1) < 0.06  # red at red
+    assert abs(inner[1::2, 1::2, 0].var() / var - 1) < 0.06  # blue at blue
+    assert 0.2 < inner[0::2, 0::2, 1].var() / var < 0.33  # green at red: mean of 4
+    assert 0.45 < inner[0::2, 1::2, 2].var() / var < 0.6  # red at green: mean of 2
+    assert not np.array_equal(out, CameraSensor(cam).apply(flat, CAMERA.scaled(0.25),
+                                                          rng=frame_rng(5, 8)))
 
 
 def test_lighting_gain_scales_the_mean_and_saturates() -> None:

@@ -27,8 +27,15 @@ takes through the camera:
    lighting gain, N_fw the full well that maps to 255 DN at 0 dB gain), shot noise
    (Poisson; for mu >= 30 e- its Gaussian approximation N(mu, mu), drawn together
    with the read noise N(0, sigma_r^2) [e-] as one Gaussian, 5x faster), clipped to [0, N_fw]
-   (saturation) and quantised to 8 bit. Each colour channel gets its own noise (the
-   Bayer mosaic and demosaicing are not modelled).
+   (saturation) and quantised to 8 bit. The thesis' camera is a colour camera (the
+   "c" of avA1000-100gc): every photosite sits under one filter of a Bayer mosaic
+   (:func:`bayer_mosaic`, R G / G B from the top-left pixel) and collects one value,
+   so the noise is drawn per photosite, once per pixel, and the colour image is
+   demosaiced from it (:func:`demosaic`, OpenCV's bilinear demosaicing, which keeps
+   each photosite's own value): the interpolated channels carry spatially correlated
+   noise, as a real colour camera's do. One draw per pixel instead of three also
+   makes the noise, the largest cost of the sensor model, three times cheaper.
+   Without noise (lighting alone) the gain is applied to the colour image.
 
 Each effect follows its switch of :class:`models.realism.CameraRealism`; with all off
 :meth:`CameraSensor.apply` returns its input unchanged. The frame generator
@@ -49,8 +56,8 @@ from scipy.spatial.transform import Rotation
 from models.params import CameraIntrinsics
 from models.realism import CameraRealism
 
-__all__ = ["CameraMotion", "CameraSensor", "Distortion", "blur_kernel", "camera_twist", "expose",
-           "frame_rng", "image_motion_px", "motion_blur"]
+__all__ = ["CameraMotion", "CameraSensor", "Distortion", "bayer_mosaic", "blur_kernel",
+           "camera_twist", "demosaic", "expose", "frame_rng", "image_motion_px", "motion_blur"]
 
 FloatArray = NDArray[np.float64]
 #: salt of the per-frame noise generator
@@ -176,9 +183,27 @@ def motion_blur(image: np.ndarray, v: np.ndarray, omega: np.ndarray, depth: floa
 
 
 # ----------------------------------------------------------------- light and noise
+def bayer_mosaic(image: np.ndarray) -> np.ndarray:
+    """The photosites' values (H, W) uint8 of a BGR image under an R G / G B mosaic
+    (top-left pixel red; module docstring item 3)."""
+    raw = np.empty(image.shape[:2], dtype=np.uint8)
+    raw[0::2, 0::2] = image[0::2, 0::2, 2]  # red
+    raw[0::2, 1::2] = image[0::2, 1::2, 1]  # green
+    raw[1::2, 0::2] = image[1::2, 0::2, 1]  # green
+    raw[1::2, 1::2] = image[1::2, 1::2, 0]  # blue
+    return raw
+
+
+def demosaic(raw: np.ndarray) -> np.ndarray:
+    """The BGR image (H, W, 3) of :func:`bayer_mosaic`'s photosites (bilinear; OpenCV
+    names this top-left-red layout ``BayerBG``)."""
+    return cv2.cvtColor(raw, cv2.COLOR_BayerBG2BGR)
+
+
 def expose(image: np.ndarray, gain: float, rng: np.random.Generator | None,
            full_well_e: float, read_noise_e: float) -> np.ndarray:
-    """8-bit image after lighting gain, shot + read noise [e-] and quantisation.
+    """8-bit image (any shape: the photosites, or a colour image without noise) after
+    lighting gain, shot + read noise [e-] and quantisation.
 
     ``rng`` None: no noise (only the gain, saturating at 255).
     """
@@ -240,7 +265,9 @@ class CameraSensor:
         if cam.distortion:
             out = self.distortion(intrinsics).apply(out)
         gain = lighting_gain if cam.lighting else 1.0
-        if cam.noise or gain != 1.0:
-            out = expose(out, gain, rng if cam.noise else None, cam.full_well_e,
-                         cam.read_noise_e)
+        if cam.noise:
+            raw = expose(bayer_mosaic(out), gain, rng, cam.full_well_e, cam.read_noise_e)
+            out = demosaic(raw)
+        elif gain != 1.0:
+            out = expose(out, gain, None, cam.full_well_e, cam.read_noise_e)
         return out
