@@ -47,7 +47,7 @@ SUMMARY_KEYS = ("success", "reason", "lift_height_m", "held_between_fingers", "T
                 "estimate_error_at_grasp", "estimate_error_at_plan", "n_kf_updates",
                 "n_traj_updates", "n_measurements_T1", "n_traj_updates_T1",
                 "deadline_misses", "unsafe_events", "restarts", "run_id",
-                "online_update_wall_ms", "observation_moves")
+                "online_update_wall_ms", "observation_moves", "realtime")
 
 
 def _stats(values: list[float]) -> dict:
@@ -56,7 +56,7 @@ def _stats(values: list[float]) -> dict:
         return {"n": 0, "median": None, "p95": None, "mean": None}
     a = np.asarray(vals)
     return {"n": len(vals), "median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
-            "mean": float(a.mean()), "max": float(a.max())}
+            "mean": float(a.mean()), "min": float(a.min()), "max": float(a.max())}
 
 
 def _mean(values: list) -> float | None:
@@ -155,6 +155,14 @@ def aggregate(episodes: list[dict]) -> dict:
                                                 .get("median") for e in episodes]),
         "online_update_wall_ms_p95": _stats([(e.get("online_update_wall_ms") or {})
                                              .get("p95") for e in episodes]),
+        "realtime_fresh_torque_ratio": _stats([(e.get("realtime") or {}).get(
+            "fresh_torque_ratio") for e in episodes]),
+        "realtime_max_lateness_ms": _stats([(e.get("realtime") or {}).get("max_lateness_ms")
+                                            for e in episodes]),
+        "watchdog_holds_total": sum((e.get("realtime") or {}).get("watchdog_holds") or 0
+                                    for e in episodes),
+        "episodes_not_holding_real_time": sum((e.get("realtime") or {}).get("held") is False
+                                              for e in episodes),
         "episodes_with_observation_moves": sum(bool(e.get("observation_moves"))
                                                for e in episodes),
         "observation_moves_total": sum(len(e.get("observation_moves") or [])

@@ -140,11 +140,11 @@ def judge_episode(obs: Observer, robot: Robot, plan, H_est: np.ndarray,
 
 
 def run_counters(obs: Observer, sup: Supervisor, faults: FaultInjector,
-                 t_wall0: float) -> dict:
+                 t_wall0: float, mode: str | None = None) -> dict:
     """The result fields every run has, however it ended: restarts, update and Kalman
     counts, online update times, wall time since ``t_wall0`` [s], the services' counters,
-    the unsafe events of the sim's safety monitor, the faults and the supervisor's
-    events."""
+    the ``realtime`` block of the sim's loop (``mode``: the sim's), the unsafe events of
+    the sim's safety monitor, the faults and the supervisor's events."""
     with obs.lock:
         statuses = {k: v.model_dump() for k, v in obs.statuses.items()}
     out: dict = {"restarts": sup.restarts()}
@@ -160,6 +160,7 @@ def run_counters(obs: Observer, sup: Supervisor, faults: FaultInjector,
         "counters", {}).get("updates_accepted")
     sim_counters = statuses.get("sim", {}).get("counters", {})
     out["deadline_misses"] = sim_counters.get("deadline_misses")
+    out["realtime"] = realtime_block(mode, sim_counters)
     out["service_counters"] = {k: v.get("counters", {}) for k, v in statuses.items()}
     out["unsafe_events"] = unsafe_events(obs)
     out["faults_injected"] = faults.injected
@@ -167,6 +168,47 @@ def run_counters(obs: Observer, sup: Supervisor, faults: FaultInjector,
     out["supervisor_events"] = [{"wall_time": w, "service": n, "event": e}
                                 for w, n, e in sup.events]
     return out
+
+
+#: issue 15: a realtime run held real time with at least this share of fresh torques
+#: and no watchdog hold
+FRESH_TORQUE_RATIO_MIN = 0.995
+
+
+def _int(value) -> int | None:
+    return value if isinstance(value, int) and not isinstance(value, bool) else None
+
+
+def realtime_block(mode: str | None, sim_counters: dict) -> dict:
+    """result.json's ``realtime``: the sim loop's episode figures from its counters.
+
+    ``ticks`` (physics steps), ``ticks_without_fresh_torque`` (steps not driven by a
+    command taken for them: a lockstep deadline miss, a realtime command that came late
+    or not at all), ``fresh_torque_ratio``, ``overruns`` (realtime steps more than one
+    step behind the wall clock), ``max_lateness_ms`` (realtime), ``watchdog_holds``, and
+    ``held``: in realtime, whether the loop held real time (fresh-torque ratio >=
+    ``FRESH_TORQUE_RATIO_MIN`` and no watchdog hold); None in lockstep, where the wall
+    clock does not pace the loop. A figure the counters lack is None.
+    """
+    ticks, fresh = _int(sim_counters.get("steps")), _int(sim_counters.get("ticks_fresh_torque"))
+    holds = _int(sim_counters.get("watchdog_holds"))
+    lateness = _int(sim_counters.get("max_lateness_us"))
+    ratio = fresh / ticks if ticks and fresh is not None else None
+    held = None
+    if mode == "realtime":
+        held = bool(ratio is not None and ratio >= FRESH_TORQUE_RATIO_MIN and holds == 0)
+    return {
+        "mode": mode,
+        "ticks": ticks,
+        "ticks_without_fresh_torque": (ticks - fresh if ticks is not None and fresh is not None
+                                       else None),
+        "fresh_torque_ratio": ratio,
+        "overruns": _int(sim_counters.get("realtime_overruns")),
+        "max_lateness_ms": (lateness / 1000.0 if lateness is not None and mode == "realtime"
+                            else None),
+        "watchdog_holds": holds,
+        "held": held,
+    }
 
 
 def cpu_block(services: dict[str, float] | None) -> dict | None:

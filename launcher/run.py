@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> dict:
             log.error("%s", exc)
         finally:
             faults.stop()
-            result.update(run_counters(obs, sup, faults, t_wall0))
+            result.update(run_counters(obs, sup, faults, t_wall0, args.mode))
             sup.stop()
             result["alive_after_stop"] = [n for n, a in sup.alive().items() if a]
     write_report(run_dir, obs, rec, robot, result, args.rrd)

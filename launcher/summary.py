@@ -60,7 +60,8 @@ def unsafe_events_text(unsafe) -> str:
 
 def caveats(result: dict) -> list[str]:
     """What went wrong on the way, even in a successful run (the summary's first line):
-    deadline misses, realtime overruns, watchdog holds, stale or refused torque commands,
+    a realtime loop that did not hold real time (first), deadline misses, realtime
+    overruns, watchdog holds, stale or refused torque commands,
     unsafe events (with their kinds), restarts, saturated torques, failed or rejected
     online updates, injected faults, observation moves (the start state did not do)."""
     r = result
@@ -86,10 +87,34 @@ def caveats(result: dict) -> list[str]:
         (len(r.get("faults_injected") or []), "injected faults"),
     )
     out = [f"{n} {what}" for n, what in counts if _count(n) > 0]
+    rt = r.get("realtime") if isinstance(r.get("realtime"), dict) else {}
+    if rt.get("held") is False:
+        out.insert(0, f"did NOT hold real time: fresh torque {_pct(rt.get('fresh_torque_ratio'))}"
+                      f", max lateness {_fmt(rt.get('max_lateness_ms'), '.1f', ' ms')}")
     n_views = len(r.get("observation_moves") or [])
     if n_views:
         out.append(f"{n_views} observation move{'s' if n_views > 1 else ''} first")
     return out
+
+
+def _pct(ratio) -> str:
+    return _fmt(100.0 * ratio if isinstance(ratio, int | float) and not isinstance(ratio, bool)
+                else None, ".1f", " %")
+
+
+def realtime_text(rt) -> str:
+    """The summary's loop line from result.json's ``realtime`` block, e.g. "realtime:
+    15202 ticks, fresh torque 25.3 % (11362 without), 15178 overruns, max lateness
+    42.0 ms, 16 watchdog holds: did NOT hold real time"; "-" without the block."""
+    if not isinstance(rt, dict):
+        return "-"
+    verdict = {True: ": held real time", False: ": did NOT hold real time"}.get(rt.get("held"), "")
+    return (f"{rt.get('mode') or '-'}: {_fmt(rt.get('ticks'), 'd')} ticks, fresh torque "
+            f"{_pct(rt.get('fresh_torque_ratio'))} "
+            f"({_fmt(rt.get('ticks_without_fresh_torque'), 'd')} without), "
+            f"{_fmt(rt.get('overruns'), 'd')} overruns, max lateness "
+            f"{_fmt(rt.get('max_lateness_ms'), '.1f', ' ms')}, "
+            f"{_fmt(rt.get('watchdog_holds'), 'd')} watchdog holds{verdict}")
 
 
 def realism_text(realism) -> str:
@@ -153,6 +178,7 @@ def summary(result: dict, path: Path) -> str:
         f"  deadline misses {_fmt(r.get('deadline_misses'), 'd')}, unsafe events "
         f"{unsafe_events_text(r.get('unsafe_events'))}, restarts {restarts or 'none'}, "
         f"faults {faults or 'none'}",
+        f"  loop {realtime_text(r.get('realtime'))}",
         f"  wall {_fmt(r.get('wall_s'), '.1f', ' s')}; CPU {cpu_text(r.get('cpu_s'))}",
         f"result: {path}",
     ]

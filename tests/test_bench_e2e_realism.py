@@ -129,3 +129,20 @@ def test_the_wall_timeouts_scale_launch_py_defaults() -> None:
     assert args[args.index("--execute-timeout") + 1] == "900"
     assert args[args.index("--observe-timeout") + 1] == "180"
     assert e2e.build_parser().parse_args(["--json", "x"]).wall_timeout_scale == 3.0
+
+
+def test_aggregate_counts_the_episodes_that_did_not_hold_real_time() -> None:
+    """bench.e2e --mode realtime: the realtime blocks of the episodes (issue 15)."""
+    held = {"fresh_torque_ratio": 0.999, "max_lateness_ms": 2.0, "watchdog_holds": 0,
+            "held": True}
+    lost = {"fresh_torque_ratio": 0.25, "max_lateness_ms": 42.0, "watchdog_holds": 16,
+            "held": False}
+    agg = e2e.aggregate([{"seed": 1, "success": True, "realtime": held},
+                         {"seed": 2, "success": True, "realtime": lost},
+                         {"seed": 3, "success": False}])
+    assert agg["episodes_not_holding_real_time"] == 1
+    assert agg["watchdog_holds_total"] == 16
+    assert agg["realtime_fresh_torque_ratio"]["min"] == 0.25
+    assert agg["realtime_fresh_torque_ratio"]["n"] == 2
+    assert agg["realtime_max_lateness_ms"]["max"] == 42.0
+    assert "realtime" in e2e.SUMMARY_KEYS  # kept per episode in the JSON

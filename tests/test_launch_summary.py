@@ -11,12 +11,13 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from launcher.evaluation import realism_block  # noqa: E402
+from launcher.evaluation import realism_block, realtime_block  # noqa: E402
 from launcher.profile import PROFILES  # noqa: E402
 from launcher.summary import (  # noqa: E402
     caveats,
     cpu_text,
     realism_text,
+    realtime_text,
     summary,
     unsafe_events_text,
 )
@@ -34,6 +35,8 @@ def recorded(**changes: object) -> dict:
     the ideal profile)."""
     r = launch_recorded.result()
     r.setdefault("realism", realism_block(PROFILES["ideal"], "ideal", r["seed"]))
+    # it ran before the realtime block (issue 15): the block of its sim counters
+    r.setdefault("realtime", realtime_block(r["mode"], r["service_counters"]["sim"]))
     r.update(changes)
     return r
 
@@ -53,6 +56,8 @@ def test_summary_of_the_recorded_run_prints_every_field() -> None:
         "  186 Kalman updates, 49 trajectory updates (median 2.3 ms, p95 8.8 ms)",
         "  deadline misses 4, unsafe events 3 (torque_saturation 2 from 5.12 s, "
         "support_collision 1 from 7.80 s), restarts none, faults none",
+        "  loop lockstep: 18507 ticks, fresh torque - (- without), 0 overruns, max lateness -,"
+        " 0 watchdog holds",
         "  wall 50.0 s; CPU -",
         "result: runs/x/result.json",
         f"recording: run.rrd (verified: yes; open with {rerun} run.rrd)",
@@ -111,6 +116,7 @@ MISSING = {
     "restarts": "restarts none,", "faults_injected": "faults none\n", "wall_s": "wall -;",
     "cpu_s": "CPU -\n",
     "rrd_verified": "(verified: -;", "realism": "realism profile -\n",
+    "realtime": "  loop -\n",
 }
 
 
@@ -125,7 +131,7 @@ def test_a_missing_field_prints_a_dash_never_none(field: str, how: str) -> None:
     text = summary(r, Path("r.json"))
     assert "None" not in text
     assert MISSING[field] in text, text
-    assert len(text.splitlines()) == 12  # no line goes missing with its field
+    assert len(text.splitlines()) == 13  # no line goes missing with its field
 
 
 @pytest.mark.parametrize("bad", ["12", 3.5, True, [1], {"a": 1}])
@@ -206,3 +212,44 @@ def test_cpu_per_service_largest_first_with_the_total() -> None:
     assert cpu_text(None) == cpu_text({}) == "-"
     text = summary(recorded(cpu_s=cpu), Path("r.json"))
     assert "  wall 50.0 s; CPU 83.7 s: sim 58.0, launch 13.0," in text
+
+
+#: the sim's counters of the issue's failed realtime run (seed 3 from (6.1a))
+SIM_REALTIME_FAILED = {"steps": 15202, "ticks_fresh_torque": 3840, "realtime_overruns": 15178,
+                       "max_lateness_us": 42017, "watchdog_holds": 16}
+
+
+def test_realtime_block_from_the_sim_counters() -> None:
+    rt = realtime_block("realtime", SIM_REALTIME_FAILED)
+    assert rt == {"mode": "realtime", "ticks": 15202, "ticks_without_fresh_torque": 11362,
+                  "fresh_torque_ratio": 3840 / 15202, "overruns": 15178,
+                  "max_lateness_ms": 42.017, "watchdog_holds": 16, "held": False}
+    good = {"steps": 10000, "ticks_fresh_torque": 9950, "realtime_overruns": 3,
+            "max_lateness_us": 1500, "watchdog_holds": 0}
+    assert realtime_block("realtime", good)["held"] is True
+    assert realtime_block("realtime", {**good, "ticks_fresh_torque": 9949})["held"] is False
+    assert realtime_block("realtime", {**good, "watchdog_holds": 1})["held"] is False
+    assert realtime_block("realtime", {})["held"] is False  # nothing measured: not held
+    lock = realtime_block("lockstep", {**good, "max_lateness_us": 0})
+    assert lock["held"] is None and lock["max_lateness_ms"] is None
+    assert lock["ticks_without_fresh_torque"] == 50
+    assert realtime_block(None, {"steps": True})["ticks"] is None  # a bool is no count
+
+
+def test_a_run_that_did_not_hold_real_time_says_so_first_even_when_it_grasped() -> None:
+    r = recorded(mode="realtime", realtime=realtime_block("realtime", SIM_REALTIME_FAILED))
+    first = summary(r, Path("r.json")).splitlines()[0]
+    assert first.startswith("grasp SUCCEEDED (with did NOT hold real time: fresh torque "
+                            "25.3 %, max lateness 42.0 ms, ")
+    assert caveats(r)[0].startswith("did NOT hold real time")
+    assert realtime_text(r["realtime"]) == (
+        "realtime: 15202 ticks, fresh torque 25.3 % (11362 without), 15178 overruns, "
+        "max lateness 42.0 ms, 16 watchdog holds: did NOT hold real time")
+    held = realtime_block("realtime", {"steps": 1000, "ticks_fresh_torque": 1000,
+                                       "realtime_overruns": 0, "max_lateness_us": 800,
+                                       "watchdog_holds": 0})
+    r = recorded(mode="realtime", realtime=held, deadline_misses=0, unsafe_events=None)
+    assert "real time" not in summary(r, Path("r.json")).splitlines()[0]
+    assert realtime_text(held).endswith("0 watchdog holds: held real time")
+    assert realtime_text(realtime_block("lockstep", {"steps": 5})).startswith(
+        "lockstep: 5 ticks, fresh torque - (- without)")

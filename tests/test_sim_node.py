@@ -209,3 +209,48 @@ def test_drop_fault_over_the_bus(memory_stack) -> None:
     beats = [s for s in ctl.statuses if s.service == "sim"]
     assert beats[-1].counters["frames_dropped_fault"] == 3
     assert beats[-1].counters["torque_received"] > 0
+
+
+def test_fresh_torque_ticks_are_counted_and_a_miss_is_not_one(memory_stack) -> None:
+    """Issue 15's accounting: a step driven by the torque for it is a fresh tick; a
+    lockstep step past its deadline without one is not (synchronous in-memory bus)."""
+    node, core, ctl, _, _ = memory_stack
+    steps0, fresh0 = core.counters["steps"], node.counters["ticks_fresh_torque"]
+    _run(node, 20)
+    assert node.counters["ticks_fresh_torque"] - fresh0 == 20
+    ctl.enabled.clear()
+    node.config.lockstep_deadline = 0.001
+    _run(node, 10)
+    assert node.counters["ticks_fresh_torque"] - fresh0 == 20
+    assert core.counters["steps"] - steps0 == 30
+    assert node.counters["deadline_misses"] == 10
+    assert node.counters["max_lateness_us"] == 0  # lockstep: no wall-clock lateness
+    assert node.status().counters["ticks_fresh_torque"] == node.counters["ticks_fresh_torque"]
+
+
+def test_realtime_lateness_follows_a_slow_controller(memory_stack) -> None:
+    """realtime: a joint-state link that takes 4 ms per message puts the loop behind
+    the clock: overruns and the worst lateness are counted."""
+    node, core, ctl, _, _ = memory_stack
+    node.config.mode = "realtime"
+    node.config.camera_rate = 0.0
+    node._cam_every = 0
+    _run(node, 20)
+    assert node.counters["max_lateness_us"] < 200_000
+    node._pub_state, real = _Delayed(node._pub_state, 0.004), node._pub_state
+    overruns0 = node.counters["realtime_overruns"]
+    _run(node, 50)
+    node._pub_state = real
+    assert node.counters["realtime_overruns"] - overruns0 >= 40
+    assert node.counters["max_lateness_us"] >= 50 * 3000  # ~3-4 ms behind per step
+
+
+class _Delayed:
+    """A publisher that takes ``delay`` [s] per message (a slow link in the loop)."""
+
+    def __init__(self, pub, delay: float) -> None:
+        self._pub, self._delay = pub, delay
+
+    def put(self, msg, *, stamp: float, valid: bool = True) -> int:
+        time.sleep(self._delay)
+        return self._pub.put(msg, stamp=stamp, valid=valid)

@@ -131,8 +131,13 @@ class SimNode:
         self._torque: JointTorqueCommand | None = None  # newest, guarded by _cond
         self._finger: FingerVelocityCommand | None = None
         self._resets: queue.Queue[tuple[EpisodeResetRequest, queue.Queue]] = queue.Queue()
+        #: the episode's; ``ticks_fresh_torque`` counts steps driven by a torque command
+        #: taken for that step (lockstep: the command for step k; realtime: one no older
+        #: than the allowed lag), ``max_lateness_us`` the realtime loop's worst lag
+        #: behind the wall clock (issue 15's ``realtime`` block of result.json)
         self.counters = {"deadline_misses": 0, "images": 0, "realtime_overruns": 0,
-                         "frames_dropped_fault": 0, "frames_occluded_fault": 0}
+                         "frames_dropped_fault": 0, "frames_occluded_fault": 0,
+                         "ticks_fresh_torque": 0, "max_lateness_us": 0}
         self._sub_torque = bus.subscribe(topics.TORQUE, self._on_torque)
         self._sub_finger = bus.subscribe(topics.FINGER_VELOCITY, self._on_finger)
         self._qbl_reset = bus.queryable(topics.RESET, self._on_reset)
@@ -330,6 +335,7 @@ class SimNode:
                 step = None
             try:
                 core.command_torque(torque.tau, step)
+                self.counters["ticks_fresh_torque"] += 1
             except CommandError as exc:
                 log.debug("torque rejected: %s", exc)
         if finger is not None:
@@ -339,6 +345,8 @@ class SimNode:
                 log.debug("finger command rejected: %s", exc)
         if not lockstep:
             lag = time.monotonic() - wall_target
+            self.counters["max_lateness_us"] = max(self.counters["max_lateness_us"],
+                                                   int(lag * 1e6))
             if lag > TIME_STEP:
                 self.counters["realtime_overruns"] += 1
             else:
