@@ -69,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--camera-scale", type=float, default=1.0)
     p.add_argument("--camera-rate", type=float, default=10.0, help="[Hz sim time]")
+    p.add_argument("--render-in-process", action="store_true",
+                   help="render the camera in the sim's loop, not in its render worker")
     p.add_argument("--out", default="runs", help="folder of the run folders")
     p.add_argument("--result", default=None, help="result file (default runs/<id>/result.json)")
     p.add_argument("--startup-timeout", type=float, default=120.0, help="[s wall]")

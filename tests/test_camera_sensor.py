@@ -36,6 +36,7 @@ from services.sim.camera_sensor import (
 )
 from services.sim.core import SimConfig, SimCore
 from services.sim.node import NodeConfig, SimNode
+from services.sim.render_worker import FrameRenderer, RenderJob
 from services.sim.world import World
 from services.vision.detector import MarkerPoseEstimator
 from services.vision.node import intrinsics_of, measure
@@ -426,12 +427,19 @@ def test_node_blurs_with_the_camera_twist_of_the_last_step() -> None:
         H_prev = H_now.copy()
         H_prev[:3, 3] -= 0.001 * H_now[:3, 0]  # 1 mm along -x_c one step earlier
         render = core.render()
-        assert node._sense(render) is render  # no earlier pose: no blur
-        node._cam_prev = (core.step_index - 1, H_prev)
-        out = node._sense(render)
+        k = core.step_index
+        assert node._motion(k, H_now) is None  # no earlier pose: no blur
+        node._cam_prev = (k - 1, H_prev)
+        motion = node._motion(k, H_now)
         H_co = np.linalg.inv(H_now) @ core.world.transform_object_to_base()
         v, w = camera_twist(H_prev, H_now, TIME_STEP)
         assert v[0] == pytest.approx(1.0, rel=1e-6)
+        np.testing.assert_array_equal(motion.v, v)
+        np.testing.assert_array_equal(motion.omega, w)
+        assert motion.depth == pytest.approx(float(H_co[2, 3]))
+        job = RenderJob(job_id=1, step=k, scene=None, transform_camera_to_base=H_now,
+                        intrinsics=K, motion=motion, lighting_gain=1.0, seed=0)
+        out = FrameRenderer(realism.camera, lambda _job: render.copy()).render(job).pixels
         expected = motion_blur(render, v, w, float(H_co[2, 3]), K, realism.camera.exposure_time,
                                realism.camera.blur_tiles)
         assert np.array_equal(out, expected) and not np.array_equal(out, render)

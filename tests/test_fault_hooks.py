@@ -22,7 +22,8 @@ from schemas.image import CameraImage
 from schemas.perception import CameraPoseMeasurement
 from services.estimator.ekf import FilterConfig, ObjectPoseFilter, Outcome
 from services.sim.core import SimConfig, SimCore
-from services.sim.node import OCCLUSION_COLOUR, NodeConfig, SimNode
+from services.sim.node import NodeConfig, SimNode
+from services.sim.render_worker import OCCLUSION_COLOUR
 from services.vision.detector import MarkerPoseEstimator, to_gray
 from services.vision.node import NodeConfig as VisionConfig
 from services.vision.node import VisionNode, false_measurement, intrinsics_of
@@ -51,9 +52,14 @@ def _sim_images(core: SimCore, faults: list, steps: int) -> tuple[SimNode, list]
     net = MemoryNetwork()
     images: list = []
     net.bus("vision").subscribe(topics.IMAGE, lambda env, img: images.append((env.stamp, img)))
-    node = SimNode(net.bus("sim"), core, NodeConfig(mode="realtime", camera_rate=20.0),
-                   faults=faults)
-    node.run(max_steps=steps)
+    # frames rendered in the loop: a render worker's frames come when they are ready in
+    # realtime, and these tests are about which frames the faults take
+    node = SimNode(net.bus("sim"), core, NodeConfig(mode="realtime", camera_rate=20.0,
+                                                    render_worker=False), faults=faults)
+    try:
+        node.run(max_steps=steps)
+    finally:
+        node.close()
     return node, images
 
 

@@ -57,7 +57,7 @@ def stack(free_port: int, namespace: str):
     assert node._pub_image.wait_for_subscribers(5.0)
     assert node.heartbeat._pub.wait_for_subscribers(5.0)
     yield node, core, ctl, ctl_bus, sim_bus
-    node.stop()
+    node.close()
     ctl_bus.close()
     sim_bus.close()
     core.close()
@@ -189,6 +189,7 @@ def test_rerun_recording_of_the_sim_verifies(tmp_path) -> None:
     with MemoryBus(BusConfig(run_id="memory", source="sim")) as bus:
         node = SimNode(bus, core, NodeConfig(lockstep_deadline=0.001, camera_rate=20.0), rec)
         node.run(max_steps=120)
+        node.close()
     rec.close()
     core.close()
     path = tmp_path / "sim.rrd"

@@ -18,7 +18,8 @@ def build(ctx: ServiceContext) -> SimNode:
                              realism=args.realism))
     ctx.cleanups.append(core.close)
     config = NodeConfig(mode=args.mode, lockstep_deadline=args.deadline,
-                        camera_rate=args.camera_rate, max_steps=args.max_steps)
+                        camera_rate=args.camera_rate, max_steps=args.max_steps,
+                        render_worker=not args.render_in_process)
     return SimNode(ctx.bus, core, config, ctx.recorder, faults=ctx.faults)
 
 
@@ -32,6 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--flexible-joints", action="store_true",
                    help="motor-side dynamics (also on with robot.flexible_joints)")
     p.add_argument("--renderer", choices=("egl", "tiny"), default="egl")
+    p.add_argument("--render-in-process", action="store_true",
+                   help="render in the physics loop (default: a render worker process, EGL)")
     p.add_argument("--watchdog", type=float, default=0.05, help="torque timeout [s sim]")
     p.add_argument("--max-steps", type=int, default=None)
     return run_service("sim", p, build, argv)

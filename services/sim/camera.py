@@ -36,6 +36,11 @@ returns a BGR image as OpenCV expects it. Two backends:
      bodies and everything behind, where z_a is just in front of their bounding
      boxes; the step at 1 m is then ~0.02 mm.
 
+  4. Unloading the plugin from one client changes what the other mirrors of the same
+     process draw (7399 of 65536 pixels of a 256^2 frame, measured): a process keeps
+     one mirror in use (the sim's world, or the render worker's,
+     ``services.sim.render_worker``) and closes it last.
+
   Lighting differs slightly from the TinyRenderer's (the plugin uses its own shading
   model; ambient/diffuse coefficients are ignored), the background is light
   grey-blue; the markers stay black on white.
@@ -54,7 +59,7 @@ import math
 import os
 import sys
 from collections.abc import Iterator, Mapping
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -138,16 +143,18 @@ class Renderer:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.client = client
         self.backend: Backend = backend
-        self._egl: _EglMirror | None = None
+        self._egl: EglMirror | None = None
         if backend == "egl":
-            self._egl = _EglMirror(client, textures)
+            self._egl = EglMirror(textures)
+            self._egl._refresh(LiveScene(client))
 
     def render_bgr(self, transform_camera_to_base: np.ndarray,
                    intrinsics: CameraIntrinsics) -> np.ndarray:
         """BGR image (H, W, 3) uint8 seen from H_0^c with the pinhole model (3.1)-(3.5)."""
         if self._egl is None:
             return render_bgr(self.client, transform_camera_to_base, intrinsics)
-        return self._egl.render_bgr(transform_camera_to_base, intrinsics)
+        return self._egl.render_bgr(LiveScene(self.client), transform_camera_to_base,
+                                    intrinsics)
 
     def close(self) -> None:
         """Release the EGL mirror client (no-op for ``"tiny"``)."""
@@ -194,6 +201,71 @@ def _source_visuals(client: int) -> dict[int, tuple]:
     return out
 
 
+class LiveScene:
+    """What the EGL mirror reads of a physics client, read from the client itself."""
+
+    def __init__(self, client: int) -> None:
+        self.client = client
+
+    def visuals(self) -> dict[int, tuple]:
+        """Body id -> its visual shape rows (``getVisualShapeData``)."""
+        return _source_visuals(self.client)
+
+    def base_inertial(self, body: int) -> np.ndarray:
+        """H of the body's base COM frame in its link frame (``getDynamicsInfo``)."""
+        return _matrix(*pb.getDynamicsInfo(body, -1, physicsClientId=self.client)[3:5])
+
+    def link_pose(self, body: int, link: int) -> tuple[tuple, tuple]:
+        """(position, quaternion xyzw) of a link's frame; link -1: the base's COM frame."""
+        if link == -1:
+            return pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
+        state = pb.getLinkState(body, link, computeForwardKinematics=True,
+                                physicsClientId=self.client)
+        return state[4], state[5]
+
+    def aabb(self, body: int) -> tuple[tuple, tuple]:
+        """(low, high) corners [m] of the body base's bounding box."""
+        return pb.getAABB(body, -1, physicsClientId=self.client)
+
+
+@dataclass(frozen=True)
+class SceneSnapshot:
+    """A physics client's visual scene at one instant, as plain picklable data: what a
+    render worker in another process needs to draw the frame (issue 15). Rendering a
+    snapshot gives the same pixels as rendering the live client it was taken from."""
+
+    visual_rows: dict[int, tuple]  # body -> getVisualShapeData rows
+    base_inertials: dict[int, np.ndarray]  # body -> H of the base COM in the link frame
+    poses: dict[tuple[int, int], tuple[tuple, tuple]]  # (body, link) -> (pos, quat xyzw)
+    aabbs: dict[int, tuple[tuple, tuple]]  # body -> base bounding box
+
+    @classmethod
+    def capture(cls, client: int) -> SceneSnapshot:
+        """The snapshot of ``client`` now (~1 ms for the cell)."""
+        live = LiveScene(client)
+        rows = live.visuals()
+        links = {(body, shape[1]) for body, shapes in rows.items() for shape in shapes}
+        return cls(visual_rows=rows,
+                   base_inertials={b: live.base_inertial(b) for b in rows},
+                   poses={key: live.link_pose(*key) for key in sorted(links)},
+                   aabbs={b: live.aabb(b) for b in rows})
+
+    def visuals(self) -> dict[int, tuple]:
+        return self.visual_rows
+
+    def base_inertial(self, body: int) -> np.ndarray:
+        return self.base_inertials[body]
+
+    def link_pose(self, body: int, link: int) -> tuple[tuple, tuple]:
+        return self.poses[(body, link)]
+
+    def aabb(self, body: int) -> tuple[tuple, tuple]:
+        return self.aabbs[body]
+
+
+Scene = LiveScene | SceneSnapshot
+
+
 def _default_texture(shapes: tuple) -> Path | None:
     """The marker atlas of a body whose visual is a grasp-object OBJ (nominal or an
     episode's print, ``object_assets.texture_for_mesh``), else None."""
@@ -213,14 +285,17 @@ def _tiles(size: int, max_size: int) -> list[tuple[int, int]]:
     return [(a, b - a) for a, b in zip(edges[:-1], edges[1:], strict=True)]
 
 
-class _EglMirror:
-    """A visual-only copy of a physics client, rendered by the EGL plugin."""
+class EglMirror:
+    """A visual-only copy of a physics client's scene, rendered by the EGL plugin.
 
-    def __init__(self, source: int, textures: Mapping[int, str | Path] | None) -> None:
+    It follows a :data:`Scene`: the live client (:class:`LiveScene`) or a snapshot of
+    it taken in another process (:class:`SceneSnapshot`); both give the same pixels.
+    """
+
+    def __init__(self, textures: Mapping[int, str | Path] | None = None) -> None:
         spec = importlib.util.find_spec("eglRenderer")
         if spec is None or spec.origin is None:
             raise RendererUnavailableError("this pybullet build has no eglRenderer module")
-        self.source = source
         self.client = pb.connect(pb.DIRECT)
         with _quiet_stdout():
             self.plugin = pb.loadPlugin(spec.origin, "_eglRendererPlugin",
@@ -238,7 +313,6 @@ class _EglMirror:
         self._base_inertial: dict[int, np.ndarray] = {}  # source body: COM -> link frame
         self._loaded: dict[bytes, int] = {}  # texture file digest -> mirror texture id
         self.focus_bodies: list[int] = []  # the textured source bodies
-        self._refresh()
         self._first_frame = True
 
     def _texture_of(self, body: int, shapes: tuple) -> Path | None:
@@ -247,11 +321,11 @@ class _EglMirror:
             return None if texture is None else Path(texture)
         return _default_texture(shapes)
 
-    def _refresh(self) -> None:
+    def _refresh(self, scene: Scene) -> None:
         """Follow the source's bodies (module docstring, item 1): park the mirrors of
         bodies that are gone or show another visual, mirror new ones (a parked set with
         the same visual and texture if there is one)."""
-        visuals = _source_visuals(self.source)
+        visuals = scene.visuals()
         if visuals == self._visuals:
             return
         for body in [b for b in self._mirrors if visuals.get(b) != self._visuals[b]]:
@@ -263,22 +337,20 @@ class _EglMirror:
             self._base_inertial.pop(body, None)
         for body, shapes in visuals.items():
             if body not in self._mirrors:
-                self._mirror(body, shapes)
+                self._mirror(scene, body, shapes)
         self._visuals = visuals
         self.focus_bodies = sorted(b for b in self._mirrors
                                    if self._texture_of(b, visuals[b]) is not None)
 
-    def _mirror(self, body: int, shapes: tuple) -> None:
+    def _mirror(self, scene: Scene, body: int, shapes: tuple) -> None:
         """The mirror bodies of source ``body``: one visual-only body per visual shape."""
-        src = self.source
         texture = self._texture_of(body, shapes)
         key = (tuple(shape[1:8] for shape in shapes), None if texture is None else str(texture))
         pool = self._parked.get(key)
         items = pool.pop() if pool else [self._mirror_shape(shape, texture) for shape in shapes]
         self._mirrors[body] = (key, items)
         if any(link == -1 for link, _ in items):
-            self._base_inertial[body] = np.linalg.inv(
-                _matrix(*pb.getDynamicsInfo(body, -1, physicsClientId=src)[3:5]))
+            self._base_inertial[body] = np.linalg.inv(scene.base_inertial(body))
 
     def _mirror_shape(self, shape: tuple, texture: Path | None) -> tuple[int, int]:
         """(link, mirror body) of one visual shape (``getVisualShapeData`` row)."""
@@ -310,29 +382,24 @@ class _EglMirror:
                                  rgbaColor=rgba, physicsClientId=c)
         return link, mirror
 
-    def _sync(self) -> None:
-        """Copy the link frames of the source client onto the mirror bodies."""
-        src = self.source
-        self._refresh()
+    def _sync(self, scene: Scene) -> None:
+        """Copy the link frames of the scene onto the mirror bodies."""
+        self._refresh(scene)
         for body, (_, items) in self._mirrors.items():
             for link, mirror in items:
+                pos, orn = scene.link_pose(body, link)
                 if link == -1:
-                    pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=src)
                     H = _matrix(pos, orn) @ self._base_inertial[body]  # COM -> link frame
                     pos, orn = H[:3, 3], Rotation.from_matrix(H[:3, :3]).as_quat()
-                else:
-                    state = pb.getLinkState(body, link, computeForwardKinematics=True,
-                                            physicsClientId=src)
-                    pos, orn = state[4], state[5]
                 pb.resetBasePositionAndOrientation(mirror, list(pos), list(orn),
                                                    physicsClientId=self.client)
 
-    def _split_depth(self, transform_camera_to_base: np.ndarray) -> float | None:
+    def _split_depth(self, scene: Scene, transform_camera_to_base: np.ndarray) -> float | None:
         """z_a [m]: just in front of the textured bodies' boxes, or None (one pass)."""
         zmin = math.inf
         H_cb = np.linalg.inv(transform_camera_to_base)
         for body in self.focus_bodies:
-            lo, hi = pb.getAABB(body, -1, physicsClientId=self.source)
+            lo, hi = scene.aabb(body)
             corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                                 for z in (lo[2], hi[2])])
             zmin = min(zmin, float((corners @ H_cb[:3, :3].T + H_cb[:3, 3])[:, 2].min()))
@@ -359,11 +426,12 @@ class _EglMirror:
                 depth[y0:y0 + h, x0:x0 + w] = np.asarray(zb, dtype=np.float32).reshape(h, w)
         return rgba, depth
 
-    def render_bgr(self, transform_camera_to_base: np.ndarray,
+    def render_bgr(self, scene: Scene, transform_camera_to_base: np.ndarray,
                    intrinsics: CameraIntrinsics) -> np.ndarray:
-        self._sync()
+        """BGR image (H, W, 3) uint8 of ``scene`` seen from H_0^c (3.1)-(3.5)."""
+        self._sync(scene)
         view = pybullet_view_matrix(transform_camera_to_base)
-        z_a = self._split_depth(transform_camera_to_base)
+        z_a = self._split_depth(scene, transform_camera_to_base)
         if z_a is None:
             rgba, _ = self._render_pass(view, intrinsics, CAMERA_NEAR, CAMERA_FAR)
         else:
@@ -375,6 +443,7 @@ class _EglMirror:
         return np.ascontiguousarray(rgba[:, :, 2::-1])
 
     def close(self) -> None:
+        """Unload the plugin and disconnect the mirror client."""
         with _quiet_stdout():
             pb.unloadPlugin(self.plugin, physicsClientId=self.client)
             pb.disconnect(physicsClientId=self.client)

@@ -16,6 +16,15 @@ shot and read noise from a generator seeded by the episode seed and k. With
 ``latency`` on the finished image waits in a queue and goes out at the first step at
 or after t_k + T_e / 2 + delivery latency (exposure end plus readout and transfer), in
 step counts, so lockstep runs stay deterministic; a reset drops the queued frames.
+The frames are rendered off the physics loop by default (``render_worker``,
+:mod:`services.sim.render_worker`): at step k the node hands a snapshot of the scene to
+a render worker process and steps on; at the frame's release step it takes the frame,
+in lockstep waiting for it if it is not ready (the wait is counted, ``render_wait_us``),
+in realtime publishing it when it arrives (``frames_late`` when that is after its
+release step) and leaving out an exposure that finds the worker still busy
+(``frames_skipped_render_busy``). The frame is the same, pixel for pixel, as one
+rendered in the loop (``render_worker=False``, the TinyRenderer backend, or a worker
+that failed: ``render_worker_failures``).
 Resets arrive through a queryable and are carried out by the loop thread between two
 steps (PyBullet is single-threaded).
 All PyBullet work happens on the loop thread; Zenoh callbacks only hand data over.
@@ -67,14 +76,19 @@ from schemas.image import CameraImage
 from schemas.perception import Contact, GroundTruth, UnsafeEvent
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
-from services.sim.camera import paint_over_points
-from services.sim.camera_sensor import CameraMotion, CameraSensor, camera_twist, frame_rng
+from services.sim.camera import SceneSnapshot
+from services.sim.camera_sensor import CameraMotion, camera_twist
 from services.sim.core import CommandError, SimCore, SimError, start_configuration
+from services.sim.render_worker import (
+    InlineRenderer,
+    RenderedFrame,
+    RenderJob,
+    RenderWorker,
+)
 from services.sim.safety import safety_peak_counters
 
 log = logging.getLogger(__name__)
 
-OCCLUSION_COLOUR = (128, 128, 128)  # BGR of the occluder painted over the object
 #: the object's box corners [m] in the object frame (the markers lie on the base)
 _OBJECT_CORNERS = np.array([
     np.asarray(p.centre) + np.asarray(p.half_extents) * np.array([sx, sy, sz])
@@ -94,6 +108,8 @@ class NodeConfig:
     realtime_max_lag_steps: int = 50  # realtime: oldest command step still accepted
     record_rate: float = 50.0  # [Hz sim time] joint transforms into the Rerun recording
     max_steps: int | None = None  # run() ends after this many steps (None: on stop())
+    render_worker: bool = True  # frames from a render process (EGL backend only)
+    render_timeout: float = 30.0  # [s wall] lockstep: wait for a frame, then render here
 
     def __post_init__(self) -> None:
         if self.mode not in ("lockstep", "realtime"):
@@ -137,7 +153,9 @@ class SimNode:
         #: behind the wall clock (issue 15's ``realtime`` block of result.json)
         self.counters = {"deadline_misses": 0, "images": 0, "realtime_overruns": 0,
                          "frames_dropped_fault": 0, "frames_occluded_fault": 0,
-                         "ticks_fresh_torque": 0, "max_lateness_us": 0}
+                         "ticks_fresh_torque": 0, "max_lateness_us": 0,
+                         "render_wait_us": 0, "frames_late": 0,
+                         "frames_skipped_render_busy": 0, "render_worker_failures": 0}
         self._sub_torque = bus.subscribe(topics.TORQUE, self._on_torque)
         self._sub_finger = bus.subscribe(topics.FINGER_VELOCITY, self._on_finger)
         self._qbl_reset = bus.queryable(topics.RESET, self._on_reset)
@@ -146,12 +164,19 @@ class SimNode:
         self._truth_every = _every(self.config.truth_rate)
         self._clock_every = _every(self.config.clock_rate)
         cam = core.config.realism.camera
-        self._sensor = CameraSensor(cam) if cam.sensor_on else None
         #: steps between a frame's render (mid-exposure) and its publication
         self._latency_steps = (math.ceil((cam.exposure_time / 2 + cam.delivery_latency)
                                          / TIME_STEP - 1e-9) if cam.latency else 0)
-        self._frames: deque[tuple[int, CameraImage]] = deque()  # (release step, image)
+        #: frames on their way: (release step, job id, exposure time [s], H_0^c)
+        self._frames: deque[tuple[int, int, float, np.ndarray]] = deque()
         self._cam_prev: tuple[int, np.ndarray] | None = None  # (step, H_0^c) before a frame
+        self._job_id = 0
+        self._renderer: RenderWorker | InlineRenderer
+        if self.config.render_worker and core.world.renderer_backend == "egl" \
+                and self._cam_every:
+            self._renderer = RenderWorker(cam)
+        else:
+            self._renderer = InlineRenderer(cam, lambda job: core.render())
 
     # ------------------------------------------------------------ recording
     def _log_static(self) -> None:
@@ -168,7 +193,7 @@ class SimNode:
             image_from_camera=intr.matrix(), resolution=[intr.width, intr.height],
             camera_xyz=rr.ViewCoordinates.RDF), static=True)
 
-    def _record(self, image) -> None:
+    def _record(self) -> None:
         core, k = self.core, self.core.step_index
         rec = self.rec
         rec.time(core.time)
@@ -183,9 +208,13 @@ class SimNode:
             rec.scalars("plots/sim/q", s.q)
             rec.scalars("plots/sim/tau_measured", s.tau_measured)
             rec.scalars("plots/sim/q_h", s.q_h)
-        if image is not None:
-            rec.transform("world/camera", core.world.transform_camera_to_base())
-            rec.image_bgr("world/camera/image", image)
+
+    def _record_frame(self, t_exposure: float, transform_camera_to_base: np.ndarray,
+                      image: np.ndarray) -> None:
+        """The camera pose and the frame at its exposure time."""
+        self.rec.time(t_exposure)
+        self.rec.transform("world/camera", transform_camera_to_base)
+        self.rec.image_bgr("world/camera/image", image)
 
     # ------------------------------------------------------------ callbacks
     def _on_torque(self, _env: Envelope, msg: JointTorqueCommand) -> None:
@@ -223,6 +252,7 @@ class SimNode:
                 self.core.reset(q0, H, seed=req.seed or 0)
                 self._drop_pick.reset()
                 self._frames.clear()
+                self._renderer.discard()
                 self._cam_prev = None
                 self.counters = dict.fromkeys(self.counters, 0)  # the episode's, as the core's
                 with self._cond:
@@ -241,26 +271,14 @@ class SimNode:
                                        q_h=s.q_h, qd_h=s.qd_h), stamp=t)
         if self._clock_every and k % self._clock_every == 0:
             self._pub_clock.put(Clock(t=t, step=k, mode=self.config.mode), stamp=t)
-        pixels = None
-        if (self._sensor is not None and self._cam_every and self.core.config.realism.camera.blur
+        if (self._cam_every and core.config.realism.camera.blur
                 and (k + 1) % self._cam_every == 0):
             self._cam_prev = (k, core.world.transform_camera_to_base())
         if self._cam_every and k % self._cam_every == 0 and not self._drop_frame(t):
-            intr = core.config.intrinsics()
-            pixels = core.render()
-            if active(self.faults, "occlude", t) is not None:
-                self._occlude(pixels)
-            if self._sensor is not None:
-                pixels = self._sense(pixels)
-            img = CameraImage.from_array(pixels, encoding="bgr8", exposure_stamp=t,
-                                         fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy)
-            self._frames.append((k + self._latency_steps, img))
-        while self._frames and self._frames[0][0] <= k:
-            img = self._frames.popleft()[1]
-            self._pub_image.put(img, stamp=img.header.exposure_stamp)
-            self.counters["images"] += 1
+            self._expose(k, t)
+        self._release_frames(k)
         if self.rec.enabled:
-            self._record(pixels)
+            self._record()
         if self._truth_every and k % self._truth_every == 0:
             tr = core.truth()
             if self.rec.enabled:
@@ -279,20 +297,74 @@ class SimNode:
                 kind=e.kind, t_sim=max(0.0, e.t), where=e.where, value=e.value,
                 limit=e.limit, episode=self.core.counters["resets"]), stamp=e.t)
 
-    def _sense(self, pixels: np.ndarray) -> np.ndarray:
-        """The camera's image of the render at the current step (sensor model)."""
-        core, k = self.core, self.core.step_index
-        motion = None
-        if core.config.realism.camera.blur and self._cam_prev is not None \
-                and self._cam_prev[0] == k - 1:
-            H_now = core.world.transform_camera_to_base()
-            v, omega = camera_twist(self._cam_prev[1], H_now, TIME_STEP)
-            H_co = np.linalg.inv(H_now) @ core.world.transform_object_to_base()
-            depth = float(np.clip(H_co[2, 3], 0.1, 5.0))  # [m] the object's, for the blur
-            motion = CameraMotion(v=v, omega=omega, depth=depth)
-        return self._sensor.apply(pixels, core.config.intrinsics(),
-                                  lighting_gain=core.episode_draw.camera.lighting_gain,
-                                  motion=motion, rng=frame_rng(core.episode_draw.seed, k))
+    def _expose(self, k: int, t: float) -> None:
+        """Hand the frame exposed at step k (sim time t [s]) to the renderer; in realtime
+        an exposure that finds the worker still busy is left out (counted)."""
+        core = self.core
+        if self.config.mode == "realtime" and self._renderer.outstanding:
+            self.counters["frames_skipped_render_busy"] += 1
+            return
+        H_cam = core.world.transform_camera_to_base()
+        occlude = None
+        if active(self.faults, "occlude", t) is not None:
+            H_co = np.linalg.inv(H_cam) @ core.world.transform_object_to_base()
+            occlude = _OBJECT_CORNERS @ H_co[:3, :3].T + H_co[:3, 3]
+        self._job_id += 1
+        job = RenderJob(
+            job_id=self._job_id, step=k,
+            scene=(SceneSnapshot.capture(core.world.client)
+                   if isinstance(self._renderer, RenderWorker) else None),
+            transform_camera_to_base=H_cam, intrinsics=core.config.intrinsics(),
+            motion=self._motion(k, H_cam),
+            lighting_gain=core.episode_draw.camera.lighting_gain, seed=core.episode_draw.seed,
+            occlude_points_camera=occlude)
+        self._renderer.submit(job)
+        self._frames.append((k + self._latency_steps, self._job_id, t, H_cam))
+
+    def _motion(self, k: int, H_now: np.ndarray) -> CameraMotion | None:
+        """The camera's motion over the exposure at step k (from H_0^c at k-1 and k), or
+        None when blur is off or the pose of step k-1 is not known."""
+        core = self.core
+        if not (core.config.realism.camera.blur and self._cam_prev is not None
+                and self._cam_prev[0] == k - 1):
+            return None
+        v, omega = camera_twist(self._cam_prev[1], H_now, TIME_STEP)
+        H_co = np.linalg.inv(H_now) @ core.world.transform_object_to_base()
+        depth = float(np.clip(H_co[2, 3], 0.1, 5.0))  # [m] the object's, for the blur
+        return CameraMotion(v=v, omega=omega, depth=depth)
+
+    def _release_frames(self, k: int) -> None:
+        """Publish the frames due at step k: lockstep waits for a frame not ready yet,
+        realtime publishes it at the first step it is there."""
+        lockstep = self.config.mode == "lockstep"
+        while self._frames and self._frames[0][0] <= k:
+            release, job_id, t_exp, H_cam = self._frames[0]
+            t0 = time.monotonic()
+            failures = self._renderer.failures
+            frame = self._renderer.take(job_id, self.config.render_timeout if lockstep else None)
+            self.counters["render_wait_us"] += int((time.monotonic() - t0) * 1e6)
+            self.counters["render_worker_failures"] += self._renderer.failures - failures
+            if frame is None:
+                if lockstep:  # a renderer that lost the job: nothing to wait for
+                    self._frames.popleft()
+                    continue
+                return  # realtime: not ready yet
+            self._frames.popleft()
+            if release < k:
+                self.counters["frames_late"] += 1
+            self._publish_frame(frame, t_exp, H_cam)
+
+    def _publish_frame(self, frame: RenderedFrame, t_exposure: float,
+                       transform_camera_to_base: np.ndarray) -> None:
+        intr = self.core.config.intrinsics()
+        if frame.occluded:
+            self.counters["frames_occluded_fault"] += 1
+        img = CameraImage.from_array(frame.pixels, encoding="bgr8", exposure_stamp=t_exposure,
+                                     fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy)
+        self._pub_image.put(img, stamp=t_exposure)
+        self.counters["images"] += 1
+        if self.rec.enabled:
+            self._record_frame(t_exposure, transform_camera_to_base, frame.pixels)
 
     def _drop_frame(self, t: float) -> bool:
         """Whether the drop fault leaves out the frame at sim time t [s] (counted)."""
@@ -303,14 +375,6 @@ class SimNode:
             return False
         self.counters["frames_dropped_fault"] += 1
         return True
-
-    def _occlude(self, pixels: np.ndarray) -> None:
-        """Paint over the object in ``pixels`` (in place) from the true pose; counted."""
-        world = self.core.world
-        H_co = np.linalg.inv(world.transform_camera_to_base()) @ world.transform_object_to_base()
-        corners = _OBJECT_CORNERS @ H_co[:3, :3].T + H_co[:3, 3]
-        if paint_over_points(pixels, corners, self.core.config.intrinsics(), OCCLUSION_COLOUR):
-            self.counters["frames_occluded_fault"] += 1
 
     def _take_commands(self, wall_target: float) -> None:
         """Hand the newest commands to the core; in lockstep wait for step k's torque."""
@@ -398,5 +462,6 @@ class SimNode:
             self._cond.notify_all()
 
     def close(self) -> None:
-        """End the loop (the core stays open: its owner closes it)."""
+        """End the loop and the render worker (the core stays open: its owner closes it)."""
         self.stop()
+        self._renderer.close()

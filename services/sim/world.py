@@ -438,6 +438,11 @@ class World:
         pb.stepSimulation(physicsClientId=self.client)
 
     # ---------------------------------------------------------------- camera
+    @property
+    def renderer_backend(self) -> Backend:
+        """The camera's rendering backend ("egl" or "tiny")."""
+        return self._renderer_backend
+
     def render(self, intrinsics: CameraIntrinsics) -> np.ndarray:
         """BGR image (H, W, 3) uint8 from the eye-in-hand camera, OpenCV convention.
 
