@@ -186,8 +186,9 @@ class Observation:
 
 
 def report(args: argparse.Namespace, episodes: list[dict], build_s: float,
-           wall_s: float) -> dict:
-    """The JSON report of a study."""
+           wall_s: float, revision: dict | None = None) -> dict:
+    """The JSON report of a study; ``revision`` is the source revision taken when the
+    study started (the code it imported), by default the tree's now."""
     valid = [e for e in episodes if e["valid"]]
     n_moves = [len(e["moves"]) for e in episodes]
     return {
@@ -196,7 +197,7 @@ def report(args: argparse.Namespace, episodes: list[dict], build_s: float,
                    "camera_scale": args.camera_scale, "rate_hz": args.rate,
                    "look_after_s": args.look_after, "max_views": args.max_views,
                    "plan_lead_s": args.plan_lead, "settle_s": args.settle,
-                   "renderer": args.renderer, **source_revision()},
+                   "renderer": args.renderer, **(revision or source_revision())},
         "n": len(episodes), "valid": len(valid),
         "valid_rate": len(valid) / len(episodes) if episodes else None,
         "moves_histogram": np.bincount(n_moves, minlength=args.max_views + 1).tolist(),
@@ -233,6 +234,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    revision = source_revision()  # before the study: later edits of the tree are not in it
     study = Observation(args)
     t0 = time.perf_counter()
     episodes = []
@@ -243,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
               f" after {len(e['moves'])} moves"
               + (f", {e['time_to_valid_s']:.2f} s, {e['error_mm']:.2f} mm" if e["valid"]
                  else f" ({e.get('reason')})"), flush=True)
-    out = report(args, episodes, study.planner_build_s, time.perf_counter() - t0)
+    out = report(args, episodes, study.planner_build_s, time.perf_counter() - t0, revision)
     first = (f"bench.observe (6.1{args.q0}): valid estimate for {out['valid']} of {out['n']}"
              f" poses ({100 * out['valid_rate']:.1f} %)")
     if out["failures"]:

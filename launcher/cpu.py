@@ -2,7 +2,9 @@
 
 On Linux ``/proc/<pid>/stat`` holds a process's user and system time in clock ticks
 (fields 14, 15; fields 16, 17 for its waited-for children). The supervisor samples its
-services every poll; :class:`CpuMeter` keeps the newest sample of each incarnation and
+services every poll, each with its live descendants (the sim's render worker is its
+child, ``/proc/<pid>/task/<tid>/children``); :class:`CpuMeter` keeps the newest sample
+of each incarnation and
 adds up the incarnations of a restarted service (an ended one keeps its last sample,
 at most one poll period short). Where ``/proc`` is missing (not Linux) the figures are
 None, never a guess.
@@ -29,13 +31,38 @@ def cpu_seconds_from_stat(text: str, clock_ticks: int = CLOCK_TICKS) -> float:
     return (utime + stime + cutime + cstime) / float(clock_ticks)
 
 
-def process_cpu_seconds(pid: int) -> float | None:
-    """CPU [s] of ``pid`` so far, or None when it cannot be read (gone, not Linux)."""
+def _own_cpu_seconds(pid: int) -> float | None:
     try:
         with open(f"/proc/{pid}/stat") as f:
             return cpu_seconds_from_stat(f.read())
     except (OSError, ValueError, IndexError):
         return None
+
+
+def child_pids(pid: int) -> list[int]:
+    """The live children of ``pid`` (of all its threads); [] where it cannot be read."""
+    out: list[int] = []
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/children") as f:
+                out += [int(c) for c in f.read().split()]
+        except (OSError, ValueError):
+            continue
+    return out
+
+
+def process_cpu_seconds(pid: int) -> float | None:
+    """CPU [s] of ``pid`` and its live descendants so far (an ended, waited-for child
+    is in the parent's own figure), or None when ``pid`` cannot be read (gone, not
+    Linux)."""
+    own = _own_cpu_seconds(pid)
+    if own is None:
+        return None
+    return own + sum(process_cpu_seconds(c) or 0.0 for c in child_pids(pid))
 
 
 @dataclass

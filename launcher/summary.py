@@ -98,13 +98,14 @@ def caveats(result: dict) -> list[str]:
 
 
 def _pct(ratio) -> str:
+    """A ratio in percent to 0.01 % (99.96 %, not a rounded 100.0 %)."""
     return _fmt(100.0 * ratio if isinstance(ratio, int | float) and not isinstance(ratio, bool)
-                else None, ".1f", " %")
+                else None, ".2f", " %")
 
 
 def realtime_text(rt) -> str:
     """The summary's loop line from result.json's ``realtime`` block, e.g. "realtime:
-    15202 ticks, fresh torque 25.3 % (11362 without), 15178 overruns, max lateness
+    15202 ticks, fresh torque 25.26 % (11362 without), 15178 overruns, max lateness
     42.0 ms, 16 watchdog holds: did NOT hold real time"; "-" without the block."""
     if not isinstance(rt, dict):
         return "-"

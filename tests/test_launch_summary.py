@@ -240,10 +240,10 @@ def test_a_run_that_did_not_hold_real_time_says_so_first_even_when_it_grasped() 
     r = recorded(mode="realtime", realtime=realtime_block("realtime", SIM_REALTIME_FAILED))
     first = summary(r, Path("r.json")).splitlines()[0]
     assert first.startswith("grasp SUCCEEDED (with did NOT hold real time: fresh torque "
-                            "25.3 %, max lateness 42.0 ms, ")
+                            "25.26 %, max lateness 42.0 ms, ")
     assert caveats(r)[0].startswith("did NOT hold real time")
     assert realtime_text(r["realtime"]) == (
-        "realtime: 15202 ticks, fresh torque 25.3 % (11362 without), 15178 overruns, "
+        "realtime: 15202 ticks, fresh torque 25.26 % (11362 without), 15178 overruns, "
         "max lateness 42.0 ms, 16 watchdog holds: did NOT hold real time")
     held = realtime_block("realtime", {"steps": 1000, "ticks_fresh_torque": 1000,
                                        "realtime_overruns": 0, "max_lateness_us": 800,

@@ -46,6 +46,27 @@ def test_cpu_seconds_from_a_stat_line_with_an_awkward_command_name() -> None:
     assert cpu_seconds_from_stat(line, clock_ticks=100) == 3.1
 
 
+def test_a_process_cpu_includes_its_live_children() -> None:
+    """The sim's render worker is its child: its CPU time counts for the sim."""
+    import subprocess
+    import sys
+
+    from launcher.cpu import _own_cpu_seconds, child_pids, process_cpu_seconds
+
+    spin = subprocess.Popen([sys.executable, "-c",
+                             "import time\nt = time.process_time()\n"
+                             "while time.process_time() - t < 0.6: pass\ntime.sleep(30)"])
+    try:
+        wait_until(lambda: (_own_cpu_seconds(spin.pid) or 0.0) >= 0.5, 30.0,
+                   "the child's CPU time", observe=lambda: _own_cpu_seconds(spin.pid))
+        assert spin.pid in child_pids(os.getpid())
+        mine, tree = _own_cpu_seconds(os.getpid()), process_cpu_seconds(os.getpid())
+        assert tree - mine >= 0.5
+    finally:
+        spin.kill()
+        spin.wait()
+
+
 def test_cpu_meter_adds_up_incarnations() -> None:
     meter = CpuMeter()
     assert meter.seconds() is None  # nothing read yet: no figure, not zero
