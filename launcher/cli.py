@@ -69,6 +69,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--camera-scale", type=float, default=1.0)
     p.add_argument("--camera-rate", type=float, default=10.0, help="[Hz sim time]")
+    p.add_argument("--priority", choices=("auto", "off"), default="auto",
+                   help="realtime: run the sim and the controller at a higher priority "
+                        "(needs root or CAP_SYS_NICE; said in the result when refused)")
+    p.add_argument("--pin", default=None, metavar="SERVICE=CPU[+CPU],...",
+                   help="CPU affinity per service, e.g. sim=1,controller=1")
     p.add_argument("--render-in-process", action="store_true",
                    help="render the camera in the sim's loop, not in its render worker")
     p.add_argument("--out", default="runs", help="folder of the run folders")

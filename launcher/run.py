@@ -25,11 +25,21 @@ from launcher.observer import Observer
 from launcher.processes import free_port, process_table
 from launcher.profile import profile_name, realism_profile
 from launcher.report import write_report
+from launcher.scheduling import SchedulingPolicy, parse_pins, realtime_policy
 from launcher.supervisor import Supervisor
 from launcher.viewer import has_display, start_viewer
 from models.robot import Robot
 
 log = logging.getLogger(__name__)
+
+
+def scheduling_policy(args: argparse.Namespace) -> SchedulingPolicy | None:
+    """realtime: the loop's processes at a higher priority (``--priority off``: not)
+    and ``--pin``'s CPU sets; lockstep: only ``--pin``'s."""
+    pins = parse_pins(getattr(args, "pin", None))
+    if args.mode == "realtime":
+        return realtime_policy(pins, raise_priority=getattr(args, "priority", "auto") != "off")
+    return SchedulingPolicy(cpus=pins) if pins else None
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -46,7 +56,8 @@ def run(args: argparse.Namespace) -> dict:
     viewer, args.viewer_url = None, None
     if getattr(args, "viewer", False) and args.rrd_dir is not None:
         viewer, args.viewer_url = start_viewer(free_port())
-    sup = Supervisor(process_table(run_id, port, args), run_dir / "logs")
+    sup = Supervisor(process_table(run_id, port, args), run_dir / "logs",
+                     scheduling=scheduling_policy(args))
     rec = Recorder("launch", args.rrd_dir, run_id, args.viewer_url)
     robot = Robot()
     obs = Observer(rec=rec if rec.enabled else None, robot=robot)
@@ -74,6 +85,7 @@ def run(args: argparse.Namespace) -> dict:
         finally:
             faults.stop()
             result.update(run_counters(obs, sup, faults, t_wall0, args.mode))
+            result["scheduling"] = {n: a.as_dict() for n, a in sup.scheduling_outcome.items()}
             sup.stop()
             result["alive_after_stop"] = [n for n, a in sup.alive().items() if a]
     write_report(run_dir, obs, rec, robot, result, args.rrd)

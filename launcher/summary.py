@@ -63,7 +63,8 @@ def caveats(result: dict) -> list[str]:
     a realtime loop that did not hold real time (first), deadline misses, realtime
     overruns, watchdog holds, stale or refused torque commands,
     unsafe events (with their kinds), restarts, saturated torques, failed or rejected
-    online updates, injected faults, observation moves (the start state did not do)."""
+    online updates, injected faults, a refused priority or CPU set, observation moves
+    (the start state did not do)."""
     r = result
     ctl = (r.get("service_counters") or {}).get("controller") or {}
     sim = (r.get("service_counters") or {}).get("sim") or {}
@@ -87,6 +88,11 @@ def caveats(result: dict) -> list[str]:
         (len(r.get("faults_injected") or []), "injected faults"),
     )
     out = [f"{n} {what}" for n, what in counts if _count(n) > 0]
+    sched = r.get("scheduling") if isinstance(r.get("scheduling"), dict) else {}
+    refused = [str(a.get("message") or n) for n, a in sched.items()
+               if isinstance(a, dict) and a.get("ok") is False]
+    if refused:
+        out.append(f"scheduling not applied ({'; '.join(refused)})")
     rt = r.get("realtime") if isinstance(r.get("realtime"), dict) else {}
     if rt.get("held") is False:
         out.insert(0, f"did NOT hold real time: fresh torque {_pct(rt.get('fresh_torque_ratio'))}"

@@ -4,7 +4,10 @@ The process table is data (``ServiceSpec``); ``Supervisor`` starts each entry as
 ``python -m <module> <args>`` in its own process group, restarts one that exits while
 the run is on (counting restarts, with a short back-off), and on ``stop()`` terminates
 every group (SIGTERM, then SIGKILL after a grace period), so that neither Ctrl-C nor a
-failure leaves orphans. Output of each service goes to ``<log_dir>/<name>.log``.
+failure leaves orphans. Output of each service goes to ``<log_dir>/<name>.log``. With a
+``scheduling`` policy (``launcher.scheduling``) each service's priority and CPU set are
+applied at its start and again at every poll (for the threads it starts later); the
+outcome per service is in ``scheduling_outcome``, a refusal logged once.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from pathlib import Path
 
 from launcher.cpu import CpuMeter
 from launcher.errors import SupervisorError
+from launcher.scheduling import Applied, SchedulingPolicy, apply
 
 __all__ = ["ServiceSpec", "Supervisor", "SupervisorError"]
 
@@ -56,12 +60,14 @@ class Supervisor:
     env: dict[str, str] = field(default_factory=dict)
     poll_period: float = 0.1  # [s]
     backoff: float = 0.3  # [s] before a restart
+    scheduling: SchedulingPolicy | None = None
 
     def __post_init__(self) -> None:
         self._running: dict[str, _Running] = {}
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
+        self.scheduling_outcome: dict[str, Applied] = {}
         self.events: list[tuple[float, str, str]] = []  # (wall time, service, what)
         self.cpu = CpuMeter()  # CPU seconds per service, sampled every poll
 
@@ -71,12 +77,15 @@ class Supervisor:
         env = {**os.environ, **self.env}
         cmd = [sys.executable, "-m", spec.module, *spec.args]
         try:
-            return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env,
+            proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env,
                                     start_new_session=True)
         except OSError as exc:
             raise SupervisorError(f"cannot start {spec.name}: {exc}") from exc
         finally:
             out.close()
+        self.scheduling_outcome.pop(spec.name, None)  # a new incarnation: try again
+        self._schedule(spec.name, proc.pid)
+        return proc
 
     def start(self) -> None:
         """Start every service and the watcher thread."""
@@ -93,6 +102,7 @@ class Supervisor:
                     code = run.process.poll()
                     if code is None:
                         self.cpu.sample(name, run.process.pid)
+                        self._schedule(name, run.process.pid)
                     if code is None or run.given_up or self._stop.is_set():
                         continue
                     self.events.append((time.time(), name, f"exited {code}"))
@@ -107,6 +117,19 @@ class Supervisor:
                     run.restarts += 1
                     run.started = time.monotonic()
                     self.events.append((time.time(), name, "restarted"))
+
+    def _schedule(self, name: str, pid: int) -> None:
+        """Apply the policy to the service's threads (stops after a refusal)."""
+        policy = self.scheduling
+        if policy is None or not policy.wants(name):
+            return
+        last = self.scheduling_outcome.get(name)
+        if last is not None and not last.ok:
+            return
+        outcome = apply(pid, name, policy)
+        self.scheduling_outcome[name] = outcome
+        if not outcome.ok:
+            log.warning("scheduling not applied: %s", outcome.message)
 
     def pid(self, name: str) -> int:
         """PID of a running service."""

@@ -1,0 +1,132 @@
+"""Process priorities and CPU affinity of the services (issue 15, item 3).
+
+In ``--mode realtime`` the 1 kHz loop (the sim and the controller) must not wait behind
+vision, the planner's solves or the plots. :func:`realtime_policy` raises the loop's
+priority (niceness ``LOOP_NICE``); ``--pin SERVICE=CPU[+CPU...]`` adds CPU affinity. On
+Linux both are properties of each thread, so :func:`apply` sets them on every thread of
+the process (``/proc/<pid>/task``) and the supervisor applies them again at each poll,
+for the threads a service starts later (its Zenoh runtime, a render worker's threads
+inherit from the sim's). Where the OS refuses (raising priority needs root or
+``CAP_SYS_NICE``; a CPU that does not exist) the service runs as it is and the outcome
+says so: :class:`Applied` carries ``ok`` and a message that the launcher logs, writes
+into result.json (``scheduling``) and, when it failed, names on the summary's first
+line. Nothing else changes: the services behave the same at any priority.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+__all__ = ["Applied", "LOOP_NICE", "LOOP_SERVICES", "SchedulingPolicy", "apply",
+           "parse_pins", "realtime_policy", "thread_ids"]
+
+#: niceness of the loop's processes in realtime (-20 highest, 0 normal)
+LOOP_NICE = -10
+#: the processes of the 1 kHz loop
+LOOP_SERVICES = ("sim", "controller")
+
+
+class SchedulingError(ValueError):
+    """A --pin argument that cannot be read."""
+
+
+@dataclass(frozen=True)
+class SchedulingPolicy:
+    """Niceness and CPU sets per service (a service not named is left as it is)."""
+
+    nice: dict[str, int] = field(default_factory=dict)
+    cpus: dict[str, tuple[int, ...]] = field(default_factory=dict)
+
+    def wants(self, service: str) -> bool:
+        return service in self.nice or service in self.cpus
+
+
+@dataclass
+class Applied:
+    """What :func:`apply` did for one service: the requested and the observed values."""
+
+    nice: int | None = None  # requested
+    cpus: tuple[int, ...] | None = None  # requested
+    nice_observed: int | None = None  # of the main thread, read back
+    cpus_observed: tuple[int, ...] | None = None
+    ok: bool = True
+    message: str = ""
+
+    def as_dict(self) -> dict:
+        return {"nice": self.nice, "nice_observed": self.nice_observed,
+                "cpus": list(self.cpus) if self.cpus is not None else None,
+                "cpus_observed": (list(self.cpus_observed) if self.cpus_observed is not None
+                                  else None), "ok": self.ok, "message": self.message}
+
+
+def realtime_policy(pins: dict[str, tuple[int, ...]] | None = None,
+                    raise_priority: bool = True) -> SchedulingPolicy:
+    """The loop's processes at ``LOOP_NICE`` (unless ``raise_priority`` is off), and the
+    CPU sets of ``pins``."""
+    nice = dict.fromkeys(LOOP_SERVICES, LOOP_NICE) if raise_priority else {}
+    return SchedulingPolicy(nice=nice, cpus=dict(pins or {}))
+
+
+def parse_pins(text: str | None) -> dict[str, tuple[int, ...]]:
+    """``"sim=1,controller=1+0"`` -> {"sim": (1,), "controller": (0, 1)}."""
+    out: dict[str, tuple[int, ...]] = {}
+    if not text:
+        return out
+    for item in text.split(","):
+        name, sep, cpus = item.partition("=")
+        try:
+            values = tuple(sorted({int(c) for c in cpus.split("+")}))
+        except ValueError:
+            values = ()
+        if not sep or not name or not values or min(values) < 0:
+            raise SchedulingError(f"--pin takes SERVICE=CPU[+CPU...],..., got {item!r}")
+        out[name.strip()] = values
+    return out
+
+
+def thread_ids(pid: int) -> list[int]:
+    """The thread ids of ``pid`` ([pid] where /proc cannot be read)."""
+    try:
+        return sorted(int(t) for t in os.listdir(f"/proc/{pid}/task"))
+    except (OSError, ValueError):
+        return [pid]
+
+
+def apply(pid: int, service: str, policy: SchedulingPolicy) -> Applied:
+    """Set the policy's niceness and CPU set on every thread of ``pid`` (module
+    docstring); never raises: a refusal is in the result."""
+    nice, cpus = policy.nice.get(service), policy.cpus.get(service)
+    out = Applied(nice=nice, cpus=cpus)
+    problems = []
+    for tid in thread_ids(pid):
+        try:
+            if nice is not None and os.getpriority(os.PRIO_PROCESS, tid) != nice:
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+        except PermissionError:
+            problems.append(f"niceness {nice} refused (raising a priority needs root or "
+                            "CAP_SYS_NICE): normal priority")
+            break
+        except ProcessLookupError:
+            continue
+        except OSError as exc:
+            problems.append(f"niceness {nice}: {exc}")
+            break
+    for tid in thread_ids(pid):
+        try:
+            if cpus is not None and tuple(sorted(os.sched_getaffinity(tid))) != cpus:
+                os.sched_setaffinity(tid, cpus)
+        except ProcessLookupError:
+            continue
+        except (OSError, AttributeError) as exc:  # a CPU that does not exist; not Linux
+            problems.append(f"CPUs {list(cpus or ())}: {exc}: any CPU")
+            break
+    try:
+        out.nice_observed = os.getpriority(os.PRIO_PROCESS, pid)
+        out.cpus_observed = tuple(sorted(os.sched_getaffinity(pid)))
+    except (OSError, AttributeError):
+        pass
+    if problems:
+        out.ok = False
+        out.message = f"{service}: " + "; ".join(dict.fromkeys(problems))
+    return out
