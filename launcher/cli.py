@@ -74,8 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(needs root or CAP_SYS_NICE; said in the result when refused)")
     p.add_argument("--pin", default=None, metavar="SERVICE=CPU[+CPU],...",
                    help="CPU affinity per service, e.g. sim=1,controller=1")
-    p.add_argument("--render-in-process", action="store_true",
-                   help="render the camera in the sim's loop, not in its render worker")
+    p.add_argument("--render-worker", choices=("auto", "on", "off"), default="auto",
+                   help="the camera's frames from a render process beside the sim's loop; "
+                        "auto: on in realtime, off in lockstep")
     p.add_argument("--out", default="runs", help="folder of the run folders")
     p.add_argument("--result", default=None, help="result file (default runs/<id>/result.json)")
     p.add_argument("--startup-timeout", type=float, default=120.0, help="[s wall]")

@@ -50,7 +50,7 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
             rrd = (*rrd, "--viewer", args.viewer_url)
     sim = (*common_for("sim"), "--mode", args.mode, "--camera-scale", str(args.camera_scale),
            "--camera-rate", str(args.camera_rate), *rrd,
-           *(("--render-in-process",) if getattr(args, "render_in_process", False) else ()))
+           "--render-worker", getattr(args, "render_worker", "auto"))
     injected = list(getattr(args, "inject", None) or [])
     return [
         ServiceSpec("sim", "services.sim", (*sim, *fault_args(injected, "sim"))),

@@ -178,3 +178,10 @@ def test_realtime_leaves_out_an_exposure_that_finds_the_worker_busy() -> None:
     finally:
         node.close()
         core.close()
+
+
+def test_the_service_uses_the_worker_in_realtime_and_not_in_lockstep() -> None:
+    from services.sim.__main__ import render_worker_on
+
+    assert render_worker_on("auto", "realtime") and not render_worker_on("auto", "lockstep")
+    assert render_worker_on("on", "lockstep") and not render_worker_on("off", "realtime")

@@ -9,6 +9,13 @@ from services.sim.core import SimConfig, SimCore
 from services.sim.node import NodeConfig, SimNode
 
 
+def render_worker_on(choice: str, mode: str) -> bool:
+    """Whether the frames come from the render worker: ``auto`` uses it in realtime,
+    where a frame rendered in the loop stalls the 1 kHz step for its whole render, and
+    not in lockstep, where on 2 cores it measured 8 % slower (docs/benchmarks.md)."""
+    return choice == "on" or (choice == "auto" and mode == "realtime")
+
+
 def build(ctx: ServiceContext) -> SimNode:
     """The sim node of the parsed command line (the core is closed after the bus)."""
     args = ctx.args
@@ -19,7 +26,7 @@ def build(ctx: ServiceContext) -> SimNode:
     ctx.cleanups.append(core.close)
     config = NodeConfig(mode=args.mode, lockstep_deadline=args.deadline,
                         camera_rate=args.camera_rate, max_steps=args.max_steps,
-                        render_worker=not args.render_in_process)
+                        render_worker=render_worker_on(args.render_worker, args.mode))
     return SimNode(ctx.bus, core, config, ctx.recorder, faults=ctx.faults)
 
 
@@ -33,8 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--flexible-joints", action="store_true",
                    help="motor-side dynamics (also on with robot.flexible_joints)")
     p.add_argument("--renderer", choices=("egl", "tiny"), default="egl")
-    p.add_argument("--render-in-process", action="store_true",
-                   help="render in the physics loop (default: a render worker process, EGL)")
+    p.add_argument("--render-worker", choices=("auto", "on", "off"), default="auto",
+                   help="frames from a render process beside the physics (EGL); auto: on "
+                        "in realtime, off in lockstep (measured faster on 2 cores)")
     p.add_argument("--watchdog", type=float, default=0.05, help="torque timeout [s sim]")
     p.add_argument("--max-steps", type=int, default=None)
     return run_service("sim", p, build, argv)

@@ -24,7 +24,10 @@ in realtime publishing it when it arrives (``frames_late`` when that is after it
 release step) and leaving out an exposure that finds the worker still busy
 (``frames_skipped_render_busy``). The frame is the same, pixel for pixel, as one
 rendered in the loop (``render_worker=False``, the TinyRenderer backend, or a worker
-that failed: ``render_worker_failures``).
+that failed: ``render_worker_failures``). The service uses the worker in realtime, where
+a frame rendered in the loop stalls the 1 kHz step for its whole render, and not in
+lockstep, where on a 2-core machine it gains nothing (the other core is busy with the
+rest of the stack) and measured 8 % slower.
 Resets arrive through a queryable and are carried out by the loop thread between two
 steps (PyBullet is single-threaded).
 All PyBullet work happens on the loop thread; Zenoh callbacks only hand data over.
@@ -109,6 +112,7 @@ class NodeConfig:
     record_rate: float = 50.0  # [Hz sim time] joint transforms into the Rerun recording
     max_steps: int | None = None  # run() ends after this many steps (None: on stop())
     render_worker: bool = True  # frames from a render process (EGL backend only)
+    # (the service's --render-worker auto turns it off in lockstep, on in realtime)
     render_timeout: float = 30.0  # [s wall] lockstep: wait for a frame, then render here
 
     def __post_init__(self) -> None:

@@ -7,7 +7,7 @@ renderers with one interface (``submit``, ``take``, ``outstanding``, ``discard``
 ``close``):
 
 * :class:`InlineRenderer`: renders at ``submit`` in the sim's own process (the
-  TinyRenderer backend, or ``--render-in-process``);
+  TinyRenderer backend, lockstep by default, or ``--render-worker off``);
 * :class:`RenderWorker`: a process of its own (``python -m services.sim.render_worker``,
   joined by a socket pair; its own PyBullet client holding
   the visual scene, an :class:`~services.sim.camera.EglMirror` that follows the
