@@ -185,3 +185,26 @@ def test_the_service_uses_the_worker_in_realtime_and_not_in_lockstep() -> None:
 
     assert render_worker_on("auto", "realtime") and not render_worker_on("auto", "lockstep")
     assert render_worker_on("on", "lockstep") and not render_worker_on("off", "realtime")
+
+
+def test_realtime_with_the_worker_accounts_for_every_exposure() -> None:
+    """Each exposure is published (on time or late), left out because the worker was
+    busy, or still on its way when the loop stops: none disappears."""
+    net = MemoryNetwork()
+    core = SimCore(SimConfig(camera_scale=SCALE))
+    node = SimNode(net.bus("sim"), core, NodeConfig(mode="realtime", camera_rate=20.0,
+                                                    render_worker=True))
+    try:
+        assert isinstance(node._renderer, RenderWorker)
+        for _ in range(100):  # until the first frame (its render loads the mirror) is out
+            node.run(max_steps=100)
+            if node.counters["images"] >= 2:
+                break
+        c = node.counters
+        exposures = (core.step_index - 1) // 50 + 1  # steps 0, 50, 100, ...
+        assert c["images"] >= 2
+        assert c["images"] + c["frames_skipped_render_busy"] + len(node._frames) == exposures
+        assert c["frames_late"] <= c["images"] and c["render_worker_failures"] == 0
+    finally:
+        node.close()
+        core.close()

@@ -111,8 +111,8 @@ class NodeConfig:
     realtime_max_lag_steps: int = 50  # realtime: oldest command step still accepted
     record_rate: float = 50.0  # [Hz sim time] joint transforms into the Rerun recording
     max_steps: int | None = None  # run() ends after this many steps (None: on stop())
-    render_worker: bool = True  # frames from a render process (EGL backend only)
-    # (the service's --render-worker auto turns it off in lockstep, on in realtime)
+    render_worker: bool = False  # frames from a render process (EGL backend only)
+    # (the service's --render-worker auto turns it on in realtime, off in lockstep)
     render_timeout: float = 30.0  # [s wall] lockstep: wait for a frame, then render here
 
     def __post_init__(self) -> None:
