@@ -168,7 +168,9 @@ def build_fingers_nlp(n_grasp: int, t2: float, y_tol: float = 0.0,
     ``y_tol`` > 0 (not in the thesis) relaxes (4.19c) to |y_G,k - linear_k| <= y_tol:
     with zero end velocities (4.19d), an exactly linear y_G needs a jump of dy_G/dt at
     both ends, i.e. accelerations growing with N_G, which the proximal bound of
-    400 deg/s^2 (Table A.8) does not allow for |dy_G| >~ 5 mm; y_tol = 0 is (4.19c).
+    400 deg/s^2 (Table A.8) does not allow beyond |dy_G| ~1-1.5 mm at N_G = 10 (0.5 mm
+    at N_G = 3; in-process probe of 2026-12-20, issue 16), while (4.17) asks for 24-30 mm;
+    y_tol = 0 is (4.19c).
     """
     n = n_grasp + 1
     lay = _Layout(2 * N_HAND, N_HAND, n, free_time=False)
