@@ -31,6 +31,7 @@ from common.faults import KINDS, Fault, FaultSpecError, parse_fault
 from launcher.evaluation import write_result
 from launcher.profile import parse_effect, realism_profile
 from launcher.run import run
+from launcher.scheduling import parse_pins
 from launcher.summary import summary
 from models import grasp_object
 from models.realism import Realism
@@ -72,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--priority", choices=("auto", "off"), default="auto",
                    help="realtime: run the sim and the controller at a higher priority "
                         "(needs root or CAP_SYS_NICE; said in the result when refused)")
-    p.add_argument("--pin", default=None, metavar="SERVICE=CPU[+CPU],...",
+    p.add_argument("--pin", type=parse_pins, default=None, metavar="SERVICE=CPU[+CPU],...",
                    help="CPU affinity per service, e.g. sim=1,controller=1")
     p.add_argument("--render-worker", choices=("auto", "on", "off"), default="auto",
                    help="the camera's frames from a render process beside the sim's loop; "

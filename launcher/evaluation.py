@@ -188,15 +188,16 @@ def realtime_block(mode: str | None, sim_counters: dict) -> dict:
     step behind the wall clock), ``max_lateness_ms`` (realtime), ``watchdog_holds``, and
     ``held``: in realtime, whether the loop held real time (fresh-torque ratio >=
     ``FRESH_TORQUE_RATIO_MIN`` and no watchdog hold); None in lockstep, where the wall
-    clock does not pace the loop. A figure the counters lack is None.
+    clock does not pace the loop, and when the counters do not tell (the summary then
+    says "real time not measured"). A figure the counters lack is None.
     """
     ticks, fresh = _int(sim_counters.get("steps")), _int(sim_counters.get("ticks_fresh_torque"))
     holds = _int(sim_counters.get("watchdog_holds"))
     lateness = _int(sim_counters.get("max_lateness_us"))
     ratio = fresh / ticks if ticks and fresh is not None else None
-    held = None
-    if mode == "realtime":
-        held = bool(ratio is not None and ratio >= FRESH_TORQUE_RATIO_MIN and holds == 0)
+    held = None  # lockstep, or a realtime run whose sim counters are missing
+    if mode == "realtime" and ratio is not None and holds is not None:
+        held = bool(ratio >= FRESH_TORQUE_RATIO_MIN and holds == 0)
     return {
         "mode": mode,
         "ticks": ticks,

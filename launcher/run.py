@@ -36,7 +36,8 @@ log = logging.getLogger(__name__)
 def scheduling_policy(args: argparse.Namespace) -> SchedulingPolicy | None:
     """realtime: the loop's processes at a higher priority (``--priority off``: not)
     and ``--pin``'s CPU sets; lockstep: only ``--pin``'s."""
-    pins = parse_pins(getattr(args, "pin", None))
+    pin = getattr(args, "pin", None)
+    pins = parse_pins(pin) if isinstance(pin, str) else dict(pin or {})
     if args.mode == "realtime":
         return realtime_policy(pins, raise_priority=getattr(args, "priority", "auto") != "off")
     return SchedulingPolicy(cpus=pins) if pins else None
@@ -85,7 +86,7 @@ def run(args: argparse.Namespace) -> dict:
         finally:
             faults.stop()
             result.update(run_counters(obs, sup, faults, t_wall0, args.mode))
-            result["scheduling"] = {n: a.as_dict() for n, a in sup.scheduling_outcome.items()}
+            result["scheduling"] = sup.scheduling_report()
             sup.stop()
             result["alive_after_stop"] = [n for n, a in sup.alive().items() if a]
     write_report(run_dir, obs, rec, robot, result, args.rrd)

@@ -5,12 +5,14 @@ vision, the planner's solves or the plots. :func:`realtime_policy` raises the lo
 priority (niceness ``LOOP_NICE``); ``--pin SERVICE=CPU[+CPU...]`` adds CPU affinity. On
 Linux both are properties of each thread, so :func:`apply` sets them on every thread of
 the process (``/proc/<pid>/task``) and the supervisor applies them again at each poll,
-for the threads a service starts later (its Zenoh runtime, a render worker's threads
-inherit from the sim's). Where the OS refuses (raising priority needs root or
-``CAP_SYS_NICE``; a CPU that does not exist) the service runs as it is and the outcome
-says so: :class:`Applied` carries ``ok`` and a message that the launcher logs, writes
-into result.json (``scheduling``) and, when it failed, names on the summary's first
-line. Nothing else changes: the services behave the same at any priority.
+for the threads a service starts later (its Zenoh runtime). A child process inherits
+them at its start: the sim's render worker puts itself back to normal priority on any
+CPU (``services.sim.render_worker``), since it is no part of the loop. Where the OS
+refuses (raising priority needs root or ``CAP_SYS_NICE``; a CPU that does not exist) the
+service runs as it is and the outcome says so: :class:`Applied` carries ``ok`` and a
+message that the launcher logs, writes into result.json (``scheduling``) and, when it
+failed, names on the summary's first line. Nothing else changes: the services behave the
+same at any priority.
 """
 
 from __future__ import annotations
@@ -18,13 +20,15 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 
-__all__ = ["Applied", "LOOP_NICE", "LOOP_SERVICES", "SchedulingPolicy", "apply",
+__all__ = ["Applied", "LOOP_NICE", "LOOP_SERVICES", "SERVICES", "SchedulingPolicy", "apply",
            "parse_pins", "realtime_policy", "thread_ids"]
 
 #: niceness of the loop's processes in realtime (-20 highest, 0 normal)
 LOOP_NICE = -10
 #: the processes of the 1 kHz loop
 LOOP_SERVICES = ("sim", "controller")
+#: the services a --pin may name (launcher.processes' table)
+SERVICES = ("sim", "vision", "estimator", "planner", "controller")
 
 
 class SchedulingError(ValueError):
@@ -79,9 +83,13 @@ def parse_pins(text: str | None) -> dict[str, tuple[int, ...]]:
             values = tuple(sorted({int(c) for c in cpus.split("+")}))
         except ValueError:
             values = ()
+        name = name.strip()
         if not sep or not name or not values or min(values) < 0:
             raise SchedulingError(f"--pin takes SERVICE=CPU[+CPU...],..., got {item!r}")
-        out[name.strip()] = values
+        if name not in SERVICES:
+            raise SchedulingError(f"--pin: no service {name!r} (services: "
+                                  f"{', '.join(SERVICES)})")
+        out[name] = values
     return out
 
 

@@ -97,6 +97,8 @@ def caveats(result: dict) -> list[str]:
     if rt.get("held") is False:
         out.insert(0, f"did NOT hold real time: fresh torque {_pct(rt.get('fresh_torque_ratio'))}"
                       f", max lateness {_fmt(rt.get('max_lateness_ms'), '.1f', ' ms')}")
+    elif r.get("mode") == "realtime" and rt.get("held") is None:
+        out.insert(0, "real time not measured (no sim counters)")
     n_views = len(r.get("observation_moves") or [])
     if n_views:
         out.append(f"{n_views} observation move{'s' if n_views > 1 else ''} first")

@@ -131,6 +131,11 @@ class Supervisor:
         if not outcome.ok:
             log.warning("scheduling not applied: %s", outcome.message)
 
+    def scheduling_report(self) -> dict[str, dict]:
+        """The policy's outcome per service, as result.json's ``scheduling``."""
+        with self._lock:
+            return {n: a.as_dict() for n, a in self.scheduling_outcome.items()}
+
     def pid(self, name: str) -> int:
         """PID of a running service."""
         with self._lock:

@@ -76,7 +76,10 @@ def test_summary_of_a_success_names_the_figures() -> None:
          "restarts": {"sim": 0, "vision": 1}, "faults_injected": [
              {"fault": "kill:vision@4"}], "wall_s": 49.5, "rrd": "/x/run.rrd",
          "rrd_verified": False,
-         "observation_moves": [{"reason": "planner: (4.44e)", "source": "pose"}]}
+         "observation_moves": [{"reason": "planner: (4.44e)", "source": "pose"}],
+         "realtime": realtime_block("realtime", {"steps": 12000, "ticks_fresh_torque": 11990,
+                                                 "realtime_overruns": 0, "watchdog_holds": 0,
+                                                 "max_lateness_us": 900})}
     text = summary(r, Path("/x/result.json"))
     # a success that needed a restart after an injected fault says so on its first line
     assert text.splitlines()[0] == ("grasp SUCCEEDED (with 1 restarts, 1 injected faults, "
@@ -229,7 +232,9 @@ def test_realtime_block_from_the_sim_counters() -> None:
     assert realtime_block("realtime", good)["held"] is True
     assert realtime_block("realtime", {**good, "ticks_fresh_torque": 9949})["held"] is False
     assert realtime_block("realtime", {**good, "watchdog_holds": 1})["held"] is False
-    assert realtime_block("realtime", {})["held"] is False  # nothing measured: not held
+    assert realtime_block("realtime", {})["held"] is None  # nothing measured: unknown
+    assert caveats({"mode": "realtime", "realtime": realtime_block("realtime", {})})[0] == (
+        "real time not measured (no sim counters)")
     lock = realtime_block("lockstep", {**good, "max_lateness_us": 0})
     assert lock["held"] is None and lock["max_lateness_ms"] is None
     assert lock["ticks_without_fresh_torque"] == 50

@@ -7,6 +7,7 @@ import os
 import pickle
 import signal
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -208,3 +209,71 @@ def test_realtime_with_the_worker_accounts_for_every_exposure() -> None:
     finally:
         node.close()
         core.close()
+
+
+def test_a_stuck_worker_is_replaced_after_its_stall_timeout(core) -> None:
+    """realtime polls without waiting: a worker that stops answering (SIGSTOP) is caught
+    by the age of its oldest job, and the job is rendered here."""
+    worker = RenderWorker(core.config.realism.camera, stall_timeout=1.0)
+    try:
+        os.kill(worker.pid, signal.SIGSTOP)
+        worker.submit(_job(core, 1))
+        assert worker.take(1, None) is None and worker.outstanding == 1
+        deadline = time.monotonic() + 20.0
+        while worker.outstanding and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not worker.alive and worker.failures == 1
+        assert worker.take(1, None) is not None
+    finally:
+        worker.close()
+
+
+def test_the_node_counts_a_failure_noticed_outside_take() -> None:
+    """A worker killed while idle is noticed by the realtime exposure's busy check; the
+    episode's counter and the heartbeat's alive gauge say so, frames keep coming."""
+    net = MemoryNetwork()
+    core = SimCore(SimConfig(camera_scale=SCALE))
+    node = SimNode(net.bus("sim"), core, NodeConfig(mode="realtime", camera_rate=20.0,
+                                                    render_worker=True))
+    try:
+        for _ in range(100):
+            node.run(max_steps=50)
+            if node.counters["images"] >= 1 and not node._frames:
+                break
+        assert node.status().counters["render_worker_alive"] == 1
+        os.kill(node._renderer.pid, signal.SIGKILL)
+        node._renderer._proc.wait(10)
+        images = node.counters["images"]
+        node.run(max_steps=120)
+        assert node.counters["render_worker_failures"] == 1
+        assert node.status().counters["render_worker_alive"] == 0
+        assert node.counters["images"] > images and node.counters["frames_lost_render"] == 0
+    finally:
+        node.close()
+        core.close()
+
+
+def _can_raise_priority() -> bool:
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, os.getpriority(os.PRIO_PROCESS, 0) - 1)
+        os.setpriority(os.PRIO_PROCESS, 0, os.getpriority(os.PRIO_PROCESS, 0) + 1)
+        return True
+    except PermissionError:
+        return False
+
+
+@pytest.mark.skipif(not _can_raise_priority(), reason="needs root or CAP_SYS_NICE")
+def test_the_worker_leaves_the_loops_priority(core) -> None:
+    """Started by a sim at the loop's niceness, the worker renders at normal priority."""
+    before = os.getpriority(os.PRIO_PROCESS, 0)
+    os.setpriority(os.PRIO_PROCESS, 0, -5)
+    try:
+        worker = RenderWorker(core.config.realism.camera)
+    finally:
+        os.setpriority(os.PRIO_PROCESS, 0, before)
+    try:
+        assert worker.alive
+        assert os.getpriority(os.PRIO_PROCESS, worker.pid) == 0
+        assert os.sched_getaffinity(worker.pid) == set(range(os.cpu_count()))
+    finally:
+        worker.close()

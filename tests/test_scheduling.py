@@ -46,6 +46,8 @@ def test_pins_are_parsed_and_bad_ones_named() -> None:
     for bad in ("sim", "sim=", "=1", "sim=a", "sim=-1"):
         with pytest.raises(SchedulingError, match="--pin takes"):
             parse_pins(bad)
+    with pytest.raises(SchedulingError, match="no service 'simm'"):
+        parse_pins("simm=1")
     policy = realtime_policy({"vision": (0,)})
     assert policy.nice == {"sim": -10, "controller": -10} and policy.cpus == {"vision": (0,)}
     assert realtime_policy(raise_priority=False).nice == {}

@@ -32,7 +32,8 @@ takes through the camera:
    (:func:`bayer_mosaic`, R G / G B from the top-left pixel) and collects one value,
    so the noise is drawn per photosite, once per pixel, and the colour image is
    demosaiced from it (:func:`demosaic`, OpenCV's bilinear demosaicing, which keeps
-   each photosite's own value): the interpolated channels carry spatially correlated
+   each photosite's own value inside the image; its one-pixel border copies the next
+   row or column): the interpolated channels carry spatially correlated
    noise, as a real colour camera's do. One draw per pixel instead of three also
    makes the noise, the largest cost of the sensor model, three times cheaper.
    Without noise (lighting alone) the gain is applied to the colour image.

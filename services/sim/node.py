@@ -16,18 +16,19 @@ shot and read noise from a generator seeded by the episode seed and k. With
 ``latency`` on the finished image waits in a queue and goes out at the first step at
 or after t_k + T_e / 2 + delivery latency (exposure end plus readout and transfer), in
 step counts, so lockstep runs stay deterministic; a reset drops the queued frames.
-The frames are rendered off the physics loop by default (``render_worker``,
-:mod:`services.sim.render_worker`): at step k the node hands a snapshot of the scene to
-a render worker process and steps on; at the frame's release step it takes the frame,
-in lockstep waiting for it if it is not ready (the wait is counted, ``render_wait_us``),
-in realtime publishing it when it arrives (``frames_late`` when that is after its
-release step) and leaving out an exposure that finds the worker still busy
-(``frames_skipped_render_busy``). The frame is the same, pixel for pixel, as one
-rendered in the loop (``render_worker=False``, the TinyRenderer backend, or a worker
-that failed: ``render_worker_failures``). The service uses the worker in realtime, where
-a frame rendered in the loop stalls the 1 kHz step for its whole render, and not in
-lockstep, where on a 2-core machine it gains nothing (the other core is busy with the
-rest of the stack) and measured 8 % slower.
+With ``render_worker`` (the service's choice in realtime) the frames are rendered off
+the physics loop (:mod:`services.sim.render_worker`): at step k the node hands a
+snapshot of the scene to a render worker process and steps on; at the frame's release
+step it takes the frame, in lockstep waiting for it if it is not ready (the wait is
+counted, ``render_wait_us``), in realtime publishing it when it arrives (``frames_late``
+when that is after its release step) and leaving out an exposure that finds the worker
+still busy (``frames_skipped_render_busy``). The frame is the same, pixel for pixel, as
+one rendered in the loop (``render_worker=False``, the TinyRenderer backend, or a worker
+that failed: ``render_worker_failures`` this episode, ``render_worker_alive`` 0 from
+then on; a frame that could not be rendered at all: ``frames_lost_render``). The service
+uses the worker in realtime, where a frame rendered in the loop stalls the 1 kHz step
+for its whole render, and not in lockstep, where on a 2-core machine it gains nothing
+(the other core is busy with the rest of the stack) and measured 8 % slower.
 Resets arrive through a queryable and are carried out by the loop thread between two
 steps (PyBullet is single-threaded).
 All PyBullet work happens on the loop thread; Zenoh callbacks only hand data over.
@@ -159,7 +160,8 @@ class SimNode:
                          "frames_dropped_fault": 0, "frames_occluded_fault": 0,
                          "ticks_fresh_torque": 0, "max_lateness_us": 0,
                          "render_wait_us": 0, "frames_late": 0,
-                         "frames_skipped_render_busy": 0, "render_worker_failures": 0}
+                         "frames_skipped_render_busy": 0, "render_worker_failures": 0,
+                         "frames_lost_render": 0}
         self._sub_torque = bus.subscribe(topics.TORQUE, self._on_torque)
         self._sub_finger = bus.subscribe(topics.FINGER_VELOCITY, self._on_finger)
         self._qbl_reset = bus.queryable(topics.RESET, self._on_reset)
@@ -178,9 +180,11 @@ class SimNode:
         self._renderer: RenderWorker | InlineRenderer
         if self.config.render_worker and core.world.renderer_backend == "egl" \
                 and self._cam_every:
-            self._renderer = RenderWorker(cam)
+            self._renderer = RenderWorker(cam, stall_timeout=self.config.render_timeout)
         else:
             self._renderer = InlineRenderer(cam, lambda job: core.render())
+        #: the renderer's failure and loss counts when the episode began
+        self._render_base = (self._renderer.failures, self._renderer.lost)
 
     # ------------------------------------------------------------ recording
     def _log_static(self) -> None:
@@ -240,12 +244,15 @@ class SimNode:
             return EpisodeResetReply(ok=False, message="sim loop did not take the reset")
 
     # ------------------------------------------------------------ loop parts
-    def _do_resets(self) -> None:
+    def _do_resets(self) -> bool:
+        """Carry out the queued resets; True when there was one."""
+        done = False
         while True:
             try:
                 req, answer = self._resets.get_nowait()
             except queue.Empty:
-                return
+                return done
+            done = True
             try:
                 q0 = (start_configuration(req.start_state) if req.start_state is not None
                       else np.asarray(req.q0, dtype=float))
@@ -259,6 +266,7 @@ class SimNode:
                 self._renderer.discard()
                 self._cam_prev = None
                 self.counters = dict.fromkeys(self.counters, 0)  # the episode's, as the core's
+                self._render_base = (self._renderer.failures, self._renderer.lost)
                 with self._cond:
                     self._torque = None
                     self._finger = None
@@ -307,6 +315,7 @@ class SimNode:
         core = self.core
         if self.config.mode == "realtime" and self._renderer.outstanding:
             self.counters["frames_skipped_render_busy"] += 1
+            self._count_render_failures()
             return
         H_cam = core.world.transform_camera_to_base()
         occlude = None
@@ -323,6 +332,7 @@ class SimNode:
             lighting_gain=core.episode_draw.camera.lighting_gain, seed=core.episode_draw.seed,
             occlude_points_camera=occlude)
         self._renderer.submit(job)
+        self._count_render_failures()
         self._frames.append((k + self._latency_steps, self._job_id, t, H_cam))
 
     def _motion(self, k: int, H_now: np.ndarray) -> CameraMotion | None:
@@ -344,10 +354,9 @@ class SimNode:
         while self._frames and self._frames[0][0] <= k:
             release, job_id, t_exp, H_cam = self._frames[0]
             t0 = time.monotonic()
-            failures = self._renderer.failures
             frame = self._renderer.take(job_id, self.config.render_timeout if lockstep else None)
             self.counters["render_wait_us"] += int((time.monotonic() - t0) * 1e6)
-            self.counters["render_worker_failures"] += self._renderer.failures - failures
+            self._count_render_failures()
             if frame is None:
                 if lockstep:  # a renderer that lost the job: nothing to wait for
                     self._frames.popleft()
@@ -357,6 +366,12 @@ class SimNode:
             if release < k:
                 self.counters["frames_late"] += 1
             self._publish_frame(frame, t_exp, H_cam)
+
+    def _count_render_failures(self) -> None:
+        """The episode's worker failures and lost frames (noticed by any renderer call)."""
+        failures0, lost0 = self._render_base
+        self.counters["render_worker_failures"] = self._renderer.failures - failures0
+        self.counters["frames_lost_render"] = self._renderer.lost - lost0
 
     def _publish_frame(self, frame: RenderedFrame, t_exposure: float,
                        transform_camera_to_base: np.ndarray) -> None:
@@ -428,14 +443,17 @@ class SimNode:
         for name, sub in (("torque", self._sub_torque), ("finger_velocity", self._sub_finger)):
             counters.update(subscription_counters(sub.counters, f"{name}_"))
         counters["reset_request_errors"] = self._qbl_reset.errors
+        counters["render_worker_alive"] = int(bool(getattr(self._renderer, "alive", True)))
         state = "degraded" if self.core.holding else "ok"
         msg = "holding: no torque commands" if self.core.holding else ""
         return Status(service="sim", state=state, message=msg, counters=counters)
 
     # ------------------------------------------------------------------ run
     def step_once(self, wall_target: float | None = None) -> None:
-        """One cycle: resets, outputs of step k, commands for step k, physics step."""
-        self._do_resets()
+        """One cycle: resets, outputs of step k, commands for step k, physics step. The
+        step of a reset is not late: the episode's wall clock starts there."""
+        if self._do_resets():
+            wall_target = None
         self._publish_outputs()
         self._take_commands(time.monotonic() if wall_target is None else wall_target)
         self.core.step()

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -123,6 +124,8 @@ class InlineRenderer:
     """Renders at ``submit``, in this process (``draw`` as for :class:`FrameRenderer`)."""
 
     failures = 0
+    lost = 0
+    alive = True
 
     def __init__(self, camera: CameraRealism, draw: Callable[[RenderJob], np.ndarray]) -> None:
         self._renderer = FrameRenderer(camera, draw)
@@ -150,8 +153,28 @@ class InlineRenderer:
         self._done.clear()
 
 
+def _leave_the_loop_scheduling() -> None:
+    """Back to normal priority on any CPU: the worker is started by the sim, whose
+    realtime priority and CPU set (``launcher.scheduling``) are the 1 kHz loop's, not
+    the renderer's. Lowering one's own priority and widening one's own CPU set need no
+    privilege; where the OS refuses, the worker renders as it is."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+    except OSError:
+        pass
+    try:
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+    except (OSError, AttributeError):
+        pass
+
+
 def _worker_main(conn: Connection, camera: CameraRealism) -> None:
-    """The worker process: render jobs in order until the pipe closes or says stop."""
+    """The worker process: render jobs in order until the socket closes or says stop.
+    SIGTERM and SIGINT are ignored: the supervisor signals the sim's whole process
+    group at shutdown, and the worker ends when the sim closes its end."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _leave_the_loop_scheduling()
     try:
         renderer, mirror = snapshot_renderer(camera)
     except Exception as exc:  # reported to the parent, which falls back
@@ -184,15 +207,23 @@ class RenderWorker:
 
     ``take(job_id, timeout)`` returns the job's frame, waiting for it up to ``timeout``
     [s wall] (None: do not wait, and None when it is not ready). A worker that fails
-    (start, death, error or timeout) is replaced by an in-process snapshot renderer:
-    every job not yet taken is rendered there; ``failures`` counts the failure.
+    (start, death, an error, ``take``'s timeout, or a job without its frame for
+    ``stall_timeout`` [s wall], which also catches a stuck worker in realtime) is
+    replaced by an in-process snapshot renderer: every job not yet taken is rendered
+    there; ``failures`` counts the failure, ``lost`` the frames that could not be
+    rendered even there.
     """
 
     def __init__(self, camera: CameraRealism,
-                 start_timeout: float = WORKER_START_TIMEOUT) -> None:
+                 start_timeout: float = WORKER_START_TIMEOUT,
+                 stall_timeout: float = 30.0) -> None:
         self.camera = camera
         self.failures = 0
+        self.lost = 0  # frames that could not be rendered at all (after a failure)
+        #: [s wall] a job older than this without its frame: the worker is stuck
+        self.stall_timeout = stall_timeout
         self._jobs: dict[int, RenderJob] = {}  # submitted, frame not yet received
+        self._submitted: dict[int, float] = {}  # job id -> wall time of submission
         self._done: dict[int, RenderedFrame] = {}  # received, not yet taken
         self._fallback: FrameRenderer | None = None
         self._fallback_mirror: EglMirror | None = None
@@ -225,18 +256,27 @@ class RenderWorker:
 
     @property
     def outstanding(self) -> int:
-        """Jobs submitted whose frame has not arrived yet."""
+        """Jobs submitted whose frame has not arrived yet (a worker stuck on one for
+        longer than ``stall_timeout`` is replaced here)."""
         self._receive(0.0)
+        self._check_stall()
         return len(self._jobs)
+
+    def _check_stall(self) -> None:
+        if self._jobs and self._fallback is None:
+            oldest = min(self._submitted.get(j, time.monotonic()) for j in self._jobs)
+            if time.monotonic() - oldest > self.stall_timeout:
+                self._fail(f"no frame from the render worker in {self.stall_timeout} s")
 
     def submit(self, job: RenderJob) -> None:
         """Queue ``job``; returns at once (the frame comes through ``take``)."""
         if self._closed:
             raise RenderWorkerError("the render worker is closed")
         if self._fallback is not None:
-            self._done[job.job_id] = self._fallback.render(job)
+            self._render_here(job)
             return
         self._jobs[job.job_id] = job
+        self._submitted[job.job_id] = time.monotonic()
         try:
             self._conn.send(job)
         except OSError as exc:
@@ -248,6 +288,7 @@ class RenderWorker:
         if self._fallback is None and job_id in self._jobs:
             if timeout is None:
                 self._receive(0.0)
+                self._check_stall()
             else:
                 deadline = time.monotonic() + timeout
                 while job_id in self._jobs and self._fallback is None:
@@ -263,6 +304,7 @@ class RenderWorker:
         self._receive(0.0)
         self._done.clear()
         self._jobs.clear()
+        self._submitted.clear()
 
     def _receive(self, timeout: float) -> None:
         """Read what the worker sent within ``timeout`` [s]: frames, errors, its end."""
@@ -273,12 +315,13 @@ class RenderWorker:
                 kind, payload = self._conn.recv()
                 timeout = 0.0
                 if kind == "frame":
+                    self._submitted.pop(payload.job_id, None)
                     if self._jobs.pop(payload.job_id, None) is not None:
                         self._done[payload.job_id] = payload
                 elif kind == "error":
                     self._fail(f"the render worker failed on a job: {payload[1]}")
                     return
-        except (EOFError, OSError) as exc:
+        except Exception as exc:  # EOF, a broken socket, an unreadable message
             self._fail(f"the render worker is gone ({exc!r})")
 
     def _fail(self, why: str) -> None:
@@ -288,22 +331,36 @@ class RenderWorker:
         self.failures += 1
         log.error("%s: rendering in the sim's process from now on", why)
         self._stop_process()
-        self._fallback, self._fallback_mirror = snapshot_renderer(self.camera)
+        try:
+            self._fallback, self._fallback_mirror = snapshot_renderer(self.camera)
+        except Exception as exc:  # no renderer at all: the frames are lost, counted
+            log.error("no in-process renderer either (%r): frames are lost", exc)
+            self._fallback = FrameRenderer(self.camera, _no_renderer)
         for job_id in sorted(self._jobs):
-            self._done[job_id] = self._fallback.render(self._jobs[job_id])
+            self._render_here(self._jobs[job_id])
         self._jobs.clear()
+        self._submitted.clear()
+
+    def _render_here(self, job: RenderJob) -> None:
+        """Render ``job`` in this process (after a failure); a job that cannot be
+        rendered loses its frame (``lost``) instead of stopping the sim's loop."""
+        try:
+            self._done[job.job_id] = self._fallback.render(job)
+        except Exception as exc:
+            self.lost += 1
+            log.error("frame of step %d lost: %r", job.step, exc)
 
     def _stop_process(self) -> None:
         try:
             self._conn.send(None)
         except OSError:
             pass
+        self._conn.close()  # a worker blocked sending a frame gets EPIPE and ends
         try:
             self._proc.wait(2.0)
         except subprocess.TimeoutExpired:
             self._proc.kill()
             self._proc.wait(2.0)
-        self._conn.close()
 
     def close(self) -> None:
         """Stop the worker (or close the fallback's mirror)."""
@@ -315,6 +372,10 @@ class RenderWorker:
         elif self._fallback_mirror is not None:
             self._fallback_mirror.close()
             self._fallback_mirror = None
+
+
+def _no_renderer(job: RenderJob) -> np.ndarray:
+    raise RenderWorkerError("no renderer could be loaded in the sim's process")
 
 
 def main(argv: list[str] | None = None) -> int:
