@@ -262,7 +262,9 @@ def _can_raise_priority() -> bool:
         return False
 
 
-@pytest.mark.skipif(not _can_raise_priority(), reason="needs root or CAP_SYS_NICE")
+@pytest.mark.skipif(not _can_raise_priority(),
+                    reason="a worker can only be started at the loop's raised priority, and "
+                    "go back from it, with root or CAP_SYS_NICE (CI runs as root)")
 def test_the_worker_leaves_the_loops_priority(core) -> None:
     """Started by a sim at the loop's niceness, the worker renders at normal priority."""
     before = os.getpriority(os.PRIO_PROCESS, 0)

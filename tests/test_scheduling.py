@@ -62,20 +62,21 @@ def _threads_child(n: int) -> subprocess.Popen:
     return proc
 
 
-@pytest.mark.skipif(not CAN_RAISE, reason="raising a priority needs root or CAP_SYS_NICE")
 def test_every_thread_gets_the_priority_and_the_cpu_set() -> None:
+    """Niceness 5 (a lower priority, which needs no privilege, so the test runs for any
+    user; the loop's -10 takes the same path) and CPU 0 on all threads."""
     proc = _threads_child(3)
     try:
         tids = thread_ids(proc.pid)
         assert len(tids) >= 4
-        out = apply(proc.pid, "sim", SchedulingPolicy(nice={"sim": -5}, cpus={"sim": (0,)}))
+        out = apply(proc.pid, "sim", SchedulingPolicy(nice={"sim": 5}, cpus={"sim": (0,)}))
         assert out.ok and out.message == ""
-        assert out.nice_observed == -5 and out.cpus_observed == (0,)
-        assert [os.getpriority(os.PRIO_PROCESS, t) for t in tids] == [-5] * len(tids)
+        assert out.nice_observed == 5 and out.cpus_observed == (0,)
+        assert [os.getpriority(os.PRIO_PROCESS, t) for t in tids] == [5] * len(tids)
         assert all(os.sched_getaffinity(t) == {0} for t in tids)
         # a service the policy does not name is left as it is
-        untouched = apply(proc.pid, "vision", SchedulingPolicy(nice={"sim": -8}))
-        assert untouched.ok and untouched.nice_observed == -5
+        untouched = apply(proc.pid, "vision", SchedulingPolicy(nice={"sim": 8}))
+        assert untouched.ok and untouched.nice_observed == 5
     finally:
         proc.kill()
         proc.wait()
@@ -104,7 +105,8 @@ def test_a_refusal_is_reported_and_the_service_runs_on(monkeypatch) -> None:
         proc.wait()
 
 
-@pytest.mark.skipif(not CAN_RAISE, reason="raising a priority needs root or CAP_SYS_NICE")
+@pytest.mark.skipif(not CAN_RAISE, reason="bringing a thread back from niceness 0 to -3 "
+                    "raises its priority: needs root or CAP_SYS_NICE (CI runs as root)")
 def test_the_supervisor_reapplies_to_threads_started_later(tmp_path: Path) -> None:
     """A thread at normal priority (the fixture's late thread puts itself there) is
     brought to the policy's niceness at the next poll."""

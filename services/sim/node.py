@@ -114,7 +114,9 @@ class NodeConfig:
     max_steps: int | None = None  # run() ends after this many steps (None: on stop())
     render_worker: bool = False  # frames from a render process (EGL backend only)
     # (the service's --render-worker auto turns it on in realtime, off in lockstep)
-    render_timeout: float = 30.0  # [s wall] lockstep: wait for a frame, then render here
+    # [s wall] a frame not there after this (lockstep's wait, or the worker's oldest
+    # job in realtime): the worker is replaced and the frame rendered here
+    render_timeout: float = 30.0
 
     def __post_init__(self) -> None:
         if self.mode not in ("lockstep", "realtime"):
