@@ -7,7 +7,8 @@ from pydantic import Field, FiniteFloat
 from schemas.types import NonNegInt, WireModel
 
 #: Version of the message contract. Bump on any incompatible change of a message.
-SCHEMA_VERSION = 2  # 2: "rough" measurements and estimates, view requests (issue 14)
+SCHEMA_VERSION = 3  # 2: "rough" measurements and estimates, view requests (issue 14);
+# 3: episodes, frame numbers and sync progress of the deterministic lockstep (issue 19)
 
 
 class Envelope(WireModel):

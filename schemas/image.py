@@ -32,6 +32,11 @@ class ImageHeader(WireModel):
     cx: FiniteFloat  # [px]
     cy: FiniteFloat  # [px]
     frame_id: Literal["opencv"] = "opencv"
+    #: issue 19: the episode, the frame's number in it (1, 2, ...; 0 unknown) and the sim
+    #: time it was released at (after exposure, readout and delivery)
+    episode: int = Field(default=0, ge=0)
+    frame_index: int = Field(default=0, ge=0)
+    release_stamp: FiniteFloat | None = None  # [s sim]
 
     @model_validator(mode="after")
     def _channels_match(self) -> ImageHeader:
@@ -79,6 +84,9 @@ class CameraImage:
         fy: float,
         cx: float,
         cy: float,
+        episode: int = 0,
+        frame_index: int = 0,
+        release_stamp: float | None = None,
     ) -> CameraImage:
         """Build an image from an (H, W, C) or (H, W) uint8 array."""
         arr = np.asarray(pixels)
@@ -96,6 +104,9 @@ class CameraImage:
             fy=float(fy),
             cx=float(cx),
             cy=float(cy),
+            episode=int(episode),
+            frame_index=int(frame_index),
+            release_stamp=None if release_stamp is None else float(release_stamp),
         )
         return cls(header=header, pixels=arr)
 

@@ -31,6 +31,10 @@ class CameraPoseMeasurement(WireModel):
     reprojection_rms_px: NonNegFloat | None = None  # [px]
     n_points: NonNegInt = 0
     image_stamp: FiniteFloat  # [s] sim time of exposure
+    #: issue 19: the image's episode, frame number and release time (ImageHeader)
+    episode: NonNegInt = 0
+    frame_index: NonNegInt = 0
+    release_stamp: FiniteFloat | None = None  # [s sim]
 
     @model_validator(mode="after")
     def _pose_iff_ok(self) -> CameraPoseMeasurement:

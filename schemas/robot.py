@@ -17,6 +17,10 @@ class JointState(WireModel):
     tau_measured: Vec7  # [N m] arm joint torques
     q_h: Vec7  # [rad] hand joint positions
     qd_h: Vec7  # [rad/s] hand joint velocities
+    episode: NonNegInt = 0  # the sim's episode (resets so far)
+    #: camera frames the sim has released this episode up to this step (issue 19: the
+    #: estimator of a deterministic lockstep knows which measurements are due)
+    frames_released: NonNegInt = 0
 
 
 class JointTorqueCommand(WireModel):
@@ -38,3 +42,4 @@ class Clock(WireModel):
     t: FiniteFloat  # [s] sim time
     step: NonNegInt  # physics step index
     mode: Literal["lockstep", "realtime"]
+    episode: NonNegInt = 0  # the sim's episode (resets so far)

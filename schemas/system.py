@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, FiniteFloat, model_validator
 
 from schemas.types import NonNegInt, Pose, Vec7, WireModel
 
@@ -42,3 +42,18 @@ class EpisodeResetReply(WireModel):
     ok: bool
     message: str = ""
     episode: NonNegInt = 0  # the sim's episode count after the reset (UnsafeEvent.episode)
+
+
+class SyncProgress(WireModel):
+    """Progress of one stage of a deterministic lockstep (issue 19, docs/determinism.md).
+
+    Everything the stage will ever publish because of its inputs stamped up to
+    ``stamp`` [s sim] of ``episode`` has been published before this message (a null
+    message of conservative discrete-event simulation). ``final``: the stage makes no
+    more decisions this episode (``stamp`` is then where it stopped).
+    """
+
+    service: str = Field(min_length=1)
+    episode: NonNegInt
+    stamp: FiniteFloat  # [s sim]
+    final: bool = False

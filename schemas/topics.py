@@ -38,7 +38,7 @@ from schemas.planning import (
     ViewRequest,
 )
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
-from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
+from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status, SyncProgress
 
 
 class Reliability(StrEnum):
@@ -141,7 +141,8 @@ OBJECT_POSE = TopicSpec(
     express=True, description="EKF object pose in base",
 )
 PLAN = TopicSpec(
-    "planner/plan", Plan, None, priority=Priority.INTERACTIVE_HIGH, description="full plan",
+    "planner/plan", Plan, None, priority=Priority.INTERACTIVE_HIGH, express=True,
+    description="full plan (express: sent at once, in order with planner/progress)",
 )
 UPDATE = TopicSpec(
     "planner/update", TrajectoryUpdate, None, priority=Priority.INTERACTIVE_HIGH,
@@ -160,6 +161,16 @@ FINGER_VELOCITY = TopicSpec(
     "controller/finger_velocity", FingerVelocityCommand, 50.0,
     priority=Priority.INTERACTIVE_HIGH, express=True, description="hand velocity set-points",
 )
+LAUNCH_PROGRESS = TopicSpec(
+    "launch/progress", SyncProgress, 100.0, priority=Priority.INTERACTIVE_HIGH, express=True,
+    description="deterministic lockstep: the launcher has decided on the estimates up to a "
+    "stamp (issue 19)",
+)
+PLANNER_PROGRESS = TopicSpec(
+    "planner/progress", SyncProgress, 100.0, priority=Priority.INTERACTIVE_HIGH,
+    express=True, description="deterministic lockstep: every plan and update from inputs "
+    "up to a stamp is out (issue 19; the same lane as planner/update, so in order)",
+)
 STATUS = TopicSpec(
     "status/{service}", Status, 1.0, congestion=Congestion.DROP,
     priority=Priority.BACKGROUND, description="heartbeat of each service",
@@ -169,7 +180,8 @@ TOPICS: dict[str, TopicSpec] = {
     t.key: t
     for t in (
         JOINT_STATE, IMAGE, CLOCK, TRUTH, UNSAFE, CAMERA_POSE, OBJECT_POSE,
-        PLAN, UPDATE, REVISION_ACK, TORQUE, FINGER_VELOCITY, STATUS,
+        PLAN, UPDATE, REVISION_ACK, TORQUE, FINGER_VELOCITY, LAUNCH_PROGRESS,
+        PLANNER_PROGRESS, STATUS,
     )
 }
 

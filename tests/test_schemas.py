@@ -29,6 +29,7 @@ from schemas import (
     DecodeError,
     EncodeError,
     EpisodeResetReply,
+    SyncProgress,
     EpisodeResetRequest,
     FingerVelocityCommand,
     GraspInfo,
@@ -232,6 +233,8 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
     EpisodeResetRequest: resets(),
     EpisodeResetReply: st.builds(EpisodeResetReply, ok=st.booleans(),
                                  message=st.text(max_size=50), episode=st.integers(0, 2**40)),
+    SyncProgress: st.builds(SyncProgress, service=name, episode=st.integers(0, 2**40),
+                            stamp=finite, final=st.booleans()),
 }
 
 envelopes = st.fixed_dictionaries({
@@ -567,13 +570,15 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
     cov = rng.normal(size=(6, 6))
     msgs: list[object] = [
         JointState(q=_rvec(rng, 7, 3.0), qd=_rvec(rng, 7), tau_measured=_rvec(rng, 7, 200.0),
-                   q_h=_rvec(rng, 7), qd_h=_rvec(rng, 7)),
+                   q_h=_rvec(rng, 7), qd_h=_rvec(rng, 7), episode=3, frames_released=17),
         CameraImage.from_array(rng.integers(0, 256, (5, 7, 4), dtype=np.uint8),
                                encoding="bgra8", exposure_stamp=float(rng.uniform(0, 9)),
-                               fx=612.25, fy=611.5, cx=float(rng.normal()), cy=-1.75),
+                               fx=612.25, fy=611.5, cx=float(rng.normal()), cy=-1.75,
+                               episode=2, frame_index=9, release_stamp=9.125),
         CameraPoseMeasurement(status="rough", pose_obj_in_cam=_rpose(rng),
                               alternatives=[_rpose(rng)], marker_ids=[3, 17, 250],
-                              reprojection_rms_px=0.73, n_points=12, image_stamp=3.21),
+                              reprojection_rms_px=0.73, n_points=12, image_stamp=3.21,
+                              episode=4, frame_index=33, release_stamp=3.25),
         ObjectPoseEstimate(pose_obj_in_base=_rpose(rng), covariance=cov @ cov.T,
                            age_of_last_measurement=0.125, measurement_stamp=4.5,
                            linear_velocity=_rvec(rng, 3), angular_velocity=_rvec(rng, 3),
@@ -611,7 +616,7 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
                     seen=19),
         JointTorqueCommand(tau=_rvec(rng, 7, 300.0), step=2**40 + 3),
         FingerVelocityCommand(qd_h=_rvec(rng, 7)),
-        Clock(t=float(rng.uniform(0, 100)), step=123457, mode="realtime"),
+        Clock(t=float(rng.uniform(0, 100)), step=123457, mode="realtime", episode=5),
         Status(service="planner", state="degraded", message="holding \u2013 \u00e4\u00f6",
                counters={"requests": 3, "negative": -4, "big": 2**50}),
         GroundTruth(pose_obj_in_base=_rpose(rng), pose_cam_in_base=_rpose(rng),
@@ -623,6 +628,7 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
         UnsafeEvent(kind="support_collision", t_sim=7.25, where="sdh2_finger_1_distal_link",
                     value=1.0, limit=-0.5, episode=3),
         EpisodeResetReply(ok=False, message="no such start state", episode=2),
+        SyncProgress(service="launch", episode=6, stamp=float(rng.uniform(0, 9)), final=True),
     ]
     return {type(m): m for m in msgs}
 
@@ -870,15 +876,19 @@ def test_a_revision_ack_names_what_it_handled_unless_it_is_a_report() -> None:
 
 def test_topic_registry_is_consistent() -> None:
     """Every topic carries a registered type; keys are unique; QoS follows the contract."""
-    assert len(topics.TOPICS) == 13
+    assert len(topics.TOPICS) == 15
     for spec in topics.TOPICS.values():
         assert MESSAGE_TYPES[spec.msg_type.__name__] is spec.msg_type
         assert spec.rate_hz is None or spec.rate_hz > 0
     must_not_drop = (topics.IMAGE, topics.PLAN, topics.UPDATE, topics.REVISION_ACK, topics.TORQUE,
                      topics.UNSAFE,
-                     topics.FINGER_VELOCITY, topics.CAMERA_POSE)
+                     topics.FINGER_VELOCITY, topics.CAMERA_POSE, topics.LAUNCH_PROGRESS,
+                     topics.PLANNER_PROGRESS)
     for spec in must_not_drop:
         assert spec.congestion is topics.Congestion.BLOCK, spec.key
+    # issue 19: a progress message overtakes no plan or update of its stage (one lane)
+    for spec in (topics.PLAN, topics.UPDATE, topics.PLANNER_PROGRESS):
+        assert spec.priority is topics.Priority.INTERACTIVE_HIGH and spec.express, spec.key
     assert topics.JOINT_STATE.rate_hz == 1000.0 and topics.TORQUE.rate_hz == 1000.0
     assert topics.TORQUE.priority is topics.Priority.REAL_TIME and topics.TORQUE.express
     for q in topics.QUERIES.values():
