@@ -5,9 +5,9 @@
 - :mod:`common.node.heartbeat`: :class:`Heartbeat`, the throttled status publisher.
 """
 
-from common.node.cli import bus_config, service_parser
+from common.node.cli import bus_config, service_parser, sync_config
 from common.node.heartbeat import Heartbeat, subscription_counters
 from common.node.lifecycle import ServiceContext, ServiceNode, WaitingNode, run_service
 
 __all__ = ["Heartbeat", "ServiceContext", "ServiceNode", "WaitingNode", "bus_config",
-           "run_service", "service_parser", "subscription_counters"]
+           "run_service", "service_parser", "subscription_counters", "sync_config"]

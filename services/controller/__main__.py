@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from common.node import ServiceContext, run_service, service_parser
+from common.node import ServiceContext, run_service, service_parser, sync_config
 from services.controller.core import ControllerCore
 from services.controller.node import ControllerNode
 
@@ -14,7 +14,7 @@ def build(ctx: ServiceContext) -> ControllerNode:
     decides the inner-loop model and the friction compensation)."""
     core = ControllerCore.from_realism(ctx.args.realism.robot,
                                        flexible_joints=ctx.args.flexible_joints)
-    return ControllerNode(ctx.bus, core, recorder=ctx.recorder)
+    return ControllerNode(ctx.bus, core, recorder=ctx.recorder, sync=sync_config(ctx.args))
 
 
 def main(argv: list[str] | None = None) -> int:

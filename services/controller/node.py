@@ -21,6 +21,14 @@ rejections by reason (``rejected_duplicate``, ``rejected_out_of_order``,
 (:func:`common.node.subscription_counters` with the prefixes ``joint_state_``,
 ``plan_``, ``update_``: ``..._received``, ``..._decode_errors``,
 ``..._decode_errors_<reason>``, ``..._gaps``, ``..._callback_errors``).
+
+Deterministic lockstep (``sync``, issue 19, :mod:`common.sync`): the joint states are
+answered in order by a worker thread. Before it answers the state of sim time t it
+waits until the planner's progress (``planner/progress``) has reached
+t - :data:`common.sync.HANDLE_LOOKAHEAD` (at most ``sync.timeout`` [s wall], then it goes
+on, counted as ``sync_timeouts``), and it handles the plans and updates stamped up to
+that time then, at the step of t, whenever they arrived; the revision feedback goes
+out from there. So every plan and update takes effect at a step fixed in sim time.
 """
 
 from __future__ import annotations
@@ -28,18 +36,20 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
 from common.bus import BusLike
 from common.node import Heartbeat, WaitingNode, subscription_counters
 from common.recording import Recorder
+from common.sync import HANDLE_LOOKAHEAD, ProgressGate, SyncConfig
 from models.params import LIMITS, TIME_STEP
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.planning import Plan, RevisionAck, TrajectoryUpdate
 from schemas.robot import FingerVelocityCommand, JointState, JointTorqueCommand
-from schemas.system import Status
+from schemas.system import Status, SyncProgress
 from services.controller.core import ControllerCore, ControllerError
 
 __all__ = ["ControllerNode"]
@@ -52,8 +62,16 @@ class ControllerNode(WaitingNode):
 
     def __init__(self, bus: BusLike, core: ControllerCore, status_period: float = 0.5,
                  state_timeout: float = 0.2, recorder: Recorder | None = None,
-                 record_period: float = 0.02) -> None:
+                 record_period: float = 0.02, sync: SyncConfig | None = None) -> None:
         super().__init__()
+        self.sync = sync or SyncConfig()
+        self._gate = ProgressGate()  # the planner's progress (sync)
+        #: sync: plans and updates waiting for their step: (stamp [s sim], message)
+        self._waiting: list[tuple[float, Plan | TrajectoryUpdate]] = []
+        self._episode: int | None = None
+        self._inbox: deque[tuple[Envelope, JointState]] = deque()
+        self._inbox_cv = threading.Condition()
+        self._stopping = threading.Event()
         self.bus, self.core = bus, core
         # Rerun: torques vs limits every record_period [s sim] (50 Hz), buffered in the
         # 1 kHz path, sent by the heartbeat
@@ -78,14 +96,66 @@ class ControllerNode(WaitingNode):
         self._subs = {"joint_state": bus.subscribe(topics.JOINT_STATE, self._on_state),
                       "plan": bus.subscribe(topics.PLAN, self._on_plan),
                       "update": bus.subscribe(topics.UPDATE, self._on_update)}
+        self._worker: threading.Thread | None = None
+        if self.sync.enabled:
+            self._subs["planner_progress"] = bus.subscribe(topics.PLANNER_PROGRESS,
+                                                           self._on_progress)
+            self._worker = threading.Thread(target=self._run_sync, daemon=True,
+                                            name="controller sync")
+            self._worker.start()
         self.heartbeat.start(also=self._beat)
 
     def _on_state(self, env: Envelope, msg: JointState) -> None:
+        if self.sync.enabled:
+            with self._inbox_cv:
+                self._inbox.append((env, msg))
+                self._inbox_cv.notify_all()
+            return
+        self._answer(env, msg)
+
+    def _on_progress(self, _env: Envelope, msg: SyncProgress) -> None:
+        self._gate.advance(msg.episode, msg.stamp, msg.final)
+
+    def _run_sync(self) -> None:
+        """The deterministic lockstep's answers, in order (module docstring)."""
+        while not self._stopping.is_set():
+            with self._inbox_cv:
+                self._inbox_cv.wait_for(lambda: bool(self._inbox) or self._stopping.is_set(),
+                                        timeout=0.5)
+                if not self._inbox:
+                    continue
+                env, msg = self._inbox.popleft()
+            try:
+                if not self._gate.wait(msg.episode, env.stamp - HANDLE_LOOKAHEAD,
+                                       self.sync.timeout, self._stopping):
+                    if not self._stopping.is_set():
+                        log.warning("controller: no planner progress to %.3f s within %.0f s",
+                                    env.stamp - HANDLE_LOOKAHEAD, self.sync.timeout)
+                self._answer(env, msg)
+            except Exception:  # one bad step must not end the worker
+                log.exception("controller: a synchronised step failed")
+
+    def _take_waiting(self, stamp: float, episode: int) -> list[RevisionAck]:
+        """sync: handle the plans and updates stamped up to ``stamp`` -
+        HANDLE_LOOKAHEAD, in arrival order, at this step (lock held); their acks."""
+        if episode != self._episode:  # a new episode: what waited belongs to the old one
+            self._episode, self._waiting = episode, []
+        due = [m for s, m in self._waiting if s <= stamp - HANDLE_LOOKAHEAD + 1e-9]
+        self._waiting = [(s, m) for s, m in self._waiting
+                         if s > stamp - HANDLE_LOOKAHEAD + 1e-9]
+        return [self._handle_plan(m) if isinstance(m, Plan) else self._handle_update(m)
+                for m in due]
+
+    def _answer(self, env: Envelope, msg: JointState) -> None:
+        """The torque (and finger set-point) for the joint state of step k."""
         t0 = time.perf_counter()
+        acks: list[RevisionAck] = []
         with self._lock:
             self._last_stamp = env.stamp
             self._last_state_wall = time.monotonic()
             self._last_q, self._last_qd = np.asarray(msg.q), np.asarray(msg.qd)
+            if self.sync.enabled:
+                acks = self._take_waiting(env.stamp, msg.episode)
             cmd = self.core.on_joint_state(env.stamp, self._last_q, self._last_qd,
                                            np.asarray(msg.q_h))
             if self.recorder is not None and env.stamp >= self._rec_next_t:
@@ -98,36 +168,52 @@ class ControllerNode(WaitingNode):
             self._pub_finger.put(FingerVelocityCommand(qd_h=cmd.finger_setpoint), stamp=env.stamp)
         us = int((time.perf_counter() - t0) * 1e6)
         self.counters["compute_us_max"] = max(self.counters["compute_us_max"], us)
+        for ack in acks:
+            self._feedback(ack)
 
-    def _on_plan(self, _env: Envelope, plan: Plan) -> None:
-        reason = ""
+    def _on_plan(self, env: Envelope, plan: Plan) -> None:
         with self._lock:
-            try:
-                decision = self.core.offer_plan(plan, self._last_stamp, self._last_q,
-                                                self._last_qd)
-            except ControllerError as exc:
-                log.warning("plan rejected: %s", exc)
-                reason = exc.reason
-            else:
-                if not decision.accept:
-                    log.warning("plan %d rejected: %s", plan.revision, decision.reason)
-                    reason = "plan_in_past"
-                elif decision.resumed:
-                    log.warning("plan %d %s", plan.revision, decision.reason)
-            ack = self.core.revision_ack(plan.revision, reason)
+            if self.sync.enabled:
+                self._waiting.append((env.stamp, plan))
+                return
+            ack = self._handle_plan(plan)
         self._feedback(ack)
 
-    def _on_update(self, _env: Envelope, update: TrajectoryUpdate) -> None:
+    def _handle_plan(self, plan: Plan) -> RevisionAck:
+        """Offer ``plan`` to the core at the newest joint state (lock held)."""
         reason = ""
+        try:
+            decision = self.core.offer_plan(plan, self._last_stamp, self._last_q,
+                                            self._last_qd)
+        except ControllerError as exc:
+            log.warning("plan rejected: %s", exc)
+            reason = exc.reason
+        else:
+            if not decision.accept:
+                log.warning("plan %d rejected: %s", plan.revision, decision.reason)
+                reason = "plan_in_past"
+            elif decision.resumed:
+                log.warning("plan %d %s", plan.revision, decision.reason)
+        return self.core.revision_ack(plan.revision, reason)
+
+    def _on_update(self, env: Envelope, update: TrajectoryUpdate) -> None:
         with self._lock:
-            now = self._last_stamp or 0.0
-            try:
-                self.core.add_update(update, now)
-            except ControllerError as exc:
-                log.info("update %d rejected: %s", update.revision, exc)
-                reason = exc.reason or "rejected"
-            ack = self.core.revision_ack(update.revision, reason)
+            if self.sync.enabled:
+                self._waiting.append((env.stamp, update))
+                return
+            ack = self._handle_update(update)
         self._feedback(ack)
+
+    def _handle_update(self, update: TrajectoryUpdate) -> RevisionAck:
+        """Offer ``update`` to the core at the newest joint state (lock held)."""
+        reason = ""
+        now = self._last_stamp or 0.0
+        try:
+            self.core.add_update(update, now)
+        except ControllerError as exc:
+            log.info("update %d rejected: %s", update.revision, exc)
+            reason = exc.reason or "rejected"
+        return self.core.revision_ack(update.revision, reason)
 
     def _feedback(self, ack: RevisionAck) -> None:
         """The revision feedback at once (module doc), and the status with it."""
@@ -154,6 +240,9 @@ class ControllerNode(WaitingNode):
         subs = self.subscription_counters()
         with self._lock:
             counters = {**self.core.status_counters(), **self.counters, **subs}
+            if self.sync.enabled:
+                counters.update(self._gate.counters)
+                counters["sync_waiting_revisions"] = len(self._waiting)
             stale = time.monotonic() - self._last_state_wall > self.state_timeout
             no_plan = not self.core.has_plan
         state = "degraded" if stale or no_plan else "ok"
@@ -196,7 +285,13 @@ class ControllerNode(WaitingNode):
             log.exception("recording failed")
 
     def close(self) -> None:
-        """End the heartbeat thread and flush the recording."""
+        """End the heartbeat thread (and the sync worker) and flush the recording."""
         self.stop()
+        self._stopping.set()
+        self._gate.wake()
+        with self._inbox_cv:
+            self._inbox_cv.notify_all()
+        if self._worker is not None:
+            self._worker.join(timeout=5.0)
         self.heartbeat.stop()
         self._flush_recording()

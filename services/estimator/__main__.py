@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import sys
 
-from common.node import ServiceContext, run_service, service_parser
+from common.node import ServiceContext, run_service, service_parser, sync_config
 from services.estimator.ekf import THESIS_FILTER_DT, FilterConfig, ObjectPoseFilter
 from services.estimator.node import EstimatorNode, NodeConfig
 
@@ -23,7 +23,8 @@ def build(ctx: ServiceContext) -> EstimatorNode:
                           min_confirmations=args.confirmations, nominal_dt=args.q_step,
                           r_model=args.r_model, pixel_noise=args.pixel_noise,
                           focal_px=args.focal_px, marker_baseline=args.marker_baseline)
-    return EstimatorNode(ctx.bus, ObjectPoseFilter(config), NodeConfig(publish_rate=args.rate),
+    return EstimatorNode(ctx.bus, ObjectPoseFilter(config), NodeConfig(publish_rate=args.rate,
+                                                                    sync=sync_config(args)),
                          ctx.recorder)
 
 

@@ -20,6 +20,16 @@ node. False detections are rejected by the filter's innovation gates (chi-square
 distance, :mod:`services.estimator.ekf`), counted as ``measurements_gated``
 (``measurements_gated_chi2``, ``measurements_gated_distance``).
 
+Deterministic lockstep (``NodeConfig.sync``, issue 19, :mod:`common.sync`): the joint
+states are processed in order on a worker thread, and the measurement of camera frame
+i enters the filter at the first joint state at or after its due time (the frame's
+release, known from the joint states' ``frames_released`` count, plus
+:data:`common.sync.VISION_LATENCY`), never when it happens to arrive. Before it goes
+to a joint state the worker waits until every measurement due by then has arrived (at
+most ``sync.timeout`` [s wall]: then it goes on without them, counted as
+``sync_timeouts`` and ``sync_frames_missed``; a measurement that comes after that is
+``sync_measurements_late`` and dropped).
+
 Rerun (``recorder``): the estimated pose ``world/object_estimate`` (with the object's
 boxes) and the covariance traces ``plots/estimator/cov_trace_position_m2`` /
 ``cov_trace_rotation_rad2`` at ``NodeConfig.record_rate``; per measurement its gate
@@ -31,7 +41,9 @@ from __future__ import annotations
 
 import logging
 import threading
-from dataclasses import dataclass
+import time
+from collections import deque
+from dataclasses import dataclass, field
 
 import numpy as np
 import rerun as rr
@@ -40,6 +52,7 @@ from common.bus import BusLike
 from common.convert import matrix_from_pose, pose_from_matrix
 from common.node import Heartbeat, WaitingNode, subscription_counters
 from common.recording import Recorder
+from common.sync import FrameSchedule, SyncConfig
 from models import grasp_object
 from schemas import topics
 from schemas.envelope import Envelope
@@ -65,6 +78,7 @@ class NodeConfig:
     publish_rate: float = 100.0  # [Hz sim time] OBJECT_POSE
     status_period: float = 0.5  # [s wall] heartbeat
     record_rate: float = 20.0  # [Hz sim time] estimate into the Rerun recording
+    sync: SyncConfig = field(default_factory=SyncConfig)  # deterministic lockstep (issue 19)
 
     def __post_init__(self) -> None:
         if not self.publish_rate > 0:
@@ -103,59 +117,149 @@ class EstimatorNode(WaitingNode):
         self._pub = bus.publisher(topics.OBJECT_POSE)
         self.heartbeat = Heartbeat(bus, SERVICE, self.status, lambda: self.filter.time or 0.0,
                                    self.config.status_period)
+        self._sync = self.config.sync.enabled
+        if self._sync:
+            self.counters.update(sync_timeouts=0, sync_frames_missed=0,
+                                 sync_measurements_late=0, sync_wait_us=0)
+        self._cv = threading.Condition()  # sync: the inbox and the measurements by frame
+        self._inbox: deque[tuple[Envelope, JointState]] = deque()
+        self._frames: dict[tuple[int, int], CameraPoseMeasurement] = {}
+        self._schedule = FrameSchedule()
+        self._taken = 0  # sync: frames of the episode whose measurement was taken
+        self._stopping = threading.Event()
+        self._worker: threading.Thread | None = None
+        if self._sync:
+            self._worker = threading.Thread(target=self._run_sync, daemon=True,
+                                            name="estimator sync")
+            self._worker.start()
         self._sub_state = bus.subscribe(topics.JOINT_STATE, self._on_joint_state)
         self._sub_pose = bus.subscribe(topics.CAMERA_POSE, self._on_camera_pose)
 
     # ------------------------------------------------------------ callbacks
     def _on_joint_state(self, env: Envelope, msg: JointState) -> None:
+        if self._sync:
+            with self._cv:
+                self._inbox.append((env, msg))
+                self._cv.notify_all()
+            return
         with self._lock:
-            if self._last_stamp is not None and env.stamp < self._last_stamp - 1e-9:
-                # sim time ran backwards: a new episode; forget the old object
-                self.filter.reset()
-                self._rough = None
-                self._first_stamp = self._next_publish = None
-                self._next_record = -float("inf")
-                self.counters["episodes"] += 1
-            self._last_stamp = env.stamp
+            if self._predict(env, msg):
+                self._maybe_publish(env.stamp)
+
+    def _predict(self, env: Envelope, msg: JointState) -> bool:
+        """The filter's prediction to the joint state's stamp (a new episode when sim time
+        ran backwards); False when the filter refused it. Called with the lock held."""
+        if self._last_stamp is not None and env.stamp < self._last_stamp - 1e-9:
+            # sim time ran backwards: a new episode; forget the old object
+            self.filter.reset()
+            self._rough = None
+            self._first_stamp = self._next_publish = None
+            self._next_record = -float("inf")
+            self.counters["episodes"] += 1
+        self._last_stamp = env.stamp
+        try:
+            self.filter.on_joint_state(env.stamp, msg.q, msg.qd)
+        except EstimatorError as exc:
+            self.counters["joint_states_rejected"] += 1
+            log.debug("joint state refused: %s", exc)
+            return False
+        if self._first_stamp is None:
+            self._first_stamp = env.stamp
+            self._next_publish = env.stamp
+        return True
+
+    def _maybe_publish(self, stamp: float) -> None:
+        """The estimate at ``stamp`` [s sim] when it is on the publication grid."""
+        assert self._next_publish is not None
+        if stamp + 1e-9 >= self._next_publish:
+            self._publish(stamp)
+            # next tick on the grid; skip ticks that a gap in the stream jumped over
+            n = max(1, int(np.floor((stamp - self._next_publish) / self._period)) + 1)
+            self._next_publish += n * self._period
+
+    # ------------------------------------------------------------ deterministic lockstep
+    def _run_sync(self) -> None:
+        """Take the joint states in order; each one after the measurements due by it."""
+        while not self._stopping.is_set():
+            with self._cv:
+                self._cv.wait_for(lambda: bool(self._inbox) or self._stopping.is_set(),
+                                  timeout=0.5)
+                if not self._inbox:
+                    continue
+                env, msg = self._inbox.popleft()
             try:
-                self.filter.on_joint_state(env.stamp, msg.q, msg.qd)
-            except EstimatorError as exc:
-                self.counters["joint_states_rejected"] += 1
-                log.debug("joint state refused: %s", exc)
-                return
-            if self._first_stamp is None:
-                self._first_stamp = env.stamp
-                self._next_publish = env.stamp
-            assert self._next_publish is not None
-            if env.stamp + 1e-9 >= self._next_publish:
-                self._publish(env.stamp)
-                # next tick on the grid; skip ticks that a gap in the stream jumped over
-                n = max(1, int(np.floor((env.stamp - self._next_publish) / self._period)) + 1)
-                self._next_publish += n * self._period
+                due = self._due_measurements(env, msg)
+                with self._lock:
+                    if not self._predict(env, msg):
+                        continue
+                    for m in due:
+                        self._apply(m)
+                    self._maybe_publish(env.stamp)
+            except Exception:  # one bad step must not end the worker
+                log.exception("estimator: a synchronised step failed")
+
+    def _due_measurements(self, env: Envelope, msg: JointState) -> list[CameraPoseMeasurement]:
+        """The measurements due by this joint state, in frame order, after waiting for
+        the ones not there yet (module docstring)."""
+        timeout = self.config.sync.timeout
+        with self._cv:
+            if msg.episode != self._schedule.episode:
+                self._taken = 0
+                self._frames = {k: m for k, m in self._frames.items() if k[0] >= msg.episode}
+            self._schedule.on_joint_state(msg.episode, env.stamp, msg.frames_released)
+            n_due = self._schedule.due_by(env.stamp)
+            wanted = [(msg.episode, i) for i in range(self._taken + 1, n_due + 1)]
+            if not all(k in self._frames for k in wanted):
+                t0 = time.monotonic()
+                ok = self._cv.wait_for(lambda: all(k in self._frames for k in wanted)
+                                       or self._stopping.is_set(), timeout=timeout)
+                self.counters["sync_wait_us"] += int((time.monotonic() - t0) * 1e6)
+                if not ok:
+                    self.counters["sync_timeouts"] += 1
+                    missed = sum(k not in self._frames for k in wanted)
+                    self.counters["sync_frames_missed"] += missed
+                    log.warning("estimator: %d measurement(s) due by %.3f s did not come "
+                                "within %.0f s", missed, env.stamp, timeout)
+            self._taken = max(self._taken, n_due)
+            return [self._frames.pop(k) for k in wanted if k in self._frames]
 
     def _on_camera_pose(self, _env: Envelope, msg: CameraPoseMeasurement) -> None:
+        if self._sync and msg.frame_index > 0:
+            with self._cv:
+                if msg.episode < self._schedule.episode or (
+                        msg.episode == self._schedule.episode
+                        and msg.frame_index <= self._taken):
+                    self.counters["sync_measurements_late"] += 1
+                    return
+                self._frames[(msg.episode, msg.frame_index)] = msg
+                self._cv.notify_all()
+            return
         with self._lock:
-            if msg.status == "rough" and msg.pose_obj_in_cam is not None:
-                self._on_rough(msg)
-                return
-            if msg.status != "ok" or msg.pose_obj_in_cam is None:
-                self.counters["no_detection"] += 1
-                return
-            if self._last_stamp is not None and msg.image_stamp > self._last_stamp + 0.1:
-                # images are exposed before the state stream passes them: a stamp ahead
-                # of it comes from an episode before the last reset
-                self.counters["measurements_from_old_episode"] += 1
-                return
-            try:
-                outcome = self.filter.on_measurement(msg.image_stamp,
-                                                     matrix_from_pose(msg.pose_obj_in_cam))
-            except EstimatorError as exc:
-                self.counters["measurements_rejected"] += 1
-                log.debug("measurement refused: %s", exc)
-                return
-            log.debug("measurement at %.3f: %s", msg.image_stamp, outcome)
-            if self.rec.enabled and outcome in GATE_CODES:
-                self._record_gate(msg.image_stamp, outcome)
+            self._apply(msg)
+
+    def _apply(self, msg: CameraPoseMeasurement) -> None:
+        """One measurement into the filter (or the rough pose). Called with the lock held."""
+        if msg.status == "rough" and msg.pose_obj_in_cam is not None:
+            self._on_rough(msg)
+            return
+        if msg.status != "ok" or msg.pose_obj_in_cam is None:
+            self.counters["no_detection"] += 1
+            return
+        if self._last_stamp is not None and msg.image_stamp > self._last_stamp + 0.1:
+            # images are exposed before the state stream passes them: a stamp ahead
+            # of it comes from an episode before the last reset
+            self.counters["measurements_from_old_episode"] += 1
+            return
+        try:
+            outcome = self.filter.on_measurement(msg.image_stamp,
+                                                 matrix_from_pose(msg.pose_obj_in_cam))
+        except EstimatorError as exc:
+            self.counters["measurements_rejected"] += 1
+            log.debug("measurement refused: %s", exc)
+            return
+        log.debug("measurement at %.3f: %s", msg.image_stamp, outcome)
+        if self.rec.enabled and outcome in GATE_CODES:
+            self._record_gate(msg.image_stamp, outcome)
 
     def _on_rough(self, msg: CameraPoseMeasurement) -> None:
         """Keep the rough pose of a ``"rough"`` measurement while the filter has no
@@ -252,7 +356,12 @@ class EstimatorNode(WaitingNode):
         super().run()
 
     def close(self) -> None:
-        """End the heartbeat, send the last one."""
+        """End the heartbeat (and the sync worker), send the last heartbeat."""
         self.stop()
+        self._stopping.set()
+        with self._cv:
+            self._cv.notify_all()
+        if self._worker is not None:
+            self._worker.join(timeout=5.0)
         self.heartbeat.stop()
         self.heartbeat.publish()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from common.node import ServiceContext, run_service, service_parser
+from common.node import ServiceContext, run_service, service_parser, sync_config
 from services.sim.core import SimConfig, SimCore
 from services.sim.node import NodeConfig, SimNode
 
@@ -26,7 +26,9 @@ def build(ctx: ServiceContext) -> SimNode:
     ctx.cleanups.append(core.close)
     config = NodeConfig(mode=args.mode, lockstep_deadline=args.deadline,
                         camera_rate=args.camera_rate, max_steps=args.max_steps,
-                        render_worker=render_worker_on(args.render_worker, args.mode))
+                        render_worker=render_worker_on(args.render_worker, args.mode),
+                        sync=args.sync and args.mode == "lockstep",
+                        sync_timeout=sync_config(args).timeout)
     return SimNode(ctx.bus, core, config, ctx.recorder, faults=ctx.faults)
 
 

@@ -117,10 +117,23 @@ class NodeConfig:
     # [s wall] a frame not there after this (lockstep's wait, or the worker's oldest
     # job in realtime): the worker is replaced and the frame rendered here
     render_timeout: float = 30.0
+    #: deterministic lockstep (issue 19, common/sync.py): the stages wait for each other
+    #: in sim time, so the wait for a step's torque lasts up to ``sync_timeout`` plus a
+    #: margin (the controller's own gate gives up first, counted) instead of
+    #: ``lockstep_deadline``: a plan being solved is waited for, not missed
+    sync: bool = False
+    sync_timeout: float = 180.0  # [s wall]
 
     def __post_init__(self) -> None:
         if self.mode not in ("lockstep", "realtime"):
             raise SimError(f"mode must be 'lockstep' or 'realtime', got {self.mode!r}")
+        if self.sync and self.mode != "lockstep":
+            raise SimError("the deterministic sync is a lockstep mode")
+
+    @property
+    def torque_deadline(self) -> float:
+        """[s wall] how long lockstep waits for a step's torque before it misses it."""
+        return self.sync_timeout + 30.0 if self.sync else self.lockstep_deadline
 
 
 def _every(rate: float) -> int:
@@ -281,16 +294,19 @@ class SimNode:
     def _publish_outputs(self) -> None:
         core, k, t = self.core, self.core.step_index, self.core.time
         s = core.arm_state()
+        episode = core.counters["resets"]
+        if self._cam_every and k % self._cam_every == 0 and not self._drop_frame(t):
+            self._expose(k, t)
+        self._release_frames(k)  # before the state: its count includes them
         self._pub_state.put(JointState(q=s.q, qd=s.qd, tau_measured=s.tau_measured,
-                                       q_h=s.q_h, qd_h=s.qd_h), stamp=t)
+                                       q_h=s.q_h, qd_h=s.qd_h, episode=episode,
+                                       frames_released=self.counters["images"]), stamp=t)
         if self._clock_every and k % self._clock_every == 0:
-            self._pub_clock.put(Clock(t=t, step=k, mode=self.config.mode), stamp=t)
+            self._pub_clock.put(Clock(t=t, step=k, mode=self.config.mode, episode=episode),
+                                stamp=t)
         if (self._cam_every and core.config.realism.camera.blur
                 and (k + 1) % self._cam_every == 0):
             self._cam_prev = (k, core.world.transform_camera_to_base())
-        if self._cam_every and k % self._cam_every == 0 and not self._drop_frame(t):
-            self._expose(k, t)
-        self._release_frames(k)
         if self.rec.enabled:
             self._record()
         if self._truth_every and k % self._truth_every == 0:
@@ -381,7 +397,10 @@ class SimNode:
         if frame.occluded:
             self.counters["frames_occluded_fault"] += 1
         img = CameraImage.from_array(frame.pixels, encoding="bgr8", exposure_stamp=t_exposure,
-                                     fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy)
+                                     fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy,
+                                     episode=self.core.counters["resets"],
+                                     frame_index=self.counters["images"] + 1,
+                                     release_stamp=self.core.time)
         self._pub_image.put(img, stamp=t_exposure)
         self.counters["images"] += 1
         if self.rec.enabled:
@@ -401,7 +420,7 @@ class SimNode:
         """Hand the newest commands to the core; in lockstep wait for step k's torque."""
         core, k = self.core, self.core.step_index
         lockstep = self.config.mode == "lockstep"
-        deadline = time.monotonic() + self.config.lockstep_deadline
+        deadline = time.monotonic() + self.config.torque_deadline
         with self._cond:
             if lockstep:
                 while (self._torque is None or self._torque.step < k) and not self._stop.is_set():

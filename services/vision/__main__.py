@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from common.node import ServiceContext, run_service, service_parser
+from common.node import ServiceContext, run_service, service_parser, sync_config
 from services.vision.detector import DetectorConfig, MarkerPoseEstimator
 from services.vision.node import NodeConfig, VisionNode
 
@@ -16,7 +16,8 @@ def build(ctx: ServiceContext) -> VisionNode:
     calibration = args.realism.camera.calibration_result(args.calibration_seed)
     config = NodeConfig(status_period=args.status_period, fault_seed=args.fault_seed,
                         record_every=args.record_every,
-                        calibration=None if calibration.exact else calibration)
+                        calibration=None if calibration.exact else calibration,
+                        sync=sync_config(ctx.args).enabled)
     return VisionNode(ctx.bus, estimator, config, ctx.recorder, faults=ctx.faults)
 
 

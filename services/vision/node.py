@@ -6,7 +6,10 @@ Thin I/O around :class:`services.vision.detector.MarkerPoseEstimator`:
   parks the newest image in a one-slot mailbox and wakes the worker thread. A newer
   image that arrives while the previous one still waits replaces it (**latest-wins**):
   a stale pose is worth less than a fresh one, and the camera must never queue up
-  behind a slow detector. Every replaced image is counted (``dropped``).
+  behind a slow detector. Every replaced image is counted (``dropped``). In the
+  deterministic lockstep (``NodeConfig.sync``, issue 19) every image is processed in
+  order instead, and each measurement carries the image's episode, frame number and
+  release stamp, so that the estimator takes it at a time fixed in sim time.
 * the worker converts the image to gray once, runs the estimator with the intrinsics
   of the image header (so a scaled image works with its scaled intrinsics) - or, with
   a calibration (``NodeConfig.calibration``, :class:`models.realism.camera.CameraCalibration`,
@@ -85,6 +88,9 @@ class NodeConfig:
     record_width: int = 256  # [px] width of the logged image
     #: what vision believes about the camera; None: the header's pinhole, no distortion
     calibration: CameraCalibration | None = None
+    #: deterministic lockstep (issue 19): every image is processed, in order (a queue, not
+    #: the latest-wins mailbox), so that every frame gets its measurement
+    sync: bool = False
 
 
 def intrinsics_of(image: CameraImage,
@@ -142,7 +148,9 @@ def measure(estimator: MarkerPoseEstimator, image: CameraImage, min_image_side: 
         except (VisionError, ValueError) as exc:
             log.debug("image at %.3f s unusable: %s", stamp, exc)
             result = PoseResult("no_detection", reason="bad_image")
-    return measurement_from_result(result, stamp), result
+    msg = measurement_from_result(result, stamp).model_copy(update={
+        "episode": h.episode, "frame_index": h.frame_index, "release_stamp": h.release_stamp})
+    return msg, result
 
 
 def false_measurement(msg: CameraPoseMeasurement, rng: np.random.Generator,
@@ -186,6 +194,7 @@ class VisionNode(WaitingNode):
                                    self.config.status_period)
         self._cond = threading.Condition()
         self._pending: tuple[CameraImage, float] | None = None
+        self._queue: deque[tuple[CameraImage, float]] = deque()  # sync: every image
         self._stop = threading.Event()
         self._sub = bus.subscribe(topics.IMAGE, self._on_image)
         self._worker = threading.Thread(target=self._run, name="vision worker", daemon=True)
@@ -195,6 +204,10 @@ class VisionNode(WaitingNode):
     def _on_image(self, _env: Envelope, image: CameraImage) -> None:
         received = time.perf_counter()
         with self._cond:
+            if self.config.sync:
+                self._queue.append((image, received))
+                self._cond.notify()
+                return
             if self._pending is not None:
                 self.counters["dropped"] += 1
             self._pending = (image, received)
@@ -204,9 +217,12 @@ class VisionNode(WaitingNode):
     def _run(self) -> None:
         while not self._stop.is_set():
             with self._cond:
-                self._cond.wait_for(lambda: self._pending is not None or self._stop.is_set(),
-                                    timeout=self.config.status_period)
-                item, self._pending = self._pending, None
+                self._cond.wait_for(lambda: self._pending is not None or bool(self._queue)
+                                    or self._stop.is_set(), timeout=self.config.status_period)
+                if self._queue:
+                    item = self._queue.popleft()
+                else:
+                    item, self._pending = self._pending, None
             if item is not None:
                 try:
                     self._process(*item)
