@@ -3,7 +3,7 @@
 ``python launch.py [--q0 a|b] [--seed N] [--object x,y,z,alpha,beta,gamma]
 [--mode lockstep|realtime] [--camera-scale S] [--result PATH] [--rrd PATH] [--viewer]
 [--inject FAULT@T ...] [--ideal | --realism] [--realism-off EFFECT ...]
-[--no-online-updates]``
+[--no-online-updates] [--sync auto|on|off]``
 
 The command line of :func:`launcher.run.run`. Exit code 0 only if the grasp succeeded:
 at the end of segment 3 the object is held between the fingers (contacts on both
@@ -78,6 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--render-worker", choices=("auto", "on", "off"), default="auto",
                    help="the camera's frames from a render process beside the sim's loop; "
                         "auto: on in realtime, off in lockstep")
+    p.add_argument("--sync", choices=("auto", "on", "off"), default="auto",
+                   help="deterministic lockstep: every stage tied to sim time, the same "
+                        "seed gives the same result (issue 19, docs/determinism.md); "
+                        "auto: on in lockstep")
     p.add_argument("--out", default="runs", help="folder of the run folders")
     p.add_argument("--result", default=None, help="result file (default runs/<id>/result.json)")
     p.add_argument("--startup-timeout", type=float, default=120.0, help="[s wall]")

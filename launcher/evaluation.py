@@ -140,7 +140,7 @@ def judge_episode(obs: Observer, robot: Robot, plan, H_est: np.ndarray,
 
 
 def run_counters(obs: Observer, sup: Supervisor, faults: FaultInjector,
-                 t_wall0: float, mode: str | None = None) -> dict:
+                 t_wall0: float, mode: str | None = None, sync: bool = False) -> dict:
     """The result fields every run has, however it ended: restarts, update and Kalman
     counts, online update times, wall time since ``t_wall0`` [s], the services' counters,
     the ``realtime`` block of the sim's loop (``mode``: the sim's), the unsafe events of
@@ -161,6 +161,7 @@ def run_counters(obs: Observer, sup: Supervisor, faults: FaultInjector,
     sim_counters = statuses.get("sim", {}).get("counters", {})
     out["deadline_misses"] = sim_counters.get("deadline_misses")
     out["realtime"] = realtime_block(mode, sim_counters)
+    out["sync"] = sync_block(sync, {k: v.get("counters", {}) for k, v in statuses.items()})
     out["service_counters"] = {k: v.get("counters", {}) for k, v in statuses.items()}
     out["unsafe_events"] = unsafe_events(obs)
     out["faults_injected"] = faults.injected
@@ -168,6 +169,34 @@ def run_counters(obs: Observer, sup: Supervisor, faults: FaultInjector,
     out["supervisor_events"] = [{"wall_time": w, "service": n, "event": e}
                                 for w, n, e in sup.events]
     return out
+
+
+#: (service, counter) of every way a deterministic lockstep can lose its determinism:
+#: a gate that gave up waiting, a frame's measurement that missed its time, a torque
+#: the sim did not wait for (issue 19, common/sync.py)
+SYNC_LOSSES = (("sim", "deadline_misses"), ("estimator", "sync_timeouts"),
+               ("estimator", "sync_frames_missed"), ("estimator", "sync_measurements_late"),
+               ("planner", "sync_timeouts"), ("planner", "sync_feedback_timeouts"),
+               ("controller", "sync_timeouts"))
+
+
+def sync_block(enabled: bool, counters: dict[str, dict]) -> dict:
+    """result.json's ``sync``: whether the run was a deterministic lockstep, each way it
+    lost determinism with its count (``losses``, ``service.counter``), and
+    ``deterministic``: enabled and no loss (None when a service's counters are
+    missing, so it cannot be told)."""
+    if not enabled:
+        return {"enabled": False, "deterministic": False, "losses": {}}
+    losses: dict[str, int] = {}
+    known = True
+    for service, name in SYNC_LOSSES:
+        value = _int((counters.get(service) or {}).get(name))
+        if value is None:
+            known = False
+        elif value:
+            losses[f"{service}.{name}"] = value
+    return {"enabled": True, "deterministic": (not losses) if known or losses else None,
+            "losses": losses}
 
 
 #: issue 15: a realtime run held real time with at least this share of fresh torques

@@ -12,6 +12,7 @@ estimated object.
 from __future__ import annotations
 
 import threading
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -48,6 +49,12 @@ class Observer:
     rec: Recorder | None = None
     robot: Robot | None = None  # for the image-bounds margin in the recording
     lock: threading.Lock = field(default_factory=threading.Lock)
+    #: deterministic lockstep (issue 19): every estimate (stamp, valid, msg) in order,
+    #: for the launcher to decide on one by one, and the recent joint states by stamp
+    ordered: bool = False
+    estimate_queue: deque = field(default_factory=deque)
+    state_history: deque = field(default_factory=lambda: deque(maxlen=4000))
+    arrived: threading.Condition = field(default_factory=threading.Condition)
 
     def attach(self, bus: Bus) -> None:
         """Subscribe to the topics the launcher watches."""
@@ -86,6 +93,7 @@ class Observer:
             self.episode = episode
             self.first_truth = None
             self.estimate = None
+            self.estimate_queue.clear()
             for log_ in (self.measurements, self.traj_updates, self.plans, self.estimate_log,
                          self.truth_log, self.state_log):
                 log_.clear()
@@ -120,6 +128,10 @@ class Observer:
             self.statuses[msg.service] = msg
 
     def _on_estimate(self, env, msg) -> None:
+        if self.ordered:
+            with self.arrived:
+                self.estimate_queue.append((env.stamp, env.valid, msg))
+                self.arrived.notify_all()
         with self.lock:
             self.estimate = (env.stamp, env.valid, msg)
             if env.valid and (not self.estimate_log
@@ -136,6 +148,8 @@ class Observer:
     def _on_state(self, env, msg) -> None:
         with self.lock:
             self.state = (env.stamp, msg)
+            if self.ordered:
+                self.state_history.append((env.stamp, msg))
             if not self.state_log or env.stamp - self.state_log[-1][0] >= LOG_PERIOD:
                 self.state_log.append((env.stamp, np.asarray(msg.q), np.asarray(msg.q_h)))
 
@@ -146,6 +160,24 @@ class Observer:
                 self.first_truth = msg
             if not self.truth_log or env.stamp - self.truth_log[-1][0] >= LOG_PERIOD:
                 self.truth_log.append((env.stamp, matrix_from_pose(msg.pose_obj_in_base)))
+
+    def next_estimate(self, timeout: float) -> tuple[float, bool, object] | None:
+        """The oldest estimate not yet taken (ordered mode), waiting up to ``timeout``
+        [s wall]; None when none came."""
+        with self.arrived:
+            if not self.arrived.wait_for(lambda: bool(self.estimate_queue), timeout):
+                return None
+            return self.estimate_queue.popleft()
+
+    def state_at(self, stamp: float) -> object | None:
+        """The newest joint state stamped at or before ``stamp`` [s sim] (ordered mode)."""
+        with self.lock:
+            best = None
+            for t, msg in reversed(self.state_history):
+                if t <= stamp + 1e-9:
+                    best = msg
+                    break
+            return best
 
     def sim_time(self) -> float:
         """[s] stamp of the newest joint state, -1 before the first."""

@@ -31,14 +31,16 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
     OS-chosen loopback port, so that gossip connects the peers directly (one hop).
 
     Every service gets the run's realism profile as ``--realism JSON``
-    (:func:`launcher.profile.realism_profile`).
+    (:func:`launcher.profile.realism_profile`), and ``--sync`` in a deterministic
+    lockstep (:func:`sync_on`).
     """
     deployment = stack_deployment(run_id) if getattr(args, "access_control", True) else None
 
     realism = ("--realism", realism_profile(args).to_json())
+    sync = ("--sync",) if sync_on(args) else ()
 
     def common_for(service: str) -> tuple[str, ...]:
-        head = ("--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}", *realism)
+        head = ("--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}", *realism, *sync)
         if deployment is None:
             return (*head, "--listen", "tcp/127.0.0.1:0")
         return (*head, *deployment.cli_args(service))
@@ -62,6 +64,15 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
                     (*common_for("planner"), *rrd, *fault_args(injected, "planner"))),
         ServiceSpec("controller", "services.controller", (*common_for("controller"), *rrd)),
     ]
+
+
+def sync_on(args: argparse.Namespace) -> bool:
+    """Whether the run is a deterministic lockstep (issue 19): ``--sync on``, or
+    ``auto`` in lockstep; never in realtime, where the wall clock paces the loop."""
+    choice = getattr(args, "sync", "auto")
+    if args.mode != "lockstep":
+        return False
+    return choice in ("on", "auto")
 
 
 def calibration_seed(args: argparse.Namespace) -> int:

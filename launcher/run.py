@@ -22,11 +22,12 @@ from launcher.errors import LaunchError
 from launcher.evaluation import judge_episode, plan_durations, realism_block, run_counters
 from launcher.fault_injector import FaultInjector
 from launcher.observer import Observer
-from launcher.processes import free_port, process_table
+from launcher.processes import free_port, process_table, sync_on
 from launcher.profile import profile_name, realism_profile
 from launcher.report import write_report
 from launcher.scheduling import SchedulingPolicy, parse_pins, realtime_policy
 from launcher.supervisor import Supervisor
+from launcher.sync_episode import LaunchProgress, observe_and_plan_in_order
 from launcher.viewer import has_display, start_viewer
 from models.robot import Robot
 
@@ -61,7 +62,8 @@ def run(args: argparse.Namespace) -> dict:
                      scheduling=scheduling_policy(args))
     rec = Recorder("launch", args.rrd_dir, run_id, args.viewer_url)
     robot = Robot()
-    obs = Observer(rec=rec if rec.enabled else None, robot=robot)
+    sync = sync_on(args)
+    obs = Observer(rec=rec if rec.enabled else None, robot=robot, ordered=sync)
     t_wall0 = time.monotonic()
     faults = FaultInjector(list(getattr(args, "inject", None) or []), sup, obs, t_wall0)
 
@@ -76,7 +78,12 @@ def run(args: argparse.Namespace) -> dict:
             log.info("all services up after %.1f s", time.monotonic() - t_wall0)
             reset_episode(bus, obs, args)
             faults.start()  # fault times are sim times of this episode
-            plan, H_est = observe_and_plan(bus, obs, args, run_id, result, faults.lost)
+            if sync:
+                progress = LaunchProgress(bus, obs.episode or 0)
+                plan, H_est = observe_and_plan_in_order(bus, obs, args, run_id, result,
+                                                        faults.lost, progress)
+            else:
+                plan, H_est = observe_and_plan(bus, obs, args, run_id, result, faults.lost)
             result.update(plan_durations(plan))
             execute(obs, plan, args, result["offline_plan_wall_s"], faults.lost)
             result.update(judge_episode(obs, robot, plan, H_est, faults.injected))
@@ -85,7 +92,7 @@ def run(args: argparse.Namespace) -> dict:
             log.error("%s", exc)
         finally:
             faults.stop()
-            result.update(run_counters(obs, sup, faults, t_wall0, args.mode))
+            result.update(run_counters(obs, sup, faults, t_wall0, args.mode, sync))
             result["scheduling"] = sup.scheduling_report()
             sup.stop()
             result["alive_after_stop"] = [n for n, a in sup.alive().items() if a]

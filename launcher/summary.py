@@ -64,7 +64,8 @@ def caveats(result: dict) -> list[str]:
     overruns, watchdog holds, stale or refused torque commands,
     unsafe events (with their kinds), restarts, saturated torques, failed or rejected
     online updates, injected faults, a refused priority or CPU set, observation moves
-    (the start state did not do)."""
+    (the start state did not do), a deterministic lockstep that lost its determinism
+    (issue 19)."""
     r = result
     ctl = (r.get("service_counters") or {}).get("controller") or {}
     sim = (r.get("service_counters") or {}).get("sim") or {}
@@ -93,6 +94,11 @@ def caveats(result: dict) -> list[str]:
                if isinstance(a, dict) and a.get("ok") is False]
     if refused:
         out.append(f"scheduling not applied ({'; '.join(refused)})")
+    sync = r.get("sync") if isinstance(r.get("sync"), dict) else {}
+    if sync.get("enabled") and sync.get("deterministic") is not True:
+        losses = sync.get("losses") or {}
+        out.insert(0, "NOT deterministic: " + (", ".join(f"{n} {k}" for k, n in losses.items())
+                                               or "sync counters missing"))
     rt = r.get("realtime") if isinstance(r.get("realtime"), dict) else {}
     if rt.get("held") is False:
         out.insert(0, f"did NOT hold real time: fresh torque {_pct(rt.get('fresh_torque_ratio'))}"
@@ -170,7 +176,9 @@ def summary(result: dict, path: Path) -> str:
         f"  realism profile {realism_text(r.get('realism'))}",
         f"  start {f'(6.1{q0})' if (q0 := r.get('q0')) else '-'}, "
         f"seed {_fmt(r.get('seed'), 'd')}, "
-        f"{r.get('mode') or '-'}, camera scale {_fmt(r.get('camera_scale'), 'g')}"
+        f"{r.get('mode') or '-'}"
+        + (" (deterministic sync)" if (r.get("sync") or {}).get("enabled") else "")
+        + f", camera scale {_fmt(r.get('camera_scale'), 'g')}"
         + "".join(f", looked again ({m.get('reason')}: {m.get('source')} view)"
                   for m in r.get("observation_moves") or []),
         f"  lifted {_fmt(r.get('lift_height_m'), '.3f', ' m')}, held between the fingers: "

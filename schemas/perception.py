@@ -84,6 +84,7 @@ class ObjectPoseEstimate(WireModel):
     measurement_stamp: FiniteFloat | None = None  # [s] sim time of that measurement's image
     linear_velocity: Vec3 | None = None  # [m/s] in base
     angular_velocity: Vec3 | None = None  # [rad/s] in base
+    episode: NonNegInt = 0  # the sim's episode of the joint state it is stamped with
 
     @model_validator(mode="after")
     def _symmetric(self) -> ObjectPoseEstimate:

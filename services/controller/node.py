@@ -72,6 +72,7 @@ class ControllerNode(WaitingNode):
         self._inbox: deque[tuple[Envelope, JointState]] = deque()
         self._inbox_cv = threading.Condition()
         self._stopping = threading.Event()
+        self._answered: tuple[int, float] = (-1, -np.inf)  # sync: (episode, stamp) last
         self.bus, self.core = bus, core
         # Rerun: torques vs limits every record_period [s sim] (50 Hz), buffered in the
         # 1 kHz path, sent by the heartbeat
@@ -125,9 +126,14 @@ class ControllerNode(WaitingNode):
                 if not self._inbox:
                     continue
                 env, msg = self._inbox.popleft()
+            if (msg.episode, env.stamp) <= self._answered:
+                continue  # a state the sim sent again: answered already
+            self._answered = (msg.episode, env.stamp)
+            target = env.stamp - HANDLE_LOOKAHEAD  # nothing is stamped before 0
             try:
-                if not self._gate.wait(msg.episode, env.stamp - HANDLE_LOOKAHEAD,
-                                       self.sync.timeout, self._stopping):
+                # before the first reset (episode 0) nothing waits for the launcher
+                if msg.episode >= 1 and target >= 0 and not self._gate.wait(msg.episode, target,
+                                                       self.sync.timeout, self._stopping):
                     if not self._stopping.is_set():
                         log.warning("controller: no planner progress to %.3f s within %.0f s",
                                     env.stamp - HANDLE_LOOKAHEAD, self.sync.timeout)

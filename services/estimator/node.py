@@ -25,10 +25,10 @@ states are processed in order on a worker thread, and the measurement of camera 
 i enters the filter at the first joint state at or after its due time (the frame's
 release, known from the joint states' ``frames_released`` count, plus
 :data:`common.sync.VISION_LATENCY`), never when it happens to arrive. Before it goes
-to a joint state the worker waits until every measurement due by then has arrived (at
-most ``sync.timeout`` [s wall]: then it goes on without them, counted as
-``sync_timeouts`` and ``sync_frames_missed``; a measurement that comes after that is
-``sync_measurements_late`` and dropped).
+to a joint state the worker waits until every measurement due by then has arrived
+(after the first reset only; at most ``sync.timeout`` [s wall]: then it goes on without
+them, counted as ``sync_timeouts`` and ``sync_frames_missed``; a measurement that comes
+after that is ``sync_measurements_late`` and dropped).
 
 Rerun (``recorder``): the estimated pose ``world/object_estimate`` (with the object's
 boxes) and the covariance traces ``plots/estimator/cov_trace_position_m2`` /
@@ -112,6 +112,7 @@ class EstimatorNode(WaitingNode):
                          "joint_states_rejected": 0, "measurements_rejected": 0,
                          "episodes": 0, "measurements_from_old_episode": 0,
                          "rough_measurements": 0, "rough_rejected": 0, "published_rough": 0}
+        self._episode = 0  # the sim's episode of the newest joint state
         #: (image stamp [s], H_0^o) of the newest rough pose while the filter has none
         self._rough: tuple[float, np.ndarray] | None = None
         self._pub = bus.publisher(topics.OBJECT_POSE)
@@ -126,6 +127,7 @@ class EstimatorNode(WaitingNode):
         self._frames: dict[tuple[int, int], CameraPoseMeasurement] = {}
         self._schedule = FrameSchedule()
         self._taken = 0  # sync: frames of the episode whose measurement was taken
+        self._processed: tuple[int, float] = (-1, -float("inf"))  # sync: (episode, stamp)
         self._stopping = threading.Event()
         self._worker: threading.Thread | None = None
         if self._sync:
@@ -157,6 +159,7 @@ class EstimatorNode(WaitingNode):
             self._next_record = -float("inf")
             self.counters["episodes"] += 1
         self._last_stamp = env.stamp
+        self._episode = msg.episode
         try:
             self.filter.on_joint_state(env.stamp, msg.q, msg.qd)
         except EstimatorError as exc:
@@ -187,6 +190,9 @@ class EstimatorNode(WaitingNode):
                 if not self._inbox:
                     continue
                 env, msg = self._inbox.popleft()
+            if (msg.episode, env.stamp) <= self._processed:
+                continue  # a state the sim sent again
+            self._processed = (msg.episode, env.stamp)
             try:
                 due = self._due_measurements(env, msg)
                 with self._lock:
@@ -209,10 +215,14 @@ class EstimatorNode(WaitingNode):
             self._schedule.on_joint_state(msg.episode, env.stamp, msg.frames_released)
             n_due = self._schedule.due_by(env.stamp)
             wanted = [(msg.episode, i) for i in range(self._taken + 1, n_due + 1)]
-            if not all(k in self._frames for k in wanted):
+            # before the first reset (episode 0) nothing is waited for; a newer episode
+            # in the inbox ends a wait
+            if msg.episode >= 1 and not all(k in self._frames for k in wanted):
                 t0 = time.monotonic()
-                ok = self._cv.wait_for(lambda: all(k in self._frames for k in wanted)
-                                       or self._stopping.is_set(), timeout=timeout)
+                ok = self._cv.wait_for(
+                    lambda: all(k in self._frames for k in wanted) or self._stopping.is_set()
+                    or (bool(self._inbox) and self._inbox[-1][1].episode > msg.episode),
+                    timeout=timeout)
                 self.counters["sync_wait_us"] += int((time.monotonic() - t0) * 1e6)
                 if not ok:
                     self.counters["sync_timeouts"] += 1
@@ -286,7 +296,8 @@ class EstimatorNode(WaitingNode):
             msg = ObjectPoseEstimate(pose_obj_in_base=pose_from_matrix(H_rough),
                                      covariance=ROUGH_COVARIANCE,
                                      age_of_last_measurement=max(stamp - t_rough, 0.0),
-                                     measurement_stamp=t_rough, rough=True)
+                                     measurement_stamp=t_rough, rough=True,
+                                     episode=self._episode)
             self._pub.put(msg, stamp=stamp, valid=False)
             self.counters["published"] += 1
             self.counters["published_rough"] += 1
@@ -295,13 +306,15 @@ class EstimatorNode(WaitingNode):
             assert self._first_stamp is not None
             msg = ObjectPoseEstimate(pose_obj_in_base=pose_from_matrix(np.eye(4)),
                                      covariance=_PLACEHOLDER_COVARIANCE,
-                                     age_of_last_measurement=stamp - self._first_stamp)
+                                     age_of_last_measurement=stamp - self._first_stamp,
+                                     episode=self._episode)
             valid = False
         else:
             pose = pose_from_matrix(est.transform_object_to_base)
             msg = ObjectPoseEstimate(pose_obj_in_base=pose, covariance=est.covariance,
                                      age_of_last_measurement=est.age,
-                                     measurement_stamp=est.measurement_stamp)
+                                     measurement_stamp=est.measurement_stamp,
+                                     episode=self._episode)
             valid = est.valid
         self._pub.put(msg, stamp=stamp, valid=valid)
         self.counters["published"] += 1

@@ -19,7 +19,7 @@ import argparse
 import logging
 import sys
 
-from common.node import ServiceContext, run_service, service_parser
+from common.node import ServiceContext, run_service, service_parser, sync_config
 from services.planner.node import PlannerNode
 
 log = logging.getLogger(__name__)
@@ -36,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def build(ctx: ServiceContext) -> PlannerNode:
         """The planner node (its solvers are built here, several seconds)."""
-        node = PlannerNode(ctx.bus, recorder=ctx.recorder, faults=ctx.faults)
+        node = PlannerNode(ctx.bus, recorder=ctx.recorder, faults=ctx.faults,
+                           sync=sync_config(ctx.args))
         if node.online is not None:
             node.online.set_enabled(online_updates_on(ctx.args))
             if not node.online.enabled:

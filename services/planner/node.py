@@ -8,6 +8,10 @@ at start-up (several seconds), never per request. With ``online=True`` (default)
 online update loop of Sec. 4.5 (``services.planner.online_node``) then streams
 ``TrajectoryUpdate``s on ``planner/update`` for the newest plan; its counters are in
 the heartbeat. Sim time (when a late plan can start) comes from ``sim/clock``.
+In the deterministic lockstep (``sync``, issue 19, :mod:`common.sync`) a plan starts
+at the requested time (the sim waits for it), is published stamped with the request's
+stamp (the sim time the launcher decided on), and the online loop, which then also
+publishes the planner's progress, runs even when it was not asked for (disabled).
 
 The heartbeat also carries the decode counters of each subscribed key
 (:func:`common.node.subscription_counters` with the prefixes ``clock_`` and, with the
@@ -41,6 +45,7 @@ from common.bus import BusLike, Subscription
 from common.faults import Fault
 from common.node import Heartbeat, WaitingNode, subscription_counters
 from common.recording import Recorder
+from common.sync import SyncConfig
 from models.params import CAMERA, LIMITS, SCENARIO
 from models.trajectory import Segment
 from schemas import topics
@@ -80,8 +85,10 @@ class PlannerNode(WaitingNode):
 
     def __init__(self, bus: BusLike, planner: OfflinePlanner | None = None,
                  online: bool = True, recorder: Recorder | None = None,
-                 faults: list[Fault] | None = None, status_period: float = 0.5) -> None:
+                 faults: list[Fault] | None = None, status_period: float = 0.5,
+                 sync: SyncConfig | None = None) -> None:
         super().__init__()
+        self.sync = sync or SyncConfig()
         self.bus = bus
         self.recorder = recorder if recorder is not None and recorder.enabled else None
         self.planner = planner or OfflinePlanner(PlannerConfig())
@@ -94,9 +101,12 @@ class PlannerNode(WaitingNode):
         self._rev_lock = threading.Lock()
         self.online = (OnlineUpdateLoop(bus, self._next_revision, faults=faults,
                                         recorder=self.recorder,
-                                        publish_plan=self._publish_plan) if online else None)
+                                        publish_plan=self._publish_plan, enabled=online,
+                                        sync=self.sync)
+                       if online or self.sync.enabled else None)
         self._pub = bus.publisher(topics.PLAN)
         self._sim_time = -np.inf  # [s] the newest sim time of the clock topic
+        self._episode = 0  # the sim's episode of the newest clock
         self.heartbeat = Heartbeat(bus, "planner", self.status,
                                    lambda: max(self._sim_time, 0.0), status_period)
         self._sub_clock = bus.subscribe(topics.CLOCK, self._on_clock)
@@ -111,11 +121,15 @@ class PlannerNode(WaitingNode):
 
     def _on_clock(self, _env: Envelope, clock: Clock) -> None:
         self._sim_time = clock.t  # [s] the newest, not the largest: a reset restarts at 0
+        self._episode = clock.episode
 
     def start_time(self, requested: float) -> float:
         """When a plan from rest can start [s sim]: the requested time, or later when
         solving took longer than the requester allowed (the arm waits at rest at q0, so
-        starting later is safe; a plan that starts in the past would be refused)."""
+        starting later is safe; a plan that starts in the past would be refused). In
+        the deterministic lockstep the requested time: the sim waits for the plan."""
+        if self.sync.enabled:
+            return float(requested)
         return float(max(requested, self._sim_time + START_MARGIN_S))
 
     def _next_revision(self) -> int:
@@ -178,7 +192,8 @@ class PlannerNode(WaitingNode):
                 self.counters["plans"] += 1
                 self._log_funnel(outcome, plan.segments[0].t_start)
                 if self.online is not None:
-                    self.online.start(plan, H_o)  # armed before the controller has it
+                    # armed before the controller has it
+                    self.online.start(plan, H_o, envelope.stamp, self._episode)
                 self._pub.put(plan, stamp=envelope.stamp)
             else:
                 self.counters["failures"] += 1

@@ -40,6 +40,18 @@ Online updates off (``enabled=False``; the realism profile's ``object.online_upd
 and counts, but computes and publishes nothing; the heartbeat shows
 ``online_updates_enabled`` (1/0) and ``estimates_ignored_offline`` (valid estimates
 during an armed plan that would have been handled).
+
+Deterministic lockstep (``sync``, issue 19, :mod:`common.sync`): every estimate is
+taken, in order (none skipped), on a worker thread of its own. Before the one stamped
+s it waits (at most ``sync.timeout`` [s wall], counted) until the launcher has decided
+on the estimates up to s (``launch/progress``; in every episode after the first reset,
+the launcher's), and until the controller's feedback on every revision it takes at or
+before s has come (the controller takes a revision stamped r at r +
+:data:`common.sync.HANDLE_LOOKAHEAD`); the feedback used is the newest stamped at or
+before s. A plan armed for a request decided at s_plan handles the valid estimates
+stamped after s_plan. After each estimate the loop publishes its progress
+(``planner/progress``, after any update made from it, in the same lane), which the
+controller waits for.
 """
 
 from __future__ import annotations
@@ -47,6 +59,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -56,11 +69,13 @@ import pinocchio as pin
 from common.bus import BusLike
 from common.faults import Fault, active
 from common.recording import Recorder
+from common.sync import HANDLE_LOOKAHEAD, ProgressGate, SyncConfig
 from models.trajectory import Segment
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.perception import ObjectPoseEstimate
 from schemas.planning import Plan, RevisionAck, TrajectoryUpdate
+from schemas.system import SyncProgress
 from services.planner.messages import pose_to_matrix
 from services.planner.online import OnlineUpdater, UpdateOutcome
 
@@ -117,7 +132,7 @@ class OnlineUpdateLoop:
                  min_change: tuple[float, float] = (2e-4, np.deg2rad(0.05)),
                  faults: list[Fault] | None = None, recorder: Recorder | None = None,
                  publish_plan: Callable[[Plan, float], None] | None = None,
-                 enabled: bool = True) -> None:
+                 enabled: bool = True, sync: SyncConfig | None = None) -> None:
         self.updater = updater or OnlineUpdater()
         self.publish_plan = publish_plan  # re-sends the reference to a restarted controller
         self.next_revision = next_revision
@@ -154,9 +169,28 @@ class OnlineUpdateLoop:
         self._resend_from: int | None = None  # revision to re-send (controller restarted)
         self._resent_wall = -np.inf  # [s monotonic] of the last re-send
         self._stop = False
+        self.sync = sync or SyncConfig()
+        if self.sync.enabled and self.updater.config.dt_prime < HANDLE_LOOKAHEAD:
+            raise ValueError(f"dt' = {self.updater.config.dt_prime} s is shorter than the "
+                             f"controller's lookahead {HANDLE_LOOKAHEAD} s")
+        self.launcher = ProgressGate()  # sync: the launcher's decisions
+        #: sync: (stamp [s sim], valid, H_0^o, episode) of every estimate, oldest first
+        self._queue: deque[tuple[float, bool, np.ndarray, int]] = deque()
+        self._acks: deque[tuple[float, int, int]] = deque(maxlen=512)  # (stamp, acc., seen)
+        self._handled_at: dict[int, float] = {}  # sync: revision -> when the controller takes it
+        self._plan_stamp = -np.inf  # sync: [s sim] the estimate the armed plan was asked on
+        self._plan_episode = 0
+        self._episode = -1  # sync: of the newest estimate taken
+        self._ack_cv = threading.Condition()
+        if self.sync.enabled:
+            self.counters.update(sync_timeouts=0, sync_feedback_timeouts=0, progress_published=0)
+        self._pub_progress = bus.publisher(topics.PLANNER_PROGRESS)
         self._sub = bus.subscribe(topics.OBJECT_POSE, self._on_pose)
         self._sub_ack = bus.subscribe(topics.REVISION_ACK, self._on_revision_ack)
-        self._thread = threading.Thread(target=self._run, daemon=True, name="online-update")
+        self._sub_launch = (bus.subscribe(topics.LAUNCH_PROGRESS, self._on_launch_progress)
+                            if self.sync.enabled else None)
+        self._thread = threading.Thread(target=self._run_sync if self.sync.enabled
+                                        else self._run, daemon=True, name="online-update")
         self._thread.start()
 
     @property
@@ -170,9 +204,13 @@ class OnlineUpdateLoop:
             self.counters["online_updates_enabled"] = int(bool(enabled))
 
     # ------------------------------------------------------------------ inputs
-    def start(self, plan: Plan, transform_object_to_base: np.ndarray) -> None:
-        """Arm the schedule for a new plan made for H_0^o (replaces any previous)."""
+    def start(self, plan: Plan, transform_object_to_base: np.ndarray,
+              stamp: float = -np.inf, episode: int = 0) -> None:
+        """Arm the schedule for a new plan made for H_0^o (replaces any previous);
+        ``stamp`` [s sim] and ``episode``: of the estimate the request was decided on
+        (sync: the loop handles the estimates of that episode after it)."""
         with self._cv:
+            self._plan_stamp, self._plan_episode = stamp, episode
             self.updater.reset(plan, transform_object_to_base)
             self._plan, self._resend_from = plan, None
             self._base_revision = self._plan_revision = plan.revision
@@ -185,6 +223,12 @@ class OnlineUpdateLoop:
             self._active = self._armed = True
 
     def _on_pose(self, env: Envelope, msg: ObjectPoseEstimate) -> None:
+        if self.sync.enabled:  # every estimate, valid or not: each one is progress
+            with self._cv:
+                self._queue.append((env.stamp, bool(env.valid),
+                                    pose_to_matrix(msg.pose_obj_in_base), msg.episode))
+                self._cv.notify()
+            return
         if not env.valid:
             return
         H = pose_to_matrix(msg.pose_obj_in_base)
@@ -194,13 +238,23 @@ class OnlineUpdateLoop:
             self._latest = (env.stamp, H)
             self._cv.notify()
 
-    def _on_revision_ack(self, _env: Envelope, ack: RevisionAck) -> None:
+    def _on_launch_progress(self, _env: Envelope, msg: SyncProgress) -> None:
+        self.launcher.advance(msg.episode, msg.stamp, msg.final)
+
+    def _on_revision_ack(self, env: Envelope, ack: RevisionAck) -> None:
         accepted = -1 if ack.accepted is None else ack.accepted
         seen = -1 if ack.seen is None else ack.seen
-        with self._fb_lock:
-            before = self._feedback
-            self._feedback = (accepted, seen)
-            self.counters["revision_feedback"] += 1
+        if self.sync.enabled:  # the worker picks the feedback of its estimate's time
+            with self._ack_cv:
+                before = self._acks[-1][1:] if self._acks else None
+                self._acks.append((env.stamp, accepted, seen))
+                self.counters["revision_feedback"] += 1
+                self._ack_cv.notify_all()
+        else:
+            with self._fb_lock:
+                before = self._feedback
+                self._feedback = (accepted, seen)
+                self.counters["revision_feedback"] += 1
         if before is not None and before[0] >= 0 and accepted < 0 and seen < 0:
             # a controller without any plan after one that had ours: it restarted
             with self._cv:
@@ -267,6 +321,70 @@ class OnlineUpdateLoop:
                     self._release_held(t_act)
                 except Exception:  # the loop must survive a bug in one update
                     log.exception("online update raised")
+
+    # ------------------------------------------------------------------ sync worker
+    def _run_sync(self) -> None:
+        """The deterministic lockstep's loop: every estimate in order, then the progress
+        (module docstring)."""
+        while True:
+            with self._cv:
+                while not self._stop and not self._queue:
+                    self._cv.wait(0.5)
+                if self._stop:
+                    return
+                stamp, valid, H, episode = self._queue.popleft()
+            try:
+                self._take_in_order(stamp, valid, H, episode)
+            except Exception:  # the loop must survive a bug in one update
+                log.exception("online update raised")
+            self._pub_progress.put(SyncProgress(service="planner", episode=episode,
+                                                stamp=stamp), stamp=stamp)
+            self.counters["progress_published"] += 1
+
+    def _take_in_order(self, stamp: float, valid: bool, H: np.ndarray, episode: int) -> None:
+        """One estimate of the deterministic lockstep, after its gates."""
+        timeout = self.sync.timeout
+        if episode >= 1 and not self.launcher.wait(episode, stamp, timeout):
+            self.counters["sync_timeouts"] += 1
+            log.warning("online loop: no launcher progress to %.3f s within %.0f s",
+                        stamp, timeout)
+        with self._cv:
+            if not (valid and self._armed and episode == self._plan_episode
+                    and stamp > self._plan_stamp + 1e-9):
+                return
+        feedback = self._feedback_at(stamp, timeout)
+        with self._cv:
+            with self._fb_lock:
+                self._feedback = feedback
+            if not self.enabled:  # the offline plan only: nothing to compute
+                self.counters["estimates_ignored_offline"] += 1
+                return
+            if self._resend_from is not None:
+                self._resend(stamp)
+            if self._resync():
+                self._active = True
+            if self._active:
+                self._step(stamp, H)
+            self._release_held(stamp)
+
+    def _feedback_at(self, stamp: float, timeout: float) -> tuple[int, int] | None:
+        """(accepted, seen) of the controller as of sim time ``stamp``: after waiting
+        for its feedback on every revision it takes at or before then."""
+        with self._ack_cv:
+            due = [r for r, t in self._handled_at.items() if t <= stamp + 1e-9]
+            if due:
+                need = max(due)
+                if not self._ack_cv.wait_for(
+                        lambda: any(seen >= need for _, _, seen in self._acks),
+                        timeout=timeout):
+                    self.counters["sync_feedback_timeouts"] += 1
+                for r in due:
+                    self._handled_at.pop(r, None)
+            fb = None
+            for t, accepted, seen in self._acks:
+                if t <= stamp + 1e-9:
+                    fb = (accepted, seen)
+            return fb
 
     def _step(self, t_act: float, H: np.ndarray) -> None:
         """One pass of the schedule of Sec. 4.5 (called with the lock held)."""
@@ -380,6 +498,7 @@ class OnlineUpdateLoop:
         self._base_revision = rev
         self._held = None
         self._resent_wall = time.monotonic()
+        self._note_handled(rev, t_act)
         self.publish_plan(plan, t_act)
         self.counters["plans_resent"] += 1
         log.warning("controller restarted: re-sent revision %d as plan %d", rev_old, rev)
@@ -416,6 +535,7 @@ class OnlineUpdateLoop:
 
     def _put_with_copies(self, m: TrajectoryUpdate, t_act: float) -> None:
         """Put one update, with the duplicate and stale copies of the faults."""
+        self._note_handled(m.revision, t_act)
         self._pub.put(m, stamp=t_act)
         if active(self.faults, "update_duplicate", t_act):
             self._pub.put(m, stamp=t_act)
@@ -425,8 +545,15 @@ class OnlineUpdateLoop:
             old = max(self._plan_revision - 1, 0)
             copy = m.model_copy(update={"revision": max(self.next_revision(), old + 1),
                                         "base_revision": old})
+            self._note_handled(copy.revision, t_act)
             self._pub.put(copy, stamp=t_act)
             self.counters["fault_stale_copies"] += 1
+
+    def _note_handled(self, revision: int, stamp: float) -> None:
+        """sync: the controller takes ``revision``, sent stamped ``stamp``, then."""
+        if self.sync.enabled:
+            with self._ack_cv:
+                self._handled_at[revision] = stamp + HANDLE_LOOKAHEAD
 
     def _record(self, out: UpdateOutcome, msg: TrajectoryUpdate, t_act: float) -> None:
         """Each update's joint curves into the Rerun recording (when recording)."""

@@ -29,6 +29,13 @@ then on; a frame that could not be rendered at all: ``frames_lost_render``). The
 uses the worker in realtime, where a frame rendered in the loop stalls the 1 kHz step
 for its whole render, and not in lockstep, where on a 2-core machine it gains nothing
 (the other core is busy with the rest of the stack) and measured 8 % slower.
+In the deterministic lockstep (``sync``, issue 19, :mod:`common.sync`) each joint state
+carries the episode and the count of frames released so far, each image its episode,
+number and release stamp; after the first reset the wait for a step's torque is long
+(the controller waits for the planner, which may be solving a plan), and a state whose
+torque has not come within ``REPUBLISH_S`` goes out again (a restarted controller never
+saw it; the synchronised consumers skip a repeated stamp), counted as
+``states_republished``.
 Resets arrive through a queryable and are carried out by the loop thread between two
 steps (PyBullet is single-threaded).
 All PyBullet work happens on the loop thread; Zenoh callbacks only hand data over.
@@ -130,10 +137,16 @@ class NodeConfig:
         if self.sync and self.mode != "lockstep":
             raise SimError("the deterministic sync is a lockstep mode")
 
-    @property
-    def torque_deadline(self) -> float:
-        """[s wall] how long lockstep waits for a step's torque before it misses it."""
-        return self.sync_timeout + 30.0 if self.sync else self.lockstep_deadline
+    def torque_deadline(self, episode: int) -> float:
+        """[s wall] how long lockstep waits for a step's torque before it misses it: in
+        the sync of an episode after a reset long (module docstring), else
+        ``lockstep_deadline`` (before the first reset no stage waits for the launcher)."""
+        return (self.sync_timeout + 30.0 if self.sync and episode >= 1
+                else self.lockstep_deadline)
+
+
+#: [s wall] sync: a step's joint state goes out again after this long without its torque
+REPUBLISH_S = 2.0
 
 
 def _every(rate: float) -> int:
@@ -176,7 +189,8 @@ class SimNode:
                          "ticks_fresh_torque": 0, "max_lateness_us": 0,
                          "render_wait_us": 0, "frames_late": 0,
                          "frames_skipped_render_busy": 0, "render_worker_failures": 0,
-                         "frames_lost_render": 0}
+                         "frames_lost_render": 0, "states_republished": 0}
+        self._state_msg: JointState | None = None  # the newest joint state published
         self._sub_torque = bus.subscribe(topics.TORQUE, self._on_torque)
         self._sub_finger = bus.subscribe(topics.FINGER_VELOCITY, self._on_finger)
         self._qbl_reset = bus.queryable(topics.RESET, self._on_reset)
@@ -298,9 +312,10 @@ class SimNode:
         if self._cam_every and k % self._cam_every == 0 and not self._drop_frame(t):
             self._expose(k, t)
         self._release_frames(k)  # before the state: its count includes them
-        self._pub_state.put(JointState(q=s.q, qd=s.qd, tau_measured=s.tau_measured,
-                                       q_h=s.q_h, qd_h=s.qd_h, episode=episode,
-                                       frames_released=self.counters["images"]), stamp=t)
+        self._state_msg = JointState(q=s.q, qd=s.qd, tau_measured=s.tau_measured,
+                                     q_h=s.q_h, qd_h=s.qd_h, episode=episode,
+                                     frames_released=self.counters["images"])
+        self._pub_state.put(self._state_msg, stamp=t)
         if self._clock_every and k % self._clock_every == 0:
             self._pub_clock.put(Clock(t=t, step=k, mode=self.config.mode, episode=episode),
                                 stamp=t)
@@ -420,15 +435,22 @@ class SimNode:
         """Hand the newest commands to the core; in lockstep wait for step k's torque."""
         core, k = self.core, self.core.step_index
         lockstep = self.config.mode == "lockstep"
-        deadline = time.monotonic() + self.config.torque_deadline
+        deadline = time.monotonic() + self.config.torque_deadline(core.counters["resets"])
+        resend = time.monotonic() + REPUBLISH_S
         with self._cond:
             if lockstep:
                 while (self._torque is None or self._torque.step < k) and not self._stop.is_set():
-                    left = deadline - time.monotonic()
+                    now = time.monotonic()
+                    left = deadline - now
                     if left <= 0:
                         self.counters["deadline_misses"] += 1
                         break
-                    self._cond.wait(left)
+                    if self.config.sync and now >= resend and self._state_msg is not None:
+                        # a controller (re)started after the state went out never saw it
+                        self._pub_state.put(self._state_msg, stamp=core.time)
+                        self.counters["states_republished"] += 1
+                        resend = now + REPUBLISH_S
+                    self._cond.wait(min(left, REPUBLISH_S) if self.config.sync else left)
             torque, self._torque = self._torque, None
             finger, self._finger = self._finger, None
         if torque is not None:

@@ -1,0 +1,155 @@
+"""The episode's decisions in the deterministic lockstep (issue 19, :mod:`common.sync`).
+
+The launcher is a stage like the others: it decides on the estimates in order, each
+at its own stamp s [s sim], and reports after each one that it has decided up to s
+(``launch/progress``), so the planner (and through it the controller and the sim)
+does not pass s before the launcher's decision on s is out. A plan request decided on
+the estimate s asks for the arm's joints at s and a start at s + ``--plan-lead``; the
+query carries s as its stamp, and the progress to s goes out only after the reply, so
+the sim waits while the plan is solved. After a plan the launcher decides nothing more
+in the episode (progress ``final``); after an observation move it decides again on the
+estimates after the move's end + ``--settle``.
+
+The rules are those of :func:`launcher.episode.observe_and_plan`, taken per estimate
+instead of on the newest one at a wall-clock poll: plan on the first valid estimate of
+the current view, or after ``--look-after`` without one move to another view (for the
+rough pose when the estimate is a rough one from an image of this view, else the
+search's next view).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+
+import numpy as np
+
+from common.bus import Bus
+from common.convert import matrix_from_pose, pose_from_matrix
+from launcher.episode import (
+    Abort,
+    checked_plan,
+    observation_move_record,
+    wants_observation_move,
+)
+from launcher.errors import LaunchError
+from launcher.observer import Observer
+from schemas import topics
+from schemas.planning import PlanOptions, PlanRequest, ViewRequest
+from schemas.system import SyncProgress
+
+__all__ = ["LaunchProgress", "observe_and_plan_in_order"]
+
+log = logging.getLogger(__name__)
+
+
+class LaunchProgress:
+    """Publishes the launcher's progress of one episode (``launch/progress``)."""
+
+    def __init__(self, bus: Bus, episode: int) -> None:
+        self._pub = bus.publisher(topics.LAUNCH_PROGRESS)
+        self.episode = episode
+        self.stamp = -np.inf  # [s sim] the newest reported
+
+    def decided(self, stamp: float, final: bool = False) -> None:
+        """Every decision on the estimates up to ``stamp`` [s sim] is out."""
+        self.stamp = max(self.stamp, stamp)
+        self._pub.put(SyncProgress(service="launch", episode=self.episode,
+                                   stamp=float(self.stamp), final=final), stamp=self.stamp)
+
+
+def _joints_at(obs: Observer, stamp: float) -> np.ndarray:
+    """[rad] the arm's measured joints at ``stamp`` [s sim]."""
+    state = obs.state_at(stamp)
+    if state is None:
+        raise LaunchError(f"internal: no joint state at or before {stamp:.3f} s")
+    return np.asarray(state.q, dtype=float)
+
+
+def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
+                              run_id: str, result: dict, lost: Abort,
+                              progress: LaunchProgress):
+    """:func:`launcher.episode.observe_and_plan` with every decision tied to an
+    estimate's stamp (module docstring). Returns (plan, H_0^o of the estimate)."""
+    moves: list[dict] = []
+    result["observation_moves"] = moves
+    taken: list[np.ndarray] = []
+    t_look = 0.0  # [s sim] the current view's observation began
+    while True:
+        item = obs.next_estimate(args.observe_timeout)
+        reason = lost()
+        if reason:
+            raise LaunchError(reason)
+        if item is None:
+            raise LaunchError(f"timed out after {args.observe_timeout:.0f} s waiting for "
+                              "the next object estimate")
+        s, valid, est = item
+        if est.episode != progress.episode:
+            continue  # from before the reset
+        if s <= t_look:  # on the way to the current view: nothing to decide
+            progress.decided(s)
+            continue
+        if not taken:
+            taken.append(_joints_at(obs, s))
+        rough = bool(getattr(est, "rough", False))
+        if valid and not rough:
+            plan, H_est, t_plan = _request_plan(bus, obs, args, run_id, result, s, est)
+            if not wants_observation_move(plan):
+                progress.decided(s, final=True)
+                return checked_plan(plan, H_est, t_plan, obs)
+            why, pose, is_rough = f"planner: {plan.failure.reason}", H_est, False
+        elif s > t_look + args.look_after:
+            image = getattr(est, "measurement_stamp", None)
+            is_rough = rough and image is not None and image > t_look
+            pose = matrix_from_pose(est.pose_obj_in_base) if is_rough else None
+            why = (f"no valid estimate within {args.look_after:g} s"
+                   + (", a rough pose" if is_rough else ", no markers"))
+        else:
+            progress.decided(s)
+            continue
+        if args.no_observation_move:
+            raise LaunchError(f"object not usable from the start pose ({why}) and "
+                              "--no-observation-move is set")
+        if len(moves) >= args.max_views:
+            raise LaunchError(f"object not found after {len(moves)} observation views "
+                              f"(last: {why})")
+        record = _move_to_view(bus, obs, args, f"{run_id}-view{len(moves) + 1}", why, s,
+                               pose, is_rough, taken)
+        moves.append(record)
+        taken.append(np.deg2rad(record["q_goal_deg"]))
+        t_look = record["t_start"] + record["duration"] + args.settle
+        progress.decided(t_look)  # nothing is decided before the view is reached
+
+
+def _request_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
+                  result: dict, stamp: float, est):
+    """The offline plan query decided on the estimate at ``stamp`` [s sim]: from the
+    joints at ``stamp``, starting at ``stamp`` + ``--plan-lead``."""
+    t_req = time.monotonic()
+    t_plan = stamp + args.plan_lead
+    _, plan = bus.query(topics.PLAN_REQUEST, PlanRequest(
+        request_id=run_id, q0=_joints_at(obs, stamp), pose_obj_in_base=est.pose_obj_in_base,
+        t_start=t_plan, options=PlanOptions(start_state=args.q0)), stamp=stamp,
+        timeout=args.plan_timeout)
+    result["offline_plan_wall_s"] = time.monotonic() - t_req
+    return plan, matrix_from_pose(est.pose_obj_in_base), t_plan
+
+
+def _move_to_view(bus: Bus, obs: Observer, args: argparse.Namespace, request_id: str,
+                  why: str, stamp: float, pose: np.ndarray | None, rough: bool,
+                  taken: list[np.ndarray]) -> dict:
+    """The observation view and its (4.46) move, decided on the estimate at ``stamp``;
+    returns the result file's record of the move (the launcher does not wait for its
+    end: it decides on the estimates after it)."""
+    log.info("looking again (%s): %s", why, "search" if pose is None else
+             ("rough pose" if rough else "estimate"))
+    _, reply = bus.query(topics.VIEW_REQUEST, ViewRequest(
+        request_id=request_id, q0=_joints_at(obs, stamp), t_start=stamp + args.plan_lead,
+        pose_obj_in_base=None if pose is None else pose_from_matrix(pose), rough=rough,
+        q_taken=[q.tolist() for q in taken], reason=why), stamp=stamp,
+        timeout=args.plan_timeout)
+    if not reply.plan.ok:
+        raise LaunchError(f"no observation view ({reply.plan.failure.problem}): "
+                          f"{reply.plan.failure.reason} (looking again because: {why})")
+    return observation_move_record(why, reply)
