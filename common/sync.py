@@ -36,8 +36,8 @@ from dataclasses import dataclass, field
 
 from common.errors import CommonError
 
-__all__ = ["FrameSchedule", "HANDLE_LOOKAHEAD", "ProgressGate", "SYNC_TIMEOUT", "SyncConfig",
-           "SyncError", "VISION_LATENCY"]
+__all__ = ["FrameSchedule", "HANDLE_LOOKAHEAD", "ProgressGate", "SIM_START_EPISODE",
+           "SYNC_TIMEOUT", "SyncConfig", "SyncError", "VISION_LATENCY", "after_first_reset"]
 
 #: [s sim] a frame's measurement enters the estimator this long after its release: an
 #: upper bound of vision's processing, which measured 3.5 ms median, 6.8 ms p95 per
@@ -49,7 +49,16 @@ HANDLE_LOOKAHEAD = 0.05
 #: [s wall] a gate waits at most this long (an offline plan on a slow machine included)
 SYNC_TIMEOUT = 180.0
 
+#: the sim's episode before the first reset request (its core resets once when built):
+#: nothing in it waits for the launcher, which decides only after a reset it asked for
+SIM_START_EPISODE = 1
+
 _EPS = 1e-9  # [s] stamps on the 1 ms grid compare with this slack
+
+
+def after_first_reset(episode: int) -> bool:
+    """Whether ``episode`` began with a reset request (the launcher decides in it)."""
+    return episode > SIM_START_EPISODE
 
 
 class SyncError(CommonError):

@@ -43,7 +43,7 @@ import numpy as np
 from common.bus import BusLike
 from common.node import Heartbeat, WaitingNode, subscription_counters
 from common.recording import Recorder
-from common.sync import HANDLE_LOOKAHEAD, ProgressGate, SyncConfig
+from common.sync import HANDLE_LOOKAHEAD, ProgressGate, SyncConfig, after_first_reset
 from models.params import LIMITS, TIME_STEP
 from schemas import topics
 from schemas.envelope import Envelope
@@ -66,8 +66,9 @@ class ControllerNode(WaitingNode):
         super().__init__()
         self.sync = sync or SyncConfig()
         self._gate = ProgressGate()  # the planner's progress (sync)
-        #: sync: plans and updates waiting for their step: (stamp [s sim], message)
-        self._waiting: list[tuple[float, Plan | TrajectoryUpdate]] = []
+        #: sync: plans and updates waiting for their step: (episode when it came, stamp
+        #: [s sim], message)
+        self._waiting: list[tuple[int | None, float, Plan | TrajectoryUpdate]] = []
         self._episode: int | None = None
         self._inbox: deque[tuple[Envelope, JointState]] = deque()
         self._inbox_cv = threading.Condition()
@@ -131,9 +132,10 @@ class ControllerNode(WaitingNode):
             self._answered = (msg.episode, env.stamp)
             target = env.stamp - HANDLE_LOOKAHEAD  # nothing is stamped before 0
             try:
-                # before the first reset (episode 0) nothing waits for the launcher
-                if msg.episode >= 1 and target >= 0 and not self._gate.wait(msg.episode, target,
-                                                       self.sync.timeout, self._stopping):
+                # before the first reset nothing waits for the launcher
+                gated = after_first_reset(msg.episode) and target >= 0
+                if gated and not self._gate.wait(msg.episode, target, self.sync.timeout,
+                                                 self._stopping):
                     if not self._stopping.is_set():
                         log.warning("controller: no planner progress to %.3f s within %.0f s",
                                     env.stamp - HANDLE_LOOKAHEAD, self.sync.timeout)
@@ -144,11 +146,12 @@ class ControllerNode(WaitingNode):
     def _take_waiting(self, stamp: float, episode: int) -> list[RevisionAck]:
         """sync: handle the plans and updates stamped up to ``stamp`` -
         HANDLE_LOOKAHEAD, in arrival order, at this step (lock held); their acks."""
-        if episode != self._episode:  # a new episode: what waited belongs to the old one
-            self._episode, self._waiting = episode, []
-        due = [m for s, m in self._waiting if s <= stamp - HANDLE_LOOKAHEAD + 1e-9]
-        self._waiting = [(s, m) for s, m in self._waiting
-                         if s > stamp - HANDLE_LOOKAHEAD + 1e-9]
+        if episode != self._episode:  # a new episode: what came in the old one is void
+            self._episode = episode
+            self._waiting = [w for w in self._waiting if w[0] == episode]
+        limit = stamp - HANDLE_LOOKAHEAD + 1e-9
+        due = [m for _, s, m in self._waiting if s <= limit]
+        self._waiting = [w for w in self._waiting if w[1] > limit]
         return [self._handle_plan(m) if isinstance(m, Plan) else self._handle_update(m)
                 for m in due]
 
@@ -180,7 +183,7 @@ class ControllerNode(WaitingNode):
     def _on_plan(self, env: Envelope, plan: Plan) -> None:
         with self._lock:
             if self.sync.enabled:
-                self._waiting.append((env.stamp, plan))
+                self._waiting.append((self._episode, env.stamp, plan))
                 return
             ack = self._handle_plan(plan)
         self._feedback(ack)
@@ -205,7 +208,7 @@ class ControllerNode(WaitingNode):
     def _on_update(self, env: Envelope, update: TrajectoryUpdate) -> None:
         with self._lock:
             if self.sync.enabled:
-                self._waiting.append((env.stamp, update))
+                self._waiting.append((self._episode, env.stamp, update))
                 return
             ack = self._handle_update(update)
         self._feedback(ack)

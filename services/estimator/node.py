@@ -52,7 +52,7 @@ from common.bus import BusLike
 from common.convert import matrix_from_pose, pose_from_matrix
 from common.node import Heartbeat, WaitingNode, subscription_counters
 from common.recording import Recorder
-from common.sync import FrameSchedule, SyncConfig
+from common.sync import FrameSchedule, SyncConfig, after_first_reset
 from models import grasp_object
 from schemas import topics
 from schemas.envelope import Envelope
@@ -215,9 +215,9 @@ class EstimatorNode(WaitingNode):
             self._schedule.on_joint_state(msg.episode, env.stamp, msg.frames_released)
             n_due = self._schedule.due_by(env.stamp)
             wanted = [(msg.episode, i) for i in range(self._taken + 1, n_due + 1)]
-            # before the first reset (episode 0) nothing is waited for; a newer episode
-            # in the inbox ends a wait
-            if msg.episode >= 1 and not all(k in self._frames for k in wanted):
+            # before the first reset nothing is waited for; a newer episode in the inbox
+            # ends a wait
+            if after_first_reset(msg.episode) and not all(k in self._frames for k in wanted):
                 t0 = time.monotonic()
                 ok = self._cv.wait_for(
                     lambda: all(k in self._frames for k in wanted) or self._stopping.is_set()

@@ -44,9 +44,9 @@ during an armed plan that would have been handled).
 Deterministic lockstep (``sync``, issue 19, :mod:`common.sync`): every estimate is
 taken, in order (none skipped), on a worker thread of its own. Before the one stamped
 s it waits (at most ``sync.timeout`` [s wall], counted) until the launcher has decided
-on the estimates up to s (``launch/progress``; in every episode after the first reset,
-the launcher's), and until the controller's feedback on every revision it takes at or
-before s has come (the controller takes a revision stamped r at r +
+on the estimates up to s (``launch/progress``; in every episode after the first reset
+request, :func:`common.sync.after_first_reset`), and until the controller's feedback
+on every revision it takes at or before s has come (the controller takes a revision stamped r at r +
 :data:`common.sync.HANDLE_LOOKAHEAD`); the feedback used is the newest stamped at or
 before s. A plan armed for a request decided at s_plan handles the valid estimates
 stamped after s_plan. After each estimate the loop publishes its progress
@@ -69,7 +69,7 @@ import pinocchio as pin
 from common.bus import BusLike
 from common.faults import Fault, active
 from common.recording import Recorder
-from common.sync import HANDLE_LOOKAHEAD, ProgressGate, SyncConfig
+from common.sync import HANDLE_LOOKAHEAD, ProgressGate, SyncConfig, after_first_reset
 from models.trajectory import Segment
 from schemas import topics
 from schemas.envelope import Envelope
@@ -344,7 +344,7 @@ class OnlineUpdateLoop:
     def _take_in_order(self, stamp: float, valid: bool, H: np.ndarray, episode: int) -> None:
         """One estimate of the deterministic lockstep, after its gates."""
         timeout = self.sync.timeout
-        if episode >= 1 and not self.launcher.wait(episode, stamp, timeout):
+        if after_first_reset(episode) and not self.launcher.wait(episode, stamp, timeout):
             self.counters["sync_timeouts"] += 1
             log.warning("online loop: no launcher progress to %.3f s within %.0f s",
                         stamp, timeout)

@@ -77,6 +77,7 @@ from common.convert import matrix_from_pose, pose_from_matrix
 from common.faults import Fault, FractionPicker, active
 from common.node import Heartbeat, subscription_counters
 from common.recording import Recorder
+from common.sync import after_first_reset
 from models import grasp_object
 from models.params import TIME_STEP
 from models.robot_description import finger_joint_values
@@ -141,7 +142,7 @@ class NodeConfig:
         """[s wall] how long lockstep waits for a step's torque before it misses it: in
         the sync of an episode after a reset long (module docstring), else
         ``lockstep_deadline`` (before the first reset no stage waits for the launcher)."""
-        return (self.sync_timeout + 30.0 if self.sync and episode >= 1
+        return (self.sync_timeout + 30.0 if self.sync and after_first_reset(episode)
                 else self.lockstep_deadline)
 
 
