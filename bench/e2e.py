@@ -47,7 +47,7 @@ SUMMARY_KEYS = ("success", "reason", "lift_height_m", "held_between_fingers", "T
                 "estimate_error_at_grasp", "estimate_error_at_plan", "n_kf_updates",
                 "n_traj_updates", "n_measurements_T1", "n_traj_updates_T1",
                 "deadline_misses", "unsafe_events", "restarts", "run_id",
-                "online_update_wall_ms", "observation_moves", "realtime")
+                "online_update_wall_ms", "observation_moves", "realtime", "sync")
 
 
 def _stats(values: list[float]) -> dict:
@@ -163,6 +163,12 @@ def aggregate(episodes: list[dict]) -> dict:
                                     for e in episodes),
         "episodes_not_holding_real_time": sum((e.get("realtime") or {}).get("held") is False
                                               for e in episodes),
+        # issue 19: episodes of the deterministic lockstep, and those that lost it
+        "episodes_deterministic": sum((e.get("sync") or {}).get("deterministic") is True
+                                      for e in episodes),
+        "episodes_sync_not_deterministic": sum(
+            bool((e.get("sync") or {}).get("enabled"))
+            and (e.get("sync") or {}).get("deterministic") is not True for e in episodes),
         "episodes_with_observation_moves": sum(bool(e.get("observation_moves"))
                                                for e in episodes),
         "observation_moves_total": sum(len(e.get("observation_moves") or [])

@@ -11,7 +11,9 @@ estimated object.
 
 from __future__ import annotations
 
+import math
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -25,8 +27,18 @@ from models.params import CAMERA, LIMITS
 from models.robot import Robot
 from schemas import topics
 
-#: [s sim] the evaluation logs keep at most one entry per this period
+#: [s sim] the evaluation logs keep one entry per this period: the first message at or
+#: after each multiple of it (a grid fixed in sim time, so that the same run logs the
+#: same samples however its messages were timed)
 LOG_PERIOD = 0.05
+
+
+def on_new_log_tick(log_: list, stamp: float) -> bool:
+    """Whether a message stamped ``stamp`` [s sim] starts a new LOG_PERIOD tick of
+    ``log_`` (entries (stamp, ...), oldest first)."""
+    if not log_:
+        return True
+    return math.floor(stamp / LOG_PERIOD + 1e-6) > math.floor(log_[-1][0] / LOG_PERIOD + 1e-6)
 
 
 @dataclass
@@ -55,6 +67,7 @@ class Observer:
     estimate_queue: deque = field(default_factory=deque)
     state_history: deque = field(default_factory=lambda: deque(maxlen=4000))
     arrived: threading.Condition = field(default_factory=threading.Condition)
+    status_wall: dict[str, float] = field(default_factory=dict)  # [s monotonic] arrival
 
     def attach(self, bus: Bus) -> None:
         """Subscribe to the topics the launcher watches."""
@@ -126,6 +139,7 @@ class Observer:
     def _on_status(self, _env, msg) -> None:
         with self.lock:
             self.statuses[msg.service] = msg
+            self.status_wall[msg.service] = time.monotonic()
 
     def _on_estimate(self, env, msg) -> None:
         if self.ordered:
@@ -134,8 +148,7 @@ class Observer:
                 self.arrived.notify_all()
         with self.lock:
             self.estimate = (env.stamp, env.valid, msg)
-            if env.valid and (not self.estimate_log
-                              or env.stamp - self.estimate_log[-1][0] >= LOG_PERIOD):
+            if env.valid and on_new_log_tick(self.estimate_log, env.stamp):
                 H = matrix_from_pose(msg.pose_obj_in_base)
                 self.estimate_log.append((env.stamp, H))
                 if self.rec is not None:
@@ -150,7 +163,7 @@ class Observer:
             self.state = (env.stamp, msg)
             if self.ordered:
                 self.state_history.append((env.stamp, msg))
-            if not self.state_log or env.stamp - self.state_log[-1][0] >= LOG_PERIOD:
+            if on_new_log_tick(self.state_log, env.stamp):
                 self.state_log.append((env.stamp, np.asarray(msg.q), np.asarray(msg.q_h)))
 
     def _on_truth(self, env, msg) -> None:
@@ -158,7 +171,7 @@ class Observer:
             self.truth = (env.stamp, msg)
             if self.first_truth is None:
                 self.first_truth = msg
-            if not self.truth_log or env.stamp - self.truth_log[-1][0] >= LOG_PERIOD:
+            if on_new_log_tick(self.truth_log, env.stamp):
                 self.truth_log.append((env.stamp, matrix_from_pose(msg.pose_obj_in_base)))
 
     def next_estimate(self, timeout: float) -> tuple[float, bool, object] | None:

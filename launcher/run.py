@@ -21,13 +21,19 @@ from launcher.episode import execute, observe_and_plan, reset_episode, wait_for_
 from launcher.errors import LaunchError
 from launcher.evaluation import judge_episode, plan_durations, realism_block, run_counters
 from launcher.fault_injector import FaultInjector
+from launcher.message_log import MessageRecorder
 from launcher.observer import Observer
-from launcher.processes import free_port, process_table, sync_on
+from launcher.processes import SERVICES, free_port, process_table, sync_on
 from launcher.profile import profile_name, realism_profile
 from launcher.report import write_report
 from launcher.scheduling import SchedulingPolicy, parse_pins, realtime_policy
 from launcher.supervisor import Supervisor
-from launcher.sync_episode import LaunchProgress, observe_and_plan_in_order
+from launcher.sync_episode import (
+    LaunchProgress,
+    halt_after,
+    observe_and_plan_in_order,
+    wait_until_quiet,
+)
 from launcher.viewer import has_display, start_viewer
 from models.robot import Robot
 
@@ -72,6 +78,9 @@ def run(args: argparse.Namespace) -> dict:
                                 **({} if deployment is None
                                    else deployment.router_options("launch")))) as bus:
         obs.attach(bus)
+        messages = (None if getattr(args, "no_message_log", False) else MessageRecorder(
+            bus.session, bus.key(""), run_dir / "messages.dgrec",
+            images=getattr(args, "record_images", False)))
         sup.start()
         try:
             wait_for_services(obs, args.startup_timeout)
@@ -82,10 +91,13 @@ def run(args: argparse.Namespace) -> dict:
                 progress = LaunchProgress(bus, obs.episode or 0)
                 plan, H_est = observe_and_plan_in_order(bus, obs, args, run_id, result,
                                                         faults.lost, progress)
+                t_halt = halt_after(bus, plan, args, progress.episode)
             else:
                 plan, H_est = observe_and_plan(bus, obs, args, run_id, result, faults.lost)
             result.update(plan_durations(plan))
             execute(obs, plan, args, result["offline_plan_wall_s"], faults.lost)
+            if sync:
+                wait_until_quiet(obs, SERVICES, t_halt, args.execute_timeout, faults.lost)
             result.update(judge_episode(obs, robot, plan, H_est, faults.injected))
         except (LaunchError, QueryError, BusError) as exc:
             result["reason"] = str(exc)
@@ -96,6 +108,9 @@ def run(args: argparse.Namespace) -> dict:
             result["scheduling"] = sup.scheduling_report()
             sup.stop()
             result["alive_after_stop"] = [n for n, a in sup.alive().items() if a]
+            if messages is not None:
+                messages.close()
+                result["message_log"] = {"path": str(messages.path), **messages.counters}
     write_report(run_dir, obs, rec, robot, result, args.rrd)
     if viewer is not None:
         result["viewer_url"] = args.viewer_url

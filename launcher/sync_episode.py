@@ -7,7 +7,9 @@ does not pass s before the launcher's decision on s is out. A plan request decid
 the estimate s asks for the arm's joints at s and a start at s + ``--plan-lead``; the
 query carries s as its stamp, and the progress to s goes out only after the reply, so
 the sim waits while the plan is solved. After a plan the launcher decides nothing more
-in the episode (progress ``final``); after an observation move it decides again on the
+in the episode (progress ``final``) and tells the sim to halt at the plan's end +
+``--settle`` + :data:`HALT_MARGIN_S` (``launch/halt``), so that the figures of every
+service stop at the same sim time in every run; after an observation move it decides again on the
 estimates after the move's end + ``--settle``.
 
 The rules are those of :func:`launcher.episode.observe_and_plan`, taken per estimate
@@ -31,15 +33,24 @@ from launcher.episode import (
     Abort,
     checked_plan,
     observation_move_record,
+    segments_span,
+    wait_until,
     wants_observation_move,
 )
 from launcher.errors import LaunchError
 from launcher.observer import Observer
 from schemas import topics
 from schemas.planning import PlanOptions, PlanRequest, ViewRequest
-from schemas.system import SyncProgress
+from schemas.system import SimHalt, SyncProgress
 
-__all__ = ["LaunchProgress", "observe_and_plan_in_order"]
+__all__ = ["HALT_MARGIN_S", "QUIET_S", "LaunchProgress", "halt_after", "observe_and_plan_in_order",
+           "wait_until_quiet"]
+
+#: [s sim] the sim halts this long after the plan's end + ``--settle``
+HALT_MARGIN_S = 0.05
+#: [s wall] after the halt every service's heartbeat must be this much newer (its queues
+#: drained, its figures final)
+QUIET_S = 2.0
 
 log = logging.getLogger(__name__)
 
@@ -153,3 +164,24 @@ def _move_to_view(bus: Bus, obs: Observer, args: argparse.Namespace, request_id:
         raise LaunchError(f"no observation view ({reply.plan.failure.problem}): "
                           f"{reply.plan.failure.reason} (looking again because: {why})")
     return observation_move_record(why, reply)
+
+
+def halt_after(bus: Bus, plan, args: argparse.Namespace, episode: int) -> float:
+    """Tell the sim to stop at the plan's end + ``--settle`` + :data:`HALT_MARGIN_S`;
+    returns that sim time [s]."""
+    t_halt = segments_span(plan.segments)[1] + args.settle + HALT_MARGIN_S
+    bus.publisher(topics.LAUNCH_HALT).put(SimHalt(episode=episode, t_halt=t_halt),
+                                           stamp=t_halt)
+    return t_halt
+
+
+def wait_until_quiet(obs: Observer, services: tuple[str, ...], t_halt: float,
+                     timeout: float, lost: Abort) -> None:
+    """Wait until the sim stands at ``t_halt`` [s sim] and every service has sent a
+    heartbeat :data:`QUIET_S` after that was seen (its figures are then final)."""
+    wait_until(lambda: obs.sim_time() >= t_halt - 0.0015, timeout, "the sim's halt",
+               abort=lost)
+    t_seen = time.monotonic()
+    wait_until(lambda: all(obs.status_wall.get(s, 0.0) > t_seen + QUIET_S
+                           for s in services), timeout, "the heartbeats after the halt",
+               abort=lost)

@@ -25,7 +25,7 @@ from schemas.planning import (
 )
 from schemas.registry import MESSAGE_TYPES
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
-from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status, SyncProgress
+from schemas.system import EpisodeResetReply, EpisodeResetRequest, SimHalt, Status, SyncProgress
 from schemas.types import Pose
 from schemas.wire import decode, encode
 
@@ -36,6 +36,6 @@ __all__ = [
     "JointTorqueCommand", "MESSAGE_TYPES", "MoveRequest", "ObjectPoseEstimate", "Plan",
     "PlanOptions", "PlanRequest",
     "RevisionAck", "Pose", "SCHEMA_VERSION", "SchemaError", "SolverStats", "Status",
-    "SyncProgress",
+    "SimHalt", "SyncProgress",
     "TrajectoryUpdate", "UnsafeEvent", "ViewReply", "ViewRequest", "decode", "encode",
 ]

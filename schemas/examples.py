@@ -27,7 +27,7 @@ from schemas.planning import (
     ViewRequest,
 )
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
-from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status, SyncProgress
+from schemas.system import EpisodeResetReply, EpisodeResetRequest, SimHalt, Status, SyncProgress
 from schemas.types import Pose
 
 _POSE = Pose(position=[0.6, 0.0, 0.3], quat_wxyz=[1.0, 0.0, 0.0, 0.0])
@@ -90,5 +90,6 @@ def examples() -> dict[type, object]:
         EpisodeResetRequest(start_state="b", seed=7),
         EpisodeResetReply(ok=True, message="reset to b"),
         SyncProgress(service="planner", episode=1, stamp=2.31),
+        SimHalt(episode=2, t_halt=12.3),
     ]
     return {type(m): m for m in msgs}

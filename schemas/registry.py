@@ -19,7 +19,7 @@ from schemas.planning import (
     ViewRequest,
 )
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
-from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status, SyncProgress
+from schemas.system import EpisodeResetReply, EpisodeResetRequest, SimHalt, Status, SyncProgress
 from schemas.types import WireModel
 
 #: A message is a JSON-carried model or a camera image (JSON header + raw bytes).
@@ -48,6 +48,7 @@ MESSAGE_TYPES: dict[str, type] = {
         EpisodeResetRequest,
         EpisodeResetReply,
         SyncProgress,
+        SimHalt,
     )
 }
 

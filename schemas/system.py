@@ -57,3 +57,12 @@ class SyncProgress(WireModel):
     episode: NonNegInt
     stamp: FiniteFloat  # [s sim]
     final: bool = False
+
+
+class SimHalt(WireModel):
+    """Deterministic lockstep (issue 19): the sim stops stepping at ``t_halt`` [s sim] of
+    ``episode`` (until the next reset), so that every service's figures of the episode
+    stand still and are the same in every run."""
+
+    episode: NonNegInt
+    t_halt: FiniteFloat  # [s sim]

@@ -38,7 +38,7 @@ from schemas.planning import (
     ViewRequest,
 )
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
-from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status, SyncProgress
+from schemas.system import EpisodeResetReply, EpisodeResetRequest, SimHalt, Status, SyncProgress
 
 
 class Reliability(StrEnum):
@@ -166,6 +166,11 @@ LAUNCH_PROGRESS = TopicSpec(
     description="deterministic lockstep: the launcher has decided on the estimates up to a "
     "stamp (issue 19)",
 )
+LAUNCH_HALT = TopicSpec(
+    "launch/halt", SimHalt, None, priority=Priority.INTERACTIVE_HIGH,
+    description="deterministic lockstep: the sim stops stepping at the episode's end "
+    "(issue 19)",
+)
 PLANNER_PROGRESS = TopicSpec(
     "planner/progress", SyncProgress, 100.0, priority=Priority.INTERACTIVE_HIGH,
     express=True, description="deterministic lockstep: every plan and update from inputs "
@@ -181,7 +186,7 @@ TOPICS: dict[str, TopicSpec] = {
     for t in (
         JOINT_STATE, IMAGE, CLOCK, TRUTH, UNSAFE, CAMERA_POSE, OBJECT_POSE,
         PLAN, UPDATE, REVISION_ACK, TORQUE, FINGER_VELOCITY, LAUNCH_PROGRESS,
-        PLANNER_PROGRESS, STATUS,
+        LAUNCH_HALT, PLANNER_PROGRESS, STATUS,
     )
 }
 

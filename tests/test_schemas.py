@@ -43,6 +43,7 @@ from schemas import (
     Pose,
     RevisionAck,
     SchemaError,
+    SimHalt,
     SolverStats,
     Status,
     SyncProgress,
@@ -235,6 +236,7 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
                                  message=st.text(max_size=50), episode=st.integers(0, 2**40)),
     SyncProgress: st.builds(SyncProgress, service=name, episode=st.integers(0, 2**40),
                             stamp=finite, final=st.booleans()),
+    SimHalt: st.builds(SimHalt, episode=st.integers(0, 2**40), t_halt=finite),
 }
 
 envelopes = st.fixed_dictionaries({
@@ -629,6 +631,7 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
                     value=1.0, limit=-0.5, episode=3),
         EpisodeResetReply(ok=False, message="no such start state", episode=2),
         SyncProgress(service="launch", episode=6, stamp=float(rng.uniform(0, 9)), final=True),
+        SimHalt(episode=3, t_halt=float(rng.uniform(5, 15))),
     ]
     return {type(m): m for m in msgs}
 
@@ -876,14 +879,14 @@ def test_a_revision_ack_names_what_it_handled_unless_it_is_a_report() -> None:
 
 def test_topic_registry_is_consistent() -> None:
     """Every topic carries a registered type; keys are unique; QoS follows the contract."""
-    assert len(topics.TOPICS) == 15
+    assert len(topics.TOPICS) == 16
     for spec in topics.TOPICS.values():
         assert MESSAGE_TYPES[spec.msg_type.__name__] is spec.msg_type
         assert spec.rate_hz is None or spec.rate_hz > 0
     must_not_drop = (topics.IMAGE, topics.PLAN, topics.UPDATE, topics.REVISION_ACK, topics.TORQUE,
                      topics.UNSAFE,
                      topics.FINGER_VELOCITY, topics.CAMERA_POSE, topics.LAUNCH_PROGRESS,
-                     topics.PLANNER_PROGRESS)
+                     topics.PLANNER_PROGRESS, topics.LAUNCH_HALT)
     for spec in must_not_drop:
         assert spec.congestion is topics.Congestion.BLOCK, spec.key
     # issue 19: a progress message overtakes no plan or update of its stage (one lane)

@@ -35,7 +35,8 @@ number and release stamp; after the first reset the wait for a step's torque is 
 (the controller waits for the planner, which may be solving a plan), and a state whose
 torque has not come within ``REPUBLISH_S`` goes out again (a restarted controller never
 saw it; the synchronised consumers skip a repeated stamp), counted as
-``states_republished``.
+``states_republished``; the launcher's ``launch/halt`` stops the stepping at the
+episode's end (until the next reset), so that every service's figures stand still.
 Resets arrive through a queryable and are carried out by the loop thread between two
 steps (PyBullet is single-threaded).
 All PyBullet work happens on the loop thread; Zenoh callbacks only hand data over.
@@ -87,7 +88,7 @@ from schemas.envelope import Envelope
 from schemas.image import CameraImage
 from schemas.perception import Contact, GroundTruth, UnsafeEvent
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
-from schemas.system import EpisodeResetReply, EpisodeResetRequest, Status
+from schemas.system import EpisodeResetReply, EpisodeResetRequest, SimHalt, Status
 from services.sim.camera import SceneSnapshot
 from services.sim.camera_sensor import CameraMotion, camera_twist
 from services.sim.core import CommandError, SimCore, SimError, start_configuration
@@ -195,6 +196,10 @@ class SimNode:
         self._sub_torque = bus.subscribe(topics.TORQUE, self._on_torque)
         self._sub_finger = bus.subscribe(topics.FINGER_VELOCITY, self._on_finger)
         self._qbl_reset = bus.queryable(topics.RESET, self._on_reset)
+        #: sync: [s sim] the episode's last step (launch/halt), None: no halt
+        self._halt_at: float | None = None
+        self._sub_halt = (bus.subscribe(topics.LAUNCH_HALT, self._on_halt)
+                          if self.config.sync else None)
         self._stop = threading.Event()
         self._cam_every = _every(self.config.camera_rate)
         self._truth_every = _every(self.config.truth_rate)
@@ -265,6 +270,17 @@ class SimNode:
         with self._cond:
             self._finger = msg
 
+    def _on_halt(self, _env: Envelope, msg: SimHalt) -> None:
+        with self._cond:
+            if msg.episode == self.core.counters["resets"]:
+                self._halt_at = msg.t_halt
+            self._cond.notify_all()
+
+    @property
+    def halted(self) -> bool:
+        """sync: the episode reached its halt time; the sim steps no more until a reset."""
+        return self._halt_at is not None and self.core.time >= self._halt_at - 1e-9
+
     def _on_reset(self, _env: Envelope, req: EpisodeResetRequest) -> EpisodeResetReply:
         answer: queue.Queue[EpisodeResetReply] = queue.Queue(maxsize=1)
         self._resets.put((req, answer))
@@ -296,6 +312,7 @@ class SimNode:
                 self._renderer.discard()
                 self._cam_prev = None
                 self.counters = dict.fromkeys(self.counters, 0)  # the episode's, as the core's
+                self._halt_at = None
                 self._render_base = (self._renderer.failures, self._renderer.lost)
                 with self._cond:
                     self._torque = None
@@ -498,6 +515,10 @@ class SimNode:
         step of a reset is not late: the episode's wall clock starts there."""
         if self._do_resets():
             wall_target = None
+        if self.halted:  # sync: the episode is over; wait for a reset
+            self.heartbeat.beat()
+            self._stop.wait(0.005)
+            return
         self._publish_outputs()
         self._take_commands(time.monotonic() if wall_target is None else wall_target)
         self.core.step()
