@@ -28,6 +28,10 @@ class JointTorqueCommand(WireModel):
 
     tau: Vec7  # [N m]
     step: NonNegInt  # the sim step this command is meant for
+    #: [rad/s] the hand's velocity set-point sent at this step (also on
+    #: controller/finger_velocity): one message, so the sim of a deterministic lockstep
+    #: applies both at the same step (issue 19)
+    qd_h: Vec7 | None = None
 
 
 class FingerVelocityCommand(WireModel):

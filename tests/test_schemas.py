@@ -616,7 +616,7 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
                          segments=[_rsegment(rng, "grasp", 7)], compute_wall_ms=3.75),
         RevisionAck(result="rejected", handled=19, reason="stale", accepted=17, active=16,
                     seen=19),
-        JointTorqueCommand(tau=_rvec(rng, 7, 300.0), step=2**40 + 3),
+        JointTorqueCommand(tau=_rvec(rng, 7, 300.0), step=2**40 + 3, qd_h=_rvec(rng, 7)),
         FingerVelocityCommand(qd_h=_rvec(rng, 7)),
         Clock(t=float(rng.uniform(0, 100)), step=123457, mode="realtime", episode=5),
         Status(service="planner", state="degraded", message="holding \u2013 \u00e4\u00f6",

@@ -172,7 +172,8 @@ class ControllerNode(WaitingNode):
                 self._rec_buf.append((env.stamp, np.asarray(cmd.tau, dtype=float).copy(),
                                       self.core.last_tracking_error.copy()))
         step = int(round(env.stamp / TIME_STEP))
-        self._pub_tau.put(JointTorqueCommand(tau=cmd.tau, step=step), stamp=env.stamp)
+        self._pub_tau.put(JointTorqueCommand(tau=cmd.tau, step=step, qd_h=cmd.finger_setpoint),
+                          stamp=env.stamp)
         if cmd.finger_setpoint is not None:
             self._pub_finger.put(FingerVelocityCommand(qd_h=cmd.finger_setpoint), stamp=env.stamp)
         us = int((time.perf_counter() - t0) * 1e6)

@@ -31,12 +31,14 @@ for its whole render, and not in lockstep, where on a 2-core machine it gains no
 (the other core is busy with the rest of the stack) and measured 8 % slower.
 In the deterministic lockstep (``sync``, issue 19, :mod:`common.sync`) each joint state
 carries the episode and the count of frames released so far, each image its episode,
-number and release stamp; after the first reset the wait for a step's torque is long
-(the controller waits for the planner, which may be solving a plan), and a state whose
-torque has not come within ``REPUBLISH_S`` goes out again (a restarted controller never
-saw it; the synchronised consumers skip a repeated stamp), counted as
-``states_republished``; the launcher's ``launch/halt`` stops the stepping at the
-episode's end (until the next reset), so that every service's figures stand still.
+number and release stamp; the hand's set-point is the one carried by the step's torque
+command (never one that happened to arrive on ``controller/finger_velocity``); after the
+first reset the wait for a step's torque is long (the controller waits for the planner,
+which may be solving a plan), and a state whose torque has not come within
+``REPUBLISH_S`` goes out again (a restarted controller never saw it; the synchronised
+consumers skip a repeated stamp), counted as ``states_republished``; the launcher's
+``launch/halt`` stops the stepping at the episode's end (until the next reset), so that
+every service's figures stand still.
 Resets arrive through a queryable and are carried out by the loop thread between two
 steps (PyBullet is single-threaded).
 All PyBullet work happens on the loop thread; Zenoh callbacks only hand data over.
@@ -471,6 +473,9 @@ class SimNode:
                     self._cond.wait(min(left, REPUBLISH_S) if self.config.sync else left)
             torque, self._torque = self._torque, None
             finger, self._finger = self._finger, None
+        if self.config.sync:  # the set-point of the step's own command, never a stray one
+            finger = (FingerVelocityCommand(qd_h=torque.qd_h)
+                      if torque is not None and torque.qd_h is not None else None)
         if torque is not None:
             # lockstep: the command must be for step k; realtime: the newest one that is
             # not older than the allowed lag counts for the current step.
