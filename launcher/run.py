@@ -10,6 +10,7 @@ when it has them) -> evaluate against the sim's truth.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import time
 import uuid
@@ -50,6 +51,12 @@ def scheduling_policy(args: argparse.Namespace) -> SchedulingPolicy | None:
     return SchedulingPolicy(cpus=pins) if pins else None
 
 
+def write_process_table(path: Path, table) -> None:
+    """The services' command lines, for ``python -m replay`` (issue 19)."""
+    path.write_text(json.dumps([{"name": spec.name, "module": spec.module,
+                                 "args": list(spec.args)} for spec in table], indent=1))
+
+
 def run(args: argparse.Namespace) -> dict:
     """One episode with the options of the command line; returns the result dictionary."""
     run_id = f"run-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:4]}"
@@ -64,8 +71,9 @@ def run(args: argparse.Namespace) -> dict:
     viewer, args.viewer_url = None, None
     if getattr(args, "viewer", False) and args.rrd_dir is not None:
         viewer, args.viewer_url = start_viewer(free_port())
-    sup = Supervisor(process_table(run_id, port, args), run_dir / "logs",
-                     scheduling=scheduling_policy(args))
+    table = process_table(run_id, port, args)
+    write_process_table(run_dir / "services.json", table)
+    sup = Supervisor(table, run_dir / "logs", scheduling=scheduling_policy(args))
     rec = Recorder("launch", args.rrd_dir, run_id, args.viewer_url)
     robot = Robot()
     sync = sync_on(args)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 from common.node import ServiceContext, run_service, service_parser, sync_config
@@ -17,11 +18,16 @@ def build(ctx: ServiceContext) -> ControllerNode:
     return ControllerNode(ctx.bus, core, recorder=ctx.recorder, sync=sync_config(ctx.args))
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Parse the command line, open the bus, serve until SIGINT/SIGTERM."""
+def parser() -> argparse.ArgumentParser:
+    """The service's command line (the shared flags and its own)."""
     p = service_parser("dyngrasp controller service")
     p.add_argument("--flexible-joints", action="store_true")
-    return run_service("controller", p, build, argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse the command line, open the bus, serve until SIGINT/SIGTERM."""
+    return run_service("controller", parser(), build, argv)
 
 
 if __name__ == "__main__":

@@ -66,10 +66,11 @@ class ControllerNode(WaitingNode):
         super().__init__()
         self.sync = sync or SyncConfig()
         self._gate = ProgressGate()  # the planner's progress (sync)
-        #: sync: plans and updates waiting for their step: (episode when it came, stamp
-        #: [s sim], message)
+        #: sync: plans and updates waiting for their step: (episode of the newest state
+        #: when it came, stamp [s sim], message)
         self._waiting: list[tuple[int | None, float, Plan | TrajectoryUpdate]] = []
-        self._episode: int | None = None
+        self._episode: int | None = None  # of the state being answered
+        self._episode_received: int | None = None  # of the newest state received
         self._inbox: deque[tuple[Envelope, JointState]] = deque()
         self._inbox_cv = threading.Condition()
         self._stopping = threading.Event()
@@ -111,6 +112,7 @@ class ControllerNode(WaitingNode):
         if self.sync.enabled:
             with self._inbox_cv:
                 self._inbox.append((env, msg))
+                self._episode_received = msg.episode
                 self._inbox_cv.notify_all()
             return
         self._answer(env, msg)
@@ -184,7 +186,7 @@ class ControllerNode(WaitingNode):
     def _on_plan(self, env: Envelope, plan: Plan) -> None:
         with self._lock:
             if self.sync.enabled:
-                self._waiting.append((self._episode, env.stamp, plan))
+                self._waiting.append((self._episode_received, env.stamp, plan))
                 return
             ack = self._handle_plan(plan)
         self._feedback(ack)
@@ -209,7 +211,7 @@ class ControllerNode(WaitingNode):
     def _on_update(self, env: Envelope, update: TrajectoryUpdate) -> None:
         with self._lock:
             if self.sync.enabled:
-                self._waiting.append((self._episode, env.stamp, update))
+                self._waiting.append((self._episode_received, env.stamp, update))
                 return
             ack = self._handle_update(update)
         self._feedback(ack)

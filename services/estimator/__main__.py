@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 
@@ -28,8 +29,8 @@ def build(ctx: ServiceContext) -> EstimatorNode:
                          ctx.recorder)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Parse the command line, open the bus, run until SIGINT/SIGTERM."""
+def parser() -> argparse.ArgumentParser:
+    """The service's command line (the shared flags and its own)."""
     defaults = FilterConfig()
     p = service_parser("dyngrasp object pose estimator (EKF, Sec. 3.2)")
     p.add_argument("--rate", type=float, default=100.0, help="publish rate [Hz sim time]")
@@ -63,7 +64,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--confirmations", type=int, default=3,
                    help="accepted measurements since (re-)initialisation before the "
                         "estimate is valid (1: as the thesis)")
-    return run_service("estimator", p, build, argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse the command line, open the bus, run until SIGINT/SIGTERM."""
+    return run_service("estimator", parser(), build, argv)
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ which may be solving a plan), and a state whose torque has not come within
 ``REPUBLISH_S`` goes out again (a restarted controller never saw it; the synchronised
 consumers skip a repeated stamp), counted as ``states_republished``; the launcher's
 ``launch/halt`` stops the stepping at the episode's end (until the next reset), so that
-every service's figures stand still.
+every service's figures stand still, and the sim does not step before the first reset.
 Resets arrive through a queryable and are carried out by the loop thread between two
 steps (PyBullet is single-threaded).
 All PyBullet work happens on the loop thread; Zenoh callbacks only hand data over.
@@ -198,8 +198,10 @@ class SimNode:
         self._sub_torque = bus.subscribe(topics.TORQUE, self._on_torque)
         self._sub_finger = bus.subscribe(topics.FINGER_VELOCITY, self._on_finger)
         self._qbl_reset = bus.queryable(topics.RESET, self._on_reset)
-        #: sync: [s sim] the episode's last step (launch/halt), None: no halt
-        self._halt_at: float | None = None
+        #: sync: [s sim] the episode's last step (launch/halt), None: no halt; a
+        #: synchronised sim waits for the first reset without stepping (what it would do
+        #: before it lasts as long as the stack takes to start: wall-clock time)
+        self._halt_at: float | None = core.time if self.config.sync else None
         self._sub_halt = (bus.subscribe(topics.LAUNCH_HALT, self._on_halt)
                           if self.config.sync else None)
         self._stop = threading.Event()

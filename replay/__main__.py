@@ -1,0 +1,40 @@
+"""``python -m replay runs/<id> --service estimator|controller [--atol A]``: run one
+service against the run's recorded inputs and compare its outputs with the recorded
+ones (:mod:`replay.core`); prints the first differences, exit 0 when all agree."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from replay.core import REPLAYABLE, ReplayError, replay
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse, replay, print; 0 reproduced, 1 not, 2 cannot replay."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run_dir", type=Path, help="a run folder of launch.py")
+    p.add_argument("--service", required=True, choices=sorted(REPLAYABLE))
+    p.add_argument("--atol", type=float, default=0.0,
+                   help="absolute tolerance of float fields (0: bit for bit)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    try:
+        result = replay(args.run_dir, args.service, atol=args.atol)
+    except ReplayError as exc:
+        print(f"cannot replay: {exc}", file=sys.stderr)
+        return 2
+    counts = ", ".join(f"{n} {k}" for k, n in result.compared.items())
+    if result.ok:
+        print(f"{args.service}: reproduced ({counts} messages compared)")
+        return 0
+    print(f"{args.service}: NOT reproduced ({counts} messages compared); first differences:")
+    for d in result.differences:
+        print(f"  {d}")
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
