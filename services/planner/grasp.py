@@ -25,6 +25,7 @@ from models.hand import (
 )
 from models.params import HAND, LIMITS
 from models.robot import Robot
+from services.planner.finger_reach import grid_reach
 from services.planner.solver import NlpProblem, NlpSolver, SolveResult
 
 __all__ = [
@@ -153,14 +154,26 @@ def s_zgh(rotation_hand_to_base_t1: np.ndarray, q_G: np.ndarray) -> float:
     return float(-E_Z @ R_t2 @ p)  # (4.15), (4.16)
 
 
-def finger_reach(fraction: float | None, t2: float) -> np.ndarray | None:
+def finger_reach(fraction: float | None, t2: float, n_grasp: int | None = None,
+                 acc_margin: float = 0.0, vel_margin: float = 0.0) -> np.ndarray | None:
     """Largest |q_h,T2 - q_h,0| per moving joint (q_h2, q_h3, q_h6, q_h7) [rad] that a
-    rest-to-rest motion in T2 can cover under the acceleration bound of Table A.8
-    (bang-bang: a T2^2 / 4), times ``fraction``; None when not limited."""
+    rest-to-rest motion in T2 can cover, times ``fraction``; None when not limited.
+
+    ``n_grasp`` None: the continuous bang-bang stroke a T2^2 / 4 under the acceleration
+    bounds of Table A.8. ``n_grasp`` = N_G: the stroke that the grid of (4.19) allows
+    (``services.planner.finger_reach.grid_reach``) under the bounds (4.19e), (4.19f) as
+    the finger NLP sets them, i.e. shrunk by ``acc_margin`` and ``vel_margin``.
+    """
     if fraction is None:
         return None
-    a = np.asarray(LIMITS.qdd_h_max)[[1, 2, 5, 6]]
-    return fraction * a * t2**2 / 4.0
+    idx = [1, 2, 5, 6]
+    if n_grasp is None:
+        a = np.asarray(LIMITS.qdd_h_max)[idx]
+        return fraction * a * t2**2 / 4.0
+    a = np.asarray(LIMITS.qdd_h_max)[idx] * (1.0 - acc_margin)
+    v = np.asarray(LIMITS.qd_h_max)[idx] * (1.0 - vel_margin)
+    return fraction * np.array([grid_reach(ai, vi, t2, n_grasp)
+                                for ai, vi in zip(a, v, strict=True)])
 
 
 def build_grasp_state_nlp(sign: float, reach: np.ndarray | None = None) -> NlpProblem:
