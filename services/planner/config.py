@@ -7,12 +7,17 @@ the default is the variant this project measured to be more reliable (see the
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 GraspChoice = Literal["norm", "height"]
 Sign417 = Literal["max", "min", "auto"]
 TorqueModelName = Literal["bound", "exact"]
+
+#: [m] (4.19c) tolerance of ``PlannerConfig.thesis``. CHOSEN above the smallest one at
+#: which the finger problem is feasible for the printed (4.17) optimum at N_G = 10,
+#: 1.24 mm for |dy_G| = 30 mm (``python -m bench.finger_feasibility``, docs/models.md).
+THESIS_Y_TOL = 0.0015
 
 
 @dataclass(frozen=True)
@@ -33,7 +38,12 @@ class PlannerConfig:
         finger_reach_fraction: (4.17) also bounds |q_h,T2 - q_h,0| by this fraction of
             what the fingers can cover in T2 under the acceleration bounds (bang-bang
             a T2^2 / 4), so that (4.19) is feasible; None = thesis (no such bound).
-        finger_y_tol: (4.19c) relaxed to |y_G,k - linear| <= this [m]; 0 = thesis.
+        finger_reach_grid: that reach is the stroke the trapezoidal grid of (4.19)
+            allows under the finger bounds as the NLP sets them (margins included),
+            ``services.planner.finger_reach.grid_reach``; False = the continuous
+            bang-bang stroke of the raw bounds.
+        finger_y_tol: (4.19c) relaxed to |y_G,k - linear| <= this [m]; 0 = (4.19c)
+            exactly, which no pose can meet (docs/models.md, "The finger problem").
         torque_model: ``"bound"`` = (4.33), Coriolis replaced by its bound C_bar of
             Table A.8; ``"exact"`` = (4.31) with C(q, qd) qd in the NLP.
         funnel_sigma2: (sigma_x^2, sigma_y^2) of (4.39) [m^2]; the thesis prints
@@ -74,6 +84,7 @@ class PlannerConfig:
     grasp_fallback: bool = True
     sign_417: Sign417 = "auto"
     finger_reach_fraction: float | None = 0.8
+    finger_reach_grid: bool = False
     finger_y_tol: float = 0.003
     torque_model: TorqueModelName = "bound"
     funnel_sigma2: tuple[float, float] = (0.005, 0.002)
@@ -108,8 +119,25 @@ class PlannerConfig:
 
     @classmethod
     def thesis(cls) -> PlannerConfig:
-        """The thesis' formulation as printed: no fallback, no junction acceleration."""
+        """The thesis' formulation as printed, in the one reading under which its finger
+        problem (4.19) is feasible (docs/models.md, "The finger problem (4.17)-(4.19)"):
+        one attempt at the (4.7) optimum, the printed costs and bounds (no margins, no
+        junction acceleration, no funnel margin), and
+
+        - (4.17) ends within the stroke that (4.19) can cover on its grid under the
+          printed bounds (``finger_reach_grid``, fraction 1), and
+        - (4.19c) holds at the nodes to within ``THESIS_Y_TOL``: exactly, it cannot hold
+          together with rest-to-rest (4.19d) and the bound (4.19f).
+        """
         return cls(grasp_fallback=False, match_junction_acceleration=False, sign_417="max",
-                   finger_reach_fraction=None, finger_y_tol=0.0,
-                   effort_from_zero=False, funnel_midpoints=False, funnel_margin=0.0,
-                   reach_select=False)
+                   finger_reach_fraction=1.0, finger_reach_grid=True,
+                   finger_y_tol=THESIS_Y_TOL, effort_from_zero=False,
+                   funnel_midpoints=False, funnel_margin=0.0, reach_select=False,
+                   margin_q=0.0, margin_qd=0.0, margin_tau=0.0, margin_finger_acc=0.0)
+
+    @classmethod
+    def thesis_literal(cls) -> PlannerConfig:
+        """Every symbol as printed, (4.19c) exact and (4.17) without a reach bound: (4.19)
+        is infeasible for every pose (kept to show it; docs/models.md)."""
+        return replace(cls.thesis(), finger_reach_fraction=None, finger_reach_grid=False,
+                       finger_y_tol=0.0)

@@ -165,12 +165,15 @@ def build_fingers_nlp(n_grasp: int, t2: float, y_tol: float = 0.0,
     difference that is implied by the fixed end states (a redundant equality breaks
     LICQ). The constant joints q_h1, q_h4, q_h5 (Sec. 2.3.1) are fixed by their bounds.
 
-    ``y_tol`` > 0 (not in the thesis) relaxes (4.19c) to |y_G,k - linear_k| <= y_tol:
-    with zero end velocities (4.19d), an exactly linear y_G needs a jump of dy_G/dt at
-    both ends, i.e. accelerations growing with N_G, which the proximal bound of
-    400 deg/s^2 (Table A.8) does not allow beyond |dy_G| ~1-1.5 mm at N_G = 10 (0.5 mm
-    at N_G = 3; in-process probe of 2026-12-20, issue 16), while (4.17) asks for 24-30 mm;
-    y_tol = 0 is (4.19c).
+    ``y_tol`` > 0 (not in the thesis) relaxes (4.19c) to |y_G,k - linear_k| <= y_tol.
+    Exactly, (4.19c) cannot hold with rest at both ends (4.19d): equal node steps from
+    rest force nodal accelerations of alternating sign growing to 2 N_G^2 |dy_G| / T2^2
+    (``services.planner.finger_reach.linear_travel_bound``: ~2.2 mm of travel at the
+    Table A.8 bounds and N_G = 10, to first order), while (4.17) asks for 30 mm. On 20
+    poses of (6.3) the exact problem has no solution at N_G = 2, 3, 4, 10 or 20, and at
+    N_G = 10 it needs y_tol >= 1.24 mm and, for 7 of them, (4.17) ending within the grid
+    reach (``services.planner.finger_reach``) (``python -m bench.finger_feasibility``,
+    bench/results/finger_feasibility_6db11fb.json; docs/models.md).
     """
     n = n_grasp + 1
     lay = _Layout(2 * N_HAND, N_HAND, n, free_time=False)

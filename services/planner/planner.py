@@ -79,7 +79,9 @@ class OfflinePlanner:
                  **cfg.ipopt_extra}
         t2 = SCENARIO.t2
         self.t2 = t2
-        self.grasp_state = GraspStateProblem(reach=finger_reach(cfg.finger_reach_fraction, t2))
+        self.grasp_state = GraspStateProblem(reach=finger_reach(
+            cfg.finger_reach_fraction, t2, cfg.n_grasp if cfg.finger_reach_grid else None,
+            cfg.margin_finger_acc, cfg.margin_qd))
         self.fingers = NlpSolver(build_fingers_nlp(cfg.n_grasp, t2, cfg.finger_y_tol, cfg), ipopt)
         self.swing = NlpSolver(build_swing_nlp(self.models, cfg, t2), ipopt)
         self.approach = NlpSolver(build_approach_nlp(self.models, cfg), ipopt)
