@@ -1,0 +1,76 @@
+"""bench.offline_planning (issue 16): the causes of failure and the three rates per
+problem, on outcomes built by hand (no solver runs)."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pytest
+
+from bench.offline_planning import failure_cause, summarise
+from services.planner.outcome import PlanOutcome, ProblemRecord
+from services.planner.planner import PROBLEMS
+
+
+def _outcome(failed: str | None, reason: str = "", status: str = "Solve_Succeeded",
+             violations: list[str] | None = None) -> PlanOutcome:
+    recs = {p: ProblemRecord(p, True, "Solve_Succeeded") for p in PROBLEMS}
+    if failed in recs:
+        recs[failed] = ProblemRecord(failed, False, status, reason=reason)
+    out = PlanOutcome(failed is None, recs, failed_problem=failed, reason=reason)
+    if violations is not None:
+        out.verification = SimpleNamespace(violations=violations)
+    return out
+
+
+@pytest.mark.parametrize(("out", "cause"), [
+    (_outcome(None), None),
+    (_outcome("4.19", "IPOPT: Infeasible_Problem_Detected", "Infeasible_Problem_Detected"),
+     "4.19: IPOPT Infeasible_Problem_Detected"),
+    (_outcome("4.30", "IK of the swing poses (4.24): hand pose out of reach", "ik_failed"),
+     "4.30: IK"),
+    (_outcome("verification", "verification failed: ...", violations=["finger_acceleration"]),
+     "verification: finger_acceleration"),
+    (_outcome("4.44", "object origin not in the image at the start pose (4.36), k = 0"),
+     "4.44: object not in the image at k = 0"),
+    (_outcome("4.17", "finger IK on the other branch (|dq_h| = 1e-3 rad)", "Solve_Succeeded"),
+     "4.17: finger IK on the other branch (|dq_h| = 1e-3 rad)"),
+])
+def test_failure_cause_classes(out: PlanOutcome, cause: str | None) -> None:
+    assert failure_cause(out) == cause
+
+
+def _run(solved: dict[str, bool], cause: str | None) -> dict:
+    return {"solved": solved, "all_solved": all(solved.values()), "verified": cause is None,
+            "failed_problem": None if cause is None else cause.split(":")[0], "cause": cause}
+
+
+def test_summary_keeps_rate_and_adds_single_pass_and_printed() -> None:
+    """problems.<k>.rate / all_solved_rate are the variant after retries;
+    single_pass_rate / all_solved_single_pass_rate its first pass; printed separately."""
+    ok = dict.fromkeys(PROBLEMS, True)
+    no30 = {**ok, "4.30": False, "4.44": False, "4.46": False}
+    no19 = {**no30, "4.19": False}
+    rows = []
+    for single, final, printed in [((ok, None), (ok, None), (no19, "4.19: IPOPT X")),
+                                   ((no30, "4.30: IK"), (ok, None), (ok, "verification: f")),
+                                   ((no30, "4.30: IK"), (no30, "4.30: IK"), (ok, None)),
+                                   ((ok, None), (ok, None), (ok, None))]:
+        row = _run(*final)
+        row.update(single_pass=_run(*single), printed=_run(*printed),
+                   retried=single[1] is not None)
+        rows.append(row)
+    s = summarise(rows)
+    assert s["problems"]["4.30"]["rate"] == 0.75
+    assert s["problems"]["4.30"]["single_pass_rate"] == 0.5
+    assert s["problems"]["4.19"] == {"solved": 4, "rate": 1.0, "single_pass_solved": 4,
+                                     "single_pass_rate": 1.0}
+    assert s["all_solved_rate"] == 0.75 and s["all_solved_single_pass_rate"] == 0.5
+    assert s["verified_rate"] == 0.75 and s["verified_single_pass_rate"] == 0.5
+    assert s["causes"]["single_pass"] == {"4.30: IK": 2}
+    assert s["causes"]["after_retries"] == {"4.30: IK": 1}
+    assert s["retried"] == 2
+    pr = s["printed"]
+    assert pr["problems"]["4.19"]["rate"] == 0.75 and pr["all_solved_rate"] == 0.75
+    assert pr["verified_rate"] == 0.5
+    assert pr["causes"] == {"4.19: IPOPT X": 1, "verification: f": 1}
