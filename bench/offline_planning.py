@@ -312,16 +312,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--q0", choices=("a", "b"), default="a")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--png", type=Path, default=None, help="scatter matrix (default: beside json)")
-    ap.add_argument("--variant", choices=("default", "thesis", "thesis-robot"),
+    ap.add_argument("--variant", choices=("default", "thesis", "thesis-literal", "thesis-robot"),
                     default="default",
-                    help="thesis: every problem as printed; thesis-robot: robot problems "
-                         "and pipeline as printed, finger fixes kept")
+                    help="thesis: every problem as printed, in the feasible reading of "
+                         "(4.17)-(4.19) (docs/models.md); thesis-literal: every symbol as "
+                         "printed ((4.19) infeasible); thesis-robot: robot problems and "
+                         "pipeline as printed, our finger fixes and margins kept")
     ap.add_argument("--one-pass", action="store_true",
                     help="kept for old command lines: the single pass is always measured")
     ap.add_argument("--no-printed", action="store_true",
                     help="skip the printed formulation's column (half the run time)")
     args = ap.parse_args(argv)
     cfg = {"default": PlannerConfig, "thesis": PlannerConfig.thesis,
+           "thesis-literal": PlannerConfig.thesis_literal,
            "thesis-robot": PlannerConfig.thesis_robot}[args.variant]()
     printed = None if args.no_printed or args.variant == "thesis" else PlannerConfig.thesis()
     result = run(args.n, args.seed, args.q0, cfg, printed)
