@@ -17,6 +17,7 @@ them. :func:`read_messages` reads a file back, decoding the envelope of each fra
 
 from __future__ import annotations
 
+import gzip
 import json
 import queue
 import struct
@@ -31,7 +32,8 @@ from schemas.envelope import Envelope
 from schemas.errors import DecodeError
 from schemas.wire import PREFIX, decode
 
-__all__ = ["MAGIC_LINE", "MessageRecorder", "RecordedMessage", "read_messages"]
+__all__ = ["MAGIC_LINE", "MessageRecorder", "RecordedMessage", "read_messages",
+           "write_messages"]
 
 MAGIC_LINE = b"DGREC 1\n"
 _HEAD = struct.Struct("<H")
@@ -108,9 +110,10 @@ class RecordedMessage:
 
 
 def read_messages(path: Path, decode_messages: bool = True) -> Iterator[RecordedMessage]:
-    """The records of a ``messages.dgrec`` file, in order; an image without pixels has
-    ``message`` None (its envelope is still read)."""
-    data = Path(path).read_bytes()
+    """The records of a ``messages.dgrec`` file (``.gz``: gzip-compressed), in order; an
+    image without pixels has ``message`` None (its envelope is still read)."""
+    path = Path(path)
+    data = gzip.decompress(path.read_bytes()) if path.suffix == ".gz" else path.read_bytes()
     if not data.startswith(MAGIC_LINE):
         raise LaunchError(f"{path} is not a message recording (no {MAGIC_LINE!r})")
     i = len(MAGIC_LINE)
@@ -144,3 +147,14 @@ def _envelope_only(frame: bytes) -> Envelope | None:
                         source=head["source"], valid=head.get("valid", True))
     except (ValueError, KeyError, struct.error):
         return None
+
+
+def write_messages(path: Path, messages: list[RecordedMessage]) -> None:
+    """Write records in the format of :class:`MessageRecorder` (``.gz``: compressed)."""
+    out = bytearray(MAGIC_LINE)
+    for m in messages:
+        k = m.key.encode()
+        flags = _NO_PIXELS if m.pixels_left_out else 0
+        out += _HEAD.pack(len(k)) + k + _BODY.pack(flags, len(m.frame)) + m.frame
+    path = Path(path)
+    path.write_bytes(gzip.compress(bytes(out), 9) if path.suffix == ".gz" else bytes(out))

@@ -119,8 +119,9 @@ def _diff(a: Any, b: Any, path: str, atol: float) -> str | None:
 
 def compare(key: str, recorded: list[tuple[float, bool, Any]],
             replayed: list[tuple[float, bool, Any]], atol: float = 0.0,
-            limit: int = 5) -> list[str]:
-    """The first ``limit`` differences between the recorded and replayed messages."""
+            limit: int = 5, prefix: bool = False) -> list[str]:
+    """The first ``limit`` differences between the recorded and replayed messages;
+    ``prefix``: the recording is cut short, so the replay may give more (never fewer)."""
     out: list[str] = []
     for i, (a, b) in enumerate(zip(recorded, replayed, strict=False)):
         d = _diff(a, b, f"{key}[{i}] (stamp {a[0]:.3f} s)", atol)
@@ -128,7 +129,7 @@ def compare(key: str, recorded: list[tuple[float, bool, Any]],
             out.append(d)
             if len(out) >= limit:
                 return out
-    if len(recorded) != len(replayed):
+    if len(recorded) > len(replayed) or (len(recorded) < len(replayed) and not prefix):
         out.append(f"{key}: {len(recorded)} recorded, {len(replayed)} replayed messages")
     return out
 
@@ -143,7 +144,7 @@ def _service_args(run_dir: Path, service: str) -> tuple[str, list[str]]:
     raise ReplayError(f"{service} is not in {path}")
 
 
-def _without_deployment(argv: list[str]) -> list[str]:
+def without_deployment(argv: list[str]) -> list[str]:
     """The command line without the bus and the recording: a replay runs on an
     in-memory bus and records nothing."""
     drop_with_value = {"--connect", "--listen", "--zenoh-auth", "--zenoh-mode", "--rrd-dir",
@@ -162,15 +163,19 @@ def _without_deployment(argv: list[str]) -> list[str]:
 
 def replay(run_dir: Path, service: str, atol: float = 0.0, settle_s: float = 3.0,
            timeout_s: float = 600.0) -> ReplayResult:
-    """Replay ``service`` of the run in ``run_dir`` and compare (module docstring)."""
+    """Replay ``service`` of the run in ``run_dir`` and compare (module docstring). A
+    folder whose recording is ``messages.dgrec.gz`` holds a cut recording (the CI
+    fixture, :mod:`replay.fixture`): the replay may then give more than was kept."""
     if service not in REPLAYABLE:
         raise ReplayError(f"{service} cannot be replayed; replayable: "
                           f"{', '.join(REPLAYABLE)}")
     spec = REPLAYABLE[service]
     module_name, argv = _service_args(Path(run_dir), service)
     main = importlib.import_module(f"{module_name}.__main__")
-    args = main.parser().parse_args(_without_deployment(argv))
-    messages = list(read_messages(Path(run_dir) / "messages.dgrec"))
+    args = main.parser().parse_args(without_deployment(argv))
+    path = Path(run_dir) / "messages.dgrec"
+    cut = not path.exists() and path.with_suffix(".dgrec.gz").exists()
+    messages = list(read_messages(path.with_suffix(".dgrec.gz") if cut else path))
     net = MemoryNetwork()
     run_id = "replay"
     bus, feeder = net.bus(service, run_id), net.bus("recording", run_id)
@@ -182,7 +187,8 @@ def replay(run_dir: Path, service: str, atol: float = 0.0, settle_s: float = 3.0
         def on_message(env, msg) -> None:
             with lock:
                 got[key].append(RecordedMessage(key, env, msg, b"", False))
-                last_output[0] = time.monotonic()
+                if key == spec.outputs[0]:  # (the others include heartbeat-timed ones)
+                    last_output[0] = time.monotonic()
         return on_message
 
     for key in spec.outputs:
@@ -210,7 +216,7 @@ def replay(run_dir: Path, service: str, atol: float = 0.0, settle_s: float = 3.0
     for key in spec.outputs:
         a, b = _comparable(key, recorded[key]), _comparable(key, got[key])
         result.compared[key] = len(a)
-        result.differences += compare(key, a, b, atol)
+        result.differences += compare(key, a, b, atol, prefix=cut)
     return result
 
 

@@ -148,12 +148,12 @@ class ControllerNode(WaitingNode):
     def _take_waiting(self, stamp: float, episode: int) -> list[RevisionAck]:
         """sync: handle the plans and updates stamped up to ``stamp`` -
         HANDLE_LOOKAHEAD, in arrival order, at this step (lock held); their acks."""
-        if episode != self._episode:  # a new episode: what came in the old one is void
+        if episode != self._episode:  # a new episode: what came in an old one is void
             self._episode = episode
-            self._waiting = [w for w in self._waiting if w[0] == episode]
+            self._waiting = [w for w in self._waiting if w[0] is not None and w[0] >= episode]
         limit = stamp - HANDLE_LOOKAHEAD + 1e-9
-        due = [m for _, s, m in self._waiting if s <= limit]
-        self._waiting = [w for w in self._waiting if w[1] > limit]
+        due = [m for e, s, m in self._waiting if e == episode and s <= limit]
+        self._waiting = [w for w in self._waiting if not (w[0] == episode and w[1] <= limit)]
         return [self._handle_plan(m) if isinstance(m, Plan) else self._handle_update(m)
                 for m in due]
 
