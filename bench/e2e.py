@@ -10,7 +10,9 @@ The JSON written to PATH holds the success rate, a summary per episode and the
 aggregates: wall time per episode, grasp-point error |G - g| and estimate error at the
 grasp (median, p95), trajectory-update and Kalman-update counts (mean; the thesis reports
 about 30 Kalman updates and 17 trajectory updates during T1 on average) and the sim's
-deadline misses.
+deadline misses. In lockstep the episodes run in the deterministic lockstep (``--sync
+auto``, issue 19: every rate is reproducible, ``config.deterministic_lockstep``), and the
+aggregates count the episodes that were deterministic and those that lost it.
 
 ``--ideal``, ``--realism``, ``--realism-off`` and ``--no-online-updates`` go to every
 episode's ``launch.py`` (the realism profile of issue 13 is launch.py's default; the
@@ -69,7 +71,7 @@ def episode(seed: int, args: argparse.Namespace, out_dir: Path) -> dict:
     result_path = out_dir / f"seed{seed}" / "result.json"
     cmd = [sys.executable, "launch.py", "--seed", str(seed), "--q0", args.q0,
            "--camera-scale", str(args.camera_scale), "--mode", args.mode,
-           "--result", str(result_path)]
+           "--sync", getattr(args, "sync", "auto"), "--result", str(result_path)]
     if args.no_rrd:
         cmd.append("--no-rrd")
     cmd += wall_timeout_args(args.wall_timeout_scale)
@@ -286,6 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", required=True, help="output JSON path")
     p.add_argument("--camera-scale", type=float, default=1.0)
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--sync", choices=("auto", "on", "off"), default="auto",
+                   help="launch.py --sync: auto = the deterministic lockstep in lockstep "
+                        "(issue 19), so that every rate is reproducible")
     p.add_argument("--timeout", type=float, default=1800.0, help="[s wall] per episode")
     p.add_argument("--wall-timeout-scale", type=float, default=3.0,
                    help="launch.py's wall timeouts times this (lockstep: a hung-stack "
@@ -313,6 +318,8 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-e2e-"))
     config = {"n": args.n, "seed": args.seed, "q0": args.q0,
               "camera_scale": args.camera_scale, "mode": args.mode, "out": str(out_dir),
+              "sync": args.sync, "deterministic_lockstep": (
+                  args.mode == "lockstep" and args.sync in ("auto", "on")),
               "launch_realism_args": realism_args(args),
               "profile": args.profile or DEFAULT_PROFILE,
               "launch_wall_timeouts": wall_timeout_args(args.wall_timeout_scale),

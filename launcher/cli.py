@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sync", choices=("auto", "on", "off"), default="auto",
                    help="deterministic lockstep: every stage tied to sim time, the same "
                         "seed gives the same result (issue 19, docs/determinism.md); "
-                        "auto: on in lockstep")
+                        "auto: on in lockstep unless a process is killed (--inject kill/term)")
     p.add_argument("--no-message-log", action="store_true",
                    help="do not record the run's messages (runs/<id>/messages.dgrec)")
     p.add_argument("--record-images", action="store_true",

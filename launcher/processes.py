@@ -66,13 +66,21 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
     ]
 
 
+#: injected faults that restart a process: its restart happens at a wall-clock moment,
+#: so the run cannot be deterministic, and a stage would wait for what the dead process
+#: never sends (``--sync auto`` is then off)
+RESTART_FAULTS = ("kill", "term")
+
+
 def sync_on(args: argparse.Namespace) -> bool:
     """Whether the run is a deterministic lockstep (issue 19): ``--sync on``, or
-    ``auto`` in lockstep; never in realtime, where the wall clock paces the loop."""
+    ``auto`` in lockstep without an injected process restart (:data:`RESTART_FAULTS`);
+    never in realtime, where the wall clock paces the loop."""
     choice = getattr(args, "sync", "auto")
     if args.mode != "lockstep":
         return False
-    return choice in ("on", "auto")
+    restarts = any(f.kind in RESTART_FAULTS for f in getattr(args, "inject", None) or [])
+    return choice == "on" or (choice == "auto" and not restarts)
 
 
 def calibration_seed(args: argparse.Namespace) -> int:

@@ -18,7 +18,7 @@ from services.controller.core import ControllerCore
 from services.controller.node import ControllerNode
 from services.planner.messages import outcome_to_plan
 from services.planner.online import OnlineUpdater
-from services.planner.online_node import log_update_curves
+from services.planner.online_log import log_update_curves
 from tests.controller_plans import joint_move_plan
 from tests.waiting import HandledCounter, wait_until
 

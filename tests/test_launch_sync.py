@@ -14,6 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.determinism import comparable, differences  # noqa: E402
+from common.faults import parse_fault  # noqa: E402
 from launcher.evaluation import SYNC_LOSSES, sync_block  # noqa: E402
 from launcher.message_log import MAGIC_LINE, MessageRecorder, read_messages  # noqa: E402
 from launcher.observer import LOG_PERIOD, on_new_log_tick  # noqa: E402
@@ -55,10 +56,15 @@ def test_a_run_that_lost_its_determinism_says_so_first() -> None:
     assert "deterministic" not in summary(ok, Path("r.json")).splitlines()[0]
 
 
-def test_sync_is_on_in_lockstep_only() -> None:
+def test_sync_is_on_in_lockstep_only_and_auto_not_with_a_restart() -> None:
     assert sync_on(SimpleNamespace(mode="lockstep", sync="auto"))
     assert not sync_on(SimpleNamespace(mode="lockstep", sync="off"))
     assert not sync_on(SimpleNamespace(mode="realtime", sync="on"))
+    kill = [parse_fault("kill:vision@4")]
+    assert not sync_on(SimpleNamespace(mode="lockstep", sync="auto", inject=kill))
+    assert sync_on(SimpleNamespace(mode="lockstep", sync="on", inject=kill))
+    drop = [parse_fault("drop:0.5@3-6")]
+    assert sync_on(SimpleNamespace(mode="lockstep", sync="auto", inject=drop))
 
 
 def test_the_evaluation_logs_keep_a_sim_time_grid() -> None:

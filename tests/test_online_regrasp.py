@@ -203,7 +203,7 @@ def test_a_reordered_update_with_no_successor_goes_out_late_not_never(plan0) -> 
     controller refuses it as past (and acks that, which lets the loop redo it)."""
     from common.faults import parse_fault
     from services.controller.reference import Reference, UpdateRejectedError
-    from services.planner.online_node import REORDER_HOLD_S
+    from services.planner.online_wire import REORDER_HOLD_S
 
     H, plan, _ = plan0
     net = MemoryNetwork()

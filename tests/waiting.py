@@ -106,7 +106,7 @@ class OnlineLoopProbe:
         copies, less one held back by ``update_reorder``."""
         with self.loop._cv:
             c = self.loop.counters
-            held = self.loop._held is not None
+            held = self.loop.wire.held is not None
             return (c["updates_published"] + c["fault_duplicates"] + c["fault_stale_copies"]
                     - int(held))
 

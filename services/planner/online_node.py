@@ -26,14 +26,9 @@ controller's accepted revision and bases the next update on it (``updates_rebase
 So one rejected update costs at most the updates already in flight.
 
 Injected faults (``common.faults``, planner kinds; active at the estimate's sim time
-t_act): ``update_fail`` (the update counts as failed, the previous reference stays),
-``update_stale`` (each update is followed by a copy with a new revision on a base
-older than the plan: the controller must reject it as stale), ``update_reorder``
-(an update is held back and published after the next one, or, when no next one comes
-within ``REORDER_HOLD_S``, late: past its valid-from time, as a delayed message would
-be; the controller refuses it as past and that feedback makes the loop redo it, where
-an update held forever, the last of a plan, would leave the loop waiting for it),
-``update_duplicate`` (every update is published twice).
+t_act): ``update_fail`` (the update counts as failed, the previous reference stays);
+the wire faults ``update_stale``, ``update_reorder`` and ``update_duplicate``:
+:mod:`services.planner.online_wire`.
 
 Online updates off (``enabled=False``; the realism profile's ``object.online_updates``,
 ``launch.py --no-online-updates``): the offline plan only. The loop still subscribes
@@ -61,16 +56,13 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
-import pinocchio as pin
 
 from common.bus import BusLike
 from common.faults import Fault, active
 from common.recording import Recorder
 from common.sync import HANDLE_LOOKAHEAD, ProgressGate, SyncConfig, after_first_reset
-from models.trajectory import Segment
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.perception import ObjectPoseEstimate
@@ -78,36 +70,16 @@ from schemas.planning import Plan, RevisionAck, TrajectoryUpdate
 from schemas.system import SyncProgress
 from services.planner.messages import pose_to_matrix
 from services.planner.online import OnlineUpdater, UpdateOutcome
+from services.planner.online.snapshot import Snapshot, pose_change
+from services.planner.online_feedback import SyncFeedback
+from services.planner.online_log import log_regrasp, log_update_curves
+from services.planner.online_wire import UpdateWire
 
 __all__ = ["OnlineUpdateLoop", "log_regrasp", "log_update_curves"]
 
 log = logging.getLogger(__name__)
 
 HISTORY = 64  # revisions whose state is kept for a rollback
-REORDER_HOLD_S = 0.3  # [s sim] update_reorder holds an update at most this long
-
-
-@dataclass(frozen=True)
-class _Snapshot:
-    """The updater's reference at one revision (what a rollback restores)."""
-
-    segments: dict[str, Segment]
-    pose_approach: np.ndarray
-    pose_grasp: np.ndarray
-    phi_approach: float  # [rad] grasp angles of segment 1 and of segments 2, 3
-    phi_grasp: float
-
-    def restore(self, up: OnlineUpdater) -> None:
-        """Put this state back into the updater."""
-        up.segments = dict(self.segments)
-        up.pose_approach, up.pose_grasp = self.pose_approach.copy(), self.pose_grasp.copy()
-        up.phi_approach, up.phi_grasp = self.phi_approach, self.phi_grasp
-
-
-def pose_change(H_a: np.ndarray, H_b: np.ndarray) -> tuple[float, float]:
-    """(|d_a - d_b| [m], |log3(R_a R_b')| [rad])."""
-    return (float(np.linalg.norm(H_a[:3, 3] - H_b[:3, 3])),
-            float(np.linalg.norm(pin.log3(H_a[:3, :3] @ H_b[:3, :3].T))))
 
 
 class OnlineUpdateLoop:
@@ -137,7 +109,7 @@ class OnlineUpdateLoop:
         self.publish_plan = publish_plan  # re-sends the reference to a restarted controller
         self.next_revision = next_revision
         self.min_change = min_change
-        self.faults: list[Fault] = list(faults or [])
+        self._faults: list[Fault] = list(faults or [])
         self.recorder = recorder
         self.counters = {"updates_published": 0, "updates_failed_ik": 0,
                          "updates_failed_qp": 0, "updates_failed_verify": 0,
@@ -159,12 +131,13 @@ class OnlineUpdateLoop:
         self._armed = False  # a plan was started (a rollback may re-open the schedule)
         self._base_revision = 0  # the head: the revision the next update builds on
         self._plan_revision = 0
-        self._history: dict[int, _Snapshot] = {}
+        self._history: dict[int, Snapshot] = {}
         self._parent: dict[int, int] = {}  # revision -> its base revision
         self._fb_lock = threading.Lock()
         self._feedback: tuple[int, int] | None = None  # (accepted, seen) of the controller
-        self._held: TrajectoryUpdate | None = None  # update_reorder: sent after the next
-        self._held_since = 0.0  # [s sim] when it was held back
+        #: the wire with the injected update faults (update_reorder's held update)
+        self.wire = UpdateWire(self._pub, self._faults, self.counters, next_revision,
+                               lambda: self._plan_revision, self._note_handled)
         self._plan: Plan | None = None
         self._resend_from: int | None = None  # revision to re-send (controller restarted)
         self._resent_wall = -np.inf  # [s monotonic] of the last re-send
@@ -176,12 +149,10 @@ class OnlineUpdateLoop:
         self.launcher = ProgressGate()  # sync: the launcher's decisions
         #: sync: (stamp [s sim], valid, H_0^o, episode) of every estimate, oldest first
         self._queue: deque[tuple[float, bool, np.ndarray, int]] = deque()
-        self._acks: deque[tuple[float, int, int]] = deque(maxlen=512)  # (stamp, acc., seen)
-        self._handled_at: dict[int, float] = {}  # sync: revision -> when the controller takes it
+        self._sync_feedback = SyncFeedback()  # sync: the controller's feedback by sim time
         self._plan_stamp = -np.inf  # sync: [s sim] the estimate the armed plan was asked on
         self._plan_episode = 0
         self._episode = -1  # sync: of the newest estimate taken
-        self._ack_cv = threading.Condition()
         if self.sync.enabled:
             self.counters.update(sync_timeouts=0, sync_feedback_timeouts=0, progress_published=0)
         self._pub_progress = bus.publisher(topics.PLANNER_PROGRESS)
@@ -192,6 +163,15 @@ class OnlineUpdateLoop:
         self._thread = threading.Thread(target=self._run_sync if self.sync.enabled
                                         else self._run, daemon=True, name="online-update")
         self._thread.start()
+
+    @property
+    def faults(self) -> list[Fault]:
+        """The injected planner faults (the wire's included)."""
+        return self.wire.faults
+
+    @faults.setter
+    def faults(self, faults: list[Fault]) -> None:
+        self.wire.faults = list(faults)
 
     @property
     def enabled(self) -> bool:
@@ -216,7 +196,7 @@ class OnlineUpdateLoop:
             self._base_revision = self._plan_revision = plan.revision
             self._history = {plan.revision: self._snapshot()}
             self._parent = {}
-            self._held = None
+            self.wire.drop_held()
             with self._fb_lock:
                 self._feedback = None
             self._latest = None
@@ -245,11 +225,8 @@ class OnlineUpdateLoop:
         accepted = -1 if ack.accepted is None else ack.accepted
         seen = -1 if ack.seen is None else ack.seen
         if self.sync.enabled:  # the worker picks the feedback of its estimate's time
-            with self._ack_cv:
-                before = self._acks[-1][1:] if self._acks else None
-                self._acks.append((env.stamp, accepted, seen))
-                self.counters["revision_feedback"] += 1
-                self._ack_cv.notify_all()
+            before = self._sync_feedback.add(env.stamp, accepted, seen)
+            self.counters["revision_feedback"] += 1
         else:
             with self._fb_lock:
                 before = self._feedback
@@ -263,9 +240,9 @@ class OnlineUpdateLoop:
                     self._cv.notify()
 
     # ------------------------------------------------------------------ revisions
-    def _snapshot(self) -> _Snapshot:
+    def _snapshot(self) -> Snapshot:
         up = self.updater
-        return _Snapshot(dict(up.segments), up.pose_approach.copy(), up.pose_grasp.copy(),
+        return Snapshot(dict(up.segments), up.pose_approach.copy(), up.pose_grasp.copy(),
                          up.phi_approach, up.phi_grasp)
 
     def _chain(self, head: int) -> list[int]:
@@ -292,7 +269,7 @@ class OnlineUpdateLoop:
             return False  # the controller has not handled the newest ones yet
         self._history[accepted].restore(self.updater)
         self._base_revision = accepted
-        self._held = None  # built on the abandoned chain
+        self.wire.drop_held()  # built on the abandoned chain
         self.counters["updates_rebased"] += 1
         log.info("online loop rebased on the controller's revision %d (head was %d)",
                  accepted, head)
@@ -318,7 +295,7 @@ class OnlineUpdateLoop:
                         self._active = True  # e.g. a rejected swing update is redone
                     if self._active:
                         self._step(t_act, H)
-                    self._release_held(t_act)
+                    self.wire.release_held(t_act)
                 except Exception:  # the loop must survive a bug in one update
                     log.exception("online update raised")
 
@@ -352,7 +329,9 @@ class OnlineUpdateLoop:
             if not (valid and self._armed and episode == self._plan_episode
                     and stamp > self._plan_stamp + 1e-9):
                 return
-        feedback = self._feedback_at(stamp, timeout)
+        feedback, complete = self._sync_feedback.at(stamp, timeout)
+        if not complete:
+            self.counters["sync_feedback_timeouts"] += 1
         with self._cv:
             with self._fb_lock:
                 self._feedback = feedback
@@ -365,26 +344,7 @@ class OnlineUpdateLoop:
                 self._active = True
             if self._active:
                 self._step(stamp, H)
-            self._release_held(stamp)
-
-    def _feedback_at(self, stamp: float, timeout: float) -> tuple[int, int] | None:
-        """(accepted, seen) of the controller as of sim time ``stamp``: after waiting
-        for its feedback on every revision it takes at or before then."""
-        with self._ack_cv:
-            due = [r for r, t in self._handled_at.items() if t <= stamp + 1e-9]
-            if due:
-                need = max(due)
-                if not self._ack_cv.wait_for(
-                        lambda: any(seen >= need for _, _, seen in self._acks),
-                        timeout=timeout):
-                    self.counters["sync_feedback_timeouts"] += 1
-                for r in due:
-                    self._handled_at.pop(r, None)
-            fb = None
-            for t, accepted, seen in self._acks:
-                if t <= stamp + 1e-9:
-                    fb = (accepted, seen)
-            return fb
+            self.wire.release_held(stamp)
 
     def _step(self, t_act: float, H: np.ndarray) -> None:
         """One pass of the schedule of Sec. 4.5 (called with the lock held)."""
@@ -455,7 +415,7 @@ class OnlineUpdateLoop:
                 "valid_from": float(min(approach.valid_from, out.valid_from)),
                 "compute_wall_ms": float(wall)})
             up.commit(approach)
-        self._emit(msg, t_act)
+        self.wire.emit(msg, t_act)
         up.commit(out)
         self._parent[rev] = self._base_revision
         self._history[rev] = self._snapshot()
@@ -496,7 +456,7 @@ class OnlineUpdateLoop:
         self._history[rev] = snap
         self._parent[rev] = rev_old
         self._base_revision = rev
-        self._held = None
+        self.wire.drop_held()
         self._resent_wall = time.monotonic()
         self._note_handled(rev, t_act)
         self.publish_plan(plan, t_act)
@@ -510,50 +470,10 @@ class OnlineUpdateLoop:
         self.counters["updates_failed_fault"] += 1
         return True
 
-    def _release_held(self, t_act: float) -> None:
-        """``update_reorder``: an update held back for ``REORDER_HOLD_S`` with no next one
-        to swap it with goes out late instead of never, as a delayed message would: past
-        its valid-from time, so the controller refuses it as past, and that feedback lets
-        the loop redo it (``_resync``) instead of waiting for it forever."""
-        if self._held is not None and t_act - self._held_since >= REORDER_HOLD_S:
-            msg, self._held = self._held, None
-            self._put_with_copies(msg, t_act)
-            self.counters["fault_released_late"] += 1
-
-    def _emit(self, msg: TrajectoryUpdate, t_act: float) -> None:
-        """Publish an update, with the injected wire faults applied (module docstring)."""
-        if self._held is not None:  # update_reorder: the held one goes after this one
-            batch, self._held = [msg, self._held], None
-        elif active(self.faults, "update_reorder", t_act):
-            self._held, self._held_since = msg, t_act
-            self.counters["fault_reordered"] += 1
-            return
-        else:
-            batch = [msg]
-        for m in batch:
-            self._put_with_copies(m, t_act)
-
-    def _put_with_copies(self, m: TrajectoryUpdate, t_act: float) -> None:
-        """Put one update, with the duplicate and stale copies of the faults."""
-        self._note_handled(m.revision, t_act)
-        self._pub.put(m, stamp=t_act)
-        if active(self.faults, "update_duplicate", t_act):
-            self._pub.put(m, stamp=t_act)
-            self.counters["fault_duplicates"] += 1
-        if active(self.faults, "update_stale", t_act):
-            # a fresh revision on a base before the current plan: never current
-            old = max(self._plan_revision - 1, 0)
-            copy = m.model_copy(update={"revision": max(self.next_revision(), old + 1),
-                                        "base_revision": old})
-            self._note_handled(copy.revision, t_act)
-            self._pub.put(copy, stamp=t_act)
-            self.counters["fault_stale_copies"] += 1
-
     def _note_handled(self, revision: int, stamp: float) -> None:
         """sync: the controller takes ``revision``, sent stamped ``stamp``, then."""
         if self.sync.enabled:
-            with self._ack_cv:
-                self._handled_at[revision] = stamp + HANDLE_LOOKAHEAD
+            self._sync_feedback.sent(revision, stamp + HANDLE_LOOKAHEAD)
 
     def _record(self, out: UpdateOutcome, msg: TrajectoryUpdate, t_act: float) -> None:
         """Each update's joint curves into the Rerun recording (when recording)."""
@@ -570,7 +490,7 @@ class OnlineUpdateLoop:
         with self._cv:
             self._active = self._armed = False
             self._latest = None
-            self._held = None
+            self.wire.drop_held()
 
     def close(self) -> None:
         with self._cv:
@@ -578,41 +498,3 @@ class OnlineUpdateLoop:
             self._active = self._armed = False
             self._cv.notify()
         self._thread.join(timeout=2.0)
-
-
-def log_update_curves(rec: Recorder, out: UpdateOutcome, revision: int, t_act: float,
-                      rate_hz: float = 50.0) -> None:
-    """The changed segments of one update as joint curves q_i(t) [rad] (4.63a) at
-    ``rate_hz`` from valid-from on, under ``plots/update/<segment>/q<i>``, one series
-    per revision (``rev<r>``) so that successive updates can be compared."""
-    import rerun as rr
-
-    for name in out.changed:
-        seg = out.segments[name]
-        a = max(out.valid_from, seg.t_start)
-        n = max(int(np.ceil((seg.t_end - a) * rate_hz)) + 1, 2)
-        t = np.linspace(a, seg.t_end, n)
-        q, _, _ = seg.sample(t)
-        for i in range(q.shape[0]):  # one batch per curve (not one log call per sample)
-            rr.send_columns(f"plots/update/{name}/q{i + 1}/rev{revision}",
-                            indexes=[rr.TimeColumn("sim_time", duration=t)],
-                            columns=rr.Scalars.columns(scalars=q[i]), recording=rec.stream)
-    rec.time(float(t_act))
-    rec.log("plots/update/events", rr.TextLog(
-        f"update rev {revision} ({out.kind}) valid from {out.valid_from:.3f} s, "
-        f"{out.timings_ms.get('update', float('nan')):.2f} ms"))
-    if out.regrasped:
-        log_regrasp(rec, out, revision, t_act)
-
-
-def log_regrasp(rec: Recorder, out: UpdateOutcome, revision: int, t_act: float) -> None:
-    """A re-selected grasp angle: the scalar ``plots/planner/regrasp_phi_g`` [deg] at
-    t_act and a warning event in ``plots/update/events`` with the reason."""
-    import rerun as rr
-
-    rec.time(float(t_act))
-    rec.scalars("plots/planner/regrasp_phi_g", float(np.degrees(out.phi_g)))
-    rec.log("plots/update/events", rr.TextLog(
-        f"update rev {revision}: grasp angle re-selected, phi_g = "
-        f"{np.degrees(out.phi_g):.2f} deg (moved grasp pose out of reach: {out.ik_reason})",
-        level=rr.TextLogLevel.WARN))

@@ -70,21 +70,16 @@ import queue
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
-import rerun as rr
 
 from common.bus import BusLike
 from common.convert import matrix_from_pose, pose_from_matrix
 from common.faults import Fault, FractionPicker, active
 from common.node import Heartbeat, subscription_counters
 from common.recording import Recorder
-from common.sync import after_first_reset
 from models import grasp_object
 from models.params import TIME_STEP
-from models.robot_description import finger_joint_values
-from models.urdf import urdf_path
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.image import CameraImage
@@ -94,6 +89,7 @@ from schemas.system import EpisodeResetReply, EpisodeResetRequest, SimHalt, Stat
 from services.sim.camera import SceneSnapshot
 from services.sim.camera_sensor import CameraMotion, camera_twist
 from services.sim.core import CommandError, SimCore, SimError, start_configuration
+from services.sim.node_config import REPUBLISH_S, NodeConfig, every
 from services.sim.render_worker import (
     InlineRenderer,
     RenderedFrame,
@@ -101,6 +97,7 @@ from services.sim.render_worker import (
     RenderWorker,
 )
 from services.sim.safety import safety_peak_counters
+from services.sim.scene_log import SimSceneLog
 
 log = logging.getLogger(__name__)
 
@@ -108,54 +105,6 @@ log = logging.getLogger(__name__)
 _OBJECT_CORNERS = np.array([
     np.asarray(p.centre) + np.asarray(p.half_extents) * np.array([sx, sy, sz])
     for p in grasp_object.BOX_PARTS for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-
-
-@dataclass
-class NodeConfig:
-    """Timing of the node."""
-
-    mode: str = "lockstep"  # "lockstep" | "realtime"
-    lockstep_deadline: float = 0.05  # [s wall] wait for the step's torque, then miss
-    camera_rate: float = 10.0  # [Hz sim time]; 0 disables the camera
-    truth_rate: float = 100.0  # [Hz sim time]
-    clock_rate: float = 100.0  # [Hz sim time]
-    status_period: float = 0.5  # [s wall]
-    realtime_max_lag_steps: int = 50  # realtime: oldest command step still accepted
-    record_rate: float = 50.0  # [Hz sim time] joint transforms into the Rerun recording
-    max_steps: int | None = None  # run() ends after this many steps (None: on stop())
-    render_worker: bool = False  # frames from a render process (EGL backend only)
-    # (the service's --render-worker auto turns it on in realtime, off in lockstep)
-    # [s wall] a frame not there after this (lockstep's wait, or the worker's oldest
-    # job in realtime): the worker is replaced and the frame rendered here
-    render_timeout: float = 30.0
-    #: deterministic lockstep (issue 19, common/sync.py): the stages wait for each other
-    #: in sim time, so the wait for a step's torque lasts up to ``sync_timeout`` plus a
-    #: margin (the controller's own gate gives up first, counted) instead of
-    #: ``lockstep_deadline``: a plan being solved is waited for, not missed
-    sync: bool = False
-    sync_timeout: float = 180.0  # [s wall]
-
-    def __post_init__(self) -> None:
-        if self.mode not in ("lockstep", "realtime"):
-            raise SimError(f"mode must be 'lockstep' or 'realtime', got {self.mode!r}")
-        if self.sync and self.mode != "lockstep":
-            raise SimError("the deterministic sync is a lockstep mode")
-
-    def torque_deadline(self, episode: int) -> float:
-        """[s wall] how long lockstep waits for a step's torque before it misses it: in
-        the sync of an episode after a reset long (module docstring), else
-        ``lockstep_deadline`` (before the first reset no stage waits for the launcher)."""
-        return (self.sync_timeout + 30.0 if self.sync and after_first_reset(episode)
-                else self.lockstep_deadline)
-
-
-#: [s wall] sync: a step's joint state goes out again after this long without its torque
-REPUBLISH_S = 2.0
-
-
-def _every(rate: float) -> int:
-    """Steps between two publications at ``rate`` [Hz] (0: never)."""
-    return 0 if rate <= 0 else max(1, int(round(1.0 / (rate * TIME_STEP))))
 
 
 class SimNode:
@@ -169,10 +118,9 @@ class SimNode:
         self.faults = list(faults or [])
         self._drop_pick = FractionPicker()  # which frames the drop fault takes
         self.rec = recorder or Recorder("sim", None, "")
-        self._record_every = _every(self.config.record_rate)
-        self._urdf_joints = []
+        self._scene_log = SimSceneLog(self.rec, core, every(self.config.record_rate))
         if self.rec.enabled:
-            self._log_static()
+            self._scene_log.log_static()
         self._pub_state = bus.publisher(topics.JOINT_STATE)
         self._pub_image = bus.publisher(topics.IMAGE)
         self._pub_clock = bus.publisher(topics.CLOCK)
@@ -205,9 +153,9 @@ class SimNode:
         self._sub_halt = (bus.subscribe(topics.LAUNCH_HALT, self._on_halt)
                           if self.config.sync else None)
         self._stop = threading.Event()
-        self._cam_every = _every(self.config.camera_rate)
-        self._truth_every = _every(self.config.truth_rate)
-        self._clock_every = _every(self.config.clock_rate)
+        self._cam_every = every(self.config.camera_rate)
+        self._truth_every = every(self.config.truth_rate)
+        self._clock_every = every(self.config.clock_rate)
         cam = core.config.realism.camera
         #: steps between a frame's render (mid-exposure) and its publication
         self._latency_steps = (math.ceil((cam.exposure_time / 2 + cam.delivery_latency)
@@ -226,43 +174,6 @@ class SimNode:
         self._render_base = (self._renderer.failures, self._renderer.lost)
 
     # ------------------------------------------------------------ recording
-    def _log_static(self) -> None:
-        """The robot model (URDF), the object's shape and the camera's pinhole, once."""
-        tree = rr.urdf.UrdfTree.from_file_path(str(urdf_path()), entity_path_prefix="world/robot")
-        tree.log_urdf_to_recording(recording=self.rec.stream)
-        self._urdf_joints = [j for j in tree.joints() if j.joint_type == "revolute"]
-        parts = grasp_object.BOX_PARTS
-        self.rec.log("world/object_truth/shape", rr.Boxes3D(
-            half_sizes=[p.half_extents for p in parts], centers=[p.centre for p in parts],
-            colors=[(190, 190, 200)] * len(parts)), static=True)
-        intr = self.core.config.intrinsics()
-        self.rec.log("world/camera/image", rr.Pinhole(
-            image_from_camera=intr.matrix(), resolution=[intr.width, intr.height],
-            camera_xyz=rr.ViewCoordinates.RDF), static=True)
-
-    def _record(self) -> None:
-        core, k = self.core, self.core.step_index
-        rec = self.rec
-        rec.time(core.time)
-        if self._record_every and k % self._record_every == 0:
-            s = core.arm_state()
-            values = dict(zip([f"iiwa_joint_{i + 1}" for i in range(7)], s.q, strict=True))
-            values.update(finger_joint_values(s.q_h))
-            for joint in self._urdf_joints:
-                if joint.name in values:
-                    rec.log(f"tf/{joint.name}", joint.compute_transform(float(values[joint.name]),
-                                                                        clamp=False))
-            rec.scalars("plots/sim/q", s.q)
-            rec.scalars("plots/sim/tau_measured", s.tau_measured)
-            rec.scalars("plots/sim/q_h", s.q_h)
-
-    def _record_frame(self, t_exposure: float, transform_camera_to_base: np.ndarray,
-                      image: np.ndarray) -> None:
-        """The camera pose and the frame at its exposure time."""
-        self.rec.time(t_exposure)
-        self.rec.transform("world/camera", transform_camera_to_base)
-        self.rec.image_bgr("world/camera/image", image)
-
     # ------------------------------------------------------------ callbacks
     def _on_torque(self, _env: Envelope, msg: JointTorqueCommand) -> None:
         with self._cond:
@@ -345,7 +256,7 @@ class SimNode:
                 and (k + 1) % self._cam_every == 0):
             self._cam_prev = (k, core.world.transform_camera_to_base())
         if self.rec.enabled:
-            self._record()
+            self._scene_log.record_step()
         if self._truth_every and k % self._truth_every == 0:
             tr = core.truth()
             if self.rec.enabled:
@@ -441,7 +352,7 @@ class SimNode:
         self._pub_image.put(img, stamp=t_exposure)
         self.counters["images"] += 1
         if self.rec.enabled:
-            self._record_frame(t_exposure, transform_camera_to_base, frame.pixels)
+            self._scene_log.record_frame(t_exposure, transform_camera_to_base, frame.pixels)
 
     def _drop_frame(self, t: float) -> bool:
         """Whether the drop fault leaves out the frame at sim time t [s] (counted)."""

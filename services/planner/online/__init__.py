@@ -11,6 +11,8 @@ Modules:
 - ``kkt``: ``EqualityKKT``, the exact optimum under the equalities (4.68b,c) alone;
 - ``pattern``: the sparsity pattern of the QP matrices, collected once;
 - ``qp``: ``SegmentQP``, the QP (4.68) of one segment shape, updated in place per cycle;
+- ``snapshot``: ``Snapshot``, the updater's reference at one revision (a rollback), and
+  ``pose_change``;
 - ``regrasp``: the plan's grasp angle phi_g, the motion of its hand poses for a new pose
   and phi_g, and the re-selection of phi_g when the moved grasp pose is out of reach;
 - ``updater``: ``OnlineUpdater``, the schedule of Sec. 4.5 (segment 1 in a loop,
