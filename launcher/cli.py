@@ -85,8 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-message-log", action="store_true",
                    help="do not record the run's messages (runs/<id>/messages.dgrec)")
     p.add_argument("--record-images", action="store_true",
-                   help="record the camera images with their pixels (3 MB per 1024^2 "
-                        "frame; without: their headers only)")
+                   help="record the camera images too (3 MB per 1024^2 frame; without: "
+                        "every other message only)")
     p.add_argument("--out", default="runs", help="folder of the run folders")
     p.add_argument("--result", default=None, help="result file (default runs/<id>/result.json)")
     p.add_argument("--startup-timeout", type=float, default=120.0, help="[s wall]")

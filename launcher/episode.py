@@ -105,9 +105,23 @@ def reset_episode(bus: Bus, obs: Observer, args: argparse.Namespace) -> None:
     (6.3) seed, wait until the streams show the new episode, forget the old one."""
     req = reset_request(args)
     t_before = obs.sim_time()
+    if obs.ordered:  # the sim stands still (halted or before its first reset): forget
+        # now, so that nothing of the new episode is lost (older ones are dropped)
+        obs.clear_episode(None)
+        with obs.lock:
+            obs.min_episode = max([obs.min_episode] + [
+                getattr(m, "episode", 0) + 1 for m in (
+                    obs.state[1] if obs.state else None, obs.truth[1] if obs.truth else None)
+                if m is not None])
+            obs.state, obs.truth = None, None
     _, reply = bus.query(topics.RESET, req)
     if not reply.ok:
         raise LaunchError(f"episode reset refused: {reply.message}")
+    if obs.ordered:
+        with obs.lock:
+            obs.episode = reply.episode
+            obs.min_episode = reply.episode
+        return
     # the new episode starts at sim time 0: wait until the streams show it
     wait_until(lambda: obs.sim_time() < t_before or t_before < 0.05, 10.0, "the reset")
     obs.clear_episode(reply.episode)

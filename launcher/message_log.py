@@ -9,9 +9,11 @@ wire, in the order the launcher's session received it.
     u32  N   length of the frame
     N        the frame (schemas.wire: envelope with the sim-time stamp, type, message)
 
-Camera images are kept without their pixels unless ``images=True`` (a 1024^2 frame is
-3 MB, 10 per second of sim time); their header (stamp, size, frame number) stays, so
-the timeline is complete. The callback only queues the bytes; a writer thread writes
+Camera images are recorded only with ``images=True`` (a 1024^2 frame is 3 MB, 10 per
+second of sim time): without it the recorder does not subscribe to them at all, so it
+costs no image delivery (their measurements, one per frame, carry the frame's stamps).
+Every other topic of :data:`schemas.topics.TOPICS` is recorded; queries (reset, plan
+and view requests) are not. The callback only queues the bytes; a writer thread writes
 them. :func:`read_messages` reads a file back, decoding the envelope of each frame.
 """
 
@@ -28,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from launcher.errors import LaunchError
+from schemas import topics
 from schemas.envelope import Envelope
 from schemas.errors import DecodeError
 from schemas.wire import PREFIX, decode
@@ -60,7 +63,11 @@ class MessageRecorder:
         self._file.write(MAGIC_LINE)
         self._writer = threading.Thread(target=self._write, daemon=True, name="message log")
         self._writer.start()
-        self._sub = session.declare_subscriber(self.prefix + "**", self._on_sample)
+        # one subscription per topic of the registry: the camera images (3 MB each at
+        # 1024^2) are not even received unless asked for
+        self._subs = [session.declare_subscriber(self.prefix + spec.pattern, self._on_sample)
+                      for spec in topics.TOPICS.values()
+                      if images or spec.key != topics.IMAGE.key]
 
     def _on_sample(self, sample: Any) -> None:
         try:
@@ -89,10 +96,11 @@ class MessageRecorder:
 
     def close(self) -> None:
         """Stop recording, write what is queued, close the file."""
-        try:
-            self._sub.undeclare()
-        except Exception:
-            pass
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
         self._queue.put(None)
         self._writer.join(timeout=30.0)
         self._file.close()

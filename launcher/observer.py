@@ -68,6 +68,8 @@ class Observer:
     state_history: deque = field(default_factory=lambda: deque(maxlen=4000))
     arrived: threading.Condition = field(default_factory=threading.Condition)
     status_wall: dict[str, float] = field(default_factory=dict)  # [s monotonic] arrival
+    #: ordered mode: states, estimates and truths of an older sim episode are dropped
+    min_episode: int = 0
 
     def attach(self, bus: Bus) -> None:
         """Subscribe to the topics the launcher watches."""
@@ -101,12 +103,16 @@ class Observer:
         return float(image_margin(project(p_c, CAMERA), LIMITS.image_min, LIMITS.image_max))
 
     def clear_episode(self, episode: int | None = None) -> None:
-        """Forget what was seen before the reset that began the sim's ``episode``."""
+        """Forget what was seen before the reset that began the sim's ``episode`` (ordered
+        mode: and drop what comes of an earlier one)."""
         with self.lock:
             self.episode = episode
+            if episode is not None:
+                self.min_episode = episode
             self.first_truth = None
             self.estimate = None
             self.estimate_queue.clear()
+            self.state_history.clear()
             for log_ in (self.measurements, self.traj_updates, self.plans, self.estimate_log,
                          self.truth_log, self.state_log):
                 log_.clear()
@@ -141,7 +147,13 @@ class Observer:
             self.statuses[msg.service] = msg
             self.status_wall[msg.service] = time.monotonic()
 
+    def _old(self, msg) -> bool:
+        """Ordered mode: a message of a sim episode before the one being observed."""
+        return self.ordered and getattr(msg, "episode", self.min_episode) < self.min_episode
+
     def _on_estimate(self, env, msg) -> None:
+        if self._old(msg):
+            return
         if self.ordered:
             with self.arrived:
                 self.estimate_queue.append((env.stamp, env.valid, msg))
@@ -159,6 +171,8 @@ class Observer:
                         self.rec.scalars("plots/image_bounds_margin_px", margin)
 
     def _on_state(self, env, msg) -> None:
+        if self._old(msg):
+            return
         with self.lock:
             self.state = (env.stamp, msg)
             if self.ordered:
@@ -167,6 +181,8 @@ class Observer:
                 self.state_log.append((env.stamp, np.asarray(msg.q), np.asarray(msg.q_h)))
 
     def _on_truth(self, env, msg) -> None:
+        if self._old(msg):
+            return
         with self.lock:
             self.truth = (env.stamp, msg)
             if self.first_truth is None:
@@ -182,15 +198,22 @@ class Observer:
                 return None
             return self.estimate_queue.popleft()
 
-    def state_at(self, stamp: float) -> object | None:
-        """The newest joint state stamped at or before ``stamp`` [s sim] (ordered mode)."""
-        with self.lock:
-            best = None
-            for t, msg in reversed(self.state_history):
-                if t <= stamp + 1e-9:
-                    best = msg
-                    break
-            return best
+    def state_at(self, stamp: float, timeout: float = 10.0) -> object | None:
+        """The joint state stamped ``stamp`` [s sim] (ordered mode), once one stamped at
+        or after it has arrived (a state and an estimate of the same stamp come over two
+        links); the newest before it when that one was lost; None after ``timeout`` [s
+        wall] without a later state."""
+        deadline = time.monotonic() + timeout
+        while True:
+            with self.lock:
+                if self.state_history and self.state_history[-1][0] >= stamp - 1e-9:
+                    for t, msg in reversed(self.state_history):
+                        if t <= stamp + 1e-9:
+                            return msg
+                    return None
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(0.002)
 
     def sim_time(self) -> float:
         """[s] stamp of the newest joint state, -1 before the first."""

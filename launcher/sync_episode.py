@@ -29,6 +29,7 @@ import numpy as np
 
 from common.bus import Bus
 from common.convert import matrix_from_pose, pose_from_matrix
+from common.sync import HANDLE_LOOKAHEAD
 from launcher.episode import (
     Abort,
     checked_plan,
@@ -83,6 +84,9 @@ def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
                               progress: LaunchProgress):
     """:func:`launcher.episode.observe_and_plan` with every decision tied to an
     estimate's stamp (module docstring). Returns (plan, H_0^o of the estimate)."""
+    if args.plan_lead < 2 * HANDLE_LOOKAHEAD:
+        raise LaunchError(f"--plan-lead {args.plan_lead:g} s is too short for the "
+                          f"deterministic lockstep (>= {2 * HANDLE_LOOKAHEAD:g} s)")
     moves: list[dict] = []
     result["observation_moves"] = moves
     taken: list[np.ndarray] = []

@@ -5,10 +5,11 @@ of the run (``messages.dgrec``, :mod:`launcher.message_log`). :func:`replay` bui
 service with the command line it ran with (its own ``parser()`` and ``build(ctx)``) on
 an in-memory bus, feeds it the recorded frames of its input topics in the recorded
 order, collects what it publishes, and compares that with the recorded outputs of the
-episodes after the first reset request (:func:`common.sync.after_first_reset`: before
-it nothing is synchronised). In the deterministic lockstep a stage's outputs depend on
-the sim-time stamps of its inputs only, so a replay reproduces them exactly; the
-periodic revision reports of the controller (sent at wall-clock times) are left out.
+last episode (each output stream from its last step back of the stamps on; before the
+first reset request nothing is synchronised, :func:`common.sync.after_first_reset`).
+In the deterministic lockstep a stage's outputs depend on the sim-time stamps of its
+inputs only, so a replay reproduces them exactly; the periodic revision reports of the
+controller (sent at wall-clock times) are left out.
 """
 
 from __future__ import annotations

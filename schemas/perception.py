@@ -134,3 +134,4 @@ class GroundTruth(WireModel):
     pose_obj_in_base: Pose
     pose_cam_in_base: Pose  # OpenCV camera frame in base
     contacts: list[Contact] = Field(default_factory=list)
+    episode: NonNegInt = 0  # the sim's episode

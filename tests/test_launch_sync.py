@@ -137,3 +137,20 @@ def test_the_determinism_comparison_leaves_out_only_wall_clock_figures() -> None
     assert differences(comparable(a), comparable(b), rtol=1e-3) == [
         "/service_counters/sim/steps: 10 vs 11"]
 
+
+
+def test_the_ordered_observer_drops_older_episodes_and_waits_for_the_state_of_a_stamp(
+) -> None:
+    from launcher.observer import Observer
+
+    obs = Observer(ordered=True)
+    env = SimpleNamespace
+    obs.clear_episode(3)
+    obs._on_state(env(stamp=0.5, valid=True), _state(0.5).model_copy(update={"episode": 2}))
+    assert obs.state is None  # of the episode before: dropped
+    for k in (1, 2):
+        obs._on_state(env(stamp=0.001 * k, valid=True),
+                      _state(0.001 * k).model_copy(update={"episode": 3}))
+    got = obs.state_at(0.001, timeout=1.0)
+    assert got is not None and got.q[0] == 0.001
+    assert obs.state_at(0.003, timeout=0.05) is None  # no state at or after it came

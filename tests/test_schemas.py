@@ -625,7 +625,7 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
                     contacts=[Contact(link="sdh_finger_12", body="object", normal_force=2.5,
                                       position=_rvec(rng, 3)),
                               Contact(link="sdh_thumb_3", body="table", normal_force=0.0,
-                                      position=_rvec(rng, 3))]),
+                                      position=_rvec(rng, 3))], episode=4),
         EpisodeResetRequest(q0=_rvec(rng, 7), pose_obj_in_base=_rpose(rng), seed=-5),
         UnsafeEvent(kind="support_collision", t_sim=7.25, where="sdh2_finger_1_distal_link",
                     value=1.0, limit=-0.5, episode=3),

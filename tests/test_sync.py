@@ -90,3 +90,31 @@ def test_settings_are_checked() -> None:
         FrameSchedule(latency=0.0)
     assert not after_first_reset(SIM_START_EPISODE)
     assert after_first_reset(SIM_START_EPISODE + 1)
+
+
+def test_feedback_as_of_a_sim_time_waits_for_every_revision_taken_by_then() -> None:
+    from services.planner.online_feedback import SyncFeedback
+
+    fb = SyncFeedback()
+    fb.sent(1, 0.33)  # the plan, taken at 0.33 s
+    fb.add(0.33, 1, 1, handled=1)
+    fb.sent(2, 0.43)
+    assert fb.at(0.40, timeout=0.05) == ((1, 1), True)  # 2 is not due yet
+    got, complete = fb.at(0.45, timeout=0.05)  # 2 is due, but not answered
+    assert not complete and got == (1, 1)
+    fb.sent(3, 0.53)
+    threading.Timer(0.1, fb.add, args=(0.53, 1, 3), kwargs={"handled": 3}).start()
+    fb.add(0.43, 1, 2, handled=2)  # 2 rejected: accepted stays 1
+    assert fb.at(0.50, timeout=5.0) == ((1, 2), True)  # the answer at 0.53 is later
+    assert fb.at(0.60, timeout=5.0) == ((1, 3), True)
+    fb.reset()
+    assert fb.at(1.0, timeout=0.05) == (None, True)
+
+
+def test_feedback_of_one_step_is_its_last_answer() -> None:
+    from services.planner.online_feedback import SyncFeedback
+
+    fb = SyncFeedback()
+    fb.add(0.43, 1, 2, handled=2)
+    fb.add(0.43, 3, 3, handled=3)  # two revisions taken at the same step, in order
+    assert fb.at(0.43, timeout=0.05) == ((3, 3), True)

@@ -131,7 +131,6 @@ class ControllerNode(WaitingNode):
                 env, msg = self._inbox.popleft()
             if (msg.episode, env.stamp) <= self._answered:
                 continue  # a state the sim sent again: answered already
-            self._answered = (msg.episode, env.stamp)
             target = env.stamp - HANDLE_LOOKAHEAD  # nothing is stamped before 0
             try:
                 # before the first reset nothing waits for the launcher
@@ -142,6 +141,7 @@ class ControllerNode(WaitingNode):
                         log.warning("controller: no planner progress to %.3f s within %.0f s",
                                     env.stamp - HANDLE_LOOKAHEAD, self.sync.timeout)
                 self._answer(env, msg)
+                self._answered = (msg.episode, env.stamp)  # (a failed one is tried again)
             except Exception:  # one bad step must not end the worker
                 log.exception("controller: a synchronised step failed")
 

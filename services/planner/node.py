@@ -193,7 +193,10 @@ class PlannerNode(WaitingNode):
                 self._log_funnel(outcome, plan.segments[0].t_start)
                 if self.online is not None:
                     # armed before the controller has it
-                    self.online.start(plan, H_o, envelope.stamp, self._episode)
+                    # (the episode of the launcher's decision; the clock's otherwise)
+                    episode = (self.online.launcher.episode if self.sync.enabled
+                               and self.online.launcher.episode >= 0 else self._episode)
+                    self.online.start(plan, H_o, envelope.stamp, episode)
                 self._pub.put(plan, stamp=envelope.stamp)
             else:
                 self.counters["failures"] += 1

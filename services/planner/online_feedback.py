@@ -24,15 +24,24 @@ class SyncFeedback:
         self._cv = threading.Condition()
         self._acks: deque[tuple[float, int, int]] = deque(maxlen=keep)  # (stamp, acc., seen)
         self._taken_at: dict[int, float] = {}  # revision -> [s sim] the controller takes it
+        self._answered: set[int] = set()  # revisions the controller answered
 
-    def add(self, stamp: float, accepted: int, seen: int) -> tuple[int, int] | None:
-        """One answer of the controller, stamped with its step [s sim]; returns the
-        (accepted, seen) of the answer before it (None: the first)."""
+    def reset(self) -> None:
+        """Forget everything (a new plan: a new chain of revisions)."""
         with self._cv:
-            before = self._acks[-1][1:] if self._acks else None
+            self._acks.clear()
+            self._taken_at.clear()
+            self._answered.clear()
+
+    def add(self, stamp: float, accepted: int, seen: int,
+            handled: int | None = None) -> None:
+        """The controller's answer on revision ``handled``, stamped with the step it took
+        it at [s sim] (its periodic reports, sent at wall-clock times, are not used)."""
+        with self._cv:
             self._acks.append((stamp, accepted, seen))
+            if handled is not None:
+                self._answered.add(handled)
             self._cv.notify_all()
-            return before
 
     def sent(self, revision: int, taken_at: float) -> None:
         """A revision went out that the controller takes at ``taken_at`` [s sim]."""
@@ -46,12 +55,11 @@ class SyncFeedback:
             due = [r for r, t in self._taken_at.items() if t <= stamp + _EPS]
             complete = True
             if due:
-                need = max(due)
-                complete = self._cv.wait_for(
-                    lambda: any(seen >= need for _, _, seen in self._acks), timeout=timeout)
+                complete = self._cv.wait_for(lambda: all(r in self._answered for r in due),
+                                             timeout=timeout)
                 for r in due:
                     self._taken_at.pop(r, None)
-            fb = None
+            fb = None  # the newest stamped at or before ``stamp`` (the last of a step)
             for t, accepted, seen in self._acks:
                 if t <= stamp + _EPS:
                     fb = (accepted, seen)

@@ -150,6 +150,7 @@ class OnlineUpdateLoop:
         #: sync: (stamp [s sim], valid, H_0^o, episode) of every estimate, oldest first
         self._queue: deque[tuple[float, bool, np.ndarray, int]] = deque()
         self._sync_feedback = SyncFeedback()  # sync: the controller's feedback by sim time
+        self._last_ack: tuple[int, int] | None = None  # sync: the newest (restarts)
         self._plan_stamp = -np.inf  # sync: [s sim] the estimate the armed plan was asked on
         self._plan_episode = 0
         self._episode = -1  # sync: of the newest estimate taken
@@ -191,6 +192,9 @@ class OnlineUpdateLoop:
         (sync: the loop handles the estimates of that episode after it)."""
         with self._cv:
             self._plan_stamp, self._plan_episode = stamp, episode
+            if self.sync.enabled:  # a new chain; the controller takes the plan at s + L
+                self._sync_feedback.reset()
+                self._sync_feedback.sent(plan.revision, stamp + HANDLE_LOOKAHEAD)
             self.updater.reset(plan, transform_object_to_base)
             self._plan, self._resend_from = plan, None
             self._base_revision = self._plan_revision = plan.revision
@@ -225,8 +229,12 @@ class OnlineUpdateLoop:
         accepted = -1 if ack.accepted is None else ack.accepted
         seen = -1 if ack.seen is None else ack.seen
         if self.sync.enabled:  # the worker picks the feedback of its estimate's time
-            before = self._sync_feedback.add(env.stamp, accepted, seen)
-            self.counters["revision_feedback"] += 1
+            with self._fb_lock:
+                before = self._last_ack
+                self._last_ack = (accepted, seen)
+                self.counters["revision_feedback"] += 1
+            if ack.result != "report":  # reports go with the heartbeat: wall-clock times
+                self._sync_feedback.add(env.stamp, accepted, seen, ack.handled)
         else:
             with self._fb_lock:
                 before = self._feedback

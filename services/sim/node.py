@@ -227,7 +227,8 @@ class SimNode:
                 self._renderer.discard()
                 self._cam_prev = None
                 self.counters = dict.fromkeys(self.counters, 0)  # the episode's, as the core's
-                self._halt_at = None
+                with self._cond:
+                    self._halt_at = None
                 self._render_base = (self._renderer.failures, self._renderer.lost)
                 with self._cond:
                     self._torque = None
@@ -266,7 +267,7 @@ class SimNode:
                 pose_cam_in_base=pose_from_matrix(tr.transform_camera_to_base),
                 contacts=[Contact(link=c.link, body="object", normal_force=max(0.0, c.normal_force),
                                   position=list(c.position)) for c in tr.contacts],
-            ), stamp=t)
+                episode=episode), stamp=t)
 
     def _publish_unsafe(self) -> None:
         """The safety monitor's new events, each stamped with the sim time it began."""

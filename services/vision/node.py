@@ -228,6 +228,7 @@ class VisionNode(WaitingNode):
                     self._process(*item)
                 except Exception:  # never let one image end the worker
                     log.exception("vision: processing an image failed")
+                    self._answer_failed(item[0])
             self.heartbeat.beat()
 
     def _process(self, image: CameraImage, received: float) -> None:
@@ -254,6 +255,20 @@ class VisionNode(WaitingNode):
                 self._record(image, msg, result, injected)
             except Exception:  # logging must never cost a measurement
                 log.debug("vision: recording failed", exc_info=True)
+
+    def _answer_failed(self, image: CameraImage) -> None:
+        """An image whose processing raised still gets its one answer, ``no_detection``
+        (the deterministic lockstep's estimator waits for every frame's measurement)."""
+        h = image.header
+        try:
+            self._pub_pose.put(CameraPoseMeasurement(
+                status="no_detection", image_stamp=h.exposure_stamp, episode=h.episode,
+                frame_index=h.frame_index, release_stamp=h.release_stamp),
+                stamp=h.exposure_stamp)
+            with self._cond:
+                self.counters["bad_images"] += 1
+        except Exception:
+            log.exception("vision: answering a failed image failed")
 
     def _inject_false(self, t: float) -> bool:
         """Whether the false-detection fault replaces the detection at sim time t [s]."""
