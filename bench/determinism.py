@@ -5,7 +5,8 @@ compared figure by figure.
 [--camera-scale S] [--ideal | --realism] [-- EXTRA LAUNCH ARGS]``
 
 Each run is ``launch.py`` in its own subprocess and run folder (``--no-rrd``: the
-recording does not feed back into the loop). The figures compared are every field of
+recording does not feed back into the loop; ``--keep DIR`` keeps the folders, with
+their message recordings, to compare or replay). The figures compared are every field of
 ``result.json`` except those that measure the wall clock or name the run
 (:data:`WALL_FIELDS`, :data:`WALL_COUNTERS`): a deterministic lockstep gives equal
 figures in every run, to floating-point reproducibility (``--rtol``, default 0: bit
@@ -99,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rtol", type=float, default=0.0,
                     help="relative tolerance of float figures (0: bit for bit)")
     ap.add_argument("--json", required=True, help="report file")
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="keep each run's folder (result.json, messages.dgrec) here")
     args, extra = ap.parse_known_args(argv)
     extra = [a for a in extra if a != "--"]
     report: dict = {"config": {"q0": args.q0, "seed": args.seed, "runs": args.runs,
@@ -107,9 +110,10 @@ def main(argv: list[str] | None = None) -> int:
                     "runs": [], "identical": None}
     results: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="dyngrasp-determinism-") as tmp:
+        base = args.keep if args.keep is not None else Path(tmp)
         for i in range(args.runs):
             result, wall = run_once(args.q0, args.seed, ["--sync", args.sync, *extra],
-                                    Path(tmp) / f"run{i + 1}")
+                                    base / f"run{i + 1}")
             results.append(comparable(result))
             diffs = differences(results[0], results[-1], rtol=args.rtol) if i else []
             report["runs"].append({
