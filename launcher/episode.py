@@ -205,16 +205,22 @@ def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: 
             rough = pose is not None
             why = (f"no valid estimate within {args.look_after:g} s"
                    + (", a rough pose" if rough else ", no markers"))
-        if args.no_observation_move:
-            raise LaunchError(f"object not usable from the start pose ({why}) and "
-                              "--no-observation-move is set")
-        if len(moves) >= args.max_views:
-            raise LaunchError(f"object not found after {len(moves)} observation views "
-                              f"(last: {why})")
+        check_may_look_again(args, len(moves), why)
         moves.append(move_to_view(bus, obs, args, f"{run_id}-view{len(moves) + 1}", why,
                                   pose, rough, taken, lost))
         taken.append(np.deg2rad(moves[-1]["q_goal_deg"]))
         t_look = obs.sim_time()
+
+
+def check_may_look_again(args: argparse.Namespace, n_moves: int, why: str) -> None:
+    """:class:`LaunchError` when no further observation move is allowed: moves are off
+    (``--no-observation-move``) or ``--max-views`` were made already."""
+    if args.no_observation_move:
+        raise LaunchError(f"object not usable from the start pose ({why}) and "
+                          "--no-observation-move is set")
+    if n_moves >= args.max_views:
+        raise LaunchError(f"object not found after {n_moves} observation views "
+                          f"(last: {why})")
 
 
 def checked_plan(plan, H_est: np.ndarray, t_requested: float, obs: Observer):

@@ -32,6 +32,7 @@ from common.convert import matrix_from_pose, pose_from_matrix
 from common.sync import HANDLE_LOOKAHEAD
 from launcher.episode import (
     Abort,
+    check_may_look_again,
     checked_plan,
     observation_move_record,
     segments_span,
@@ -123,12 +124,7 @@ def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
         else:
             progress.decided(s)
             continue
-        if args.no_observation_move:
-            raise LaunchError(f"object not usable from the start pose ({why}) and "
-                              "--no-observation-move is set")
-        if len(moves) >= args.max_views:
-            raise LaunchError(f"object not found after {len(moves)} observation views "
-                              f"(last: {why})")
+        check_may_look_again(args, len(moves), why)
         record = _move_to_view(bus, obs, args, f"{run_id}-view{len(moves) + 1}", why, s,
                                pose, is_rough, taken)
         moves.append(record)

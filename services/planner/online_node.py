@@ -13,8 +13,7 @@ Each update is verified (joint, velocity, full-RNEA torque and image limits) bef
 is published as ``TrajectoryUpdate`` on topics.UPDATE with base_revision = the
 revision it modifies, a new revision from the node's counter and ``compute_wall_ms``
 (IK + QP + re-interpolation); a failed IK, QP or verification keeps the previous
-reference and is counted. Only the newest estimate is processed (older ones are
-skipped and counted).
+reference and is counted. Only the newest estimate is processed (older: skipped, counted).
 
 Revision feedback: the controller's ``RevisionAck`` (``controller/revision_ack``, at once
 after each plan or update it handled, and as a periodic report) carries ``accepted``
@@ -30,23 +29,16 @@ t_act): ``update_fail`` (the update counts as failed, the previous reference sta
 the wire faults ``update_stale``, ``update_reorder`` and ``update_duplicate``:
 :mod:`services.planner.online_wire`.
 
-Online updates off (``enabled=False``; the realism profile's ``object.online_updates``,
-``launch.py --no-online-updates``): the offline plan only. The loop still subscribes
-and counts, but computes and publishes nothing; the heartbeat shows
-``online_updates_enabled`` (1/0) and ``estimates_ignored_offline`` (valid estimates
-during an armed plan that would have been handled).
+Online updates off (``enabled=False``; realism ``object.online_updates``, ``launch.py
+--no-online-updates``): the offline plan only; the loop computes and publishes nothing;
+the heartbeat shows ``online_updates_enabled`` (1/0) and ``estimates_ignored_offline``.
 
 Deterministic lockstep (``sync``, issue 19, :mod:`common.sync`): every estimate is
-taken, in order (none skipped), on a worker thread of its own. Before the one stamped
-s it waits (at most ``sync.timeout`` [s wall], counted) until the launcher has decided
-on the estimates up to s (``launch/progress``; in every episode after the first reset
-request, :func:`common.sync.after_first_reset`), and until the controller's feedback
-on every revision it takes at or before s has come (the controller takes a revision stamped r at r +
-:data:`common.sync.HANDLE_LOOKAHEAD`); the feedback used is the newest stamped at or
-before s. A plan armed for a request decided at s_plan handles the valid estimates
-stamped after s_plan. After each estimate the loop publishes its progress
-(``planner/progress``, after any update made from it, in the same lane), which the
-controller waits for.
+taken in order on a worker thread, once the launcher's progress has reached its stamp s
+(``launch/progress``, after the first reset request) and with the controller's feedback
+as of s (:mod:`services.planner.online_feedback`); a plan asked on the estimate s_plan
+handles the valid ones after it. Then the loop publishes its progress
+(``planner/progress``, in the lane of the updates), which the controller waits for.
 """
 
 from __future__ import annotations
