@@ -10,6 +10,8 @@ bodies fixed to link 7, merged into it by pinocchio.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pinocchio as pin
 
@@ -62,13 +64,25 @@ class Robot:
         names = [self.model.names[i] for i in range(1, self.model.njoints)]
         if names != list(ARM_JOINTS):
             raise RobotError(f"unexpected joint order {names}")
-        self.data: pin.Data = self.model.createData()
+        self._local = threading.local()  # one pin.Data per thread (see ``data``)
         self._frame_ids = {}
         for public, link in FRAMES.items():
             if not self.model.existFrame(link):
                 raise RobotError(f"URDF lacks frame {link!r}")
             self._frame_ids[public] = self.model.getFrameId(link)
         self.q_h = q_h_lock
+
+    @property
+    def data(self) -> pin.Data:
+        """The pinocchio workspace of the calling thread.
+
+        Every call writes its results into a ``pin.Data``; one shared by two threads (a
+        node's worker and a callback, a test's fake peer and the node) is a data race that
+        makes results depend on timing. Each thread gets its own, made on first use."""
+        data = getattr(self._local, "data", None)
+        if data is None:
+            data = self._local.data = self.model.createData()
+        return data
 
     # ------------------------------------------------------------------ kinematics
     def urdf_path(self) -> str:

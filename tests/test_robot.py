@@ -3,6 +3,9 @@ differences, and the structural properties of D(q) and C(q, qd) (Sec. 2.2)."""
 
 from __future__ import annotations
 
+import sys
+import threading
+
 import numpy as np
 import pybullet as pb
 import pybullet_data
@@ -251,3 +254,27 @@ def test_every_inertia_is_physical() -> None:
         a, b, c = link.body.inertia
         assert link.body.mass > 0
         assert a + b >= c and a + c >= b and b + c >= a, link.name
+
+
+def test_one_robot_used_by_two_threads_gives_each_its_own_results(robot: Robot) -> None:
+    """A node's worker and its callbacks (or a test's fake peer) share one Robot: a shared
+    pin.Data let one thread read the other's forward kinematics (a flaky lockstep test)."""
+    qs = [np.asarray(SCENARIO.q0_a) + 0.1 * k for k in range(2)]
+    expected = [Robot().fk(q, "camera") for q in qs]
+    wrong = [0, 0]
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as possible
+    try:
+        def work(k: int) -> None:
+            for _ in range(3000):
+                if not np.array_equal(robot.fk(qs[k], "camera"), expected[k]):
+                    wrong[k] += 1
+
+        threads = [threading.Thread(target=work, args=(k,)) for k in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(old)
+    assert wrong == [0, 0]
