@@ -12,9 +12,12 @@ wire, in the order the launcher's session received it.
 Camera images are recorded only with ``images=True`` (a 1024^2 frame is 3 MB, 10 per
 second of sim time): without it the recorder does not subscribe to them at all, so it
 costs no image delivery (their measurements, one per frame, carry the frame's stamps).
-Every other topic of :data:`schemas.topics.TOPICS` is recorded; queries (reset, plan
-and view requests) are not. The callback only queues the bytes; a writer thread writes
-them. :func:`read_messages` reads a file back, decoding the envelope of each frame.
+Every other topic of :data:`schemas.topics.TOPICS` is recorded, and the launcher's
+queries (reset, plan, move and view requests, :meth:`MessageRecorder.record`, the bus's
+``query_tap``): a request under its key when it is sent, its reply under the key +
+:data:`schemas.topics.QUERY_REPLY_SUFFIX` when it is taken. The callback only queues
+the bytes; a writer thread writes them. :func:`read_messages` reads a file back,
+decoding the envelope of each frame.
 """
 
 from __future__ import annotations
@@ -68,6 +71,11 @@ class MessageRecorder:
         self._subs = [session.declare_subscriber(self.prefix + spec.pattern, self._on_sample)
                       for spec in topics.TOPICS.values()
                       if images or spec.key != topics.IMAGE.key]
+
+    def record(self, key: str, frame: bytes) -> None:
+        """Record one frame under ``key`` (relative to the run's prefix), in order with the
+        subscribed messages: the bus's ``query_tap`` for queries."""
+        self._queue.put((key, bytes(frame)))
 
     def _on_sample(self, sample: Any) -> None:
         try:

@@ -89,6 +89,8 @@ def run(args: argparse.Namespace) -> dict:
         messages = (None if getattr(args, "no_message_log", False) else MessageRecorder(
             bus.session, bus.key(""), run_dir / "messages.dgrec",
             images=getattr(args, "record_images", False)))
+        if messages is not None:
+            bus.query_tap = messages.record
         sup.start()
         try:
             wait_for_services(obs, args.startup_timeout)

@@ -1,6 +1,7 @@
-"""``python -m replay runs/<id> --service estimator|controller [--atol A]``: run one
-service against the run's recorded inputs and compare its outputs with the recorded
-ones (:mod:`replay.core`); prints the first differences, exit 0 when all agree."""
+"""``python -m replay runs/<id> --service sim|vision|estimator|planner|controller``
+(``--atol A --rtol R --no-pixels``): run one service against the run's recorded inputs
+and compare its outputs with the recorded ones (:mod:`replay.core`); prints the first
+differences, exit 0 when all agree."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import logging
 import sys
 from pathlib import Path
 
-from replay.core import REPLAYABLE, ReplayError, replay
+from replay.core import REPLAYABLE, ReplayError, Tolerance, replay
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -18,11 +19,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("run_dir", type=Path, help="a run folder of launch.py")
     p.add_argument("--service", required=True, choices=sorted(REPLAYABLE))
     p.add_argument("--atol", type=float, default=0.0,
-                   help="absolute tolerance of float fields (0: bit for bit)")
+                   help="absolute tolerance of float fields (0 with --rtol 0: bit for bit)")
+    p.add_argument("--rtol", type=float, default=0.0,
+                   help="relative tolerance of float fields")
+    p.add_argument("--no-pixels", action="store_true",
+                   help="compare the sim's images by their headers only")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     try:
-        result = replay(args.run_dir, args.service, atol=args.atol)
+        result = replay(args.run_dir, args.service,
+                        Tolerance(args.atol, args.rtol, pixels=not args.no_pixels))
     except ReplayError as exc:
         print(f"cannot replay: {exc}", file=sys.stderr)
         return 2

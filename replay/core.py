@@ -7,16 +7,21 @@ an in-memory bus, feeds it the recorded frames of its input topics in the record
 order, collects what it publishes, and compares that with the recorded outputs of the
 last episode (each output stream from its last step back of the stamps on; before the
 first reset request nothing is synchronised, :func:`common.sync.after_first_reset`).
-In the deterministic lockstep a stage's outputs depend on the sim-time stamps of its
-inputs only, so a replay reproduces them exactly; the periodic revision reports of the
-controller (sent at wall-clock times) are left out.
+A recorded query (the launcher's plan, move and view requests) is asked of the service
+when its turn comes, and the reply is compared with the recorded reply. In the
+deterministic lockstep a stage's outputs depend on the sim-time stamps of its inputs
+only, so a replay reproduces them exactly; the periodic revision reports of the
+controller (sent at wall-clock times) and the wall-clock durations of the planner's
+solves (:data:`WALL_CLOCK_FIELDS`) are left out. The vision service needs a run recorded
+with its images (``launch.py --record-images``).
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import json
-import math
+import struct
 import threading
 import time
 from collections.abc import Iterable
@@ -25,13 +30,17 @@ from pathlib import Path
 from typing import Any
 
 from common.bus import MemoryNetwork
+from common.errors import QueryError
 from common.faults import for_service
 from common.node import ServiceContext
 from common.recording import Recorder
 from launcher.message_log import RecordedMessage, read_messages
 from schemas import topics
+from schemas.image import CameraImage
+from schemas.wire import PREFIX
 
-__all__ = ["REPLAYABLE", "ReplayError", "ReplayResult", "ReplaySpec", "compare", "replay"]
+__all__ = ["EXACT", "OTHER_MACHINE", "REPLAYABLE", "ReplayError", "ReplayResult", "ReplaySpec",
+           "Tolerance", "compare", "replay"]
 
 
 class ReplayError(Exception):
@@ -40,20 +49,44 @@ class ReplayError(Exception):
 
 @dataclass(frozen=True)
 class ReplaySpec:
-    """What a service takes and gives, as topic keys."""
+    """What a service takes and gives, as topic keys. ``paced``: inputs that the service
+    keeps only the newest of, fed one at a time: an input stamped s after the service
+    published ``paced[key]`` stamped s (the sim's torque of step k after its state k)."""
 
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
+    paced: tuple[tuple[str, str], ...] = ()
 
 
-#: the services that replay from the recorded messages alone
+_REPLY = topics.QUERY_REPLY_SUFFIX
+_PLANNER_QUERIES = ("planner/plan_request", "planner/move_request", "planner/view_request")
+
+#: the services that replay from the recorded messages alone; an input that is a query
+#: (:data:`schemas.topics.QUERIES`) is asked, and its reply compared with the recorded one
 REPLAYABLE: dict[str, ReplaySpec] = {
+    "sim": ReplaySpec(
+        inputs=("sim/reset", "controller/torque", "controller/finger_velocity",
+                "launch/halt"),
+        outputs=("sim/joint_state", "sim/clock", "sim/image", "sim/truth", "sim/unsafe",
+                 "sim/reset" + _REPLY),
+        paced=(("controller/torque", "sim/joint_state"),)),
+    "vision": ReplaySpec(inputs=("sim/image",), outputs=("vision/camera_pose",)),
     "estimator": ReplaySpec(inputs=("sim/joint_state", "vision/camera_pose"),
                             outputs=("estimator/object_pose",)),
+    "planner": ReplaySpec(
+        inputs=("sim/clock", "estimator/object_pose", "controller/revision_ack",
+                "launch/progress", *_PLANNER_QUERIES),
+        outputs=("planner/progress", "planner/plan", "planner/update",
+                 *(k + _REPLY for k in _PLANNER_QUERIES))),
     "controller": ReplaySpec(inputs=("sim/joint_state", "planner/plan", "planner/update",
                                      "planner/progress"),
                              outputs=("controller/torque", "controller/revision_ack")),
 }
+
+_PIXELS = "pixels_sha256"
+
+#: fields that hold wall-clock durations: left out of the comparison
+WALL_CLOCK_FIELDS = frozenset({"build_time_s", "solve_time_s", "compute_wall_ms"})
 
 
 @dataclass
@@ -82,25 +115,86 @@ def _episode_start(messages: list[RecordedMessage]) -> int:
 
 
 def _comparable(key: str, messages: list[RecordedMessage]) -> list[tuple[float, bool, Any]]:
-    """(stamp, valid, message fields) of the last episode's messages of ``key``."""
-    messages = [m for m in messages if m.envelope is not None and m.message is not None]
-    messages = messages[_episode_start(messages):]
-    out = []
-    for m in messages:
-        body = m.message.model_dump()
+    """(stamp, valid, message fields) of the last episode's messages of ``key`` (by their
+    ``episode`` field where they have one, else after the last step back of the stamps);
+    a state the sim sent again (the same stamp, while it waited) is left out."""
+    rows = [(m, _body(m)) for m in messages if m.envelope is not None]
+    rows = [(m, b) for m, b in rows if b is not None]
+    episodes = [b.get("episode") for _, b in rows]
+    if rows and all(isinstance(e, int) for e in episodes):
+        rows = [r for r, e in zip(rows, episodes, strict=True) if e == max(episodes)]
+    else:
+        rows = rows[_episode_start([m for m, _ in rows]):]
+    out: list[tuple[float, bool, Any]] = []
+    for m, body in rows:
         if key == "controller/revision_ack" and body.get("result") == "report":
             continue  # sent with every heartbeat: wall-clock times
+        if key == topics.JOINT_STATE.key and out and out[-1][0] == m.envelope.stamp:
+            continue
         out.append((m.envelope.stamp, m.envelope.valid, body))
     return out
 
 
-def _diff(a: Any, b: Any, path: str, atol: float) -> str | None:
+def _body(m: RecordedMessage) -> dict[str, Any] | None:
+    """The compared fields of one message: an image's header and a digest of its pixels
+    (the header alone when its pixels were not recorded)."""
+    if isinstance(m.message, CameraImage):
+        body = m.message.header.model_dump()
+        body[_PIXELS] = hashlib.sha256(m.message.pixels.tobytes()).hexdigest()
+        return body
+    if m.message is None:
+        try:
+            _magic, _fv, name_len, _sv, header_len = PREFIX.unpack_from(m.frame, 0)
+            start = PREFIX.size + name_len
+            return json.loads(m.frame[start:start + header_len])["msg"]
+        except (ValueError, KeyError, struct.error):
+            return None
+    return _without_wall_clock(m.message.model_dump())
+
+
+def _pixels_where_both(a: list[tuple[float, bool, Any]],
+                       b: list[tuple[float, bool, Any]], pixels: bool = True) -> None:
+    """Compare the pixels of an image only where both sides have them (and ``pixels``)."""
+    for x, y in zip(a, b, strict=False):
+        if not pixels or (_PIXELS in x[2]) != (_PIXELS in y[2]):
+            x[2].pop(_PIXELS, None)
+            y[2].pop(_PIXELS, None)
+
+
+def _without_wall_clock(body: Any) -> Any:
+    """``body`` without the fields of :data:`WALL_CLOCK_FIELDS`, at any depth."""
+    if isinstance(body, dict):
+        return {k: _without_wall_clock(v) for k, v in body.items()
+                if k not in WALL_CLOCK_FIELDS}
+    if isinstance(body, list):
+        return [_without_wall_clock(v) for v in body]
+    return body
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    """How closely a replay must agree: floats within ``atol`` + ``rtol`` |recorded|
+    (0, 0: bit for bit), the images' pixels compared or only their headers."""
+
+    atol: float = 0.0
+    rtol: float = 0.0
+    pixels: bool = True
+
+
+EXACT = Tolerance()
+#: a machine other than the recording's (another CPU, another BLAS kernel): the last
+#: digits differ (measured: 1e-14 relative with another OpenBLAS core, below 1e-13
+#: absolute in the estimator on another CPU), and so may the renderer's pixels
+OTHER_MACHINE = Tolerance(atol=1e-12, rtol=1e-9, pixels=False)
+
+
+def _diff(a: Any, b: Any, path: str, tol: Tolerance = EXACT) -> str | None:
     """The first place where ``b`` differs from ``a``."""
     if isinstance(a, dict) and isinstance(b, dict):
         for k in a.keys() | b.keys():
             if k not in a or k not in b:
                 return f"{path}.{k}: only in {'replay' if k in b else 'the recording'}"
-            d = _diff(a[k], b[k], f"{path}.{k}", atol)
+            d = _diff(a[k], b[k], f"{path}.{k}", tol)
             if d:
                 return d
         return None
@@ -108,24 +202,24 @@ def _diff(a: Any, b: Any, path: str, atol: float) -> str | None:
         if len(a) != len(b):
             return f"{path}: {len(a)} vs {len(b)} items"
         for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            d = _diff(x, y, f"{path}[{i}]", atol)
+            d = _diff(x, y, f"{path}[{i}]", tol)
             if d:
                 return d
         return None
-    if isinstance(a, float) and isinstance(b, float) and atol > 0:
-        return None if math.isclose(a, b, rel_tol=0.0, abs_tol=atol) else \
+    if isinstance(a, float) and isinstance(b, float) and (tol.atol > 0 or tol.rtol > 0):
+        return None if abs(a - b) <= tol.atol + tol.rtol * abs(a) else \
             f"{path}: recorded {a!r}, replayed {b!r}"
     return None if a == b else f"{path}: recorded {a!r}, replayed {b!r}"
 
 
 def compare(key: str, recorded: list[tuple[float, bool, Any]],
-            replayed: list[tuple[float, bool, Any]], atol: float = 0.0,
+            replayed: list[tuple[float, bool, Any]], tol: Tolerance = EXACT,
             limit: int = 5, prefix: bool = False) -> list[str]:
     """The first ``limit`` differences between the recorded and replayed messages;
     ``prefix``: the recording is cut short, so the replay may give more (never fewer)."""
     out: list[str] = []
     for i, (a, b) in enumerate(zip(recorded, replayed, strict=False)):
-        d = _diff(a, b, f"{key}[{i}] (stamp {a[0]:.3f} s)", atol)
+        d = _diff(a, b, f"{key}[{i}] (stamp {a[0]:.3f} s)", tol)
         if d:
             out.append(d)
             if len(out) >= limit:
@@ -162,7 +256,39 @@ def without_deployment(argv: list[str]) -> list[str]:
     return out
 
 
-def replay(run_dir: Path, service: str, atol: float = 0.0, settle_s: float = 3.0,
+class _Outputs:
+    """What the replayed service publishes, by key, as it comes."""
+
+    def __init__(self, keys: tuple[str, ...], primary: str) -> None:
+        self.got: dict[str, list[RecordedMessage]] = {k: [] for k in keys}
+        self.primary = primary  # (the others include heartbeat-timed ones)
+        self.last = time.monotonic()  # [s wall] of the newest primary output
+        self.cond = threading.Condition()
+
+    def add(self, key: str, env: Any, msg: Any) -> None:
+        with self.cond:
+            seen = self.got[key]
+            if key == self.primary and not (seen and seen[-1].envelope.stamp == env.stamp):
+                self.last = time.monotonic()  # (a state sent again while waiting is not new)
+            seen.append(RecordedMessage(key, env, msg, b"", False))
+            self.cond.notify_all()
+
+    def wait_for_stamp(self, key: str, stamp: float, timeout_s: float) -> None:
+        """Until the newest output of ``key`` is stamped ``stamp`` or later."""
+        def reached() -> bool:
+            out = self.got[key]
+            return bool(out) and out[-1].envelope.stamp >= stamp - 1e-9
+        with self.cond:
+            if not self.cond.wait_for(reached, timeout=timeout_s):
+                raise ReplayError(f"the replayed service published no {key} at "
+                                  f"{stamp:.3f} s within {timeout_s:g} s")
+
+    def quiet_for(self, settle_s: float) -> bool:
+        with self.cond:
+            return time.monotonic() - self.last > settle_s
+
+
+def replay(run_dir: Path, service: str, tol: Tolerance = EXACT, settle_s: float = 3.0,
            timeout_s: float = 600.0) -> ReplayResult:
     """Replay ``service`` of the run in ``run_dir`` and compare (module docstring). A
     folder whose recording is ``messages.dgrec.gz`` holds a cut recording (the CI
@@ -177,52 +303,80 @@ def replay(run_dir: Path, service: str, atol: float = 0.0, settle_s: float = 3.0
     path = Path(run_dir) / "messages.dgrec"
     cut = not path.exists() and path.with_suffix(".dgrec.gz").exists()
     messages = list(read_messages(path.with_suffix(".dgrec.gz") if cut else path))
+    messages, frames = _with_pixels(messages, spec, cut)
     net = MemoryNetwork()
-    run_id = "replay"
-    bus, feeder = net.bus(service, run_id), net.bus("recording", run_id)
-    got: dict[str, list[RecordedMessage]] = {k: [] for k in spec.outputs}
-    lock = threading.Lock()
-    last_output = [time.monotonic()]
-
-    def keep(key: str):
-        def on_message(env, msg) -> None:
-            with lock:
-                got[key].append(RecordedMessage(key, env, msg, b"", False))
-                if key == spec.outputs[0]:  # (the others include heartbeat-timed ones)
-                    last_output[0] = time.monotonic()
-        return on_message
-
+    bus, feeder = net.bus(service, "replay"), net.bus("recording", "replay")
+    out = _Outputs(spec.outputs, spec.outputs[0])
     for key in spec.outputs:
-        feeder.subscribe(topics.TOPICS[key], keep(key))
+        if key in topics.TOPICS:
+            feeder.subscribe(topics.TOPICS[key], lambda env, msg, k=key: out.add(k, env, msg))
     ctx = ServiceContext(service=service, args=args, bus=bus,
                          recorder=Recorder(service, None, ""),
                          faults=for_service(args.fault, service))
     node = main.build(ctx)
+    runner = threading.Thread(target=node.run, daemon=True, name=f"replayed {service}")
+    runner.start()  # as run_service does: the sim steps in it, the others wait
     try:
-        _feed(feeder, messages, spec.inputs)
+        _feed(feeder, messages, spec, out)
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:  # until the service stops publishing
-            time.sleep(0.1)
-            with lock:
-                if time.monotonic() - last_output[0] > settle_s:
-                    break
+        while time.monotonic() < deadline and not out.quiet_for(settle_s):
+            time.sleep(0.1)  # until the service stops publishing
     finally:
+        node.stop()
+        runner.join(timeout=30.0)
         close = getattr(node, "close", None)
         if close is not None:
             close()
         for fn in ctx.cleanups:
             fn()
     result = ReplayResult(service)
-    recorded = {k: [m for m in messages if m.key == k] for k in spec.outputs}
+    recorded = {k: [m for m in messages if m.key == k
+                    and (frames is None or m.message.frame_index in frames)]
+                for k in spec.outputs}
     for key in spec.outputs:
-        a, b = _comparable(key, recorded[key]), _comparable(key, got[key])
+        a, b = _comparable(key, recorded[key]), _comparable(key, out.got[key])
+        _pixels_where_both(a, b, tol.pixels)
         result.compared[key] = len(a)
-        result.differences += compare(key, a, b, atol, prefix=cut)
+        result.differences += compare(key, a, b, tol, prefix=cut)
     return result
 
 
-def _feed(feeder, messages: Iterable[RecordedMessage], inputs: tuple[str, ...]) -> None:
-    """Put the recorded frames of ``inputs`` on the bus, in the recorded order."""
+def _with_pixels(messages: list[RecordedMessage], spec: ReplaySpec,
+                 cut: bool) -> tuple[list[RecordedMessage], set[int] | None]:
+    """The messages to replay a service that takes images, and the frame indices whose
+    outputs are compared (None: every output; the service takes no images). A cut
+    recording (the CI fixture) may keep the pixels of its first frames only: the replay
+    then takes those and compares their measurements."""
+    if topics.IMAGE.key not in spec.inputs:
+        return messages, None
+    images = [m for m in messages if m.key == topics.IMAGE.key]
+    kept = [m for m in images if not m.pixels_left_out and m.message is not None]
+    if not kept or (len(kept) < len(images) and not cut):
+        raise ReplayError("the run's images were recorded without pixels; the vision "
+                          "service needs them (launch.py --record-images)")
+    kept_ids = {id(m) for m in kept}
+    return ([m for m in messages if m.key != topics.IMAGE.key or id(m) in kept_ids],
+            {m.message.header.frame_index for m in kept})
+
+
+def _feed(feeder: Any, messages: Iterable[RecordedMessage], spec: ReplaySpec,
+          out: _Outputs, pace_timeout_s: float = 60.0) -> None:
+    """Put the recorded frames of the inputs on the bus, in the recorded order; a paced
+    input after its output (:class:`ReplaySpec`); a query's recorded request is asked
+    (waiting for the answer) and the reply kept under its key + the reply suffix."""
+    paced = dict(spec.paced)
     for m in messages:
-        if m.key in inputs:
+        if m.key not in spec.inputs:
+            continue
+        query = topics.QUERIES.get(m.key)
+        if query is None:
+            if m.key in paced and m.envelope is not None:
+                out.wait_for_stamp(paced[m.key], m.envelope.stamp, pace_timeout_s)
             feeder.put_raw(m.key, m.frame)
+            continue
+        try:
+            env, reply = feeder.query_raw(query, m.frame)
+        except QueryError as exc:
+            raise ReplayError(f"the replayed service refused the recorded {m.key}: "
+                              f"{exc}") from exc
+        out.add(m.key + topics.QUERY_REPLY_SUFFIX, env, reply)

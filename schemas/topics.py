@@ -205,5 +205,8 @@ RESET = QuerySpec(
     "sim/reset", EpisodeResetRequest, EpisodeResetReply, 10.0, description="episode reset"
 )
 
+#: a query's reply in a message recording: the key of its request + this suffix
+QUERY_REPLY_SUFFIX = "/reply"
+
 QUERIES: dict[str, QuerySpec] = {q.key: q for q in (PLAN_REQUEST, MOVE_REQUEST, VIEW_REQUEST,
                                                     RESET)}

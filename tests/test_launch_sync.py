@@ -122,6 +122,33 @@ def test_the_message_log_keeps_every_frame_in_order_and_images_without_pixels(
     assert rec.counters["messages"] == 4 and rec.counters["images_without_pixels"] == 1
 
 
+def test_the_message_log_keeps_a_query_and_its_reply_where_they_happened(
+        tmp_path: Path) -> None:
+    """The bus's query tap puts the request into the log when it is sent (after the
+    messages before it) and the reply when it comes, both decodable."""
+    from common.bus import MemoryNetwork
+    from schemas import topics
+    from schemas.system import EpisodeResetReply, EpisodeResetRequest
+
+    session = _Session()
+    rec = MessageRecorder(session, "dyngrasp/run/", tmp_path / "m.dgrec")
+    net = MemoryNetwork()
+    server, client = net.bus("sim", "run"), net.bus("launch", "run")
+    server.queryable(topics.RESET, lambda env, req: EpisodeResetReply(
+        ok=True, episode=req.seed + 1))
+    client.query_tap = rec.record
+    before = encode(_state(0.0), stamp=0.0, seq=0, source="sim")
+    session.callback(_Sample("dyngrasp/run/sim/joint_state", before))
+    _, reply = client.query(topics.RESET, EpisodeResetRequest(start_state="a", seed=4),
+                             stamp=0.5)
+    rec.close()
+    got = list(read_messages(tmp_path / "m.dgrec"))
+    assert [m.key for m in got] == ["sim/joint_state", "sim/reset",
+                                    "sim/reset" + topics.QUERY_REPLY_SUFFIX]
+    assert got[1].message.seed == 4 and got[1].envelope.stamp == 0.5
+    assert got[2].message == reply and reply.episode == 5
+
+
 def test_the_determinism_comparison_leaves_out_only_wall_clock_figures() -> None:
     a = {"run_id": "x", "wall_s": 1.0, "grasp_point_error_mm": 0.5,
          "service_counters": {"sim": {"steps": 10, "render_wait_us": 5},

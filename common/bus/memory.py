@@ -22,11 +22,11 @@ from common.bus.endpoints import (
     Subscription,
     TopicCounters,
 )
-from common.bus.session import encode_request, sum_counters
+from common.bus.session import encode_request, sum_counters, tap_query
 from common.errors import BusError, QueryError
 from schemas.envelope import Envelope
 from schemas.errors import DecodeError
-from schemas.topics import QuerySpec, TopicSpec
+from schemas.topics import QUERY_REPLY_SUFFIX, QuerySpec, TopicSpec
 from schemas.wire import decode
 
 __all__ = ["MemoryBus", "MemoryNetwork", "key_matches"]
@@ -108,6 +108,8 @@ class MemoryBus:
         self._query_seq = 0
         self._subscriptions: list[Subscription[Any]] = []
         self._closeables: list[Any] = []
+        #: (key, frame) of every query's request and reply (as ``Bus.query_tap``)
+        self.query_tap: Callable[[str, bytes], None] | None = None
 
     def __enter__(self) -> MemoryBus:
         return self
@@ -165,12 +167,16 @@ class MemoryBus:
         qbl = self.network.queryable(key)
         if qbl is None:
             raise QueryError(f"query {key} failed: no queryable")
+        tap_query(self.query_tap, spec.key, payload)
         try:
-            return decode(qbl.respond(payload), spec.reply_type)
+            frame = qbl.respond(payload)
+            answer = decode(frame, spec.reply_type)
         except QueryRefusedError as exc:
             raise QueryError(f"query {key} failed: {exc}") from None
         except DecodeError as exc:
             raise QueryError(f"query {key} failed: undecodable reply: {exc}") from None
+        tap_query(self.query_tap, spec.key + QUERY_REPLY_SUFFIX, frame)
+        return answer
 
     def put_raw(self, suffix: str, payload: bytes) -> None:
         """Deliver arbitrary bytes on ``<namespace>/<suffix>`` (malformed-input tests)."""

@@ -20,7 +20,7 @@ from common.bus.endpoints import Publisher, Queryable, Subscription, TopicCounte
 from common.errors import BusError, QueryError
 from schemas.envelope import Envelope
 from schemas.errors import DecodeError, SchemaError
-from schemas.topics import QuerySpec, TopicSpec
+from schemas.topics import QUERY_REPLY_SUFFIX, QuerySpec, TopicSpec
 from schemas.wire import decode, encode
 
 __all__ = ["Bus", "encode_request", "sum_counters"]
@@ -52,6 +52,18 @@ def encode_request(spec: QuerySpec, request: Any, *, stamp: float, seq: int,
         raise BusError(f"cannot encode request for {spec.key}: {exc}") from exc
 
 
+def tap_query(tap: Callable[[str, bytes], None] | None, key: str, frame: bytes) -> None:
+    """Hand a query's request (under its key) or reply (under ``key`` +
+    :data:`schemas.topics.QUERY_REPLY_SUFFIX`) to ``tap``; never raises: a tap must not
+    fail a query."""
+    if tap is None:
+        return
+    try:
+        tap(key, frame)
+    except Exception:
+        log.debug("query tap failed for %s", key, exc_info=True)
+
+
 class Bus:
     """A Zenoh session with namespaced, typed helpers. Use as a context manager."""
 
@@ -62,6 +74,9 @@ class Bus:
         self._lock = threading.Lock()
         self._subscriptions: list[Subscription[Any]] = []
         self._closeables: list[Any] = []
+        #: called with (key, frame) for every query's request when it is sent and for its
+        #: reply when it is taken (the launcher's message log records them, issue 19)
+        self.query_tap: Callable[[str, bytes], None] | None = None
         try:
             self.session = zenoh.open(config.to_zenoh())
         except zenoh.ZError as exc:
@@ -133,6 +148,7 @@ class Bus:
         data = encode_request(spec, request, stamp=stamp, seq=seq, source=self.config.source)
         if timeout is None:
             timeout = self.config.query_timeout_s or spec.timeout_s
+        tap_query(self.query_tap, spec.key, data)
         replies = self.session.get(
             self.key(spec.key), payload=data, timeout=timeout,
             congestion_control=zenoh.CongestionControl.BLOCK,
@@ -143,10 +159,14 @@ class Bus:
                 err = reply.err
                 errors.append(err.payload.to_string() if err is not None else "unknown error")
                 continue
+            frame = reply.ok.payload.to_bytes()
             try:
-                return decode(reply.ok.payload.to_bytes(), spec.reply_type)
+                answer = decode(frame, spec.reply_type)
             except DecodeError as exc:
                 errors.append(f"undecodable reply: {exc}")
+                continue
+            tap_query(self.query_tap, spec.key + QUERY_REPLY_SUFFIX, frame)
+            return answer
         detail = "; ".join(errors) if errors else f"no reply within {timeout} s"
         raise QueryError(f"query {self.key(spec.key)} failed: {detail}")
 

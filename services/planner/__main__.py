@@ -30,23 +30,28 @@ def online_updates_on(args: argparse.Namespace) -> bool:
     return bool(args.realism.object.online_updates)
 
 
+def build(ctx: ServiceContext) -> PlannerNode:
+    """The planner node of the parsed command line (its solvers are built here, several
+    seconds)."""
+    node = PlannerNode(ctx.bus, recorder=ctx.recorder, faults=ctx.faults,
+                       sync=sync_config(ctx.args))
+    if node.online is not None:
+        node.online.set_enabled(online_updates_on(ctx.args))
+        if not node.online.enabled:
+            log.info("online updates off (realism object.online_updates): "
+                     "the offline plan only")
+    log.info("planner ready (solver build %s s)", node.planner.build_time_s)
+    return node
+
+
+def parser() -> argparse.ArgumentParser:
+    """The service's command line (the shared flags only)."""
+    return service_parser("dyngrasp planner node")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse the command line, open the bus, serve until SIGINT/SIGTERM."""
-    words = list(sys.argv[1:] if argv is None else argv)
-
-    def build(ctx: ServiceContext) -> PlannerNode:
-        """The planner node (its solvers are built here, several seconds)."""
-        node = PlannerNode(ctx.bus, recorder=ctx.recorder, faults=ctx.faults,
-                           sync=sync_config(ctx.args))
-        if node.online is not None:
-            node.online.set_enabled(online_updates_on(ctx.args))
-            if not node.online.enabled:
-                log.info("online updates off (realism object.online_updates): "
-                         "the offline plan only")
-        log.info("planner ready (solver build %s s)", node.planner.build_time_s)
-        return node
-
-    return run_service("planner", service_parser("dyngrasp planner node"), build, words)
+    return run_service("planner", parser(), build, list(sys.argv[1:] if argv is None else argv))
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 from common.node import ServiceContext, run_service, service_parser, sync_config
@@ -32,8 +33,8 @@ def build(ctx: ServiceContext) -> SimNode:
     return SimNode(ctx.bus, core, config, ctx.recorder, faults=ctx.faults)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Parse the command line, open the bus, run the sim until SIGINT/SIGTERM."""
+def parser() -> argparse.ArgumentParser:
+    """The service's command line (the shared flags and its own)."""
     p = service_parser("dyngrasp simulation service (PyBullet)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--deadline", type=float, default=0.05, help="lockstep deadline [s wall]")
@@ -47,7 +48,12 @@ def main(argv: list[str] | None = None) -> int:
                         "in realtime, off in lockstep (measured faster on 2 cores)")
     p.add_argument("--watchdog", type=float, default=0.05, help="torque timeout [s sim]")
     p.add_argument("--max-steps", type=int, default=None)
-    return run_service("sim", p, build, argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse the command line, open the bus, run the sim until SIGINT/SIGTERM."""
+    return run_service("sim", parser(), build, argv)
 
 
 if __name__ == "__main__":

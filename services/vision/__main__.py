@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 from common.node import ServiceContext, run_service, service_parser, sync_config
@@ -21,8 +22,8 @@ def build(ctx: ServiceContext) -> VisionNode:
     return VisionNode(ctx.bus, estimator, config, ctx.recorder, faults=ctx.faults)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Parse the command line, open the bus, run until SIGINT/SIGTERM."""
+def parser() -> argparse.ArgumentParser:
+    """The service's command line (the shared flags and its own)."""
     p = service_parser("dyngrasp vision service (ArUco + PnP)")
     p.add_argument("--status-period", type=float, default=1.0, help="heartbeat period [s]")
     p.add_argument("--max-rms", type=float, default=DetectorConfig.max_rms_px,
@@ -32,7 +33,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fault-seed", type=int, default=0, help="seed of injected false detections")
     p.add_argument("--calibration-seed", type=int, default=0,
                    help="seed of the camera calibration error (realism camera.calibration)")
-    return run_service("vision", p, build, argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse the command line, open the bus, run until SIGINT/SIGTERM."""
+    return run_service("vision", parser(), build, argv)
 
 
 if __name__ == "__main__":
