@@ -16,10 +16,18 @@ from models.grasp_object import random_object_pose
 from models.params import LIMITS, SCENARIO
 from models.trajectory import Segment, Timeline
 from schemas import topics
-from schemas.planning import MoveRequest, Plan, PlanOptions, PlanRequest, ViewRequest
+from schemas.planning import (
+    MoveRequest,
+    Plan,
+    PlanOptions,
+    PlanRequest,
+    SolverStats,
+    ViewRequest,
+)
 from schemas.robot import Clock
 from schemas.types import Pose
-from services.planner.node import PlannerNode
+from services.planner.messages import failure_plan
+from services.planner.node import GAVE_UP, WALL_TIME_STATUS, PlannerNode, cut_by_wall_clock
 from services.planner.planner import OfflinePlanner
 
 
@@ -82,6 +90,7 @@ def test_plan_by_query(stack) -> None:
     assert np.allclose(traj.evaluate(T)[0], SCENARIO.q_goal, atol=1e-9)
     assert client.got.wait(5.0)
     assert client.published[-1].revision == plan.revision
+    assert node.counters["wall_clock_limits"] == 0  # no budget shaped it
 
 
 def test_unreachable_pose_gives_a_typed_failure(stack) -> None:
@@ -105,14 +114,30 @@ def test_bad_start_state_gives_a_typed_failure(stack) -> None:
 
 
 def test_deadline_is_honoured(stack) -> None:
-    """A tiny deadline: a typed 'deadline' failure, quickly."""
-    _, client = stack
+    """A tiny deadline: a typed 'deadline' failure, quickly, counted as a reply that a
+    wall-clock budget shaped (a loss of the deterministic lockstep)."""
+    node, client = stack
     t0 = time.perf_counter()
     plan = client.ask(PlanRequest(request_id="late", q0=list(SCENARIO.q0_a),
                                   pose_obj_in_base=_pose(random_object_pose(2)),
                                   options=PlanOptions(deadline_s=1e-6)))
     assert not plan.ok and plan.failure.reason == "deadline"
     assert time.perf_counter() - t0 < 10.0
+    assert node.counters["wall_clock_limits"] == 1
+
+
+def test_every_wall_clock_budget_is_told_from_a_plain_reply() -> None:
+    def stats(status: str) -> SolverStats:
+        return SolverStats(problem="4.30", success=False, status=status, iterations=3,
+                           build_time_s=0.0, solve_time_s=10.0)
+
+    assert cut_by_wall_clock(failure_plan("r", 1, "4.30", "x", [stats(WALL_TIME_STATUS)]))
+    assert cut_by_wall_clock(failure_plan("r", 1, "planner", "deadline"))
+    assert cut_by_wall_clock(failure_plan("r", 1, "view", f"no view ({GAVE_UP} 30 s)"))
+    assert not cut_by_wall_clock(failure_plan("r", 1, "4.30", "x",
+                                              [stats("Infeasible_Problem_Detected")]))
+    assert not cut_by_wall_clock(Plan(revision=1, request_id="r", segments=[],
+                                      solver_stats=[stats("Solve_Succeeded")]))
 
 
 def test_move_to_the_observation_pose(stack) -> None:

@@ -75,6 +75,9 @@ START_MARGIN_S = 0.5  # [s sim] a late plan starts this long after the newest si
 VIEW_CANDIDATES = 5  # views tried, quickest first, until a move keeps the object in view
 #: [s wall] move solves of one view request stop after this (query timeout: 60 s)
 VIEW_SOLVE_BUDGET_S = 30.0
+GAVE_UP = "gave up after"  # in a view failure's reason when VIEW_SOLVE_BUDGET_S ran out
+#: IPOPT's return status when its max_wall_time ran out
+WALL_TIME_STATUS = "Maximum_WallTime_Exceeded"
 
 
 class PlannerNode(WaitingNode):
@@ -95,7 +98,7 @@ class PlannerNode(WaitingNode):
         self.revision = 0
         self.counters = {"requests": 0, "plans": 0, "failures": 0, "moves": 0,
                          "move_failures": 0, "views": 0, "view_failures": 0,
-                         "view_moves_refused": 0}
+                         "view_moves_refused": 0, "wall_clock_limits": 0}
         self.views = ViewPlanner(CAMERA)
         self._lock = threading.Lock()
         self._rev_lock = threading.Lock()
@@ -110,9 +113,9 @@ class PlannerNode(WaitingNode):
         self.heartbeat = Heartbeat(bus, "planner", self.status,
                                    lambda: max(self._sim_time, 0.0), status_period)
         self._sub_clock = bus.subscribe(topics.CLOCK, self._on_clock)
-        self._qbl = bus.queryable(topics.PLAN_REQUEST, self.handle)
-        self._qbl_move = bus.queryable(topics.MOVE_REQUEST, self.handle_move)
-        self._qbl_view = bus.queryable(topics.VIEW_REQUEST, self.handle_view)
+        self._qbl = bus.queryable(topics.PLAN_REQUEST, self._budgeted(self.handle))
+        self._qbl_move = bus.queryable(topics.MOVE_REQUEST, self._budgeted(self.handle_move))
+        self._qbl_view = bus.queryable(topics.VIEW_REQUEST, self._budgeted(self.handle_view))
         self.heartbeat.start()  # the node is up only once its solvers exist
 
     def _publish_plan(self, plan: Plan, stamp: float) -> None:
@@ -163,6 +166,18 @@ class PlannerNode(WaitingNode):
                       counters={**self.counters,
                                 **(self.online.counters if self.online else {}),
                                 **self.subscription_counters()})
+
+    def _budgeted(self, handler):
+        """``handler`` counting the replies that a wall-clock budget shaped
+        (``wall_clock_limits``): the request's deadline, IPOPT's ``max_wall_time``, the
+        view search's budget. Such a reply depends on the machine's speed, so a
+        deterministic lockstep counts it as a loss (launcher.evaluation.SYNC_LOSSES)."""
+        def serve(envelope: Envelope, request):
+            reply = handler(envelope, request)
+            if cut_by_wall_clock(reply.plan if isinstance(reply, ViewReply) else reply):
+                self.counters["wall_clock_limits"] += 1
+            return reply
+        return serve
 
     def handle(self, envelope: Envelope, request: PlanRequest) -> Plan:
         """Plan for one request; never raises for a bad pose or an infeasible problem."""
@@ -282,7 +297,7 @@ class PlannerNode(WaitingNode):
             t_give_up = time.perf_counter() + VIEW_SOLVE_BUDGET_S
             for view in views:
                 if time.perf_counter() > t_give_up:
-                    reason += f" (gave up after {VIEW_SOLVE_BUDGET_S:g} s of move solves)"
+                    reason += f" ({GAVE_UP} {VIEW_SOLVE_BUDGET_S:g} s of move solves)"
                     break
                 try:
                     res, spline, T = self.planner.plan_move(q0, view.q)
@@ -345,6 +360,15 @@ class PlannerNode(WaitingNode):
         self._qbl_view.close()
         if self.online is not None:
             self.online.close()
+
+
+def cut_by_wall_clock(plan: Plan) -> bool:
+    """Whether a wall-clock budget shaped this plan or failure: the request's deadline
+    ran out, IPOPT stopped at ``max_wall_time``, or the view search gave up."""
+    if plan.failure is not None and (plan.failure.reason == "deadline"
+                                     or GAVE_UP in plan.failure.reason):
+        return True
+    return any(s.status == WALL_TIME_STATUS for s in plan.solver_stats)
 
 
 def outside_joint_limits(**joints: np.ndarray) -> str | None:
