@@ -173,12 +173,14 @@ def run_counters(obs: Observer, sup: Supervisor, faults: FaultInjector,
 
 #: (service, counter) of every way a deterministic lockstep can lose its determinism:
 #: a gate that gave up waiting, a frame's measurement that missed its time, a torque
-#: the sim did not wait for, a planner reply that a wall-clock budget cut short (issue
-#: 19, common/sync.py)
+#: the sim did not wait for, a planner reply that a wall-clock budget cut short, a joint
+#: state that the transport dropped (``sim/joint_state`` may drop under congestion; the
+#: estimator and the controller take every state; issue 19, common/sync.py)
 SYNC_LOSSES = (("sim", "deadline_misses"), ("estimator", "sync_timeouts"),
                ("estimator", "sync_frames_missed"), ("estimator", "sync_measurements_late"),
-               ("planner", "sync_timeouts"), ("planner", "sync_feedback_timeouts"),
-               ("planner", "wall_clock_limits"), ("controller", "sync_timeouts"))
+               ("estimator", "joint_state_gaps"), ("planner", "sync_timeouts"),
+               ("planner", "sync_feedback_timeouts"), ("planner", "wall_clock_limits"),
+               ("controller", "sync_timeouts"), ("controller", "joint_state_gaps"))
 
 
 def sync_block(enabled: bool, counters: dict[str, dict]) -> dict:
