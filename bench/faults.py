@@ -7,7 +7,11 @@ common/faults.py) and reads its ``result.json``: success, the unsafe events of t
 safety monitor (by kind), restarts, and the counters that show the fault was carried out and handled
 (frames dropped / occluded, false detections injected / gated, update copies sent /
 rejected by reason). The JSON written to PATH holds one entry per fault and the total
-of unsafe events.
+of unsafe events. Each row also gives its ``sync`` block (issue 19): a row with a
+process kill or SIGTERM runs the plain lockstep (``launch.py --sync auto``: a restart
+happens at a wall-clock moment, so it cannot be reproduced), every other row the
+deterministic lockstep; the summary counts both (``rows_deterministic``,
+``rows_not_deterministic``) beside the successes.
 """
 
 from __future__ import annotations
@@ -76,7 +80,7 @@ def run_fault(name: str, inject: tuple[str, ...], args: argparse.Namespace,
     counters = r.get("service_counters", {})
     return {
         "fault": name, "inject": list(inject), "returncode": code, "wall_s": wall,
-        "success": r.get("success"), "reason": r.get("reason"),
+        "success": r.get("success"), "reason": r.get("reason"), "sync": r.get("sync"),
         "unsafe_events": {k: n for k, n in
                           ((r.get("unsafe_events") or {}).get("counts") or {}).items() if n},
         "unsafe_events_total": (r.get("unsafe_events") or {}).get("total"),
@@ -89,6 +93,11 @@ def run_fault(name: str, inject: tuple[str, ...], args: argparse.Namespace,
         "counters": {svc: {k: counters.get(svc, {}).get(k) for k in keys}
                      for svc, keys in COUNTERS.items()},
     }
+
+
+def _deterministic(row: dict) -> bool | None:
+    """Whether the row ran the deterministic lockstep without a loss (None: unknown)."""
+    return (row.get("sync") or {}).get("deterministic")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -107,9 +116,12 @@ def main(argv: list[str] | None = None) -> int:
         row = run_fault(name, inject, args, out_dir)
         rows.append(row)
         print(f"{name}: success={row['success']} unsafe={row.get('unsafe_events')} "
-              f"restarts={row.get('restarts')} reason={row.get('reason')}", flush=True)
+              f"restarts={row.get('restarts')} deterministic={_deterministic(row)} "
+              f"reason={row.get('reason')}", flush=True)
     summary = {"seed": args.seed, "camera_scale": args.camera_scale, "runs": len(rows),
                "successes": sum(bool(r["success"]) for r in rows),
+               "rows_deterministic": sum(_deterministic(r) is True for r in rows),
+               "rows_not_deterministic": sum(_deterministic(r) is not True for r in rows),
                "unsafe_events_total": sum(r.get("unsafe_events_total") or 0 for r in rows),
                "left_running_total": sum(len(r.get("alive_after_stop") or []) for r in rows),
                "faults": rows}
