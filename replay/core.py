@@ -3,17 +3,22 @@
 A run folder holds the services' command lines (``services.json``) and every message
 of the run (``messages.dgrec``, :mod:`launcher.message_log`). :func:`replay` builds the
 service with the command line it ran with (its own ``parser()`` and ``build(ctx)``) on
-an in-memory bus, feeds it the recorded frames of its input topics in the recorded
-order, collects what it publishes, and compares that with the recorded outputs of the
-last episode (each output stream from its last step back of the stamps on; before the
-first reset request nothing is synchronised, :func:`common.sync.after_first_reset`).
-A recorded query (the launcher's plan, move and view requests) is asked of the service
-when its turn comes, and the reply is compared with the recorded reply. In the
-deterministic lockstep a stage's outputs depend on the sim-time stamps of its inputs
-only, so a replay reproduces them exactly; the periodic revision reports of the
-controller (sent at wall-clock times) and the wall-clock durations of the planner's
-solves (:data:`WALL_CLOCK_FIELDS`) are left out. The vision service needs a run recorded
-with its images (``launch.py --record-images``).
+an in-memory bus, runs it, feeds it the recorded frames of its input topics in the
+recorded order, asks it the recorded queries (the launcher's reset, plan, move and view
+requests) when their turn comes, and compares what it publishes and answers with the
+recorded outputs of the last episode (by the messages' ``episode`` field, else after
+the last step back of the stamps; before the first reset request nothing is
+synchronised, :func:`common.sync.after_first_reset`).
+
+In the deterministic lockstep a stage's outputs depend on the sim-time stamps of its
+inputs only, so a replay reproduces them exactly (:data:`EXACT`) on the machine that
+recorded them, and to the last digits elsewhere (:data:`OTHER_MACHINE`). Left out of
+the comparison: the controller's periodic revision reports (sent at wall-clock times),
+the wall-clock durations of the planner's solves (:data:`WALL_CLOCK_FIELDS`), a state
+the sim sent again while it waited, and outputs stamped after the recording's last
+input (the answers to the inputs a run ended with, which the stopped service never
+sent; counted in ``after_end``). The vision service needs a run recorded with its
+images (``launch.py --record-images``).
 """
 
 from __future__ import annotations
@@ -97,6 +102,9 @@ class ReplayResult:
     service: str
     compared: dict[str, int] = field(default_factory=dict)
     differences: list[str] = field(default_factory=list)
+    #: per key, replayed outputs stamped after the recording's last input: the answers
+    #: to the inputs the run ended with, which the stopped service never sent
+    after_end: dict[str, int] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -333,8 +341,12 @@ def replay(run_dir: Path, service: str, tol: Tolerance = EXACT, settle_s: float 
     recorded = {k: [m for m in messages if m.key == k
                     and (frames is None or m.message.frame_index in frames)]
                 for k in spec.outputs}
+    fed = [m.envelope.stamp for m in messages if m.key in spec.inputs and m.envelope]
     for key in spec.outputs:
         a, b = _comparable(key, recorded[key]), _comparable(key, out.got[key])
+        if not cut and fed and len(b) > len(a) and all(x[0] > fed[-1] for x in b[len(a):]):
+            result.after_end[key] = len(b) - len(a)
+            b = b[:len(a)]
         _pixels_where_both(a, b, tol.pixels)
         result.compared[key] = len(a)
         result.differences += compare(key, a, b, tol, prefix=cut)

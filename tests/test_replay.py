@@ -91,3 +91,15 @@ def test_a_folder_without_a_run_cannot_be_replayed(tmp_path: Path) -> None:
     with pytest.raises(ReplayError):
         replay(tmp_path, "estimator")
     assert replay_main([str(tmp_path), "--service", "estimator"]) == 2
+
+
+def test_the_answer_to_a_runs_last_input_is_counted_apart(run_dir: Path) -> None:
+    """A whole run's recording ends when the stack is stopped: the sim's state after the
+    last recorded torque was never sent. Its replay sends it; that is told apart, not
+    a difference (the fixture read as a whole recording)."""
+    path = run_dir / "messages.dgrec.gz"
+    write_messages(run_dir / "messages.dgrec", list(read_messages(path)))
+    path.unlink()
+    result = replay(run_dir, "sim", TOLERANCE)
+    assert result.ok, result.differences
+    assert result.after_end == {"sim/joint_state": 1}
