@@ -36,7 +36,8 @@ def replay_all(run_dir: Path, services: list[str], tol: Tolerance) -> list[dict]
         try:
             result = replay(run_dir, service, tol)
             row = {"service": service, "reproduced": result.ok,
-                   "compared": result.compared, "differences": result.differences}
+                   "compared": result.compared, "differences": result.differences,
+                   "after_end": result.after_end}
         except ReplayError as exc:
             row = {"service": service, "reproduced": False, "error": str(exc)}
         row["wall_s"] = time.monotonic() - t0
