@@ -21,6 +21,14 @@ and adds ``problems.<k>.single_pass_rate``, ``all_solved_single_pass_rate`` and 
 ``printed`` block; every failure carries its cause (IK, IPOPT status, verification).
 
     python -m bench.offline_planning --n 100 --seed 0 --q0 a --json bench/results/offline_a.json
+
+``--workers N`` has a pool of N planner services answer the poses over Zenoh
+(``bench.planner_pool``: the same service launch.py runs, each pose a
+``planner/study_request``), with a progress bar of rate and ETA. Either way each pose's
+row is appended to ``--rows`` (default: beside ``--json``, ``.rows.jsonl``) as it comes,
+and a run with the same file and study resumes: only the poses not in it are planned.
+The report gives ``workers``, ``poses_this_run`` and ``throughput_poses_per_s`` (after
+the pool is up; ``startup_s`` before).
 """
 
 from __future__ import annotations
@@ -28,42 +36,44 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-from models.grasp_object import random_object_pose
+from bench.planner_pool import PlannerPool, PoolError, RowsFile
 from models.params import SCENARIO
+from schemas.planning import StudyRequest
 from services.planner.config import PlannerConfig
-from services.planner.grasp import choose_grasp, grasp_candidates, optimal_grasp_angle
-from services.planner.outcome import PlanOutcome, record_of
 from services.planner.planner import PROBLEMS, OfflinePlanner
+from services.planner.study import VARIANTS, plan_pose
 
 THESIS_TABLE_6_1 = {"4.7": (20000, 100.0), "4.17": (19598, 98.0), "4.19": (20000, 100.0),
                     "4.30": (13440, 67.2), "4.44": (18780, 93.9), "4.46": (15845, 79.2)}
 
 
-def pose_parameters(seed: int) -> dict[str, float]:
-    """The draws of (6.3) behind ``random_object_pose(seed)`` (same generator order)."""
-    rng = np.random.default_rng(seed)
-    pos = rng.uniform(SCENARIO.object_xyz_min, SCENARIO.object_xyz_max)
-    ag = SCENARIO.object_alpha_gamma_max
-    alpha, gamma = rng.uniform(-ag, ag, size=2)
-    beta = rng.uniform(-SCENARIO.object_beta_max, SCENARIO.object_beta_max)
-    return {"x": float(pos[0]), "y": float(pos[1]), "z": float(pos[2]),
-            "alpha_deg": float(np.degrees(alpha)), "beta_deg": float(np.degrees(beta)),
-            "gamma_deg": float(np.degrees(gamma))}
+class Progress:
+    """A progress bar on stderr: poses done of n, verified, rate and ETA of this run."""
 
+    def __init__(self, n: int, done: int = 0, ok: int = 0) -> None:
+        self.n, self.done, self.ok, self.start_done = n, done, ok, done
+        self.t0 = time.perf_counter()
+        self.rate = 0.0  # [poses/s] of this run, at its newest pose
+        self._lock = threading.Lock()
 
-def _progress(i: int, n: int, ok: int, t0: float) -> None:
-    width = 30
-    done = int(width * i / n)
-    rate = i / max(time.perf_counter() - t0, 1e-9)
-    eta = (n - i) / rate if rate > 0 else 0.0
-    sys.stderr.write(f"\r[{'#' * done}{'.' * (width - done)}] {i}/{n} ok {ok} "
-                     f"{rate:.2f}/s eta {eta:.0f} s ")
-    sys.stderr.flush()
+    def add(self, verified: bool) -> None:
+        with self._lock:
+            self.done += 1
+            self.ok += int(verified)
+            width = 30
+            bar = int(width * self.done / self.n)
+            self.rate = rate = ((self.done - self.start_done)
+                                / max(time.perf_counter() - self.t0, 1e-9))
+            eta = (self.n - self.done) / rate if rate > 0 else 0.0
+            sys.stderr.write(f"\r[{'#' * bar}{'.' * (width - bar)}] {self.done}/{self.n} "
+                             f"verified {self.ok}  {rate:.2f} poses/s  eta {eta:.0f} s ")
+            sys.stderr.flush()
 
 
 def scatter_matrix(rows: list[dict], path: Path) -> None:
@@ -94,91 +104,6 @@ def scatter_matrix(rows: list[dict], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
-
-
-def failure_cause(out: PlanOutcome) -> str | None:
-    """Why a plan failed, in classes: ``"<problem>: IK"`` (a hand pose (4.10), (4.24)
-    out of reach, or no reachable grasp), ``"<problem>: IPOPT <status>"``,
-    ``"verification: <checks>"``, ``"4.44: object not in the image at k = 0"``,
-    ``"deadline"``, else ``"<problem>: <reason>"``; None when it succeeded."""
-    if out.success:
-        return None
-    problem, reason = str(out.failed_problem), out.reason
-    if reason == "deadline":
-        return "deadline"
-    if problem == "verification":
-        checks = getattr(out.verification, "violations", None) or [reason]
-        return "verification: " + ", ".join(checks)
-    if "not in the image at the start pose" in reason:
-        return "4.44: object not in the image at k = 0"
-    rec = out.records.get(problem)
-    if ("unreachable" in reason or "out of reach" in reason or reason.startswith("IK")
-            or (rec is not None and rec.status == "ik_failed")):
-        return f"{problem}: IK"
-    if rec is not None and rec.reason.startswith("IPOPT"):
-        return f"{problem}: IPOPT {rec.status}"
-    return f"{problem}: {reason[:80]}"
-
-
-def _solved(out: PlanOutcome) -> dict[str, bool]:
-    return {p: bool(p in out.records and out.records[p].success) for p in PROBLEMS}
-
-
-def _brief(out: PlanOutcome) -> dict:
-    """The fields of one plan that the summary counts."""
-    solved = _solved(out)
-    return {"solved": solved, "all_solved": all(solved.values()), "verified": bool(out.success),
-            "failed_problem": out.failed_problem, "cause": failure_cause(out),
-            "reason": out.reason[:200], "wall_s": out.wall_time_s, "attempts": out.attempts}
-
-
-def _finger_problems_without_ik(planner: OfflinePlanner, H_o: np.ndarray,
-                                out: PlanOutcome) -> None:
-    """Where the printed pass stopped at the robot IK of its grasp pose before (4.17),
-    solve (4.17) and (4.19) for that grasp anyway (they need no robot IK; Table 6.1
-    counts them for every pose) and add their records to ``out``."""
-    if "4.17" in out.records or out.success:
-        return
-    phi, _ = optimal_grasp_angle(H_o[:3, :3])
-    cand = choose_grasp(grasp_candidates(H_o, phi, planner.hand_to_camera),
-                        planner.config.grasp_choice)[0]
-    sign = "min" if planner.config.sign_417 == "min" else "max"
-    gs = planner.grasp_state.solve(cand.transform_hand_to_base[:3, :3], sign)
-    out.records["4.17"] = record_of(gs.result, 0.0, gs.reason)
-    if out.records["4.17"].success and gs.q_h is not None:
-        res, _ = planner.solve_fingers(gs.q_h)
-        out.records["4.19"] = record_of(res, 0.0)
-
-
-def plan_pose(seed: int, q0: np.ndarray, planner: OfflinePlanner,
-              printed: OfflinePlanner | None) -> dict:
-    """One pose: the printed pass (if any), the single pass and, if that failed and the
-    variant has a retry loop, the plan with retries. Returns the row."""
-    H = random_object_pose(seed)
-    row: dict = {"seed": seed, "pose": pose_parameters(seed)}
-    if printed is not None:
-        out_p = printed.plan(H, q0=q0)
-        _finger_problems_without_ik(printed, H, out_p)
-        row["printed"] = _brief(out_p)
-    single = planner.plan(H, q0=q0, one_pass=True)
-    out = single
-    if not single.success and planner.config.grasp_fallback:
-        out = planner.plan(H, q0=q0)
-    if not planner.config.reach_select:  # the printed pipeline, as above
-        _finger_problems_without_ik(planner, H, single)
-    row["single_pass"] = _brief(single)
-    row.update(_brief(out))
-    row.update({
-        "retried": out is not single,
-        "phi_g_deg": float(np.degrees(out.phi_g)) if out.success else None,
-        "unreachable_grasps": out.unreachable_grasps,
-        "T1": out.durations[0], "T3": out.durations[2],
-        "margins": ({k: float(v) for k, v in out.verification.margins.items()}
-                    if out.verification is not None else None),
-        "iterations": {p: r.iterations for p, r in out.records.items()},
-        "solve_s": {p: r.solve_time_s for p, r in out.records.items()},
-    })
-    return row
 
 
 def _counts(values: list[str | None]) -> dict[str, int]:
@@ -228,22 +153,70 @@ def _config_json(config: PlannerConfig) -> dict:
 
 
 def run(n: int, seed: int, q0_name: str, config: PlannerConfig,
-        printed: PlannerConfig | None = None) -> dict:
+        printed: PlannerConfig | None = None, rows: RowsFile | None = None) -> dict:
     """Plan n poses (seeds seed .. seed + n - 1) with ``config`` (single pass, then
-    retries) and, when given, with the printed formulation ``printed``."""
+    retries) and, when given, with the printed formulation ``printed``, in this process;
+    the poses already in ``rows`` are not planned again."""
     q0 = np.asarray(SCENARIO.q0_a if q0_name == "a" else SCENARIO.q0_b)
+    seeds = range(seed, seed + n)
+    todo = rows.missing(seeds) if rows is not None else list(seeds)
     t_build = time.perf_counter()
     planner = OfflinePlanner(config)
     printed_planner = OfflinePlanner(printed) if printed is not None else None
     build_s = time.perf_counter() - t_build
-    rows = []
-    t0 = time.perf_counter()
-    ok_count = 0
-    for i in range(n):
-        rows.append(plan_pose(seed + i, q0, planner, printed_planner))
-        ok_count += int(rows[-1]["verified"])
-        _progress(i + 1, n, ok_count, t0)
+    have = {} if rows is None else dict(rows.rows)
+    progress = Progress(n, n - len(todo), sum(bool(r["verified"]) for r in have.values()))
+    for s in todo:
+        row = plan_pose(s, q0, planner, printed_planner)
+        have[s] = row
+        if rows is not None:
+            rows.add(row)
+        progress.add(bool(row["verified"]))
     sys.stderr.write("\n")
+    result = result_of([have[s] for s in seeds], n, seed, q0_name, config, printed)
+    result.update(solver_build_s=build_s, workers=0, poses_this_run=len(todo),
+                  throughput_poses_per_s=progress.rate if todo else None)
+    return result
+
+
+def run_pool(n: int, seed: int, q0_name: str, variant: str, printed: bool, workers: int,
+             rows: RowsFile) -> dict:
+    """:func:`run` by a pool of ``workers`` planner services (``bench.planner_pool``)."""
+    seeds = range(seed, seed + n)
+    todo = rows.missing(seeds)
+    t0 = time.perf_counter()
+    progress = None
+    failed: list[int] = []
+    if todo:
+        with PlannerPool(workers, run_id=f"study-{time.time_ns()}") as pool:
+            startup_s = time.perf_counter() - t0
+            progress = Progress(n, n - len(todo),
+                                sum(bool(r["verified"]) for r in rows.rows.values()))
+
+            def on_row(row: dict) -> None:
+                rows.add(row)
+                progress.add(bool(row["verified"]))
+
+            failed = pool.run(todo, lambda s: StudyRequest(
+                request_id=f"pose-{s}", seed=s, start_state=q0_name, variant=variant,
+                printed=printed), on_row)
+        sys.stderr.write("\n")
+    done = [rows.rows[s] for s in seeds if s in rows.rows]
+    if not done:
+        raise PoolError(f"no pose was planned ({len(failed)} failed)")
+    config = VARIANTS[variant]()
+    result = result_of(done, len(done), seed, q0_name, config,
+                       PlannerConfig.thesis() if printed and variant != "thesis" else None)
+    result.update(workers=workers, poses_this_run=len(todo) - len(failed),
+                  startup_s=startup_s if todo else None, seeds_failed=failed,
+                  throughput_poses_per_s=progress.rate if progress else None,
+                  complete=len(done) == n)
+    return result
+
+
+def result_of(rows: list[dict], n: int, seed: int, q0_name: str, config: PlannerConfig,
+              printed: PlannerConfig | None) -> dict:
+    """The report of a study from its rows (in seed order)."""
     walls = np.array([r["wall_s"] for r in rows])
     margins = [r["margins"] for r in rows if r["margins"] and r["verified"]]
     worst = ({k: min(m[k] for m in margins) for k in margins[0]} if margins else {})
@@ -258,7 +231,6 @@ def run(n: int, seed: int, q0_name: str, config: PlannerConfig,
         **summary,
         "plan_wall_s": _quantiles(walls.tolist()),
         "single_pass_wall_s": _quantiles([r["single_pass"]["wall_s"] for r in rows]),
-        "solver_build_s": build_s,
         "worst_verified_margins": worst,
         "attempts_mean": float(np.mean([r["attempts"] for r in rows])),
         "rows": rows,
@@ -322,12 +294,26 @@ def main(argv: list[str] | None = None) -> int:
                     help="kept for old command lines: the single pass is always measured")
     ap.add_argument("--no-printed", action="store_true",
                     help="skip the printed formulation's column (half the run time)")
+    ap.add_argument("--workers", type=int, default=0,
+                    help="planner services answering over Zenoh (bench.planner_pool); "
+                         "0: plan in this process")
+    ap.add_argument("--rows", type=Path, default=None,
+                    help="one JSON line per pose, appended as they come; a run with the "
+                         "same file and study resumes (default: beside --json)")
     args = ap.parse_args(argv)
-    cfg = {"default": PlannerConfig, "thesis": PlannerConfig.thesis,
-           "thesis-literal": PlannerConfig.thesis_literal,
-           "thesis-robot": PlannerConfig.thesis_robot}[args.variant]()
+    cfg = VARIANTS[args.variant]()
     printed = None if args.no_printed or args.variant == "thesis" else PlannerConfig.thesis()
-    result = run(args.n, args.seed, args.q0, cfg, printed)
+    rows_path = args.rows or (args.json.with_suffix(".rows.jsonl") if args.json else None)
+    study = {"seed": args.seed, "q0": args.q0, "variant": args.variant,
+             "printed": printed is not None}
+    rows = RowsFile(rows_path, study) if rows_path is not None else None
+    if args.workers > 0:
+        if rows is None:
+            ap.error("--workers needs --json or --rows (the rows are kept per pose)")
+        result = run_pool(args.n, args.seed, args.q0, args.variant, printed is not None,
+                          args.workers, rows)
+    else:
+        result = run(args.n, args.seed, args.q0, cfg, printed, rows)
     print_table(result, args.variant)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -19,6 +19,8 @@ from schemas.planning import (
     PlanRequest,
     RevisionAck,
     SolverStats,
+    StudyReply,
+    StudyRequest,
     TrajectoryUpdate,
     ViewReply,
     ViewRequest,
@@ -36,6 +38,6 @@ __all__ = [
     "JointTorqueCommand", "MESSAGE_TYPES", "MoveRequest", "ObjectPoseEstimate", "Plan",
     "PlanOptions", "PlanRequest",
     "RevisionAck", "Pose", "SCHEMA_VERSION", "SchemaError", "SolverStats", "Status",
-    "SimHalt", "SyncProgress",
+    "SimHalt", "StudyReply", "StudyRequest", "SyncProgress",
     "TrajectoryUpdate", "UnsafeEvent", "ViewReply", "ViewRequest", "decode", "encode",
 ]

@@ -227,3 +227,25 @@ class ViewReply(WireModel):
         if self.plan.ok != (self.view is not None):
             raise ValueError("a view goes with a plan, a failure has none")
         return self
+
+
+class StudyRequest(WireModel):
+    """Ask a planner for one pose of the offline Monte-Carlo study (Sec. 6.3, issue 16;
+    ``services.planner.study``): the object pose of seed ``seed`` drawn as in (6.3),
+    the robot at (6.1a) or (6.1b), planned with ``variant`` in a single pass and with its
+    retries, and, with ``printed``, with the printed formulation too."""
+
+    request_id: str = Field(min_length=1)
+    seed: NonNegInt
+    start_state: Literal["a", "b"] = "a"
+    variant: Literal["default", "thesis", "thesis-literal", "thesis-robot"] = "default"
+    printed: bool = True
+
+
+class StudyReply(WireModel):
+    """One pose's row of the study (the JSON object ``bench.offline_planning`` keeps per
+    pose: solved flags, causes, wall times); ``error`` instead when the pose raised."""
+
+    request_id: str
+    row_json: str = Field(default="", max_length=1_000_000)
+    error: str = ""

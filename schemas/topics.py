@@ -33,6 +33,8 @@ from schemas.planning import (
     Plan,
     PlanRequest,
     RevisionAck,
+    StudyReply,
+    StudyRequest,
     TrajectoryUpdate,
     ViewReply,
     ViewRequest,
@@ -201,6 +203,10 @@ VIEW_REQUEST = QuerySpec(
     "planner/view_request", ViewRequest, ViewReply, 60.0,
     description="observation view and the (4.46) move there (issue 14)",
 )
+STUDY_REQUEST = QuerySpec(
+    "planner/study_request", StudyRequest, StudyReply, 300.0,
+    description="one pose of the offline Monte-Carlo study (bench.offline_planning --workers)",
+)
 RESET = QuerySpec(
     "sim/reset", EpisodeResetRequest, EpisodeResetReply, 10.0, description="episode reset"
 )
@@ -209,4 +215,5 @@ RESET = QuerySpec(
 QUERY_REPLY_SUFFIX = "/reply"
 
 QUERIES: dict[str, QuerySpec] = {q.key: q for q in (PLAN_REQUEST, MOVE_REQUEST, VIEW_REQUEST,
+                                                    STUDY_REQUEST,
                                                     RESET)}

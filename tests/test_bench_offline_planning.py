@@ -7,9 +7,10 @@ from types import SimpleNamespace
 
 import pytest
 
-from bench.offline_planning import failure_cause, summarise
+from bench.offline_planning import summarise
 from services.planner.outcome import PlanOutcome, ProblemRecord
 from services.planner.planner import PROBLEMS
+from services.planner.study import failure_cause
 
 
 def _outcome(failed: str | None, reason: str = "", status: str = "Solve_Succeeded",
@@ -74,3 +75,20 @@ def test_summary_keeps_rate_and_adds_single_pass_and_printed() -> None:
     assert pr["problems"]["4.19"]["rate"] == 0.75 and pr["all_solved_rate"] == 0.75
     assert pr["verified_rate"] == 0.5
     assert pr["causes"] == {"4.19: IPOPT X": 1, "verification: f": 1}
+
+
+def test_the_rows_file_resumes_only_its_own_study(tmp_path) -> None:
+    from bench.planner_pool import PoolError, RowsFile
+
+    path = tmp_path / "rows.jsonl"
+    study = {"seed": 0, "q0": "a", "variant": "default", "printed": False}
+    rows = RowsFile(path, study)
+    rows.add({"seed": 3, "verified": True})
+    rows.add({"seed": 1, "verified": False})
+    with path.open("a") as f:
+        f.write('{"seed": 2, "verif')  # a line cut by an interruption
+    again = RowsFile(path, study)
+    assert set(again.rows) == {1, 3} and again.rows[3]["verified"] is True
+    assert again.missing(range(0, 5)) == [0, 2, 4]
+    with pytest.raises(PoolError):
+        RowsFile(path, {**study, "variant": "thesis"})

@@ -27,8 +27,14 @@ from schemas.planning import (
 from schemas.robot import Clock
 from schemas.types import Pose
 from services.planner.messages import failure_plan
-from services.planner.node import GAVE_UP, WALL_TIME_STATUS, PlannerNode, cut_by_wall_clock
+from services.planner.node import GAVE_UP, PlannerNode, cut_by_wall_clock
 from services.planner.planner import OfflinePlanner
+from services.planner.solver import (
+    WALL_TIME_STATUS,
+    NlpProblem,
+    NlpSolver,
+    wall_time_stops,
+)
 
 
 def _pose(H: np.ndarray) -> Pose:
@@ -124,6 +130,27 @@ def test_deadline_is_honoured(stack) -> None:
     assert not plan.ok and plan.failure.reason == "deadline"
     assert time.perf_counter() - t0 < 10.0
     assert node.counters["wall_clock_limits"] == 1
+
+
+def test_an_ipopt_run_stopped_by_its_wall_time_is_counted_in_its_thread() -> None:
+    """A solve that stops at max_wall_time counts in the thread that ran it (so the node
+    tells a reply it shaped even when a retry then succeeded), not in another."""
+    import casadi as ca
+
+    w, p = ca.SX.sym("w", 30), ca.SX.sym("p", 1)
+    nlp = NlpProblem("test", w, p, ca.sumsqr(w - p) + ca.sumsqr(ca.sin(3 * w)), ca.SX(0, 1),
+                     np.zeros(0), np.zeros(0), -np.ones(30) * 5, np.ones(30) * 5)
+    tight = NlpSolver(nlp, {"max_wall_time": 1e-9})
+    before = wall_time_stops()
+    assert tight.solve(np.ones(1), np.zeros(30)).status == WALL_TIME_STATUS
+    assert wall_time_stops() == before + 1
+    other: list[int] = []
+    thread = threading.Thread(target=lambda: other.append(wall_time_stops()))
+    thread.start()
+    thread.join()
+    assert other == [0]
+    assert NlpSolver(nlp).solve(np.ones(1), np.zeros(30)).success
+    assert wall_time_stops() == before + 1
 
 
 def test_every_wall_clock_budget_is_told_from_a_plain_reply() -> None:

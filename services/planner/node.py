@@ -30,10 +30,16 @@ it (``ViewPlanner.clear_of_target``); else the next quickest view is tried (up t
 ``VIEW_CANDIDATES``, within ``VIEW_SOLVE_BUDGET_S``). The move is published only with a
 complete reply. The reply is a ``ViewReply``: the move and the view, or a typed
 failure (problem ``"view"``: no view passes; ``"4.46"``: no move to one).
+
+``planner/study_request`` (issue 16): a ``StudyRequest`` gets one pose of the offline
+Monte-Carlo study (``services.planner.study``: the printed pass, the single pass and
+the retries of a variant, their planners built at the first request that needs them),
+so that a pool of planner services answers ``bench.offline_planning --workers N``.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -50,7 +56,15 @@ from models.params import CAMERA, LIMITS, SCENARIO
 from models.trajectory import Segment
 from schemas import topics
 from schemas.envelope import Envelope
-from schemas.planning import MoveRequest, Plan, PlanRequest, ViewReply, ViewRequest
+from schemas.planning import (
+    MoveRequest,
+    Plan,
+    PlanRequest,
+    StudyReply,
+    StudyRequest,
+    ViewReply,
+    ViewRequest,
+)
 from schemas.robot import Clock
 from schemas.system import Status
 from services.planner.config import PlannerConfig
@@ -64,6 +78,8 @@ from services.planner.messages import (
 )
 from services.planner.online_node import OnlineUpdateLoop
 from services.planner.planner import OfflinePlanner
+from services.planner.solver import WALL_TIME_STATUS, wall_time_stops
+from services.planner.study import StudyPlanners
 from services.planner.viewpoint import ViewError, ViewPlanner
 
 __all__ = ["DEFAULT_DEADLINE_S", "START_MARGIN_S", "PlannerNode", "funnel_surface_in_base",
@@ -76,8 +92,6 @@ VIEW_CANDIDATES = 5  # views tried, quickest first, until a move keeps the objec
 #: [s wall] move solves of one view request stop after this (query timeout: 60 s)
 VIEW_SOLVE_BUDGET_S = 30.0
 GAVE_UP = "gave up after"  # in a view failure's reason when VIEW_SOLVE_BUDGET_S ran out
-#: IPOPT's return status when its max_wall_time ran out
-WALL_TIME_STATUS = "Maximum_WallTime_Exceeded"
 
 
 class PlannerNode(WaitingNode):
@@ -98,7 +112,8 @@ class PlannerNode(WaitingNode):
         self.revision = 0
         self.counters = {"requests": 0, "plans": 0, "failures": 0, "moves": 0,
                          "move_failures": 0, "views": 0, "view_failures": 0,
-                         "view_moves_refused": 0, "wall_clock_limits": 0}
+                         "view_moves_refused": 0, "wall_clock_limits": 0,
+                         "study_poses": 0, "study_errors": 0}
         self.views = ViewPlanner(CAMERA)
         self._lock = threading.Lock()
         self._rev_lock = threading.Lock()
@@ -116,6 +131,8 @@ class PlannerNode(WaitingNode):
         self._qbl = bus.queryable(topics.PLAN_REQUEST, self._budgeted(self.handle))
         self._qbl_move = bus.queryable(topics.MOVE_REQUEST, self._budgeted(self.handle_move))
         self._qbl_view = bus.queryable(topics.VIEW_REQUEST, self._budgeted(self.handle_view))
+        self._study = StudyPlanners(self.planner)  # the study's other planners: on first use
+        self._qbl_study = bus.queryable(topics.STUDY_REQUEST, self.handle_study)
         self.heartbeat.start()  # the node is up only once its solvers exist
 
     def _publish_plan(self, plan: Plan, stamp: float) -> None:
@@ -153,7 +170,8 @@ class PlannerNode(WaitingNode):
         queryables, as heartbeat counters (module docstring)."""
         out = {"plan_request_errors": self._qbl.errors,
                "move_request_errors": self._qbl_move.errors,
-               "view_request_errors": self._qbl_view.errors}
+               "view_request_errors": self._qbl_view.errors,
+               "study_request_errors": self._qbl_study.errors}
         for name, sub in self.subscriptions().items():
             out.update(subscription_counters(sub.counters, f"{name}_"))
         return out
@@ -169,13 +187,18 @@ class PlannerNode(WaitingNode):
 
     def _budgeted(self, handler):
         """``handler`` counting the replies that a wall-clock budget shaped
-        (``wall_clock_limits``): the request's deadline, IPOPT's ``max_wall_time``, the
-        view search's budget. Such a reply depends on the machine's speed, so a
-        deterministic lockstep counts it as a loss (launcher.evaluation.SYNC_LOSSES)."""
+        (``wall_clock_limits``): the request's deadline, IPOPT's ``max_wall_time`` in
+        any of its solves (a retry may succeed after one stopped), the view search's
+        budget. Such a reply depends on the machine's speed, so a deterministic lockstep
+        counts it as a loss (launcher.evaluation.SYNC_LOSSES). The solves run in the
+        asking thread, so its own count of IPOPT stops tells them."""
         def serve(envelope: Envelope, request):
+            stops = wall_time_stops()
             reply = handler(envelope, request)
-            if cut_by_wall_clock(reply.plan if isinstance(reply, ViewReply) else reply):
-                self.counters["wall_clock_limits"] += 1
+            if (wall_time_stops() > stops
+                    or cut_by_wall_clock(reply.plan if isinstance(reply, ViewReply) else reply)):
+                with self._lock:
+                    self.counters["wall_clock_limits"] += 1
             return reply
         return serve
 
@@ -328,6 +351,22 @@ class PlannerNode(WaitingNode):
                 return reply
             return fail("4.46" if reason.startswith("move") else "view", reason, stats)
 
+    def handle_study(self, envelope: Envelope, request: StudyRequest) -> StudyReply:
+        """One pose of the offline Monte-Carlo study (``services.planner.study``, issue
+        16: a pool of planner services answers ``bench.offline_planning --workers``);
+        never raises: a pose that raises is an ``error`` reply."""
+        with self._lock:
+            self.counters["study_poses"] += 1
+            try:
+                row = self._study.row(request.seed, request.start_state, request.variant,
+                                      request.printed)
+                return StudyReply(request_id=request.request_id, row_json=json.dumps(row))
+            except Exception as exc:  # a bug must still produce a typed reply
+                log.exception("study pose %d raised", request.seed)
+                self.counters["study_errors"] += 1
+                return StudyReply(request_id=request.request_id,
+                                  error=f"{type(exc).__name__}: {exc}")
+
     def _record_view(self, t_start: float, view, reason: str) -> None:
         """The chosen view in the recording (issue 14): its camera pose, the point looked
         at and why, at the move's start."""
@@ -357,6 +396,7 @@ class PlannerNode(WaitingNode):
         self.heartbeat.stop()
         self._qbl.close()
         self._qbl_move.close()
+        self._qbl_study.close()
         self._qbl_view.close()
         if self.online is not None:
             self.online.close()

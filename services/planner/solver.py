@@ -9,6 +9,7 @@ part, so it is done once and reused; docs/benchmarks.md: one-time build 6.0 s).
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -74,6 +75,18 @@ class SolveResult:
         return nlp.block(self.w, name)
 
 
+#: IPOPT's return status when its max_wall_time ran out
+WALL_TIME_STATUS = "Maximum_WallTime_Exceeded"
+_STOPS = threading.local()
+
+
+def wall_time_stops() -> int:
+    """How many IPOPT runs of the calling thread stopped at ``max_wall_time`` (a result
+    that depends on the machine's speed; the planner node counts the replies they
+    shaped, issue 19)."""
+    return getattr(_STOPS, "n", 0)
+
+
 class NlpSolver:
     """IPOPT (MUMPS) for one ``NlpProblem``; build once, solve many times."""
 
@@ -119,6 +132,8 @@ class NlpSolver:
         wall = time.perf_counter() - t0
         stats = self._solver.stats()
         status = str(stats.get("return_status", "unknown"))
+        if status == WALL_TIME_STATUS:
+            _STOPS.n = wall_time_stops() + 1
         w = np.asarray(sol["x"]).ravel()
         g = np.asarray(self._g_fun(w, p)).ravel()
         viol = max(

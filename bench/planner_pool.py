@@ -1,0 +1,177 @@
+"""A pool of planner services for the offline Monte-Carlo study (issue 16, item 3).
+
+:class:`PlannerPool` starts N planner processes (``python -m services.planner``, the
+same service launch.py runs), each in its own namespace ``<run>-w<i>`` connected to the
+pool's Zenoh session, waits for their first heartbeat (a planner beats only once its
+solvers exist), and hands out poses: one thread per worker takes the next seed, asks
+its planner (``planner/study_request``, ``services.planner.study``) and passes the row
+on. A worker that fails a pose (no reply in time) gives the seed back and stops; the
+pool goes on with the others.
+
+:class:`RowsFile` keeps the rows, one JSON line per pose after a first line with the
+study's configuration, so that an interrupted run resumes where it stopped (the seeds
+already in the file are not asked again; a file of another configuration is refused).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from common.bus import Bus, BusConfig
+from common.errors import QueryError
+from launcher.processes import free_port
+from schemas import topics
+from schemas.planning import StudyRequest
+from schemas.system import Status
+
+__all__ = ["PlannerPool", "PoolError", "RowsFile"]
+
+log = logging.getLogger(__name__)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class PoolError(Exception):
+    """The pool cannot run: no worker came up, or a rows file of another study."""
+
+
+class RowsFile:
+    """The rows of one study on disk: a header line ``{"study": config}``, then one JSON
+    object per pose (``seed`` first), appended as they come."""
+
+    def __init__(self, path: Path, config: dict) -> None:
+        self.path = Path(path)
+        self.rows: dict[int, dict] = {}
+        self._lock = threading.Lock()
+        if self.path.exists() and self.path.stat().st_size > 0:
+            lines = self.path.read_text().splitlines()
+            head = json.loads(lines[0])
+            if head.get("study") != config:
+                raise PoolError(f"{self.path} holds another study: {head.get('study')} "
+                                f"(this one: {config}); give another --rows file")
+            for line in lines[1:]:
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError:  # a line cut by an interruption
+                    continue
+                self.rows[int(row["seed"])] = row
+            if not self.path.read_bytes().endswith(b"\n"):
+                with self.path.open("a") as f:
+                    f.write("\n")  # the next row starts on a line of its own
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.path.write_text(json.dumps({"study": config}) + "\n")
+
+    def add(self, row: dict) -> None:
+        """Append one pose's row (thread-safe)."""
+        with self._lock:
+            self.rows[int(row["seed"])] = row
+            with self.path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+
+    def missing(self, seeds: range) -> list[int]:
+        """The seeds of ``seeds`` without a row yet, in order."""
+        return [s for s in seeds if s not in self.rows]
+
+
+class PlannerPool:
+    """N planner services answering study requests (module docstring)."""
+
+    def __init__(self, workers: int, run_id: str = "study", startup_timeout: float = 300.0,
+                 pose_timeout: float = 300.0) -> None:
+        if workers < 1:
+            raise PoolError("a pool needs at least one worker")
+        self.run_ids = [f"{run_id}-w{i}" for i in range(workers)]
+        self.pose_timeout = pose_timeout
+        port = free_port()
+        # every session also listens on a port of its own, so that gossip connects the
+        # peers directly (one hop), as launch.py's unsecured stack does
+        self.buses = [Bus(BusConfig.loopback(rid, "bench", listen_port=port if i == 0 else 0,
+                                             connect_ports=() if i == 0 else (port,)))
+                      for i, rid in enumerate(self.run_ids)]
+        self._up = [threading.Event() for _ in self.run_ids]
+        for i, bus in enumerate(self.buses):
+            bus.subscribe(topics.STATUS, self._on_status(i))
+        self.procs = [subprocess.Popen(
+            [sys.executable, "-m", "services.planner", "--run-id", rid,
+             "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0"], cwd=ROOT,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            for rid in self.run_ids]
+        deadline = time.monotonic() + startup_timeout
+        for i, up in enumerate(self._up):
+            if not up.wait(max(0.0, deadline - time.monotonic())):
+                self.close()
+                raise PoolError(f"planner worker {i} did not come up within "
+                                f"{startup_timeout:g} s")
+
+    def _on_status(self, i: int) -> Callable:
+        def on_status(_env, status: Status) -> None:
+            if status.service == "planner":
+                self._up[i].set()
+        return on_status
+
+    def run(self, seeds: list[int], request: Callable[[int], StudyRequest],
+            on_row: Callable[[dict], None]) -> list[int]:
+        """Ask for every seed of ``seeds`` (``request(seed)``), each row to ``on_row``
+        (from the worker threads); returns the seeds no worker could do."""
+        todo: queue.SimpleQueue[int] = queue.SimpleQueue()
+        for s in seeds:
+            todo.put(s)
+        failed: list[int] = []
+        lock = threading.Lock()
+
+        def work(bus: Bus) -> None:
+            while True:
+                try:
+                    seed = todo.get_nowait()
+                except queue.Empty:
+                    return
+                try:
+                    _, reply = bus.query(topics.STUDY_REQUEST, request(seed),
+                                         timeout=self.pose_timeout)
+                except QueryError as exc:
+                    log.error("worker %s gave up on seed %d: %s", bus.prefix, seed, exc)
+                    todo.put(seed)  # another worker takes it; this one stops
+                    return
+                if reply.error:
+                    with lock:
+                        failed.append(seed)
+                    log.error("seed %d raised in the planner: %s", seed, reply.error)
+                    continue
+                on_row(json.loads(reply.row_json))
+
+        threads = [threading.Thread(target=work, args=(b,), daemon=True) for b in self.buses]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        while True:  # seeds given back by workers that stopped
+            try:
+                failed.append(todo.get_nowait())
+            except queue.Empty:
+                return sorted(failed)
+
+    def close(self) -> None:
+        """Stop the workers and close the sessions."""
+        for p in self.procs:
+            p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for b in self.buses:
+            b.close()
+
+    def __enter__(self) -> PlannerPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
