@@ -37,7 +37,7 @@ def replay_all(run_dir: Path, services: list[str], tol: Tolerance) -> list[dict]
             result = replay(run_dir, service, tol)
             row = {"service": service, "reproduced": result.ok,
                    "compared": result.compared, "differences": result.differences,
-                   "after_end": result.after_end}
+                   "after_end": result.after_end, "not_recorded": result.not_recorded}
         except ReplayError as exc:
             row = {"service": service, "reproduced": False, "error": str(exc)}
         row["wall_s"] = time.monotonic() - t0
@@ -59,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--services", default=",".join(REPLAYABLE),
                     help="comma-separated, of " + ", ".join(REPLAYABLE))
     ap.add_argument("--rtol", type=float, default=0.0,
-                    help="relative tolerance of float fields (0: bit for bit)")
+                    help="relative tolerance of float fields (0: bit for bit; above 0 the "
+                         "sim's pixels are not compared)")
     ap.add_argument("--json", required=True, help="report file")
     ap.add_argument("--keep", type=Path, default=None, help="keep the run folder here")
     args, extra = ap.parse_known_args(argv)
@@ -78,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"episode: success {result.get('success')}"
               + (f" ({result.get('reason')})" if result.get("reason") else "")
               + f", {wall:.0f} s wall", flush=True)
-        report["replays"] = replay_all(run_dir, services, Tolerance(rtol=args.rtol))
+        report["replays"] = replay_all(run_dir, services,
+                                       Tolerance(rtol=args.rtol, pixels=args.rtol == 0))
     report["all_reproduced"] = all(r["reproduced"] for r in report["replays"])
     Path(args.json).write_text(json.dumps(report, indent=2))
     print(f"{'every service reproduced' if report['all_reproduced'] else 'NOT reproduced'}"

@@ -33,6 +33,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cannot replay: {exc}", file=sys.stderr)
         return 2
     counts = ", ".join(f"{n} {k}" for k, n in result.compared.items())
+    if result.not_recorded:
+        print(f"not compared (not recorded): {', '.join(result.not_recorded)}")
     if result.ok:
         print(f"{args.service}: reproduced ({counts} messages compared)")
         return 0

@@ -39,6 +39,7 @@ from common.errors import QueryError
 from common.faults import for_service
 from common.node import ServiceContext
 from common.recording import Recorder
+from launcher.errors import LaunchError
 from launcher.message_log import RecordedMessage, read_messages
 from schemas import topics
 from schemas.image import CameraImage
@@ -105,6 +106,9 @@ class ReplayResult:
     #: per key, replayed outputs stamped after the recording's last input: the answers
     #: to the inputs the run ended with, which the stopped service never sent
     after_end: dict[str, int] = field(default_factory=dict)
+    #: outputs the run did not record, so not compared (the sim's images of a run
+    #: without ``--record-images``)
+    not_recorded: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -137,8 +141,9 @@ def _comparable(key: str, messages: list[RecordedMessage]) -> list[tuple[float, 
     for m, body in rows:
         if key == "controller/revision_ack" and body.get("result") == "report":
             continue  # sent with every heartbeat: wall-clock times
-        if key == topics.JOINT_STATE.key and out and out[-1][0] == m.envelope.stamp:
-            continue
+        if (key == topics.JOINT_STATE.key and out and out[-1][0] == m.envelope.stamp
+                and out[-1][2] == body):
+            continue  # sent again, the same state
         out.append((m.envelope.stamp, m.envelope.valid, body))
     return out
 
@@ -271,10 +276,14 @@ class _Outputs:
         self.got: dict[str, list[RecordedMessage]] = {k: [] for k in keys}
         self.primary = primary  # (the others include heartbeat-timed ones)
         self.last = time.monotonic()  # [s wall] of the newest primary output
+        self.episode = 0  # the sim's episode after the newest reset reply
         self.cond = threading.Condition()
 
     def add(self, key: str, env: Any, msg: Any) -> None:
         with self.cond:
+            if key.endswith(topics.QUERY_REPLY_SUFFIX) and isinstance(
+                    getattr(msg, "episode", None), int):
+                self.episode = max(self.episode, msg.episode)  # a reset's reply
             seen = self.got[key]
             if key == self.primary and not (seen and seen[-1].envelope.stamp == env.stamp):
                 self.last = time.monotonic()  # (a state sent again while waiting is not new)
@@ -282,14 +291,24 @@ class _Outputs:
             self.cond.notify_all()
 
     def wait_for_stamp(self, key: str, stamp: float, timeout_s: float) -> None:
-        """Until the newest output of ``key`` is stamped ``stamp`` or later."""
+        """Until the newest output of ``key`` is stamped ``stamp`` or later, in the
+        episode of the newest reset reply (a state of the episode before, stamped later,
+        does not count)."""
         def reached() -> bool:
             out = self.got[key]
-            return bool(out) and out[-1].envelope.stamp >= stamp - 1e-9
+            if not out or out[-1].envelope.stamp < stamp - 1e-9:
+                return False
+            episode = getattr(out[-1].message, "episode", None)
+            return episode is None or episode >= self.episode
         with self.cond:
             if not self.cond.wait_for(reached, timeout=timeout_s):
                 raise ReplayError(f"the replayed service published no {key} at "
                                   f"{stamp:.3f} s within {timeout_s:g} s")
+
+    def restart_quiet(self) -> None:
+        """Count the quiet time from now (the feeding is over)."""
+        with self.cond:
+            self.last = time.monotonic()
 
     def quiet_for(self, settle_s: float) -> bool:
         with self.cond:
@@ -310,7 +329,18 @@ def replay(run_dir: Path, service: str, tol: Tolerance = EXACT, settle_s: float 
     args = main.parser().parse_args(without_deployment(argv))
     path = Path(run_dir) / "messages.dgrec"
     cut = not path.exists() and path.with_suffix(".dgrec.gz").exists()
-    messages = list(read_messages(path.with_suffix(".dgrec.gz") if cut else path))
+    if not cut and not path.exists():
+        raise ReplayError(f"{path} not found: the run kept no message log "
+                          "(--no-message-log)")
+    try:
+        messages = list(read_messages(path.with_suffix(".dgrec.gz") if cut else path))
+    except (LaunchError, OSError, struct.error) as exc:
+        raise ReplayError(f"cannot read the recording: {exc}") from exc
+    if not any(m.key in spec.inputs for m in messages):
+        raise ReplayError(f"the recording holds no input of {service} "
+                          f"({', '.join(spec.inputs)})")
+    if not any(m.key in spec.outputs for m in messages):
+        raise ReplayError(f"the recording holds no output of {service}: nothing to compare")
     messages, frames = _with_pixels(messages, spec, cut)
     net = MemoryNetwork()
     bus, feeder = net.bus(service, "replay"), net.bus("recording", "replay")
@@ -326,6 +356,7 @@ def replay(run_dir: Path, service: str, tol: Tolerance = EXACT, settle_s: float 
     runner.start()  # as run_service does: the sim steps in it, the others wait
     try:
         _feed(feeder, messages, spec, out)
+        out.restart_quiet()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not out.quiet_for(settle_s):
             time.sleep(0.1)  # until the service stops publishing
@@ -343,6 +374,9 @@ def replay(run_dir: Path, service: str, tol: Tolerance = EXACT, settle_s: float 
                 for k in spec.outputs}
     fed = [m.envelope.stamp for m in messages if m.key in spec.inputs and m.envelope]
     for key in spec.outputs:
+        if key == topics.IMAGE.key and not recorded[key]:
+            result.not_recorded.append(key)  # images not recorded (no --record-images)
+            continue
         a, b = _comparable(key, recorded[key]), _comparable(key, out.got[key])
         if not cut and fed and len(b) > len(a) and all(x[0] > fed[-1] for x in b[len(a):]):
             result.after_end[key] = len(b) - len(a)

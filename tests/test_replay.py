@@ -103,3 +103,32 @@ def test_the_answer_to_a_runs_last_input_is_counted_apart(run_dir: Path) -> None
     result = replay(run_dir, "sim", TOLERANCE)
     assert result.ok, result.differences
     assert result.after_end == {"sim/joint_state": 1}
+
+
+def test_a_changed_pixel_of_the_recording_is_found(run_dir: Path) -> None:
+    """The sim's replayed images are compared with the recorded pixels where kept."""
+    if not TOLERANCE.pixels:
+        pytest.skip("another machine: the renderer's pixels are not compared")
+    path = run_dir / "messages.dgrec.gz"
+    messages = list(read_messages(path))
+    i = next(i for i, m in enumerate(messages)
+             if m.key == "sim/image" and not m.pixels_left_out)
+    m = messages[i]
+    frame = bytearray(m.frame)
+    frame[-1] ^= 0x01  # the last byte of the pixel blob, one bit
+    messages[i] = RecordedMessage(m.key, m.envelope, m.message, bytes(frame), False)
+    write_messages(path, messages)
+    result = replay(run_dir, "sim", TOLERANCE)
+    assert not result.ok and "pixels_sha256" in result.differences[0]
+    assert "sim/image[0]" in result.differences[0]
+
+
+def test_nothing_to_compare_is_an_error_not_a_reproduction(run_dir: Path) -> None:
+    path = run_dir / "messages.dgrec.gz"
+    write_messages(path, [m for m in read_messages(path) if m.key != "vision/camera_pose"])
+    with pytest.raises(ReplayError, match="no output of vision"):
+        replay(run_dir, "vision")
+    path.unlink()
+    with pytest.raises(ReplayError, match="no message log"):
+        replay(run_dir, "estimator")
+    assert replay_main([str(run_dir), "--service", "estimator"]) == 2
