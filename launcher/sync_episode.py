@@ -29,7 +29,7 @@ import numpy as np
 
 from common.bus import Bus
 from common.convert import matrix_from_pose, pose_from_matrix
-from common.sync import HANDLE_LOOKAHEAD
+from common.sync import HANDLE_LOOKAHEAD, SYNC_TIMEOUT
 from launcher.episode import (
     Abort,
     check_may_look_again,
@@ -92,13 +92,16 @@ def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
     result["observation_moves"] = moves
     taken: list[np.ndarray] = []
     t_look = 0.0  # [s sim] the current view's observation began
+    # a stage's gate may wait SYNC_TIMEOUT before it goes on (and counts a loss): the
+    # launcher waits longer, so that a slow stage is a counted loss, not an abort
+    timeout = max(args.observe_timeout, SYNC_TIMEOUT + 30.0)
     while True:
-        item = obs.next_estimate(args.observe_timeout)
+        item = obs.next_estimate(timeout)
         reason = lost()
         if reason:
             raise LaunchError(reason)
         if item is None:
-            raise LaunchError(f"timed out after {args.observe_timeout:.0f} s waiting for "
+            raise LaunchError(f"timed out after {timeout:.0f} s waiting for "
                               "the next object estimate")
         s, valid, est = item
         if est.episode != progress.episode:
