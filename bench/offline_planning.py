@@ -180,15 +180,18 @@ def run(n: int, seed: int, q0_name: str, config: PlannerConfig,
 
 
 def run_pool(n: int, seed: int, q0_name: str, variant: str, printed: bool, workers: int,
-             rows: RowsFile) -> dict:
-    """:func:`run` by a pool of ``workers`` planner services (``bench.planner_pool``)."""
+             rows: RowsFile, remote: int = 0, listen: str | None = None,
+             pool_id: str | None = None) -> dict:
+    """:func:`run` by a pool of ``workers`` planner services on this host and ``remote``
+    on others (``bench.planner_pool``)."""
     seeds = range(seed, seed + n)
     todo = rows.missing(seeds)
     t0 = time.perf_counter()
     progress = None
     failed: list[int] = []
     if todo:
-        with PlannerPool(workers, run_id=f"study-{time.time_ns()}") as pool:
+        with PlannerPool(workers, run_id=pool_id or f"study-{time.time_ns()}",
+                         remote=remote, listen=listen) as pool:
             startup_s = time.perf_counter() - t0
             progress = Progress(n, n - len(todo),
                                 sum(bool(r["verified"]) for r in rows.rows.values()))
@@ -207,7 +210,7 @@ def run_pool(n: int, seed: int, q0_name: str, variant: str, printed: bool, worke
     config = VARIANTS[variant]()
     result = result_of(done, len(done), seed, q0_name, config,
                        PlannerConfig.thesis() if printed and variant != "thesis" else None)
-    result.update(workers=workers, poses_this_run=len(todo) - len(failed),
+    result.update(workers=workers, remote_workers=remote, poses_this_run=len(todo) - len(failed),
                   startup_s=startup_s if todo else None, seeds_failed=failed,
                   throughput_poses_per_s=progress.rate if progress else None,
                   complete=len(done) == n)
@@ -297,6 +300,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=0,
                     help="planner services answering over Zenoh (bench.planner_pool); "
                          "0: plan in this process")
+    ap.add_argument("--remote-workers", type=int, default=0,
+                    help="planner services started on other hosts, in the namespaces "
+                         "<pool-id>-r<j> (bench.planner_pool)")
+    ap.add_argument("--listen", default=None,
+                    help="routable endpoint the remote workers connect to")
+    ap.add_argument("--pool-id", default=None, help="namespace prefix of the workers")
     ap.add_argument("--rows", type=Path, default=None,
                     help="one JSON line per pose, appended as they come; a run with the "
                          "same file and study resumes (default: beside --json)")
@@ -307,11 +316,11 @@ def main(argv: list[str] | None = None) -> int:
     study = {"seed": args.seed, "q0": args.q0, "variant": args.variant,
              "printed": printed is not None}
     rows = RowsFile(rows_path, study) if rows_path is not None else None
-    if args.workers > 0:
+    if args.workers > 0 or args.remote_workers > 0:
         if rows is None:
             ap.error("--workers needs --json or --rows (the rows are kept per pose)")
         result = run_pool(args.n, args.seed, args.q0, args.variant, printed is not None,
-                          args.workers, rows)
+                          args.workers, rows, args.remote_workers, args.listen, args.pool_id)
     else:
         result = run(args.n, args.seed, args.q0, cfg, printed, rows)
     print_table(result, args.variant)

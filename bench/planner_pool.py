@@ -8,6 +8,16 @@ its planner (``planner/study_request``, ``services.planner.study``) and passes t
 on. A worker that fails a pose (no reply in time) gives the seed back and stops; the
 pool goes on with the others.
 
+Workers on other hosts (``remote``): the pool's first session listens on ``listen``
+(a routable endpoint, e.g. ``tcp/10.0.0.2:7447``) and waits for ``remote`` planners
+started there by hand, in the namespaces ``<pool_id>-r<j>``::
+
+    python -m services.planner --run-id <pool_id>-r0 --connect tcp/10.0.0.2:7447 \
+        --listen tcp/10.0.0.1:0 --allow-remote
+
+(the unsecured peer mesh of docs/deployment.md: each host listens on its routable
+address, so that gossip connects the peers directly).
+
 :class:`RowsFile` keeps the rows, one JSON line per pose after a first line with the
 study's configuration, so that an interrupted run resumes where it stopped (the seeds
 already in the file are not asked again; a file of another configuration is refused).
@@ -85,30 +95,39 @@ class PlannerPool:
     """N planner services answering study requests (module docstring)."""
 
     def __init__(self, workers: int, run_id: str = "study", startup_timeout: float = 300.0,
-                 pose_timeout: float = 300.0) -> None:
-        if workers < 1:
+                 pose_timeout: float = 300.0, remote: int = 0,
+                 listen: str | None = None) -> None:
+        if workers < 0 or remote < 0 or workers + remote < 1:
             raise PoolError("a pool needs at least one worker")
-        self.run_ids = [f"{run_id}-w{i}" for i in range(workers)]
+        if remote and listen is None:
+            raise PoolError("remote workers need the endpoint they connect to (listen)")
+        self.run_ids = ([f"{run_id}-w{i}" for i in range(workers)]
+                        + [f"{run_id}-r{j}" for j in range(remote)])
         self.pose_timeout = pose_timeout
         port = free_port()
+        first = listen or f"tcp/127.0.0.1:{port}"
+        host = first.rsplit(":", 1)[0]
         # every session also listens on a port of its own, so that gossip connects the
         # peers directly (one hop), as launch.py's unsecured stack does
-        self.buses = [Bus(BusConfig.loopback(rid, "bench", listen_port=port if i == 0 else 0,
-                                             connect_ports=() if i == 0 else (port,)))
+        self.buses = [Bus(BusConfig(run_id=rid, source="bench",
+                                    listen=(first,) if i == 0 else (f"{host}:0",),
+                                    connect=() if i == 0 else (first,),
+                                    allow_remote=listen is not None))
                       for i, rid in enumerate(self.run_ids)]
         self._up = [threading.Event() for _ in self.run_ids]
         for i, bus in enumerate(self.buses):
             bus.subscribe(topics.STATUS, self._on_status(i))
+        local = f"tcp/127.0.0.1:{port}" if listen is None else first
         self.procs = [subprocess.Popen(
-            [sys.executable, "-m", "services.planner", "--run-id", rid,
-             "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0"], cwd=ROOT,
+            [sys.executable, "-m", "services.planner", "--run-id", rid, "--connect", local,
+             "--listen", f"{host}:0", *(["--allow-remote"] if listen else [])], cwd=ROOT,
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            for rid in self.run_ids]
+            for rid in self.run_ids[:workers]]
         deadline = time.monotonic() + startup_timeout
         for i, up in enumerate(self._up):
             if not up.wait(max(0.0, deadline - time.monotonic())):
                 self.close()
-                raise PoolError(f"planner worker {i} did not come up within "
+                raise PoolError(f"planner worker {self.run_ids[i]} did not come up within "
                                 f"{startup_timeout:g} s")
 
     def _on_status(self, i: int) -> Callable:
@@ -145,7 +164,9 @@ class PlannerPool:
                         failed.append(seed)
                     log.error("seed %d raised in the planner: %s", seed, reply.error)
                     continue
-                on_row(json.loads(reply.row_json))
+                row = json.loads(reply.row_json)
+                row["worker"] = bus.config.run_id  # which planner answered
+                on_row(row)
 
         threads = [threading.Thread(target=work, args=(b,), daemon=True) for b in self.buses]
         for t in threads:
