@@ -26,9 +26,10 @@ and adds ``problems.<k>.single_pass_rate``, ``all_solved_single_pass_rate`` and 
 (``bench.planner_pool``: the same service launch.py runs, each pose a
 ``planner/study_request``), with a progress bar of rate and ETA. Either way each pose's
 row is appended to ``--rows`` (default: beside ``--json``, ``.rows.jsonl``) as it comes,
-and a run with the same file and study resumes: only the poses not in it are planned.
-The report gives ``workers``, ``poses_this_run`` and ``throughput_poses_per_s`` (after
-the pool is up; ``startup_s`` before).
+and ``--resume`` continues an interrupted run: only the poses not in it are planned (a
+file of another study or commit is refused). The report gives ``workers``,
+``poses_this_run``, ``seeds_failed`` and ``throughput_poses_per_s`` (after every worker
+built its planners; ``startup_s`` before).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.e2e import source_revision
 from bench.planner_pool import PlannerPool, PoolError, RowsFile
 from models.params import SCENARIO
 from schemas.planning import StudyRequest
@@ -164,7 +166,7 @@ def run(n: int, seed: int, q0_name: str, config: PlannerConfig,
     planner = OfflinePlanner(config)
     printed_planner = OfflinePlanner(printed) if printed is not None else None
     build_s = time.perf_counter() - t_build
-    have = {} if rows is None else dict(rows.rows)
+    have = {} if rows is None else {k: v for k, v in rows.rows.items() if k in seeds}
     progress = Progress(n, n - len(todo), sum(bool(r["verified"]) for r in have.values()))
     for s in todo:
         row = plan_pose(s, q0, planner, printed_planner)
@@ -174,7 +176,8 @@ def run(n: int, seed: int, q0_name: str, config: PlannerConfig,
         progress.add(bool(row["verified"]))
     sys.stderr.write("\n")
     result = result_of([have[s] for s in seeds], n, seed, q0_name, config, printed)
-    result.update(solver_build_s=build_s, workers=0, poses_this_run=len(todo),
+    result.update(solver_build_s=build_s, startup_s=build_s, workers=0, remote_workers=0,
+                  poses_this_run=len(todo), seeds_failed=[], complete=True,
                   throughput_poses_per_s=progress.rate if todo else None)
     return result
 
@@ -192,9 +195,13 @@ def run_pool(n: int, seed: int, q0_name: str, variant: str, printed: bool, worke
     if todo:
         with PlannerPool(workers, run_id=pool_id or f"study-{time.time_ns()}",
                          remote=remote, listen=listen) as pool:
+            # every worker builds the planners first: the rate counts planning only
+            pool.warm_up(StudyRequest(request_id="warm-up", seed=0, variant=variant,
+                                      printed=printed, warm_up=True))
             startup_s = time.perf_counter() - t0
             progress = Progress(n, n - len(todo),
-                                sum(bool(r["verified"]) for r in rows.rows.values()))
+                                sum(bool(r["verified"]) for k, r in rows.rows.items()
+                                    if k in seeds))
 
             def on_row(row: dict) -> None:
                 rows.add(row)
@@ -210,7 +217,8 @@ def run_pool(n: int, seed: int, q0_name: str, variant: str, printed: bool, worke
     config = VARIANTS[variant]()
     result = result_of(done, len(done), seed, q0_name, config,
                        PlannerConfig.thesis() if printed and variant != "thesis" else None)
-    result.update(workers=workers, remote_workers=remote, poses_this_run=len(todo) - len(failed),
+    result.update(n_requested=n, workers=workers, remote_workers=remote,
+                  poses_this_run=len(todo) - len(failed),
                   startup_s=startup_s if todo else None, seeds_failed=failed,
                   throughput_poses_per_s=progress.rate if progress else None,
                   complete=len(done) == n)
@@ -307,14 +315,22 @@ def main(argv: list[str] | None = None) -> int:
                     help="routable endpoint the remote workers connect to")
     ap.add_argument("--pool-id", default=None, help="namespace prefix of the workers")
     ap.add_argument("--rows", type=Path, default=None,
-                    help="one JSON line per pose, appended as they come; a run with the "
-                         "same file and study resumes (default: beside --json)")
+                    help="one JSON line per pose, appended as they come (default: beside "
+                         "--json, .rows.jsonl)")
+    ap.add_argument("--resume", action="store_true",
+                    help="plan only the poses not in --rows yet (the same study and "
+                         "commit); without it the rows file starts afresh")
     args = ap.parse_args(argv)
     cfg = VARIANTS[args.variant]()
     printed = None if args.no_printed or args.variant == "thesis" else PlannerConfig.thesis()
     rows_path = args.rows or (args.json.with_suffix(".rows.jsonl") if args.json else None)
+    if args.remote_workers and (args.listen is None or args.pool_id is None):
+        ap.error("--remote-workers needs --listen (the endpoint they connect to) and "
+                 "--pool-id (the namespaces they are started in)")
     study = {"seed": args.seed, "q0": args.q0, "variant": args.variant,
-             "printed": printed is not None}
+             "printed": printed is not None, "commit": source_revision()["commit"]}
+    if rows_path is not None and not args.resume and rows_path.exists():
+        rows_path.unlink()  # a new run measures afresh
     rows = RowsFile(rows_path, study) if rows_path is not None else None
     if args.workers > 0 or args.remote_workers > 0:
         if rows is None:

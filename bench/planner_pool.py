@@ -104,31 +104,47 @@ class PlannerPool:
         self.run_ids = ([f"{run_id}-w{i}" for i in range(workers)]
                         + [f"{run_id}-r{j}" for j in range(remote)])
         self.pose_timeout = pose_timeout
+        self.attempts = 3  # a seed fails after this many timeouts on any workers
         port = free_port()
         first = listen or f"tcp/127.0.0.1:{port}"
         host = first.rsplit(":", 1)[0]
-        # every session also listens on a port of its own, so that gossip connects the
-        # peers directly (one hop), as launch.py's unsecured stack does
-        self.buses = [Bus(BusConfig(run_id=rid, source="bench",
+        self.buses: list[Bus] = []
+        self.procs: list[subprocess.Popen] = []
+        self._up = [threading.Event() for _ in self.run_ids]
+        try:  # whatever goes wrong while starting, nothing is left running
+            # every session also listens on a port of its own, so that gossip connects
+            # the peers directly (one hop), as launch.py's unsecured stack does
+            for i, rid in enumerate(self.run_ids):
+                bus = Bus(BusConfig(run_id=rid, source="bench",
                                     listen=(first,) if i == 0 else (f"{host}:0",),
                                     connect=() if i == 0 else (first,),
                                     allow_remote=listen is not None))
-                      for i, rid in enumerate(self.run_ids)]
-        self._up = [threading.Event() for _ in self.run_ids]
-        for i, bus in enumerate(self.buses):
-            bus.subscribe(topics.STATUS, self._on_status(i))
-        local = f"tcp/127.0.0.1:{port}" if listen is None else first
-        self.procs = [subprocess.Popen(
-            [sys.executable, "-m", "services.planner", "--run-id", rid, "--connect", local,
-             "--listen", f"{host}:0", *(["--allow-remote"] if listen else [])], cwd=ROOT,
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            for rid in self.run_ids[:workers]]
-        deadline = time.monotonic() + startup_timeout
-        for i, up in enumerate(self._up):
-            if not up.wait(max(0.0, deadline - time.monotonic())):
-                self.close()
-                raise PoolError(f"planner worker {self.run_ids[i]} did not come up within "
-                                f"{startup_timeout:g} s")
+                self.buses.append(bus)
+                bus.subscribe(topics.STATUS, self._on_status(i))
+            for rid in self.run_ids[:workers]:
+                self.procs.append(subprocess.Popen(
+                    [sys.executable, "-m", "services.planner", "--run-id", rid,
+                     "--connect", first, "--listen", f"{host}:0",
+                     *(["--allow-remote"] if listen else [])], cwd=ROOT,
+                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            self._wait_up(startup_timeout)
+        except BaseException:
+            self.close()
+            raise
+
+    def _wait_up(self, timeout: float) -> None:
+        """Until every worker has beaten once; a local one that exits is an error."""
+        deadline = time.monotonic() + timeout
+        while not all(up.is_set() for up in self._up):
+            dead = [self.run_ids[i] for i, p in enumerate(self.procs) if p.poll() is not None]
+            if dead:
+                raise PoolError(f"planner worker(s) {', '.join(dead)} exited at start-up")
+            if time.monotonic() > deadline:
+                late = [r for r, up in zip(self.run_ids, self._up, strict=True)
+                        if not up.is_set()]
+                raise PoolError(f"planner worker(s) {', '.join(late)} did not come up "
+                                f"within {timeout:g} s")
+            time.sleep(0.2)
 
     def _on_status(self, i: int) -> Callable:
         def on_status(_env, status: Status) -> None:
@@ -136,18 +152,46 @@ class PlannerPool:
                 self._up[i].set()
         return on_status
 
+    def warm_up(self, request: StudyRequest) -> None:
+        """Have every worker build the planners ``request`` needs (before the clock of
+        a throughput starts); a worker that fails it is an error."""
+        def ask(bus: Bus, errors: list[str]) -> None:
+            try:
+                _, reply = bus.query(topics.STUDY_REQUEST, request, timeout=self.pose_timeout)
+                if reply.error:
+                    errors.append(f"{bus.config.run_id}: {reply.error}")
+            except Exception as exc:
+                errors.append(f"{bus.config.run_id}: {exc}")
+        errors: list[str] = []
+        threads = [threading.Thread(target=ask, args=(b, errors)) for b in self.buses]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if errors:
+            raise PoolError("warm-up failed: " + "; ".join(errors))
+
     def run(self, seeds: list[int], request: Callable[[int], StudyRequest],
             on_row: Callable[[dict], None]) -> list[int]:
         """Ask for every seed of ``seeds`` (``request(seed)``), each row to ``on_row``
-        (from the worker threads); returns the seeds no worker could do."""
+        (from the worker threads); returns the seeds that failed: raised in the planner,
+        or timed out :attr:`attempts` times. A worker that times out twice in a row
+        stops (its seed goes back to the others)."""
         todo: queue.SimpleQueue[int] = queue.SimpleQueue()
         for s in seeds:
             todo.put(s)
         failed: list[int] = []
+        tries: dict[int, int] = {}
         lock = threading.Lock()
 
+        def fail(seed: int, why: str) -> None:
+            with lock:
+                failed.append(seed)
+            log.error("seed %d failed: %s", seed, why)
+
         def work(bus: Bus) -> None:
-            while True:
+            timeouts = 0
+            while timeouts < 2:
                 try:
                     seed = todo.get_nowait()
                 except queue.Empty:
@@ -156,24 +200,36 @@ class PlannerPool:
                     _, reply = bus.query(topics.STUDY_REQUEST, request(seed),
                                          timeout=self.pose_timeout)
                 except QueryError as exc:
-                    log.error("worker %s gave up on seed %d: %s", bus.prefix, seed, exc)
-                    todo.put(seed)  # another worker takes it; this one stops
-                    return
-                if reply.error:
+                    timeouts += 1
                     with lock:
-                        failed.append(seed)
-                    log.error("seed %d raised in the planner: %s", seed, reply.error)
+                        tries[seed] = tries.get(seed, 0) + 1
+                        again = tries[seed] < self.attempts
+                    if again:
+                        todo.put(seed)
+                    else:
+                        fail(seed, f"no answer in {self.attempts} tries: {exc}")
                     continue
-                row = json.loads(reply.row_json)
-                row["worker"] = bus.config.run_id  # which planner answered
-                on_row(row)
+                except Exception as exc:  # nothing may lose a seed
+                    fail(seed, f"{type(exc).__name__}: {exc}")
+                    continue
+                timeouts = 0
+                if reply.error:
+                    fail(seed, f"raised in the planner: {reply.error}")
+                    continue
+                try:
+                    row = json.loads(reply.row_json)
+                    row["worker"] = bus.config.run_id  # which planner answered
+                    on_row(row)
+                except Exception as exc:
+                    fail(seed, f"{type(exc).__name__}: {exc}")
+            log.error("worker %s stopped after two timeouts in a row", bus.config.run_id)
 
         threads = [threading.Thread(target=work, args=(b,), daemon=True) for b in self.buses]
         for t in threads:
             t.start()
         for t in threads:
             t.join()
-        while True:  # seeds given back by workers that stopped
+        while True:  # seeds left when every worker stopped
             try:
                 failed.append(todo.get_nowait())
             except queue.Empty:

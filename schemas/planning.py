@@ -240,6 +240,7 @@ class StudyRequest(WireModel):
     start_state: Literal["a", "b"] = "a"
     variant: Literal["default", "thesis", "thesis-literal", "thesis-robot"] = "default"
     printed: bool = True
+    warm_up: bool = False  # only build the planners this study needs (an empty row)
 
 
 class StudyReply(WireModel):

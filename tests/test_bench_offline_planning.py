@@ -92,3 +92,44 @@ def test_the_rows_file_resumes_only_its_own_study(tmp_path) -> None:
     assert again.missing(range(0, 5)) == [0, 2, 4]
     with pytest.raises(PoolError):
         RowsFile(path, {**study, "variant": "thesis"})
+
+
+def test_the_pool_loses_no_seed_when_a_worker_stalls_or_a_pose_fails() -> None:
+    """A worker that never answers stops after two timeouts and its seeds go to the
+    other; a pose that raises in the planner fails; a pose no worker answers fails after
+    three tries; every other seed gives its row once."""
+    import json
+    from types import SimpleNamespace
+
+    from bench.planner_pool import PlannerPool
+    from common.errors import QueryError
+    from schemas.planning import StudyReply, StudyRequest
+
+    class Bus:
+        def __init__(self, name: str, answer) -> None:
+            self.config = SimpleNamespace(run_id=name)
+            self.answer = answer
+
+        def query(self, spec, request: StudyRequest, timeout: float):
+            return None, self.answer(request)
+
+    def stalled(request):
+        raise QueryError("no reply within 300 s")
+
+    def healthy(request):
+        if request.seed == 3:
+            return StudyReply(request_id=request.request_id, error="ValueError: boom")
+        if request.seed == 4:
+            raise QueryError("no reply within 300 s")
+        return StudyReply(request_id=request.request_id,
+                          row_json=json.dumps({"seed": request.seed, "verified": True}))
+
+    pool = object.__new__(PlannerPool)
+    pool.pose_timeout, pool.attempts = 1.0, 3
+    pool.buses = [Bus("w0", stalled), Bus("w1", healthy)]
+    rows: list[dict] = []
+    failed = pool.run(list(range(8)), lambda s: StudyRequest(request_id=f"p{s}", seed=s),
+                      rows.append)
+    assert failed == [3, 4]
+    assert sorted(r["seed"] for r in rows) == [0, 1, 2, 5, 6, 7]  # each once
+    assert {r["worker"] for r in rows} == {"w1"}

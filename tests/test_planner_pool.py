@@ -51,7 +51,7 @@ def test_a_pool_resumes_and_plans_as_the_process_does(tmp_path: Path,
     starter = threading.Thread(target=lambda: remote.append(_remote_worker(port, "tp-r0")))
     starter.start()
     try:
-        assert main(["--n", "4", "--seed", "5", "--no-printed", "--workers", "1",
+        assert main(["--n", "4", "--seed", "5", "--no-printed", "--workers", "1", "--resume",
                      "--remote-workers", "1", "--listen", f"tcp/127.0.0.1:{port}",
                      "--pool-id", "tp", "--json", str(report)]) == 0
     finally:

@@ -209,7 +209,7 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
                             start_state=st.sampled_from(["a", "b"]),
                             variant=st.sampled_from(["default", "thesis", "thesis-literal",
                                                      "thesis-robot"]),
-                            printed=st.booleans()),
+                            printed=st.booleans(), warm_up=st.booleans()),
     StudyReply: st.builds(StudyReply, request_id=name, row_json=st.text(max_size=40),
                           error=st.text(max_size=20)),
     Plan: st.builds(
@@ -603,7 +603,7 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
                     pose_obj_in_base=_rpose(rng), rough=True, q_taken=[_rvec(rng, 7)],
                     reason="one marker \u00e9"),
         StudyRequest(request_id="study-\u00e9", seed=20001, start_state="b",
-                     variant="thesis-robot", printed=False),
+                     variant="thesis-robot", printed=False, warm_up=True),
         StudyReply(request_id="study-\u00e9", row_json='{"seed": 20001}', error="IK \u00e9"),
         ViewReply(plan=Plan(revision=4, request_id="view-3",
                             segments=[_rsegment(rng, "retreat", 21)],

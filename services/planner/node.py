@@ -356,8 +356,11 @@ class PlannerNode(WaitingNode):
         16: a pool of planner services answers ``bench.offline_planning --workers``);
         never raises: a pose that raises is an ``error`` reply."""
         with self._lock:
-            self.counters["study_poses"] += 1
             try:
+                if request.warm_up:
+                    self._study.prepare(request.variant, request.printed)
+                    return StudyReply(request_id=request.request_id)
+                self.counters["study_poses"] += 1
                 row = self._study.row(request.seed, request.start_state, request.variant,
                                       request.printed)
                 return StudyReply(request_id=request.request_id, row_json=json.dumps(row))

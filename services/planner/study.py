@@ -17,6 +17,7 @@ from services.planner.config import PlannerConfig
 from services.planner.grasp import choose_grasp, grasp_candidates, optimal_grasp_angle
 from services.planner.outcome import PlanOutcome, record_of
 from services.planner.planner import PROBLEMS, OfflinePlanner
+from services.planner.solver import wall_time_stops
 
 __all__ = ["VARIANTS", "StudyPlanners", "failure_cause", "plan_pose", "pose_parameters"]
 
@@ -99,6 +100,7 @@ def plan_pose(seed: int, q0: np.ndarray, planner: OfflinePlanner,
     variant has a retry loop, the plan with retries. Returns the row."""
     H = random_object_pose(seed)
     row: dict = {"seed": seed, "pose": pose_parameters(seed)}
+    stops = wall_time_stops()
     if printed is not None:
         out_p = printed.plan(H, q0=q0)
         _finger_problems_without_ik(printed, H, out_p)
@@ -120,6 +122,8 @@ def plan_pose(seed: int, q0: np.ndarray, planner: OfflinePlanner,
                     if out.verification is not None else None),
         "iterations": {p: r.iterations for p, r in out.records.items()},
         "solve_s": {p: r.solve_time_s for p, r in out.records.items()},
+        # IPOPT runs of this pose stopped by max_wall_time: a result of the machine's speed
+        "ipopt_wall_time_stops": wall_time_stops() - stops,
     })
     return row
 
@@ -140,6 +144,12 @@ class StudyPlanners:
         if variant not in self._planners:
             self._planners[variant] = OfflinePlanner(VARIANTS[variant]())
         return self._planners[variant]
+
+    def prepare(self, variant: str, printed: bool) -> None:
+        """Build the planners a study of ``variant`` (and the printed pass) needs."""
+        self.get(variant)
+        if printed and variant != "thesis":
+            self.get("thesis")
 
     def row(self, seed: int, q0_name: str, variant: str, printed: bool) -> dict:
         """:func:`plan_pose` of pose ``seed`` from start state (6.1a) or (6.1b)."""
