@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from common.convert import matrix_from_pose
+from common.lateness import histogram_from_counters, quantile_upper_bound_us
 from launcher.fault_injector import FaultInjector
 from launcher.observer import Observer
 from launcher.supervisor import Supervisor
@@ -221,7 +222,9 @@ def realtime_block(mode: str | None, sim_counters: dict) -> dict:
     ``held``: in realtime, whether the loop held real time (fresh-torque ratio >=
     ``FRESH_TORQUE_RATIO_MIN`` and no watchdog hold); None in lockstep, where the wall
     clock does not pace the loop, and when the counters do not tell (the summary then
-    says "real time not measured"). A figure the counters lack is None.
+    says "real time not measured"). A figure the counters lack is None. In realtime,
+    ``lateness_histogram``: ticks per lateness bin (``common.lateness``), and
+    ``lateness_p50_ms`` / ``p95`` / ``p99``: upper bounds (the bins' upper edges).
     """
     ticks, fresh = _int(sim_counters.get("steps")), _int(sim_counters.get("ticks_fresh_torque"))
     holds = _int(sim_counters.get("watchdog_holds"))
@@ -241,7 +244,18 @@ def realtime_block(mode: str | None, sim_counters: dict) -> dict:
                             else None),
         "watchdog_holds": holds,
         "held": held,
+        **_lateness(mode, sim_counters),
     }
+
+
+def _lateness(mode: str | None, sim_counters: dict) -> dict:
+    """The tick lateness distribution of a realtime run (module ``common.lateness``)."""
+    hist = histogram_from_counters(sim_counters) if mode == "realtime" else None
+    out: dict = {"lateness_histogram": hist}
+    for q in (50, 95, 99):
+        bound = quantile_upper_bound_us(hist, q / 100) if hist is not None else None
+        out[f"lateness_p{q}_ms"] = bound / 1000.0 if bound is not None else None
+    return out
 
 
 def cpu_block(services: dict[str, float] | None) -> dict | None:

@@ -226,7 +226,10 @@ def test_realtime_block_from_the_sim_counters() -> None:
     rt = realtime_block("realtime", SIM_REALTIME_FAILED)
     assert rt == {"mode": "realtime", "ticks": 15202, "ticks_without_fresh_torque": 11362,
                   "fresh_torque_ratio": 3840 / 15202, "overruns": 15178,
-                  "max_lateness_ms": 42.017, "watchdog_holds": 16, "held": False}
+                  "max_lateness_ms": 42.017, "watchdog_holds": 16, "held": False,
+                  # a sim before the lateness histogram (common.lateness): not told
+                  "lateness_histogram": None, "lateness_p50_ms": None,
+                  "lateness_p95_ms": None, "lateness_p99_ms": None}
     good = {"steps": 10000, "ticks_fresh_torque": 9950, "realtime_overruns": 3,
             "max_lateness_us": 1500, "watchdog_holds": 0}
     assert realtime_block("realtime", good)["held"] is True

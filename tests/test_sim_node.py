@@ -161,9 +161,13 @@ def test_realtime_mode_is_paced_to_the_wall_clock(stack) -> None:
     node.config.camera_rate = 0.0
     node._cam_every = 0
     accepted0 = core.counters["torque_accepted"]
+    ticks0 = sum(node.lateness.counters().values())
     t0 = time.monotonic()
     _run(node, 300)
     wall = time.monotonic() - t0
+    # every paced tick lands in the lateness histogram (the heartbeat carries it)
+    assert sum(node.lateness.counters().values()) - ticks0 == 300
+    assert "lateness_le_1000_us" in node.status().counters
     # the same 300 physics steps unpaced: on a machine where a step costs more than its
     # 1 ms (measured 1.1-1.6 ms on a slow day), realtime runs as fast as it can and the
     # bound follows the machine; on a quick one it stays 1 s (slack for a loaded CI)

@@ -76,6 +76,7 @@ import numpy as np
 from common.bus import BusLike
 from common.convert import matrix_from_pose, pose_from_matrix
 from common.faults import Fault, FractionPicker, active
+from common.lateness import LatenessHistogram
 from common.node import Heartbeat, subscription_counters
 from common.recording import Recorder
 from models import grasp_object
@@ -142,6 +143,7 @@ class SimNode:
                          "render_wait_us": 0, "frames_late": 0,
                          "frames_skipped_render_busy": 0, "render_worker_failures": 0,
                          "frames_lost_render": 0, "states_republished": 0}
+        self.lateness = LatenessHistogram()  # realtime: the episode's tick lateness
         self._state_msg: JointState | None = None  # the newest joint state published
         self._sub_torque = bus.subscribe(topics.TORQUE, self._on_torque)
         self._sub_finger = bus.subscribe(topics.FINGER_VELOCITY, self._on_finger)
@@ -227,6 +229,7 @@ class SimNode:
                 self._renderer.discard()
                 self._cam_prev = None
                 self.counters = dict.fromkeys(self.counters, 0)  # the episode's, as the core's
+                self.lateness.reset()
                 with self._cond:
                     self._halt_at = None
                 self._render_base = (self._renderer.failures, self._renderer.lost)
@@ -408,6 +411,7 @@ class SimNode:
                 log.debug("finger command rejected: %s", exc)
         if not lockstep:
             lag = time.monotonic() - wall_target
+            self.lateness.add(lag)
             self.counters["max_lateness_us"] = max(self.counters["max_lateness_us"],
                                                    int(lag * 1e6))
             if lag > TIME_STEP:
@@ -417,7 +421,7 @@ class SimNode:
 
     def status(self) -> Status:
         """The heartbeat: core and node counters, the command keys' decode counters."""
-        counters = {**self.core.counters, **self.counters,
+        counters = {**self.core.counters, **self.counters, **self.lateness.counters(),
                     **{f"unsafe_{k}": n for k, n in self.core.safety.counts.items()},
                     **safety_peak_counters(self.core.safety.peaks)}
         for name, sub in (("torque", self._sub_torque), ("finger_velocity", self._sub_finger)):
