@@ -54,3 +54,23 @@ def test_the_realtime_block_gives_the_distribution_in_realtime_only() -> None:
     assert rt["lateness_p50_ms"] == pytest.approx(0.5) and rt["lateness_p99_ms"] == 0.5
     lock = realtime_block("lockstep", sim)
     assert lock["lateness_histogram"] is None and lock["lateness_p95_ms"] is None
+
+
+def test_the_loop_benchmark_sums_the_episodes_histograms() -> None:
+    from bench.realtime import aggregate
+
+    def episode(lags_s: list[float], held: bool, ratio: float) -> dict:
+        h = LatenessHistogram()
+        for lag in lags_s:
+            h.add(lag)
+        return {"lateness_histogram": h.counters(), "held": held,
+                "fresh_torque_ratio": ratio, "watchdog_holds": 0 if held else 2,
+                "success": held}
+
+    agg = aggregate([episode([0.0] * 98 + [0.003] * 2, True, 0.998),
+                     episode([0.0002] * 50 + [0.02] * 50, False, 0.6)])
+    assert agg["episodes"] == 2 and agg["held"] == 1 and agg["successes"] == 1
+    assert sum(agg["lateness_histogram"].values()) == 200
+    assert agg["lateness_p50_ms"] == 0.25 and agg["lateness_p95_ms"] == 50.0
+    assert agg["fresh_torque_ratio_worst"] == 0.6 and agg["watchdog_holds_total"] == 2
+    assert aggregate([{"held": None}])["lateness_histogram"] is None
