@@ -1,0 +1,177 @@
+"""Object motions of a dynamic-grasping task (issue 17): the planar motion of the support
+that carries the object, as in the field's dynamic-grasping benchmark (Akinola et al.,
+IROS 2021: the object rides a 1 m path; linear at 1 / 3 / 5 cm/s in a random direction,
+linear with the speed stepping from 5 to 3 cm/s, circular at 3 cm/s, sinusoidal at
+1 cm/s), plus a turntable.
+
+A :class:`MotionTask` gives the support's displacement from where it starts, in the
+base's x-y plane, at any time t [s] (:meth:`MotionTask.offset`) and its rate
+(:meth:`MotionTask.velocity`); the object, carried by the support, moves with it rigidly:
+``transform_object_to_base(t) = D(t) @ transform_object_to_base(0)`` with
+:meth:`MotionTask.displacement`. The path is measured by its arc length s(t) [m], which
+stops at :data:`PATH_LENGTH` (the support stops: the end of the path). Pure: no I/O.
+
+Shapes (our readings where the benchmark gives none; docs/models.md):
+
+- ``still``: no motion (the thesis' task);
+- ``linear``: a straight line in direction ``heading``;
+- ``vary``: the same line, the speed stepping from ``speed`` to ``speed_end`` at half
+  the path;
+- ``circular``: an arc of radius :data:`CIRCLE_RADIUS_M` turning left from ``heading``,
+  the support translated along it (its orientation kept);
+- ``sinusoid``: a line in direction ``heading`` with a lateral sine of amplitude
+  :data:`SINE_AMPLITUDE_M` and wavelength :data:`SINE_WAVELENGTH_M`; ``speed`` is the
+  speed along the line;
+- ``turntable``: a plate turning about a centre :data:`TURNTABLE_RADIUS_M` to the left
+  of the start (direction ``heading`` + 90 deg) at ``speed`` / radius [rad/s]: position
+  and orientation turn together.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.errors import ModelError
+
+__all__ = ["CIRCLE_RADIUS_M", "KINDS", "PATH_LENGTH", "SINE_AMPLITUDE_M",
+           "SINE_WAVELENGTH_M", "TURNTABLE_RADIUS_M", "MotionError", "MotionTask",
+           "parse_motion"]
+
+KINDS = ("still", "linear", "vary", "circular", "sinusoid", "turntable")
+PATH_LENGTH = 1.0  # [m] the benchmark's path
+CIRCLE_RADIUS_M = 0.25  # [m] circular: a 1 m arc turns 229 deg
+SINE_AMPLITUDE_M = 0.05  # [m] sinusoid: lateral amplitude
+SINE_WAVELENGTH_M = 0.5  # [m] sinusoid: two periods over the path
+TURNTABLE_RADIUS_M = 0.15  # [m] turntable: the object's distance from the axis
+MAX_SPEED = 1.0  # [m/s] refused above (a typo, not a task)
+
+
+class MotionError(ModelError):
+    """A motion task that cannot be: an unknown kind, a speed out of range."""
+
+
+@dataclass(frozen=True)
+class MotionTask:
+    """One seeded motion of the support (module docstring)."""
+
+    kind: str = "still"
+    speed: float = 0.0  # [m/s] along the path (turntable: of the object on the plate)
+    speed_end: float | None = None  # [m/s] vary: after the step at half the path
+    heading: float = 0.0  # [rad] direction of the path at its start, about the base z
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise MotionError(f"unknown motion {self.kind!r}; known: {', '.join(KINDS)}")
+        speeds = [self.speed] + ([] if self.speed_end is None else [self.speed_end])
+        if not all(math.isfinite(v) and 0.0 <= v <= MAX_SPEED for v in speeds):
+            raise MotionError(f"speeds must be in [0, {MAX_SPEED}] m/s, got {speeds}")
+        if not math.isfinite(self.heading):
+            raise MotionError(f"heading must be finite, got {self.heading}")
+        if (self.kind == "vary") != (self.speed_end is not None):
+            raise MotionError("speed_end goes with vary, and only with it")
+        if self.kind != "still" and self.speed <= 0.0:
+            raise MotionError(f"{self.kind} needs a speed above 0")
+
+    # ------------------------------------------------------------------ arc length
+    def arc_length(self, t: float) -> float:
+        """s(t) [m]: the path travelled by time t (0 before t = 0, at most PATH_LENGTH)."""
+        if self.kind == "still" or t <= 0.0:
+            return 0.0
+        if self.kind == "vary":
+            t_half = 0.5 * PATH_LENGTH / self.speed
+            s = (self.speed * t if t <= t_half
+                 else 0.5 * PATH_LENGTH + self.speed_end * (t - t_half))  # type: ignore[operator]
+        else:
+            s = self.speed * t
+        return min(s, PATH_LENGTH)
+
+    def path_speed(self, t: float) -> float:
+        """ds/dt [m/s] at t (0 once the path has ended)."""
+        if self.kind == "still" or t < 0.0 or self.arc_length(t) >= PATH_LENGTH:
+            return 0.0
+        if self.kind == "vary" and self.arc_length(t) >= 0.5 * PATH_LENGTH:
+            return float(self.speed_end)  # type: ignore[arg-type]
+        return self.speed
+
+    def end_time(self) -> float:
+        """[s] when the support reaches the end of its path (inf when still)."""
+        if self.kind == "still":
+            return math.inf
+        if self.kind == "vary":
+            t_half = 0.5 * PATH_LENGTH / self.speed
+            return t_half + (0.5 * PATH_LENGTH / self.speed_end  # type: ignore[operator]
+                             if self.speed_end else math.inf)
+        return PATH_LENGTH / self.speed
+
+    # ------------------------------------------------------------------ the motion
+    def _local(self, s: float) -> tuple[np.ndarray, float, np.ndarray, float]:
+        """At arc length s, in the path's frame (x along ``heading``): the offset [m], the
+        turn [rad] and their derivatives with respect to s."""
+        if self.kind in ("still", "linear", "vary"):
+            return np.array([s, 0.0]), 0.0, np.array([1.0, 0.0]), 0.0
+        if self.kind == "circular":
+            r, a = CIRCLE_RADIUS_M, s / CIRCLE_RADIUS_M
+            return (np.array([r * math.sin(a), r * (1.0 - math.cos(a))]), 0.0,
+                    np.array([math.cos(a), math.sin(a)]), 0.0)
+        if self.kind == "sinusoid":
+            k = 2.0 * math.pi / SINE_WAVELENGTH_M
+            return (np.array([s, SINE_AMPLITUDE_M * math.sin(k * s)]), 0.0,
+                    np.array([1.0, SINE_AMPLITUDE_M * k * math.cos(k * s)]), 0.0)
+        # turntable: the start lies TURNTABLE_RADIUS_M to the right of the axis
+        r, a = TURNTABLE_RADIUS_M, s / TURNTABLE_RADIUS_M
+        return (np.array([r * math.sin(a), r * (1.0 - math.cos(a))]), a,
+                np.array([math.cos(a), math.sin(a)]), 1.0 / r)
+
+    def _rotate(self, v: np.ndarray) -> np.ndarray:
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+
+    def offset(self, t: float) -> tuple[np.ndarray, float]:
+        """The support's displacement at t from its start: ([dx, dy] [m] in the base
+        frame, the turn about z [rad])."""
+        d, yaw, _, _ = self._local(self.arc_length(t))
+        return self._rotate(d), yaw
+
+    def velocity(self, t: float) -> tuple[np.ndarray, float]:
+        """The rate of :meth:`offset` at t: ([vx, vy] [m/s], yaw rate [rad/s])."""
+        v = self.path_speed(t)
+        _, _, dd, dyaw = self._local(self.arc_length(t))
+        return self._rotate(dd) * v, dyaw * v
+
+    def displacement(self, t: float, start_xy: np.ndarray) -> np.ndarray:
+        """D(t), 4 x 4: the base-frame motion of the support since t = 0 for a point that
+        started at ``start_xy`` [m] (the turn is about that point's start): a body at
+        ``H(0)`` on the support is at ``D(t) @ H(0)``."""
+        d, yaw = self.offset(t)
+        c, s = math.cos(yaw), math.sin(yaw)
+        D = np.eye(4)
+        D[:2, :2] = [[c, -s], [s, c]]
+        p0 = np.asarray(start_xy, dtype=float)[:2]
+        D[:2, 3] = p0 + d - D[:2, :2] @ p0
+        return D
+
+
+def parse_motion(spec: str, seed: int = 0) -> MotionTask:
+    """A task from launch.py's ``--motion``: ``still``, ``linear:V[:HEADING_DEG]``,
+    ``circular:V``, ``sinusoid:V``, ``vary:V0-V1``, ``turntable:V`` (V in m/s); the
+    heading, when not given, drawn uniformly from ``seed``."""
+    kind, _, rest = spec.partition(":")
+    parts = rest.split(":") if rest else []
+    heading = (math.radians(float(parts[1])) if len(parts) > 1
+               else float(np.random.default_rng(seed).uniform(0.0, 2.0 * math.pi)))
+    try:
+        if kind == "still":
+            return MotionTask()
+        if not parts:
+            raise MotionError(f"--motion {spec!r}: give a speed, e.g. {kind}:0.05")
+        if kind == "vary":
+            v0, _, v1 = parts[0].partition("-")
+            return MotionTask("vary", float(v0), float(v1), heading)
+        return MotionTask(kind, float(parts[0]), None, heading)
+    except MotionError:
+        raise
+    except ValueError as exc:  # a speed that is not a number
+        raise MotionError(f"--motion {spec!r}: {exc}") from exc

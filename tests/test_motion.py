@@ -1,0 +1,93 @@
+"""Object motions of a dynamic-grasping task (models.motion, issue 17): the velocity is
+the derivative of the offset, the speed along the path is the task's, the path ends at
+1 m, each shape keeps its invariant, and bad specs are refused."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from models.motion import (
+    CIRCLE_RADIUS_M,
+    KINDS,
+    PATH_LENGTH,
+    SINE_AMPLITUDE_M,
+    TURNTABLE_RADIUS_M,
+    MotionError,
+    MotionTask,
+    parse_motion,
+)
+
+TASKS = [MotionTask("linear", 0.05, heading=0.7), MotionTask("vary", 0.05, 0.03, 2.0),
+         MotionTask("circular", 0.03, heading=-1.0), MotionTask("sinusoid", 0.01, heading=3.0),
+         MotionTask("turntable", 0.10, heading=0.3)]
+
+
+@pytest.mark.parametrize("task", TASKS, ids=lambda t: t.kind)
+def test_the_velocity_is_the_derivative_of_the_offset(task: MotionTask) -> None:
+    h = 1e-6
+    for t in np.linspace(0.1, 0.9 * task.end_time(), 9):
+        (d1, y1), (d0, y0) = task.offset(t + h), task.offset(t - h)
+        v, w = task.velocity(t)
+        assert np.allclose((d1 - d0) / (2 * h), v, atol=1e-6)
+        assert (y1 - y0) / (2 * h) == pytest.approx(w, abs=1e-6)
+
+
+@pytest.mark.parametrize("task", TASKS, ids=lambda t: t.kind)
+def test_the_path_is_one_metre_and_then_the_support_stops(task: MotionTask) -> None:
+    t_end = task.end_time()
+    assert task.arc_length(t_end) == pytest.approx(PATH_LENGTH)
+    assert task.arc_length(t_end + 5.0) == PATH_LENGTH
+    v, w = task.velocity(t_end + 1.0)
+    assert np.all(v == 0.0) and w == 0.0
+    assert task.offset(-1.0)[0].tolist() == [0.0, 0.0]
+
+
+def test_each_shape_keeps_its_invariant() -> None:
+    line = MotionTask("linear", 0.05, heading=math.radians(30))
+    d, yaw = line.offset(4.0)
+    assert np.allclose(d, 0.2 * np.array([math.cos(math.radians(30)),
+                                         math.sin(math.radians(30))])) and yaw == 0.0
+    assert np.linalg.norm(line.velocity(4.0)[0]) == pytest.approx(0.05)
+    vary = MotionTask("vary", 0.05, 0.03)
+    assert vary.path_speed(5.0) == 0.05 and vary.path_speed(11.0) == 0.03
+    assert vary.end_time() == pytest.approx(10.0 + 0.5 / 0.03)
+    arc = MotionTask("circular", 0.03)
+    centre = np.array([0.0, CIRCLE_RADIUS_M])
+    for t in (3.0, 11.0, 30.0):
+        assert np.linalg.norm(arc.offset(t)[0] - centre) == pytest.approx(CIRCLE_RADIUS_M)
+        assert arc.offset(t)[1] == 0.0  # translated, not turned
+    sine = MotionTask("sinusoid", 0.01)
+    lateral = [sine.offset(t)[0][1] for t in np.linspace(0, 100, 2001)]
+    assert max(lateral) == pytest.approx(SINE_AMPLITUDE_M, rel=1e-3)
+    table = MotionTask("turntable", 0.10, heading=0.3)
+    start = np.array([0.7, 0.1])
+    axis = start + TURNTABLE_RADIUS_M * np.array([-math.sin(0.3), math.cos(0.3)])
+    for t in (0.5, 2.0, 7.0):
+        D = table.displacement(t, start)
+        p = (D @ np.array([*start, 0.2, 1.0]))[:2]
+        assert np.linalg.norm(p - axis) == pytest.approx(TURNTABLE_RADIUS_M)
+        turn = math.atan2(D[1, 0], D[0, 0]) - 0.10 * t / TURNTABLE_RADIUS_M
+        assert math.remainder(turn, 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
+        # a point of the plate off the object keeps its distance to the object
+        q = (D @ np.array([start[0] + 0.05, start[1], 0.2, 1.0]))[:2]
+        assert np.linalg.norm(q - p) == pytest.approx(0.05)
+
+
+def test_specs_parse_and_bad_ones_are_refused() -> None:
+    assert parse_motion("still") == MotionTask()
+    t = parse_motion("linear:0.05:90")
+    assert t.kind == "linear" and t.speed == 0.05 and t.heading == pytest.approx(math.pi / 2)
+    assert parse_motion("vary:0.05-0.03").speed_end == 0.03
+    a, b = parse_motion("circular:0.03", seed=1), parse_motion("circular:0.03", seed=1)
+    assert a == b and a.heading != parse_motion("circular:0.03", seed=2).heading
+    assert {parse_motion(f"{k}:0.02" if k != "vary" else "vary:0.02-0.01").kind
+            for k in KINDS} == set(KINDS)
+    for bad in ("linear", "linear:fast", "warp:0.1", "linear:-0.1", "linear:5", "vary:0.05",
+                "turntable:0"):
+        with pytest.raises(MotionError):
+            parse_motion(bad)
+    with pytest.raises(MotionError):
+        MotionTask("linear", 0.05, speed_end=0.03)
