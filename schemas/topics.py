@@ -211,6 +211,12 @@ RESET = QuerySpec(
     "sim/reset", EpisodeResetRequest, EpisodeResetReply, 10.0, description="episode reset"
 )
 
+def reliable(topic: TopicSpec) -> TopicSpec:
+    """``topic`` delivered without loss: a publisher blocks under congestion instead of
+    dropping (the deterministic lockstep, where every message must arrive)."""
+    return replace(topic, congestion=Congestion.BLOCK)
+
+
 #: a query's reply in a message recording: the key of its request + this suffix
 QUERY_REPLY_SUFFIX = "/reply"
 

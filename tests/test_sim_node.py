@@ -259,3 +259,23 @@ class _Delayed:
     def put(self, msg, *, stamp: float, valid: bool = True) -> int:
         time.sleep(self._delay)
         return self._pub.put(msg, stamp=stamp, valid=valid)
+
+
+def test_the_deterministic_lockstep_never_drops_a_state_clock_or_truth() -> None:
+    """Under congestion the sim's 1 kHz topics drop (a robot's newest state counts); in
+    the deterministic lockstep every message must arrive, so they block instead."""
+    from schemas.topics import Congestion
+
+    core = SimCore(SimConfig(camera_scale=0.25))
+    try:
+        for sync, want in ((True, Congestion.BLOCK), (False, Congestion.DROP)):
+            node = SimNode(MemoryNetwork().bus("sim"), core, NodeConfig(sync=sync))
+            try:
+                for pub in (node._pub_state, node._pub_clock, node._pub_truth):
+                    assert pub.topic.congestion is want, (sync, pub.topic.key)
+                    assert pub.topic.key in (topics.JOINT_STATE.key, topics.CLOCK.key,
+                                             topics.TRUTH.key)
+            finally:
+                node.close()
+    finally:
+        core.close()

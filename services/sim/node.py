@@ -87,6 +87,7 @@ from schemas.image import CameraImage
 from schemas.perception import Contact, GroundTruth, UnsafeEvent
 from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueCommand
 from schemas.system import EpisodeResetReply, EpisodeResetRequest, SimHalt, Status
+from schemas.topics import reliable
 from services.sim.camera import SceneSnapshot
 from services.sim.camera_sensor import CameraMotion, camera_twist
 from services.sim.core import CommandError, SimCore, SimError, start_configuration
@@ -122,10 +123,15 @@ class SimNode:
         self._scene_log = SimSceneLog(self.rec, core, every(self.config.record_rate))
         if self.rec.enabled:
             self._scene_log.log_static()
-        self._pub_state = bus.publisher(topics.JOINT_STATE)
+        # the deterministic lockstep takes every state, clock and truth: never dropped
+        # under congestion (the sim waits for the controller's answer anyway; a dropped
+        # state was a counted loss, ``joint_state_gaps``, a dropped truth would move the
+        # evaluation's samples)
+        lossless = reliable if self.config.sync else (lambda topic: topic)
+        self._pub_state = bus.publisher(lossless(topics.JOINT_STATE))
         self._pub_image = bus.publisher(topics.IMAGE)
-        self._pub_clock = bus.publisher(topics.CLOCK)
-        self._pub_truth = bus.publisher(topics.TRUTH)
+        self._pub_clock = bus.publisher(lossless(topics.CLOCK))
+        self._pub_truth = bus.publisher(lossless(topics.TRUTH))
         self._pub_unsafe = bus.publisher(topics.UNSAFE)
         self.heartbeat = Heartbeat(bus, "sim", self.status, lambda: self.core.time,
                                    self.config.status_period)
