@@ -178,10 +178,11 @@ def test_realtime_mode_is_paced_to_the_wall_clock(stack) -> None:
     assert wall > 0.28  # never faster than the wall clock
     assert wall < max(1.0, 4.0 * unpaced), (wall, unpaced)  # no pacing beyond the clock
     # fresh commands are used: the mock controller answers each state, but on a loaded
-    # machine (2 cores, other processes) it misses many of the 1 ms slots (18 of 300 in
-    # one loaded run); counted within this test (the counters are the episode's since
-    # issue 18; before, the counts of earlier tests made a floor of 50 hold by itself)
-    assert core.counters["torque_accepted"] - accepted0 >= 10
+    # machine (2 cores, other processes) it misses most of the 1 ms slots (18 of 300 in
+    # one loaded run, 6 in a full suite on 2026-12-22), so the floor is "some": a
+    # realtime loop that ignored the commands takes none (counted within this test: the
+    # counters are the episode's since issue 18)
+    assert core.counters["torque_accepted"] - accepted0 >= 1
 
 
 def test_rerun_recording_of_the_sim_verifies(tmp_path) -> None:
