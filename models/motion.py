@@ -47,6 +47,9 @@ SINE_AMPLITUDE_M = 0.05  # [m] sinusoid: lateral amplitude
 SINE_WAVELENGTH_M = 0.5  # [m] sinusoid: two periods over the path
 TURNTABLE_RADIUS_M = 0.15  # [m] turntable: the object's distance from the axis
 MAX_SPEED = 1.0  # [m/s] refused above (a typo, not a task)
+#: salts the heading's random stream: the object's pose (6.3) draws from the plain seed,
+#: and the same stream would tie the heading to the object's x
+MOTION_SALT = 0xD1A6
 
 
 class MotionError(ModelError):
@@ -160,8 +163,9 @@ def parse_motion(spec: str, seed: int = 0) -> MotionTask:
     heading, when not given, drawn uniformly from ``seed``."""
     kind, _, rest = spec.partition(":")
     parts = rest.split(":") if rest else []
+    rng = np.random.default_rng(np.random.SeedSequence([MOTION_SALT, int(seed)]))
     heading = (math.radians(float(parts[1])) if len(parts) > 1
-               else float(np.random.default_rng(seed).uniform(0.0, 2.0 * math.pi)))
+               else float(rng.uniform(0.0, 2.0 * math.pi)))
     try:
         if kind == "still":
             return MotionTask()

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from models.grasp_object import random_object_pose
 from models.motion import (
     CIRCLE_RADIUS_M,
     KINDS,
@@ -91,3 +92,15 @@ def test_specs_parse_and_bad_ones_are_refused() -> None:
             parse_motion(bad)
     with pytest.raises(MotionError):
         MotionTask("linear", 0.05, speed_end=0.03)
+
+
+def test_the_heading_is_not_tied_to_the_object_pose_of_the_same_seed() -> None:
+    """The object's pose (6.3) draws from the plain seed: the heading must not follow
+    its x (one stream for both made heading / 2 pi equal the x fraction exactly)."""
+    from models.params import SCENARIO
+
+    lo, hi = SCENARIO.object_xyz_min[0], SCENARIO.object_xyz_max[0]
+    for seed in range(20):
+        x = random_object_pose(seed)[0, 3]
+        heading = parse_motion("linear:0.05", seed=seed).heading
+        assert abs(heading / (2 * math.pi) - (x - lo) / (hi - lo)) > 1e-6, seed
