@@ -38,7 +38,7 @@ from schemas.envelope import Envelope
 from schemas.errors import DecodeError
 from schemas.wire import PREFIX, decode
 
-__all__ = ["MAGIC_LINE", "MessageRecorder", "RecordedMessage", "read_messages",
+__all__ = ["MAGIC_LINE", "MessageRecorder", "RecordedMessage", "frame_head", "read_messages",
            "write_messages"]
 
 MAGIC_LINE = b"DGREC 1\n"
@@ -153,15 +153,25 @@ def read_messages(path: Path, decode_messages: bool = True) -> Iterator[Recorded
         yield RecordedMessage(key, env, msg, frame, bool(flags & _NO_PIXELS))
 
 
-def _envelope_only(frame: bytes) -> Envelope | None:
-    """The envelope of an image frame whose pixels were left out."""
+def frame_head(frame: bytes) -> tuple[int, dict[str, Any]] | None:
+    """(schema version, JSON head: envelope fields and ``msg``) of a frame, read without
+    its blob (an image whose pixels were left out); None when unreadable."""
     try:
         _magic, _fv, name_len, version, header_len = PREFIX.unpack_from(frame, 0)
         start = PREFIX.size + name_len
-        head = json.loads(frame[start:start + header_len])
+        return version, json.loads(frame[start:start + header_len])
+    except (ValueError, struct.error):
+        return None
+
+
+def _envelope_only(frame: bytes) -> Envelope | None:
+    """The envelope of an image frame whose pixels were left out."""
+    got = frame_head(frame)
+    try:
+        version, head = got  # type: ignore[misc]
         return Envelope(schema_version=version, stamp=head["stamp"], seq=head["seq"],
                         source=head["source"], valid=head.get("valid", True))
-    except (ValueError, KeyError, struct.error):
+    except (TypeError, KeyError, ValueError):
         return None
 
 

@@ -40,10 +40,9 @@ from common.faults import for_service
 from common.node import ServiceContext
 from common.recording import Recorder
 from launcher.errors import LaunchError
-from launcher.message_log import RecordedMessage, read_messages
+from launcher.message_log import RecordedMessage, frame_head, read_messages
 from schemas import topics
 from schemas.image import CameraImage
-from schemas.wire import PREFIX
 
 __all__ = ["EXACT", "OTHER_MACHINE", "REPLAYABLE", "ReplayError", "ReplayResult", "ReplaySpec",
            "Tolerance", "compare", "replay"]
@@ -156,12 +155,8 @@ def _body(m: RecordedMessage) -> dict[str, Any] | None:
         body[_PIXELS] = hashlib.sha256(m.message.pixels.tobytes()).hexdigest()
         return body
     if m.message is None:
-        try:
-            _magic, _fv, name_len, _sv, header_len = PREFIX.unpack_from(m.frame, 0)
-            start = PREFIX.size + name_len
-            return json.loads(m.frame[start:start + header_len])["msg"]
-        except (ValueError, KeyError, struct.error):
-            return None
+        head = frame_head(m.frame)
+        return head[1].get("msg") if head is not None else None
     return _without_wall_clock(m.message.model_dump())
 
 

@@ -105,22 +105,38 @@ def test_the_answer_to_a_runs_last_input_is_counted_apart(run_dir: Path) -> None
     assert result.after_end == {"sim/joint_state": 1}
 
 
-def test_a_changed_pixel_of_the_recording_is_found(run_dir: Path) -> None:
-    """The sim's replayed images are compared with the recorded pixels where kept."""
-    if not TOLERANCE.pixels:
-        pytest.skip("another machine: the renderer's pixels are not compared")
-    path = run_dir / "messages.dgrec.gz"
-    messages = list(read_messages(path))
-    i = next(i for i, m in enumerate(messages)
-             if m.key == "sim/image" and not m.pixels_left_out)
-    m = messages[i]
-    frame = bytearray(m.frame)
+def test_a_changed_pixel_is_found_and_a_header_is_compared_without_pixels() -> None:
+    """The sim's images are compared by header and a digest of their pixels: one bit of
+    one pixel is a difference; a recorded image without pixels is compared by its header
+    (on any machine: the comparison of recorded frames, no renderer involved)."""
+    from replay.core import _comparable, _pixels_where_both, compare
+
+    images = [m for m in read_messages(FIXTURE / "messages.dgrec.gz") if m.key == "sim/image"]
+    kept, stripped = images[0], images[2]
+    assert not kept.pixels_left_out and stripped.pixels_left_out
+    frame = bytearray(kept.frame)
     frame[-1] ^= 0x01  # the last byte of the pixel blob, one bit
-    messages[i] = RecordedMessage(m.key, m.envelope, m.message, bytes(frame), False)
-    write_messages(path, messages)
-    result = replay(run_dir, "sim", TOLERANCE)
-    assert not result.ok and "pixels_sha256" in result.differences[0]
-    assert "sim/image[0]" in result.differences[0]
+    flipped = next(iter(read_messages_of([RecordedMessage(kept.key, kept.envelope, None,
+                                                          bytes(frame), False)])))
+    a, b = _comparable("sim/image", [kept]), _comparable("sim/image", [flipped])
+    _pixels_where_both(a, b)
+    diffs = compare("sim/image", a, b)
+    assert len(diffs) == 1 and "pixels_sha256" in diffs[0]
+    a, b = _comparable("sim/image", [stripped]), _comparable("sim/image", [stripped])
+    assert compare("sim/image", a, b) == [] and "exposure_stamp" in a[0][2]
+    changed = json.loads(json.dumps(b[0][2]))
+    changed["exposure_stamp"] += 1e-3
+    assert compare("sim/image", a, [(b[0][0], b[0][1], changed)])  # a header differs
+
+
+def read_messages_of(messages: list[RecordedMessage]):
+    """``messages`` written and read back (decoded as a replay reads them)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "m.dgrec"
+        write_messages(path, messages)
+        return list(read_messages(path))
 
 
 def test_nothing_to_compare_is_an_error_not_a_reproduction(run_dir: Path) -> None:
