@@ -11,6 +11,11 @@ base's x-y plane, at any time t [s] (:meth:`MotionTask.offset`) and its rate
 :meth:`MotionTask.displacement`. The path is measured by its arc length s(t) [m], which
 stops at :data:`PATH_LENGTH` (the support stops: the end of the path). Pure: no I/O.
 
+Placement: an episode's reset pose (the Monte-Carlo region (6.3)) is where the object
+is at the meeting time, when the robot grasps; :meth:`MotionTask.start_transform` gives
+the start H(0) of the path that brings it there at the arc length
+min(:data:`MEET_ARC_MAX_M`, s(:data:`T_MEET_S`)).
+
 Shapes (our readings where the benchmark gives none; docs/models.md):
 
 - ``still``: no motion (the thesis' task);
@@ -36,9 +41,9 @@ import numpy as np
 
 from models.errors import ModelError
 
-__all__ = ["CIRCLE_RADIUS_M", "KINDS", "PATH_LENGTH", "SINE_AMPLITUDE_M",
-           "SINE_WAVELENGTH_M", "TURNTABLE_RADIUS_M", "MotionError", "MotionTask",
-           "parse_motion"]
+__all__ = ["CIRCLE_RADIUS_M", "KINDS", "MEET_ARC_MAX_M", "PATH_LENGTH", "SINE_AMPLITUDE_M",
+           "SINE_WAVELENGTH_M", "TURNTABLE_RADIUS_M", "T_MEET_S", "MotionError",
+           "MotionTask", "parse_motion"]
 
 KINDS = ("still", "linear", "vary", "circular", "sinusoid", "turntable")
 PATH_LENGTH = 1.0  # [m] the benchmark's path
@@ -47,6 +52,10 @@ SINE_AMPLITUDE_M = 0.05  # [m] sinusoid: lateral amplitude
 SINE_WAVELENGTH_M = 0.5  # [m] sinusoid: two periods over the path
 TURNTABLE_RADIUS_M = 0.15  # [m] turntable: the object's distance from the axis
 MAX_SPEED = 1.0  # [m/s] refused above (a typo, not a task)
+#: [s] sim time at which the object is at the episode's reset pose (the still-object
+#: pipeline plans at ~3.8 s and grasps ~T1 later: docs/models.md, "Object motions")
+T_MEET_S = 6.0
+MEET_ARC_MAX_M = 0.5  # [m] the meeting point is at most mid-path
 #: salts the heading's random stream: the object's pose (6.3) draws from the plain seed,
 #: and the same stream would tie the heading to the object's x
 MOTION_SALT = 0xD1A6
@@ -98,6 +107,24 @@ class MotionTask:
         if self.kind == "vary" and self.arc_length(t) >= 0.5 * PATH_LENGTH:
             return float(self.speed_end)  # type: ignore[arg-type]
         return self.speed
+
+    def time_at_arc(self, s: float) -> float:
+        """The inverse of :meth:`arc_length`: the first time [s] the support has travelled
+        s [m] (0 for s <= 0 or when still; s is capped at PATH_LENGTH; inf if never)."""
+        if self.kind == "still" or s <= 0.0:
+            return 0.0
+        s = min(s, PATH_LENGTH)
+        half = 0.5 * PATH_LENGTH
+        if self.kind == "vary" and s > half:
+            if not self.speed_end:
+                return math.inf
+            return half / self.speed + (s - half) / self.speed_end
+        return s / self.speed
+
+    def meeting_time(self) -> float:
+        """t_m [s]: when the object is at the episode's reset pose, the time at which the
+        arc length reaches min(MEET_ARC_MAX_M, s(T_MEET_S)) (0 when still)."""
+        return self.time_at_arc(min(MEET_ARC_MAX_M, self.arc_length(T_MEET_S)))
 
     def end_time(self) -> float:
         """[s] when the support reaches the end of its path (inf when still)."""
@@ -155,6 +182,21 @@ class MotionTask:
         p0 = np.asarray(start_xy, dtype=float)[:2]
         D[:2, 3] = p0 + d - D[:2, :2] @ p0
         return D
+
+    def start_transform(self, transform_meet: np.ndarray) -> np.ndarray:
+        """H(0), 4 x 4: where the object starts so that, carried by the support, it is at
+        ``transform_meet`` (H_0^o at the meeting time, :meth:`meeting_time`):
+        ``displacement(t_m, H(0)[:2, 3]) @ H(0) == transform_meet``. The still task
+        returns a copy of ``transform_meet``."""
+        H_m = np.asarray(transform_meet, dtype=float)
+        if H_m.shape != (4, 4) or not np.all(np.isfinite(H_m)):
+            raise MotionError(f"transform_meet must be a finite 4 x 4, got {H_m.shape}")
+        if self.kind == "still":
+            return H_m.copy()
+        t_m = self.meeting_time()
+        # the start point moves by offset(t_m)[0] (the turn is about it)
+        p0 = H_m[:2, 3] - self.offset(t_m)[0]
+        return np.linalg.solve(self.displacement(t_m, p0), H_m)
 
 
 def parse_motion(spec: str, seed: int = 0) -> MotionTask:

@@ -1,6 +1,7 @@
 """Object motions of a dynamic-grasping task (models.motion, issue 17): the velocity is
 the derivative of the offset, the speed along the path is the task's, the path ends at
-1 m, each shape keeps its invariant, and bad specs are refused."""
+1 m, each shape keeps its invariant, bad specs are refused, and the path is placed so
+that the object is at the episode's reset pose at the meeting time."""
 
 from __future__ import annotations
 
@@ -13,8 +14,10 @@ from models.grasp_object import random_object_pose
 from models.motion import (
     CIRCLE_RADIUS_M,
     KINDS,
+    MEET_ARC_MAX_M,
     PATH_LENGTH,
     SINE_AMPLITUDE_M,
+    T_MEET_S,
     TURNTABLE_RADIUS_M,
     MotionError,
     MotionTask,
@@ -104,3 +107,44 @@ def test_the_heading_is_not_tied_to_the_object_pose_of_the_same_seed() -> None:
         x = random_object_pose(seed)[0, 3]
         heading = parse_motion("linear:0.05", seed=seed).heading
         assert abs(heading / (2 * math.pi) - (x - lo) / (hi - lo)) > 1e-6, seed
+
+
+@pytest.mark.parametrize("task", TASKS + [MotionTask("vary", 0.10, 0.0, 1.0)],
+                         ids=lambda t: f"{t.kind}-{t.speed}")
+def test_time_at_arc_inverts_the_arc_length(task: MotionTask) -> None:
+    for t in np.linspace(0.0, min(task.end_time(), 20.0), 13)[:-1]:
+        if task.path_speed(t) == 0.0:  # stopped (vary to 0): s no longer tells the time
+            continue
+        assert task.time_at_arc(task.arc_length(t)) == pytest.approx(t, abs=1e-9)
+    assert task.time_at_arc(-0.1) == 0.0
+    assert task.time_at_arc(2 * PATH_LENGTH) == task.time_at_arc(PATH_LENGTH)
+    assert MotionTask().time_at_arc(0.3) == 0.0
+
+
+@pytest.mark.parametrize("task", TASKS + [MotionTask("linear", 0.2, heading=-2.0)],
+                         ids=lambda t: f"{t.kind}-{t.speed}")
+def test_the_object_started_there_is_at_the_reset_pose_at_the_meeting_time(
+        task: MotionTask) -> None:
+    H_meet = random_object_pose(7)
+    H0 = task.start_transform(H_meet)
+    t_m = task.meeting_time()
+    assert task.arc_length(t_m) == pytest.approx(
+        min(MEET_ARC_MAX_M, task.arc_length(T_MEET_S)))
+    assert np.allclose(task.displacement(t_m, H0[:2, 3]) @ H0, H_meet, atol=1e-12)
+    assert not np.allclose(H0[:3, 3], H_meet[:3, 3])  # it does start elsewhere
+    assert H0[2, 3] == pytest.approx(H_meet[2, 3])  # planar: the same height
+    assert np.allclose(H0[:3, :3] @ H0[:3, :3].T, np.eye(3), atol=1e-12)
+
+
+def test_the_meeting_time_is_six_seconds_unless_that_is_past_mid_path() -> None:
+    assert MotionTask("linear", 0.05).meeting_time() == pytest.approx(T_MEET_S)
+    # 0.2 m/s covers 1.2 m in 6 s: the meeting point is the middle of the path
+    assert MotionTask("linear", 0.2).meeting_time() == pytest.approx(MEET_ARC_MAX_M / 0.2)
+
+
+def test_the_still_task_keeps_the_reset_pose() -> None:
+    H = random_object_pose(3)
+    H0 = MotionTask().start_transform(H)
+    assert np.array_equal(H0, H) and H0 is not H
+    with pytest.raises(MotionError):
+        MotionTask().start_transform(np.eye(3))

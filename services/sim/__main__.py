@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from common.node import ServiceContext, run_service, service_parser, sync_config
+from models.motion import MotionError, parse_motion
 from services.sim.core import SimConfig, SimCore
 from services.sim.node import NodeConfig, SimNode
 
@@ -23,7 +24,7 @@ def build(ctx: ServiceContext) -> SimNode:
     core = SimCore(SimConfig(watchdog_timeout=args.watchdog,
                              flexible_joints=args.flexible_joints,
                              camera_scale=args.camera_scale, renderer=args.renderer,
-                             realism=args.realism))
+                             realism=args.realism, motion=args.motion))
     ctx.cleanups.append(core.close)
     config = NodeConfig(mode=args.mode, lockstep_deadline=args.deadline,
                         camera_rate=args.camera_rate, max_steps=args.max_steps,
@@ -31,6 +32,15 @@ def build(ctx: ServiceContext) -> SimNode:
                         sync=args.sync and args.mode == "lockstep",
                         sync_timeout=sync_config(args).timeout)
     return SimNode(ctx.bus, core, config, ctx.recorder, faults=ctx.faults)
+
+
+def motion_spec(spec: str) -> str:
+    """``--motion``'s value, checked at start-up (``models.motion.parse_motion``)."""
+    try:
+        parse_motion(spec)
+    except MotionError as exc:
+        raise argparse.ArgumentTypeError(f"MotionError: {exc}") from exc
+    return spec
 
 
 def parser() -> argparse.ArgumentParser:
@@ -48,6 +58,10 @@ def parser() -> argparse.ArgumentParser:
                         "in realtime, off in lockstep (measured faster on 2 cores)")
     p.add_argument("--watchdog", type=float, default=0.05, help="torque timeout [s sim]")
     p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--motion", type=motion_spec, default="still",
+                   help="the support's motion (issue 17): still, linear:V[:HEADING_DEG], "
+                        "vary:V0-V1, circular:V, sinusoid:V, turntable:V [m/s]; with a "
+                        "moving task the reset pose is where the object meets the grasp")
     return p
 
 

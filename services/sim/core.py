@@ -25,6 +25,15 @@ Robot and object realism (``SimConfig.realism``, issue 13; docs/models.md):
 
 Flexible joints and friction are fixed when the core is built; the per-episode values
 follow ``config.realism`` at every ``reset`` (nominal ones when an effect is off).
+
+Object motion (``SimConfig.motion``, issue 17; ``models.motion``): at every ``reset`` the
+task is drawn for the episode's seed (``SimCore.motion``, its heading from the seed) and,
+for a moving task, the reset pose is the *meeting* pose (where the object is at
+``models.motion.T_MEET_S``, the grasp): the object starts at
+``MotionTask.start_transform`` of it, and the support carries it there through real
+contacts (``services.sim.support_motion``). The safety monitor then judges
+``object_knocked`` in the support's frame, and the truth carries the object's twist and
+the support's pose. The still task runs exactly as before.
 """
 
 from __future__ import annotations
@@ -34,11 +43,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models import grasp_object
+from models.motion import MotionTask, parse_motion
 from models.params import HAND, LIMITS, SCENARIO, TAU_RATED, TIME_STEP, CameraIntrinsics
 from models.realism import EpisodeDraw, Realism
 from services.sim.friction import implicit_friction
 from services.sim.safety import SafetyEvent, SafetyMonitor, StepTruth
 from services.sim.sdh2 import SDH2Error, SDH2VelocityController
+from services.sim.support_motion import SupportMotion, object_origin_twist
 from services.sim.world import Contact, World
 
 # A torque command beyond the rated torques TAU_RATED (Table A.8 / 0.4) is a bad
@@ -65,8 +76,10 @@ class SimConfig:
     renderer: str = "egl"  # "egl" (default: 2x faster, corners within 0.35 px) | "tiny"
     self_collision_every: int = 10  # [steps] self-collision check period (0: never)
     realism: Realism = field(default_factory=Realism.ideal)  # effects on (models.realism)
+    motion: str = "still"  # the support's motion, a --motion spec (models.motion)
 
     def __post_init__(self) -> None:
+        parse_motion(self.motion)  # a bad spec is a MotionError here, not at a reset
         # the profile's switch turns the motor-side model on; the older flag still does
         self.flexible_joints = bool(self.flexible_joints or self.realism.robot.flexible_joints)
 
@@ -95,6 +108,11 @@ class Truth:
     transform_camera_to_base: np.ndarray
     contacts: list[Contact]
     object_on_support: bool
+    #: a moving task's (None when still): the object's twist (its origin's velocity),
+    #: base frame, and the support's pose
+    obj_linear_velocity: np.ndarray | None = None  # [m/s]
+    obj_angular_velocity: np.ndarray | None = None  # [rad/s]
+    transform_support_to_base: np.ndarray | None = None
 
 
 def validate_torque(tau: np.ndarray | list[float]) -> np.ndarray:
@@ -179,7 +197,9 @@ class SimCore:
     def reset(self, q0: np.ndarray, transform_object_to_base: np.ndarray,
               seed: int = 0) -> None:
         """Start an episode: arm at rest at q0 [rad], fingers at q_h,0, object placed;
-        the realism profile's per-episode values drawn for ``seed`` (``episode_draw``)."""
+        the realism profile's per-episode values drawn for ``seed`` (``episode_draw``),
+        the support's motion too (``motion``). With a moving task the object's pose is
+        the meeting pose, and the object starts at ``motion.start_transform`` of it."""
         q0 = np.asarray(q0, dtype=float)
         if q0.shape != (7,) or not np.all(np.isfinite(q0)):
             raise SimError(f"q0 must be 7 finite angles, got {q0}")
@@ -190,7 +210,12 @@ class SimCore:
         self.world.set_inertial_scales(inertial_scales(draw))
         self.world.set_object_scales(draw.object.mass_scale, draw.object.friction_scale)
         self.world.set_marker_offsets(draw.object.marker_offsets_m)
-        self.world.reset(q0, np.asarray(HAND.q_h0), np.asarray(transform_object_to_base))
+        self.motion: MotionTask = parse_motion(self.config.motion, seed)
+        H_start = self.motion.start_transform(np.asarray(transform_object_to_base))
+        self.world.reset(q0, np.asarray(HAND.q_h0), H_start)
+        moving = self.motion.kind != "still"  # still: not one PyBullet call more
+        self.support_motion = SupportMotion.at_reset(
+            self.motion, self.world.support_transform() if moving else np.eye(4), H_start)
         self.hand.reset()
         if self.flex is not None:
             # start in the static equilibrium: motors deflected by K^-1 g(q0)
@@ -202,7 +227,7 @@ class SimCore:
         self.q_hold = q0.copy()
         self.tau_measured = np.zeros(7)
         self.tau_friction = np.zeros(7)
-        self.safety.reset(self.world.transform_object_to_base())
+        self.safety.reset(self.world.transform_object_to_base(), self._support_pose())
         self.safety_events.clear()
         # the counters are the episode's (the warm-up before the first reset, with no
         # controller yet, is not); ``resets`` counts the episodes
@@ -268,6 +293,7 @@ class SimCore:
         self.world.set_arm_torque(tau_joint)
         self.tau_measured = np.asarray(tau_joint, dtype=float).copy()
         self.world.set_finger_velocity(self.hand.step(TIME_STEP))
+        self.support_motion.drive(self.world, self.time, TIME_STEP)
         self.world.step()
         self._monitor(q, qd, tau_d)
         self.step_index += 1
@@ -286,8 +312,13 @@ class SimCore:
             support_links=w.support_contact_links(),
             self_collisions=(w.self_collisions() if every and self.step_index % every == 0
                              else None),
-            transform_object_to_base=w.transform_object_to_base())
+            transform_object_to_base=w.transform_object_to_base(),
+            transform_support_to_base=self._support_pose())
         self.safety_events.extend(self.safety.step(truth))
+
+    def _support_pose(self) -> np.ndarray | None:
+        """H_0^s of a moving support, None for the still task (nothing read)."""
+        return self.world.support_transform() if self.support_motion.moving else None
 
     def take_safety_events(self) -> list[SafetyEvent]:
         """The safety events since the last call (the node publishes them)."""
@@ -306,12 +337,18 @@ class SimCore:
         return self.world.render(self.config.intrinsics())
 
     def truth(self) -> Truth:
-        """Object pose, camera pose, contacts: for evaluation, never for the loop."""
+        """Object pose, camera pose, contacts (a moving task's twist and support pose):
+        for evaluation, never for the loop."""
+        linear = angular = None
+        if self.support_motion.moving:
+            linear, angular = object_origin_twist(self.world)
         return Truth(
             transform_object_to_base=self.world.transform_object_to_base(),
             transform_camera_to_base=self.world.transform_camera_to_base(),
             contacts=self.world.finger_contacts(),
             object_on_support=self.world.object_on_support(),
+            obj_linear_velocity=linear, obj_angular_velocity=angular,
+            transform_support_to_base=self._support_pose(),
         )
 
     def close(self) -> None:

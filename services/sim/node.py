@@ -100,6 +100,7 @@ from services.sim.render_worker import (
 )
 from services.sim.safety import safety_peak_counters
 from services.sim.scene_log import SimSceneLog
+from services.sim.support_motion import ground_truth_motion
 
 log = logging.getLogger(__name__)
 
@@ -276,7 +277,7 @@ class SimNode:
                 pose_cam_in_base=pose_from_matrix(tr.transform_camera_to_base),
                 contacts=[Contact(link=c.link, body="object", normal_force=max(0.0, c.normal_force),
                                   position=list(c.position)) for c in tr.contacts],
-                episode=episode), stamp=t)
+                episode=episode, **ground_truth_motion(tr)), stamp=t)
 
     def _publish_unsafe(self) -> None:
         """The safety monitor's new events, each stamped with the sim time it began."""

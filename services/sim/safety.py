@@ -32,7 +32,8 @@ violation is one event, with the sim time it began:
     ``knock_translation`` or turned more than ``knock_rotation`` from where it was placed
     (latched: at most once per episode). The arm or the open hand hitting the object
     knocks it; the push of the closing fingers is the grasp (its size at lift-off is
-    kept as a peak).
+    kept as a peak). On a moving support (issue 17) the pose is the object's in the
+    support's frame, against the one it was placed at: the carried object is not knocked.
 
 Besides the counts, ``peaks`` keeps per episode how close the run came to each bound
 (ratios to the limit, the largest object force, the object's shift when it was taken).
@@ -100,6 +101,8 @@ class StepTruth:
     support_links: tuple[str, ...]  # robot links touching the support
     self_collisions: tuple[tuple[str, str], ...] | None  # None: not checked this step
     transform_object_to_base: np.ndarray
+    #: H_0^s of a moving support (None: a still one, the object judged in the base frame)
+    transform_support_to_base: np.ndarray | None = None
 
 
 @dataclass
@@ -123,10 +126,12 @@ class SafetyMonitor:
         }
         self.reset(np.eye(4))
 
-    def reset(self, transform_object_to_base: np.ndarray) -> None:
-        """A new episode with the object placed at H_0^o: counts and peaks start again."""
+    def reset(self, transform_object_to_base: np.ndarray,
+              transform_support_to_base: np.ndarray | None = None) -> None:
+        """A new episode with the object placed at H_0^o (on a moving support at H_0^s:
+        the placement is kept in the support's frame): counts and peaks start again."""
         self.counts = dict.fromkeys(KINDS, 0)
-        self._H_placed = np.asarray(transform_object_to_base, dtype=float).copy()
+        self._H_placed = _on_support(transform_object_to_base, transform_support_to_base)
         self._active: set[tuple[str, str]] = set()  # conditions currently true
         self._saturated_since = np.full(7, np.nan)
         self._force_since: float | None = None
@@ -223,7 +228,8 @@ class SafetyMonitor:
         lim = self.limits
         if self._taken:
             return
-        H, H0 = s.transform_object_to_base, self._H_placed
+        H = _on_support(s.transform_object_to_base, s.transform_support_to_base)
+        H0 = self._H_placed
         moved = float(np.linalg.norm(H[:3, 3] - H0[:3, 3]))
         links = {link for link, _ in s.object_contacts}
         if set(FINGERTIP_LINKS) <= links and not s.object_on_support:
@@ -249,6 +255,19 @@ class SafetyMonitor:
         self._contacts(s, out)
         self._object(s, out)
         return out
+
+
+def _on_support(transform_object_to_base: np.ndarray,
+                transform_support_to_base: np.ndarray | None) -> np.ndarray:
+    """H_s^o, the object in a moving support's frame; H_0^o itself for a still one."""
+    H = np.asarray(transform_object_to_base, dtype=float)
+    if transform_support_to_base is None:
+        return H.copy()
+    Hs = np.asarray(transform_support_to_base, dtype=float)
+    out = np.eye(4)
+    out[:3, :3] = Hs[:3, :3].T @ H[:3, :3]
+    out[:3, 3] = Hs[:3, :3].T @ (H[:3, 3] - Hs[:3, 3])
+    return out
 
 
 def safety_peak_counters(peaks: dict) -> dict[str, int]:

@@ -274,7 +274,25 @@ class World:
             [0.0, -SUPPORT_HALF_EXTENTS[1], 0.0]) + transform_object_to_base[:3, 3]
         spos, squat = _matrix_to_pose(support)
         pb.resetBasePositionAndOrientation(self.support, spos, squat, physicsClientId=c)
+        pb.resetBaseVelocity(self.support, [0, 0, 0], [0, 0, 0], physicsClientId=c)
         self.applied_torque = np.zeros(7)
+
+    def move_support(self, transform_support_to_base: np.ndarray,
+                     linear_velocity: np.ndarray, angular_velocity: np.ndarray) -> None:
+        """Carry the mass-0 support (a kinematic body) to H_0^support with the twist
+        ([m/s] of its origin, [rad/s]; base frame) that brings it there: the object rides
+        on it through the friction contacts (``services.sim.support_motion``). The pose
+        first: resetting it zeroes the body's velocity (measured)."""
+        c = self.client
+        pos, quat = _matrix_to_pose(np.asarray(transform_support_to_base, dtype=float))
+        pb.resetBasePositionAndOrientation(self.support, pos, quat, physicsClientId=c)
+        pb.resetBaseVelocity(self.support, list(map(float, linear_velocity)),
+                             list(map(float, angular_velocity)), physicsClientId=c)
+
+    def support_transform(self) -> np.ndarray:
+        """H_0^support of the support box (its centre)."""
+        return _pose_to_matrix(*pb.getBasePositionAndOrientation(
+            self.support, physicsClientId=self.client))
 
     def arm_state(self) -> tuple[np.ndarray, np.ndarray]:
         """(q [rad], qd [rad/s]) of the 7 arm joints."""
@@ -304,7 +322,7 @@ class World:
         return H
 
     def object_velocity(self) -> tuple[np.ndarray, np.ndarray]:
-        """(linear [m/s], angular [rad/s]) velocity of the object in the base frame."""
+        """(linear [m/s] of its COM, angular [rad/s]) velocity of the object, base frame."""
         lin, ang = pb.getBaseVelocity(self.object, physicsClientId=self.client)
         return np.array(lin), np.array(ang)
 
