@@ -3,7 +3,7 @@
 ``python launch.py [--q0 a|b] [--seed N] [--object x,y,z,alpha,beta,gamma]
 [--mode lockstep|realtime] [--camera-scale S] [--result PATH] [--rrd PATH] [--viewer]
 [--inject FAULT@T ...] [--ideal | --realism] [--realism-off EFFECT ...]
-[--no-online-updates] [--sync auto|on|off]``
+[--no-online-updates] [--sync auto|on|off] [--motion SPEC] [--track-motion auto|on|off]``
 
 The command line of :func:`launcher.run.run`. Exit code 0 only if the grasp succeeded:
 at the end of segment 3 the object is held between the fingers (contacts on both
@@ -15,6 +15,12 @@ issue 13 (every effect off), ``--realism`` the full profile; without either,
 off (names of ``Realism.switches()``), ``--no-online-updates`` is
 ``--realism-off object.online_updates``. Every service gets the resulting profile
 (``--realism JSON``) and ``result.json`` reports it (``realism`` block).
+
+A moving object (issue 17, :mod:`models.motion`): ``--motion linear:0.05[:HEADING_DEG]``,
+``circular:0.03``, ``sinusoid:0.01``, ``vary:0.05-0.03``, ``turntable:0.10`` (speeds in
+m/s; the heading, when not given, drawn from the seed); the support carries the object
+along it. ``--track-motion`` (auto: on when the object moves) runs the estimator's
+constant-velocity filter and the planner's moving-target problems.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ from launcher.run import run
 from launcher.scheduling import parse_pins
 from launcher.summary import summary
 from models import grasp_object
+from models.motion import MotionError, parse_motion
 from models.realism import Realism
 
 #: the profile of a run without --ideal / --realism: "ideal" or "realism". The realism
@@ -47,6 +54,15 @@ def parse_inject(text: str) -> Fault:
         return parse_fault(text)
     except FaultSpecError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def parse_motion_spec(text: str) -> str:
+    """A ``--motion`` spec, checked by ``models.motion.parse_motion``."""
+    try:
+        parse_motion(text)
+    except MotionError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
 
 
 def parse_object(text: str) -> np.ndarray:
@@ -127,6 +143,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-online-updates", action="store_true",
                    help="offline plan only: the planner publishes no online updates "
                         "(= --realism-off object.online_updates)")
+    p.add_argument("--motion", type=parse_motion_spec, default="still", metavar="SPEC",
+                   help="the object's motion (issue 17): still, linear:V[:HEADING_DEG], "
+                        "circular:V, sinusoid:V, vary:V0-V1, turntable:V (V in m/s)")
+    p.add_argument("--track-motion", choices=("auto", "on", "off"), default="auto",
+                   help="the estimator's velocity state and the planner's moving target; "
+                        "auto: on when --motion is not still")
     p.set_defaults(profile=DEFAULT_PROFILE)
     return p
 

@@ -127,22 +127,35 @@ def reset_episode(bus: Bus, obs: Observer, args: argparse.Namespace) -> None:
     obs.clear_episode(reply.episode)
 
 
+def plan_request(run_id: str, q: np.ndarray, est, stamp: float, t_start: float,
+                 start_state: str) -> PlanRequest:
+    """The offline plan request for the estimate ``est`` of sim time ``stamp`` [s], from
+    the joints q [rad], starting at ``t_start`` [s sim]; a moving object's estimate
+    (issue 17) sends its velocities and stamp, from which the planner predicts."""
+    moving = getattr(est, "linear_velocity", None) is not None
+    return PlanRequest(
+        request_id=run_id, q0=q, pose_obj_in_base=est.pose_obj_in_base, t_start=t_start,
+        options=PlanOptions(start_state=start_state),
+        obj_linear_velocity=est.linear_velocity if moving else None,
+        obj_angular_velocity=est.angular_velocity if moving else None,
+        pose_stamp=float(stamp) if moving else None)
+
+
 def request_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
                  result: dict):
     """The offline plan query for the newest estimate, from the measured joint state.
 
     Returns (plan, H_0^o of the estimate, requested start [s sim])."""
     with obs.lock:
-        _, valid, est = obs.estimate
+        t_est, valid, est = obs.estimate
         q_now = np.asarray(obs.state[1].q)
     if not valid or getattr(est, "rough", False):  # a rough pose never starts a grasp
         raise LaunchError("internal: a plan was about to be asked for an invalid or rough "
                           "estimate")
     t_req = time.monotonic()
     t_plan = obs.sim_time() + args.plan_lead
-    _, plan = bus.query(topics.PLAN_REQUEST, PlanRequest(
-        request_id=run_id, q0=q_now, pose_obj_in_base=est.pose_obj_in_base,
-        t_start=t_plan, options=PlanOptions(start_state=args.q0)), timeout=args.plan_timeout)
+    _, plan = bus.query(topics.PLAN_REQUEST, plan_request(run_id, q_now, est, t_est, t_plan,
+                                                          args.q0), timeout=args.plan_timeout)
     result["offline_plan_wall_s"] = time.monotonic() - t_req
     return plan, matrix_from_pose(est.pose_obj_in_base), t_plan
 

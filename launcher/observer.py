@@ -18,6 +18,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
+import rerun as rr
 
 from common.bus import Bus
 from common.convert import matrix_from_pose
@@ -31,6 +32,8 @@ from schemas import topics
 #: after each multiple of it (a grid fixed in sim time, so that the same run logs the
 #: same samples however its messages were timed)
 LOG_PERIOD = 0.05
+#: [s] the predicted path of a moving object drawn in the recording
+PREDICTION_HORIZON_S = 2.0
 
 
 def on_new_log_tick(log_: list, stamp: float) -> bool:
@@ -56,6 +59,9 @@ class Observer:
     estimate_log: list[tuple[float, np.ndarray]] = field(default_factory=list)
     truth_log: list[tuple[float, np.ndarray]] = field(default_factory=list)
     state_log: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
+    #: a moving object's estimates (issue 17): (stamp, v [m/s], w [rad/s]) on the ticks
+    #: of ``estimate_log``
+    velocity_log: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
     unsafe_events: list[tuple[float, object]] = field(default_factory=list)  # (stamp, msg)
     episode: int | None = None  # the sim's episode being judged (None: any)
     rec: Recorder | None = None
@@ -114,7 +120,7 @@ class Observer:
             self.estimate_queue.clear()
             self.state_history.clear()
             for log_ in (self.measurements, self.traj_updates, self.plans, self.estimate_log,
-                         self.truth_log, self.state_log):
+                         self.truth_log, self.state_log, self.velocity_log):
                 log_.clear()
             self.unsafe_events[:] = [e for e in self.unsafe_events
                                      if episode is not None and e[1].episode == episode]
@@ -163,12 +169,26 @@ class Observer:
             if env.valid and on_new_log_tick(self.estimate_log, env.stamp):
                 H = matrix_from_pose(msg.pose_obj_in_base)
                 self.estimate_log.append((env.stamp, H))
+                if getattr(msg, "linear_velocity", None) is not None:
+                    self._log_velocity(env.stamp, H, msg)
                 if self.rec is not None:
                     self.rec.time(env.stamp)  # (vision and estimator log the poses)
                     margin = (None if self.state is None
                               else self.image_margin_px(H, np.asarray(self.state[1].q)))
                     if margin is not None:
                         self.rec.scalars("plots/image_bounds_margin_px", margin)
+
+    def _log_velocity(self, stamp: float, H: np.ndarray, msg) -> None:
+        """A moving object's estimated twist, and its predicted path in the recording
+        (the origin over the next ``PREDICTION_HORIZON_S``, at constant velocity)."""
+        v = np.asarray(msg.linear_velocity, dtype=float)
+        w = np.asarray(msg.angular_velocity or (0.0, 0.0, 0.0), dtype=float)
+        self.velocity_log.append((stamp, v, w))
+        if self.rec is not None:
+            t = np.linspace(0.0, PREDICTION_HORIZON_S, 11)
+            self.rec.time(stamp)
+            self.rec.log("world/object/predicted_path",
+                         rr.LineStrips3D([H[:3, 3] + np.outer(t, v)], radii=0.002))
 
     def _on_state(self, env, msg) -> None:
         if self._old(msg):

@@ -32,7 +32,9 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
 
     Every service gets the run's realism profile as ``--realism JSON``
     (:func:`launcher.profile.realism_profile`), and ``--sync`` in a deterministic
-    lockstep (:func:`sync_on`).
+    lockstep (:func:`sync_on`); a moving object (issue 17): the sim its ``--motion``, and
+    with :func:`track_motion` the estimator ``--motion-model constant_velocity`` and the
+    planner ``--moving-target``.
     """
     deployment = stack_deployment(run_id) if getattr(args, "access_control", True) else None
 
@@ -50,18 +52,24 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
         rrd = ("--rrd-dir", str(args.rrd_dir), "--recording-id", run_id)
         if getattr(args, "viewer_url", None):
             rrd = (*rrd, "--viewer", args.viewer_url)
+    motion = getattr(args, "motion", "still")
     sim = (*common_for("sim"), "--mode", args.mode, "--camera-scale", str(args.camera_scale),
            "--camera-rate", str(args.camera_rate), *rrd,
-           "--render-worker", getattr(args, "render_worker", "auto"))
+           "--render-worker", getattr(args, "render_worker", "auto"),
+           *(("--motion", motion) if motion != "still" else ()))
+    tracking = track_motion(args)
     injected = list(getattr(args, "inject", None) or [])
     return [
         ServiceSpec("sim", "services.sim", (*sim, *fault_args(injected, "sim"))),
         ServiceSpec("vision", "services.vision",
                     (*common_for("vision"), "--calibration-seed", str(calibration_seed(args)),
                      *rrd, *fault_args(injected, "vision"))),
-        ServiceSpec("estimator", "services.estimator", (*common_for("estimator"), *rrd)),
+        ServiceSpec("estimator", "services.estimator",
+                    (*common_for("estimator"), *rrd,
+                     *(("--motion-model", "constant_velocity") if tracking else ()))),
         ServiceSpec("planner", "services.planner",
-                    (*common_for("planner"), *rrd, *fault_args(injected, "planner"))),
+                    (*common_for("planner"), *rrd, *fault_args(injected, "planner"),
+                     *(("--moving-target",) if tracking else ()))),
         ServiceSpec("controller", "services.controller", (*common_for("controller"), *rrd)),
     ]
 
@@ -81,6 +89,14 @@ def sync_on(args: argparse.Namespace) -> bool:
         return False
     restarts = any(f.kind in RESTART_FAULTS for f in getattr(args, "inject", None) or [])
     return choice == "on" or (choice == "auto" and not restarts)
+
+
+def track_motion(args: argparse.Namespace) -> bool:
+    """Whether the estimator tracks the object's velocity and the planner aims at its
+    predicted pose (issue 17): ``--track-motion on``, or ``auto`` with a ``--motion``
+    other than still."""
+    choice = getattr(args, "track_motion", "auto")
+    return choice == "on" or (choice == "auto" and getattr(args, "motion", "still") != "still")
 
 
 def calibration_seed(args: argparse.Namespace) -> int:

@@ -23,6 +23,7 @@ from launcher.errors import LaunchError
 from launcher.evaluation import judge_episode, plan_durations, realism_block, run_counters
 from launcher.fault_injector import FaultInjector
 from launcher.message_log import MessageRecorder
+from launcher.motion_eval import apply_end_of_path, motion_block
 from launcher.observer import Observer
 from launcher.processes import SERVICES, free_port, process_table, sync_on
 from launcher.profile import profile_name, realism_profile
@@ -109,6 +110,9 @@ def run(args: argparse.Namespace) -> dict:
             if sync:
                 wait_until_quiet(obs, SERVICES, t_halt, args.execute_timeout, faults.lost)
             result.update(judge_episode(obs, robot, plan, H_est, faults.injected))
+            if getattr(args, "motion", "still") != "still":  # issue 17
+                result["motion"] = motion_block(args.motion, args.seed, plan, obs, H_est)
+                apply_end_of_path(result)
         except (LaunchError, QueryError, BusError) as exc:
             result["reason"] = str(exc)
             log.error("%s", exc)

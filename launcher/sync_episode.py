@@ -35,6 +35,7 @@ from launcher.episode import (
     check_may_look_again,
     checked_plan,
     observation_move_record,
+    plan_request,
     segments_span,
     wait_until,
     wants_observation_move,
@@ -42,7 +43,7 @@ from launcher.episode import (
 from launcher.errors import LaunchError
 from launcher.observer import Observer
 from schemas import topics
-from schemas.planning import PlanOptions, PlanRequest, ViewRequest
+from schemas.planning import ViewRequest
 from schemas.system import SimHalt, SyncProgress
 
 __all__ = ["HALT_MARGIN_S", "QUIET_S", "LaunchProgress", "halt_after", "observe_and_plan_in_order",
@@ -142,9 +143,8 @@ def _request_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str
     joints at ``stamp``, starting at ``stamp`` + ``--plan-lead``."""
     t_req = time.monotonic()
     t_plan = stamp + args.plan_lead
-    _, plan = bus.query(topics.PLAN_REQUEST, PlanRequest(
-        request_id=run_id, q0=_joints_at(obs, stamp), pose_obj_in_base=est.pose_obj_in_base,
-        t_start=t_plan, options=PlanOptions(start_state=args.q0)), stamp=stamp,
+    _, plan = bus.query(topics.PLAN_REQUEST, plan_request(
+        run_id, _joints_at(obs, stamp), est, stamp, t_plan, args.q0), stamp=stamp,
         timeout=args.plan_timeout)
     result["offline_plan_wall_s"] = time.monotonic() - t_req
     return plan, matrix_from_pose(est.pose_obj_in_base), t_plan

@@ -63,13 +63,37 @@ Cov6 = Annotated[
 ]
 
 
+def _flatten_square(value: Any) -> Any:
+    """Accept a square nested list / numpy array and store it row-major."""
+    if hasattr(value, "tolist") and not isinstance(value, list):
+        value = value.tolist()
+    if isinstance(value, list) and value and all(isinstance(r, list) for r in value):
+        return [x for row in value for x in row]
+    return value
+
+
+Cov12 = Annotated[
+    list[FiniteFloat], BeforeValidator(_flatten_square), Field(min_length=144, max_length=144)
+]
+
+
+def _symmetric_check(flat: list[float], n: int, name: str) -> None:
+    c = np.asarray(flat).reshape(n, n)
+    if not np.allclose(c, c.T, rtol=1e-9, atol=1e-12):
+        raise ValueError(f"{name} must be symmetric")
+
+
 class ObjectPoseEstimate(WireModel):
     """EKF estimate of the object pose in the robot base frame.
 
     ``covariance`` is 6x6, row-major, over [position (3) [m], rotation error (3) [rad]]
     where the rotation error is a small rotation vector in the base frame; it must be
     symmetric. The envelope's ``valid`` flag says whether the filter is initialised.
-    Velocities are optional (a constant-velocity filter publishes them).
+    Velocities are optional: a constant-velocity filter (issue 17) publishes them, and
+    ``motion_covariance``, 12x12 row-major over [position (3), rotation error (3),
+    linear velocity (3) [m/s, base], angular velocity (3) [rad/s, base]] (its top-left
+    6x6 block is ``covariance``), from which a reader predicts the pose ahead
+    (``models.prediction``).
     ``measurement_stamp`` is the image stamp [s sim] of the newest vision measurement
     the filter used (None before the first one): the link from an estimate back to
     the image it rests on. ``rough``: see the field.
@@ -84,18 +108,27 @@ class ObjectPoseEstimate(WireModel):
     measurement_stamp: FiniteFloat | None = None  # [s] sim time of that measurement's image
     linear_velocity: Vec3 | None = None  # [m/s] in base
     angular_velocity: Vec3 | None = None  # [rad/s] in base
+    motion_covariance: Cov12 | None = None  # see the docstring
     episode: NonNegInt = 0  # the sim's episode of the joint state it is stamped with
 
     @model_validator(mode="after")
     def _symmetric(self) -> ObjectPoseEstimate:
-        c = np.asarray(self.covariance).reshape(6, 6)
-        if not np.allclose(c, c.T, rtol=1e-9, atol=1e-12):
-            raise ValueError("covariance must be symmetric")
+        _symmetric_check(self.covariance, 6, "covariance")
+        if self.motion_covariance is not None:
+            _symmetric_check(self.motion_covariance, 12, "motion_covariance")
+            if self.linear_velocity is None or self.angular_velocity is None:
+                raise ValueError("motion_covariance goes with both velocities")
         return self
 
     def covariance_matrix(self) -> np.ndarray:
         """The covariance as a (6, 6) float array."""
         return np.asarray(self.covariance, dtype=float).reshape(6, 6)
+
+    def motion_covariance_matrix(self) -> np.ndarray | None:
+        """``motion_covariance`` as a (12, 12) float array, None when not sent."""
+        if self.motion_covariance is None:
+            return None
+        return np.asarray(self.motion_covariance, dtype=float).reshape(12, 12)
 
 
 class Contact(WireModel):
@@ -135,3 +168,8 @@ class GroundTruth(WireModel):
     pose_cam_in_base: Pose  # OpenCV camera frame in base
     contacts: list[Contact] = Field(default_factory=list)
     episode: NonNegInt = 0  # the sim's episode
+    #: issue 17: the object's twist (its origin's velocity) and the moving support's
+    #: pose, sent when the support moves (None for the still task)
+    obj_linear_velocity: Vec3 | None = None  # [m/s] in base
+    obj_angular_velocity: Vec3 | None = None  # [rad/s] in base
+    pose_support_in_base: Pose | None = None

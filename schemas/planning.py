@@ -37,6 +37,12 @@ class PlanRequest(WireModel):
     options: PlanOptions = Field(default_factory=PlanOptions)
     q_goal: Vec7 | None = None  # [rad] goal of the retreat (6.2); None: the scenario's q_T
     t_start: FiniteFloat = 0.0  # [s] sim time at which the plan starts (segment times absolute)
+    #: issue 17, a moving object: the estimate's velocities [m/s], [rad/s] (base) and
+    #: the sim time [s] its pose is for; the planner aims at the pose they predict at
+    #: the grasp time (a planner built for a moving target; None: a still object)
+    obj_linear_velocity: Vec3 | None = None
+    obj_angular_velocity: Vec3 | None = None
+    pose_stamp: FiniteFloat | None = None
 
 
 class BSplineSegment(WireModel):

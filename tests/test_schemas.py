@@ -579,6 +579,9 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
     field left at its default is named in :data:`LEFT_AT_DEFAULT`)."""
     rng = np.random.default_rng(seed)
     cov = rng.normal(size=(6, 6))
+    # the fields of issue 17 from a stream of their own (the others' values stay)
+    rng17 = np.random.default_rng([seed, 17])
+    cov12 = rng17.normal(size=(12, 12))
     msgs: list[object] = [
         JointState(q=_rvec(rng, 7, 3.0), qd=_rvec(rng, 7), tau_measured=_rvec(rng, 7, 200.0),
                    q_h=_rvec(rng, 7), qd_h=_rvec(rng, 7), episode=3, frames_released=17),
@@ -593,11 +596,13 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
         ObjectPoseEstimate(pose_obj_in_base=_rpose(rng), covariance=cov @ cov.T,
                            age_of_last_measurement=0.125, measurement_stamp=4.5,
                            linear_velocity=_rvec(rng, 3), angular_velocity=_rvec(rng, 3),
-                           rough=True, episode=7),
+                           rough=True, episode=7, motion_covariance=cov12 @ cov12.T),
         PlanRequest(request_id="req-\u00e97", q0=_rvec(rng, 7), pose_obj_in_base=_rpose(rng),
                     options=PlanOptions(start_state="b", variant="4.30", nodes=73,
                                         deadline_s=12.5),
-                    q_goal=_rvec(rng, 7), t_start=2.25),
+                    q_goal=_rvec(rng, 7), t_start=2.25,
+                    obj_linear_velocity=_rvec(rng17, 3), obj_angular_velocity=_rvec(rng17, 3),
+                    pose_stamp=1.75),
         MoveRequest(request_id="move-9", q0=_rvec(rng, 7), q_goal=_rvec(rng, 7), t_start=0.75),
         ViewRequest(request_id="view-3", q0=_rvec(rng, 7), t_start=1.25,
                     pose_obj_in_base=_rpose(rng), rough=True, q_taken=[_rvec(rng, 7)],
@@ -637,7 +642,9 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
                     contacts=[Contact(link="sdh_finger_12", body="object", normal_force=2.5,
                                       position=_rvec(rng, 3)),
                               Contact(link="sdh_thumb_3", body="table", normal_force=0.0,
-                                      position=_rvec(rng, 3))], episode=4),
+                                      position=_rvec(rng, 3))], episode=4,
+                    obj_linear_velocity=_rvec(rng17, 3), obj_angular_velocity=_rvec(rng17, 3),
+                    pose_support_in_base=_rpose(rng17)),
         EpisodeResetRequest(q0=_rvec(rng, 7), pose_obj_in_base=_rpose(rng), seed=-5),
         UnsafeEvent(kind="support_collision", t_sim=7.25, where="sdh2_finger_1_distal_link",
                     value=1.0, limit=-0.5, episode=3),

@@ -10,7 +10,10 @@ Besides the shared service flags (``common.node.cli``):
   online update's joint curves into ``DIR/planner.rrd`` of the run's Rerun recording;
 - ``--realism JSON``: with ``object.online_updates`` off the online loop publishes no
   updates (the offline plan only; heartbeat ``online_updates_enabled`` 0). The
-  services' default profile (``Realism.ideal()``) keeps them on, as the thesis does.
+  services' default profile (``Realism.ideal()``) keeps them on, as the thesis does;
+- ``--moving-target``: the problems built for a moving object (issue 17,
+  ``PlannerConfig.moving_target``): a request or an estimate with a velocity is
+  planned and updated for the pose it predicts at the grasp time.
 """
 
 from __future__ import annotations
@@ -20,7 +23,9 @@ import logging
 import sys
 
 from common.node import ServiceContext, run_service, service_parser, sync_config
+from services.planner.config import PlannerConfig
 from services.planner.node import PlannerNode
+from services.planner.planner import OfflinePlanner
 
 log = logging.getLogger(__name__)
 
@@ -33,7 +38,8 @@ def online_updates_on(args: argparse.Namespace) -> bool:
 def build(ctx: ServiceContext) -> PlannerNode:
     """The planner node of the parsed command line (its solvers are built here, several
     seconds)."""
-    node = PlannerNode(ctx.bus, recorder=ctx.recorder, faults=ctx.faults,
+    planner = OfflinePlanner(PlannerConfig(moving_target=bool(ctx.args.moving_target)))
+    node = PlannerNode(ctx.bus, planner=planner, recorder=ctx.recorder, faults=ctx.faults,
                        sync=sync_config(ctx.args))
     if node.online is not None:
         node.online.set_enabled(online_updates_on(ctx.args))
@@ -45,8 +51,11 @@ def build(ctx: ServiceContext) -> PlannerNode:
 
 
 def parser() -> argparse.ArgumentParser:
-    """The service's command line (the shared flags only)."""
-    return service_parser("dyngrasp planner node")
+    """The service's command line: the shared flags and ``--moving-target``."""
+    p = service_parser("dyngrasp planner node")
+    p.add_argument("--moving-target", action="store_true",
+                   help="plan for a moving object (issue 17): aim at the predicted pose")
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:

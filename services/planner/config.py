@@ -75,6 +75,12 @@ class PlannerConfig:
         reach_step_deg: grid of grasp angles searched by ``reach_select`` [deg].
         max_attempts: at most this many passes (4.17) -> (4.46) per request.
         max_iter, tol, max_wall_time: IPOPT settings per problem.
+        moving_target: issue 17: build (4.30) and (4.44) for an object that moves at a
+            constant velocity v_o [m/s, base] (a parameter of each solve): the object
+            origin of (4.34)-(4.36) and the funnel (4.38)-(4.43) at node k of (4.44) are
+            those of the pose at the grasp time moved by v_o (t_k - T1), the grasp point
+            of (4.21)-(4.26) at node k of (4.30) moved by v_o t_k. False = the thesis'
+            still object (the problems as printed, unchanged).
     """
 
     n_approach: int = 20
@@ -107,6 +113,7 @@ class PlannerConfig:
     tol: float = 1e-6
     max_wall_time: float = 10.0
     ipopt_extra: dict[str, float | int | str] = field(default_factory=dict)
+    moving_target: bool = False
 
     @classmethod
     def thesis_robot(cls) -> PlannerConfig:

@@ -197,7 +197,8 @@ def build_fingers_nlp(n_grasp: int, t2: float, y_tol: float = 0.0,
 def build_swing_nlp(models: RobotModels, cfg: PlannerConfig, t2: float) -> NlpProblem:
     """(4.30): robot swing while the fingers close, T2 fixed, free end velocities.
 
-    p = [d_0^g (3), p_h^G(q_h,k*) for k = 0..N_G (3 (N_G+1)), d~_0,k^h (4.24b) (3 (N_G+1))].
+    p = [d_0^g (3), p_h^G(q_h,k*) for k = 0..N_G (3 (N_G+1)), d~_0,k^h (4.24b) (3 (N_G+1))];
+    with ``cfg.moving_target`` the grasp point per node, d_0,k^g (3 (N_G+1)), first.
     Constraints: (4.30b) trapezoid; (4.30e) G within +-0.5 mm of g (4.21)-(4.23);
     (4.30f) hand origin within +-0.5 mm of (4.24b); (4.30d) e_z' v^h_N >= 0 (4.29);
     (4.30g) state bounds; (4.33) torque. q_0, q_N (4.30c) are fixed through the bounds
@@ -208,16 +209,17 @@ def build_swing_nlp(models: RobotModels, cfg: PlannerConfig, t2: float) -> NlpPr
     lay = _Layout(2 * N_ARM, N_ARM, n, free_time=False)
     X, U = lay.X, lay.U
     dt = t2 / n_g
-    p = ca.SX.sym("p", 3 + 6 * n)
-    d_g = p[:3]
-    P_G = ca.reshape(p[3:3 + 3 * n], 3, n)
-    D_h = ca.reshape(p[3 + 3 * n:], 3, n)
+    n_g_points = n if cfg.moving_target else 1  # a moving grasp point: one per node
+    p = ca.SX.sym("p", 3 * n_g_points + 6 * n)
+    D_g = ca.reshape(p[:3 * n_g_points], 3, n_g_points)
+    P_G = ca.reshape(p[3 * n_g_points:3 * n_g_points + 3 * n], 3, n)
+    D_h = ca.reshape(p[3 * n_g_points + 3 * n:], 3, n)
     cons = _Constraints()
     _trapezoid(cons, X, U, dt, N_ARM)
     dev_G, dev_h = [], []
     for k in range(n):
         R, d = _hand_pose(models, X[:7, k])
-        dev_G.append(d + R @ P_G[:, k] - d_g)  # (4.21)-(4.23)
+        dev_G.append(d + R @ P_G[:, k] - D_g[:, k if cfg.moving_target else 0])  # (4.21)-(4.23)
         dev_h.append(D_h[:, k] - d)  # (4.26)
     tol_G = np.asarray(LIMITS.grasp_point_tol)
     tol_h = np.asarray(LIMITS.hand_origin_tol)
@@ -232,7 +234,9 @@ def build_swing_nlp(models: RobotModels, cfg: PlannerConfig, t2: float) -> NlpPr
 def build_approach_nlp(models: RobotModels, cfg: PlannerConfig) -> NlpProblem:
     """(4.44): from [q_0, 0] to x_2,0* in free time T1 in [4, 7] s, cost T1 + effort.
 
-    p = [R_0^o (9, column-major), d_0^o (3), d_0^g (3), R_0^GG (9), p_h^G(q_h,0) (3)].
+    p = [R_0^o (9, column-major), d_0^o (3), d_0^g (3), R_0^GG (9), p_h^G(q_h,0) (3)]
+    (the object at the grasp time T1); with ``cfg.moving_target`` also v_o (3) [m/s]
+    (the object origin and the funnel at node k moved by v_o (t_k - T1)).
     Constraints per node: (4.34)-(4.36) object origin inside the image (plus a minimum
     depth, so that (4.34b) stays defined); (4.37) pixel step between nodes; (4.38)-(4.43)
     G above the Gaussian funnel; (4.44h) torque; (4.44g) state bounds; (4.44i) T1.
@@ -242,10 +246,10 @@ def build_approach_nlp(models: RobotModels, cfg: PlannerConfig) -> NlpProblem:
     lay = _Layout(2 * N_ARM, N_ARM, n, free_time=True)
     X, U, T = lay.X, lay.U, lay.T
     dt = T / N
-    p = ca.SX.sym("p", 27)
+    p = ca.SX.sym("p", 30 if cfg.moving_target else 27)
     R_o = ca.reshape(p[0:9], 3, 3)
-    d_o = p[9:12]
-    d_g = p[12:15]
+    d_o_end = p[9:12]
+    d_g_end = p[12:15]
     R_gg = ca.reshape(p[15:24], 3, 3)
     p_G = p[24:27]
     cons = _Constraints()
@@ -254,7 +258,16 @@ def build_approach_nlp(models: RobotModels, cfg: PlannerConfig) -> NlpProblem:
     pix, depth, funnel = [], [], []
     sx2, sy2 = cfg.funnel_sigma2
     z_top = cfg.funnel_height
+
+    def moved(point_end, k: float):
+        """A point of the object at node k (fractional: a midpoint): at the grasp time
+        T1 it is ``point_end``; a moving object was v_o (T1 - t_k) behind it."""
+        if not cfg.moving_target:
+            return point_end
+        return point_end + p[27:30] * (T * (k / N - 1.0))
+
     for k in range(n):
+        d_o, d_g = moved(d_o_end, k), moved(d_g_end, k)
         H_c = models.kin.fk["camera"](X[:7, k])
         p_c = H_c[:3, :3].T @ (d_o - H_c[:3, 3])  # (4.35): object origin in frame c
         depth.append(p_c[2])
@@ -285,6 +298,7 @@ def build_approach_nlp(models: RobotModels, cfg: PlannerConfig) -> NlpProblem:
         for k in range(N):
             q_m = 0.5 * (X[:7, k] + X[:7, k + 1]) + dt / 8.0 * (X[7:, k] - X[7:, k + 1])
             R_h, d_h = _hand_pose(models, q_m)
+            d_g = moved(d_g_end, k + 0.5)
             p_gg = R_gg.T @ (d_h + R_h @ p_G - d_g)
             f_g = z_top - z_top * ca.exp(-0.5 * (p_gg[0] ** 2 / sx2 + p_gg[1] ** 2 / sy2))
             mids.append(p_gg[2] - f_g)

@@ -76,6 +76,7 @@ from services.planner.messages import (
     solver_stats_of,
     view_message,
 )
+from services.planner.moving import MovingTarget, plan_for_moving_target
 from services.planner.online_node import OnlineUpdateLoop
 from services.planner.planner import OfflinePlanner
 from services.planner.solver import WALL_TIME_STATUS, wall_time_stops
@@ -114,13 +115,16 @@ class PlannerNode(WaitingNode):
                          "move_failures": 0, "views": 0, "view_failures": 0,
                          "view_moves_refused": 0, "wall_clock_limits": 0,
                          "study_poses": 0, "study_errors": 0}
+        if self.planner.config.moving_target:  # plans run for moving objects (issue 17)
+            self.counters["moving_plans"] = 0
         self.views = ViewPlanner(CAMERA)
         self._lock = threading.Lock()
         self._rev_lock = threading.Lock()
         self.online = (OnlineUpdateLoop(bus, self._next_revision, faults=faults,
                                         recorder=self.recorder,
                                         publish_plan=self._publish_plan, enabled=online,
-                                        sync=self.sync)
+                                        sync=self.sync,
+                                        moving=self.planner.config.moving_target)
                        if online or self.sync.enabled else None)
         self._pub = bus.publisher(topics.PLAN)
         self._sim_time = -np.inf  # [s] the newest sim time of the clock topic
@@ -217,15 +221,23 @@ class PlannerNode(WaitingNode):
             budget = request.options.deadline_s or DEFAULT_DEADLINE_S
             deadline = time.perf_counter() + budget
             H_o = pose_to_matrix(request.pose_obj_in_base)
+            target = self._moving_target(request, H_o)
+            t_start = self.start_time(request.t_start)
             try:
-                outcome = self.planner.plan(H_o, q0=q0, q_goal=q_goal, deadline=deadline)
+                if target is None:
+                    outcome = self.planner.plan(H_o, q0=q0, q_goal=q_goal, deadline=deadline)
+                else:  # the pose at the grasp time (services.planner.moving)
+                    outcome, H_o, runs = plan_for_moving_target(
+                        lambda H, v: self.planner.plan(H, q0=q0, q_goal=q_goal,
+                                                       deadline=deadline, object_velocity=v),
+                        target, t_start)
+                    self.counters["moving_plans"] += runs
             except Exception as exc:  # a bug must still produce a typed reply
                 log.exception("planner raised")
                 self.counters["failures"] += 1
                 return failure_plan(request.request_id, rev, "planner",
                                     f"{type(exc).__name__}: {exc}")
-            plan = outcome_to_plan(outcome, request.request_id, rev,
-                                   self.start_time(request.t_start))
+            plan = outcome_to_plan(outcome, request.request_id, rev, t_start)
             if plan.ok:
                 self.counters["plans"] += 1
                 self._log_funnel(outcome, plan.segments[0].t_start)
@@ -234,11 +246,21 @@ class PlannerNode(WaitingNode):
                     # (the episode of the launcher's decision; the clock's otherwise)
                     episode = (self.online.launcher.episode if self.sync.enabled
                                and self.online.launcher.episode >= 0 else self._episode)
-                    self.online.start(plan, H_o, envelope.stamp, episode)
+                    self.online.start(plan, H_o, envelope.stamp, episode,
+                                      None if target is None else target.linear_velocity)
                 self._pub.put(plan, stamp=envelope.stamp)
             else:
                 self.counters["failures"] += 1
             return plan
+
+    def _moving_target(self, request: PlanRequest, H_o: np.ndarray) -> MovingTarget | None:
+        """The request's moving object (issue 17), None for a still one or a planner
+        built for a still object (which plans for the pose as sent)."""
+        if not self.planner.config.moving_target or request.obj_linear_velocity is None:
+            return None
+        stamp = request.pose_stamp if request.pose_stamp is not None else request.t_start
+        return MovingTarget.of(H_o, request.obj_linear_velocity,
+                               request.obj_angular_velocity, stamp)
 
     def _log_funnel(self, outcome, t_start: float) -> None:
         """The Gaussian funnel (4.38)-(4.40) of the chosen grasp in the base frame, and

@@ -24,14 +24,14 @@ that the controller accepted a revision off the chain), the loop rolls back to t
 controller's accepted revision and bases the next update on it (``updates_rebased``).
 So one rejected update costs at most the updates already in flight.
 
-Injected faults (``common.faults``, planner kinds; active at the estimate's sim time
-t_act): ``update_fail`` (the update counts as failed, the previous reference stays);
-the wire faults ``update_stale``, ``update_reorder`` and ``update_duplicate``:
-:mod:`services.planner.online_wire`.
+Injected faults (``common.faults``, planner kinds, at the estimate's t_act):
+``update_fail``; the wire faults: :mod:`services.planner.online_wire`.
 
-Online updates off (``enabled=False``; realism ``object.online_updates``, ``launch.py
---no-online-updates``): the offline plan only; the loop computes and publishes nothing;
-the heartbeat shows ``online_updates_enabled`` (1/0) and ``estimates_ignored_offline``.
+A moving object (``moving``, issue 17): an estimate with a velocity is predicted to the
+current end of segment 1 (:mod:`services.planner.moving`), and the update aims there.
+
+Online updates off (``enabled=False``, ``launch.py --no-online-updates``): the offline
+plan only; heartbeat ``online_updates_enabled`` (1/0), ``estimates_ignored_offline``.
 
 Deterministic lockstep (``sync``, issue 19, :mod:`common.sync`): every estimate is
 taken in order on a worker thread, once the launcher's progress has reached its stamp s
@@ -60,7 +60,7 @@ from schemas.envelope import Envelope
 from schemas.perception import ObjectPoseEstimate
 from schemas.planning import Plan, RevisionAck, TrajectoryUpdate
 from schemas.system import SyncProgress
-from services.planner.messages import pose_to_matrix
+from services.planner.moving import Observation, aim, observation
 from services.planner.online import OnlineUpdater, UpdateOutcome
 from services.planner.online.snapshot import Snapshot, pose_change
 from services.planner.online_feedback import SyncFeedback
@@ -96,8 +96,10 @@ class OnlineUpdateLoop:
                  min_change: tuple[float, float] = (2e-4, np.deg2rad(0.05)),
                  faults: list[Fault] | None = None, recorder: Recorder | None = None,
                  publish_plan: Callable[[Plan, float], None] | None = None,
-                 enabled: bool = True, sync: SyncConfig | None = None) -> None:
+                 enabled: bool = True, sync: SyncConfig | None = None,
+                 moving: bool = False) -> None:
         self.updater = updater or OnlineUpdater()
+        self.moving = moving  # aim at the predicted pose of a moving object (issue 17)
         self.publish_plan = publish_plan  # re-sends the reference to a restarted controller
         self.next_revision = next_revision
         self.min_change = min_change
@@ -109,8 +111,7 @@ class OnlineUpdateLoop:
                          "estimates_skipped": 0, "update_ms_max": 0,
                          "updates_rebased": 0, "updates_regrasped": 0,
                          "updates_failed_regrasp_swing": 0,
-                         "revision_feedback": 0,
-                         "fault_stale_copies": 0, "fault_duplicates": 0,
+                         "revision_feedback": 0, "fault_stale_copies": 0, "fault_duplicates": 0,
                          "fault_reordered": 0, "fault_released_late": 0,
                          "wire_offsets_refused": 0, "plans_resent": 0,
                          "online_updates_enabled": int(bool(enabled)),
@@ -118,7 +119,7 @@ class OnlineUpdateLoop:
         self.last_update_ms: list[float] = []
         self._pub = bus.publisher(topics.UPDATE)
         self._cv = threading.Condition()
-        self._latest: tuple[float, np.ndarray] | None = None
+        self._latest: tuple[float, Observation] | None = None
         self._active = False  # the schedule of Sec. 4.5 still has work
         self._armed = False  # a plan was started (a rollback may re-open the schedule)
         self._base_revision = 0  # the head: the revision the next update builds on
@@ -140,7 +141,7 @@ class OnlineUpdateLoop:
                              f"controller's lookahead {HANDLE_LOOKAHEAD} s")
         self.launcher = ProgressGate()  # sync: the launcher's decisions
         #: sync: (stamp [s sim], valid, H_0^o, episode) of every estimate, oldest first
-        self._queue: deque[tuple[float, bool, np.ndarray, int]] = deque()
+        self._queue: deque[tuple[float, bool, Observation, int]] = deque()
         self._sync_feedback = SyncFeedback()  # sync: the controller's feedback by sim time
         self._last_ack: tuple[int, int] | None = None  # sync: the newest (restarts)
         self._plan_stamp = -np.inf  # sync: [s sim] the estimate the armed plan was asked on
@@ -178,16 +179,18 @@ class OnlineUpdateLoop:
 
     # ------------------------------------------------------------------ inputs
     def start(self, plan: Plan, transform_object_to_base: np.ndarray,
-              stamp: float = -np.inf, episode: int = 0) -> None:
+              stamp: float = -np.inf, episode: int = 0,
+              velocity: np.ndarray | None = None) -> None:
         """Arm the schedule for a new plan made for H_0^o (replaces any previous);
         ``stamp`` [s sim] and ``episode``: of the estimate the request was decided on
-        (sync: the loop handles the estimates of that episode after it)."""
+        (sync: the loop handles the estimates of that episode after it); a moving object:
+        H_0^o at the grasp time and its ``velocity`` [m/s]."""
         with self._cv:
             self._plan_stamp, self._plan_episode = stamp, episode
             if self.sync.enabled:  # a new chain; the controller takes the plan at s + L
                 self._sync_feedback.reset()
                 self._sync_feedback.sent(plan.revision, stamp + HANDLE_LOOKAHEAD)
-            self.updater.reset(plan, transform_object_to_base)
+            self.updater.reset(plan, transform_object_to_base, velocity)
             self._plan, self._resend_from = plan, None
             self._base_revision = self._plan_revision = plan.revision
             self._history = {plan.revision: self._snapshot()}
@@ -202,12 +205,12 @@ class OnlineUpdateLoop:
         if self.sync.enabled:  # every estimate, valid or not: each one is progress
             with self._cv:
                 self._queue.append((env.stamp, bool(env.valid),
-                                    pose_to_matrix(msg.pose_obj_in_base), msg.episode))
+                                    observation(msg, env.stamp, self.moving), msg.episode))
                 self._cv.notify()
             return
         if not env.valid:
             return
-        H = pose_to_matrix(msg.pose_obj_in_base)
+        H = observation(msg, env.stamp, self.moving)
         with self._cv:
             if self._latest is not None:
                 self.counters["estimates_skipped"] += 1
@@ -241,9 +244,7 @@ class OnlineUpdateLoop:
 
     # ------------------------------------------------------------------ revisions
     def _snapshot(self) -> Snapshot:
-        up = self.updater
-        return Snapshot(dict(up.segments), up.pose_approach.copy(), up.pose_grasp.copy(),
-                         up.phi_approach, up.phi_grasp)
+        return Snapshot.of(self.updater)
 
     def _chain(self, head: int) -> list[int]:
         """head, its base, ... back to the plan revision (what the head builds on)."""
@@ -318,7 +319,7 @@ class OnlineUpdateLoop:
                                                 stamp=stamp), stamp=stamp)
             self.counters["progress_published"] += 1
 
-    def _take_in_order(self, stamp: float, valid: bool, H: np.ndarray, episode: int) -> None:
+    def _take_in_order(self, stamp: float, valid: bool, H: Observation, episode: int) -> None:
         """One estimate of the deterministic lockstep, after its gates."""
         timeout = self.sync.timeout
         if after_first_reset(episode) and not self.launcher.wait(episode, stamp, timeout):
@@ -346,16 +347,17 @@ class OnlineUpdateLoop:
                 self._step(stamp, H)
             self.wire.release_held(stamp)
 
-    def _step(self, t_act: float, H: np.ndarray) -> None:
+    def _step(self, t_act: float, obs: Observation) -> None:
         """One pass of the schedule of Sec. 4.5 (called with the lock held)."""
         up = self.updater
         if up.approach_open(t_act):
+            H, v = aim(obs, up.segments["approach"].t_end)
             dp, dr = pose_change(H, up.pose_approach)
             if dp < self.min_change[0] and dr < self.min_change[1]:
                 return
             if self._injected_failure(t_act):
                 return
-            out = up.update_approach(H, t_act)
+            out = up.update_approach(H, t_act, velocity=v)
         elif up.grasp_pending:
             if self._injected_failure(t_act):
                 return
@@ -378,12 +380,10 @@ class OnlineUpdateLoop:
 
     def _swing_after_regrasp(self, out: UpdateOutcome, t_act: float) -> UpdateOutcome | None:
         """Segments 2 and 3 for an approach whose grasp angle was re-selected, computed
-        at once on top of it: the result holds the whole new reference (the re-selected
-        approach, the new swing and retreat) and goes out as ONE update, so that the
-        controller takes or refuses both together (published alone, such an approach
-        ends where the old swing does not start: a step of the reference at T1). None
-        when the swing fails: then nothing is published (counted as
-        ``updates_failed_regrasp_swing``)."""
+        on top of it: the whole new reference goes out as ONE update, so that the
+        controller takes or refuses both together (alone, such an approach ends where
+        the old swing does not start). None when the swing fails: nothing is published
+        (``updates_failed_regrasp_swing``)."""
         before = self._snapshot()
         self.updater.commit(out)
         swing = self.updater.update_grasp_retreat(t_act)

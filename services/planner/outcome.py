@@ -43,7 +43,8 @@ class PlanOutcome:
     attempts: int = 0  # passes (4.17) -> (4.46) run (a grasp skipped as unreachable: none)
     unreachable_grasps: int = 0  # (phi_g, g / g~) skipped: (4.10) or (4.24) out of reach
     wall_time_s: float = 0.0
-    object_pose: np.ndarray | None = None
+    object_pose: np.ndarray | None = None  # H_0^o at the grasp time
+    object_velocity: np.ndarray | None = None  # [m/s] v_o of a moving target, else None
     grasp_point: np.ndarray | None = None
     rotation_grasp: np.ndarray | None = None
 

@@ -126,27 +126,36 @@ class OfflinePlanner:
         return res, nlp.block(res.w, "X")
 
     def swing_targets(
-        self, cand: GraspCandidate, Xh: np.ndarray
-    ) -> tuple[list, np.ndarray, np.ndarray]:
-        """Hand poses (4.24) at every node and the parameters of (4.30)."""
-        poses, P_G, D_h = [], [], []
+        self, cand: GraspCandidate, Xh: np.ndarray, object_velocity: np.ndarray | None = None
+    ) -> tuple[list, np.ndarray, np.ndarray, np.ndarray]:
+        """Hand poses (4.24) at every node and the parameters of (4.30): the finger
+        points p_h^G, the hand origins d~_0,k^h and the grasp points d_0,k^g. A moving
+        object (``object_velocity`` v_o [m/s, base]) carries the grasp point by
+        v_o t_k from where it is at the start of the swing (the grasp time T1)."""
+        poses, P_G, D_h, D_g = [], [], [], []
+        v = np.zeros(3) if object_velocity is None else np.asarray(object_velocity, float)
+        dt = self.t2 / (Xh.shape[1] - 1)
         for k in range(Xh.shape[1]):
             q_hk = Xh[:7, k]
             phi_Gk = joints_to_grasp(q_hk)[1]
             p_G = finger_points(q_hk)["G"]
+            g_k = cand.grasp_point_base + v * (k * dt) if object_velocity is not None \
+                else cand.grasp_point_base
             R = cand.rotation_grasp_to_base @ rot_x(-phi_Gk)  # (4.24a)
-            d = cand.grasp_point_base - R @ p_G  # (4.24b)
+            d = g_k - R @ p_G  # (4.24b)
             H = np.eye(4)
             H[:3, :3], H[:3, 3] = R, d
             poses.append(H)
             P_G.append(p_G)
             D_h.append(d)
-        return poses, np.array(P_G).T, np.array(D_h).T
+            D_g.append(g_k)
+        return poses, np.array(P_G).T, np.array(D_h).T, np.array(D_g).T
 
     def solve_swing(self, cand: GraspCandidate, Xh: np.ndarray, q_s2: np.ndarray,
+                    object_velocity: np.ndarray | None = None,
                     ) -> tuple[SolveResult | None, str, np.ndarray | None]:
         """IK of (4.24) at every node (guess; endpoints (4.30c)), then (4.30)."""
-        poses, P_G, D_h = self.swing_targets(cand, Xh)
+        poses, P_G, D_h, D_g = self.swing_targets(cand, Xh, self._velocity(object_velocity))
         qs = [q_s2]
         try:  # closed form, each node nearest the previous one (continuous branch)
             for H in poses[1:]:
@@ -161,13 +170,28 @@ class OfflinePlanner:
         X = nlp.layout["X"]
         self._fix(lbx, ubx, X[:7, 0], q[:, 0])
         self._fix(lbx, ubx, X[:7, -1], q[:, -1])
-        p = np.concatenate([cand.grasp_point_base, P_G.T.ravel(), D_h.T.ravel()])
+        g = D_g.T.ravel() if self.config.moving_target else cand.grasp_point_base
+        p = np.concatenate([g, P_G.T.ravel(), D_h.T.ravel()])
         res = self.swing.solve(p, self._pack(nlp, np.vstack([q, qd]), u), lbx, ubx)
         return res, "", nlp.block(res.w, "X")
 
+    def _velocity(self, object_velocity: np.ndarray | None) -> np.ndarray | None:
+        """v_o [m/s] for the problems built for a moving target (zero when not given),
+        None for the still problems (which take none)."""
+        if not self.config.moving_target:
+            if object_velocity is not None and np.any(np.asarray(object_velocity) != 0.0):
+                raise ValueError("an object velocity needs PlannerConfig.moving_target")
+            return None
+        v = np.zeros(3) if object_velocity is None else np.asarray(object_velocity, float)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"object velocity must be 3 finite values [m/s], got {v}")
+        return v
+
     def solve_approach(self, cand: GraspCandidate, H_o: np.ndarray, q0: np.ndarray,
-                       x_end: np.ndarray, u_end: np.ndarray | None) -> SolveResult:
-        """(4.44) from [q_0, 0] to x_2,0* (and u_2,0* when matching accelerations)."""
+                       x_end: np.ndarray, u_end: np.ndarray | None,
+                       object_velocity: np.ndarray | None = None) -> SolveResult:
+        """(4.44) from [q_0, 0] to x_2,0* (and u_2,0* when matching accelerations); the
+        object at the grasp time is ``H_o``, moving at ``object_velocity`` [m/s]."""
         nlp = self.approach.nlp
         N = self.config.n_approach
         lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
@@ -179,6 +203,9 @@ class OfflinePlanner:
         R_gg = cand.rotation_grasp_to_base @ rot_x(np.pi) @ np.diag([-1.0, -1.0, 1.0])  # (4.40)
         p = np.concatenate([H_o[:3, :3].ravel(order="F"), H_o[:3, 3], cand.grasp_point_base,
                             R_gg.ravel(order="F"), self.p_G0])
+        v = self._velocity(object_velocity)
+        if v is not None:
+            p = np.concatenate([p, v])
         T0 = 4.5
         q, qd, u = hermite_guess(q0, np.zeros(7), x_end[:7], x_end[7:], T0, N + 1)
         return self.approach.solve(p, self._pack(nlp, np.vstack([q, qd]), u, T0), lbx, ubx)
@@ -231,8 +258,13 @@ class OfflinePlanner:
     # ------------------------------------------------------------------ pipeline
     def plan(self, transform_object_to_base: np.ndarray, q0: np.ndarray | None = None,
              q_goal: np.ndarray | None = None, deadline: float | None = None,
-             verify: bool = True, one_pass: bool = False) -> PlanOutcome:
+             verify: bool = True, one_pass: bool = False,
+             object_velocity: np.ndarray | None = None) -> PlanOutcome:
         """Run Sec. 4.1-4.4 for the object pose H_0^o; never raises for an infeasible pose.
+
+        A moving object (issue 17, ``PlannerConfig.moving_target``): H_0^o is its pose
+        at the grasp time (the end of (4.44)), ``object_velocity`` its constant velocity
+        v_o [m/s, base], with which (4.44) and (4.30) follow it.
 
         ``deadline`` is an absolute ``time.perf_counter()`` value; past it no further
         problem is started and the outcome fails with reason "deadline". ``one_pass``:
@@ -246,7 +278,8 @@ class OfflinePlanner:
         q0 = np.asarray(SCENARIO.q0_a if q0 is None else q0, dtype=float)
         q_goal = np.asarray(SCENARIO.q_goal if q_goal is None else q_goal, dtype=float)
         records: dict[str, ProblemRecord] = {}
-        out = PlanOutcome(False, records, object_pose=H_o)
+        v_o = self._velocity(object_velocity)
+        out = PlanOutcome(False, records, object_pose=H_o, object_velocity=v_o)
 
         def fail(problem: str, reason: str) -> PlanOutcome:
             out.success, out.failed_problem, out.reason = False, problem, reason
@@ -257,7 +290,9 @@ class OfflinePlanner:
         records["4.7"] = ProblemRecord("4.7", True, "closed_form")
         # (4.44e) at k = 0 needs the object in view from the start pose: check it first
         H_c0 = self.robot.fk(q0, "camera")
-        p_c0 = H_c0[:3, :3].T @ (H_o[:3, 3] - H_c0[:3, 3])
+        # a moving object is T1 >= t1_min earlier behind its grasp-time pose
+        d_o0 = H_o[:3, 3] - (0.0 if v_o is None else LIMITS.t1_range[0] * v_o)
+        p_c0 = H_c0[:3, :3].T @ (d_o0 - H_c0[:3, 3])
         in_image = image_margin(project(p_c0, CAMERA), LIMITS.image_min, LIMITS.image_max) >= 0.0
         if p_c0[2] <= cfg.camera_min_depth or not in_image:
             return fail("4.44", "object origin not in the image at the start pose (4.36), "
@@ -373,7 +408,7 @@ class OfflinePlanner:
             out.failed_problem, out.reason = "4.19", rec["4.19"].reason
             return False
         Uh = self.fingers.nlp.block(res_h.w, "U")
-        res2, why, X2 = self.solve_swing(cand, Xh, q_s2)  # (4.30)
+        res2, why, X2 = self.solve_swing(cand, Xh, q_s2, out.object_velocity)  # (4.30)
         if res2 is None:
             rec["4.30"] = ProblemRecord("4.30", False, "ik_failed", reason=why)
             out.failed_problem, out.reason = "4.30", why
@@ -382,7 +417,8 @@ class OfflinePlanner:
         U2 = self.swing.nlp.block(res2.w, "U")
         # (4.44), (4.46) are attempted from whatever (4.30) returned (as in Sec. 6.3)
         match = cfg.match_junction_acceleration
-        res1 = self.solve_approach(cand, H_o, q0, X2[:, 0], U2[:, 0] if match else None)
+        res1 = self.solve_approach(cand, H_o, q0, X2[:, 0], U2[:, 0] if match else None,
+                                   out.object_velocity)
         rec["4.44"] = record_of(res1, self.build_time_s["4.44"])
         res3 = self.solve_retreat(X2[:, -1], U2[:, -1] if match else None, q_goal)
         rec["4.46"] = record_of(res3, self.build_time_s["4.46"])

@@ -107,11 +107,14 @@ def verify_plan(planner: object, outcome: object, limits: Limits = LIMITS,
     sx2, sy2 = cfg.funnel_sigma2
     p_c = np.empty((len(t), 3))  # the object origin in the camera frame (4.35)
     fun = np.inf
+    v_o = getattr(outcome, "object_velocity", None)
+    v_o = np.zeros(3) if v_o is None else np.asarray(v_o, dtype=float)
     for i in range(len(t)):
         frames = robot.fk_all(q[i])
         H_c, H_h = frames["camera"], frames["hand"]
-        p_c[i] = H_c[:3, :3].T @ (d_o - H_c[:3, 3])
-        p = R_gg.T @ (H_h[:3, 3] + H_h[:3, :3] @ p_G0 - d_g)
+        shift = v_o * (t[i] - T1)  # a moving object: behind its grasp-time pose
+        p_c[i] = H_c[:3, :3].T @ (d_o + shift - H_c[:3, 3])
+        p = R_gg.T @ (H_h[:3, 3] + H_h[:3, :3] @ p_G0 - d_g - shift)
         f = cfg.funnel_height * (1 - np.exp(-0.5 * (p[0] ** 2 / sx2 + p[1] ** 2 / sy2)))
         fun = min(fun, float(p[2] - f))
     # (4.36) at the samples in front of the camera (behind it: NaN, counted by the depth)
@@ -126,7 +129,7 @@ def verify_plan(planner: object, outcome: object, limits: Limits = LIMITS,
     for i in range(len(t)):
         H = robot.fk(q[i], "hand")
         worst = max(worst, float(np.linalg.norm(H[:3, 3] + H[:3, :3] @ finger_points(qh[i])["G"]
-                                                - d_g)))
+                                                - d_g - v_o * t[i])))
     m["grasp_point"] = -worst
     # fingers
     m["finger_joint"] = float(min(np.min(qh - np.asarray(limits.q_h_min)),

@@ -73,14 +73,15 @@ def hand_jacobians(model: pin.Model, data: pin.Data, q: np.ndarray) -> np.ndarra
 
 def pixel_jacobians(R_c: np.ndarray, d_c: np.ndarray, J_c: np.ndarray, d_o: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels (n, 2) (4.34) of the object origin d_o [m] and their Jacobians w.r.t. q
-    (n, 2, 7) [px/rad] for n camera poses.
+    """Pixels (n, 2) (4.34) of the object origin d_o [m] (3,) (or (n, 3): a moving
+    object, one per pose) and their Jacobians w.r.t. q (n, 2, 7) [px/rad] for n camera
+    poses.
 
     p_c = R_c' (d_o - d_c) (4.35); with the camera twist [v; w] = J_c qd in the base
     frame, d p_c / dt = R_c' ([d_o - d_c]_x w - v); the pixel and d(u, v)/d p_c by
     ``models.camera.project_jacobian`` (NaN for a node with the origin behind the camera).
     """
-    r = d_o[None, :] - d_c  # (n, 3)
+    r = np.asarray(d_o) - d_c  # (n, 3); d_o (3,) or one per camera pose (n, 3)
     p_c = np.einsum("nji,nj->ni", R_c, r)  # R_c' r
     skew = np.zeros((len(r), 3, 3))
     skew[:, 0, 1], skew[:, 0, 2] = -r[:, 2], r[:, 1]

@@ -43,6 +43,7 @@ class UpdateOutcome:
     phi_g: float = float("nan")  # [rad] the grasp angle the new reference is made for
     regrasped: bool = False  # phi_g re-selected: the moved grasp pose was out of reach
     ik_reason: str = ""  # why the IK at the old phi_g failed (when regrasped)
+    velocity: np.ndarray | None = None  # [m/s] the moving object's, with ``pose``
 
 
 def joint_offset(segment: Segment, dq: np.ndarray) -> np.ndarray:
@@ -78,6 +79,12 @@ class OnlineUpdater:
       interior nodes ((4.24)-(4.26) linearised; beyond the thesis' (4.68)), T2 fixed
       (d(dt) = 0: the fingers keep their timing);
     - retreat (once): x_S = the new grasp end, x_T unchanged (the thesis).
+
+    A moving object (issue 17): the poses are those at the grasp time T1 (the end of
+    segment 1) and ``velocity`` v_o [m/s, base] is the object's: the image rows and the
+    image check of segment 1 see the object origin at d_0^o + v_o (t_k - T1), and the
+    swing, made for the velocity of the pose it was made for, moves each hand pose of
+    node k by the change of that velocity times t_k - T1 as well as by Delta H.
     """
 
     SEGMENTS = ("approach", "grasp", "retreat", "fingers")
@@ -108,14 +115,21 @@ class OnlineUpdater:
         self.wire_offsets_refused = 0  # segments 2, 3 sent unmoved (``continuous``)
         self._swing_end_cache: tuple[object, tuple, tuple[np.ndarray, np.ndarray]] | None = None
         self.t1_start = 0.0  # [s] start of the offline approach
+        # [m/s] the object's velocity of pose_approach and of pose_grasp (issue 17)
+        self.velocity_approach = np.zeros(3)
+        self.velocity_grasp = np.zeros(3)
 
     # ------------------------------------------------------------------ state
-    def reset(self, plan: Plan, transform_object_to_base: np.ndarray) -> None:
-        """Start from an offline plan made for H_0^o."""
+    def reset(self, plan: Plan, transform_object_to_base: np.ndarray,
+              velocity: np.ndarray | None = None) -> None:
+        """Start from an offline plan made for H_0^o (at the grasp time, moving at
+        ``velocity`` [m/s] for a moving object)."""
         self.segments = {s.name: Segment(s.name, s.t_start, s.duration, spline_of(s))
                          for s in plan.segments}
         H = np.asarray(transform_object_to_base, dtype=float).copy()
         self.pose_approach, self.pose_grasp = H, H.copy()
+        v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float).copy()
+        self.velocity_approach, self.velocity_grasp = v, v.copy()
         self.t1_start = self.segments["approach"].t_start
         a = self.segments["approach"]
         q_end = a.sample(np.array([a.t_end]))[0][:, 0]
@@ -131,15 +145,19 @@ class OnlineUpdater:
         if out.kind == "approach":
             self.pose_approach = out.pose
             self.phi_approach = out.phi_g
+            if out.velocity is not None:
+                self.velocity_approach = out.velocity.copy()
         else:
             self.pose_grasp = self.pose_approach.copy()
             self.phi_grasp = self.phi_approach
+            self.velocity_grasp = self.velocity_approach.copy()
 
     @property
     def grasp_pending(self) -> bool:
         """Segments 2, 3 were made for another pose than segment 1's end."""
         return (self.pose_approach is not None
                 and (not np.array_equal(self.pose_approach, self.pose_grasp)
+                     or not np.array_equal(self.velocity_approach, self.velocity_grasp)
                      or not np.array_equal(self.phi_approach, self.phi_grasp,
                                            equal_nan=True)))
 
@@ -207,16 +225,28 @@ class OnlineUpdater:
         on the state it depends on (the node may restore any earlier state)."""
         g = self.segments["grasp"]
         key = (g.t_start, self.pose_approach.tobytes(), self.phi_approach,
-               self.pose_grasp.tobytes(), self.phi_grasp)
+               self.pose_grasp.tobytes(), self.phi_grasp, self.velocity_approach.tobytes(),
+               self.velocity_grasp.tobytes())
         c = self._swing_end_cache
         if c is not None and c[0] is g.spline and c[1] == key:
             return c[2]
         q_t2 = g.sample(np.array([g.t_end]))[0][:, 0]
         dH = self._motion(self.pose_approach, self.phi_approach, self.pose_grasp,
                           self.phi_grasp)
-        value = (q_t2, dH @ self.robot.fk(q_t2, "hand"))
+        value = (q_t2, self._carried(g.duration, dH @ self.robot.fk(q_t2, "hand")))
         self._swing_end_cache = (g.spline, key, value)
         return value
+
+    def _carried(self, t_since_grasp: float, H: np.ndarray) -> np.ndarray:
+        """Hand pose H of the swing ``t_since_grasp`` [s] after T1 moved by the change of
+        the object's velocity (segment 1's against segments 2, 3's) over that time (H
+        itself, the same array, when the velocity did not change: a still object)."""
+        dv = self.velocity_approach - self.velocity_grasp
+        if not np.any(dv):
+            return H
+        out = H.copy()
+        out[:3, 3] += dv * t_since_grasp
+        return out
 
     def _regrasp(self, out: UpdateOutcome, H_new: np.ndarray, q_end: np.ndarray
                  ) -> np.ndarray | None:
@@ -254,12 +284,15 @@ class OnlineUpdater:
 
     # ------------------------------------------------------------------ updates
     def update_approach(self, transform_object_to_base: np.ndarray, t_act: float,
-                        verify: bool = True) -> UpdateOutcome:
-        """Segment 1 over [t_act + dt', T1] for the new pose (4.68), (4.69)."""
+                        verify: bool = True, velocity: np.ndarray | None = None
+                        ) -> UpdateOutcome:
+        """Segment 1 over [t_act + dt', T1] for the new pose (4.68), (4.69); a moving
+        object: H_0^o at T1 (the segment's end) and its ``velocity`` [m/s]."""
         t0, c0 = time.perf_counter(), time.thread_time()
         cfg = self.config
         H_new = np.asarray(transform_object_to_base, dtype=float)
-        out = UpdateOutcome(False, "approach", pose=H_new.copy())
+        v_new = None if velocity is None else np.asarray(velocity, dtype=float).copy()
+        out = UpdateOutcome(False, "approach", pose=H_new.copy(), velocity=v_new)
         a = self.segments["approach"]
         # before the plan has started, the whole approach is updated from its start
         vf = out.valid_from = max(t_act + cfg.dt_prime, a.t_start)
@@ -286,9 +319,12 @@ class OnlineUpdater:
                 return out
         t2 = time.perf_counter()
         dx_end = np.concatenate([q_end - q[:, -1], np.zeros(7)])
+        d_o = H_new[:3, 3]
+        if v_new is not None:  # the moving origin at the nodes' times
+            d_o = d_o + np.outer(np.linspace(vf, a.t_end, N + 1) - a.t_end, v_new)
         res = self.qp["approach"].solve(self.model, self.data, q, qd, u, dt, np.zeros(14),
                                         dx_end, fix_u_end=True, ddt_max=cfg.ddt_max,
-                                        object_position=H_new[:3, 3])
+                                        object_position=d_o)
         t3 = time.perf_counter()
         out.timings_ms.update(ik=(t2 - t1) * 1e3, qp=(t3 - t2) * 1e3)
         if not res.ok:
@@ -306,7 +342,8 @@ class OnlineUpdater:
         out.timings_ms["update_cpu"] = (time.thread_time() - c0) * 1e3  # this thread's CPU
         out.ok = True
         if verify:
-            self._verify(out, H_new[:3, 3])
+            # the moving object at T1 of the new segment 1 (ddt lengthens it)
+            self._verify(out, H_new[:3, 3], v_new, vf + duration)
         return out
 
     def update_grasp_retreat(self, t_act: float, verify: bool = True) -> UpdateOutcome:
@@ -329,10 +366,11 @@ class OnlineUpdater:
         twists = np.zeros((6, Ng + 1))
         for k in range(Ng + 1):
             H = self.robot.fk(q[:, k], "hand")
-            twists[:, k] = twist(dH @ H, H)
+            twists[:, k] = twist(self._carried(k * dt, dH @ H), H)
         t1 = time.perf_counter()
         try:
-            q_end = self._ik(dH @ self.robot.fk(q[:, -1], "hand"), q[:, -1])
+            q_end = self._ik(self._carried(g.duration, dH @ self.robot.fk(q[:, -1], "hand")),
+                             q[:, -1])
         except IKError as exc:
             out.failure, out.reason = "ik", str(exc)
             return out
@@ -373,12 +411,14 @@ class OnlineUpdater:
         return out
 
     # ------------------------------------------------------------------ verification
-    def _verify(self, out: UpdateOutcome, object_position: np.ndarray | None) -> None:
+    def _verify(self, out: UpdateOutcome, object_position: np.ndarray | None,
+                object_velocity: np.ndarray | None = None, t_object: float = 0.0) -> None:
         """Re-check joint, velocity and full-RNEA torque limits (and the image for the
         approach) of the changed segments from valid-from on, at ``verify_rate_hz``."""
         t0 = time.perf_counter()
         m = verify_segments(self.robot, out.segments, out.changed, out.valid_from,
-                            self.config.verify_rate_hz, object_position)
+                            self.config.verify_rate_hz, object_position, object_velocity,
+                            t_object)
         out.margins = m
         out.timings_ms["verify"] = (time.perf_counter() - t0) * 1e3
         bad = [k for k, v in m.items() if not (np.isfinite(v) and v >= 0.0)]

@@ -16,12 +16,15 @@ __all__ = ["verify_segments"]
 
 def verify_segments(robot: Robot, segments: dict[str, Segment], names: tuple[str, ...],
                     t_from: float, rate_hz: float = 250.0,
-                    object_position: np.ndarray | None = None) -> dict[str, float]:
+                    object_position: np.ndarray | None = None,
+                    object_velocity: np.ndarray | None = None,
+                    t_object: float = 0.0) -> dict[str, float]:
     """Worst margins (positive = inside Table A.8) of ``names`` on a grid from t_from.
 
     Torques by the full inverse dynamics D qdd + C qd + g (RNEA), as the offline
     verifier (``services.planner.verify``); image bounds (4.36) of the object origin
-    when ``object_position`` is given (approach only).
+    when ``object_position`` is given (approach only): d_0^o at ``t_object`` [s], a
+    moving object at ``object_velocity`` [m/s] elsewhere at the other times.
     """
     q_max, qd_max = np.asarray(LIMITS.q_max), np.asarray(LIMITS.qd_max)
     tau_max = np.asarray(LIMITS.tau_max)
@@ -50,7 +53,10 @@ def verify_segments(robot: Robot, segments: dict[str, Segment], names: tuple[str
                 pin.forwardKinematics(model, data, q[:, i])
                 H = pin.updateFramePlacement(model, data, fid)
                 R[i], d[i] = H.rotation, H.translation
-            p_c = np.einsum("nji,nj->ni", R, object_position[None, :] - d)  # R' (d_o - d_c)
+            d_o = object_position[None, :]
+            if object_velocity is not None:
+                d_o = d_o + np.outer(t - t_object, object_velocity)
+            p_c = np.einsum("nji,nj->ni", R, d_o - d)  # R' (d_o - d_c)
             margin = image_margin(project(p_c, CAMERA), LIMITS.image_min, LIMITS.image_max)
             # a sample behind the camera (NaN pixel) fails the check
             m["image"] = -np.inf if np.any(np.isnan(margin)) else float(np.min(margin))

@@ -1,0 +1,108 @@
+"""Aiming at a moving object (issue 17): the pose the estimate predicts at the grasp time.
+
+The offline plan's grasp happens at the end of segment 1, ``t_start + T1``, and T1 is a
+decision variable of (4.44). The target therefore depends on the plan: the planner plans
+for the pose predicted at ``t_start + T1_guess`` (T1's lower bound, where the
+time-optimal (4.44) usually ends, Table A.8), and when the solved T1 differs, plans again
+for the pose predicted at the solved T1 (a fixed point, at most ``MAX_T1_ITERATIONS``
+plans; it stops once the grasp-time pose moved by less than ``T1_TOLERANCE_M``; a
+second plan that fails leaves the first, whose small T1 mismatch the online updates
+absorb).
+
+The online loop (``services.planner.online_node``) predicts every estimate to the
+current end of segment 1 in the same way (:func:`pose_at`). Pure: no bus.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.params import LIMITS
+from models.prediction import predict_pose
+from services.planner.messages import pose_to_matrix
+
+__all__ = ["MAX_T1_ITERATIONS", "T1_TOLERANCE_M", "MovingTarget", "Observation", "aim",
+           "observation", "plan_for_moving_target", "pose_at"]
+
+#: plans per request at most (the first guess and one correction)
+MAX_T1_ITERATIONS = 2
+#: [m] a re-plan for the solved T1 when its grasp-time pose moves by more than this
+T1_TOLERANCE_M = 0.5e-3
+
+
+@dataclass(frozen=True)
+class MovingTarget:
+    """An estimate of a moving object: its pose at ``stamp`` [s sim] and its twist."""
+
+    transform_object_to_base: np.ndarray  # 4x4 at ``stamp``
+    linear_velocity: np.ndarray  # [m/s] base
+    angular_velocity: np.ndarray  # [rad/s] base
+    stamp: float  # [s sim]
+
+    @classmethod
+    def of(cls, H: np.ndarray, linear: object, angular: object | None, stamp: float
+           ) -> MovingTarget:
+        """From message fields (an angular velocity not sent: zero)."""
+        return cls(np.asarray(H, dtype=float), np.asarray(linear, dtype=float),
+                   np.zeros(3) if angular is None else np.asarray(angular, dtype=float),
+                   float(stamp))
+
+
+def pose_at(target: MovingTarget, t: float) -> np.ndarray:
+    """H_0^o predicted at sim time ``t`` [s] at constant velocity (``predict_pose``);
+    a time before the estimate's stamp gives the estimate's pose (no prediction back)."""
+    H, _ = predict_pose(target.transform_object_to_base, target.linear_velocity,
+                        target.angular_velocity, np.zeros((12, 12)),
+                        max(0.0, t - target.stamp))
+    return H
+
+
+def plan_for_moving_target(plan: Callable[[np.ndarray, np.ndarray], object],
+                           target: MovingTarget, t_start: float,
+                           t1_guess: float | None = None) -> tuple[object, np.ndarray, int]:
+    """Plan for the pose at the grasp time (module docstring).
+
+    ``plan(H_at_grasp, velocity)`` runs the offline planner and returns its
+    ``PlanOutcome``. Returns (the last outcome, the pose it was planned for, the number
+    of plans run)."""
+    t1 = float(LIMITS.t1_range[0] if t1_guess is None else t1_guess)
+    H = pose_at(target, t_start + t1)
+    outcome = plan(H, target.linear_velocity)
+    runs = 1
+    while runs < MAX_T1_ITERATIONS and getattr(outcome, "success", False):
+        t1_solved = float(outcome.durations[0])  # type: ignore[attr-defined]
+        H_solved = pose_at(target, t_start + t1_solved)
+        if np.linalg.norm(H_solved[:3, 3] - H[:3, 3]) <= T1_TOLERANCE_M:
+            break
+        again = plan(H_solved, target.linear_velocity)
+        runs += 1
+        if not getattr(again, "success", False):
+            break  # keep the plan that solved: the online updates absorb the rest
+        outcome, H = again, H_solved
+    return outcome, H, runs
+
+
+#: what the online loop keeps of an estimate: H_0^o (still) or a MovingTarget
+Observation = np.ndarray | MovingTarget
+
+
+def observation(msg: object, stamp: float, moving: bool) -> Observation:
+    """What the online loop keeps of an ``ObjectPoseEstimate``: H_0^o, or, for a planner
+    built for a moving target and an estimate with a velocity, the ``MovingTarget``."""
+    H = pose_to_matrix(msg.pose_obj_in_base)  # type: ignore[attr-defined]
+    linear = getattr(msg, "linear_velocity", None)
+    if not moving or linear is None:
+        return H
+    return MovingTarget.of(H, linear, getattr(msg, "angular_velocity", None), stamp)
+
+
+def aim(obs: Observation, t_grasp: float
+        ) -> tuple[np.ndarray, np.ndarray | None]:
+    """The pose an update aims at (the one predicted at the grasp time ``t_grasp`` [s
+    sim] for a moving target) and the object's velocity [m/s] (None: still)."""
+    if isinstance(obs, MovingTarget):
+        return pose_at(obs, t_grasp), obs.linear_velocity
+    return obs, None
