@@ -49,7 +49,7 @@ SUMMARY_KEYS = ("success", "reason", "lift_height_m", "held_between_fingers", "T
                 "estimate_error_at_grasp", "estimate_error_at_plan", "n_kf_updates",
                 "n_traj_updates", "n_measurements_T1", "n_traj_updates_T1",
                 "deadline_misses", "unsafe_events", "restarts", "run_id",
-                "online_update_wall_ms", "observation_moves", "realtime", "sync")
+                "online_update_wall_ms", "observation_moves", "realtime", "sync", "motion")
 
 
 def _stats(values: list[float]) -> dict:
@@ -76,6 +76,7 @@ def episode(seed: int, args: argparse.Namespace, out_dir: Path) -> dict:
         cmd.append("--no-rrd")
     cmd += wall_timeout_args(args.wall_timeout_scale)
     cmd += realism_args(args)
+    cmd += list(getattr(args, "launch_extra", None) or [])  # e.g. bench.dynamic's --motion
     t0 = time.monotonic()
     try:
         proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,

@@ -12,7 +12,7 @@ Besides the shared service flags (``common.node.cli``):
   updates (the offline plan only; heartbeat ``online_updates_enabled`` 0). The
   services' default profile (``Realism.ideal()``) keeps them on, as the thesis does;
 - ``--moving-target``: the problems built for a moving object (issue 17,
-  ``PlannerConfig.moving_target``): a request or an estimate with a velocity is
+  ``PlannerConfig.moving()``): a request or an estimate with a velocity is
   planned and updated for the pose it predicts at the grasp time.
 """
 
@@ -38,7 +38,8 @@ def online_updates_on(args: argparse.Namespace) -> bool:
 def build(ctx: ServiceContext) -> PlannerNode:
     """The planner node of the parsed command line (its solvers are built here, several
     seconds)."""
-    planner = OfflinePlanner(PlannerConfig(moving_target=bool(ctx.args.moving_target)))
+    planner = OfflinePlanner(PlannerConfig.moving() if ctx.args.moving_target
+                             else PlannerConfig())
     node = PlannerNode(ctx.bus, planner=planner, recorder=ctx.recorder, faults=ctx.faults,
                        sync=sync_config(ctx.args))
     if node.online is not None:

@@ -18,6 +18,13 @@ TorqueModelName = Literal["bound", "exact"]
 #: which the finger problem is feasible for the printed (4.17) optimum at N_G = 10,
 #: 1.24 mm for |dy_G| = 30 mm (``python -m bench.finger_feasibility``, docs/models.md).
 THESIS_Y_TOL = 0.0015
+#: ``margin_qd`` of a planner built for a moving target (``PlannerConfig.moving``).
+#: CHOSEN above the online grasp QP's 6 % joint-speed margin: a moving object's swing
+#: (4.30) found near a joint's speed limit leaves that QP no room, and every update of
+#: segments 2, 3 is infeasible (measured, pose 1 at 3.6 cm/s: joint 4 at 97.5 % of its
+#: limit with the default 2 %, all grasp updates infeasible; with 8 %: 59 %, all
+#: feasible; tests/test_planner_moving.py)
+MOVING_MARGIN_QD = 0.08
 
 
 @dataclass(frozen=True)
@@ -114,6 +121,13 @@ class PlannerConfig:
     max_wall_time: float = 10.0
     ipopt_extra: dict[str, float | int | str] = field(default_factory=dict)
     moving_target: bool = False
+
+    @classmethod
+    def moving(cls) -> PlannerConfig:
+        """The default planner built for a moving target (issue 17), with the joint-speed
+        margin that leaves the online updates of the swing their room
+        (:data:`MOVING_MARGIN_QD`)."""
+        return cls(moving_target=True, margin_qd=MOVING_MARGIN_QD)
 
     @classmethod
     def thesis_robot(cls) -> PlannerConfig:

@@ -73,7 +73,8 @@ class OnlineUpdater:
     ``regrasp.hand_motion`` instead of the object motion alone (``regrasped``).
 
     - approach (4.68) over [t_act + dt', T1]: x_S from the current reference (4.69),
-      x_T = [IK(Delta H H_h(q*_N)), qd*_N] (velocities kept), du_0 = du_N = 0;
+      x_T = [IK(Delta H H_h(q*_N)), qd*_N] (velocities kept; a moving object's velocity
+      change dv adds J_h^+ [dv; 0]), du_0 = du_N = 0;
     - grasp (once): x_S = the new approach end, x_T = [IK(Delta H H_h(q*_NG)), qd*_NG],
       plus linearised tracking J_h dq_k = twist(Delta H H_h(q*_k), H_h(q*_k)) at the
       interior nodes ((4.24)-(4.26) linearised; beyond the thesis' (4.68)), T2 fixed
@@ -248,6 +249,14 @@ class OnlineUpdater:
         out[:3, 3] += dv * t_since_grasp
         return out
 
+    def _joint_rate_for(self, q: np.ndarray, dv: np.ndarray | None) -> np.ndarray:
+        """dqd [rad/s] that adds the hand velocity dv [m/s] (base) at q, no turn: the
+        minimum-norm solution of J_hand dqd = [dv; 0] (zeros without a change)."""
+        if dv is None or not np.any(dv):
+            return np.zeros(7)
+        J = self.robot.jacobian(q, "hand")
+        return np.linalg.pinv(J) @ np.concatenate([dv, np.zeros(3)])
+
     def _regrasp(self, out: UpdateOutcome, H_new: np.ndarray, q_end: np.ndarray
                  ) -> np.ndarray | None:
         """Re-select phi_g for the moved object (``regrasp.reselect``); fills ``out``;
@@ -318,7 +327,9 @@ class OnlineUpdater:
                 out.timings_ms["ik"] = (time.perf_counter() - t1) * 1e3
                 return out
         t2 = time.perf_counter()
-        dx_end = np.concatenate([q_end - q[:, -1], np.zeros(7)])
+        # a moving object: the hand meets it at its new velocity (that of the swing's start)
+        dv = None if v_new is None else v_new - self.velocity_approach
+        dx_end = np.concatenate([q_end - q[:, -1], self._joint_rate_for(q_end, dv)])
         d_o = H_new[:3, 3]
         if v_new is not None:  # the moving origin at the nodes' times
             d_o = d_o + np.outer(np.linspace(vf, a.t_end, N + 1) - a.t_end, v_new)
@@ -375,7 +386,9 @@ class OnlineUpdater:
             out.failure, out.reason = "ik", str(exc)
             return out
         t2 = time.perf_counter()
-        dx_end = np.concatenate([q_end - q[:, -1], np.zeros(7)])
+        # a changed velocity of a moving object: the swing ends moving with it
+        dqd_end = self._joint_rate_for(q_end, self.velocity_approach - self.velocity_grasp)
+        dx_end = np.concatenate([q_end - q[:, -1], dqd_end])
         res = self.qp["grasp"].solve(self.model, self.data, q, qd, u, dt, dx_start, dx_end,
                                      fix_u_end=True, ddt_max=0.0, twists=twists,
                                      track_tol=np.asarray(cfg.track_tol))
@@ -385,7 +398,7 @@ class OnlineUpdater:
         g_new = Segment("grasp", g.t_start, g.duration,
                          segment_spline(q + res.dq, qd + res.dqd, u + res.du, g.duration))
         q3, qd3, u3, dt3 = self._nodes(r, r.t_start, Nr)
-        dx3 = np.concatenate([q_end - q3[:, 0], np.zeros(7)])
+        dx3 = np.concatenate([q_end - q3[:, 0], dqd_end])
         res3 = self.qp["retreat"].solve(self.model, self.data, q3, qd3, u3, dt3, dx3,
                                         np.zeros(14), fix_u_end=False, ddt_max=cfg.ddt_max)
         t3 = time.perf_counter()

@@ -1,0 +1,170 @@
+"""Dynamic-grasping benchmark (issue 17): N grasps of a moving object through ``launch.py``.
+
+``python -m bench.dynamic --task linear|vary|circular|sinusoid|turntable|still
+--speed V [--speed-end V1] [--heading-deg H] --n N --seed S --json PATH [--q0 a|b]
+[--ideal | --realism] [--track-motion auto|on|off]``
+
+The tasks follow the field's dynamic-grasping benchmark (Akinola et al., IROS 2021;
+``models.motion``): the support carries the object along a 1 m path, the heading drawn
+from each seed unless ``--heading-deg`` fixes it. Every episode is one ``launch.py
+--motion SPEC`` run (``bench.e2e.episode``) with the project's own camera, vision and
+estimator (never the truth), the realism profile by default. Success is launch.py's
+(held between the fingers and lifted at least 5 cm above the support, stricter than the
+benchmark's 3 cm) and fails when the path ended before the fingers closed
+(``launcher.motion_eval``).
+
+The JSON written to PATH: ``success_rate`` with its Wilson 95 % interval, the time to
+grasp (sim time from the episode's start to the fingers closed: median, p95, mean),
+|G - g| at the finger closing, the prediction error 1 s ahead (the median over the
+episodes of each episode's median, and the pooled p95), the failures with their reasons,
+the episodes, and Columbia's published figures for the same task beside ours
+(``COLUMBIA``). Rewritten after every episode (``"complete": false`` until the last).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+from pathlib import Path
+
+from bench.e2e import (
+    _print_episode,
+    _stats,
+    aggregate,
+    episode,
+    realism_args,
+    source_revision,
+    wall_timeout_args,
+)
+from launcher.cli import DEFAULT_PROFILE
+from models.motion import KINDS, MotionError, parse_motion
+
+#: Akinola et al., IROS 2021 (dynamic grasping with reachability and motion awareness),
+#: as quoted in issue 17: success 0.75-0.95 at 3-5 cm/s, 8.3 s mean time to grasp, the
+#: true pose given at 5 Hz (no camera)
+COLUMBIA = {"success_rate_range_3_to_5_cm_s": [0.75, 0.95], "time_to_grasp_mean_s": 8.3,
+            "pose_input": "ground truth at 5 Hz", "success": "lifted >= 3 cm above start"}
+Z95 = 1.959963984540054  # two-sided 95 % normal quantile
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float] | None:
+    """The Wilson score interval of a binomial rate (None for n = 0)."""
+    if n <= 0:
+        return None
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def motion_spec(task: str, speed: float, speed_end: float | None = None,
+                heading_deg: float | None = None) -> str:
+    """launch.py's ``--motion`` for the options (checked by ``parse_motion``)."""
+    if task == "still":
+        spec = "still"
+    elif task == "vary":
+        if speed_end is None:
+            raise MotionError("--task vary needs --speed-end")
+        spec = f"vary:{speed:g}-{speed_end:g}"
+    else:
+        spec = f"{task}:{speed:g}"
+    if heading_deg is not None:
+        if task == "still":
+            raise MotionError("--heading-deg goes with a moving task")
+        spec += f":{heading_deg:g}"
+    parse_motion(spec)
+    return spec
+
+
+def dynamic_aggregate(episodes: list[dict]) -> dict:
+    """bench.e2e's aggregate plus the dynamic figures (module docstring)."""
+    agg = aggregate(episodes)
+    motion = [e.get("motion") or {} for e in episodes]
+    ok = [e for e in episodes if e.get("success")]
+    pred = [(m.get("prediction_error_1s_mm") or {}) for m in motion]
+    agg.update({
+        "success_rate_wilson95": wilson_interval(len(ok), len(episodes)),
+        "time_to_grasp_s": _stats([(e.get("motion") or {}).get("time_to_grasp_s")
+                                   for e in ok]),
+        "prediction_error_1s_mm_median_of_episodes": _stats([p.get("median") for p in pred]),
+        "prediction_error_1s_mm_p95_of_episodes": _stats([p.get("p95") for p in pred]),
+        "estimate_error_at_plan_moving_mm": _stats([m.get("estimate_error_at_plan_mm")
+                                                    for m in motion]),
+        "path_ended_before_grasp": sum(bool(m.get("path_ended_before_grasp"))
+                                       for m in motion),
+    })
+    return agg
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The options of ``python -m bench.dynamic``."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", choices=KINDS, required=True)
+    p.add_argument("--speed", type=float, default=0.0, help="[m/s]")
+    p.add_argument("--speed-end", type=float, default=None, help="[m/s] vary: after the step")
+    p.add_argument("--heading-deg", type=float, default=None,
+                   help="fixed heading [deg] (default: drawn from each seed)")
+    p.add_argument("--n", type=int, default=10, help="episodes")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--q0", choices=("a", "b"), default="a")
+    p.add_argument("--json", required=True, help="output JSON path")
+    p.add_argument("--camera-scale", type=float, default=1.0)
+    p.add_argument("--track-motion", choices=("auto", "on", "off"), default="auto",
+                   help="launch.py --track-motion (auto: on for a moving task)")
+    p.add_argument("--timeout", type=float, default=1800.0, help="[s wall] per episode")
+    p.add_argument("--wall-timeout-scale", type=float, default=3.0)
+    p.add_argument("--out", default=None, help="folder of the episodes' results")
+    p.add_argument("--no-rrd", action="store_true", help="no Rerun recordings")
+    profile = p.add_mutually_exclusive_group()
+    profile.add_argument("--ideal", dest="profile", action="store_const", const="ideal")
+    profile.add_argument("--realism", dest="profile", action="store_const", const="realism")
+    p.set_defaults(profile=None, mode="lockstep", sync="auto", realism_off=[],
+                   no_online_updates=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        spec = motion_spec(args.task, args.speed, args.speed_end, args.heading_deg)
+    except MotionError as exc:
+        print(f"bench.dynamic: {exc}", file=sys.stderr)
+        return 2
+    args.launch_extra = ["--motion", spec, "--track-motion", args.track_motion]
+    out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-dyn-"))
+    config = {"task": args.task, "motion": spec, "n": args.n, "seed": args.seed,
+              "q0": args.q0, "track_motion": args.track_motion, "out": str(out_dir),
+              "camera_scale": args.camera_scale, "mode": "lockstep",
+              "profile": args.profile or DEFAULT_PROFILE,
+              "launch_realism_args": realism_args(args),
+              "launch_wall_timeouts": wall_timeout_args(args.wall_timeout_scale),
+              "columbia": COLUMBIA, **source_revision()}
+    path = Path(args.json)
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    def write(episodes: list[dict], complete: bool) -> dict:
+        report = {"config": config, "complete": complete, **dynamic_aggregate(episodes),
+                  "episodes": episodes}
+        path.write_text(json.dumps(report, indent=2, default=str) + "\n")
+        return report
+
+    episodes: list[dict] = []
+    for seed in range(args.seed, args.seed + args.n):
+        e = episode(seed, args, out_dir)
+        episodes.append(e)
+        _print_episode(f"{spec}: ", e)
+        write(episodes, complete=False)
+    report = write(episodes, complete=True)
+    keys = ("n", "successes", "success_rate", "success_rate_wilson95", "time_to_grasp_s",
+            "grasp_point_error_mm", "prediction_error_1s_mm_median_of_episodes",
+            "path_ended_before_grasp", "failures")
+    print(json.dumps({k: report[k] for k in keys}, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

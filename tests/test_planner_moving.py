@@ -1,0 +1,194 @@
+"""The planner's moving target (issue 17): (4.44) and (4.30) built for an object moving
+at a constant velocity, the fixed point on T1, the online loop's prediction and the
+swing update that carries a changed velocity. Deterministic."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from models.camera import image_margin, project
+from models.grasp_object import GRASP_POINT_OBJECT, random_object_pose
+from models.hand import finger_points
+from models.params import CAMERA, LIMITS
+from services.planner.config import PlannerConfig
+from services.planner.messages import outcome_to_plan, pose_from_matrix
+from services.planner.moving import (
+    MovingTarget,
+    aim,
+    observation,
+    plan_for_moving_target,
+    pose_at,
+)
+from services.planner.online import OnlineUpdater
+from services.planner.planner import OfflinePlanner
+from services.planner.verify import sample_segment
+
+VELOCITY = np.array([0.03, -0.02, 0.0])  # [m/s] a conveyor-like motion in the base's x-y
+T_START = 2.0  # [s]
+
+
+@pytest.fixture(scope="module")
+def moving_planner() -> OfflinePlanner:
+    """The planner service's build for a moving target (one build for the module)."""
+    return OfflinePlanner(PlannerConfig.moving())
+
+
+@pytest.fixture(scope="module")
+def moving_plan(moving_planner: OfflinePlanner):
+    """Pose 1 at the grasp time, moving at VELOCITY: its outcome."""
+    out = moving_planner.plan(random_object_pose(1), object_velocity=VELOCITY)
+    assert out.success, out.reason
+    return out
+
+
+def _grasp_point(planner: OfflinePlanner, q: np.ndarray, q_h: np.ndarray) -> np.ndarray:
+    H = planner.robot.fk(q, "hand")
+    return H[:3, 3] + H[:3, :3] @ finger_points(q_h)["G"]
+
+
+def test_at_zero_velocity_the_moving_problems_plan_as_the_still_ones(planned) -> None:
+    """(4.44) and (4.30) built for a moving target, at v_o = 0 and the still planner's
+    margins, give the still planner's plan."""
+    moving_planner = OfflinePlanner(PlannerConfig(moving_target=True))
+    for seed in (1, 3):
+        still = planned(seed)
+        moving = moving_planner.plan(random_object_pose(seed), object_velocity=np.zeros(3))
+        assert still.success and moving.success
+        np.testing.assert_allclose(moving.durations, still.durations, rtol=0, atol=1e-9)
+        for seg in ("approach", "grasp", "retreat"):
+            np.testing.assert_allclose(moving.nodes[seg]["q"], still.nodes[seg]["q"],
+                                       atol=1e-8)
+
+
+def test_the_swing_carries_the_grasp_point_with_the_object(moving_planner: OfflinePlanner,
+                                                            moving_plan) -> None:
+    """At every sample of segment 2, G is at the moving object's grasp point g + v t
+    (within the (4.30e) band and the spline's error); a plan for the still object would
+    be v T2 = 18 mm off at the end (the control)."""
+    out = moving_plan
+    T2 = out.durations[1]
+    t, q, _, _ = sample_segment(out.splines["grasp"], T2)
+    _, q_h, _, _ = sample_segment(out.splines["fingers"], T2)
+    g0 = out.object_pose[:3, :3] @ GRASP_POINT_OBJECT + out.object_pose[:3, 3]
+    err = [np.linalg.norm(_grasp_point(moving_planner, q[i], q_h[i]) - (g0 + VELOCITY * t[i]))
+           for i in range(len(t))]
+    assert max(err) < 1.5e-3, max(err)
+    assert np.linalg.norm(VELOCITY) * T2 > 10 * max(err)
+    assert out.verification.ok, out.verification.summary()
+
+
+def test_the_approach_keeps_the_moving_object_in_view_and_ends_at_its_grasp_point(
+        moving_planner: OfflinePlanner, moving_plan) -> None:
+    """(4.36) at every sample of segment 1 for the object origin where it is at that
+    time, d_0^o(T1) + v (t - T1), checked here with the kinematics and the pinhole model;
+    at T1, G is at the grasp point of the pose the plan was made for."""
+    out = moving_plan
+    T1 = out.durations[0]
+    t, q, _, _ = sample_segment(out.splines["approach"], T1)
+    d_o = out.object_pose[:3, 3]
+    margins = []
+    for i in range(0, len(t), 10):
+        H_c = moving_planner.robot.fk(q[i], "camera")
+        p_c = H_c[:3, :3].T @ (d_o + VELOCITY * (t[i] - T1) - H_c[:3, 3])
+        margins.append(image_margin(project(p_c[None, :], CAMERA), LIMITS.image_min,
+                                    LIMITS.image_max)[0])
+    assert min(margins) >= -0.5, min(margins)  # [px] spline between nodes
+    g = out.object_pose[:3, :3] @ GRASP_POINT_OBJECT + d_o
+    G = _grasp_point(moving_planner, q[-1], np.asarray(moving_planner.q_h0))
+    assert np.linalg.norm(G - g) < 1.5e-3
+
+
+def test_a_velocity_needs_the_moving_problems(offline_planner: OfflinePlanner) -> None:
+    with pytest.raises(ValueError, match="moving_target"):
+        offline_planner.plan(random_object_pose(1), object_velocity=VELOCITY)
+
+
+def _target(v=VELOCITY, stamp=1.0) -> MovingTarget:
+    return MovingTarget.of(random_object_pose(2), v, None, stamp)
+
+
+def test_pose_at_predicts_forward_and_never_back() -> None:
+    tgt = _target()
+    H = pose_at(tgt, 3.5)
+    np.testing.assert_allclose(H[:3, 3], tgt.transform_object_to_base[:3, 3] + 2.5 * VELOCITY,
+                               atol=1e-12)
+    np.testing.assert_allclose(pose_at(tgt, 0.2), tgt.transform_object_to_base, atol=1e-12)
+
+
+def test_the_plan_is_made_again_for_the_solved_t1() -> None:
+    """T1 is a decision of (4.44): a second plan aims at the pose at t_start + T1
+    solved; a second plan that fails leaves the first; a T1 at the guess needs none."""
+    tgt = _target()
+    calls = []
+
+    def plan(H, v, t1=4.6, ok=(True, True)):
+        calls.append(H[:3, 3].copy())
+        return SimpleNamespace(success=ok[len(calls) - 1], durations=(t1, 0.5, 4.0))
+
+    out, H, runs = plan_for_moving_target(plan, tgt, T_START)
+    assert runs == 2 and out.success
+    np.testing.assert_allclose(calls[0], pose_at(tgt, T_START + LIMITS.t1_range[0])[:3, 3])
+    np.testing.assert_allclose(calls[1], pose_at(tgt, T_START + 4.6)[:3, 3])
+    np.testing.assert_allclose(H[:3, 3], calls[1])
+    calls.clear()
+    out, H, runs = plan_for_moving_target(
+        lambda H, v: plan(H, v, ok=(True, False)), tgt, T_START)
+    assert runs == 2 and out.success
+    np.testing.assert_allclose(H[:3, 3], calls[0])  # the first plan's pose
+    calls.clear()
+    _, _, runs = plan_for_moving_target(lambda H, v: plan(H, v, t1=LIMITS.t1_range[0]),
+                                        tgt, T_START)
+    assert runs == 1
+
+
+def test_the_online_loop_aims_an_estimate_with_a_velocity_at_the_grasp_time() -> None:
+    H = random_object_pose(2)
+    msg = SimpleNamespace(pose_obj_in_base=pose_from_matrix(H), linear_velocity=list(VELOCITY),
+                          angular_velocity=None)
+    still = observation(msg, 1.0, moving=False)
+    assert isinstance(still, np.ndarray)
+    assert aim(still, 9.0)[1] is None
+    moving = observation(msg, 1.0, moving=True)
+    H_aim, v = aim(moving, 5.0)
+    np.testing.assert_allclose(H_aim[:3, 3], H[:3, 3] + 4.0 * VELOCITY, atol=1e-9)
+    np.testing.assert_array_equal(v, VELOCITY)
+    no_velocity = SimpleNamespace(pose_obj_in_base=msg.pose_obj_in_base, linear_velocity=None)
+    assert isinstance(observation(no_velocity, 1.0, moving=True), np.ndarray)
+
+
+def test_a_changed_velocity_moves_the_swing_by_its_change_over_t2(
+        moving_planner: OfflinePlanner, moving_plan) -> None:
+    """An approach update with the same grasp-time pose but a velocity faster by dv;
+    the grasp update then moves the swing's end hand pose by dv T2 (the object is dv T2
+    further on when the fingers have closed) and its hand velocity by dv."""
+    out = moving_plan
+    plan = outcome_to_plan(out, "t", 1, T_START)
+    up = OnlineUpdater()
+    up.reset(plan, out.object_pose, VELOCITY)
+    dv = np.array([0.0, 0.01, 0.0])
+    a = up.update_approach(out.object_pose, T_START + 0.5, velocity=VELOCITY + dv)
+    assert a.ok, a.reason
+    up.commit(a)
+    assert up.grasp_pending
+    g_old = up.segments["grasp"]
+    gr = up.update_grasp_retreat(T_START + 0.6)
+    assert gr.ok, gr.reason
+    g_new = gr.segments["grasp"]
+    q_old = g_old.sample(np.array([g_old.t_end]))[0][:, 0]
+    q_new = g_new.sample(np.array([g_new.t_end]))[0][:, 0]
+    shift = (moving_planner.robot.fk(q_new, "hand")[:3, 3]
+             - moving_planner.robot.fk(q_old, "hand")[:3, 3])
+    T2 = g_old.duration
+    np.testing.assert_allclose(shift, dv * T2, atol=1e-3)
+    # and it ends moving with the object: its hand velocity changed by dv too
+    qd_old = g_old.sample(np.array([g_old.t_end]))[1][:, 0]
+    qd_new = g_new.sample(np.array([g_new.t_end]))[1][:, 0]
+    robot = moving_planner.robot
+    dv_hand = (robot.jacobian(q_new, "hand")[:3] @ qd_new
+               - robot.jacobian(q_old, "hand")[:3] @ qd_old)
+    np.testing.assert_allclose(dv_hand, dv, atol=1.5e-3)
+    up.commit(gr)
+    assert not up.grasp_pending
