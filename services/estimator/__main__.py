@@ -7,7 +7,9 @@ import math
 import sys
 
 from common.node import ServiceContext, run_service, service_parser, sync_config
+from models.params import KALMAN
 from services.estimator.ekf import THESIS_FILTER_DT, FilterConfig, ObjectPoseFilter
+from services.estimator.ekf.config import MOVING_Q_DIAG
 from services.estimator.node import EstimatorNode, NodeConfig
 
 
@@ -18,12 +20,18 @@ def _floats(text: str) -> tuple[float, ...]:
 def build(ctx: ServiceContext) -> EstimatorNode:
     """The estimator node of the parsed command line."""
     args = ctx.args
-    config = FilterConfig(r_diag=args.r_diag, q_diag=args.q_diag, max_age=args.max_age,
+    q_diag = args.q_diag
+    if q_diag is None:  # Table A.5, or the constant-velocity model's small pose walk
+        q_diag = MOVING_Q_DIAG if args.motion_model == "constant_velocity" else KALMAN.q_diag
+    config = FilterConfig(r_diag=args.r_diag, q_diag=q_diag, max_age=args.max_age,
                           gate_probability=args.gate, gate_translation=args.gate_translation,
                           gate_rotation=math.radians(args.gate_rotation),
                           min_confirmations=args.confirmations, nominal_dt=args.q_step,
                           r_model=args.r_model, pixel_noise=args.pixel_noise,
-                          focal_px=args.focal_px, marker_baseline=args.marker_baseline)
+                          focal_px=args.focal_px, marker_baseline=args.marker_baseline,
+                          motion_model=args.motion_model,
+                          q_linear_acceleration=args.q_linear_acceleration,
+                          q_angular_acceleration=args.q_angular_acceleration)
     return EstimatorNode(ctx.bus, ObjectPoseFilter(config), NodeConfig(publish_rate=args.rate,
                                                                     sync=sync_config(args)),
                          ctx.recorder)
@@ -38,8 +46,10 @@ def parser() -> argparse.ArgumentParser:
                    help="estimate invalid when the last measurement is older [s]")
     p.add_argument("--r-diag", type=_floats, default=defaults.r_diag,
                    help="R_k, 7 (quat, d) or 6 (rotvec [rad^2], d [m^2]) comma-separated")
-    p.add_argument("--q-diag", type=_floats, default=defaults.q_diag,
-                   help="Q_k per step of --q-step: w_omega (3) [(rad/s)^2], w_v (3) [(m/s)^2]")
+    p.add_argument("--q-diag", type=_floats, default=None,
+                   help="Q_k per step of --q-step: w_omega (3) [(rad/s)^2], w_v (3) [(m/s)^2] "
+                        "(default: Table A.5; with --motion-model constant_velocity "
+                        f"{MOVING_Q_DIAG[0]:g} each)")
     p.add_argument("--q-step", type=float, default=defaults.nominal_dt,
                    help="[s] the step at which --q-diag is the per-step covariance "
                         f"(default {defaults.nominal_dt:g}; {THESIS_FILTER_DT:g}: Table A.5 "
@@ -54,6 +64,17 @@ def parser() -> argparse.ArgumentParser:
                         "--camera-scale)")
     p.add_argument("--marker-baseline", type=float, default=defaults.marker_baseline,
                    help="[m] extent of the marker pattern of --r-model distance")
+    p.add_argument("--motion-model", choices=("still", "constant_velocity"),
+                   default=defaults.motion_model,
+                   help="process model: still (the thesis) or constant_velocity (the "
+                        "object's twist in the state, published with the pose; issue 17)")
+    p.add_argument("--q-linear-acceleration", type=float,
+                   default=defaults.q_linear_acceleration,
+                   help="constant_velocity: white acceleration noise of the object's "
+                        "velocity per step of --q-step [(m/s^2)^2]")
+    p.add_argument("--q-angular-acceleration", type=float,
+                   default=defaults.q_angular_acceleration,
+                   help="constant_velocity: the same for its angular velocity [(rad/s^2)^2]")
     p.add_argument("--gate", type=float, default=defaults.gate_probability,
                    help="chi-square gate probability (1: no gating at all)")
     p.add_argument("--gate-translation", type=float, default=defaults.gate_translation,

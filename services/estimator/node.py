@@ -8,7 +8,9 @@ grid), with the envelope ``valid`` flag; before the first measurement a placehol
 with ``valid=False`` so that consumers see the stream is alive; after a ``"rough"``
 measurement (issue 14) that placeholder is the rough pose instead, flagged ``rough``
 (``services.estimator.rough``), still ``valid=False``. Each estimate carries
-``measurement_stamp``, the image stamp of the newest measurement the filter used.
+``measurement_stamp``, the image stamp of the newest measurement the filter used; with
+the constant-velocity model (``FilterConfig.motion_model``, issue 17) also the object's
+``linear_velocity``, ``angular_velocity`` and their 12x12 ``motion_covariance``.
 While the node runs, a heartbeat on ``STATUS/estimator`` carries the counters. The
 sim's truth topic is never subscribed.
 
@@ -311,10 +313,15 @@ class EstimatorNode(WaitingNode):
             valid = False
         else:
             pose = pose_from_matrix(est.transform_object_to_base)
+            motion = {}  # the constant-velocity model's twist (issue 17); still: none
+            if est.motion_covariance is not None:
+                motion = {"linear_velocity": est.linear_velocity,
+                          "angular_velocity": est.angular_velocity,
+                          "motion_covariance": est.motion_covariance}
             msg = ObjectPoseEstimate(pose_obj_in_base=pose, covariance=est.covariance,
                                      age_of_last_measurement=est.age,
                                      measurement_stamp=est.measurement_stamp,
-                                     episode=self._episode)
+                                     episode=self._episode, **motion)
             valid = est.valid
         self._pub.put(msg, stamp=stamp, valid=valid)
         self.counters["published"] += 1

@@ -3,7 +3,8 @@
 One concept per module: :mod:`.model` (process and measurement model, Jacobians
 (3.16)-(3.21), output map (3.23)), :mod:`.config` (tuning, Table A.5), :mod:`.history`
 (the measurement-replay history), :mod:`.results` (outcome of a measurement, the
-estimate), :mod:`.filter` (the filter on filterpy). Design notes: docs/estimator.md.
+estimate), :mod:`.filter` (the filter on filterpy), :mod:`.moving` (the
+constant-velocity model of a moving object, issue 17). Design notes: docs/estimator.md.
 """
 
 from services.estimator.ekf.config import THESIS_FILTER_DT, FilterConfig, q_diag_for_step
@@ -15,6 +16,15 @@ from services.estimator.ekf.model import (
     output_jacobian,
     state_rate,
     transition,
+)
+from services.estimator.ekf.moving import (
+    moving_input,
+    moving_noise_jacobian,
+    moving_output_jacobian,
+    moving_process_noise,
+    moving_state_rate,
+    moving_step,
+    moving_transition_jacobian,
 )
 from services.estimator.ekf.results import Estimate, Outcome
 from services.estimator.errors import EstimatorError
@@ -28,6 +38,13 @@ __all__ = [
     "Outcome",
     "distance_measurement_covariance",
     "measurement_covariance",
+    "moving_input",
+    "moving_noise_jacobian",
+    "moving_output_jacobian",
+    "moving_process_noise",
+    "moving_state_rate",
+    "moving_step",
+    "moving_transition_jacobian",
     "noise_jacobian",
     "output_jacobian",
     "q_diag_for_step",

@@ -11,7 +11,7 @@ from scipy.stats import chi2
 from models.params import CAMERA, KALMAN
 from services.estimator.errors import EstimatorError
 
-__all__ = ["THESIS_FILTER_DT", "FilterConfig", "q_diag_for_step"]
+__all__ = ["MOVING_Q_DIAG", "THESIS_FILTER_DT", "FilterConfig", "q_diag_for_step"]
 
 #: [s] the step of the thesis' filter: it ran in the TwinCAT task of 125 us (Sec. 6.1),
 #: so Table A.5's Q_k is the covariance of w per 125 us step
@@ -29,6 +29,14 @@ def q_diag_for_step(q_diag: tuple[float, ...], from_dt: float,
     Table A.5 at 125 us is ``q_diag_for_step(KALMAN.q_diag, THESIS_FILTER_DT, 1e-3)`` =
     Q_k / 8 per 1 ms step; ``FilterConfig(nominal_dt=THESIS_FILTER_DT)`` is the same."""
     return tuple(float(q) * from_dt / to_dt for q in q_diag)
+
+
+#: Q_k of the pose under the constant-velocity model when none is given (the estimator's
+#: CLI, ``--motion-model constant_velocity``). CHOSEN: Table A.5's Q lets the pose
+#: random-walk at ~0.1 m/sqrt(s), which the filter cannot tell from a velocity (18 mm/s
+#: off after 2 s at 5 cm/s, 10 Hz); with the twist in the state, the pose keeps only a
+#: small walk and the velocity is within ~1 mm/s (docs/estimator.md)
+MOVING_Q_DIAG = (1e-6,) * 6
 
 
 @dataclass(frozen=True)
@@ -78,6 +86,18 @@ class FilterConfig:
     #: [m] extent of the marker pattern: the spread of the marker centres of
     #: models.grasp_object (0.14 m in x_o and in z_o)
     marker_baseline: float = 0.14
+    #: process model (issue 17): "still" (the thesis' static object, state 7) or
+    #: "constant_velocity" (the object's twist in the state, 13; :mod:`.moving`)
+    motion_model: Literal["still", "constant_velocity"] = "still"
+    #: constant_velocity: covariance of the white acceleration noise of v_o
+    #: [(m/s^2)^2] and of w_o [(rad/s^2)^2] per step of ``nominal_dt``, scaled with the
+    #: step like ``q_diag`` (spectral density ``q * nominal_dt``); docs/estimator.md
+    q_linear_acceleration: float = 1e-2
+    q_angular_acceleration: float = 1e-2
+    #: constant_velocity: P_0 of v_o [(m/s)^2] and w_o [(rad/s)^2] at a (re-)
+    #: initialisation, where both are set to 0 (0.1 m/s and 0.3 rad/s standard deviation)
+    initial_linear_velocity_variance: float = 0.1**2
+    initial_angular_velocity_variance: float = 0.3**2
 
     def __post_init__(self) -> None:
         if len(self.r_diag) not in (6, 7) or not all(v > 0 and math.isfinite(v)
@@ -110,8 +130,20 @@ class FilterConfig:
         for name in ("pixel_noise", "focal_px", "marker_baseline"):
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise EstimatorError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.motion_model not in ("still", "constant_velocity"):
+            raise EstimatorError("motion_model must be 'still' or 'constant_velocity', "
+                                 f"got {self.motion_model!r}")
+        for name in ("q_linear_acceleration", "q_angular_acceleration",
+                     "initial_linear_velocity_variance", "initial_angular_velocity_variance"):
+            if not (getattr(self, name) >= 0 and math.isfinite(getattr(self, name))):
+                raise EstimatorError(f"{name} must be >= 0 and finite, got {getattr(self, name)}")
         if self.min_confirmations < 1:
             raise EstimatorError(f"min_confirmations must be >= 1, got {self.min_confirmations}")
+
+    @property
+    def moving(self) -> bool:
+        """True for the constant-velocity model (state 13)."""
+        return self.motion_model == "constant_velocity"
 
     @property
     def gate_threshold(self) -> float:

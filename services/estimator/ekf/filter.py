@@ -15,7 +15,10 @@ predict and update algebra); the model and Jacobians are in
 * a measurement is applied at its exposure stamp (q interpolated between joint
   states) and the later inputs are replayed; too old: stale; too new: deferred;
 * output (3.23) at the newest joint state with the 6x6 covariance ``J P J^T``; valid
-  while the newest accepted measurement is at most ``max_age`` old.
+  while the newest accepted measurement is at most ``max_age`` old;
+* ``motion_model="constant_velocity"`` (issue 17): the object's twist in the state
+  (:mod:`~.moving`, 13 states), measured through the pose only; the estimate then
+  carries the velocities and their 12x12 covariance with the pose's.
 """
 
 from __future__ import annotations
@@ -44,6 +47,18 @@ from services.estimator.ekf.model import (
     output_jacobian,
     project_to_tangent,
     xi_left,
+)
+from services.estimator.ekf.moving import (
+    MOVING_INPUT_DIM,
+    MOVING_STATE_DIM,
+    MovingEKF,
+    moving_initial_state,
+    moving_input,
+    moving_measurement,
+    moving_measurement_jacobian,
+    moving_output_jacobian,
+    moving_process_noise,
+    moving_transition_jacobian,
 )
 from services.estimator.ekf.results import Estimate, Outcome
 from services.estimator.errors import EstimatorError
@@ -88,8 +103,18 @@ class ObjectPoseFilter:
         if self.config.camera_frame not in self.robot.frames:
             raise EstimatorError(f"unknown camera frame {self.config.camera_frame!r}; "
                                  f"valid: {sorted(self.robot.frames)}")
-        self._kf = ExtendedKalmanFilter(dim_x=7, dim_z=7, dim_u=6)
         self._q_diag = np.asarray(self.config.q_diag, dtype=float)
+        self._moving = self.config.moving
+        if self._moving:  # constant velocity: x (13), u with R_c^0 (15), y = C x (7)
+            self._kf: ExtendedKalmanFilter = MovingEKF(
+                dim_x=MOVING_STATE_DIM, dim_z=7, dim_u=MOVING_INPUT_DIM)
+            acc = (self.config.q_linear_acceleration,) * 3 + (
+                self.config.q_angular_acceleration,) * 3
+            self._q_moving = np.concatenate((self._q_diag, acc))
+            self._h_jacobian, self._h = moving_measurement_jacobian, moving_measurement
+        else:
+            self._kf = ExtendedKalmanFilter(dim_x=7, dim_z=7, dim_u=6)
+            self._h_jacobian, self._h = _identity_jacobian, _hx
         self._gate = self.config.gate_threshold
         self._history = History()
         self._pending: list[_Pending] = []
@@ -121,6 +146,14 @@ class ObjectPoseFilter:
         twist = self.robot.jacobian(q, self.config.camera_frame) @ np.asarray(qd, float)
         return np.concatenate((H0c[:3, :3].T @ twist[3:], twist[:3])), H0c
 
+    def _input(self, q: FloatArray, qd: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The model's input at a joint state and H_0^c: u (3.15), with vec(R_c^0) appended
+        for the constant-velocity model (:func:`~.moving.moving_input`)."""
+        u, H0c = self.camera_input(q, qd)
+        if self._moving:
+            u = moving_input(u, H0c[:3, :3])
+        return u, H0c
+
     def on_joint_state(self, stamp: float, q: ArrayLike, qd: ArrayLike) -> None:
         """Predict the state to ``stamp`` [s] with the joint state (q [rad], qd [rad/s]).
 
@@ -135,7 +168,7 @@ class ObjectPoseFilter:
         if stamps and stamp <= stamps[-1]:
             self.counters["joint_states_stale"] += 1
             return
-        u, H0c = self.camera_input(q, qd)
+        u, H0c = self._input(q, qd)
         self.counters["joint_states"] += 1
         entry = Entry(stamp, q, qd, u, None, None)
         if stamps:
@@ -211,7 +244,7 @@ class ObjectPoseFilter:
             a = (stamp - base.t) / (nxt.t - base.t)
             q_m = (1.0 - a) * base.q + a * nxt.q
             qd_m = (1.0 - a) * base.qd + a * nxt.qd
-            u_m, H0c = self.camera_input(q_m, qd_m)
+            u_m, H0c = self._input(q_m, qd_m)
             if self.config.input_hold == "zoh":
                 u_m = base.u
             entry = Entry(stamp, q_m, qd_m, u_m, None, None)
@@ -238,9 +271,15 @@ class ObjectPoseFilter:
                 outcome = Outcome.REINITIALISED
                 self.counters["reinitialisations"] += 1
         if outcome is not Outcome.ACCEPTED:  # (re-)initialise: x_0 = y_k, P_0
-            entry.x = y.copy()
-            entry.P = (E7.copy() if self.config.initial_covariance == "identity"
-                       else self.measurement_covariance(y[:4], H_co, H0c))
+            cfg = self.config
+            P0 = (E7.copy() if cfg.initial_covariance == "identity"
+                  else self.measurement_covariance(y[:4], H_co, H0c))
+            if self._moving:  # at rest, with the velocities' initial variances
+                entry.x, entry.P = moving_initial_state(
+                    y, P0, cfg.initial_linear_velocity_variance,
+                    cfg.initial_angular_velocity_variance)
+            else:
+                entry.x, entry.P = y.copy(), P0
             project_to_tangent(entry.x, entry.P)
         self._rejected.clear()
         self._last_accepted_t = stamp
@@ -268,8 +307,8 @@ class ObjectPoseFilter:
         if float(np.dot(y[:4], x[:4])) < 0.0:  # q and -q are the same rotation
             y[:4] = -y[:4]
         R = self.measurement_covariance(y[:4], H_co, H0c)
-        innovation = y - x
-        S = P + R  # C_k = E_7 (3.19c)
+        innovation = y - x[:7]
+        S = P[:7, :7] + R  # C_k = E_7 (3.19c); [E_7, 0] for the moving model
         d2 = float(innovation @ np.linalg.solve(S, innovation))
         self.last_mahalanobis2 = d2
         moved = float(np.linalg.norm(innovation[4:]))
@@ -285,7 +324,7 @@ class ObjectPoseFilter:
             return Outcome.GATED
         kf = self._kf
         kf.x, kf.P = x.copy(), P.copy()
-        kf.update(y, HJacobian=_identity_jacobian, Hx=_hx, R=R)
+        kf.update(y, HJacobian=self._h_jacobian, Hx=self._h, R=R)
         entry.x, entry.P = kf.x, kf.P
         project_to_tangent(entry.x, entry.P)
         return Outcome.ACCEPTED
@@ -314,6 +353,8 @@ class ObjectPoseFilter:
         The transition (Phi, B) depends only on the input and the step, so it is cached
         on ``cur`` for replays; the noise term depends on the state and is rebuilt.
         """
+        if self._moving:
+            return self._predict_moving(prev, cur)
         Phi, B, u, dt = cur.step_from(prev, self.config.input_hold)
         x, P = prev.x, prev.P
         assert x is not None and P is not None
@@ -332,16 +373,35 @@ class ObjectPoseFilter:
         x_new[:4] /= np.linalg.norm(x_new[:4])
         return x_new, kf.P
 
+    def _predict_moving(self, prev: Entry, cur: Entry) -> tuple[FloatArray, FloatArray]:
+        """One Euler step of the constant-velocity model (:mod:`~.moving`) with filterpy's
+        predict: x by :func:`~.moving.moving_step`, P by the Jacobian F at x_k and
+        ``G Q_k G^T``. The input (15, R_c^0 with it) is held as in :meth:`_predict`."""
+        dt = cur.t - prev.t
+        u = 0.5 * (prev.u + cur.u) if self.config.input_hold == "average" else prev.u
+        x, P = prev.x, prev.P
+        assert x is not None and P is not None
+        kf = self._kf
+        assert isinstance(kf, MovingEKF)
+        kf.x, kf.P, kf.dt = x, P, dt
+        kf.F = moving_transition_jacobian(x, u, dt)
+        kf.Q = moving_process_noise(x, dt, self._q_moving, self.config.nominal_dt)
+        kf.predict(u)
+        x_new = kf.x
+        x_new[:4] /= np.linalg.norm(x_new[:4])
+        return x_new, kf.P
+
     def _replay(self, i: int) -> None:
         """Re-predict history entries i+1.. from entry i with their stored inputs.
 
         ``replay="composed"`` (default) and at least ``composed_min_steps`` steps:
         :func:`~.history.compose_replay`, the same recursion in closed form; else one
-        :meth:`_predict` per step.
+        :meth:`_predict` per step (always for the constant-velocity model, not linear in x).
         """
         h = self._history
         n = len(h) - 1 - i
-        if self.config.replay == "composed" and n >= self.config.composed_min_steps:
+        if (self.config.replay == "composed" and n >= self.config.composed_min_steps
+                and not self._moving):
             compose_replay(h.entries, i, self.config.nominal_dt, self._q_diag,
                            self.config.input_hold)
             self.counters["replayed_predictions"] += n
@@ -354,6 +414,9 @@ class ObjectPoseFilter:
     # ------------------------------------------------------------------ output
     def estimate(self, now: float | None = None) -> Estimate | None:
         """Output (3.23) at the newest joint state; None before the first measurement.
+
+        With the constant-velocity model also the base-frame velocities and the 12x12
+        covariance (:func:`~.moving.moving_output_jacobian`).
 
         ``now`` [s] (default: the newest joint-state stamp) sets the age of the newest
         accepted measurement and with it ``valid``.
@@ -369,11 +432,16 @@ class ObjectPoseFilter:
             H0c = self.robot.fk(entry.q, self.config.camera_frame)
         R0c = H0c[:3, :3]
         R_co = matrix_from_quat(x[:4])
-        H_co = homogeneous(R_co, R0c.T @ x[4:])  # t_c^o = (R_0^c)^T d_c^o
-        H_0o = homogeneous(R0c @ R_co, H0c[:3, 3] + x[4:])  # (3.23)
-        J = output_jacobian(x, R0c)
+        H_co = homogeneous(R_co, R0c.T @ x[4:7])  # t_c^o = (R_0^c)^T d_c^o
+        H_0o = homogeneous(R0c @ R_co, H0c[:3, 3] + x[4:7])  # (3.23)
+        J = moving_output_jacobian(x, R0c) if self._moving else output_jacobian(x, R0c)
         cov = J @ P @ J.T
         cov = 0.5 * (cov + cov.T)
+        motion = {}
+        if self._moving:  # 12x12 over [pose (6), v_o, w_o]; its top-left 6x6 is the pose's
+            motion = {"linear_velocity": x[7:10].copy(), "angular_velocity": x[10:13].copy(),
+                      "motion_covariance": cov}
+            cov = cov[:6, :6].copy()
         now = entry.t if now is None else now
         age = max(0.0, now - self._last_accepted_t)
         return Estimate(stamp=entry.t, transform_object_to_base=H_0o,
@@ -381,7 +449,7 @@ class ObjectPoseFilter:
                         measurement_stamp=self._last_accepted_t,
                         valid=(age <= self.config.max_age
                                and self._confirmations >= self.config.min_confirmations),
-                        state=x.copy())
+                        state=x.copy(), **motion)
 
     def reset(self) -> None:
         """Forget everything (a new episode); counters are kept."""

@@ -34,7 +34,9 @@ class Entry:
     t: float  # [s]
     q: FloatArray  # [rad]
     qd: FloatArray  # [rad/s]
-    u: FloatArray  # [omega_c (camera) [rad/s], v_c (base) [m/s]] at t
+    #: [omega_c (camera) [rad/s], v_c (base) [m/s]] at t; the constant-velocity model
+    #: appends vec(R_c^0) (9, :func:`~.moving.moving_input`)
+    u: FloatArray
     x: FloatArray | None  # state (None: not initialised yet)
     P: FloatArray | None
     #: cached (Phi, B, held input, dt) of the step from the previous entry to this one

@@ -37,6 +37,7 @@ __all__ = [
     "distance_measurement_covariance",
     "measurement_covariance",
     "noise_jacobian",
+    "omega_left",
     "output_jacobian",
     "project_to_tangent",
     "state_rate",
@@ -61,6 +62,12 @@ XI_LEFT_BASIS = np.stack([np.vstack((-e[1:][None, :], e[0] * E3 - _skew(e[1:])))
                           for e in np.eye(4)]).reshape(4, 12)
 _XI_RIGHT_BASIS = np.stack([np.vstack((-e[1:][None, :], e[0] * E3 + _skew(e[1:])))
                             for e in np.eye(4)]).reshape(4, 12)
+
+
+def omega_left(w: FloatArray) -> FloatArray:
+    """4x4 M(w) with ``M(w) r = [0, w] (x) r`` (left product, (3.16)): the fast form of
+    :func:`models.rotations.omega_matrix_world` for a float array w (3)."""
+    return (w @ _M_BASIS).reshape(4, 4)
 
 
 def xi_left(r: FloatArray) -> FloatArray:
