@@ -14,6 +14,7 @@ from common.bus import Bus
 from common.convert import matrix_from_pose, pose_from_matrix
 from launcher.errors import LaunchError
 from launcher.observer import Observer
+from launcher.plan_timing import PlanReadiness
 from launcher.processes import SERVICES
 from schemas import topics
 from schemas.planning import PlanOptions, PlanRequest, ViewReply, ViewRequest
@@ -201,13 +202,23 @@ def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: 
         taken = [np.asarray(obs.state[1].q, dtype=float)]
     t_look = 0.0  # [s sim] the current view's observation began
 
+    readiness = PlanReadiness()  # a moving object: plan once its velocity settled
+
     def _looked(t0: float) -> bool:
         """A valid estimate since t0, or the look window after t0 is over."""
         return obs.valid_estimate_after(t0) or obs.sim_time() > t0 + args.look_after
 
+    def _ready() -> bool:
+        """The newest estimate is one to plan on (``launcher.plan_timing``), or invalid."""
+        with obs.lock:
+            stamp, valid, est = obs.estimate
+        return not valid or readiness.ready(stamp, est)
+
     while True:
         wait_until(lambda t0=t_look: _looked(t0), args.observe_timeout,
                    "a valid object estimate or the end of the look window", abort=lost)
+        if obs.valid_estimate_after(t_look):
+            wait_until(_ready, args.observe_timeout, "a settled velocity estimate", abort=lost)
         if obs.valid_estimate_after(t_look):
             plan, H_est, t_plan = request_plan(bus, obs, args, run_id, result)
             if not wants_observation_move(plan):
@@ -223,6 +234,7 @@ def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: 
                                   pose, rough, taken, lost))
         taken.append(np.deg2rad(moves[-1]["q_goal_deg"]))
         t_look = obs.sim_time()
+        readiness.restart()
 
 
 def check_may_look_again(args: argparse.Namespace, n_moves: int, why: str) -> None:

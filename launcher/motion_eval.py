@@ -57,13 +57,14 @@ def _stats_mm(values_m: list[float]) -> dict:
     return {"n": len(mm), "median": float(np.median(mm)), "p95": float(np.percentile(mm, 95))}
 
 
-def motion_block(spec: str, seed: int, plan, obs, H_est: np.ndarray | None = None) -> dict:
+def motion_block(spec: str, seed: int, plan, obs, H_est: np.ndarray | None = None,
+                 t_est: float | None = None) -> dict:
     """The ``motion`` block of result.json: the task (its heading drawn from ``seed`` as
     the sim does), when its path ends, the time to grasp (sim time from the episode's
     start to the end of segment 2), whether the path ended first, the error of the
     estimate's prediction ``PREDICTION_AHEAD_S`` ahead up to the grasp, and the error of
-    the estimate the plan was asked on ``H_est`` against the truth of its own time (the
-    still-object ``estimate_error_at_plan`` compares with the start pose)."""
+    the estimate the plan was asked on ``H_est`` against the truth at its time ``t_est``
+    [s sim] (the still-object ``estimate_error_at_plan`` compares with the start pose)."""
     task = parse_motion(spec, seed)
     seg = {s.name: s for s in plan.segments} if plan is not None else {}
     grasp = seg.get("grasp")
@@ -74,9 +75,8 @@ def motion_block(spec: str, seed: int, plan, obs, H_est: np.ndarray | None = Non
                                    list(obs.truth_log),
                                    math.inf if grasp is None else float(grasp.t_start))
         at_plan = None
-        if H_est is not None:
-            t_est = next((t for t, H in obs.estimate_log if np.array_equal(H, H_est)), None)
-            truth = None if t_est is None else _nearest(obs.truth_log, t_est, _TRUTH_MATCH_S)
+        if H_est is not None and t_est is not None:
+            truth = _nearest(obs.truth_log, t_est, 0.05)  # one log period
             if truth is not None:
                 at_plan = float(np.linalg.norm(H_est[:3, 3] - truth[1][:3, 3]) * 1e3)
     return {

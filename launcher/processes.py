@@ -66,7 +66,8 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
                      *rrd, *fault_args(injected, "vision"))),
         ServiceSpec("estimator", "services.estimator",
                     (*common_for("estimator"), *rrd,
-                     *(("--motion-model", "constant_velocity") if tracking else ()))),
+                     *(("--motion-model", "constant_velocity", "--planar-motion")
+                       if tracking else ()))),
         ServiceSpec("planner", "services.planner",
                     (*common_for("planner"), *rrd, *fault_args(injected, "planner"),
                      *(("--moving-target",) if tracking else ()))),

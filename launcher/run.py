@@ -111,7 +111,8 @@ def run(args: argparse.Namespace) -> dict:
                 wait_until_quiet(obs, SERVICES, t_halt, args.execute_timeout, faults.lost)
             result.update(judge_episode(obs, robot, plan, H_est, faults.injected))
             if getattr(args, "motion", "still") != "still":  # issue 17
-                result["motion"] = motion_block(args.motion, args.seed, plan, obs, H_est)
+                t_est = plan.segments[0].t_start - args.plan_lead  # the request's estimate
+                result["motion"] = motion_block(args.motion, args.seed, plan, obs, H_est, t_est)
                 apply_end_of_path(result)
         except (LaunchError, QueryError, BusError) as exc:
             result["reason"] = str(exc)

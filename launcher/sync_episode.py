@@ -42,6 +42,7 @@ from launcher.episode import (
 )
 from launcher.errors import LaunchError
 from launcher.observer import Observer
+from launcher.plan_timing import PlanReadiness
 from schemas import topics
 from schemas.planning import ViewRequest
 from schemas.system import SimHalt, SyncProgress
@@ -93,6 +94,7 @@ def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
     result["observation_moves"] = moves
     taken: list[np.ndarray] = []
     t_look = 0.0  # [s sim] the current view's observation began
+    readiness = PlanReadiness()  # a moving object: plan once its velocity settled
     # a stage's gate may wait SYNC_TIMEOUT before it goes on (and counts a loss): the
     # launcher waits longer, so that a slow stage is a counted loss, not an abort
     timeout = max(args.observe_timeout, SYNC_TIMEOUT + 30.0)
@@ -113,6 +115,9 @@ def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
         if not taken:
             taken.append(_joints_at(obs, s))
         rough = bool(getattr(est, "rough", False))
+        if valid and not rough and not readiness.ready(s, est):
+            progress.decided(s)  # a moving object's velocity has not settled yet
+            continue
         if valid and not rough:
             plan, H_est, t_plan = _request_plan(bus, obs, args, run_id, result, s, est)
             if not wants_observation_move(plan):
@@ -134,6 +139,7 @@ def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
         moves.append(record)
         taken.append(np.deg2rad(record["q_goal_deg"]))
         t_look = record["t_start"] + record["duration"] + args.settle
+        readiness.restart()
         progress.decided(t_look)  # nothing is decided before the view is reached
 
 

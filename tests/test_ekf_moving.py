@@ -365,3 +365,20 @@ def test_the_motion_model_is_validated() -> None:
     with pytest.raises(EstimatorError, match="initial_angular_velocity_variance"):
         FilterConfig(initial_angular_velocity_variance=float("nan"))
     assert not FilterConfig().moving and MOVING.moving
+
+
+def test_a_planar_filter_keeps_the_out_of_plane_velocities_at_zero(robot: Robot) -> None:
+    """``planar`` (a conveyor, a turntable): v_z, w_x, w_y stay exactly 0 (no noise, no
+    initial variance), and the in-plane motion is tracked at least as well as by the
+    full filter, whose v_z and w_x, w_y wander with the noise."""
+    camera = Camera(robot)
+    motion = line(camera, (0.03, -0.035, 0.0))
+    planar = track(ObjectPoseFilter(replace(MOVING, planar=True), robot), camera, motion,
+                   4.0, 10.0, seed=2)
+    full = track(ObjectPoseFilter(MOVING, robot), camera, motion, 4.0, 10.0, seed=2)
+    for s in planar:
+        assert s.est.linear_velocity[2] == 0.0
+        assert np.all(s.est.angular_velocity[:2] == 0.0)
+    assert max(abs(s.est.linear_velocity[2]) for s in full) > 1e-4
+    assert _velocity_errors(planar, 2.0).max() <= _velocity_errors(full, 2.0).max() + 1e-3
+    assert _prediction_errors(planar, 2.0).max() < 1e-2

@@ -31,7 +31,8 @@ def build(ctx: ServiceContext) -> EstimatorNode:
                           focal_px=args.focal_px, marker_baseline=args.marker_baseline,
                           motion_model=args.motion_model,
                           q_linear_acceleration=args.q_linear_acceleration,
-                          q_angular_acceleration=args.q_angular_acceleration)
+                          q_angular_acceleration=args.q_angular_acceleration,
+                          planar=args.planar_motion)
     return EstimatorNode(ctx.bus, ObjectPoseFilter(config), NodeConfig(publish_rate=args.rate,
                                                                     sync=sync_config(args)),
                          ctx.recorder)
@@ -75,6 +76,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--q-angular-acceleration", type=float,
                    default=defaults.q_angular_acceleration,
                    help="constant_velocity: the same for its angular velocity [(rad/s^2)^2]")
+    p.add_argument("--planar-motion", action="store_true",
+                   help="constant_velocity: the object moves in the base's x-y plane and "
+                        "turns about z only (a conveyor, a turntable): v_z, w_x, w_y stay 0")
     p.add_argument("--gate", type=float, default=defaults.gate_probability,
                    help="chi-square gate probability (1: no gating at all)")
     p.add_argument("--gate-translation", type=float, default=defaults.gate_translation,

@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 from scipy.stats import chi2
 
 from models.params import CAMERA, KALMAN
@@ -98,6 +99,18 @@ class FilterConfig:
     #: initialisation, where both are set to 0 (0.1 m/s and 0.3 rad/s standard deviation)
     initial_linear_velocity_variance: float = 0.1**2
     initial_angular_velocity_variance: float = 0.3**2
+    #: constant_velocity: the object moves in the base's x-y plane and turns about z
+    #: only (a conveyor, a turntable: the tasks of issue 17): v_z, w_x, w_y get neither
+    #: noise nor initial variance and stay 0. Measured (linear 3 cm/s, half-resolution
+    #: camera): without it the estimate's v_z was 10 mm/s off when the plan was asked,
+    #: 7 cm of height at the grasp 7 s later, and the hand hit the object
+    planar: bool = False
+
+    def velocity_axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(linear, angular) 0/1 masks of the velocity axes the filter estimates."""
+        if self.planar:
+            return np.array([1.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
+        return np.ones(3), np.ones(3)
 
     def __post_init__(self) -> None:
         if len(self.r_diag) not in (6, 7) or not all(v > 0 and math.isfinite(v)

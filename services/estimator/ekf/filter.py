@@ -108,9 +108,9 @@ class ObjectPoseFilter:
         if self._moving:  # constant velocity: x (13), u with R_c^0 (15), y = C x (7)
             self._kf: ExtendedKalmanFilter = MovingEKF(
                 dim_x=MOVING_STATE_DIM, dim_z=7, dim_u=MOVING_INPUT_DIM)
-            acc = (self.config.q_linear_acceleration,) * 3 + (
-                self.config.q_angular_acceleration,) * 3
-            self._q_moving = np.concatenate((self._q_diag, acc))
+            lin, ang = self.config.velocity_axes()  # planar: v_z, w_x, w_y stay 0
+            self._q_moving = np.concatenate((self._q_diag, self.config.q_linear_acceleration
+                                             * lin, self.config.q_angular_acceleration * ang))
             self._h_jacobian, self._h = moving_measurement_jacobian, moving_measurement
         else:
             self._kf = ExtendedKalmanFilter(dim_x=7, dim_z=7, dim_u=6)
@@ -275,9 +275,10 @@ class ObjectPoseFilter:
             P0 = (E7.copy() if cfg.initial_covariance == "identity"
                   else self.measurement_covariance(y[:4], H_co, H0c))
             if self._moving:  # at rest, with the velocities' initial variances
+                lin, ang = cfg.velocity_axes()
                 entry.x, entry.P = moving_initial_state(
-                    y, P0, cfg.initial_linear_velocity_variance,
-                    cfg.initial_angular_velocity_variance)
+                    y, P0, cfg.initial_linear_velocity_variance * lin,
+                    cfg.initial_angular_velocity_variance * ang)
             else:
                 entry.x, entry.P = y.copy(), P0
             project_to_tangent(entry.x, entry.P)

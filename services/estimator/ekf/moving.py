@@ -38,7 +38,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import ArrayLike, NDArray
 
-from services.estimator.ekf.model import E3, omega_left, output_jacobian, xi_left
+from services.estimator.ekf.model import omega_left, output_jacobian, xi_left
 
 __all__ = [
     "MOVING_INPUT_DIM",
@@ -157,17 +157,19 @@ def moving_output_jacobian(x: ArrayLike, rotation_camera_to_base: ArrayLike) -> 
 
 
 def moving_initial_state(y: ArrayLike, pose_covariance: ArrayLike,
-                         linear_velocity_variance: float,
-                         angular_velocity_variance: float) -> tuple[FloatArray, FloatArray]:
+                         linear_velocity_variance: float | ArrayLike,
+                         angular_velocity_variance: float | ArrayLike
+                         ) -> tuple[FloatArray, FloatArray]:
     """(x_0, P_0) from a measured pose y (7): the object at rest, ``v_o = w_o = 0``, with
-    ``P_0 = blockdiag(pose_covariance (7x7), s_v E_3, s_w E_3)`` (s in [(m/s)^2] and
-    [(rad/s)^2]); the velocities uncorrelated with the pose."""
+    ``P_0 = blockdiag(pose_covariance (7x7), diag(s_v), diag(s_w))`` (s [(m/s)^2],
+    [(rad/s)^2]: one for all axes or one per axis, 0 for an axis that stays 0); the
+    velocities uncorrelated with the pose."""
     x = np.zeros(MOVING_STATE_DIM)
     x[:7] = np.asarray(y, dtype=float)
     P = np.zeros((MOVING_STATE_DIM, MOVING_STATE_DIM))
     P[:7, :7] = np.asarray(pose_covariance, dtype=float)
-    P[7:10, 7:10] = linear_velocity_variance * E3
-    P[10:, 10:] = angular_velocity_variance * E3
+    P[7:10, 7:10] = np.diag(np.broadcast_to(np.asarray(linear_velocity_variance, float), 3))
+    P[10:, 10:] = np.diag(np.broadcast_to(np.asarray(angular_velocity_variance, float), 3))
     return x, P
 
 

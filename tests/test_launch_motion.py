@@ -1,0 +1,161 @@
+"""The launcher's moving-object decisions (issue 17), on recorded-like data, no processes:
+the command line, the process table, when to plan, the motion block of the result and
+the benchmark's end-of-path rule; bench.dynamic's interval and task grammar."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import threading
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from bench.dynamic import motion_spec, wilson_interval
+from launcher.cli import build_parser
+from launcher.motion_eval import apply_end_of_path, motion_block, prediction_errors
+from launcher.plan_timing import PLAN_VELOCITY_WAIT_S, PlanReadiness, velocity_std
+from launcher.processes import process_table, track_motion
+from models.grasp_object import random_object_pose
+from models.motion import MotionError, parse_motion
+
+
+def _args(*argv: str) -> argparse.Namespace:
+    args = build_parser().parse_args(list(argv))
+    args.rrd_dir = None
+    args.access_control = False
+    return args
+
+
+def _cmd(table, service: str) -> tuple[str, ...]:
+    return next(s.args for s in table if s.name == service)
+
+
+def test_motion_goes_to_the_sim_and_tracking_to_the_estimator_and_planner() -> None:
+    table = process_table("r", 7447, _args("--motion", "linear:0.05:30"))
+    sim = _cmd(table, "sim")
+    assert sim[sim.index("--motion") + 1] == "linear:0.05:30"
+    est = _cmd(table, "estimator")
+    assert est[est.index("--motion-model") + 1] == "constant_velocity"
+    assert "--moving-target" in _cmd(table, "planner")
+    still = process_table("r", 7447, _args())
+    assert "--motion" not in _cmd(still, "sim")
+    assert "--motion-model" not in _cmd(still, "estimator")
+    assert "--moving-target" not in _cmd(still, "planner")
+    # the moving pipeline on a still object, and a moving object without it
+    assert track_motion(_args("--track-motion", "on"))
+    assert not track_motion(_args("--motion", "circular:0.03", "--track-motion", "off"))
+
+
+def test_a_bad_motion_is_refused_by_the_command_line(capsys) -> None:
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--motion", "warp:0.1"])
+    assert "unknown motion" in capsys.readouterr().err
+
+
+def _estimate(v_std: float | None):
+    if v_std is None:
+        return SimpleNamespace(motion_covariance=None)
+    cov = np.eye(12) * 1e-6
+    cov[6:9, 6:9] = np.diag([v_std ** 2, (0.5 * v_std) ** 2, 1e-8])
+    return SimpleNamespace(motion_covariance=cov.ravel().tolist())
+
+
+def test_a_moving_object_is_planned_on_once_its_velocity_settled() -> None:
+    assert velocity_std(_estimate(None)) is None
+    assert velocity_std(_estimate(0.02)) == pytest.approx(0.02)
+    r = PlanReadiness(max_std=0.01)
+    assert r.ready(0.3, _estimate(None))  # a still filter: at once, as the thesis
+    r = PlanReadiness(max_std=0.01)
+    assert not r.ready(0.3, _estimate(0.05))
+    assert not r.ready(1.0, _estimate(0.011))
+    assert r.ready(1.1, _estimate(0.009))
+    # never settling: plan anyway PLAN_VELOCITY_WAIT_S after the first valid estimate
+    r = PlanReadiness(max_std=0.01)
+    assert not r.ready(0.5, _estimate(0.05))
+    assert not r.ready(0.5 + PLAN_VELOCITY_WAIT_S - 0.01, _estimate(0.05))
+    assert r.ready(0.5 + PLAN_VELOCITY_WAIT_S, _estimate(0.05))
+    r.restart()  # a new view: the wait starts again
+    assert not r.ready(10.0, _estimate(0.05))
+
+
+def _moving_logs(bias: tuple[float, float, float] = (0.0, 0.0, 0.0), t_end: float = 6.0):
+    """Logs of a linear motion at 5 cm/s, the estimates off by ``bias`` [m/s]."""
+    v, bias = np.array([0.05, 0.0, 0.0]), np.asarray(bias)
+    H0 = random_object_pose(4)
+    est, vel, truth = [], [], []
+    for t in np.arange(0.0, t_end, 0.05):
+        H = H0.copy()
+        H[:3, 3] += v * t
+        truth.append((float(t), H))
+        est.append((float(t), H.copy()))
+        vel.append((float(t), v + bias, np.zeros(3)))
+    return est, vel, truth
+
+
+def test_the_prediction_error_is_that_of_the_velocity_over_the_horizon() -> None:
+    est, vel, truth = _moving_logs()
+    assert max(prediction_errors(est, vel, truth, t_until=6.0)) < 1e-12
+    est, vel, truth = _moving_logs(bias=(0.0, 0.004, 0.0))
+    errors = prediction_errors(est, vel, truth, t_until=4.0)
+    assert np.allclose(errors, 0.004)  # 4 mm/s off for 1 s
+    assert len(errors) == len([t for t, *_ in est if t + 1.0 <= 4.0 + 1e-9])
+
+
+def _plan(t_grasp: float):
+    return SimpleNamespace(segments=[SimpleNamespace(name="approach", t_start=1.0,
+                                                     duration=t_grasp - 1.0),
+                                     SimpleNamespace(name="grasp", t_start=t_grasp,
+                                                     duration=0.5)])
+
+
+def test_the_motion_block_and_the_end_of_path_rule() -> None:
+    est, vel, truth = _moving_logs()
+    obs = SimpleNamespace(lock=threading.Lock(), estimate_log=est, velocity_log=vel,
+                          truth_log=truth)
+    H_est = truth[20][1].copy()
+    H_est[0, 3] += 0.002
+    block = motion_block("linear:0.05:90", 3, _plan(7.0), obs, H_est, t_est=1.0)
+    assert block["kind"] == "linear" and block["heading_deg"] == pytest.approx(90.0)
+    assert block["path_end_s"] == pytest.approx(20.0)
+    assert block["time_to_grasp_s"] == pytest.approx(7.5)
+    assert block["path_ended_before_grasp"] is False
+    assert block["prediction_error_1s_mm"]["median"] == pytest.approx(0.0, abs=1e-9)
+    assert block["estimate_error_at_plan_mm"] == pytest.approx(2.0, abs=1e-6)
+    result = {"success": True, "motion": block}
+    apply_end_of_path(result)
+    assert result["success"] is True
+    late = motion_block("linear:0.2:90", 3, _plan(6.0), obs)  # the path ends at 5 s
+    assert late["path_ended_before_grasp"] is True
+    result = {"success": True, "motion": late}
+    apply_end_of_path(result)
+    assert result["success"] is False and result["reason"].startswith("end of path")
+
+
+def test_the_heading_of_the_result_is_the_sims_draw() -> None:
+    obs = SimpleNamespace(lock=threading.Lock(), estimate_log=[], velocity_log=[],
+                          truth_log=[])
+    block = motion_block("circular:0.03", 11, _plan(6.0), obs)
+    assert block["heading_deg"] == pytest.approx(math.degrees(
+        parse_motion("circular:0.03", 11).heading))
+
+
+def test_wilson_interval() -> None:
+    lo, hi = wilson_interval(95, 100)
+    assert lo == pytest.approx(0.8883, abs=1e-3) and hi == pytest.approx(0.9785, abs=1e-3)
+    assert wilson_interval(0, 10)[0] == 0.0
+    assert wilson_interval(10, 10)[1] == pytest.approx(1.0)
+    assert wilson_interval(10, 10)[0] == pytest.approx(0.7225, abs=1e-3)
+    assert wilson_interval(0, 0) is None
+
+
+def test_bench_dynamic_builds_the_motion_spec_of_launch() -> None:
+    assert motion_spec("linear", 0.05) == "linear:0.05"
+    assert motion_spec("vary", 0.05, 0.03) == "vary:0.05-0.03"
+    assert motion_spec("turntable", 0.1, heading_deg=45) == "turntable:0.1:45"
+    assert motion_spec("still", 0.0) == "still"
+    with pytest.raises(MotionError):
+        motion_spec("vary", 0.05)
+    with pytest.raises(MotionError):
+        motion_spec("linear", 0.0)
