@@ -1,7 +1,8 @@
 """The whole stack end to end: `python launch.py` (make run's entry point) as a
 subprocess, lockstep, reduced camera resolution, in the default world (the realism
 profile of issue 13: every effect on), one grasp from each start state (6.1a), (6.1b)
-judged from the sim's truth, and the recording checked for its content."""
+and one of a moving object (issue 17), judged from the sim's truth, and the recording
+checked for its content."""
 
 from __future__ import annotations
 
@@ -106,6 +107,31 @@ def test_one_grasp_from_start_b_after_the_observation_move(tmp_path: Path) -> No
     [move] = r["observation_moves"]
     assert move["source"] == "pose" and move["reason"].endswith("a rough pose")
     assert move["markers_expected"] == [1, 2, 3]
+
+
+@pytest.mark.timeout(600)
+def test_one_grasp_of_an_object_riding_a_conveyor(tmp_path: Path) -> None:
+    """Issue 17: the support carries the object at 3 cm/s (heading drawn from seed 1);
+    the estimator tracks its velocity from the camera, the planner aims at the pose it
+    predicts at the grasp time, and the hand grasps it in motion, before the path ends;
+    the recording shows the predicted path."""
+    from tests.rrd_contents import rrd_rows
+
+    rrd = tmp_path / "run.rrd"
+    r = _launch(tmp_path, "--seed", "1", "--motion", "linear:0.03", "--rrd", str(rrd))
+    _assert_nominal_grasp(r)
+    m = r["motion"]
+    assert m["kind"] == "linear" and m["speed_mps"] == 0.03
+    assert m["path_ended_before_grasp"] is False and m["time_to_grasp_s"] < m["path_end_s"]
+    assert m["prediction_error_1s_mm"]["n"] > 50
+    assert m["prediction_error_1s_mm"]["median"] < 10.0
+    assert m["estimate_error_at_plan_mm"] < 10.0
+    counters = r["service_counters"]["planner"]
+    assert counters["moving_plans"] >= 1
+    # every update absorbed the moving target (a late one may find the grasp started)
+    assert not any(v for k, v in counters.items()
+                   if k.startswith("updates_failed") and k != "updates_failed_horizon")
+    assert rrd_rows(rrd).get("/world/object/predicted_path", 0) >= 50
 
 
 def test_launch_help_runs() -> None:
