@@ -192,3 +192,43 @@ def test_a_changed_velocity_moves_the_swing_by_its_change_over_t2(
     np.testing.assert_allclose(dv_hand, dv, atol=1.5e-3)
     up.commit(gr)
     assert not up.grasp_pending
+
+
+@pytest.mark.parametrize("dp, rot_deg", [(0.04, 0.0), (0.03, 5.0)])
+def test_a_large_move_of_the_swing_is_tracked_after_relinearising(
+        moving_plan, monkeypatch, dp: float, rot_deg: float) -> None:
+    """A grasp-time pose moved by centimetres (a moving object's approach updates):
+    one linearisation about the planned swing misses the tracking band (the QP is
+    infeasible with RELINEARISE_BAND = 1, i.e. without re-linearising); re-linearised,
+    the swing's end reaches the moved hand pose within the band."""
+    from scipy.spatial.transform import Rotation
+
+    import services.planner.online.updater as updater_module
+
+    out = moving_plan
+    band = updater_module.RELINEARISE_BAND
+    plan = outcome_to_plan(out, "t", 1, T_START)
+    H = out.object_pose.copy()
+    H[:3, 3] += [dp, -dp / 2, 0.0]
+    H[:3, :3] = Rotation.from_rotvec([0.0, 0.0, np.deg2rad(rot_deg)]).as_matrix() @ H[:3, :3]
+
+    def grasp_update(band: float):
+        monkeypatch.setattr(updater_module, "RELINEARISE_BAND", band)
+        up = OnlineUpdater()
+        up.reset(plan, out.object_pose, VELOCITY)
+        a = up.update_approach(H, T_START + 0.5, velocity=VELOCITY)
+        assert a.ok, a.reason
+        up.commit(a)
+        return up, up.update_grasp_retreat(T_START + 0.6)
+
+    _, once = grasp_update(1.0)
+    assert not once.ok and once.failure == "qp"
+    up, gr = grasp_update(band)
+    assert gr.ok, gr.reason
+    g_old, g_new = up.segments["grasp"], gr.segments["grasp"]
+    dH = H @ np.linalg.inv(out.object_pose)
+    robot = up.robot
+    for t in np.linspace(g_old.t_start, g_old.t_end, 6):
+        target = dH @ robot.fk(g_old.evaluate(t)[0], "hand")
+        got = robot.fk(g_new.evaluate(t)[0], "hand")
+        assert np.linalg.norm(got[:3, 3] - target[:3, 3]) < 6e-3  # band 5 mm + spline

@@ -46,6 +46,10 @@ class UpdateOutcome:
     velocity: np.ndarray | None = None  # [m/s] the moving object's, with ``pose``
 
 
+#: the first pass of a re-linearised grasp QP tracks within this many bands
+RELINEARISE_BAND = 10.0
+
+
 def joint_offset(segment: Segment, dq: np.ndarray) -> np.ndarray:
     """The control-point offset that moves a segment's joint positions by dq [rad]: on
     the q channels only of a 21-channel (q, qd, u) segment (4.47)-(4.61)."""
@@ -374,10 +378,8 @@ class OnlineUpdater:
         dH = self._motion(self.pose_approach, self.phi_approach, self.pose_grasp,
                           self.phi_grasp)
         out.phi_g = self.phi_approach
-        twists = np.zeros((6, Ng + 1))
-        for k in range(Ng + 1):
-            H = self.robot.fk(q[:, k], "hand")
-            twists[:, k] = twist(self._carried(k * dt, dH @ H), H)
+        targets = [self._carried(k * dt, dH @ self.robot.fk(q[:, k], "hand"))
+                   for k in range(Ng + 1)]  # the hand poses (4.24) moved with the object
         t1 = time.perf_counter()
         try:
             q_end = self._ik(self._carried(g.duration, dH @ self.robot.fk(q[:, -1], "hand")),
@@ -389,14 +391,11 @@ class OnlineUpdater:
         # a changed velocity of a moving object: the swing ends moving with it
         dqd_end = self._joint_rate_for(q_end, self.velocity_approach - self.velocity_grasp)
         dx_end = np.concatenate([q_end - q[:, -1], dqd_end])
-        res = self.qp["grasp"].solve(self.model, self.data, q, qd, u, dt, dx_start, dx_end,
-                                     fix_u_end=True, ddt_max=0.0, twists=twists,
-                                     track_tol=np.asarray(cfg.track_tol))
-        if not res.ok:
+        res, nodes = self._swing_qp(q, qd, u, dt, dx_start, dx_end, targets)
+        if nodes is None:
             out.failure, out.reason = "qp", f"OSQP (grasp): {res.status}"
             return out
-        g_new = Segment("grasp", g.t_start, g.duration,
-                         segment_spline(q + res.dq, qd + res.dqd, u + res.du, g.duration))
+        g_new = Segment("grasp", g.t_start, g.duration, segment_spline(*nodes, g.duration))
         q3, qd3, u3, dt3 = self._nodes(r, r.t_start, Nr)
         dx3 = np.concatenate([q_end - q3[:, 0], dqd_end])
         res3 = self.qp["retreat"].solve(self.model, self.data, q3, qd3, u3, dt3, dx3,
@@ -422,6 +421,43 @@ class OnlineUpdater:
         if verify:
             self._verify(out, None)
         return out
+
+    def _swing_qp(self, q: np.ndarray, qd: np.ndarray, u: np.ndarray, dt: float,
+                  dx_start: np.ndarray, dx_end: np.ndarray, targets: list[np.ndarray]
+                  ) -> tuple[QPResult, tuple[np.ndarray, ...] | None]:
+        """The grasp QP (4.68) with the linearised tracking of the hand poses
+        ``targets``; the new nodes (q, qd, u), None when infeasible.
+
+        One pass about the planned swing (the thesis' linearisation). When the move is
+        too large for it (the linearisation error beyond the tracking band: a moving
+        object's swing after centimetres of approach updates, measured: circular 3 cm/s,
+        junction moved by up to 8.8 deg, every grasp update infeasible), the QP is
+        re-linearised: a pass with the band ``RELINEARISE_BAND`` times wider, then one
+        about its result with the band as set (the ends fixed where the wide pass put
+        them), twice at most."""
+        tol = np.asarray(self.config.track_tol)
+        qp = self.qp["grasp"]
+
+        def solve(q, qd, u, dx_s, dx_e, band):
+            tw = np.column_stack([twist(T, self.robot.fk(q[:, k], "hand"))
+                                  for k, T in enumerate(targets)])
+            return qp.solve(self.model, self.data, q, qd, u, dt, dx_s, dx_e, fix_u_end=True,
+                            ddt_max=0.0, twists=tw, track_tol=band)
+
+        res = solve(q, qd, u, dx_start, dx_end, tol)
+        if res.ok:
+            return res, (q + res.dq, qd + res.dqd, u + res.du)
+        zero = np.zeros(14)
+        for _ in range(2):  # re-linearise: a wide pass, then the band as set about it
+            wide = solve(q, qd, u, dx_start, dx_end, RELINEARISE_BAND * tol)
+            if not wide.ok:
+                return res, None
+            q, qd, u = q + wide.dq, qd + wide.dqd, u + wide.du
+            dx_start = dx_end = zero  # the wide pass put the ends where they must be
+            tight = solve(q, qd, u, zero, zero, tol)
+            if tight.ok:
+                return tight, (q + tight.dq, qd + tight.dqd, u + tight.du)
+        return res, None
 
     # ------------------------------------------------------------------ verification
     def _verify(self, out: UpdateOutcome, object_position: np.ndarray | None,
