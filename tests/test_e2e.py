@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from services.planner.config import MOVING_T1_MIN_S
+
 ROOT = Path(__file__).resolve().parents[1]
 LOOP_SERVICES = ("vision", "estimator", "planner", "controller")
 
@@ -33,13 +35,14 @@ def _launch(tmp_path: Path, *args: str) -> dict:
     return r
 
 
-def _assert_nominal_grasp(r: dict) -> None:
-    """Success from the truth, thesis timing, no restart, no unsafe event, few misses."""
+def _assert_nominal_grasp(r: dict, t1_min: float = 4.0) -> None:
+    """Success from the truth, thesis timing (T1 from ``t1_min``: Table A.8's 4 s, or a
+    moving target's), no restart, no unsafe event, few misses."""
     assert r["success"] is True
     assert r["lift_height_m"] >= 0.05
     assert r["held_between_fingers"] is True
     assert r["T2"] == pytest.approx(0.5)
-    assert 4.0 - 1e-6 <= r["T1"] <= 7.0 + 1e-6
+    assert t1_min - 1e-6 <= r["T1"] <= 7.0 + 1e-6
     assert r["grasp_point_error_mm"] < 5.0
     assert r["n_traj_updates"] > 0 and r["n_kf_updates"] > 0
     # a miss (controller later than the 50 ms wall deadline: only under heavy load on
@@ -119,7 +122,8 @@ def test_one_grasp_of_an_object_riding_a_conveyor(tmp_path: Path) -> None:
 
     rrd = tmp_path / "run.rrd"
     r = _launch(tmp_path, "--seed", "1", "--motion", "linear:0.03", "--rrd", str(rrd))
-    _assert_nominal_grasp(r)
+    _assert_nominal_grasp(r, t1_min=MOVING_T1_MIN_S)
+    assert r["T1"] < 4.0  # the moving planner's shorter approach
     m = r["motion"]
     assert m["kind"] == "linear" and m["speed_mps"] == 0.03
     assert m["path_ended_before_grasp"] is False and m["time_to_grasp_s"] < m["path_end_s"]

@@ -232,3 +232,14 @@ def test_a_large_move_of_the_swing_is_tracked_after_relinearising(
         target = dH @ robot.fk(g_old.evaluate(t)[0], "hand")
         got = robot.fk(g_new.evaluate(t)[0], "hand")
         assert np.linalg.norm(got[:3, 3] - target[:3, 3]) < 6e-3  # band 5 mm + spline
+
+
+def test_the_moving_planner_approaches_faster_than_table_a8(moving_plan) -> None:
+    """PlannerConfig.moving(): T1 from MOVING_T1_MIN_S (the still planner: Table A.8's
+    4 s), and the time-optimal (4.44) uses it (measured 2.37-2.58 s at 5 cm/s)."""
+    from services.planner.config import MOVING_T1_MIN_S
+
+    assert PlannerConfig().t1_lower() == LIMITS.t1_range[0] == 4.0
+    assert PlannerConfig.moving().t1_lower() == MOVING_T1_MIN_S
+    T1 = moving_plan.durations[0]
+    assert MOVING_T1_MIN_S - 1e-6 <= T1 < LIMITS.t1_range[0]

@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
+from models.params import LIMITS
+
 GraspChoice = Literal["norm", "height"]
 Sign417 = Literal["max", "min", "auto"]
 TorqueModelName = Literal["bound", "exact"]
@@ -25,6 +27,11 @@ THESIS_Y_TOL = 0.0015
 #: limit with the default 2 %, all grasp updates infeasible; with 8 %: 59 %, all
 #: feasible; tests/test_planner_moving.py)
 MOVING_MARGIN_QD = 0.08
+#: [s] the lower bound of T1 of a planner built for a moving target (Table A.8: 4 s for
+#: the still object). CHOSEN: with it the time-optimal (4.44) ends at T1 = 2.37-2.58 s,
+#: verified (joint, speed, torque limits at 1 kHz), for poses 0-5 at 5 cm/s; a moving
+#: object travels while the arm approaches (1.5 s less: 7.5 cm at 5 cm/s)
+MOVING_T1_MIN_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -82,6 +89,7 @@ class PlannerConfig:
         reach_step_deg: grid of grasp angles searched by ``reach_select`` [deg].
         max_attempts: at most this many passes (4.17) -> (4.46) per request.
         max_iter, tol, max_wall_time: IPOPT settings per problem.
+        t1_min: the lower bound of T1 in (4.44) [s]; None = Table A.8 (4 s).
         moving_target: issue 17: build (4.30) and (4.44) for an object that moves at a
             constant velocity v_o [m/s, base] (a parameter of each solve): the object
             origin of (4.34)-(4.36) and the funnel (4.38)-(4.43) at node k of (4.44) are
@@ -121,13 +129,18 @@ class PlannerConfig:
     max_wall_time: float = 10.0
     ipopt_extra: dict[str, float | int | str] = field(default_factory=dict)
     moving_target: bool = False
+    t1_min: float | None = None
+
+    def t1_lower(self) -> float:
+        """T1's lower bound [s] of (4.44): ``t1_min``, or Table A.8's."""
+        return float(LIMITS.t1_range[0] if self.t1_min is None else self.t1_min)
 
     @classmethod
     def moving(cls) -> PlannerConfig:
         """The default planner built for a moving target (issue 17), with the joint-speed
         margin that leaves the online updates of the swing their room
-        (:data:`MOVING_MARGIN_QD`)."""
-        return cls(moving_target=True, margin_qd=MOVING_MARGIN_QD)
+        (:data:`MOVING_MARGIN_QD`) and a shorter T1 (:data:`MOVING_T1_MIN_S`)."""
+        return cls(moving_target=True, margin_qd=MOVING_MARGIN_QD, t1_min=MOVING_T1_MIN_S)
 
     @classmethod
     def thesis_robot(cls) -> PlannerConfig:

@@ -232,7 +232,8 @@ def build_swing_nlp(models: RobotModels, cfg: PlannerConfig, t2: float) -> NlpPr
 
 
 def build_approach_nlp(models: RobotModels, cfg: PlannerConfig) -> NlpProblem:
-    """(4.44): from [q_0, 0] to x_2,0* in free time T1 in [4, 7] s, cost T1 + effort.
+    """(4.44): from [q_0, 0] to x_2,0* in free time T1 in [4, 7] s (Table A.8; the lower
+    bound ``cfg.t1_lower()``: shorter for a moving target), cost T1 + effort.
 
     p = [R_0^o (9, column-major), d_0^o (3), d_0^g (3), R_0^GG (9), p_h^G(q_h,0) (3)]
     (the object at the grasp time T1); with ``cfg.moving_target`` also v_o (3) [m/s]
@@ -307,7 +308,7 @@ def build_approach_nlp(models: RobotModels, cfg: PlannerConfig) -> NlpProblem:
         cons.add("funnel_midpoints", ca.horzcat(*mids), m_lo, np.inf)
     _torque(cons, models, X, U, cfg)
     _arm_bounds(lay, cfg)
-    lay.lbx[lay.layout["T"]] = LIMITS.t1_range[0]
+    lay.lbx[lay.layout["T"]] = cfg.t1_lower()  # Table A.8, or a moving target's
     lay.ubx[lay.layout["T"]] = LIMITS.t1_range[1]
     return cons.problem("4.44", lay, p, T + _effort(U, dt, cfg.effort_from_zero))
 

@@ -230,7 +230,7 @@ class PlannerNode(WaitingNode):
                     outcome, H_o, runs = plan_for_moving_target(
                         lambda H, v: self.planner.plan(H, q0=q0, q_goal=q_goal,
                                                        deadline=deadline, object_velocity=v),
-                        target, t_start)
+                        target, t_start, self.planner.config.t1_lower())
                     self.counters["moving_plans"] += runs
             except Exception as exc:  # a bug must still produce a typed reply
                 log.exception("planner raised")

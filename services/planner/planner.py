@@ -291,7 +291,7 @@ class OfflinePlanner:
         # (4.44e) at k = 0 needs the object in view from the start pose: check it first
         H_c0 = self.robot.fk(q0, "camera")
         # a moving object is T1 >= t1_min earlier behind its grasp-time pose
-        d_o0 = H_o[:3, 3] - (0.0 if v_o is None else LIMITS.t1_range[0] * v_o)
+        d_o0 = H_o[:3, 3] - (0.0 if v_o is None else cfg.t1_lower() * v_o)
         p_c0 = H_c0[:3, :3].T @ (d_o0 - H_c0[:3, 3])
         in_image = image_margin(project(p_c0, CAMERA), LIMITS.image_min, LIMITS.image_max) >= 0.0
         if p_c0[2] <= cfg.camera_min_depth or not in_image:
