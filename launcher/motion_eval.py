@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from launcher.evaluation import _nearest as nearest
 from models.motion import parse_motion
 from models.prediction import predict_pose
 
@@ -24,10 +25,9 @@ _TRUTH_MATCH_S = 0.03  # [s] a truth sample this close to the predicted time is 
 
 
 def _nearest(log_: list, t: float, tol: float):
-    if not log_:
-        return None
-    entry = min(log_, key=lambda e: abs(e[0] - t))
-    return entry if abs(entry[0] - t) <= tol else None
+    """The entry of a (stamp, ...) log nearest to t [s], None when none is within tol."""
+    entry = nearest(log_, t)
+    return entry if entry is not None and abs(entry[0] - t) <= tol else None
 
 
 def prediction_errors(estimate_log: list, velocity_log: list, truth_log: list,

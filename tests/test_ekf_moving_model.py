@@ -10,20 +10,18 @@ from scipy.spatial.transform import Rotation
 from models.params import SCENARIO
 from models.robot import Robot
 from models.rotations import quat_align_sign, quat_from_axis_angle, quat_from_matrix
-from services.estimator.ekf import (
+from services.estimator.ekf import output_jacobian
+from services.estimator.ekf.moving import (
+    MOVING_MEASUREMENT_JACOBIAN,
+    moving_initial_state,
     moving_input,
+    moving_measurement,
     moving_noise_jacobian,
     moving_output_jacobian,
     moving_process_noise,
     moving_state_rate,
     moving_step,
     moving_transition_jacobian,
-    output_jacobian,
-)
-from services.estimator.ekf.moving import (
-    MOVING_MEASUREMENT_JACOBIAN,
-    moving_initial_state,
-    moving_measurement,
 )
 
 

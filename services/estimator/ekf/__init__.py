@@ -17,15 +17,6 @@ from services.estimator.ekf.model import (
     state_rate,
     transition,
 )
-from services.estimator.ekf.moving import (
-    moving_input,
-    moving_noise_jacobian,
-    moving_output_jacobian,
-    moving_process_noise,
-    moving_state_rate,
-    moving_step,
-    moving_transition_jacobian,
-)
 from services.estimator.ekf.results import Estimate, Outcome
 from services.estimator.errors import EstimatorError
 
@@ -38,13 +29,6 @@ __all__ = [
     "Outcome",
     "distance_measurement_covariance",
     "measurement_covariance",
-    "moving_input",
-    "moving_noise_jacobian",
-    "moving_output_jacobian",
-    "moving_process_noise",
-    "moving_state_rate",
-    "moving_step",
-    "moving_transition_jacobian",
     "noise_jacobian",
     "output_jacobian",
     "q_diag_for_step",
