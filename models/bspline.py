@@ -23,6 +23,7 @@ maps, so both give the same curve.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from models.errors import ModelError
 
-__all__ = ["CubicBSpline", "averaged_knots", "fit_through_nodes"]
+__all__ = ["CubicBSpline", "averaged_knots", "fit_through_nodes", "interpolate_on_knots"]
 
 FloatArray = NDArray[np.float64]
 
@@ -253,3 +254,22 @@ def fit_through_nodes(
     A[N + 2], rhs[N + 2] = B[N], Q2[N]
     P = np.linalg.solve(A, rhs)  # (4.61)
     return CubicBSpline(knots, P[:, 0] if scalar else P, p)
+
+
+def interpolate_on_knots(knots: ArrayLike, fn: Callable[[FloatArray], FloatArray],
+                         degree: int = 3) -> CubicBSpline:
+    """The spline of ``degree`` on ``knots`` that takes the values ``fn(s)`` ((M,) ->
+    (M,) or (M, dim)) at its Greville abscissae s_i = (k_{i+1} + ... + k_{i+p}) / p.
+
+    The collocation matrix is non-singular there (Schoenberg-Whitney), so the interpolant
+    is unique; on clamped knots the first and last abscissae are the domain's ends, so
+    the ends are met exactly, and a polynomial of degree <= p is reproduced exactly.
+    """
+    k = np.asarray(knots, dtype=float)
+    n_ctrl = len(k) - degree - 1
+    if n_ctrl < degree + 1:
+        raise ModelError(f"need at least {degree + 1} control points, got {n_ctrl}")
+    s = np.array([np.mean(k[i + 1:i + degree + 1]) for i in range(n_ctrl)])
+    values = np.asarray(fn(s), dtype=float)  # (n,) for a scalar curve, else (n, dim)
+    B = _basis_matrix(k, degree, n_ctrl, s)
+    return CubicBSpline(k, np.linalg.solve(B, values), degree)

@@ -278,6 +278,13 @@ HAND_CONTROL = HandControlParams()
 LIMITS = Limits()
 #: [N m] rated joint torques (Table A.8 / 0.4), the actuators' saturation
 TAU_RATED = np.asarray(LIMITS.tau_rated)
+#: [deg] the largest |q6| a plan may bend the wrist to (not in the thesis): links 5 and 7
+#: of the collision model touch at |q6| = 111.86 deg whatever the other joints (an
+#: in-process probe with PyBullet's closest points on the generated URDF: 2.2 mm apart
+#: at 110 deg, 12.3 mm at 100 deg; tests/test_viewpoint.py checks 114 deg). CHOSEN
+#: 108 deg, about 4 deg short of contact. Planned problems widen it to the |q6| of
+#: their own fixed ends (a start already beyond it may come back).
+WRIST_FOLD_MAX_DEG = 108.0
 TAU_RATED.setflags(write=False)
 SCENARIO = Scenario()
 

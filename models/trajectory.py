@@ -36,7 +36,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models.bspline import CubicBSpline
+from models.bspline import CubicBSpline, interpolate_on_knots
 from models.errors import ModelError
 from schemas.planning import BSplineSegment
 
@@ -85,6 +85,37 @@ class Segment:
         s = self.spline
         moved = CubicBSpline(s.knots, s.control_points + np.asarray(delta, dtype=float),
                              s.degree)
+        return Segment(self.name, self.t_start, self.duration, moved)
+
+    def faded_offset(self, delta: ArrayLike) -> Segment:
+        """The joint positions moved by ``delta`` [rad] at the start, fading to no move at
+        the end: delta w(tau), tau = (t - t_start) / T, w = 1 - (10 tau^3 - 15 tau^4 +
+        6 tau^5), whose first and second derivatives vanish at both ends (the start's
+        velocity and acceleration and the end's rest are kept). A 3 x 7-channel segment
+        gets delta w' / T and delta w'' / T^2 on its velocity and acceleration channels.
+        The move is interpolated on the segment's knots (``interpolate_on_knots``):
+        exact at the ends, within about 1e-5 |delta| between them."""
+        d = np.asarray(delta, dtype=float)
+        s = self.spline
+        a, b = s.domain
+        T = self.duration
+        state = s.dim == 3 * N_JOINTS
+
+        def move(u: FloatArray) -> FloatArray:
+            tau = (u - a) / (b - a)
+            w = 1.0 - tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
+            cols = [np.outer(w, d)]
+            if state:
+                w1 = -30.0 * tau ** 2 * (1.0 - tau) ** 2
+                w2 = -60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau)
+                cols += [np.outer(w1 / T, d), np.outer(w2 / T ** 2, d)]
+            return np.hstack(cols)
+
+        if d.shape != ((N_JOINTS,) if state else (s.dim,)):
+            raise TrajectoryError(f"segment {self.name!r}: delta of shape {d.shape}")
+        fade = interpolate_on_knots(s.knots, move, s.degree)
+        moved = CubicBSpline(s.knots, s.control_points + fade.control_points.reshape(
+            s.control_points.shape), s.degree)
         return Segment(self.name, self.t_start, self.duration, moved)
 
     # ------------------------------------------------------------------ wire form

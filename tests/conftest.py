@@ -28,7 +28,7 @@ from services.planner.planner import OfflinePlanner
 #: from them), so a planner that differs in them may share the solvers.
 PLAN_TIME_OPTIONS = frozenset({"grasp_fallback", "sign_417", "grasp_choice", "reach_select",
                                "reach_margin", "reach_stretch_m", "reach_step_deg",
-                               "max_attempts"})
+                               "max_attempts", "wrist_fold_max_deg"})
 
 
 @pytest.fixture

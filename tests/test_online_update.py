@@ -277,7 +277,8 @@ def test_the_wire_reference_of_an_approach_update_does_not_step_at_t1(planned) -
     """An approach update moves segment 1's end; until segments 2, 3 follow (a later
     update, which may be lost), the message carries them moved by the same joint offset,
     so the reference the controller gets is continuous at T1 in q, qd and qdd; the
-    updater keeps its own segments 2, 3 as planned (the base of their update)."""
+    updater keeps its own segments 2, 3 as planned (the base of their update). The
+    retreat's offset fades to zero, so it still ends at q_T."""
 
     H = random_object_pose(0)
     plan = outcome_to_plan(planned(0), "t", 1, 0.0)
@@ -296,15 +297,28 @@ def test_the_wire_reference_of_an_approach_update_does_not_step_at_t1(planned) -
     end_a, start_g = wa.evaluate(wa.t_end), wg.evaluate(wg.t_start)
     np.testing.assert_allclose(end_a[0], start_g[0], atol=1e-9)  # q: the step is closed
     np.testing.assert_allclose(end_a[1], start_g[1], atol=1e-9)  # qd: was and stays equal
-    # every other channel and time of segments 2, 3 as planned, q moved by the offset
-    for name, seg in (("grasp", wg), ("retreat", wr)):
-        mine = out.segments[name]
-        t = np.linspace(mine.t_start, mine.t_end, 7)
-        q_w, qd_w, u_w = seg.sample(t)
-        q_m, qd_m, u_m = mine.sample(t)
-        np.testing.assert_allclose(q_w - q_m, np.repeat(gap[:, None], 7, axis=1), atol=1e-9)
-        np.testing.assert_allclose(qd_w, qd_m, atol=1e-12)
-        np.testing.assert_allclose(u_w, u_m, atol=1e-12)
+    # the swing: every other channel and time as planned, q moved by the offset
+    mine = out.segments["grasp"]
+    t = np.linspace(mine.t_start, mine.t_end, 7)
+    q_w, qd_w, u_w = wg.sample(t)
+    q_m, qd_m, u_m = mine.sample(t)
+    np.testing.assert_allclose(q_w - q_m, np.repeat(gap[:, None], 7, axis=1), atol=1e-9)
+    np.testing.assert_allclose(qd_w, qd_m, atol=1e-12)
+    np.testing.assert_allclose(u_w, u_m, atol=1e-12)
+    # the retreat: the offset fades to zero, continuous with the swing in q, qd, qdd at
+    # its start and at rest at the planned q_T at its end
+    mine = out.segments["retreat"]
+    end_g, start_r = wg.evaluate(wg.t_end), wr.evaluate(wr.t_start)
+    for k in range(3):
+        np.testing.assert_allclose(end_g[k], start_r[k], atol=1e-9)
+    end_w, end_m = wr.evaluate(wr.t_end), mine.evaluate(mine.t_end)
+    for k in range(3):
+        np.testing.assert_allclose(end_w[k], end_m[k], atol=1e-12)
+    t = np.linspace(mine.t_start, mine.t_end, 41)
+    tau = (t - mine.t_start) / mine.duration
+    w = 1.0 - tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
+    np.testing.assert_allclose(wr.sample(t)[0] - mine.sample(t)[0], np.outer(gap, w),
+                               atol=1e-5 * np.abs(gap).max())
     np.testing.assert_array_equal(up.segments["grasp"].spline.control_points,
                                   g.spline.control_points)  # the updater's own: unmoved
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
-from models.params import LIMITS
+from models.params import LIMITS, WRIST_FOLD_MAX_DEG
 
 GraspChoice = Literal["norm", "height"]
 Sign417 = Literal["max", "min", "auto"]
@@ -90,6 +90,10 @@ class PlannerConfig:
         max_attempts: at most this many passes (4.17) -> (4.46) per request.
         max_iter, tol, max_wall_time: IPOPT settings per problem.
         t1_min: the lower bound of T1 in (4.44) [s]; None = Table A.8 (4 s).
+        wrist_fold_max_deg: |q6| <= this [deg] at every node of (4.30), (4.44), (4.46),
+            widened to the |q6| of each problem's fixed ends
+            (``models.params.WRIST_FOLD_MAX_DEG``: links 5 and 7 touch beyond it);
+            None = the thesis (Table A.8's joint limit only).
         moving_target: issue 17: build (4.30) and (4.44) for an object that moves at a
             constant velocity v_o [m/s, base] (a parameter of each solve): the object
             origin of (4.34)-(4.36) and the funnel (4.38)-(4.43) at node k of (4.44) are
@@ -130,6 +134,7 @@ class PlannerConfig:
     ipopt_extra: dict[str, float | int | str] = field(default_factory=dict)
     moving_target: bool = False
     t1_min: float | None = None
+    wrist_fold_max_deg: float | None = WRIST_FOLD_MAX_DEG
 
     def t1_lower(self) -> float:
         """T1's lower bound [s] of (4.44): ``t1_min``, or Table A.8's."""
@@ -149,7 +154,7 @@ class PlannerConfig:
         that this object needs for (4.19) to be feasible at all."""
         return cls(grasp_fallback=False, match_junction_acceleration=False, sign_417="max",
                    effort_from_zero=False, funnel_midpoints=False, funnel_margin=0.0,
-                   reach_select=False)
+                   reach_select=False, wrist_fold_max_deg=None)
 
     @classmethod
     def thesis(cls) -> PlannerConfig:
@@ -167,7 +172,8 @@ class PlannerConfig:
                    finger_reach_fraction=1.0, finger_reach_grid=True,
                    finger_y_tol=THESIS_Y_TOL, effort_from_zero=False,
                    funnel_midpoints=False, funnel_margin=0.0, reach_select=False,
-                   margin_q=0.0, margin_qd=0.0, margin_tau=0.0, margin_finger_acc=0.0)
+                   margin_q=0.0, margin_qd=0.0, margin_tau=0.0, margin_finger_acc=0.0,
+                   wrist_fold_max_deg=None)
 
     @classmethod
     def thesis_literal(cls) -> PlannerConfig:

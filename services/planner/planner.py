@@ -97,6 +97,18 @@ class OfflinePlanner:
         lbx[idx.ravel()] = np.asarray(value, dtype=float).ravel()
         ubx[idx.ravel()] = np.asarray(value, dtype=float).ravel()
 
+    def _bound_wrist(self, lbx: np.ndarray, ubx: np.ndarray, X: np.ndarray,
+                     *q_ends: np.ndarray) -> None:
+        """|q6| <= ``wrist_fold_max_deg`` at every node of X, widened to the |q6| of the
+        problem's fixed ends ``q_ends`` [rad] (``PlannerConfig.wrist_fold_max_deg``)."""
+        cap_deg = self.config.wrist_fold_max_deg
+        if cap_deg is None:
+            return
+        cap = max(np.radians(cap_deg), *(abs(float(q[5])) for q in q_ends))
+        idx = X[5, :]
+        lbx[idx] = np.maximum(lbx[idx], -cap)
+        ubx[idx] = np.minimum(ubx[idx], cap)
+
     def _pack(self, nlp, X: np.ndarray, U: np.ndarray, T: float | None = None) -> np.ndarray:
         w = np.zeros(nlp.n_w)
         w[nlp.layout["X"].ravel()] = X.ravel()
@@ -168,6 +180,7 @@ class OfflinePlanner:
         nlp = self.swing.nlp
         lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
         X = nlp.layout["X"]
+        self._bound_wrist(lbx, ubx, X, q[:, 0], q[:, -1])
         self._fix(lbx, ubx, X[:7, 0], q[:, 0])
         self._fix(lbx, ubx, X[:7, -1], q[:, -1])
         g = D_g.T.ravel() if self.config.moving_target else cand.grasp_point_base
@@ -196,6 +209,7 @@ class OfflinePlanner:
         N = self.config.n_approach
         lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
         X, U = nlp.layout["X"], nlp.layout["U"]
+        self._bound_wrist(lbx, ubx, X, q0, x_end[:7])
         self._fix(lbx, ubx, X[:, 0], np.concatenate([q0, np.zeros(7)]))
         self._fix(lbx, ubx, X[:, -1], x_end)
         if u_end is not None:
@@ -227,6 +241,7 @@ class OfflinePlanner:
         N = self.config.n_retreat
         lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
         X, U = nlp.layout["X"], nlp.layout["U"]
+        self._bound_wrist(lbx, ubx, X, x_start[:7], q_goal)
         self._fix(lbx, ubx, X[:, 0], x_start)
         if u_start is not None:
             self._fix(lbx, ubx, U[:, 0], u_start)

@@ -51,7 +51,7 @@ import pinocchio as pin
 from models import grasp_object as obj
 from models import ik
 from models.camera import pose_std, project
-from models.params import LIMITS, SCENARIO, CameraIntrinsics
+from models.params import LIMITS, SCENARIO, WRIST_FOLD_MAX_DEG, CameraIntrinsics
 from models.robot import Robot
 from models.robot_description import FINGERTIP_LINKS
 from models.visibility import HandOcclusion, MarkerView, marker_views
@@ -92,12 +92,10 @@ class ViewConfig:
     ik_margin: float = 0.05  # [-] of each joint range kept inside the limits
     pose_uncertainty_m: float = 0.02  # [m] shift a rough pose is checked with
     clearance_m: float = 0.15  # [m] the hand above the target along a move
-    #: [deg] largest |q6| of a view and of a move to it (beyond the start's own): links 5
-    #: and 7 of the model touch between |q6| = 111.6 and 112.0 deg (an in-process probe
-    #: with PyBullet's closest points on the generated URDF, 2026-12-20: 2.2 mm apart at
-    #: 110 deg, 12.3 mm at 100 deg; tests/test_viewpoint.py checks 114 deg). CHOSEN:
-    #: 108 deg. A bench.e2e search move to q6 = 114 deg brushed them (docs/benchmarks.md).
-    q6_max_deg: float = 108.0
+    #: [deg] largest |q6| of a view and of a move to it (beyond the start's own):
+    #: ``models.params.WRIST_FOLD_MAX_DEG``. A bench.e2e search move to q6 = 114 deg
+    #: brushed links 5 and 7 (docs/benchmarks.md).
+    q6_max_deg: float = WRIST_FOLD_MAX_DEG
     #: search: hypotheses over the (6.3) region
     search_grid: tuple[int, int] = (3, 5)  # positions along x and y
     search_betas_deg: tuple[float, ...] = (-15.0, 0.0, 15.0)

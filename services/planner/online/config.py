@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from models.params import WRIST_FOLD_MAX_DEG
+
 __all__ = ["OnlineConfig", "QPWeights"]
 
 
@@ -39,6 +41,8 @@ class OnlineConfig:
             is not dropped); False = thesis (the update fails, the old end is kept).
         regrasp_step_deg, regrasp_max_deg: the re-selection tests grasp angles in
             steps of this [deg] up to this far [deg] from the current one.
+        wrist_fold_max_deg: the QPs keep |q6| <= this [deg] (or the plan's own |q6|
+            where that is larger), as the offline problems do; None = no such bound.
     """
 
     dt_prime: float = 0.1
@@ -52,4 +56,5 @@ class OnlineConfig:
     regrasp: bool = True
     regrasp_step_deg: float = 0.5
     regrasp_max_deg: float = 30.0
+    wrist_fold_max_deg: float | None = WRIST_FOLD_MAX_DEG
     weights: QPWeights = field(default_factory=QPWeights)

@@ -87,19 +87,24 @@ class SegmentQP:
         weights: the diagonal of Q (4.68a).
         margins: relative shrink (q, qd, tau) of the Table A.8 limits, as offline.
         image_margin: [px] kept from the image border.
+        q6_max: [rad] |q6| bound of the updated nodes (None: the joint limit only),
+            widened to the |q6| of the fixed ends (4.68c), as offline, and at each node
+            to the nominal's own |q6| (an update never folds the wrist further than
+            the plan where the plan is beyond it).
     """
 
     def __init__(self, n_nodes: int, image: bool = False, track: bool = False,
                  weights: QPWeights | None = None,
                  margins: tuple[float, float, float] = (0.005, 0.02, 0.02),
                  image_margin: float = 20.0, eps: float = 1e-5, fast: bool = True,
-                 max_iter: int = 5000) -> None:
+                 max_iter: int = 5000, q6_max: float | None = None) -> None:
         n = self.n = n_nodes
         self.fast = fast and not track  # the condensed KKT needs the diagonal (4.68a)
         self._kkt: dict[bool, EqualityKKT] = {}
         self.image, self.track = image, track
         self.weights = weights or QPWeights()
         self.q_max = np.asarray(LIMITS.q_max) * (1.0 - margins[0])
+        self.q6_max = q6_max
         self.qd_max = np.asarray(LIMITS.qd_max) * (1.0 - margins[1])
         self.tau_lim = (np.asarray(LIMITS.tau_max) * (1.0 - margins[2])
                         - np.asarray(LIMITS.coriolis_max))
@@ -272,6 +277,11 @@ class SegmentQP:
         b = self.rows.bounds.start
         xl = np.vstack([-self.q_max[:, None] - q, -self.qd_max[:, None] - qd])
         xh = np.vstack([self.q_max[:, None] - q, self.qd_max[:, None] - qd])
+        if self.q6_max is not None:  # widened to the fixed ends and the nominal's nodes
+            ends = max(abs(q[5, 0] + dx_start[5]), abs(q[5, -1] + dx_end[5]))
+            cap = np.maximum(max(self.q6_max, ends), np.abs(q[5]))  # [rad] per node
+            xl[5] = np.maximum(xl[5], -cap - q[5])
+            xh[5] = np.minimum(xh[5], cap - q[5])
         xl[:, 0] = xh[:, 0] = dx_start
         xl[:, -1] = xh[:, -1] = dx_end
         lo[b:b + self.nx] = xl.T.ravel()

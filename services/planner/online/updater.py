@@ -101,16 +101,17 @@ class OnlineUpdater:
         self.model = self.robot.model
         self.data = self.model.createData()
         self.n = {"approach": n_approach, "grasp": n_grasp, "retreat": n_retreat}
+        q6 = None if cfg.wrist_fold_max_deg is None else np.radians(cfg.wrist_fold_max_deg)
         self.qp = {
             # the joint bound of every QP is the one the IK keeps (cfg.ik_margin)
             "approach": SegmentQP(n_approach + 1, image=True, weights=cfg.weights,
                                   image_margin=cfg.image_margin,
-                                  margins=(cfg.ik_margin, 0.02, 0.02)),
+                                  margins=(cfg.ik_margin, 0.02, 0.02), q6_max=q6),
             # the swing's velocity peaks sit between nodes: a wider qd margin (6 %)
             "grasp": SegmentQP(n_grasp + 1, track=True, weights=cfg.weights,
-                               margins=(cfg.ik_margin, 0.06, 0.02)),
+                               margins=(cfg.ik_margin, 0.06, 0.02), q6_max=q6),
             "retreat": SegmentQP(n_retreat + 1, weights=cfg.weights,
-                                 margins=(cfg.ik_margin, 0.02, 0.02)),
+                                 margins=(cfg.ik_margin, 0.02, 0.02), q6_max=q6),
         }
         self.segments: dict[str, Segment] = {}
         self.pose_approach: np.ndarray | None = None  # pose segment 1 was made for
@@ -192,24 +193,42 @@ class OnlineUpdater:
 
     def continuous(self, segments: dict[str, Segment]) -> list[Segment]:
         """The robot segments (and the fingers) in ``SEGMENTS`` order with segments 2, 3
-        moved to start where segment 1 ends (``message``), unless the moved ones would
-        leave the joint bounds the updates keep (q_max shrunk by ``ik_margin``, sampled
-        every 10 ms): then they go as planned (counted as ``wire_offsets_refused``). The
-        offset changes no velocity or acceleration."""
+        moved to start where segment 1 ends (``message``): the swing by the junction's
+        gap, which changes no velocity or acceleration, the retreat by the gap fading to
+        zero at its end (``Segment.faded_offset``, so it still ends at rest at q_T). The
+        moved ones go out unless they would leave the joint bounds the updates keep
+        (q_max shrunk by ``ik_margin``, |q6| within the wrist bound or the planned
+        segment's own, the joint-speed limits; sampled every 10 ms): then they go as
+        planned (counted as ``wire_offsets_refused``)."""
         out = dict(segments)
         if "approach" in out and "grasp" in out:
             a, g = out["approach"], out["grasp"]
             gap = a.evaluate(a.t_end)[0] - g.evaluate(g.t_start)[0]  # [rad]
-            moved = {name: out[name].offset(joint_offset(out[name], gap))
-                     for name in ("grasp", "retreat") if name in out}
-            q_bound = np.asarray(LIMITS.q_max) * (1.0 - self.config.ik_margin)
-            if all(np.all(np.abs(s.sample(np.linspace(
-                    s.t_start, s.t_end, max(2, int(s.duration / 0.01) + 1)))[0])
-                    <= q_bound[:, None]) for s in moved.values()):
+            moved = {"grasp": g.offset(joint_offset(g, gap))}
+            if "retreat" in out:
+                moved["retreat"] = out["retreat"].faded_offset(gap)
+            if all(self._inside_bounds(moved[n], out[n]) for n in moved):
                 out.update(moved)
             else:
                 self.wire_offsets_refused += 1
         return [out[n] for n in self.SEGMENTS if n in out]
+
+    def _inside_bounds(self, moved: Segment, planned: Segment) -> bool:
+        """Whether ``moved`` keeps, every 10 ms, q within q_max (1 - ``ik_margin``), |q6|
+        within the wrist bound (or ``planned``'s largest |q6|) and qd within the
+        joint-speed limits."""
+        t = np.linspace(moved.t_start, moved.t_end, max(2, int(moved.duration / 0.01) + 1))
+        q, qd, _ = moved.sample(t)
+        q_bound = np.asarray(LIMITS.q_max) * (1.0 - self.config.ik_margin)
+        if np.any(np.abs(q) > q_bound[:, None]):
+            return False
+        if np.any(np.abs(qd) > np.asarray(LIMITS.qd_max)[:, None]):
+            return False
+        if self.config.wrist_fold_max_deg is None:
+            return True
+        q6_cap = max(np.radians(self.config.wrist_fold_max_deg),
+                     float(np.abs(planned.sample(t)[0][5]).max()))
+        return bool(np.all(np.abs(q[5]) <= q6_cap + 1e-9))
 
     # ------------------------------------------------------------------ helpers
     def _ik(self, target: np.ndarray, q_ref: np.ndarray) -> np.ndarray:

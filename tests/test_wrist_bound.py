@@ -1,0 +1,144 @@
+"""The wrist bound |q6| <= WRIST_FOLD_MAX_DEG (links 5 and 7 touch near 111.9 deg) in the
+offline problems (4.30), (4.44), (4.46) and the online QPs (4.68), and the retreat's
+faded wire offset: the seed-9 self-collision of the realism benchmark (docs/benchmarks.md)
+came from a retreat planned to 111 deg and carried 2.9 deg further by a constant offset."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from models.bspline import CubicBSpline, fit_through_nodes, interpolate_on_knots
+from models.grasp_object import random_object_pose
+from models.params import WRIST_FOLD_MAX_DEG
+from models.trajectory import Segment
+from services.planner.messages import outcome_to_plan
+from services.planner.online import OnlineUpdater, SegmentQP
+
+CAP = np.radians(WRIST_FOLD_MAX_DEG)  # [rad]
+#: pose 9 from the default start: its unbounded retreat bends q6 to 109.3 deg
+FOLDING_SEED = 9
+
+
+def _peak_q6(segments: dict) -> float:
+    """[rad] largest |q6| of the robot segments, sampled at 1 kHz."""
+    peak = 0.0
+    for name, seg in segments.items():
+        if name == "fingers":
+            continue
+        t = np.arange(seg.t_start, seg.t_end, 1e-3)
+        peak = max(peak, float(np.abs(seg.sample(t)[0][5]).max()))
+    return peak
+
+
+def test_the_offline_plan_keeps_the_wrist_bound(planned, planner_with) -> None:
+    """The default plan of a pose whose retreat folds the wrist stays within the bound
+    (at the nodes, and within 0.05 deg between them); the same pose without the bound
+    goes beyond it (the positive control)."""
+    out = planned(FOLDING_SEED)
+    assert out.success
+    q0 = out.nodes["approach"]["q"][:, 0]
+    assert abs(q0[5]) < CAP  # the start is inside: nothing widens the bound
+    for name in ("approach", "grasp", "retreat"):
+        assert np.abs(out.nodes[name]["q"][5]).max() <= CAP + 1e-7, name
+    segs = {s.name: s for s in outcome_to_plan(out, "t", 1, 0.0).segments}
+    segs = {n: Segment.from_message(s) for n, s in segs.items()}
+    assert _peak_q6(segs) <= CAP + np.radians(0.05)
+    free = planner_with(wrist_fold_max_deg=None).plan(random_object_pose(FOLDING_SEED))
+    assert free.success
+    assert np.abs(free.nodes["retreat"]["q"][5]).max() > CAP + np.radians(0.5)
+
+
+def test_the_bound_widens_to_a_start_beyond_it(offline_planner) -> None:
+    """A move from a start folded beyond the bound is feasible (the bound is widened to
+    the start's |q6|) and never folds further than the start."""
+    q0 = np.radians([0.0, 30.0, 0.0, -60.0, 0.0, 110.0, 0.0])
+    q_goal = np.radians([20.0, 35.0, 0.0, -70.0, 0.0, 90.0, 0.0])
+    res, spline, T = offline_planner.plan_move(q0, q_goal)
+    assert res.success and spline is not None
+    X = offline_planner.retreat.nlp.block(res.w, "X")
+    assert np.abs(X[5]).max() <= abs(q0[5]) + 1e-7
+
+
+def test_the_qp_keeps_the_wrist_bound(planned) -> None:
+    """A retreat update whose free optimum folds q6 beyond a cap at the interior nodes
+    keeps it within the cap with the bound (OSQP, the inequality active), and where the
+    nominal itself is beyond the cap the update does not fold further. (A fixed end
+    beyond the cap widens it: the regrasp loop, tests/test_online_regrasp.py.)"""
+    H = random_object_pose(FOLDING_SEED)
+    up = OnlineUpdater()
+    up.reset(outcome_to_plan(planned(FOLDING_SEED), "t", 1, 2.0), H)
+    r = up.segments["retreat"]
+    q, qd, u, dt = up._nodes(r, r.t_start, 20)
+    inner = slice(1, -1)
+    peak = float(np.abs(q[5]).max())
+    ends = max(abs(q[5, 0]), abs(q[5, -1]))
+    assert peak > ends + np.radians(2.0)  # the wrist folds most between the ends
+    cap = peak - np.radians(1.0)  # [rad] below the nominal's peak, above its ends
+    # the start's q6 speed changed by 0.5 rad/s in the sense that folds the wrist
+    for sign in (1.0, -1.0):
+        dx_start = np.zeros(14)
+        dx_start[12] = 0.5 * sign  # [rad/s]
+        free = SegmentQP(21).solve(up.model, up.data, q, qd, u, dt, dx_start, np.zeros(14))
+        assert free.ok
+        folded = np.abs(q[5, inner] + free.dq[5, inner])
+        limit = np.maximum(cap, np.abs(q[5, inner]))
+        if np.any(folded > limit + 1e-3):
+            break
+    assert np.any(folded > limit + 1e-3)  # the free optimum breaks it: the bound must bite
+    bounded = SegmentQP(21, q6_max=cap).solve(up.model, up.data, q, qd, u, dt, dx_start,
+                                              np.zeros(14))
+    assert bounded.ok and bounded.method == "osqp"
+    assert np.all(np.abs(q[5, inner] + bounded.dq[5, inner]) <= limit + 1e-4)
+    assert abs(bounded.dqd[5, 0] - dx_start[12]) < 1e-9  # the fixed start (4.68c) kept
+
+
+def test_interpolate_on_knots_reproduces_a_cubic_and_the_ends() -> None:
+    """On the knots of a fitted segment a cubic polynomial is reproduced exactly, and a
+    quintic meets both ends exactly and the interior closely."""
+    t = np.linspace(0.0, 1.0, 21)
+    knots = fit_through_nodes(t, np.zeros(21), 0.0, 0.0).knots
+    s = np.linspace(0.0, 1.0, 501)
+    cubic = interpolate_on_knots(knots, lambda x: 1.0 - 2.0 * x + 3.0 * x ** 3)
+    assert isinstance(cubic, CubicBSpline)
+    assert np.abs(cubic(s) - (1.0 - 2.0 * s + 3.0 * s ** 3)).max() < 1e-12
+    quintic = interpolate_on_knots(knots, lambda x: np.stack([x ** 5, 1.0 - x ** 5], 1))
+    assert np.abs(quintic(np.array([0.0, 1.0])) - [[0.0, 1.0], [1.0, 0.0]]).max() < 1e-14
+    assert np.abs(quintic(s)[:, 0] - s ** 5).max() < 1e-4
+
+
+@pytest.mark.parametrize("channels", [21, 7])
+def test_faded_offset_moves_the_start_and_keeps_the_end(channels: int) -> None:
+    """delta w(tau) in q (w = 1 at the start, 0 at the end, flat at both), its time
+    derivatives in qd and u of a state segment; the end state and the start's velocity
+    and acceleration as they were."""
+    rng = np.random.default_rng(3)
+    t = np.linspace(0.0, 1.0, 21)
+    nodes = rng.normal(size=(21, channels))
+    seg = Segment("retreat", 3.0, 4.0, fit_through_nodes(t, nodes, np.zeros(channels),
+                                                         np.zeros(channels)))
+    delta = rng.normal(0.0, 0.05, 7)
+    moved = seg.faded_offset(delta)
+    ts = np.linspace(seg.t_start, seg.t_end, 401)
+    tau = (ts - seg.t_start) / seg.duration
+    w = 1.0 - tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
+    w1 = -30.0 * tau ** 2 * (1.0 - tau) ** 2 / seg.duration
+    w2 = -60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau) / seg.duration ** 2
+    (q0, qd0, u0), (q1, qd1, u1) = seg.sample(ts), moved.sample(ts)
+    scale = np.abs(delta).max()
+    np.testing.assert_allclose(q1 - q0, np.outer(delta, w), atol=2e-5 * scale)
+    np.testing.assert_allclose(qd1 - qd0, np.outer(delta, w1), atol=2e-4 * scale)
+    # a position-only segment's acceleration is the interpolant's second derivative: the
+    # cubic's error against the quintic fade is largest there (1.1 % of delta at T = 4 s)
+    np.testing.assert_allclose(u1 - u0, np.outer(delta, w2),
+                               atol=(1e-12 if channels == 21 else 2e-2) * scale)
+    a, b = seg.evaluate(seg.t_start), moved.evaluate(seg.t_start)
+    np.testing.assert_allclose(b[0] - a[0], delta, atol=1e-12)
+    if channels == 21:  # the state channels themselves: exact at the ends
+        np.testing.assert_allclose(b[1], a[1], atol=1e-12)
+        np.testing.assert_allclose(b[2], a[2], atol=1e-12)
+    # the end state exactly (a position-only segment: its position; its derivatives are
+    # the interpolant's, within the sampled tolerances above)
+    for k in range(3 if channels == 21 else 1):
+        np.testing.assert_allclose(moved.evaluate(seg.t_end)[k], seg.evaluate(seg.t_end)[k],
+                                   atol=1e-12)
