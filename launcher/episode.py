@@ -13,9 +13,10 @@ import numpy as np
 from common.bus import Bus
 from common.convert import matrix_from_pose, pose_from_matrix
 from launcher.errors import LaunchError
+from launcher.moving_view import Looks
 from launcher.observer import Observer
 from launcher.plan_timing import PlanReadiness
-from launcher.processes import SERVICES
+from launcher.processes import SERVICES, track_motion
 from schemas import topics
 from schemas.planning import PlanOptions, PlanRequest, ViewReply, ViewRequest
 from schemas.system import EpisodeResetRequest
@@ -198,8 +199,10 @@ def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: 
     Returns (plan, H_0^o of the estimate it was planned for)."""
     moves: list[dict] = []
     result["observation_moves"] = moves
+    looks = Looks(moving=track_motion(args))  # views taken (launcher.moving_view)
     with obs.lock:
-        taken = [np.asarray(obs.state[1].q, dtype=float)]
+        q_start, t_start = np.asarray(obs.state[1].q, dtype=float), obs.state[0]
+    looks.start(q_start, t_start)
     t_look = 0.0  # [s sim] the current view's observation began
 
     readiness = PlanReadiness()  # a moving object: plan once its velocity settled
@@ -214,8 +217,17 @@ def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: 
             stamp, valid, est = obs.estimate
         return not valid or readiness.ready(stamp, est)
 
+    def _note_rough() -> bool:
+        """Tracks a moving object's rough poses of this look (``Looks.note``)."""
+        with obs.lock:
+            est = obs.estimate[2] if obs.estimate is not None else None
+        image = getattr(est, "measurement_stamp", None)
+        if est is not None and image is not None and image > t_look:
+            looks.note(est)
+        return False
+
     while True:
-        wait_until(lambda t0=t_look: _looked(t0), args.observe_timeout,
+        wait_until(lambda t0=t_look: _note_rough() or _looked(t0), args.observe_timeout,
                    "a valid object estimate or the end of the look window", abort=lost)
         if obs.valid_estimate_after(t_look):
             wait_until(_ready, args.observe_timeout, "a settled velocity estimate", abort=lost)
@@ -230,10 +242,13 @@ def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: 
             why = (f"no valid estimate within {args.look_after:g} s"
                    + (", a rough pose" if rough else ", no markers"))
         check_may_look_again(args, len(moves), why)
+        with obs.lock:
+            image = getattr(obs.estimate[2], "measurement_stamp", None) if rough else None
+        pose, taken = looks.request(pose, rough, image, obs.sim_time(), args)
         moves.append(move_to_view(bus, obs, args, f"{run_id}-view{len(moves) + 1}", why,
                                   pose, rough, taken, lost))
-        taken.append(np.deg2rad(moves[-1]["q_goal_deg"]))
         t_look = obs.sim_time()
+        looks.moved(np.deg2rad(moves[-1]["q_goal_deg"]), t_look)
         readiness.restart()
 
 

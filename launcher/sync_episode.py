@@ -41,8 +41,10 @@ from launcher.episode import (
     wants_observation_move,
 )
 from launcher.errors import LaunchError
+from launcher.moving_view import Looks
 from launcher.observer import Observer
 from launcher.plan_timing import PlanReadiness
+from launcher.processes import track_motion
 from schemas import topics
 from schemas.planning import ViewRequest
 from schemas.system import SimHalt, SyncProgress
@@ -92,7 +94,7 @@ def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
                           f"deterministic lockstep (>= {2 * HANDLE_LOOKAHEAD:g} s)")
     moves: list[dict] = []
     result["observation_moves"] = moves
-    taken: list[np.ndarray] = []
+    looks = Looks(moving=track_motion(args))  # views taken (launcher.moving_view)
     t_look = 0.0  # [s sim] the current view's observation began
     readiness = PlanReadiness()  # a moving object: plan once its velocity settled
     # a stage's gate may wait SYNC_TIMEOUT before it goes on (and counts a loss): the
@@ -112,9 +114,11 @@ def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
         if s <= t_look:  # on the way to the current view: nothing to decide
             progress.decided(s)
             continue
-        if not taken:
-            taken.append(_joints_at(obs, s))
+        looks.start(_joints_at(obs, s), s)
         rough = bool(getattr(est, "rough", False))
+        image = getattr(est, "measurement_stamp", None)
+        if rough and image is not None and image > t_look:
+            looks.note(est)
         if valid and not rough and not readiness.ready(s, est):
             progress.decided(s)  # a moving object's velocity has not settled yet
             continue
@@ -125,7 +129,6 @@ def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
                 return checked_plan(plan, H_est, t_plan, obs)
             why, pose, is_rough = f"planner: {plan.failure.reason}", H_est, False
         elif s > t_look + args.look_after:
-            image = getattr(est, "measurement_stamp", None)
             is_rough = rough and image is not None and image > t_look
             pose = matrix_from_pose(est.pose_obj_in_base) if is_rough else None
             why = (f"no valid estimate within {args.look_after:g} s"
@@ -134,11 +137,12 @@ def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
             progress.decided(s)
             continue
         check_may_look_again(args, len(moves), why)
+        pose, taken = looks.request(pose, is_rough, image if is_rough else None, s, args)
         record = _move_to_view(bus, obs, args, f"{run_id}-view{len(moves) + 1}", why, s,
                                pose, is_rough, taken)
         moves.append(record)
-        taken.append(np.deg2rad(record["q_goal_deg"]))
         t_look = record["t_start"] + record["duration"] + args.settle
+        looks.moved(np.deg2rad(record["q_goal_deg"]), t_look)
         readiness.restart()
         progress.decided(t_look)  # nothing is decided before the view is reached
 

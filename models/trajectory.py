@@ -87,22 +87,30 @@ class Segment:
                              s.degree)
         return Segment(self.name, self.t_start, self.duration, moved)
 
-    def faded_offset(self, delta: ArrayLike) -> Segment:
-        """The joint positions moved by ``delta`` [rad] at the start, fading to no move at
-        the end: delta w(tau), tau = (t - t_start) / T, w = 1 - (10 tau^3 - 15 tau^4 +
-        6 tau^5), whose first and second derivatives vanish at both ends (the start's
-        velocity and acceleration and the end's rest are kept). A 3 x 7-channel segment
-        gets delta w' / T and delta w'' / T^2 on its velocity and acceleration channels.
-        The move is interpolated on the segment's knots (``interpolate_on_knots``):
-        exact at the ends, within about 1e-5 |delta| between them."""
+    def faded_offset(self, delta: ArrayLike, fraction: float = 1.0) -> Segment:
+        """The joint positions moved by ``delta`` [rad] at the start, fading to no move
+        over the first ``fraction`` of the segment: delta w(tau), tau = (t - t_start) /
+        (fraction T) clipped to [0, 1], w = 1 - (10 tau^3 - 15 tau^4 + 6 tau^5), whose
+        first and second derivatives vanish at both ends of the fade (the start's
+        velocity and acceleration and the rest after the fade are kept). A 3 x 7-channel
+        segment gets delta w' / (fraction T) and delta w'' / (fraction T)^2 on its
+        velocity and acceleration channels. The move is interpolated on the segment's
+        knots (``interpolate_on_knots``): exact at the ends; between them, for a fade
+        over the whole of a 20-interval segment, within 1e-5 |delta| in every channel,
+        over half (a quarter) of a 4-s one within 2e-4 (2.5e-3) |delta| in q, 0.008
+        (0.06) |delta| / s in qd and 0.15 (1.4) |delta| / s^2 in u: the fade's end is a
+        kink of w'' that the cubic pieces round off."""
         d = np.asarray(delta, dtype=float)
+        if not 0.0 < fraction <= 1.0:
+            raise TrajectoryError(f"segment {self.name!r}: fade fraction {fraction} "
+                                  "outside (0, 1]")
         s = self.spline
         a, b = s.domain
-        T = self.duration
+        T = fraction * self.duration  # [s] of the fade
         state = s.dim == 3 * N_JOINTS
 
         def move(u: FloatArray) -> FloatArray:
-            tau = (u - a) / (b - a)
+            tau = np.clip((u - a) / ((b - a) * fraction), 0.0, 1.0)
             w = 1.0 - tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
             cols = [np.outer(w, d)]
             if state:

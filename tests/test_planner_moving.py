@@ -124,7 +124,8 @@ def test_the_plan_is_made_again_for_the_solved_t1() -> None:
     tgt = _target()
     calls = []
 
-    def plan(H, v, t1=4.6, ok=(True, True)):
+    def plan(H, v, t1_min, t1=4.6, ok=(True, True)):
+        assert t1_min is None  # reachable at the guess: (4.44)'s own bound
         calls.append(H[:3, 3].copy())
         return SimpleNamespace(success=ok[len(calls) - 1], durations=(t1, 0.5, 4.0))
 
@@ -135,13 +136,64 @@ def test_the_plan_is_made_again_for_the_solved_t1() -> None:
     np.testing.assert_allclose(H[:3, 3], calls[1])
     calls.clear()
     out, H, runs = plan_for_moving_target(
-        lambda H, v: plan(H, v, ok=(True, False)), tgt, T_START)
+        lambda H, v, t1: plan(H, v, t1, ok=(True, False)), tgt, T_START)
     assert runs == 2 and out.success
     np.testing.assert_allclose(H[:3, 3], calls[0])  # the first plan's pose
     calls.clear()
-    _, _, runs = plan_for_moving_target(lambda H, v: plan(H, v, t1=LIMITS.t1_range[0]),
-                                        tgt, T_START)
+    _, _, runs = plan_for_moving_target(
+        lambda H, v, t1_min: plan(H, v, t1_min, t1=LIMITS.t1_range[0]), tgt, T_START)
     assert runs == 1
+
+
+def _unreachable() -> SimpleNamespace:
+    return SimpleNamespace(success=False, attempts=0, unreachable_grasps=3, durations=(0, 0, 0))
+
+
+def test_an_unreachable_grasp_time_is_scanned_later_until_one_plans() -> None:
+    """No grasp reachable at the guess: later grasp times are tried in steps of
+    T1_SCAN_STEP_S, each planned with T1 >= it, and the first that plans is kept; its
+    fixed point keeps that bound. One that fails for another reason ends the scan."""
+    tgt = _target()
+    reach_from = T_START + 3.1  # [s sim] the predicted pose comes into reach then
+    calls = []
+
+    def plan(H, v, t1_min):
+        t = tgt.stamp + (H[:3, 3] - tgt.transform_object_to_base[:3, 3])[0] / VELOCITY[0]
+        calls.append((round(t - T_START, 6), t1_min))
+        if t < reach_from - 1e-9:
+            return _unreachable()
+        return SimpleNamespace(success=True, attempts=1, unreachable_grasps=0,
+                               durations=(max(t1_min or 0.0, 2.0) + 0.2, 0.5, 4.0))
+
+    out, H, runs = plan_for_moving_target(plan, tgt, T_START, 2.0)
+    assert out.success
+    # 2.0 (guess), 2.25 ... 3.0 out of reach, 3.25 plans; then the fixed point at the
+    # solved 3.45 s with the same bound
+    assert [c[0] for c in calls] == [2.0, 2.25, 2.5, 2.75, 3.0, 3.25, 3.45]
+    assert calls[0][1] is None and calls[5][1] == 3.25 and calls[6][1] == 3.25
+    assert runs == 7
+    np.testing.assert_allclose(H[:3, 3], pose_at(tgt, T_START + 3.45)[:3, 3])
+    failed = SimpleNamespace(success=False, attempts=2, unreachable_grasps=0,
+                             durations=(0, 0, 0))
+    out, _, runs = plan_for_moving_target(
+        lambda H, v, t1: _unreachable() if t1 is None else failed, tgt, T_START, 2.0)
+    assert out is not failed and not out.success and runs == 2  # the guess's failure
+    out, _, runs = plan_for_moving_target(lambda H, v, t1: _unreachable(), tgt, T_START, 2.0)
+    assert not out.success and runs == 1 + len(np.arange(2.25, LIMITS.t1_range[1], 0.25))
+
+
+def test_the_planner_keeps_a_chosen_t1_bound(moving_planner: OfflinePlanner,
+                                             moving_plan) -> None:
+    """``plan(t1_min=...)`` bounds T1 of (4.44) from below (the time-optimal T1 ends
+    on it) and still verifies."""
+    free_t1 = moving_plan.durations[0]
+    out = moving_planner.plan(moving_plan.object_pose, object_velocity=VELOCITY,
+                              t1_min=free_t1 + 0.8)
+    assert out.success, (out.failed_problem, out.reason)
+    assert free_t1 + 0.8 - 1e-6 <= out.durations[0] <= free_t1 + 0.8 + 0.05
+    with pytest.raises(ValueError, match="upper bound"):
+        moving_planner.plan(moving_plan.object_pose, object_velocity=VELOCITY,
+                            t1_min=LIMITS.t1_range[1])
 
 
 def test_the_online_loop_aims_an_estimate_with_a_velocity_at_the_grasp_time() -> None:

@@ -142,3 +142,62 @@ def test_faded_offset_moves_the_start_and_keeps_the_end(channels: int) -> None:
     for k in range(3 if channels == 21 else 1):
         np.testing.assert_allclose(moved.evaluate(seg.t_end)[k], seg.evaluate(seg.t_end)[k],
                                    atol=1e-12)
+
+
+def test_a_short_fade_only_changes_the_first_part() -> None:
+    """Over half of the segment: delta at the start, the fade w in between and nothing
+    after, within the interpolation's error (docstring of ``faded_offset``)."""
+    t = np.linspace(0.0, 1.0, 21)
+    nodes = np.random.default_rng(5).normal(size=(21, 21))
+    seg = Segment("retreat", 1.0, 4.0, fit_through_nodes(t, nodes, np.zeros(21),
+                                                         np.zeros(21)))
+    delta = np.full(7, 0.04)
+    moved = seg.faded_offset(delta, 0.5)
+    np.testing.assert_allclose(moved.evaluate(1.0)[0] - seg.evaluate(1.0)[0], delta,
+                               atol=1e-12)
+    ts = np.linspace(1.0, 5.0, 801)
+    tau = np.clip((ts - 1.0) / 2.0, 0.0, 1.0)  # the fade over the first 2 s
+    w = 1.0 - tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
+    w1 = -30.0 * tau ** 2 * (1.0 - tau) ** 2 / 2.0
+    w2 = -60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau) / 4.0
+    (q0, qd0, u0), (q1, qd1, u1) = seg.sample(ts), moved.sample(ts)
+    np.testing.assert_allclose(q1 - q0, np.outer(delta, w), atol=2.5e-4 * 0.04)
+    np.testing.assert_allclose(qd1 - qd0, np.outer(delta, w1), atol=0.01 * 0.04)  # [rad/s]
+    np.testing.assert_allclose(u1 - u0, np.outer(delta, w2), atol=0.2 * 0.04)  # [rad/s^2]
+    after = ts >= 3.2  # past the fade (and the knot span its end lies in)
+    np.testing.assert_allclose(q1[:, after], q0[:, after], atol=2.5e-4 * 0.04)
+    with pytest.raises(Exception, match="fraction"):
+        seg.faded_offset(delta, 0.0)
+
+
+def test_the_wire_offset_fades_faster_where_the_retreat_folds_the_wrist(planned) -> None:
+    """Segment 1 ending 2.5 deg further into the fold than segments 2, 3 start (the
+    seed-9 case): the retreat faded over its whole length would pass the wrist bound,
+    so a shorter fade goes out, inside it; with only the whole-length fade the moved
+    segments are refused (the positive control)."""
+    from services.planner.online.updater import joint_offset
+
+    H = random_object_pose(FOLDING_SEED)
+    up = OnlineUpdater()
+    up.reset(outcome_to_plan(planned(FOLDING_SEED), "t", 1, 2.0), H)
+    segs = dict(up.segments)
+    r = segs["retreat"]
+    peak = float(np.abs(r.sample(np.arange(r.t_start, r.t_end, 0.01))[0][5]).max())
+    assert peak > CAP - np.radians(0.1)  # the planned retreat bends q6 to the bound
+    gap = np.zeros(7)
+    gap[5] = np.radians(2.5) * np.sign(r.evaluate(r.t_start)[0][5])
+    segs["approach"] = segs["approach"].offset(joint_offset(segs["approach"], gap))
+    sent = {s.name: s for s in up.continuous(segs)}
+    assert up.wire_offsets_refused == 0
+    wr = sent["retreat"]
+    assert wr is not r
+    np.testing.assert_allclose(wr.evaluate(wr.t_start)[0] - r.evaluate(r.t_start)[0], gap,
+                               atol=1e-9)
+    q6 = wr.sample(np.arange(wr.t_start, wr.t_end, 0.01))[0][5]
+    assert np.abs(q6).max() <= max(CAP, peak) + 2e-4
+    whole = r.faded_offset(gap)  # the whole-length fade breaks the bound
+    assert np.abs(whole.sample(np.arange(r.t_start, r.t_end, 0.01))[0][5]).max() > peak
+    up.FADE_FRACTIONS = (1.0,)
+    again = {s.name: s for s in up.continuous(segs)}
+    assert up.wire_offsets_refused == 1
+    assert again["retreat"] is r and again["grasp"] is segs["grasp"]

@@ -9,6 +9,15 @@ plans; it stops once the grasp-time pose moved by less than ``T1_TOLERANCE_M``; 
 second plan that fails leaves the first, whose small T1 mismatch the online updates
 absorb).
 
+When no grasp of the pose predicted at the guess is reachable (every grasp angle's hand
+pose (4.10), (4.24) out of reach: the object has not yet come into reach, or is leaving
+it), the grasp time is chosen instead (issue 17, "choose T1 so that the predicted pose is
+reachable"): the later grasp times T1 = guess + k ``T1_SCAN_STEP_S`` up to Table A.8's
+upper bound are tried in turn, each with T1 >= that time in (4.44), and the first that
+plans is kept (a grasp out of reach fails in the closed-form IK, before any NLP, so a
+scan costs milliseconds per step). An earlier grasp than the guess is not possible: the
+guess is T1's lower bound.
+
 The online loop (``services.planner.online_node``) predicts every estimate to the
 current end of segment 1 in the same way (:func:`pose_at`). Pure: no bus.
 """
@@ -24,13 +33,17 @@ from models.params import LIMITS
 from models.prediction import predict_pose
 from services.planner.messages import pose_to_matrix
 
-__all__ = ["MAX_T1_ITERATIONS", "T1_TOLERANCE_M", "MovingTarget", "Observation", "aim",
-           "observation", "plan_for_moving_target", "pose_at"]
+__all__ = ["MAX_T1_ITERATIONS", "T1_SCAN_STEP_S", "T1_TOLERANCE_M", "MovingTarget",
+           "Observation", "aim", "observation", "out_of_reach", "plan_for_moving_target",
+           "pose_at"]
 
 #: plans per request at most (the first guess and one correction)
 MAX_T1_ITERATIONS = 2
 #: [m] a re-plan for the solved T1 when its grasp-time pose moves by more than this
 T1_TOLERANCE_M = 0.5e-3
+#: [s] step of the grasp-time scan. CHOSEN: 0.25 s is 1.25 cm at 5 cm/s, finer than
+#: the 4 cm stretch margin the reach test keeps (``PlannerConfig.reach_stretch_m``)
+T1_SCAN_STEP_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -60,25 +73,47 @@ def pose_at(target: MovingTarget, t: float) -> np.ndarray:
     return H
 
 
-def plan_for_moving_target(plan: Callable[[np.ndarray, np.ndarray], object],
+def out_of_reach(outcome: object) -> bool:
+    """Whether a ``PlanOutcome`` failed because no grasp of the pose was reachable: grasps
+    were skipped as out of reach and no pass (4.17) -> (4.46) was attempted."""
+    return (not getattr(outcome, "success", False)
+            and getattr(outcome, "attempts", 0) == 0
+            and getattr(outcome, "unreachable_grasps", 0) > 0)
+
+
+def plan_for_moving_target(plan: Callable[[np.ndarray, np.ndarray, float | None], object],
                            target: MovingTarget, t_start: float,
                            t1_guess: float | None = None) -> tuple[object, np.ndarray, int]:
     """Plan for the pose at the grasp time (module docstring).
 
-    ``plan(H_at_grasp, velocity)`` runs the offline planner and returns its
-    ``PlanOutcome``. Returns (the last outcome, the pose it was planned for, the number
-    of plans run)."""
+    ``plan(H_at_grasp, velocity, t1_min)`` runs the offline planner (T1 >= ``t1_min``
+    [s] in (4.44); None: its own bound) and returns its ``PlanOutcome``. Returns (the
+    last outcome, the pose it was planned for, the number of plans run)."""
     t1 = float(LIMITS.t1_range[0] if t1_guess is None else t1_guess)
     H = pose_at(target, t_start + t1)
-    outcome = plan(H, target.linear_velocity)
+    outcome = plan(H, target.linear_velocity, None)
     runs = 1
-    while runs < MAX_T1_ITERATIONS and getattr(outcome, "success", False):
+    t1_min: float | None = None
+    if out_of_reach(outcome):
+        for t1_scan in np.arange(t1 + T1_SCAN_STEP_S, LIMITS.t1_range[1], T1_SCAN_STEP_S):
+            H_scan = pose_at(target, t_start + float(t1_scan))
+            scan = plan(H_scan, target.linear_velocity, float(t1_scan))
+            runs += 1
+            if out_of_reach(scan):
+                continue
+            if getattr(scan, "success", False):
+                outcome, H, t1_min = scan, H_scan, float(t1_scan)
+            break  # reachable: planned, or failed for another reason (the first failure
+            #        is reported then, it says why the guess failed)
+    fixed = 0
+    while fixed < MAX_T1_ITERATIONS - 1 and getattr(outcome, "success", False):
         t1_solved = float(outcome.durations[0])  # type: ignore[attr-defined]
         H_solved = pose_at(target, t_start + t1_solved)
         if np.linalg.norm(H_solved[:3, 3] - H[:3, 3]) <= T1_TOLERANCE_M:
             break
-        again = plan(H_solved, target.linear_velocity)
+        again = plan(H_solved, target.linear_velocity, t1_min)
         runs += 1
+        fixed += 1
         if not getattr(again, "success", False):
             break  # keep the plan that solved: the online updates absorb the rest
         outcome, H = again, H_solved

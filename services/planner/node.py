@@ -228,8 +228,9 @@ class PlannerNode(WaitingNode):
                     outcome = self.planner.plan(H_o, q0=q0, q_goal=q_goal, deadline=deadline)
                 else:  # the pose at the grasp time (services.planner.moving)
                     outcome, H_o, runs = plan_for_moving_target(
-                        lambda H, v: self.planner.plan(H, q0=q0, q_goal=q_goal,
-                                                       deadline=deadline, object_velocity=v),
+                        lambda H, v, t1: self.planner.plan(
+                            H, q0=q0, q_goal=q_goal, deadline=deadline, object_velocity=v,
+                            t1_min=t1),
                         target, t_start, self.planner.config.t1_lower())
                     self.counters["moving_plans"] += runs
             except Exception as exc:  # a bug must still produce a typed reply

@@ -202,9 +202,11 @@ class OfflinePlanner:
 
     def solve_approach(self, cand: GraspCandidate, H_o: np.ndarray, q0: np.ndarray,
                        x_end: np.ndarray, u_end: np.ndarray | None,
-                       object_velocity: np.ndarray | None = None) -> SolveResult:
+                       object_velocity: np.ndarray | None = None,
+                       t1_min: float | None = None) -> SolveResult:
         """(4.44) from [q_0, 0] to x_2,0* (and u_2,0* when matching accelerations); the
-        object at the grasp time is ``H_o``, moving at ``object_velocity`` [m/s]."""
+        object at the grasp time is ``H_o``, moving at ``object_velocity`` [m/s];
+        ``t1_min`` [s] replaces the lower bound of T1 (a moving target's grasp time)."""
         nlp = self.approach.nlp
         N = self.config.n_approach
         lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
@@ -221,6 +223,9 @@ class OfflinePlanner:
         if v is not None:
             p = np.concatenate([p, v])
         T0 = 4.5
+        if t1_min is not None:
+            lbx[nlp.layout["T"]] = t1_min
+            T0 = max(T0, t1_min)
         q, qd, u = hermite_guess(q0, np.zeros(7), x_end[:7], x_end[7:], T0, N + 1)
         return self.approach.solve(p, self._pack(nlp, np.vstack([q, qd]), u, T0), lbx, ubx)
 
@@ -274,12 +279,15 @@ class OfflinePlanner:
     def plan(self, transform_object_to_base: np.ndarray, q0: np.ndarray | None = None,
              q_goal: np.ndarray | None = None, deadline: float | None = None,
              verify: bool = True, one_pass: bool = False,
-             object_velocity: np.ndarray | None = None) -> PlanOutcome:
+             object_velocity: np.ndarray | None = None,
+             t1_min: float | None = None) -> PlanOutcome:
         """Run Sec. 4.1-4.4 for the object pose H_0^o; never raises for an infeasible pose.
 
         A moving object (issue 17, ``PlannerConfig.moving_target``): H_0^o is its pose
         at the grasp time (the end of (4.44)), ``object_velocity`` its constant velocity
-        v_o [m/s, base], with which (4.44) and (4.30) follow it.
+        v_o [m/s, base], with which (4.44) and (4.30) follow it, and ``t1_min`` [s]
+        (optional) the lower bound of T1, when the grasp time was chosen for that pose
+        (``services.planner.moving``); None = ``PlannerConfig.t1_lower``.
 
         ``deadline`` is an absolute ``time.perf_counter()`` value; past it no further
         problem is started and the outcome fails with reason "deadline". ``one_pass``:
@@ -294,6 +302,11 @@ class OfflinePlanner:
         q_goal = np.asarray(SCENARIO.q_goal if q_goal is None else q_goal, dtype=float)
         records: dict[str, ProblemRecord] = {}
         v_o = self._velocity(object_velocity)
+        t1_lo = cfg.t1_lower() if t1_min is None else max(float(t1_min), cfg.t1_lower())
+        if not t1_lo < LIMITS.t1_range[1]:
+            raise ValueError(f"t1_min {t1_lo} s must be below T1's upper bound "
+                             f"{LIMITS.t1_range[1]} s")
+        t1_bound = None if t1_min is None else t1_lo  # (4.44)'s T1 bound when changed
         out = PlanOutcome(False, records, object_pose=H_o, object_velocity=v_o)
 
         def fail(problem: str, reason: str) -> PlanOutcome:
@@ -306,7 +319,7 @@ class OfflinePlanner:
         # (4.44e) at k = 0 needs the object in view from the start pose: check it first
         H_c0 = self.robot.fk(q0, "camera")
         # a moving object is T1 >= t1_min earlier behind its grasp-time pose
-        d_o0 = H_o[:3, 3] - (0.0 if v_o is None else cfg.t1_lower() * v_o)
+        d_o0 = H_o[:3, 3] - (0.0 if v_o is None else t1_lo * v_o)
         p_c0 = H_c0[:3, :3].T @ (d_o0 - H_c0[:3, 3])
         in_image = image_margin(project(p_c0, CAMERA), LIMITS.image_min, LIMITS.image_max) >= 0.0
         if p_c0[2] <= cfg.camera_min_depth or not in_image:
@@ -332,7 +345,7 @@ class OfflinePlanner:
             if out.attempts >= cfg.max_attempts:
                 return None
             out.attempts += 1
-            if not self._attempt(out, H_o, q0, q_goal, phi, cand, q_s2, variant):
+            if not self._attempt(out, H_o, q0, q_goal, phi, cand, q_s2, variant, t1_bound):
                 last[:] = [out.failed_problem or "?", out.reason]
                 if out.failed_problem == "4.30" and out.records["4.30"].status == "ik_failed":
                     out.attempts -= 1  # a swing pose out of reach: no attempt, a skip
@@ -405,8 +418,10 @@ class OfflinePlanner:
         return fail(last[0], last[1])
 
     def _attempt(self, out: PlanOutcome, H_o: np.ndarray, q0: np.ndarray, q_goal: np.ndarray,
-                 phi: float, cand: GraspCandidate, q_s2: np.ndarray, variant: str) -> bool:
-        """One pass (4.17) -> (4.46) for one grasp; fills ``out``; True when all solved."""
+                 phi: float, cand: GraspCandidate, q_s2: np.ndarray, variant: str,
+                 t1_min: float | None = None) -> bool:
+        """One pass (4.17) -> (4.46) for one grasp (T1 >= ``t1_min`` [s] when given);
+        fills ``out``; True when all solved."""
         cfg = self.config
         rec = out.records
         out.failed_problem, out.reason = None, ""
@@ -433,7 +448,7 @@ class OfflinePlanner:
         # (4.44), (4.46) are attempted from whatever (4.30) returned (as in Sec. 6.3)
         match = cfg.match_junction_acceleration
         res1 = self.solve_approach(cand, H_o, q0, X2[:, 0], U2[:, 0] if match else None,
-                                   out.object_velocity)
+                                   out.object_velocity, t1_min)
         rec["4.44"] = record_of(res1, self.build_time_s["4.44"])
         res3 = self.solve_retreat(X2[:, -1], U2[:, -1] if match else None, q_goal)
         rec["4.46"] = record_of(res3, self.build_time_s["4.46"])

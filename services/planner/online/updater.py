@@ -93,6 +93,7 @@ class OnlineUpdater:
     """
 
     SEGMENTS = ("approach", "grasp", "retreat", "fingers")
+    FADE_FRACTIONS = (1.0, 0.5, 0.25)  # of the retreat: ``continuous``'s fades
 
     def __init__(self, robot: Robot | None = None, config: OnlineConfig | None = None,
                  n_approach: int = 20, n_grasp: int = 10, n_retreat: int = 20) -> None:
@@ -195,19 +196,23 @@ class OnlineUpdater:
         """The robot segments (and the fingers) in ``SEGMENTS`` order with segments 2, 3
         moved to start where segment 1 ends (``message``): the swing by the junction's
         gap, which changes no velocity or acceleration, the retreat by the gap fading to
-        zero at its end (``Segment.faded_offset``, so it still ends at rest at q_T). The
-        moved ones go out unless they would leave the joint bounds the updates keep
-        (q_max shrunk by ``ik_margin``, |q6| within the wrist bound or the planned
-        segment's own, the joint-speed limits; sampled every 10 ms): then they go as
-        planned (counted as ``wire_offsets_refused``)."""
+        zero (``Segment.faded_offset``, so it still ends at rest at q_T) over the whole
+        retreat or, if that leaves the bounds, over the first of ``FADE_FRACTIONS`` of it
+        that keeps them (a fast fade leaves less of the gap where the planned retreat
+        bends the wrist most). Beyond the bounds the updates keep (``_inside_bounds``)
+        both go as planned (counted as ``wire_offsets_refused``)."""
         out = dict(segments)
         if "approach" in out and "grasp" in out:
             a, g = out["approach"], out["grasp"]
             gap = a.evaluate(a.t_end)[0] - g.evaluate(g.t_start)[0]  # [rad]
             moved = {"grasp": g.offset(joint_offset(g, gap))}
-            if "retreat" in out:
-                moved["retreat"] = out["retreat"].faded_offset(gap)
-            if all(self._inside_bounds(moved[n], out[n]) for n in moved):
+            r = out.get("retreat")
+            if r is not None:
+                moved["retreat"] = next((m for m in (r.faded_offset(gap, f) for f in
+                                                     self.FADE_FRACTIONS)
+                                         if self._inside_bounds(m, r)), None)
+            if (r is None or moved["retreat"] is not None) and self._inside_bounds(
+                    moved["grasp"], g):
                 out.update(moved)
             else:
                 self.wire_offsets_refused += 1
@@ -215,8 +220,8 @@ class OnlineUpdater:
 
     def _inside_bounds(self, moved: Segment, planned: Segment) -> bool:
         """Whether ``moved`` keeps, every 10 ms, q within q_max (1 - ``ik_margin``), |q6|
-        within the wrist bound (or ``planned``'s largest |q6|) and qd within the
-        joint-speed limits."""
+        within the wrist bound (or ``planned``'s largest |q6|; 2e-4 rad of a fade's
+        rounding) and qd within the joint-speed limits (Table A.8)."""
         t = np.linspace(moved.t_start, moved.t_end, max(2, int(moved.duration / 0.01) + 1))
         q, qd, _ = moved.sample(t)
         q_bound = np.asarray(LIMITS.q_max) * (1.0 - self.config.ik_margin)
@@ -228,7 +233,7 @@ class OnlineUpdater:
             return True
         q6_cap = max(np.radians(self.config.wrist_fold_max_deg),
                      float(np.abs(planned.sample(t)[0][5]).max()))
-        return bool(np.all(np.abs(q[5]) <= q6_cap + 1e-9))
+        return bool(np.all(np.abs(q[5]) <= q6_cap + 2e-4))  # [rad] a fade's rounding
 
     # ------------------------------------------------------------------ helpers
     def _ik(self, target: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
