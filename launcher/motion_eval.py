@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from launcher.evaluation import _nearest as nearest
-from models.motion import parse_motion
+from models.motion import episode_task
 from models.prediction import predict_pose
 
 __all__ = ["PREDICTION_AHEAD_S", "apply_end_of_path", "motion_block", "prediction_errors"]
@@ -57,15 +57,16 @@ def _stats_mm(values_m: list[float]) -> dict:
     return {"n": len(mm), "median": float(np.median(mm)), "p95": float(np.percentile(mm, 95))}
 
 
-def motion_block(spec: str, seed: int, plan, obs, H_est: np.ndarray | None = None,
-                 t_est: float | None = None) -> dict:
-    """The ``motion`` block of result.json: the task (its heading drawn from ``seed`` as
-    the sim does), when its path ends, the time to grasp (sim time from the episode's
+def motion_block(spec: str, seed: int, transform_meet: np.ndarray, plan, obs,
+                 H_est: np.ndarray | None = None, t_est: float | None = None) -> dict:
+    """The ``motion`` block of result.json: the task (``models.motion.episode_task`` of
+    ``seed`` and the meeting pose ``transform_meet``, as the sim draws it), when its
+    path ends, the time to grasp (sim time from the episode's
     start to the end of segment 2), whether the path ended first, the error of the
     estimate's prediction ``PREDICTION_AHEAD_S`` ahead up to the grasp, and the error of
     the estimate the plan was asked on ``H_est`` against the truth at its time ``t_est``
     [s sim] (the still-object ``estimate_error_at_plan`` compares with the start pose)."""
-    task = parse_motion(spec, seed)
+    task = episode_task(spec, seed, transform_meet)
     seg = {s.name: s for s in plan.segments} if plan is not None else {}
     grasp = seg.get("grasp")
     t_closed = None if grasp is None else float(grasp.t_start + grasp.duration)

@@ -37,6 +37,7 @@ from launcher.sync_episode import (
     wait_until_quiet,
 )
 from launcher.viewer import has_display, start_viewer
+from models.grasp_object import random_object_pose
 from models.robot import Robot
 
 log = logging.getLogger(__name__)
@@ -112,7 +113,10 @@ def run(args: argparse.Namespace) -> dict:
             result.update(judge_episode(obs, robot, plan, H_est, faults.injected))
             if getattr(args, "motion", "still") != "still":  # issue 17
                 t_est = plan.segments[0].t_start - args.plan_lead  # the request's estimate
-                result["motion"] = motion_block(args.motion, args.seed, plan, obs, H_est, t_est)
+                H_meet = (args.object if args.object is not None
+                          else random_object_pose(int(args.seed)))  # the sim's reset pose
+                result["motion"] = motion_block(args.motion, args.seed, H_meet, plan, obs,
+                                                H_est, t_est)
                 apply_end_of_path(result)
         except (LaunchError, QueryError, BusError) as exc:
             result["reason"] = str(exc)

@@ -41,9 +41,10 @@ import numpy as np
 
 from models.errors import ModelError
 
-__all__ = ["CIRCLE_RADIUS_M", "KINDS", "MEET_ARC_MAX_M", "PATH_LENGTH", "SINE_AMPLITUDE_M",
-           "SINE_WAVELENGTH_M", "TURNTABLE_RADIUS_M", "T_MEET_S", "MotionError",
-           "MotionTask", "parse_motion"]
+__all__ = ["CIRCLE_RADIUS_M", "HEADING_DRAWS", "KINDS", "MEET_ARC_MAX_M",
+           "MIN_BASE_DISTANCE_M", "PATH_LENGTH", "SINE_AMPLITUDE_M", "SINE_WAVELENGTH_M",
+           "TURNTABLE_RADIUS_M", "T_MEET_S", "MotionError", "MotionTask", "episode_task",
+           "parse_motion"]
 
 KINDS = ("still", "linear", "vary", "circular", "sinusoid", "turntable")
 PATH_LENGTH = 1.0  # [m] the benchmark's path
@@ -59,6 +60,11 @@ MEET_ARC_MAX_M = 0.5  # [m] the meeting point is at most mid-path
 #: salts the heading's random stream: the object's pose (6.3) draws from the plain seed,
 #: and the same stream would tie the heading to the object's x
 MOTION_SALT = 0xD1A6
+#: [m] the whole path keeps the object origin this far from the base's z axis (the
+#: benchmark's paths run 0.3-0.7 m from the robot base; measured here: at 10 cm/s a
+#: path drawn without it started inside the base, support_collision at t = 0)
+MIN_BASE_DISTANCE_M = 0.3
+HEADING_DRAWS = 64  # headings drawn at most for that clearance (``episode_task``)
 
 
 class MotionError(ModelError):
@@ -199,15 +205,52 @@ class MotionTask:
         return np.linalg.solve(self.displacement(t_m, p0), H_m)
 
 
+def _path_clearance(task: MotionTask, transform_meet: np.ndarray) -> float:
+    """[m] the least distance of the object origin from the base's z axis over the whole
+    path (sampled every 1 cm of arc) when it is placed to meet ``transform_meet``."""
+    H0 = task.start_transform(transform_meet)
+    end = task.end_time()
+    s = np.linspace(0.0, PATH_LENGTH, int(PATH_LENGTH / 0.01) + 1)
+    times = [task.time_at_arc(x) for x in s] if math.isfinite(end) else [0.0]
+    return min(float(np.hypot(*(task.displacement(t, H0[:2, 3]) @ H0)[:2, 3]))
+               for t in times if math.isfinite(t))
+
+
+def episode_task(spec: str, seed: int, transform_meet: np.ndarray) -> MotionTask:
+    """The episode's task: :func:`parse_motion`'s, with a drawn heading drawn again
+    from the same seeded stream (at most :data:`HEADING_DRAWS` headings) until the
+    whole path, placed to meet ``transform_meet`` (H_0^o at the meeting time), keeps
+    :data:`MIN_BASE_DISTANCE_M` from the base's axis; if no draw does, the one with the
+    largest clearance. A heading given in the spec, and the still task, are kept. The
+    sim and the launcher's evaluation both call this, so they agree on the task."""
+    task = parse_motion(spec, seed)
+    if task.kind == "still" or len(spec.split(":")) > 2:
+        return task
+    best, best_clearance = task, -math.inf
+    for heading in _headings(seed, HEADING_DRAWS):
+        cand = MotionTask(task.kind, task.speed, task.speed_end, heading)
+        clearance = _path_clearance(cand, transform_meet)
+        if clearance >= MIN_BASE_DISTANCE_M:
+            return cand
+        if clearance > best_clearance:
+            best, best_clearance = cand, clearance
+    return best
+
+
+def _headings(seed: int, n: int) -> list[float]:
+    """The first n headings [rad] of the seed's salted stream (the first is
+    :func:`parse_motion`'s)."""
+    rng = np.random.default_rng(np.random.SeedSequence([MOTION_SALT, int(seed)]))
+    return [float(rng.uniform(0.0, 2.0 * math.pi)) for _ in range(n)]
+
+
 def parse_motion(spec: str, seed: int = 0) -> MotionTask:
     """A task from launch.py's ``--motion``: ``still``, ``linear:V[:HEADING_DEG]``,
     ``circular:V``, ``sinusoid:V``, ``vary:V0-V1``, ``turntable:V`` (V in m/s); the
     heading, when not given, drawn uniformly from ``seed``."""
     kind, _, rest = spec.partition(":")
     parts = rest.split(":") if rest else []
-    rng = np.random.default_rng(np.random.SeedSequence([MOTION_SALT, int(seed)]))
-    heading = (math.radians(float(parts[1])) if len(parts) > 1
-               else float(rng.uniform(0.0, 2.0 * math.pi)))
+    heading = (math.radians(float(parts[1])) if len(parts) > 1 else _headings(seed, 1)[0])
     try:
         if kind == "still":
             return MotionTask()

@@ -18,7 +18,7 @@ from launcher.motion_eval import apply_end_of_path, motion_block, prediction_err
 from launcher.plan_timing import PLAN_VELOCITY_WAIT_S, PlanReadiness, velocity_std
 from launcher.processes import process_table, track_motion
 from models.grasp_object import random_object_pose
-from models.motion import MotionError, parse_motion
+from models.motion import MotionError, episode_task
 
 
 def _args(*argv: str) -> argparse.Namespace:
@@ -116,7 +116,8 @@ def test_the_motion_block_and_the_end_of_path_rule() -> None:
                           truth_log=truth)
     H_est = truth[20][1].copy()
     H_est[0, 3] += 0.002
-    block = motion_block("linear:0.05:90", 3, _plan(7.0), obs, H_est, t_est=1.0)
+    block = motion_block("linear:0.05:90", 3, random_object_pose(3), _plan(7.0), obs, H_est,
+                         t_est=1.0)
     assert block["kind"] == "linear" and block["heading_deg"] == pytest.approx(90.0)
     assert block["path_end_s"] == pytest.approx(20.0)
     assert block["time_to_grasp_s"] == pytest.approx(7.5)
@@ -126,7 +127,8 @@ def test_the_motion_block_and_the_end_of_path_rule() -> None:
     result = {"success": True, "motion": block}
     apply_end_of_path(result)
     assert result["success"] is True
-    late = motion_block("linear:0.2:90", 3, _plan(6.0), obs)  # the path ends at 5 s
+    late = motion_block("linear:0.2:90", 3, random_object_pose(3), _plan(6.0),
+                        obs)  # the path ends at 5 s
     assert late["path_ended_before_grasp"] is True
     result = {"success": True, "motion": late}
     apply_end_of_path(result)
@@ -136,9 +138,11 @@ def test_the_motion_block_and_the_end_of_path_rule() -> None:
 def test_the_heading_of_the_result_is_the_sims_draw() -> None:
     obs = SimpleNamespace(lock=threading.Lock(), estimate_log=[], velocity_log=[],
                           truth_log=[])
-    block = motion_block("circular:0.03", 11, _plan(6.0), obs)
-    assert block["heading_deg"] == pytest.approx(math.degrees(
-        parse_motion("circular:0.03", 11).heading))
+    for seed in range(12):  # some of them redraw the heading for the base clearance
+        H = random_object_pose(seed)
+        block = motion_block("linear:0.10", seed, H, _plan(6.0), obs)
+        assert block["heading_deg"] == pytest.approx(math.degrees(
+            episode_task("linear:0.10", seed, H).heading))
 
 
 def test_wilson_interval() -> None:

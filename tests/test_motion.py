@@ -148,3 +148,41 @@ def test_the_still_task_keeps_the_reset_pose() -> None:
     assert np.array_equal(H0, H) and H0 is not H
     with pytest.raises(MotionError):
         MotionTask().start_transform(np.eye(3))
+
+
+def test_the_episode_task_keeps_the_path_clear_of_the_base() -> None:
+    """At 10 cm/s the start is 0.5 m back along the path: drawn headings that bring
+    the path within MIN_BASE_DISTANCE_M of the base axis are drawn again (the same
+    stream, so the first clear one is reproducible); a given heading and a still task
+    are kept; the heading of a clear first draw is parse_motion's."""
+    from models.grasp_object import random_object_pose
+    from models.motion import MIN_BASE_DISTANCE_M, _path_clearance, episode_task
+
+    redrawn = 0
+    for seed in range(30):
+        H = random_object_pose(seed)
+        first = parse_motion("linear:0.10", seed)
+        task = episode_task("linear:0.10", seed, H)
+        assert _path_clearance(task, H) >= MIN_BASE_DISTANCE_M
+        if _path_clearance(first, H) >= MIN_BASE_DISTANCE_M:
+            assert task == first
+        else:
+            redrawn += 1
+        assert episode_task("linear:0.10", seed, H) == task  # deterministic
+    assert redrawn > 0  # the rule is exercised (seeds 0-29 at 10 cm/s)
+    H = random_object_pose(0)
+    given = episode_task("linear:0.10:180", 0, H)
+    assert given == parse_motion("linear:0.10:180", 0)
+    assert episode_task("still", 0, H) == parse_motion("still", 0)
+
+
+def test_the_path_clearance_is_the_least_distance_from_the_base_axis() -> None:
+    from models.motion import _path_clearance
+
+    H = np.eye(4)
+    H[:3, 3] = [0.5, 0.0, 0.2]
+    task = MotionTask("linear", 0.05, None, math.pi / 2)  # along +y through (0.5, 0)
+    assert _path_clearance(task, H) == pytest.approx(0.5, abs=1e-9)
+    towards = MotionTask("linear", 0.05, None, math.pi)  # along -x: starts 0.3 m behind
+    # it meets H at 0.3 m of arc; it ends 0.7 m on, at x = -0.2: it passed the axis
+    assert _path_clearance(towards, H) == pytest.approx(0.0, abs=0.006)

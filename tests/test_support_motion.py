@@ -20,7 +20,7 @@ import pytest
 
 from common.bus import MemoryNetwork
 from models import grasp_object
-from models.motion import MotionError, parse_motion
+from models.motion import MotionError, episode_task, parse_motion
 from models.params import TIME_STEP
 from models.rotations import rotation_angle_between
 from schemas import topics
@@ -232,7 +232,7 @@ def test_a_reset_after_a_moving_episode_puts_the_support_back_at_rest() -> None:
             core.reset(start_configuration("a"), H_MEET, seed=SEED)
             lin, ang = pb.getBaseVelocity(world.support, physicsClientId=world.client)
             assert np.allclose(lin, 0.0) and np.allclose(ang, 0.0), motion
-            H_start = parse_motion(motion, SEED).start_transform(H_MEET)
+            H_start = episode_task(motion, SEED, H_MEET).start_transform(H_MEET)
             assert np.allclose(world.transform_object_to_base(), H_start, atol=1e-9)
             H_support = world.support_transform()
             assert np.allclose(H_support[:3, :3], H_start[:3, :3], atol=1e-9)

@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models import grasp_object
-from models.motion import MotionTask, parse_motion
+from models.motion import MotionTask, episode_task, parse_motion
 from models.params import HAND, LIMITS, SCENARIO, TAU_RATED, TIME_STEP, CameraIntrinsics
 from models.realism import EpisodeDraw, Realism
 from services.sim.friction import implicit_friction
@@ -210,7 +210,8 @@ class SimCore:
         self.world.set_inertial_scales(inertial_scales(draw))
         self.world.set_object_scales(draw.object.mass_scale, draw.object.friction_scale)
         self.world.set_marker_offsets(draw.object.marker_offsets_m)
-        self.motion: MotionTask = parse_motion(self.config.motion, seed)
+        self.motion: MotionTask = episode_task(self.config.motion, seed,
+                                               np.asarray(transform_object_to_base))
         H_start = self.motion.start_transform(np.asarray(transform_object_to_base))
         self.world.reset(q0, np.asarray(HAND.q_h0), H_start)
         moving = self.motion.kind != "still"  # still: not one PyBullet call more
