@@ -235,15 +235,14 @@ def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: 
             plan, H_est, t_plan = request_plan(bus, obs, args, run_id, result)
             if not wants_observation_move(plan):
                 return checked_plan(plan, H_est, t_plan, obs)
-            why, pose, rough = f"planner: {plan.failure.reason}", H_est, False
+            why, pose, rough, image = f"planner: {plan.failure.reason}", H_est, False, None
         else:
-            pose = obs.rough_estimate_after(t_look)
+            found = obs.rough_after(t_look)  # the pose and its image's stamp, together
+            pose, image = (None, None) if found is None else found
             rough = pose is not None
             why = (f"no valid estimate within {args.look_after:g} s"
                    + (", a rough pose" if rough else ", no markers"))
         check_may_look_again(args, len(moves), why)
-        with obs.lock:
-            image = getattr(obs.estimate[2], "measurement_stamp", None) if rough else None
         pose, taken = looks.request(pose, rough, image, obs.sim_time(), args)
         moves.append(move_to_view(bus, obs, args, f"{run_id}-view{len(moves) + 1}", why,
                                   pose, rough, taken, lost))

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.convert import matrix_from_pose
+from models.motion import MAX_SPEED
 
 __all__ = ["MIN_TRACK_SAMPLES", "MIN_TRACK_SPAN_S", "TYPICAL_VIEW_MOVE_S", "VIEW_MEMORY_S",
            "Looks", "RoughTrack", "arrival_lead", "recent_views"]
@@ -69,8 +70,10 @@ class RoughTrack:
         self.positions.append(p.copy())
 
     def velocity(self) -> np.ndarray | None:
-        """[m/s] least-squares velocity of the positions (None: fewer than
-        :data:`MIN_TRACK_SAMPLES` or spanning less than :data:`MIN_TRACK_SPAN_S`)."""
+        """[m/s] least-squares velocity of the positions in the base plane (v_z = 0: the
+        support moves in it), at most ``models.motion.MAX_SPEED`` (a single-marker pose
+        may jump between markers); None: fewer than :data:`MIN_TRACK_SAMPLES` or
+        spanning less than :data:`MIN_TRACK_SPAN_S`."""
         if len(self.stamps) < MIN_TRACK_SAMPLES:
             return None
         t = np.asarray(self.stamps)
@@ -78,7 +81,10 @@ class RoughTrack:
             return None
         dt = t - t.mean()
         P = np.asarray(self.positions)
-        return (dt @ (P - P.mean(axis=0))) / float(dt @ dt)
+        v = (dt @ (P - P.mean(axis=0))) / float(dt @ dt)
+        v[2] = 0.0  # the tasks' support moves in the base plane (as --planar-motion)
+        speed = float(np.linalg.norm(v))
+        return v if speed <= MAX_SPEED else v * (MAX_SPEED / speed)
 
     def predicted(self, transform_object_to_base: np.ndarray, image_stamp: float,
                   t: float) -> np.ndarray:

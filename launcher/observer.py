@@ -245,6 +245,11 @@ class Observer:
         ``rough``) from an image exposed after ``t_min`` [s sim], else None. The
         estimator repeats a rough pose on every tick until its filter runs: an old one,
         already looked at from a view that then saw nothing usable, does not count."""
+        rough = self.rough_after(t_min)
+        return None if rough is None else rough[0]
+
+    def rough_after(self, t_min: float) -> tuple[np.ndarray, float] | None:
+        """:meth:`rough_estimate_after` with its image's stamp [s sim], read together."""
         with self.lock:
             if self.estimate is None:
                 return None
@@ -252,7 +257,7 @@ class Observer:
             image = getattr(msg, "measurement_stamp", None)
             if valid or not getattr(msg, "rough", False) or image is None or image <= t_min:
                 return None
-            return matrix_from_pose(msg.pose_obj_in_base)
+            return matrix_from_pose(msg.pose_obj_in_base), float(image)
 
     def valid_estimate_after(self, t_min: float) -> bool:
         """Whether the newest estimate is valid and stamped after ``t_min`` [s sim]."""

@@ -41,7 +41,7 @@ import numpy as np
 
 from models.errors import ModelError
 
-__all__ = ["CIRCLE_RADIUS_M", "HEADING_DRAWS", "KINDS", "MEET_ARC_MAX_M",
+__all__ = ["CIRCLE_RADIUS_M", "HEADING_DRAWS", "KINDS", "MAX_SPEED", "MEET_ARC_MAX_M",
            "MIN_BASE_DISTANCE_M", "PATH_LENGTH", "SINE_AMPLITUDE_M", "SINE_WAVELENGTH_M",
            "TURNTABLE_RADIUS_M", "T_MEET_S", "MotionError", "MotionTask", "episode_task",
            "parse_motion"]
@@ -209,9 +209,8 @@ def _path_clearance(task: MotionTask, transform_meet: np.ndarray) -> float:
     """[m] the least distance of the object origin from the base's z axis over the whole
     path (sampled every 1 cm of arc) when it is placed to meet ``transform_meet``."""
     H0 = task.start_transform(transform_meet)
-    end = task.end_time()
     s = np.linspace(0.0, PATH_LENGTH, int(PATH_LENGTH / 0.01) + 1)
-    times = [task.time_at_arc(x) for x in s] if math.isfinite(end) else [0.0]
+    times = [task.time_at_arc(x) for x in s]  # inf: an arc never reached (vary to 0)
     return min(float(np.hypot(*(task.displacement(t, H0[:2, 3]) @ H0)[:2, 3]))
                for t in times if math.isfinite(t))
 

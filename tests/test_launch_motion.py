@@ -18,7 +18,7 @@ from launcher.motion_eval import apply_end_of_path, motion_block, prediction_err
 from launcher.plan_timing import PLAN_VELOCITY_WAIT_S, PlanReadiness, velocity_std
 from launcher.processes import process_table, track_motion
 from models.grasp_object import random_object_pose
-from models.motion import MotionError, episode_task
+from models.motion import MotionError, episode_task, parse_motion
 
 
 def _args(*argv: str) -> argparse.Namespace:
@@ -138,11 +138,14 @@ def test_the_motion_block_and_the_end_of_path_rule() -> None:
 def test_the_heading_of_the_result_is_the_sims_draw() -> None:
     obs = SimpleNamespace(lock=threading.Lock(), estimate_log=[], velocity_log=[],
                           truth_log=[])
+    redrawn = 0
     for seed in range(12):  # some of them redraw the heading for the base clearance
         H = random_object_pose(seed)
         block = motion_block("linear:0.10", seed, H, _plan(6.0), obs)
         assert block["heading_deg"] == pytest.approx(math.degrees(
             episode_task("linear:0.10", seed, H).heading))
+        redrawn += episode_task("linear:0.10", seed, H) != parse_motion("linear:0.10", seed)
+    assert redrawn > 0  # (the sim's own draw: tests/test_support_motion.py)
 
 
 def test_wilson_interval() -> None:

@@ -57,6 +57,21 @@ def test_the_track_velocity_is_the_least_squares_slope() -> None:
     np.testing.assert_allclose(H[:3, 3], p0 + V * 4.7, atol=1e-12)
 
 
+def test_the_track_velocity_is_planar_and_bounded() -> None:
+    """v_z is 0 (the support moves in the base plane) and |v| at most MAX_SPEED (a jump
+    between markers is not a motion)."""
+    from models.motion import MAX_SPEED
+
+    track = RoughTrack()
+    for t, p in ((0.0, [0.5, 0.0, 0.2]), (0.3, [0.5, 0.0, 0.23]), (0.6, [0.5, 0.0, 0.26])):
+        track.add(t, _H(p))
+    np.testing.assert_allclose(track.velocity(), 0.0, atol=1e-12)
+    jump = RoughTrack()
+    for t, x in ((0.0, 0.5), (0.3, 0.5), (0.6, 1.5)):  # 1 m in 0.3 s
+        jump.add(t, _H([x, 0.0, 0.2]))
+    assert np.linalg.norm(jump.velocity()) == pytest.approx(MAX_SPEED)
+
+
 def test_no_velocity_from_a_short_or_sparse_track() -> None:
     track = RoughTrack()
     track.add(1.0, _H([0.5, 0.0, 0.2]))

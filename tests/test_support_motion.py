@@ -232,7 +232,8 @@ def test_a_reset_after_a_moving_episode_puts_the_support_back_at_rest() -> None:
             core.reset(start_configuration("a"), H_MEET, seed=SEED)
             lin, ang = pb.getBaseVelocity(world.support, physicsClientId=world.client)
             assert np.allclose(lin, 0.0) and np.allclose(ang, 0.0), motion
-            H_start = episode_task(motion, SEED, H_MEET).start_transform(H_MEET)
+            assert core.motion == episode_task(motion, SEED, H_MEET)  # what launch judges
+            H_start = core.motion.start_transform(H_MEET)
             assert np.allclose(world.transform_object_to_base(), H_start, atol=1e-9)
             H_support = world.support_transform()
             assert np.allclose(H_support[:3, :3], H_start[:3, :3], atol=1e-9)

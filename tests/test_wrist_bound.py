@@ -201,3 +201,47 @@ def test_the_wire_offset_fades_faster_where_the_retreat_folds_the_wrist(planned)
     again = {s.name: s for s in up.continuous(segs)}
     assert up.wire_offsets_refused == 1
     assert again["retreat"] is r and again["grasp"] is segs["grasp"]
+
+
+def test_the_ik_refuses_a_solution_that_folds_the_wrist_beyond_its_bound() -> None:
+    """hand_ik with q6_max: the solution nearest q_ref at |q6| = 110 deg is refused
+    (not searched past); without the bound, or with a wider one, it is returned; the
+    online updater's IK allows its reference's own fold but not a further one."""
+    from models.robot import Robot
+    from services.planner.errors import IKError
+    from services.planner.ik import hand_ik
+
+    robot = Robot()
+    q = np.radians([10.0, 40.0, -5.0, -70.0, 15.0, 110.0, 20.0])
+    H = robot.fk(q, "hand")
+    np.testing.assert_allclose(hand_ik(H, q), q, atol=1e-9)
+    with pytest.raises(IKError, match="folds the wrist"):
+        hand_ik(H, q, q6_max=CAP)
+    np.testing.assert_allclose(hand_ik(H, q, q6_max=np.radians(111.0)), q, atol=1e-9)
+    up = OnlineUpdater()
+    np.testing.assert_allclose(up._ik(H, q), q, atol=1e-9)  # the reference is there
+    q_ref = q.copy()
+    q_ref[5] = np.radians(100.0)
+    with pytest.raises(IKError, match="folds the wrist"):
+        up._ik(H, q_ref)
+
+
+def test_the_wire_offset_speed_check_counts_only_a_fades_added_speed() -> None:
+    """The swing moved by a constant offset keeps its own speeds, also where the plan is
+    faster than the limit between nodes: it is inside; a fade whose added speed passes
+    the limit is not."""
+    from models.params import LIMITS
+    from services.planner.online.verify import offset_within_bounds
+
+    t = np.linspace(0.0, 1.0, 21)
+    qd_max = np.asarray(LIMITS.qd_max)
+    nodes = np.zeros((21, 21))  # q at 0 (the channels are independent here)
+    nodes[:, 7:14] = 1.01 * qd_max  # the plan 1 % over the limit (between nodes, say)
+    seg = Segment("grasp", 0.0, 4.0, fit_through_nodes(t, nodes, np.zeros(21), np.zeros(21)))
+    from services.planner.online.updater import joint_offset
+
+    moved = seg.offset(joint_offset(seg, np.full(7, 0.01)))
+    assert offset_within_bounds(moved, seg, 0.0, None)
+    faded = seg.faded_offset(np.full(7, -0.5))  # adds up to 0.23 rad/s along +qd
+    assert not offset_within_bounds(faded, seg, 0.0, None)
+    assert offset_within_bounds(seg.faded_offset(np.full(7, 0.5)), seg, 0.0, None)  # slower

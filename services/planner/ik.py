@@ -27,17 +27,30 @@ __all__ = ["hand_ik", "solve_hand_ik"]
 
 
 def hand_ik(target: np.ndarray, q_ref: np.ndarray | None, margin: float = 0.0,
-            frame: str = "hand", stretch_margin: float = 0.0) -> np.ndarray:
+            frame: str = "hand", stretch_margin: float = 0.0,
+            q6_max: float | None = None) -> np.ndarray:
     """q (7,) [rad] with H_0^frame(q) = ``target`` (4x4, base frame) exactly, nearest
-    ``q_ref`` (``models.ik.solve``), with every joint inside q_max (1 - ``margin``) and
-    the wrist at least ``stretch_margin`` [m] short of full stretch
-    (|W - S| <= R_OUT - stretch_margin).
+    ``q_ref`` (``models.ik.solve``), with every joint inside q_max (1 - ``margin``), the
+    wrist at least ``stretch_margin`` [m] short of full stretch (|W - S| <= R_OUT -
+    stretch_margin) and, when given, |q6| <= ``q6_max`` [rad] (the wrist bound,
+    ``models.params.WRIST_FOLD_MAX_DEG``: a solution nearest q_ref that folds further
+    is refused, not searched past).
 
     Raises:
         IKError: out of reach (``distance`` [m] outside the reach shell; for the
-            joint-limit excess read ``__cause__.limit_violation``, ~50 ms) or a bad
-            target.
+            joint-limit excess read ``__cause__.limit_violation``, ~50 ms), the wrist
+            folded beyond ``q6_max``, or a bad target.
     """
+    q = _hand_ik(target, q_ref, margin, frame, stretch_margin)
+    if q6_max is not None and abs(q[5]) > q6_max:
+        raise IKError(f"{frame} pose folds the wrist: |q6| = {np.degrees(abs(q[5])):.2f} deg"
+                      f" > {np.degrees(q6_max):.2f} deg")
+    return q
+
+
+def _hand_ik(target: np.ndarray, q_ref: np.ndarray | None, margin: float, frame: str,
+             stretch_margin: float) -> np.ndarray:
+    """:func:`hand_ik` without the wrist bound."""
     try:
         if stretch_margin > 0.0:
             d = closed_form.wrist_distance(target, frame)

@@ -14,9 +14,10 @@ pose (4.10), (4.24) out of reach: the object has not yet come into reach, or is 
 it), the grasp time is chosen instead (issue 17, "choose T1 so that the predicted pose is
 reachable"): the later grasp times T1 = guess + k ``T1_SCAN_STEP_S`` up to Table A.8's
 upper bound are tried in turn, each with T1 >= that time in (4.44), and the first that
-plans is kept (a grasp out of reach fails in the closed-form IK, before any NLP, so a
-scan costs milliseconds per step). An earlier grasp than the guess is not possible: the
-guess is T1's lower bound.
+plans is kept (a grasp pose (4.10) out of reach fails in the closed-form IK before any
+NLP; a swing pose (4.24) out of reach only after (4.17), (4.19) of that grasp, so a
+step costs from milliseconds to a few tenths of a second). An earlier grasp than the
+guess is not possible: the guess is T1's lower bound.
 
 The online loop (``services.planner.online_node``) predicts every estimate to the
 current end of segment 1 in the same way (:func:`pose_at`). Pure: no bus.

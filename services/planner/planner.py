@@ -97,14 +97,20 @@ class OfflinePlanner:
         lbx[idx.ravel()] = np.asarray(value, dtype=float).ravel()
         ubx[idx.ravel()] = np.asarray(value, dtype=float).ravel()
 
+    def q6_cap(self) -> float | None:
+        """[rad] the wrist bound of ``PlannerConfig.wrist_fold_max_deg`` (None: off)."""
+        deg = self.config.wrist_fold_max_deg
+        return None if deg is None else float(np.radians(deg))
+
     def _bound_wrist(self, lbx: np.ndarray, ubx: np.ndarray, X: np.ndarray,
                      *q_ends: np.ndarray) -> None:
         """|q6| <= ``wrist_fold_max_deg`` at every node of X, widened to the |q6| of the
-        problem's fixed ends ``q_ends`` [rad] (``PlannerConfig.wrist_fold_max_deg``)."""
-        cap_deg = self.config.wrist_fold_max_deg
-        if cap_deg is None:
+        problem's fixed ends ``q_ends`` [rad] (``PlannerConfig.wrist_fold_max_deg``): the
+        given start and goal, as the IK ends of the grasp are within the bound."""
+        cap = self.q6_cap()
+        if cap is None:
             return
-        cap = max(np.radians(cap_deg), *(abs(float(q[5])) for q in q_ends))
+        cap = max(cap, *(abs(float(q[5])) for q in q_ends))
         idx = X[5, :]
         lbx[idx] = np.maximum(lbx[idx], -cap)
         ubx[idx] = np.minimum(ubx[idx], cap)
@@ -169,9 +175,11 @@ class OfflinePlanner:
         """IK of (4.24) at every node (guess; endpoints (4.30c)), then (4.30)."""
         poses, P_G, D_h, D_g = self.swing_targets(cand, Xh, self._velocity(object_velocity))
         qs = [q_s2]
-        try:  # closed form, each node nearest the previous one (continuous branch)
-            for H in poses[1:]:
-                qs.append(hand_ik(H, qs[-1], self.config.margin_q))
+        try:  # closed form, each node nearest the previous one (continuous branch); the
+            # fixed end within the wrist bound (the NLP bounds the nodes between)
+            for k, H in enumerate(poses[1:], start=2):
+                qs.append(hand_ik(H, qs[-1], self.config.margin_q,
+                                  q6_max=self.q6_cap() if k == len(poses) else None))
         except IKError as exc:
             return None, f"IK of the swing poses (4.24): {exc}", None
         q = np.array(qs).T
@@ -337,7 +345,7 @@ class OfflinePlanner:
             tried.add((phi, cand.flipped, variant))
             try:
                 q_s2 = hand_ik(cand.transform_hand_to_base, q0, cfg.reach_margin,
-                               stretch_margin=stretch)
+                               stretch_margin=stretch, q6_max=self.q6_cap())
             except IKError as exc:
                 last[:] = ["4.30", f"grasp pose unreachable (4.24): {exc}"]
                 out.unreachable_grasps += 1

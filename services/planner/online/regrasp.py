@@ -78,13 +78,15 @@ class Regrasp:
 
 def reselect(H_new: np.ndarray, phi: float, flipped: bool, H_ref: np.ndarray,
              hand_t1: np.ndarray, q_t1: np.ndarray, hand_t2: np.ndarray, q_t2: np.ndarray,
-             margin: float, step: float, max_change: float) -> Regrasp | None:
+             margin: float, step: float, max_change: float,
+             q6_max: tuple[float | None, float | None] = (None, None)) -> Regrasp | None:
     """The nearest grasp angle phi' to ``phi`` (steps of ``step`` [rad] alternately up
     and down, |phi' - phi| <= ``max_change``, inside [0, 110 deg] (4.7c)) at which the
     hand poses at T1 (``hand_t1`` moved by Delta) and at T1 + T2 (``hand_t2``, the
     swing's end) have IK solutions within q_max (1 - ``margin``) near ``q_t1`` and
-    ``q_t2``. ``H_ref``, ``phi``: the pose and angle the hand poses were made for.
-    None when no angle within ``max_change`` qualifies."""
+    ``q_t2`` (and |q6| within ``q6_max`` [rad] at each, when given). ``H_ref``,
+    ``phi``: the pose and angle the hand poses were made for. None when no angle within
+    ``max_change`` qualifies."""
     lo, hi = PHI_G_RANGE
     tried = 0
     for k in range(1, int(np.floor(max_change / step + 1e-9)) + 1):
@@ -94,8 +96,8 @@ def reselect(H_new: np.ndarray, phi: float, flipped: bool, H_ref: np.ndarray,
             tried += 1
             dH = hand_motion(H_new, cand, H_ref, phi, flipped)
             try:
-                q_end = hand_ik(dH @ hand_t1, q_t1, margin)
-                hand_ik(dH @ hand_t2, q_t2, margin)
+                q_end = hand_ik(dH @ hand_t1, q_t1, margin, q6_max=q6_max[0])
+                hand_ik(dH @ hand_t2, q_t2, margin, q6_max=q6_max[1])
             except IKError:
                 continue
             return Regrasp(float(cand), q_end, tried)

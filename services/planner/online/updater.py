@@ -7,7 +7,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from models.params import LIMITS
 from models.robot import Robot
 from models.trajectory import Segment
 from schemas.planning import Plan, TrajectoryUpdate
@@ -18,7 +17,7 @@ from services.planner.online.config import OnlineConfig
 from services.planner.online.linearise import twist
 from services.planner.online.qp import QPResult, SegmentQP
 from services.planner.online.regrasp import hand_motion, plan_grasp, reselect
-from services.planner.online.verify import verify_segments
+from services.planner.online.verify import offset_within_bounds, verify_segments
 
 __all__ = ["OnlineUpdater", "UpdateOutcome"]
 
@@ -219,26 +218,20 @@ class OnlineUpdater:
         return [out[n] for n in self.SEGMENTS if n in out]
 
     def _inside_bounds(self, moved: Segment, planned: Segment) -> bool:
-        """Whether ``moved`` keeps, every 10 ms, q within q_max (1 - ``ik_margin``), |q6|
-        within the wrist bound (or ``planned``'s largest |q6|; 2e-4 rad of a fade's
-        rounding) and qd within the joint-speed limits (Table A.8)."""
-        t = np.linspace(moved.t_start, moved.t_end, max(2, int(moved.duration / 0.01) + 1))
-        q, qd, _ = moved.sample(t)
-        q_bound = np.asarray(LIMITS.q_max) * (1.0 - self.config.ik_margin)
-        if np.any(np.abs(q) > q_bound[:, None]):
-            return False
-        if np.any(np.abs(qd) > np.asarray(LIMITS.qd_max)[:, None]):
-            return False
-        if self.config.wrist_fold_max_deg is None:
-            return True
-        q6_cap = max(np.radians(self.config.wrist_fold_max_deg),
-                     float(np.abs(planned.sample(t)[0][5]).max()))
-        return bool(np.all(np.abs(q[5]) <= q6_cap + 2e-4))  # [rad] a fade's rounding
+        """``verify.offset_within_bounds`` with this updater's margins."""
+        return offset_within_bounds(moved, planned, self.config.ik_margin,
+                                    self.config.wrist_fold_max_deg)
 
     # ------------------------------------------------------------------ helpers
     def _ik(self, target: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
-        """Closed-form IK nearest q_ref within the QP's joint bounds (``ik_margin``)."""
-        return hand_ik(target, q_ref, self.config.ik_margin)
+        """Closed-form IK nearest q_ref within the QP's joint bounds (``ik_margin``) and
+        the wrist bound (or q_ref's own |q6| beyond it)."""
+        return hand_ik(target, q_ref, self.config.ik_margin, q6_max=self._q6_limit(q_ref))
+
+    def _q6_limit(self, q_ref: np.ndarray) -> float | None:
+        """[rad] max(wrist bound, |q6| of q_ref), None without the bound."""
+        deg = self.config.wrist_fold_max_deg
+        return None if deg is None else max(float(np.radians(deg)), abs(float(q_ref[5])))
 
     def _motion(self, H_new: np.ndarray, phi_new: float, H_old: np.ndarray,
                 phi_old: float) -> np.ndarray:
@@ -295,7 +288,8 @@ class OnlineUpdater:
         q_t2, hand_t2 = self._swing_end()
         sel = reselect(H_new, phi, self.flipped, self.pose_approach,
                        self.robot.fk(q_end, "hand"), q_end, hand_t2, q_t2, cfg.ik_margin,
-                       np.deg2rad(cfg.regrasp_step_deg), np.deg2rad(cfg.regrasp_max_deg))
+                       np.deg2rad(cfg.regrasp_step_deg), np.deg2rad(cfg.regrasp_max_deg),
+                       (self._q6_limit(q_end), self._q6_limit(q_t2)))
         if sel is None:
             return None
         out.phi_g, out.regrasped = sel.phi_g, True
