@@ -221,9 +221,8 @@ def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: 
         """Tracks a moving object's rough poses of this look (``Looks.note``)."""
         with obs.lock:
             est = obs.estimate[2] if obs.estimate is not None else None
-        image = getattr(est, "measurement_stamp", None)
-        if est is not None and image is not None and image > t_look:
-            looks.note(est)
+        if est is not None:
+            looks.note(est, t_look)
         return False
 
     while True:

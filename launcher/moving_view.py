@@ -133,10 +133,12 @@ class Looks:
             self.taken.append(np.asarray(q, dtype=float))
             self.taken_at.append(float(t))
 
-    def note(self, est: object) -> None:
-        """An estimate of the current look: a moving object's rough pose is tracked."""
+    def note(self, est: object, after: float) -> None:
+        """An estimate: a moving object's rough pose from an image exposed after
+        ``after`` [s sim] (the current look's start) is tracked."""
         image = getattr(est, "measurement_stamp", None)
-        if self.moving and getattr(est, "rough", False) and image is not None:
+        if (self.moving and getattr(est, "rough", False) and image is not None
+                and image > after):
             self.track.add(float(image), matrix_from_pose(est.pose_obj_in_base))
 
     def request(self, pose: np.ndarray | None, rough: bool, image_stamp: float | None,

@@ -114,11 +114,11 @@ def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
         if s <= t_look:  # on the way to the current view: nothing to decide
             progress.decided(s)
             continue
-        looks.start(_joints_at(obs, s), s)
+        if not looks.taken:
+            looks.start(_joints_at(obs, s), s)
         rough = bool(getattr(est, "rough", False))
         image = getattr(est, "measurement_stamp", None)
-        if rough and image is not None and image > t_look:
-            looks.note(est)
+        looks.note(est, t_look)
         if valid and not rough and not readiness.ready(s, est):
             progress.decided(s)  # a moving object's velocity has not settled yet
             continue

@@ -103,7 +103,7 @@ def test_looks_change_nothing_for_a_still_object() -> None:
     looks.start(np.ones(7), 1.0)  # a start view only once
     est = SimpleNamespace(rough=True, measurement_stamp=1.0,
                           pose_obj_in_base=pose_from_matrix(_H([0.5, 0.0, 0.2])))
-    looks.note(est)
+    looks.note(est, 0.0)
     assert not looks.track.stamps
     looks.moved(np.ones(7), 20.0)
     H = _H([0.5, 0.0, 0.2])
@@ -115,11 +115,14 @@ def test_looks_predict_a_moving_rough_pose_and_forget_old_views() -> None:
     looks = Looks(moving=True)
     looks.start(np.zeros(7), 0.0)
     p0 = np.array([0.4, 0.2, 0.2])
+    looks.note(SimpleNamespace(rough=True, measurement_stamp=0.4,
+                               pose_obj_in_base=pose_from_matrix(_H(p0))), 0.5)
+    assert not looks.track.stamps  # an image from before the look
     for t in (1.0, 1.5, 2.0):
         looks.note(SimpleNamespace(rough=True, measurement_stamp=t,
-                                   pose_obj_in_base=pose_from_matrix(_H(p0 + V * t))))
+                                   pose_obj_in_base=pose_from_matrix(_H(p0 + V * t))), 0.5)
     looks.note(SimpleNamespace(rough=False, measurement_stamp=2.2,
-                               pose_obj_in_base=pose_from_matrix(_H(p0))))  # not rough
+                               pose_obj_in_base=pose_from_matrix(_H(p0))), 0.5)  # not rough
     assert len(looks.track.stamps) == 3
     now = 2.1
     pose, taken = looks.request(_H(p0 + V * 2.0), True, 2.0, now, _args())

@@ -110,7 +110,7 @@ class OfflinePlanner:
         cap = self.q6_cap()
         if cap is None:
             return
-        cap = max(cap, *(abs(float(q[5])) for q in q_ends))
+        cap = max([cap, *(abs(float(q[5])) for q in q_ends)])
         idx = X[5, :]
         lbx[idx] = np.maximum(lbx[idx], -cap)
         ubx[idx] = np.minimum(ubx[idx], cap)
@@ -188,7 +188,7 @@ class OfflinePlanner:
         nlp = self.swing.nlp
         lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
         X = nlp.layout["X"]
-        self._bound_wrist(lbx, ubx, X, q[:, 0], q[:, -1])
+        self._bound_wrist(lbx, ubx, X)  # its ends are IK solutions within the bound
         self._fix(lbx, ubx, X[:7, 0], q[:, 0])
         self._fix(lbx, ubx, X[:7, -1], q[:, -1])
         g = D_g.T.ravel() if self.config.moving_target else cand.grasp_point_base

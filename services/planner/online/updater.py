@@ -101,7 +101,8 @@ class OnlineUpdater:
         self.model = self.robot.model
         self.data = self.model.createData()
         self.n = {"approach": n_approach, "grasp": n_grasp, "retreat": n_retreat}
-        q6 = None if cfg.wrist_fold_max_deg is None else np.radians(cfg.wrist_fold_max_deg)
+        deg = cfg.wrist_fold_max_deg
+        self.q6_cap = q6 = None if deg is None else float(np.radians(deg))  # [rad] or off
         self.qp = {
             # the joint bound of every QP is the one the IK keeps (cfg.ik_margin)
             "approach": SegmentQP(n_approach + 1, image=True, weights=cfg.weights,
@@ -219,8 +220,7 @@ class OnlineUpdater:
 
     def _inside_bounds(self, moved: Segment, planned: Segment) -> bool:
         """``verify.offset_within_bounds`` with this updater's margins."""
-        return offset_within_bounds(moved, planned, self.config.ik_margin,
-                                    self.config.wrist_fold_max_deg)
+        return offset_within_bounds(moved, planned, self.config.ik_margin, self.q6_cap)
 
     # ------------------------------------------------------------------ helpers
     def _ik(self, target: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
@@ -230,8 +230,7 @@ class OnlineUpdater:
 
     def _q6_limit(self, q_ref: np.ndarray) -> float | None:
         """[rad] max(wrist bound, |q6| of q_ref), None without the bound."""
-        deg = self.config.wrist_fold_max_deg
-        return None if deg is None else max(float(np.radians(deg)), abs(float(q_ref[5])))
+        return None if self.q6_cap is None else max(self.q6_cap, abs(float(q_ref[5])))
 
     def _motion(self, H_new: np.ndarray, phi_new: float, H_old: np.ndarray,
                 phi_old: float) -> np.ndarray:

@@ -64,13 +64,13 @@ def verify_segments(robot: Robot, segments: dict[str, Segment], names: tuple[str
 
 
 def offset_within_bounds(moved: Segment, planned: Segment, ik_margin: float,
-                         wrist_fold_max_deg: float | None) -> bool:
+                         q6_max: float | None) -> bool:
     """Whether a wire copy ``moved`` of ``planned`` (``OnlineUpdater.continuous``) keeps,
     every 10 ms: q within q_max (1 - ``ik_margin``); |qd| within the joint-speed limits
     of Table A.8 or, where the plan itself is faster between its nodes, the plan's own
     |qd| (a constant offset changes no speed, so only a fade's added speed counts); and
-    |q6| within ``wrist_fold_max_deg`` or ``planned``'s largest |q6| (2e-4 rad for a
-    fade's rounding; None: no wrist bound)."""
+    |q6| within ``q6_max`` [rad] or ``planned``'s largest |q6| (2e-4 rad for a fade's
+    rounding; None: no wrist bound)."""
     t = np.linspace(moved.t_start, moved.t_end, max(2, int(moved.duration / 0.01) + 1))
     q, qd, _ = moved.sample(t)
     q_plan, qd_plan, _ = planned.sample(t)
@@ -80,7 +80,7 @@ def offset_within_bounds(moved: Segment, planned: Segment, ik_margin: float,
     qd_bound = np.maximum(np.asarray(LIMITS.qd_max)[:, None], np.abs(qd_plan))
     if np.any(np.abs(qd) > qd_bound + 1e-12):
         return False
-    if wrist_fold_max_deg is None:
+    if q6_max is None:
         return True
-    q6_cap = max(np.radians(wrist_fold_max_deg), float(np.abs(q_plan[5]).max()))
+    q6_cap = max(q6_max, float(np.abs(q_plan[5]).max()))
     return bool(np.all(np.abs(q[5]) <= q6_cap + 2e-4))  # [rad] a fade's rounding
