@@ -20,6 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import rerun as rr  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
 
 from common.recording import Recorder, merge_recordings, verify_recording  # noqa: E402
 from launcher.estimate_plot import (  # noqa: E402
@@ -39,13 +40,13 @@ ROBOT_SEGMENTS = ("approach", "grasp", "retreat")
 
 def sample_segments(segments: list[BSplineSegment], period: float = 0.01
                     ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-    """name -> (t, position, velocity, acceleration) sampled every ``period`` [s]."""
+    """name -> (t, position, velocity, acceleration) sampled every ``period`` [s], each
+    value array (len(t), channels) (vectorised: ``Segment.sample``)."""
     out = {}
     for seg in segments:
         poly = Segment.from_message(seg)
         ts = np.arange(poly.t_start, poly.t_end + 1e-9, period)
-        samples = [poly.evaluate(t) for t in ts]
-        out[seg.name] = (ts, *(np.array([s[k] for s in samples]) for k in range(3)))
+        out[seg.name] = (ts, *(np.asarray(v).T for v in poly.sample(ts)))
     return out
 
 
@@ -79,18 +80,35 @@ def write_plots(out_dir: Path, plans: list[tuple[str, list[BSplineSegment]]],
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     sampled = [(label, sample_segments(segs)) for label, segs in plans]
+    n_updates = sum(label != "offline" for label, _ in sampled)
+    colours = plt.get_cmap("viridis")(np.linspace(0.0, 0.9, max(n_updates, 1)))
     for k, (what, unit) in enumerate((("position", "rad"), ("velocity", "rad/s"),
                                       ("acceleration", "rad/s^2"))):
         fig, axes = plt.subplots(7, 1, figsize=(9, 12), sharex=True)
-        for label, data in sampled:
-            style = "-" if label == "offline" else "--"
-            names = [name for name in ROBOT_SEGMENTS if name in data]
-            for name in names:
-                t, *vals = data[name]
-                for j in range(7):  # one legend entry per plan, on its first segment
-                    axes[j].plot(t, vals[k][:, j], style, lw=1.0,
-                                 label=label if (name == names[0] and j == 0) else None)
         for j, ax in enumerate(axes):
+            # one artist per plan kind and axis (a run has ~50 updates): the offline
+            # plan solid, the updates dashed, coloured early (dark) to late (yellow)
+            offline, updates, update_colours = [], [], []
+            n_seen = 0  # updates so far, for their colour
+            for label, data in sampled:
+                for name in ROBOT_SEGMENTS:
+                    if name in data:
+                        t, *vals = data[name]
+                        line = np.column_stack([t, vals[k][:, j]])
+                        if label == "offline":
+                            offline.append(line)
+                        else:
+                            updates.append(line)
+                            update_colours.append(colours[n_seen])
+                n_seen += label != "offline"
+            if updates:
+                ax.add_collection(LineCollection(
+                    updates, linestyles="--", linewidths=1.0, colors=update_colours,
+                    label=f"online updates ({n_updates})" if j == 0 else None))
+            if offline:
+                ax.add_collection(LineCollection(offline, colors="k", linewidths=1.2,
+                                                 label="offline" if j == 0 else None))
+            ax.autoscale_view()
             ax.set_ylabel(f"q{j + 1} [{unit}]" if k == 0 else f"{j + 1} [{unit}]")
             ax.grid(alpha=0.3)
         axes[0].legend(loc="upper right", fontsize=7)

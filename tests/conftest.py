@@ -96,3 +96,14 @@ def planned(shared_offline_planner: OfflinePlanner) -> Callable[[int], PlanOutco
         return copy.deepcopy(cache[seed])
 
     return plan
+
+
+#: modules of whole-stack process episodes (about a minute each, ~1.25 cores): run
+#: first, so that with ``pytest -n 2`` (make test) both workers start on them and the
+#: short tests fill the gaps at the end, instead of one episode running alone last
+EPISODE_MODULES = ("test_e2e.py", "test_faults.py", "test_planner_pool.py")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The episode modules first (a stable sort: the rest keep their order)."""
+    items.sort(key=lambda item: item.path.name not in EPISODE_MODULES)

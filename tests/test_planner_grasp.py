@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from models.grasp_object import PHI_G_RANGE, random_object_pose, rotation_object_to_grasp
 from models.hand import feasibility, grasp_to_joints
@@ -41,7 +42,12 @@ def test_grasp_angle_is_the_global_optimum(seed: int) -> None:
     phi, s = optimal_grasp_angle(R)
     assert PHI_G_RANGE[0] <= phi <= PHI_G_RANGE[1]
     grid = np.linspace(*PHI_G_RANGE, 20001)
-    s_grid = np.array([(R @ rotation_object_to_grasp(p))[2, 2] for p in grid])
+    # R_o^g(phi) of (4.4) for the whole grid at once (checked against the model at a few)
+    R_og = (Rotation.from_euler("z", -np.pi) * Rotation.from_euler("x", -np.pi / 2)
+            * Rotation.from_euler("y", grid[:, None])).as_matrix()
+    for i in (0, 7777, 20000):
+        np.testing.assert_allclose(R_og[i], rotation_object_to_grasp(grid[i]), atol=1e-12)
+    s_grid = (R @ R_og)[:, 2, 2]
     assert s**2 >= np.max(s_grid**2) - 1e-9
     assert s == pytest.approx((R @ rotation_object_to_grasp(phi))[2, 2])
 
