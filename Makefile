@@ -20,14 +20,13 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(PY) launch.py
 
+# The whole suite on two pytest-xdist workers (the process episodes first: tests/conftest.py).
 test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest -q -n 2 --dist load
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
-
-# The whole suite on two pytest-xdist workers (the process episodes first: tests/conftest.py).
 
 # The benchmarks of docs/benchmarks.md (about 75 minutes on 2 cores; not part of CI).
 bench: $(STAMP)

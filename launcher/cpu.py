@@ -2,12 +2,12 @@
 
 On Linux ``/proc/<pid>/stat`` holds a process's user and system time in clock ticks
 (fields 14, 15; fields 16, 17 for its waited-for children). The supervisor samples its
-services every poll, each with its live descendants (the sim's render worker is its
-child, ``/proc/<pid>/task/<tid>/children``); :class:`CpuMeter` keeps the newest sample
-of each incarnation and
-adds up the incarnations of a restarted service (an ended one keeps its last sample,
-at most one poll period short). Where ``/proc`` is missing (not Linux) the figures are
-None, never a guess.
+services once a second (``Supervisor.cpu_period``), before it kills one, and at the
+end, each with its live descendants (the sim's render worker is its child,
+``/proc/<pid>/task/<tid>/children``); :class:`CpuMeter` keeps the newest sample of each
+incarnation and adds up the incarnations of a restarted service (one that ended by
+itself keeps its last sample, at most one sample period short). Where ``/proc`` is
+missing (not Linux) the figures are None, never a guess.
 """
 
 from __future__ import annotations

@@ -59,6 +59,9 @@ class Supervisor:
     log_dir: Path
     env: dict[str, str] = field(default_factory=dict)
     poll_period: float = 0.1  # [s]
+    #: [s] between CPU samples: a sample reads every thread's /proc entry (~30 threads a
+    #: service), so at every poll it cost the launcher ~3 s CPU an episode
+    cpu_period: float = 1.0
     backoff: float = 0.3  # [s] before a restart
     scheduling: SchedulingPolicy | None = None
 
@@ -96,12 +99,18 @@ class Supervisor:
         self._thread.start()
 
     def _watch(self) -> None:
+        cpu_due = 0.0  # [s monotonic] of the next CPU sample
         while not self._stop.wait(self.poll_period):
+            now = time.monotonic()
+            sample_cpu = now >= cpu_due
+            if sample_cpu:
+                cpu_due = now + self.cpu_period
             with self._lock:
                 for name, run in self._running.items():
                     code = run.process.poll()
                     if code is None:
-                        self.cpu.sample(name, run.process.pid)
+                        if sample_cpu:
+                            self.cpu.sample(name, run.process.pid)
                         self._schedule(name, run.process.pid)
                     if code is None or run.given_up or self._stop.is_set():
                         continue
@@ -145,6 +154,8 @@ class Supervisor:
         """Send ``sig`` to a service's process group (fault injection)."""
         with self._lock:
             proc = self._running[name].process
+            if proc.poll() is None:  # its CPU up to the kill (samples are cpu_period apart)
+                self.cpu.sample(name, proc.pid)
         try:
             os.killpg(proc.pid, sig)
         except ProcessLookupError:

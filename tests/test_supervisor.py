@@ -98,3 +98,25 @@ def test_the_supervisor_measures_each_service_cpu(tmp_path: Path) -> None:
         sup.stop(grace=2.0)
     cpu = sup.cpu_seconds()
     assert cpu["idle"] < 0.5 * cpu["spin"], cpu
+
+
+def test_a_killed_service_keeps_its_cpu_up_to_the_kill(tmp_path: Path) -> None:
+    """CPU is sampled only every ``cpu_period`` (here never after the first poll), so the
+    kill itself must take the killed incarnation's figure: the spinner's time before the
+    kill is not lost with it."""
+    from launcher.cpu import _own_cpu_seconds
+
+    table = [ServiceSpec("spin", "tests.fixtures.spinner")]
+    sup = Supervisor(table, tmp_path, poll_period=0.02, backoff=0.05, cpu_period=3600.0)
+    sup.start()
+    try:
+        pid = sup.pid("spin")
+        wait_until(lambda: (_own_cpu_seconds(pid) or 0.0) >= 0.5, 30.0,
+                   "the spinner's CPU time", observe=lambda: _own_cpu_seconds(pid))
+        spent = _own_cpu_seconds(pid)
+        sup.kill("spin", signal.SIGKILL)
+        wait_until(lambda: sup.restarts()["spin"] > 0, 5.0, "the restart of spin",
+                   observe=sup.restarts)
+        assert sup.cpu_seconds()["spin"] >= spent - 1e-9
+    finally:
+        sup.stop(grace=2.0)
