@@ -36,7 +36,7 @@ from launcher.sync_episode import (
     observe_and_plan_in_order,
     wait_until_quiet,
 )
-from launcher.viewer import has_display, start_viewer
+from launcher.viewer import has_display, start_viewer, stop_viewer
 from models.grasp_object import random_object_pose
 from models.robot import Robot
 
@@ -134,6 +134,5 @@ def run(args: argparse.Namespace) -> dict:
     if viewer is not None:
         result["viewer_url"] = args.viewer_url
         if not has_display():
-            viewer.terminate()  # a headless server holds no window the user looks at
-            viewer.wait(10)
+            stop_viewer(viewer)  # a headless server holds no window the user looks at
     return result

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -44,3 +45,26 @@ def start_viewer(port: int) -> tuple[subprocess.Popen, str]:
     log.info("Rerun %s at %s%s", "server" if headless else "viewer", url,
              f" (no display: connect with `rerun --connect {url}`)" if headless else "")
     return proc, url
+
+
+def stop_viewer(proc: subprocess.Popen, grace: float = 10.0) -> None:
+    """End the viewer started by :func:`start_viewer` and everything it started: the
+    ``rerun`` entry point is a Python wrapper that runs the viewer binary as its child,
+    so terminating the wrapper alone left the binary running; the process group (its
+    own session) is signalled, then killed after ``grace`` [s]."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            proc.wait(grace)
+        except subprocess.TimeoutExpired:
+            continue
+        deadline = time.monotonic() + grace  # the wrapper is gone: wait for its child
+        while time.monotonic() < deadline:
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                return
+            time.sleep(0.05)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -22,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 from launcher.cli import parse_inject  # noqa: E402
 from launcher.processes import SERVICES, free_port, process_table  # noqa: E402
-from launcher.viewer import start_viewer  # noqa: E402
+from launcher.viewer import start_viewer, stop_viewer  # noqa: E402
 
 
 def test_parse_inject() -> None:
@@ -182,5 +183,7 @@ def test_viewer_without_display_is_a_grpc_server(monkeypatch: pytest.MonkeyPatch
         stream.flush()
         assert proc.poll() is None
     finally:
-        proc.terminate()
-        proc.wait(10)
+        stop_viewer(proc)
+    # the viewer binary (a child of the `rerun` wrapper, in its session) ended with it
+    with pytest.raises(ProcessLookupError):
+        os.killpg(proc.pid, 0)

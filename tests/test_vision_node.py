@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from common.bus import Bus, BusConfig, BusLike, MemoryNetwork
 from common.convert import matrix_from_pose
@@ -162,11 +163,14 @@ def test_decode_errors_by_reason_in_the_heartbeat(stack, rendered) -> None:
     pixels, _ = rendered
     frame = encode(_image(pixels, 0.7), stamp=0.7, seq=0, source="stray")
     bad = frame[:6] + struct.pack("<H", 99) + frame[8:]
-    sim_bus.session.put(sim_bus.key(topics.IMAGE.key), bad)
-    sim_bus.session.put(sim_bus.key(topics.IMAGE.key), frame[:100])
+    # raw puts are dropped by default when the link is congested (a 3 MB frame under a
+    # loaded machine: seen once with three test workers): block, as the image topic does
+    block = {"congestion_control": zenoh.CongestionControl.BLOCK}
+    sim_bus.session.put(sim_bus.key(topics.IMAGE.key), bad, **block)
+    sim_bus.session.put(sim_bus.key(topics.IMAGE.key), frame[:100], **block)
     # then a good frame on the same path: once it is answered, the bad ones were handled
     marker = encode(_image(pixels, 0.8), stamp=0.8, seq=1, source="stray")
-    sim_bus.session.put(sim_bus.key(topics.IMAGE.key), marker)
+    sim_bus.session.put(sim_bus.key(topics.IMAGE.key), marker, **block)
     est.wait(1)
     counters = node.status_counters()
     assert counters["decode_errors_schema_version"] == 1
