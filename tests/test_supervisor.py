@@ -79,6 +79,12 @@ def test_cpu_meter_adds_up_incarnations() -> None:
     assert meter.seconds()["a"] == first + 0.5
 
 
+def _kill_until_restarted(sup: Supervisor, name: str) -> None:
+    sup.kill(name, signal.SIGKILL)
+    wait_until(lambda: sup.restarts()[name] > 0, 5.0, f"the restart of {name}",
+               observe=sup.restarts)
+
+
 def test_the_supervisor_measures_each_service_cpu(tmp_path: Path) -> None:
     """A spinning service accrues CPU time, a sleeping one almost none; the figures
     survive a restart (the killed incarnation's time is kept)."""
@@ -90,9 +96,7 @@ def test_the_supervisor_measures_each_service_cpu(tmp_path: Path) -> None:
         wait_until(lambda: (sup.cpu_seconds() or {}).get("spin", 0.0) >= 1.0, 30.0,
                    "the spinner's CPU time", observe=sup.cpu_seconds)
         before = sup.cpu_seconds()["spin"]
-        sup.kill("spin", signal.SIGKILL)
-        wait_until(lambda: sup.restarts()["spin"] > 0, 5.0, "the restart of spin",
-                   observe=sup.restarts)
+        _kill_until_restarted(sup, "spin")
         assert sup.cpu_seconds()["spin"] >= before - 1e-9
     finally:
         sup.stop(grace=2.0)
@@ -114,9 +118,7 @@ def test_a_killed_service_keeps_its_cpu_up_to_the_kill(tmp_path: Path) -> None:
         wait_until(lambda: (_own_cpu_seconds(pid) or 0.0) >= 0.5, 30.0,
                    "the spinner's CPU time", observe=lambda: _own_cpu_seconds(pid))
         spent = _own_cpu_seconds(pid)
-        sup.kill("spin", signal.SIGKILL)
-        wait_until(lambda: sup.restarts()["spin"] > 0, 5.0, "the restart of spin",
-                   observe=sup.restarts)
+        _kill_until_restarted(sup, "spin")
         assert sup.cpu_seconds()["spin"] >= spent - 1e-9
     finally:
         sup.stop(grace=2.0)
