@@ -13,6 +13,7 @@ from models.grasp_object import random_object_pose
 from models.params import HAND, SCENARIO
 from models.robot import Robot
 from schemas import topics
+from schemas.topics import reliable
 from schemas.robot import JointState
 from services.controller.core import ControllerCore
 from services.controller.node import ControllerNode
@@ -31,7 +32,9 @@ def test_controller_records_torques_at_50_hz(tmp_path, free_port, namespace) -> 
     peer = Bus(BusConfig.loopback(namespace, "sim", connect_ports=(free_port,)))
     node = ControllerNode(ctl_bus, ControllerCore(Robot()), status_period=0.05, recorder=rec)
     try:
-        pub = peer.publisher(topics.JOINT_STATE)
+        # blocking under congestion, as the synchronised sim publishes: a dropped last
+        # state would be no gap (nothing after it shows its sequence number missing)
+        pub = peer.publisher(reliable(topics.JOINT_STATE))
         assert pub.wait_for_subscribers(5.0)
         plan_pub = peer.publisher(topics.PLAN)
         assert plan_pub.wait_for_subscribers(5.0)
@@ -43,8 +46,8 @@ def test_controller_records_torques_at_50_hz(tmp_path, free_port, namespace) -> 
             pub.put(JointState(q=Q0, qd=np.zeros(7), tau_measured=np.zeros(7), q_h=HAND.q_h0,
                                qd_h=np.zeros(7)), stamp=k * 1e-3)
             time.sleep(0.001)  # a 1 kHz stream, not a burst
-        # every state handled (or dropped by the transport: a gap), then close() flushes
-        wait_until(lambda: handled.n + sub.counters.gaps == 200, 10.0,
+        # every state handled, then close() flushes
+        wait_until(lambda: handled.n == 200, 10.0,
                    "the 200 joint states at the controller",
                    observe=lambda: (handled.n, sub.counters))
     finally:
@@ -52,7 +55,7 @@ def test_controller_records_torques_at_50_hz(tmp_path, free_port, namespace) -> 
         peer.close()
         ctl_bus.close()
     rec.close()
-    assert 5 <= node.recorded_samples <= 11  # 0.2 s of states at 50 Hz (a few may drop)
+    assert node.recorded_samples == 10  # 0.2 s of states at 50 Hz
     assert verify_recording(tmp_path / "controller.rrd")
 
 
