@@ -13,8 +13,8 @@ from models.grasp_object import random_object_pose
 from models.params import HAND, SCENARIO
 from models.robot import Robot
 from schemas import topics
-from schemas.topics import reliable
 from schemas.robot import JointState
+from schemas.topics import reliable
 from services.controller.core import ControllerCore
 from services.controller.node import ControllerNode
 from services.planner.messages import outcome_to_plan

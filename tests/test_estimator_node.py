@@ -19,6 +19,7 @@ from models.rotations import homogeneous, rot_x
 from schemas import topics
 from schemas.perception import CameraPoseMeasurement
 from schemas.robot import JointState
+from schemas.topics import reliable
 from services.estimator.ekf import FilterConfig, ObjectPoseFilter
 from services.estimator.node import EstimatorNode, NodeConfig
 from tests.waiting import HandledCounter, wait_until
@@ -40,7 +41,8 @@ class Peer:
         self.w = np.array([2.0, 2.5, 1.8, 3.0, 2.2, 3.5, 2.8])
         self.transform_object_to_base = robot.fk(self.q0, "camera") @ homogeneous(
             rot_x(np.pi - 0.2), [0.01, 0.02, 0.4])
-        self.pub_state = bus.publisher(topics.JOINT_STATE)
+        # lossless, as the synchronised sim publishes: a dropped last state is no gap
+        self.pub_state = bus.publisher(reliable(topics.JOINT_STATE))
         self.pub_pose = bus.publisher(topics.CAMERA_POSE)
         self.estimates: list = []
         self.statuses: list = []
@@ -100,11 +102,8 @@ def stack(free_port: int, namespace: str, robot: Robot):
     states, poses = HandledCounter(node._sub_state), HandledCounter(node._sub_pose)
 
     def delivered() -> bool:
-        """The node handled all that the peer sent (a joint state the transport dropped
-        under congestion, topics.JOINT_STATE, shows as a gap) and the peer got every
-        estimate."""
-        n_states = states.n + node._sub_state.counters.gaps
-        return (n_states == peer.pub_state._seq and poses.n == peer.pub_pose._seq
+        """The node handled all that the peer sent and the peer got every estimate."""
+        return (states.n == peer.pub_state._seq and poses.n == peer.pub_pose._seq
                 and len(peer.estimates) == node.counters["published"])
 
     peer.settle = lambda: wait_until(
