@@ -180,14 +180,15 @@ class Segment:
         knots = knots[(knots >= a) & (knots <= b)]
         scale = self.duration / (b - a)  # dt/ds
         breaks = self.t_start + (knots - a) * scale
-        coeffs = []
-        for s0, s1 in zip(knots[:-1], knots[1:], strict=True):
-            # four samples of the span determine its cubic exactly
-            s = np.linspace(s0, s1, 4)
-            values = spline.evaluate(s).reshape(4, -1)
-            V = np.vander((s - s0) * scale, 4, increasing=True)
-            coeffs.append(np.linalg.solve(V, values))
-        c = np.asarray(coeffs)
+        # four samples of each span determine its cubic exactly: all spans in one
+        # evaluation and one stacked solve of their Vandermonde systems
+        s = np.linspace(knots[:-1], knots[1:], 4, axis=1)  # (spans, 4)
+        values = spline.evaluate(s.ravel()).reshape(s.shape[0], 4, -1)
+        x = (s - knots[:-1, None]) * scale
+        V = np.ones(x.shape + (4,))
+        V[..., 1:] = x[..., None]
+        np.multiply.accumulate(V[..., 1:], axis=-1, out=V[..., 1:])  # 1, x, x^2, x^3
+        c = np.linalg.solve(V, values)
         if not np.all(np.isfinite(c)):
             raise TrajectoryError(f"segment {self.name!r} is not finite")
         return _Pieces([float(x) for x in breaks], c, c.shape[2] == 3 * N_JOINTS)
