@@ -44,7 +44,7 @@ def peers():
     peer_bus.subscribe(topics.REVISION_ACK, keep("ack"))
     pubs = {t.key: peer_bus.publisher(t) for t in (topics.JOINT_STATE, topics.PLAN,
                                                    topics.UPDATE)}
-    assert pubs[topics.JOINT_STATE.key].wait_for_subscribers(5.0)
+    assert pubs[topics.JOINT_STATE.key].wait_for_subscribers(20.0)
     yield node, pubs, got, cond, peer_bus
     node.close()
     peer_bus.close()

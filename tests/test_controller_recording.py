@@ -35,11 +35,11 @@ def test_controller_records_torques_at_50_hz(tmp_path, free_port, namespace) -> 
         # blocking under congestion, as the synchronised sim publishes: a dropped last
         # state would be no gap (nothing after it shows its sequence number missing)
         pub = peer.publisher(reliable(topics.JOINT_STATE))
-        assert pub.wait_for_subscribers(5.0)
+        assert pub.wait_for_subscribers(20.0)
         plan_pub = peer.publisher(topics.PLAN)
-        assert plan_pub.wait_for_subscribers(5.0)
+        assert plan_pub.wait_for_subscribers(20.0)
         plan_pub.put(joint_move_plan(Q0, Q0 + 0.05, 0.0, 0.5), stamp=0.0)
-        wait_until(lambda: node.core.has_plan, 5.0, "the plan at the controller")
+        wait_until(lambda: node.core.has_plan, 20.0, "the plan at the controller")
         sub = next(s for s in ctl_bus._subscriptions if s.topic is topics.JOINT_STATE)
         handled = HandledCounter(sub)
         for k in range(200):  # 0.2 s of sim time

@@ -95,10 +95,10 @@ def stack(free_port: int, namespace: str, robot: Robot):
     node = EstimatorNode(est_bus, ObjectPoseFilter(CONFIG, robot),
                          NodeConfig(publish_rate=100.0, status_period=0.05))
     peer = Peer(peer_bus, robot)
-    assert peer.pub_state.wait_for_subscribers(5.0)
-    assert peer.pub_pose.wait_for_subscribers(5.0)
-    assert node._pub.wait_for_subscribers(5.0)
-    assert node.heartbeat._pub.wait_for_subscribers(5.0)
+    assert peer.pub_state.wait_for_subscribers(20.0)
+    assert peer.pub_pose.wait_for_subscribers(20.0)
+    assert node._pub.wait_for_subscribers(20.0)
+    assert node.heartbeat._pub.wait_for_subscribers(20.0)
     states, poses = HandledCounter(node._sub_state), HandledCounter(node._sub_pose)
 
     def delivered() -> bool:

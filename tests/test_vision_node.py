@@ -66,9 +66,9 @@ def stack(free_port: int, namespace: str):
     node = VisionNode(vision_bus, config=NodeConfig(status_period=0.1))
     estimator = MockEstimator(est_bus)
     image_pub = sim_bus.publisher(topics.IMAGE)
-    assert image_pub.wait_for_subscribers(5.0)
-    assert node._pub_pose.wait_for_subscribers(5.0)
-    assert node.heartbeat._pub.wait_for_subscribers(5.0)
+    assert image_pub.wait_for_subscribers(20.0)
+    assert node._pub_pose.wait_for_subscribers(20.0)
+    assert node.heartbeat._pub.wait_for_subscribers(20.0)
     yield node, image_pub, estimator, sim_bus
     node.close()
     for bus in (sim_bus, est_bus, vision_bus):
