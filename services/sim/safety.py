@@ -134,6 +134,7 @@ class SafetyMonitor:
         self._H_placed = _on_support(transform_object_to_base, transform_support_to_base)
         self._active: set[tuple[str, str]] = set()  # conditions currently true
         self._saturated_since = np.full(7, np.nan)
+        self._saturating = False  # some joint saturated at the last step
         self._force_since: float | None = None
         self._tau_prev: np.ndarray | None = None
         self._taken = False
@@ -161,20 +162,25 @@ class SafetyMonitor:
         tau = np.asarray(s.tau_motor, dtype=float)
         q, qd = np.asarray(s.q, dtype=float), np.asarray(s.qd, dtype=float)
         saturated = np.abs(tau) >= c["tau_saturated"]
-        self._saturated_since = np.where(
-            saturated, np.where(np.isnan(self._saturated_since), s.t, self._saturated_since),
-            np.nan)
-        # an onset is reported at the step the saturation has lasted saturation_min_s
-        sustained = saturated & (s.t - np.nan_to_num(self._saturated_since, nan=s.t)
-                                 >= lim.saturation_min_s - 0.5 * TIME_STEP)
+        any_saturated = bool(saturated.any())
+        if any_saturated or self._saturating:
+            self._saturated_since = np.where(
+                saturated, np.where(np.isnan(self._saturated_since), s.t,
+                                    self._saturated_since), np.nan)
+            # an onset is reported at the step the saturation has lasted saturation_min_s
+            sustained = saturated & (s.t - np.nan_to_num(self._saturated_since, nan=s.t)
+                                     >= lim.saturation_min_s - 0.5 * TIME_STEP)
+        else:  # nothing saturated now or before: every entry stays NaN (the 1 kHz path)
+            sustained = saturated
+        self._saturating = any_saturated  # some entry of _saturated_since is not NaN
         jump = (np.zeros(7) if self._tau_prev is None else np.abs(tau - self._tau_prev))
         self._tau_prev = tau.copy()
         pk = self.peaks
-        pk["qd_over_limit"] = max(pk["qd_over_limit"], float(np.max(np.abs(qd) / c["qd_max"])))
+        pk["qd_over_limit"] = max(pk["qd_over_limit"], float((np.abs(qd) / c["qd_max"]).max()))
         pk["tau_over_rated"] = max(pk["tau_over_rated"],
-                                   float(np.max(np.abs(tau) / c["tau_rated"])))
+                                   float((np.abs(tau) / c["tau_rated"]).max()))
         pk["tau_jump_over_rated"] = max(pk["tau_jump_over_rated"],
-                                        float(np.max(jump / c["tau_rated"])))
+                                        float((jump / c["tau_rated"]).max()))
         conditions = (
             ("torque_saturation", sustained, tau, c["tau_rated"]),
             ("joint_position_limit", np.abs(q) >= c["q_stop"], q, c["q_max"]),
@@ -189,6 +195,8 @@ class SafetyMonitor:
             if armed or now.any():
                 todo += [(i, kind, now, value, limit)
                          for i in armed | {int(i) for i in np.flatnonzero(now)}]
+        if not todo:
+            return
         rank = {kind: n for n, kind in enumerate(JOINT_KINDS)}
         for i, kind, now, value, limit in sorted(todo, key=lambda x: (x[0], rank[x[1]])):
             t = float(self._saturated_since[i]) if kind == "torque_saturation" and now[i] else s.t
