@@ -229,13 +229,16 @@ class Stack:
         return expected_reasons(msg_type, seed)
 
     def wait_counted(self, service: str, expected: dict[str, dict[str, int]],
-                     timeout: float = 20.0) -> Status:
+                     timeout: float = 20.0, at_least: dict[str, int] | None = None) -> Status:
         """Poll the heartbeat of ``service`` until ``<prefix>_decode_errors`` reaches
-        the expected total of each prefix, then check the totals and the counts per
-        reason exactly (``expected``: prefix -> reason -> count); the heartbeat."""
+        the expected total of each prefix (and each counter of ``at_least`` its value:
+        a heartbeat built before the last bad query was answered may arrive after it),
+        then check the totals and the counts per reason exactly (``expected``: prefix ->
+        reason -> count); the heartbeat."""
         def reached(st: Status) -> bool:
-            return all(st.counters.get(f"{prefix}_decode_errors", 0) >= sum(by.values())
-                       for prefix, by in expected.items())
+            return (all(st.counters.get(f"{prefix}_decode_errors", 0) >= sum(by.values())
+                        for prefix, by in expected.items())
+                    and all(st.counters.get(k, 0) >= n for k, n in (at_least or {}).items()))
 
         st = self.wait_status(service, reached, timeout)
         for prefix, by in expected.items():
@@ -376,7 +379,8 @@ def test_planner_counts_and_still_plans(stack: Stack) -> None:
                             (b"\x00" * 32, "magic")):
         errors = stack.query("planner", topics.MOVE_REQUEST.key, payload)
         assert len(errors) == 1 and reason in errors[0], (reason, errors)
-    st = stack.wait_counted("planner", expected)
+    st = stack.wait_counted("planner", expected,
+                            at_least={"plan_request_errors": 4, "move_request_errors": 2})
     assert st.counters["plan_request_errors"] == 4 and st.counters["move_request_errors"] == 2
     for name in expected:
         assert st.counters[f"{name}_received"] == 0, name
