@@ -344,8 +344,9 @@ def test_estimator_survives_and_counts(stack: Stack) -> None:
     assert st.counters["joint_states"] == 0 and st.counters["measurements_accepted"] == 0
     assert st.counters["joint_state_decode_errors_schema_version"] == 2
     stack.put("estimator", topics.JOINT_STATE.key, _frame(EXAMPLES[JointState]))
-    st = stack.wait_status("estimator", lambda s: s.counters["joint_state_received"] == 1)
-    assert st.counters["joint_states"] == 1
+    # the filter's count, not the subscription's: that one is counted before the callback
+    st = stack.wait_status("estimator", lambda s: s.counters["joint_states"] == 1)
+    assert st.counters["joint_state_received"] == 1
     stack.beats_after("estimator", time.monotonic())
     stack.assert_alive("estimator")
 
