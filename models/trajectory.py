@@ -184,10 +184,10 @@ class Segment:
         # evaluation and one stacked solve of their Vandermonde systems
         s = np.linspace(knots[:-1], knots[1:], 4, axis=1)  # (spans, 4)
         values = spline.evaluate(s.ravel()).reshape(s.shape[0], 4, -1)
-        x = (s - knots[:-1, None]) * scale
-        V = np.ones(x.shape + (4,))
-        V[..., 1:] = x[..., None]
-        np.multiply.accumulate(V[..., 1:], axis=-1, out=V[..., 1:])  # 1, x, x^2, x^3
+        dt = (s - knots[:-1, None]) * scale  # [s] from the span's start
+        V = np.ones(dt.shape + (4,))
+        V[..., 1:] = dt[..., None]
+        np.multiply.accumulate(V[..., 1:], axis=-1, out=V[..., 1:])  # 1, dt, dt^2, dt^3
         c = np.linalg.solve(V, values)
         if not np.all(np.isfinite(c)):
             raise TrajectoryError(f"segment {self.name!r} is not finite")

@@ -26,6 +26,7 @@ from schemas import (
     topics,
 )
 from schemas.examples import examples
+from tests.waiting import LOADED_S
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -67,7 +68,7 @@ def pair(free_port: int, namespace: str) -> Iterator[tuple[Bus, Bus]]:
 
 def connected_publisher(bus: Bus, topic: topics.TopicSpec) -> Publisher[Any]:
     pub = bus.publisher(topic)
-    assert pub.wait_for_subscribers(20.0), f"no subscriber matched {pub.key}"
+    assert pub.wait_for_subscribers(LOADED_S), f"no subscriber matched {pub.key}"
     return pub
 
 
@@ -230,7 +231,7 @@ def test_namespaces_do_not_cross_talk(free_port: int, namespace: str) -> None:
         # then a marker on my key from the same session, on the same path after them
         marker = Publisher(theirs.session, mine.key(topics.JOINT_STATE.key),
                            topics.JOINT_STATE, "marker")
-        assert marker.wait_for_subscribers(20.0)
+        assert marker.wait_for_subscribers(LOADED_S)
         marker.put(examples()[JointState], stamp=1.0)
         assert wait_until(lambda: len(their_box) == 5 and len(my_box) >= 1)
         assert [env.source for env, _ in my_box.items] == ["marker"]

@@ -18,6 +18,7 @@ from schemas.robot import JointState
 from services.controller.core import ControllerCore
 from services.controller.node import ControllerNode
 from tests.controller_plans import joint_move_plan, update_from
+from tests.waiting import LOADED_S
 
 Q0 = np.asarray(SCENARIO.q0_a)
 Q1 = Q0 + np.deg2rad([10.0, 5.0, 0.0, 10.0, 0.0, -5.0, 10.0])
@@ -44,7 +45,7 @@ def peers():
     peer_bus.subscribe(topics.REVISION_ACK, keep("ack"))
     pubs = {t.key: peer_bus.publisher(t) for t in (topics.JOINT_STATE, topics.PLAN,
                                                    topics.UPDATE)}
-    assert pubs[topics.JOINT_STATE.key].wait_for_subscribers(20.0)
+    assert pubs[topics.JOINT_STATE.key].wait_for_subscribers(LOADED_S)
     yield node, pubs, got, cond, peer_bus
     node.close()
     peer_bus.close()

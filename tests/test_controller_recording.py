@@ -21,7 +21,7 @@ from services.planner.messages import outcome_to_plan
 from services.planner.online import OnlineUpdater
 from services.planner.online_log import log_update_curves
 from tests.controller_plans import joint_move_plan
-from tests.waiting import HandledCounter, wait_until
+from tests.waiting import LOADED_S, HandledCounter, wait_until
 
 Q0 = np.asarray(SCENARIO.q0_a)
 
@@ -35,11 +35,11 @@ def test_controller_records_torques_at_50_hz(tmp_path, free_port, namespace) -> 
         # blocking under congestion, as the synchronised sim publishes: a dropped last
         # state would be no gap (nothing after it shows its sequence number missing)
         pub = peer.publisher(reliable(topics.JOINT_STATE))
-        assert pub.wait_for_subscribers(20.0)
+        assert pub.wait_for_subscribers(LOADED_S)
         plan_pub = peer.publisher(topics.PLAN)
-        assert plan_pub.wait_for_subscribers(20.0)
+        assert plan_pub.wait_for_subscribers(LOADED_S)
         plan_pub.put(joint_move_plan(Q0, Q0 + 0.05, 0.0, 0.5), stamp=0.0)
-        wait_until(lambda: node.core.has_plan, 20.0, "the plan at the controller")
+        wait_until(lambda: node.core.has_plan, LOADED_S, "the plan at the controller")
         sub = next(s for s in ctl_bus._subscriptions if s.topic is topics.JOINT_STATE)
         handled = HandledCounter(sub)
         for k in range(200):  # 0.2 s of sim time

@@ -22,7 +22,7 @@ from schemas.robot import JointState
 from schemas.topics import reliable
 from services.estimator.ekf import FilterConfig, ObjectPoseFilter
 from services.estimator.node import EstimatorNode, NodeConfig
-from tests.waiting import HandledCounter, wait_until
+from tests.waiting import LOADED_S, HandledCounter, wait_until
 
 DT = 1e-3
 CONFIG = FilterConfig(max_age=0.3)
@@ -95,10 +95,10 @@ def stack(free_port: int, namespace: str, robot: Robot):
     node = EstimatorNode(est_bus, ObjectPoseFilter(CONFIG, robot),
                          NodeConfig(publish_rate=100.0, status_period=0.05))
     peer = Peer(peer_bus, robot)
-    assert peer.pub_state.wait_for_subscribers(20.0)
-    assert peer.pub_pose.wait_for_subscribers(20.0)
-    assert node._pub.wait_for_subscribers(20.0)
-    assert node.heartbeat._pub.wait_for_subscribers(20.0)
+    assert peer.pub_state.wait_for_subscribers(LOADED_S)
+    assert peer.pub_pose.wait_for_subscribers(LOADED_S)
+    assert node._pub.wait_for_subscribers(LOADED_S)
+    assert node.heartbeat._pub.wait_for_subscribers(LOADED_S)
     states, poses = HandledCounter(node._sub_state), HandledCounter(node._sub_pose)
 
     def delivered() -> bool:

@@ -28,7 +28,7 @@ from services.vision.detector import MarkerPoseEstimator, to_gray
 from services.vision.node import NodeConfig as VisionConfig
 from services.vision.node import VisionNode, false_measurement, intrinsics_of
 from tests.processes import render_frame_from_b
-from tests.waiting import wait_until
+from tests.waiting import LOADED_S, wait_until
 
 SCALE = 0.5  # 512^2 images: markers still detected, rendering cheap
 
@@ -151,8 +151,8 @@ def test_vision_node_replaces_every_second_detection_in_the_window(
                       faults=_faults("false:0.5@1-2", service="vision"))
     try:
         pub = peer_bus.publisher(topics.IMAGE)
-        assert pub.wait_for_subscribers(20.0)
-        assert node._pub_pose.wait_for_subscribers(20.0)
+        assert pub.wait_for_subscribers(LOADED_S)
+        assert node._pub_pose.wait_for_subscribers(LOADED_S)
         stamps = [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
         for k, t in enumerate(stamps):
             pub.put(CameraImage.from_array(pixels, encoding="bgr8", exposure_stamp=t,

@@ -18,7 +18,7 @@ from schemas.robot import JointTorqueCommand
 from schemas.system import EpisodeResetRequest
 from services.sim.core import SimConfig, SimCore
 from services.sim.node import NodeConfig, SimNode
-from tests.waiting import wait_until
+from tests.waiting import LOADED_S, wait_until
 
 
 class MockController:
@@ -52,10 +52,10 @@ def stack(free_port: int, namespace: str):
     core = SimCore(SimConfig(camera_scale=0.25))
     node = SimNode(sim_bus, core, NodeConfig(lockstep_deadline=0.02, camera_rate=20.0))
     ctl = MockController(ctl_bus)
-    assert node._pub_state.wait_for_subscribers(20.0)
-    assert ctl.pub.wait_for_subscribers(20.0)
-    assert node._pub_image.wait_for_subscribers(20.0)
-    assert node.heartbeat._pub.wait_for_subscribers(20.0)
+    assert node._pub_state.wait_for_subscribers(LOADED_S)
+    assert ctl.pub.wait_for_subscribers(LOADED_S)
+    assert node._pub_image.wait_for_subscribers(LOADED_S)
+    assert node.heartbeat._pub.wait_for_subscribers(LOADED_S)
     yield node, core, ctl, ctl_bus, sim_bus
     node.close()
     ctl_bus.close()

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from launcher.cpu import CpuMeter, cpu_seconds_from_stat
 from launcher.supervisor import ServiceSpec, Supervisor
-from tests.waiting import wait_until
+from tests.waiting import LOADED_S, wait_until
 
 
 def _exists(pid: int) -> bool:
@@ -26,7 +26,7 @@ def test_restart_after_kill_and_clean_stop(tmp_path: Path) -> None:
     try:
         first = sup.pid("a")
         sup.kill("a", signal.SIGKILL)
-        wait_until(lambda: sup.restarts()["a"] > 0, 20.0, "the restart of a",
+        wait_until(lambda: sup.restarts()["a"] > 0, LOADED_S, "the restart of a",
                    observe=sup.restarts)
         assert sup.restarts() == {"a": 1, "b": 0}
         assert sup.pid("a") != first
@@ -34,7 +34,7 @@ def test_restart_after_kill_and_clean_stop(tmp_path: Path) -> None:
         pids = [sup.pid("a"), sup.pid("b")]
     finally:
         sup.stop(grace=2.0)
-    wait_until(lambda: not any(_exists(p) for p in pids), 20.0, "both processes gone",
+    wait_until(lambda: not any(_exists(p) for p in pids), LOADED_S, "both processes gone",
                observe=lambda: [p for p in pids if _exists(p)])
     assert any(what == "restarted" for _, name, what in sup.events if name == "a")
 

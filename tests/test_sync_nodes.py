@@ -25,7 +25,7 @@ from services.estimator.node import EstimatorNode, NodeConfig
 from services.planner.online_node import OnlineUpdateLoop
 from tests.controller_plans import joint_move_plan
 from tests.test_estimator_node import Peer
-from tests.waiting import wait_until
+from tests.waiting import LOADED_S, wait_until
 
 DT = 1e-3
 EPISODE = SIM_START_EPISODE + 1  # an episode the launcher asked for: the gates are on
@@ -114,7 +114,7 @@ def test_a_measurement_that_never_comes_times_out_counted(robot: Robot) -> None:
         assert node.counters["sync_frames_missed"] == 1
         assert not any(v for _, v, _ in peer.published())
         peer.measurement()  # too late: dropped, counted
-        wait_until(lambda: node.counters["sync_measurements_late"] == 1, 20.0, "late counted")
+        wait_until(lambda: node.counters["sync_measurements_late"] == 1, LOADED_S, "late counted")
     finally:
         node.close()
 
@@ -129,7 +129,7 @@ def test_the_first_episode_waits_for_nothing(robot: Robot) -> None:
             pub.put(JointState(q=q, qd=qd, tau_measured=[0.0] * 7, q_h=[0.0] * 7,
                                qd_h=[0.0] * 7, episode=SIM_START_EPISODE,
                                frames_released=int(k >= RELEASE_STEP)), stamp=k * DT)
-        wait_until(lambda: len(peer.published()) == 11, 20.0, "11 estimates without waiting")
+        wait_until(lambda: len(peer.published()) == 11, LOADED_S, "11 estimates without waiting")
         assert node.counters["sync_timeouts"] == 0
     finally:
         node.close()
@@ -177,18 +177,18 @@ def test_the_controller_answers_a_state_only_after_the_planners_progress() -> No
             peers.state(k)
         # nothing is stamped before 0: the states up to the lookahead need no progress
         n_free = int(round(HANDLE_LOOKAHEAD / DT))
-        wait_until(lambda: len(peers.torques) == n_free, 20.0, "the torques before 50 ms",
+        wait_until(lambda: len(peers.torques) == n_free, LOADED_S, "the torques before 50 ms",
                    observe=lambda: len(peers.torques))
         time.sleep(0.2)
         assert len(peers.torques) == n_free
         peers.progress(0.05)  # the states up to 100 ms may be answered now
-        wait_until(lambda: len(peers.torques) == 101, 20.0, "the torques up to 100 ms",
+        wait_until(lambda: len(peers.torques) == 101, LOADED_S, "the torques up to 100 ms",
                    observe=lambda: len(peers.torques))
         time.sleep(0.2)
         assert len(peers.torques) == 101
         assert [m.step for _, m in peers.torques] == list(range(101))
         peers.progress(1.0)
-        wait_until(lambda: len(peers.torques) == 121, 20.0, "all torques")
+        wait_until(lambda: len(peers.torques) == 121, LOADED_S, "all torques")
     finally:
         peers.close()
 
@@ -202,16 +202,16 @@ def test_a_plan_takes_effect_at_its_stamp_plus_the_lookahead(early: bool) -> Non
     plan = joint_move_plan(Q0, Q1, 1.0, 1.0, revision=3)
     try:
         peers.state(0)
-        wait_until(lambda: peers.torques, 20.0, "the first torque")
+        wait_until(lambda: peers.torques, LOADED_S, "the first torque")
         if early:
             peers.pub[topics.PLAN.key].put(plan, stamp=stamp)
         for k in range(1, 101):
             peers.state(k)
-        wait_until(lambda: len(peers.torques) == 50, 20.0, "the torques before 50 ms")
+        wait_until(lambda: len(peers.torques) == 50, LOADED_S, "the torques before 50 ms")
         if not early:
             peers.pub[topics.PLAN.key].put(plan, stamp=stamp)
         peers.progress(0.06)
-        wait_until(lambda: len(peers.torques) == 101, 20.0, "the torques up to 100 ms")
+        wait_until(lambda: len(peers.torques) == 101, LOADED_S, "the torques up to 100 ms")
         assert [(round(t, 6), a.handled, a.result) for t, a in peers.acks] == [
             (round(stamp + HANDLE_LOOKAHEAD, 6), 3, "accepted")]
     finally:
@@ -223,7 +223,7 @@ def test_a_state_sent_again_is_answered_once() -> None:
     try:
         for k in (0, 1, 1, 2):
             peers.state(k)
-        wait_until(lambda: len(peers.torques) == 3, 20.0, "three torques")
+        wait_until(lambda: len(peers.torques) == 3, LOADED_S, "three torques")
         time.sleep(0.1)
         assert [m.step for _, m in peers.torques] == [0, 1, 2]
     finally:
@@ -265,12 +265,12 @@ def test_the_planner_reports_progress_only_behind_the_launchers() -> None:
         time.sleep(0.3)
         assert peers.progress == []  # the launcher has decided nothing yet
         peers.launcher(0.05)
-        wait_until(lambda: len(peers.progress) == 6, 20.0, "progress up to 50 ms",
+        wait_until(lambda: len(peers.progress) == 6, LOADED_S, "progress up to 50 ms",
                    observe=lambda: peers.progress)
         time.sleep(0.2)
         assert peers.progress == [(EPISODE, round(0.01 * i, 6)) for i in range(6)]
         peers.launcher(0.06, final=True)  # no more decisions this episode
-        wait_until(lambda: len(peers.progress) == 11, 20.0, "progress up to 100 ms")
+        wait_until(lambda: len(peers.progress) == 11, LOADED_S, "progress up to 100 ms")
     finally:
         peers.loop.close()
 
@@ -280,6 +280,6 @@ def test_before_the_first_reset_the_planner_does_not_wait_for_the_launcher() -> 
     try:
         for i in range(5):
             peers.estimate(0.01 * i, episode=SIM_START_EPISODE)
-        wait_until(lambda: len(peers.progress) == 5, 20.0, "progress without the launcher")
+        wait_until(lambda: len(peers.progress) == 5, LOADED_S, "progress without the launcher")
     finally:
         peers.loop.close()

@@ -18,7 +18,7 @@ from schemas import topics
 from schemas.image import CameraImage
 from services.vision.node import NodeConfig, VisionNode
 from tests.processes import render_frame_from_b
-from tests.waiting import wait_until
+from tests.waiting import LOADED_S, wait_until
 
 INTRINSICS = CAMERA.scaled(0.5)
 
@@ -66,9 +66,9 @@ def stack(free_port: int, namespace: str):
     node = VisionNode(vision_bus, config=NodeConfig(status_period=0.1))
     estimator = MockEstimator(est_bus)
     image_pub = sim_bus.publisher(topics.IMAGE)
-    assert image_pub.wait_for_subscribers(20.0)
-    assert node._pub_pose.wait_for_subscribers(20.0)
-    assert node.heartbeat._pub.wait_for_subscribers(20.0)
+    assert image_pub.wait_for_subscribers(LOADED_S)
+    assert node._pub_pose.wait_for_subscribers(LOADED_S)
+    assert node.heartbeat._pub.wait_for_subscribers(LOADED_S)
     yield node, image_pub, estimator, sim_bus
     node.close()
     for bus in (sim_bus, est_bus, vision_bus):

@@ -15,11 +15,15 @@ from typing import TypeVar
 
 import pytest
 
-__all__ = ["HandledCounter", "OnlineLoopProbe", "POLL_S", "wait_until"]
+__all__ = ["HandledCounter", "LOADED_S", "OnlineLoopProbe", "POLL_S", "wait_until"]
 
 T = TypeVar("T")
 
 POLL_S = 0.005  #: [s] polling period
+#: [s wall] the bound of a wait for what must come soon (a subscriber matching, a
+#: message handled) on a machine loaded by two test workers and a process episode; a
+#: wait returns as soon as its condition holds, so only a failure waits this long
+LOADED_S = 20.0
 
 
 def wait_until(predicate: Callable[[], T], timeout: float = 10.0, what: str = "condition",
