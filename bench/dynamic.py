@@ -115,6 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-scale", type=float, default=1.0)
     p.add_argument("--track-motion", choices=("auto", "on", "off"), default="auto",
                    help="launch.py --track-motion (auto: on for a moving task)")
+    p.add_argument("--plan-lead", type=float, default=3.0,
+                   help="[s sim] launch.py --plan-lead: 3 s (the realtime lead, room for the "
+                        "solve) keeps the time to grasp comparable with a robot that plans "
+                        "while time runs, as Columbia's figures do")
     p.add_argument("--timeout", type=float, default=1800.0, help="[s wall] per episode")
     p.add_argument("--wall-timeout-scale", type=float, default=3.0)
     p.add_argument("--out", default=None, help="folder of the episodes' results")
@@ -134,10 +138,12 @@ def main(argv: list[str] | None = None) -> int:
     except MotionError as exc:
         print(f"bench.dynamic: {exc}", file=sys.stderr)
         return 2
-    args.launch_extra = ["--motion", spec, "--track-motion", args.track_motion]
+    args.launch_extra = ["--motion", spec, "--track-motion", args.track_motion,
+                         "--plan-lead", str(args.plan_lead)]
     out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-dyn-"))
     config = {"task": args.task, "motion": spec, "n": args.n, "seed": args.seed,
               "q0": args.q0, "track_motion": args.track_motion, "out": str(out_dir),
+              "plan_lead_s": args.plan_lead,
               "camera_scale": args.camera_scale, "mode": "lockstep",
               "profile": args.profile or DEFAULT_PROFILE,
               "launch_realism_args": realism_args(args),

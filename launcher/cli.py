@@ -115,8 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--viewer", action="store_true",
                    help="stream the recording live to a Rerun viewer (spawned; headless "
                         "machines get a gRPC server to `rerun --connect` to)")
-    p.add_argument("--plan-lead", type=float, default=3.0,
-                   help="[s sim] the plan starts this long after it was requested")
+    p.add_argument("--plan-lead", type=float, default=None,
+                   help="[s sim] the plan starts this long after it was requested (default: "
+                        "0.5 in the deterministic lockstep, where the sim waits for the "
+                        "solve; 3.0 otherwise, where it runs on meanwhile)")
     p.add_argument("--look-after", type=float, default=2.0,
                    help="[s sim] without a valid estimate by then (from the start or the "
                         "last view), move to a view the planner chooses")

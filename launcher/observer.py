@@ -86,7 +86,8 @@ class Observer:
         bus.subscribe(topics.CAMERA_POSE, self._on_measurement)
         bus.subscribe(topics.PLAN, lambda env, m: self.plans.append(m))
         bus.subscribe(topics.UPDATE, self._on_update)
-        bus.subscribe(topics.TORQUE, self._on_torque)
+        if self.rec is not None:  # the commanded torque is only plotted
+            bus.subscribe(topics.TORQUE, self._on_torque)
         bus.subscribe(topics.UNSAFE, self._on_unsafe)
 
     def _on_update(self, env, msg) -> None:

@@ -92,6 +92,26 @@ def sync_on(args: argparse.Namespace) -> bool:
     return choice == "on" or (choice == "auto" and not restarts)
 
 
+#: [s sim] the plan lead where the sim runs on while the plan is solved (realtime, and
+#: the lockstep without sync, which steps while no plan is there): room for the solve,
+#: ~1-2 s wall here (offline plan 1.0-2.1 s in launch.py's summaries), with margin for a
+#: loaded machine
+PLAN_LEAD_S = 3.0
+#: [s sim] the plan lead of the deterministic lockstep: the sim waits while the plan is
+#: solved (the solve takes no sim time), so the lead only has to cover the stages'
+#: hand-off (at least 2 x common.sync.HANDLE_LOOKAHEAD = 0.1 s); CHOSEN with room for it
+SYNC_PLAN_LEAD_S = 0.5
+
+
+def plan_lead(args: argparse.Namespace) -> float:
+    """[s sim] ``--plan-lead`` if given, else the mode's default: :data:`SYNC_PLAN_LEAD_S`
+    in the deterministic lockstep, :data:`PLAN_LEAD_S` otherwise."""
+    given = getattr(args, "plan_lead", None)
+    if given is not None:
+        return float(given)
+    return SYNC_PLAN_LEAD_S if sync_on(args) else PLAN_LEAD_S
+
+
 def track_motion(args: argparse.Namespace) -> bool:
     """Whether the estimator tracks the object's velocity and the planner aims at its
     predicted pose (issue 17): ``--track-motion on``, or ``auto`` with a ``--motion``

@@ -25,7 +25,7 @@ from launcher.fault_injector import FaultInjector
 from launcher.message_log import MessageRecorder
 from launcher.motion_eval import apply_end_of_path, motion_block
 from launcher.observer import Observer
-from launcher.processes import SERVICES, free_port, process_table, sync_on
+from launcher.processes import SERVICES, free_port, plan_lead, process_table, sync_on
 from launcher.profile import profile_name, realism_profile
 from launcher.report import write_report
 from launcher.scheduling import SchedulingPolicy, parse_pins, realtime_policy
@@ -68,6 +68,8 @@ def run(args: argparse.Namespace) -> dict:
     result: dict = {"run_id": run_id, "mode": args.mode, "q0": args.q0, "seed": args.seed,
                     "camera_scale": args.camera_scale, "success": False}
     args.realism = realism_profile(args)
+    args.plan_lead = plan_lead(args)
+    result["plan_lead_s"] = args.plan_lead
     result["realism"] = realism_block(args.realism, profile_name(args.realism), args.seed)
     args.rrd_dir = None if args.no_rrd else run_dir / "rrd"
     viewer, args.viewer_url = None, None

@@ -18,7 +18,7 @@ from common.faults import parse_fault  # noqa: E402
 from launcher.evaluation import SYNC_LOSSES, sync_block  # noqa: E402
 from launcher.message_log import MAGIC_LINE, MessageRecorder, read_messages  # noqa: E402
 from launcher.observer import LOG_PERIOD, on_new_log_tick  # noqa: E402
-from launcher.processes import sync_on  # noqa: E402
+from launcher.processes import PLAN_LEAD_S, SYNC_PLAN_LEAD_S, plan_lead, sync_on  # noqa: E402
 from launcher.summary import summary  # noqa: E402
 from schemas.image import CameraImage  # noqa: E402
 from schemas.robot import JointState  # noqa: E402
@@ -65,6 +65,21 @@ def test_sync_is_on_in_lockstep_only_and_auto_not_with_a_restart() -> None:
     assert sync_on(SimpleNamespace(mode="lockstep", sync="on", inject=kill))
     drop = [parse_fault("drop:0.5@3-6")]
     assert sync_on(SimpleNamespace(mode="lockstep", sync="auto", inject=drop))
+
+
+def test_the_plan_lead_is_short_only_where_the_sim_waits_for_the_solve() -> None:
+    """The deterministic lockstep's sim waits while the plan is solved: its default lead
+    need only cover the hand-off; where the sim runs on (realtime, lockstep without sync)
+    the lead is the solve's room; a given lead is kept."""
+    assert SYNC_PLAN_LEAD_S < PLAN_LEAD_S
+    lockstep = SimpleNamespace(mode="lockstep", sync="auto", plan_lead=None)
+    assert plan_lead(lockstep) == SYNC_PLAN_LEAD_S
+    kill = [parse_fault("kill:vision@4")]
+    for args in (SimpleNamespace(mode="realtime", sync="auto", plan_lead=None),
+                 SimpleNamespace(mode="lockstep", sync="off", plan_lead=None),
+                 SimpleNamespace(mode="lockstep", sync="auto", plan_lead=None, inject=kill)):
+        assert plan_lead(args) == PLAN_LEAD_S
+    assert plan_lead(SimpleNamespace(mode="lockstep", sync="auto", plan_lead=2.0)) == 2.0
 
 
 def test_the_evaluation_logs_keep_a_sim_time_grid() -> None:
