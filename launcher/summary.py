@@ -184,7 +184,8 @@ def summary(result: dict, path: Path) -> str:
         f"  lifted {_fmt(r.get('lift_height_m'), '.3f', ' m')}, held between the fingers: "
         f"{_yes_no(r.get('held_between_fingers'))}",
         f"  T1 / T2 / T3 = {_fmt(r.get('T1'))} / {_fmt(r.get('T2'))} / {_fmt(r.get('T3'))} s,"
-        f" offline plan {_fmt(r.get('offline_plan_wall_s'), '.2f', ' s')} wall",
+        f" offline plan {_fmt(r.get('offline_plan_wall_s'), '.2f', ' s')} wall,"
+        f" plan lead {_fmt(r.get('plan_lead_s'), 'g', ' s')}",
         f"  |G - g| at finger closing {_fmt(r.get('grasp_point_error_mm'), '.2f', ' mm')}; "
         f"estimate error {_fmt(est.get('translation_mm'), '.2f', ' mm')} / "
         f"{_fmt(est.get('rotation_deg'), '.2f', ' deg')}",

@@ -337,7 +337,7 @@ def _burst_to_slow_subscriber(
     for i in range(n):
         pub.put(img, stamp=float(i))
     pub.put(img, stamp=float(n))  # a last one, to see the gap before it
-    wait_until(lambda: sub.counters.received + sub.counters.gaps >= n + 1, timeout=20.0)
+    wait_until(lambda: sub.counters.received + sub.counters.gaps >= n + 1, timeout=LOADED_S)
     return sub.counters
 
 

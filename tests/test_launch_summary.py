@@ -37,6 +37,8 @@ def recorded(**changes: object) -> dict:
     r.setdefault("realism", realism_block(PROFILES["ideal"], "ideal", r["seed"]))
     # it ran before the realtime block (issue 15): the block of its sim counters
     r.setdefault("realtime", realtime_block(r["mode"], r["service_counters"]["sim"]))
+    # and before the plan lead was in the result: its plan started 3 s after its estimate
+    r.setdefault("plan_lead_s", 3.0)
     r.update(changes)
     return r
 
@@ -51,7 +53,7 @@ def test_summary_of_the_recorded_run_prints_every_field() -> None:
         "  realism profile ideal (1 of 14 effects on: object.online_updates)",
         "  start (6.1a), seed 2, lockstep, camera scale 0.5",
         "  lifted 0.475 m, held between the fingers: yes",
-        "  T1 / T2 / T3 = 4.00 / 0.50 / 4.00 s, offline plan 1.91 s wall",
+        "  T1 / T2 / T3 = 4.00 / 0.50 / 4.00 s, offline plan 1.91 s wall, plan lead 3 s",
         "  |G - g| at finger closing 0.70 mm; estimate error 0.54 mm / 0.32 deg",
         "  186 Kalman updates, 49 trajectory updates (median 2.3 ms, p95 8.8 ms)",
         "  deadline misses 4, unsafe events 3 (torque_saturation 2 from 5.12 s, "
@@ -112,7 +114,8 @@ MISSING = {
     "q0": "start -,", "seed": "seed -,", "mode": "seed 2, -, camera", "camera_scale":
     "camera scale -\n", "lift_height_m": "lifted -,", "held_between_fingers": "fingers: -\n",
     "T1": "= - / 0.50", "T2": "4.00 / - / 4.00", "T3": "0.50 / - s",
-    "offline_plan_wall_s": "offline plan - wall", "grasp_point_error_mm": "closing -;",
+    "offline_plan_wall_s": "offline plan - wall", "plan_lead_s": "plan lead -\n",
+    "grasp_point_error_mm": "closing -;",
     "estimate_error_at_grasp": "estimate error - / -\n", "n_kf_updates": "  - Kalman",
     "n_traj_updates": ", - trajectory", "online_update_wall_ms": "(median -, p95 -)",
     "deadline_misses": "deadline misses -,", "unsafe_events": "unsafe events -,",

@@ -41,6 +41,7 @@ from schemas.robot import Clock, FingerVelocityCommand, JointState, JointTorqueC
 from schemas.system import EpisodeResetRequest, Status
 from schemas.wire import FRAME_VERSION, MAGIC, PREFIX, decode, encode
 from tests.controller_plans import joint_move_plan, update_from
+from tests.waiting import LOADED_S
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVICES = ("sim", "vision", "estimator", "planner", "controller")
@@ -183,7 +184,7 @@ class Stack:
         return out
 
     def wait_status(self, service: str, predicate=lambda st: True,
-                    timeout: float = 20.0) -> Status:
+                    timeout: float = LOADED_S) -> Status:
         """The newest heartbeat once one satisfies ``predicate``."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -229,7 +230,7 @@ class Stack:
         return expected_reasons(msg_type, seed)
 
     def wait_counted(self, service: str, expected: dict[str, dict[str, int]],
-                     timeout: float = 20.0, at_least: dict[str, int] | None = None) -> Status:
+                     timeout: float = LOADED_S, at_least: dict[str, int] | None = None) -> Status:
         """Poll the heartbeat of ``service`` until ``<prefix>_decode_errors`` reaches
         the expected total of each prefix (and each counter of ``at_least`` its value:
         a heartbeat built before the last bad query was answered may arrive after it),

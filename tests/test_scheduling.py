@@ -21,7 +21,7 @@ from launcher.scheduling import (
 )
 from launcher.summary import caveats
 from launcher.supervisor import ServiceSpec, Supervisor
-from tests.waiting import wait_until
+from tests.waiting import LOADED_S, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 #: this machine lets the test raise a priority (root or CAP_SYS_NICE)
@@ -116,7 +116,7 @@ def test_the_supervisor_reapplies_to_threads_started_later(tmp_path: Path) -> No
     sup.start()
     try:
         pid = sup.pid("sim")
-        wait_until(lambda: len(thread_ids(pid)) >= 2, 20.0, "the late thread",
+        wait_until(lambda: len(thread_ids(pid)) >= 2, LOADED_S, "the late thread",
                    observe=lambda: thread_ids(pid))
         wait_until(lambda: all(os.getpriority(os.PRIO_PROCESS, t) == -3
                                for t in thread_ids(pid)), 10.0, "every thread at -3",
