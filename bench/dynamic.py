@@ -2,7 +2,7 @@
 
 ``python -m bench.dynamic --task linear|vary|circular|sinusoid|turntable|still
 --speed V [--speed-end V1] [--heading-deg H] --n N --seed S --json PATH [--q0 a|b]
-[--ideal | --realism] [--track-motion auto|on|off]``
+[--ideal | --realism] [--track-motion auto|on|off] [--motion-model constant_turn|constant_velocity]``
 
 The tasks follow the field's dynamic-grasping benchmark (Akinola et al., IROS 2021;
 ``models.motion``): the support carries the object along a 1 m path, the heading drawn
@@ -40,6 +40,7 @@ from bench.e2e import (
     wall_timeout_args,
 )
 from launcher.cli import DEFAULT_PROFILE
+from launcher.processes import TRACK_MODELS
 from models.motion import KINDS, MotionError, parse_motion
 
 #: Akinola et al., IROS 2021 (dynamic grasping with reachability and motion awareness),
@@ -115,6 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-scale", type=float, default=1.0)
     p.add_argument("--track-motion", choices=("auto", "on", "off"), default="auto",
                    help="launch.py --track-motion (auto: on for a moving task)")
+    p.add_argument("--motion-model", choices=TRACK_MODELS, default=TRACK_MODELS[0],
+                   help="launch.py --motion-model: the estimator's process model")
     p.add_argument("--plan-lead", type=float, default=3.0,
                    help="[s sim] launch.py --plan-lead: 3 s (the realtime lead, room for the "
                         "solve) keeps the time to grasp comparable with a robot that plans "
@@ -139,10 +142,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench.dynamic: {exc}", file=sys.stderr)
         return 2
     args.launch_extra = ["--motion", spec, "--track-motion", args.track_motion,
-                         "--plan-lead", str(args.plan_lead)]
+                         "--motion-model", args.motion_model, "--plan-lead", str(args.plan_lead)]
     out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-dyn-"))
     config = {"task": args.task, "motion": spec, "n": args.n, "seed": args.seed,
-              "q0": args.q0, "track_motion": args.track_motion, "out": str(out_dir),
+              "q0": args.q0, "track_motion": args.track_motion,
+              "motion_model": args.motion_model, "out": str(out_dir),
               "plan_lead_s": args.plan_lead,
               "camera_scale": args.camera_scale, "mode": "lockstep",
               "profile": args.profile or DEFAULT_PROFILE,

@@ -35,6 +35,7 @@ import numpy as np
 
 from common.faults import KINDS, Fault, FaultSpecError, parse_fault
 from launcher.evaluation import write_result
+from launcher.processes import TRACK_MODELS
 from launcher.profile import parse_effect, realism_profile
 from launcher.run import run
 from launcher.scheduling import parse_pins
@@ -151,6 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--track-motion", choices=("auto", "on", "off"), default="auto",
                    help="the estimator's velocity state and the planner's moving target; "
                         "auto: on when --motion is not still")
+    p.add_argument("--motion-model", choices=TRACK_MODELS, default=TRACK_MODELS[0],
+                   help="the estimator's process model when tracking: constant_turn (the "
+                        "velocity turns at an estimated rate about z: arcs, turntables) "
+                        "or constant_velocity (docs/estimator.md)")
     p.set_defaults(profile=DEFAULT_PROFILE)
     return p
 

@@ -140,6 +140,7 @@ def plan_request(run_id: str, q: np.ndarray, est, stamp: float, t_start: float,
         options=PlanOptions(start_state=start_state),
         obj_linear_velocity=est.linear_velocity if moving else None,
         obj_angular_velocity=est.angular_velocity if moving else None,
+        obj_turn_rate=getattr(est, "turn_rate", None) if moving else None,
         pose_stamp=float(stamp) if moving else None)
 
 

@@ -38,14 +38,14 @@ def prediction_errors(estimate_log: list, velocity_log: list, truth_log: list,
     truth sample within ``_TRUTH_MATCH_S``."""
     poses = {round(t, 6): H for t, H in estimate_log}
     out = []
-    for t, v, w in velocity_log:
+    for t, v, w, turn in velocity_log:
         H = poses.get(round(t, 6))
         if H is None or t + ahead_s > t_until:
             continue
         truth = _nearest(truth_log, t + ahead_s, _TRUTH_MATCH_S)
         if truth is None:
             continue
-        H_pred, _ = predict_pose(H, v, w, np.zeros((12, 12)), ahead_s)
+        H_pred, _ = predict_pose(H, v, w, np.zeros((12, 12)), ahead_s, turn_rate=turn)
         out.append(float(np.linalg.norm(H_pred[:3, 3] - truth[1][:3, 3])))
     return out
 

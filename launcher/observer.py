@@ -25,6 +25,7 @@ from common.convert import matrix_from_pose
 from common.recording import Recorder
 from models.camera import image_margin, project
 from models.params import CAMERA, LIMITS
+from models.prediction import turned_travel
 from models.robot import Robot
 from schemas import topics
 
@@ -59,9 +60,10 @@ class Observer:
     estimate_log: list[tuple[float, np.ndarray]] = field(default_factory=list)
     truth_log: list[tuple[float, np.ndarray]] = field(default_factory=list)
     state_log: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
-    #: a moving object's estimates (issue 17): (stamp, v [m/s], w [rad/s]) on the ticks
-    #: of ``estimate_log``
-    velocity_log: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
+    #: a moving object's estimates (issue 17): (stamp, v [m/s], w [rad/s], turn rate
+    #: [rad/s], 0 at constant velocity) on the ticks of ``estimate_log``
+    velocity_log: list[tuple[float, np.ndarray, np.ndarray, float]] = field(
+        default_factory=list)
     unsafe_events: list[tuple[float, object]] = field(default_factory=list)  # (stamp, msg)
     episode: int | None = None  # the sim's episode being judged (None: any)
     rec: Recorder | None = None
@@ -181,15 +183,16 @@ class Observer:
 
     def _log_velocity(self, stamp: float, H: np.ndarray, msg) -> None:
         """A moving object's estimated twist, and its predicted path in the recording
-        (the origin over the next ``PREDICTION_HORIZON_S``, at constant velocity)."""
+        (the origin over the next ``PREDICTION_HORIZON_S``, at constant velocity or turn)."""
         v = np.asarray(msg.linear_velocity, dtype=float)
         w = np.asarray(msg.angular_velocity or (0.0, 0.0, 0.0), dtype=float)
-        self.velocity_log.append((stamp, v, w))
+        turn = float(getattr(msg, "turn_rate", None) or 0.0)  # [rad/s]
+        self.velocity_log.append((stamp, v, w, turn))
         if self.rec is not None:
-            t = np.linspace(0.0, PREDICTION_HORIZON_S, 11)
+            path = [H[:3, 3] + turned_travel(v, turn, t)[0]
+                    for t in np.linspace(0.0, PREDICTION_HORIZON_S, 11)]
             self.rec.time(stamp)
-            self.rec.log("world/object/predicted_path",
-                         rr.LineStrips3D([H[:3, 3] + np.outer(t, v)], radii=0.002))
+            self.rec.log("world/object/predicted_path", rr.LineStrips3D([path], radii=0.002))
 
     def _on_state(self, env, msg) -> None:
         if self._old(msg):

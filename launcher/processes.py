@@ -33,7 +33,7 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
     Every service gets the run's realism profile as ``--realism JSON``
     (:func:`launcher.profile.realism_profile`), and ``--sync`` in a deterministic
     lockstep (:func:`sync_on`); a moving object (issue 17): the sim its ``--motion``, and
-    with :func:`track_motion` the estimator ``--motion-model constant_velocity`` and the
+    with :func:`track_motion` the estimator ``--motion-model`` (:func:`motion_model`) and the
     planner ``--moving-target``.
     """
     deployment = stack_deployment(run_id) if getattr(args, "access_control", True) else None
@@ -66,7 +66,7 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
                      *rrd, *fault_args(injected, "vision"))),
         ServiceSpec("estimator", "services.estimator",
                     (*common_for("estimator"), *rrd,
-                     *(("--motion-model", "constant_velocity", "--planar-motion")
+                     *(("--motion-model", motion_model(args), "--planar-motion")
                        if tracking else ()))),
         ServiceSpec("planner", "services.planner",
                     (*common_for("planner"), *rrd, *fault_args(injected, "planner"),
@@ -118,6 +118,17 @@ def track_motion(args: argparse.Namespace) -> bool:
     other than still."""
     choice = getattr(args, "track_motion", "auto")
     return choice == "on" or (choice == "auto" and getattr(args, "motion", "still") != "still")
+
+
+#: the estimator's process models when it tracks a moving object (the first: the
+#: default; measured against each other in docs/estimator.md, "Constant turn")
+TRACK_MODELS = ("constant_turn", "constant_velocity")
+
+
+def motion_model(args: argparse.Namespace) -> str:
+    """The estimator's ``--motion-model`` when it tracks: ``--motion-model`` of launch.py
+    (default :data:`TRACK_MODELS`[0])."""
+    return getattr(args, "motion_model", None) or TRACK_MODELS[0]
 
 
 def calibration_seed(args: argparse.Namespace) -> int:

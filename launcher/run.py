@@ -25,7 +25,15 @@ from launcher.fault_injector import FaultInjector
 from launcher.message_log import MessageRecorder
 from launcher.motion_eval import apply_end_of_path, motion_block
 from launcher.observer import Observer
-from launcher.processes import SERVICES, free_port, plan_lead, process_table, sync_on
+from launcher.processes import (
+    SERVICES,
+    free_port,
+    motion_model,
+    plan_lead,
+    process_table,
+    sync_on,
+    track_motion,
+)
 from launcher.profile import profile_name, realism_profile
 from launcher.report import write_report
 from launcher.scheduling import SchedulingPolicy, parse_pins, realtime_policy
@@ -119,6 +127,8 @@ def run(args: argparse.Namespace) -> dict:
                           else random_object_pose(int(args.seed)))  # the sim's reset pose
                 result["motion"] = motion_block(args.motion, args.seed, H_meet, plan, obs,
                                                 H_est, t_est)
+                result["motion"]["estimator_model"] = (motion_model(args)
+                                                       if track_motion(args) else "still")
                 apply_end_of_path(result)
         except (LaunchError, QueryError, BusError) as exc:
             result["reason"] = str(exc)

@@ -94,6 +94,10 @@ class ObjectPoseEstimate(WireModel):
     linear velocity (3) [m/s, base], angular velocity (3) [rad/s, base]] (its top-left
     6x6 block is ``covariance``), from which a reader predicts the pose ahead
     (``models.prediction``).
+    A constant-turn filter adds ``turn_rate`` [rad/s], the rate at which the linear
+    velocity turns about the base z axis, and ``turn_covariance``, the last row of the
+    13x13 covariance with the turn rate appended (its 12 cross-covariances with the
+    entries above, then its variance).
     ``measurement_stamp`` is the image stamp [s sim] of the newest vision measurement
     the filter used (None before the first one): the link from an estimate back to
     the image it rests on. ``rough``: see the field.
@@ -109,6 +113,9 @@ class ObjectPoseEstimate(WireModel):
     linear_velocity: Vec3 | None = None  # [m/s] in base
     angular_velocity: Vec3 | None = None  # [rad/s] in base
     motion_covariance: Cov12 | None = None  # see the docstring
+    turn_rate: FiniteFloat | None = None  # [rad/s] about base z, see the docstring
+    turn_covariance: list[FiniteFloat] | None = Field(default=None, min_length=13,
+                                                      max_length=13)
     episode: NonNegInt = 0  # the sim's episode of the joint state it is stamped with
 
     @model_validator(mode="after")
@@ -118,6 +125,13 @@ class ObjectPoseEstimate(WireModel):
             _symmetric_check(self.motion_covariance, 12, "motion_covariance")
             if self.linear_velocity is None or self.angular_velocity is None:
                 raise ValueError("motion_covariance goes with both velocities")
+        if (self.turn_covariance is None) != (self.turn_rate is None):
+            raise ValueError("turn_rate and turn_covariance go together")
+        if self.turn_covariance is not None:
+            if self.motion_covariance is None:
+                raise ValueError("turn_covariance goes with motion_covariance")
+            if not self.turn_covariance[12] >= 0.0:
+                raise ValueError("the turn rate's variance must be >= 0")
         return self
 
     def covariance_matrix(self) -> np.ndarray:
@@ -129,6 +143,16 @@ class ObjectPoseEstimate(WireModel):
         if self.motion_covariance is None:
             return None
         return np.asarray(self.motion_covariance, dtype=float).reshape(12, 12)
+
+    def turn_motion_covariance_matrix(self) -> np.ndarray | None:
+        """The 13x13 covariance over [pose (6), v (3), w (3), turn rate] of a
+        constant-turn estimate; None without a turn rate."""
+        if self.turn_covariance is None or self.motion_covariance is None:
+            return None
+        C = np.zeros((13, 13))
+        C[:12, :12] = np.asarray(self.motion_covariance, dtype=float).reshape(12, 12)
+        C[12, :] = C[:, 12] = self.turn_covariance
+        return C
 
 
 class Contact(WireModel):

@@ -43,6 +43,8 @@ class PlanRequest(WireModel):
     obj_linear_velocity: Vec3 | None = None
     obj_angular_velocity: Vec3 | None = None
     pose_stamp: FiniteFloat | None = None
+    #: [rad/s] a constant-turn estimate's turn rate of the linear velocity about base z
+    obj_turn_rate: FiniteFloat | None = None
 
 
 class BSplineSegment(WireModel):

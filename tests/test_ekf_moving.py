@@ -14,7 +14,14 @@ from scipy.spatial.transform import Rotation
 from models.params import SCENARIO
 from models.prediction import predict_pose
 from models.robot import Robot
-from models.rotations import homogeneous, matrix_from_quat, quat_from_axis_angle, rot_x, rot_y
+from models.rotations import (
+    homogeneous,
+    matrix_from_quat,
+    quat_from_axis_angle,
+    rot_x,
+    rot_y,
+    rot_z,
+)
 from services.estimator.ekf import EstimatorError, FilterConfig, ObjectPoseFilter, Outcome
 from services.estimator.ekf.results import Estimate
 
@@ -23,6 +30,7 @@ SIGMA_POS = 2e-3  # [m] vision-like position noise (per axis, camera frame)
 SIGMA_ROT = np.deg2rad(0.3)  # [rad] vision-like rotation noise (per axis, object frame)
 STILL = FilterConfig(r_diag=(SIGMA_ROT**2,) * 3 + (SIGMA_POS**2,) * 3, q_diag=(1e-6,) * 6)
 MOVING = replace(STILL, motion_model="constant_velocity")
+TURNING = replace(STILL, motion_model="constant_turn", planar=True)
 #: (H_0^o, v_o [m/s, base], w_o [rad/s, base]) of the object at t [s]
 ObjectMotion = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
@@ -72,6 +80,19 @@ def arc(camera: Camera, speed: float, radius: float = 0.25) -> ObjectMotion:
         H = camera.start.copy()
         H[:3, 3] += [radius * np.sin(a), radius * (1.0 - np.cos(a)), 0.0]
         return H, speed * np.array([np.cos(a), np.sin(a), 0.0]), np.zeros(3)
+    return at
+
+
+def turntable(camera: Camera, speed: float, radius: float = 0.15) -> ObjectMotion:
+    """On a plate turning about a vertical axis ``radius`` [m] to the left of the start:
+    the origin on that circle at ``speed`` [m/s], the orientation turning with it."""
+    def at(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        a = speed * t / radius
+        H = camera.start.copy()
+        H[:3, :3] = rot_z(a) @ H[:3, :3]
+        H[:3, 3] += [radius * np.sin(a), radius * (1.0 - np.cos(a)), 0.0]
+        return (H, speed * np.array([np.cos(a), np.sin(a), 0.0]),
+                np.array([0.0, 0.0, speed / radius]))
     return at
 
 
@@ -133,13 +154,15 @@ def _velocity_errors(samples: list[Sample], after: float) -> np.ndarray:
 
 
 def _prediction_errors(samples: list[Sample], after: float) -> np.ndarray:
-    """Position error [m] of the pose predicted 1 s ahead (models.prediction)."""
+    """Position error [m] of the pose predicted 1 s ahead (models.prediction; with the
+    estimate's turn rate and 13x13 covariance from a constant-turn filter)."""
     out = []
     for s in samples:
         if s.t >= after - 1e-9:
             e = s.est
             H, _ = predict_pose(e.transform_object_to_base, e.linear_velocity,
-                                e.angular_velocity, e.motion_covariance, 1.0)
+                                e.angular_velocity, e.motion_covariance, 1.0,
+                                turn_rate=e.turn_rate or 0.0)
             out.append(np.linalg.norm(H[:3, 3] - s.truth_1s[:3, 3]))
     return np.array(out)
 
@@ -235,6 +258,50 @@ def test_a_turning_object_gives_its_angular_velocity(robot: Robot) -> None:
         still = Rotation.from_matrix(e.transform_object_to_base[:3, :3]
                                      @ s.truth_1s[:3, :3].T).magnitude()
         assert still > np.deg2rad(10.0)
+
+
+def test_the_constant_turn_follows_a_turntable(robot: Robot) -> None:
+    """A plate at 0.10 m/s on 0.15 m (0.67 rad/s, the task ``turntable:0.10``), 10 Hz:
+    the turn rate within 0.05 rad/s from 3 s on and the pose 1 s ahead within 4 mm in
+    the median, 10 mm at most (4 seeds: medians 2.3-3.2 mm, at most 9.3 mm, turn rate
+    at most 0.039 rad/s off); the constant-velocity filter is 63-68 mm off in the median."""
+    camera = Camera(robot)
+    turning = track(ObjectPoseFilter(TURNING, robot), camera, turntable(camera, 0.10), 6.0,
+                    10.0, seed=0)
+    late = [s for s in turning if s.t >= 3.0]
+    assert max(abs(s.est.turn_rate - 0.10 / 0.15) for s in late) < 0.05
+    ahead = _prediction_errors(turning, 3.0)
+    assert np.median(ahead) < 4e-3 and ahead.max() < 1e-2
+    straight = track(ObjectPoseFilter(replace(TURNING, motion_model="constant_velocity"),
+                                      robot), camera, turntable(camera, 0.10), 6.0, 10.0,
+                     seed=0)
+    assert np.median(_prediction_errors(straight, 3.0)) > 3e-2
+
+
+def test_the_constant_turn_bends_the_prediction_along_an_arc(robot: Robot) -> None:
+    """The benchmark's circular (3 cm/s on 0.25 m, 0.12 rad/s) at 10 Hz: the pose 1 s
+    ahead better than the constant-velocity filter's on the same measurements (4 seeds:
+    medians 2.9-3.3 mm against 4.4-5.6 mm), and on a line the turn rate stays small
+    (4 seeds: at most 0.054 rad/s off from 3 s on, a 1.3 mm bend over 1 s at 5 cm/s)."""
+    camera = Camera(robot)
+    turning = track(ObjectPoseFilter(TURNING, robot), camera, arc(camera, 0.03), 6.0, 10.0,
+                    seed=0)
+    straight = track(ObjectPoseFilter(replace(TURNING, motion_model="constant_velocity"),
+                                      robot), camera, arc(camera, 0.03), 6.0, 10.0, seed=0)
+    on_turn, on_line = _prediction_errors(turning, 3.0), _prediction_errors(straight, 3.0)
+    assert np.median(on_turn) < 4e-3 and np.median(on_turn) < 0.7 * np.median(on_line)
+    e = turning[-1].est
+    assert e.state.shape == (14,) and e.turn_rate == e.state[13]
+    C = e.motion_covariance
+    assert C.shape == (13, 13)
+    np.testing.assert_array_equal(C, C.T)
+    free = [0, 1, 2, 3, 4, 5, 6, 7, 11, 12]  # planar: v_z, w_x, w_y stay exactly 0
+    assert np.linalg.eigvalsh(C[np.ix_(free, free)]).min() > 0.0
+    assert not C[8].any() and not C[9].any() and not C[10].any()
+    line_samples = track(ObjectPoseFilter(TURNING, robot), camera,
+                         line(camera, (0.05, 0.0, 0.0)), 6.0, 10.0, seed=0)
+    assert max(abs(s.est.turn_rate) for s in line_samples if s.t >= 3.0) < 0.06
+    assert np.median(_prediction_errors(line_samples, 3.0)) < 4e-3
 
 
 def test_without_velocity_noise_it_reproduces_the_still_filter(robot: Robot) -> None:
@@ -364,7 +431,10 @@ def test_the_motion_model_is_validated() -> None:
         FilterConfig(q_linear_acceleration=-1.0)
     with pytest.raises(EstimatorError, match="initial_angular_velocity_variance"):
         FilterConfig(initial_angular_velocity_variance=float("nan"))
-    assert not FilterConfig().moving and MOVING.moving
+    assert not FilterConfig().moving and MOVING.moving and not MOVING.turning
+    assert TURNING.moving and TURNING.turning
+    with pytest.raises(EstimatorError, match="q_turn_acceleration"):
+        FilterConfig(q_turn_acceleration=-1.0)
 
 
 def test_a_planar_filter_keeps_the_out_of_plane_velocities_at_zero(robot: Robot) -> None:

@@ -16,6 +16,7 @@ from services.estimator.ekf.moving import (
     moving_initial_state,
     moving_input,
     moving_measurement,
+    moving_measurement_jacobian,
     moving_noise_jacobian,
     moving_output_jacobian,
     moving_process_noise,
@@ -166,3 +167,92 @@ def test_euler_steps_converge_to_the_exact_constant_motion(hold: str) -> None:
         assert errors[1] < 1e-7 and 3.6 < errors[0] / errors[1] < 4.4
     else:  # first order: 3.4e-5 at 1 ms
         assert errors[1] < 5e-5 and 1.8 < errors[0] / errors[1] < 2.2
+
+
+def _turning_state_and_input(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    x, u = _random_state_and_input(rng)
+    return np.concatenate((x, [rng.normal()])), u
+
+
+def test_the_constant_turn_jacobians_match_finite_differences() -> None:
+    """The 14-state model: F (with d v_dot / d v = omega [e_z]x and d v_dot / d omega =
+    e_z x v), G on [w_omega, w_v, a_v, a_w, a_omega] and Q = G diag(q nominal/dt) G^T;
+    the 13 first entries of the rate are the constant-velocity model's but for v_dot."""
+    rng = np.random.default_rng(13)
+    dt = 1e-3
+    for _ in range(3):
+        x, u = _turning_state_and_input(rng)
+
+        def step(xx: np.ndarray, noise: np.ndarray, u: np.ndarray = u) -> np.ndarray:
+            uu = u.copy()
+            uu[:6] -= noise[:6]
+            out = moving_step(xx, uu, dt)
+            out[7:] += dt * noise[6:]
+            return out
+
+        h = 1e-6
+        zero = np.zeros(13)
+        num_x = np.column_stack([(step(x + h * e, zero) - step(x - h * e, zero)) / (2 * h)
+                                 for e in np.eye(14)])
+        num_w = np.column_stack([(step(x, h * e) - step(x, -h * e)) / (2 * h)
+                                 for e in np.eye(13)])
+        F = moving_transition_jacobian(x, u, dt)
+        np.testing.assert_allclose(F, num_x, atol=1e-9)
+        assert np.abs(F[7:9, 13]).max() > 1e-4  # v turns with omega
+        G = moving_noise_jacobian(x, dt)
+        np.testing.assert_allclose(G, num_w, atol=1e-9)
+        q = rng.uniform(0.1, 2.0, 13)
+        Q = moving_process_noise(x, 2 * dt, q, dt)
+        G2 = moving_noise_jacobian(x, 2 * dt)
+        np.testing.assert_allclose(Q, G2 @ np.diag(q * 0.5) @ G2.T, atol=1e-18)
+        f, f13 = moving_state_rate(x, u), moving_state_rate(x[:13], u)
+        np.testing.assert_array_equal(f[:7], f13[:7])
+        np.testing.assert_allclose(f[7:10], x[13] * np.array([-x[8], x[7], 0.0]), atol=1e-15)
+        assert f[13] == 0.0 and not f13[7:].any()
+        with pytest.raises(ValueError, match="q_diag"):
+            moving_process_noise(x, dt, q[:12], dt)
+
+
+def test_the_constant_turn_output_and_initial_state() -> None:
+    """Output Jacobian 13x14 (omega maps to itself), C = [E_7, 0] (7x14), x_0 at rest with
+    omega = 0 and its variance."""
+    rng = np.random.default_rng(14)
+    x, _ = _turning_state_and_input(rng)
+    R0c = _exp(rng.normal(size=3))
+    J = moving_output_jacobian(x, R0c)
+    assert J.shape == (13, 14)
+    np.testing.assert_array_equal(J[:12, :13], moving_output_jacobian(x[:13], R0c))
+    assert J[12, 13] == 1.0 and not J[12, :13].any() and not J[:12, 13].any()
+    np.testing.assert_array_equal(moving_measurement_jacobian(x) @ x, x[:7])
+    x0, P0 = moving_initial_state(x[:7], 2.0 * np.eye(7), 0.01, 0.09, 0.25)
+    assert x0.shape == (14,) and not x0[7:].any()
+    np.testing.assert_array_equal(np.diag(P0), [2.0] * 7 + [0.01] * 3 + [0.09] * 3 + [0.25])
+
+
+def test_euler_steps_of_the_constant_turn_converge_to_the_circle() -> None:
+    """A still camera and an object translated along a circle (radius 0.25 m, 3 cm/s:
+    the benchmark's circular): 10 s of Euler steps of the 14-state model reach the exact
+    circle to first order in the step; the constant-velocity model leaves it (its
+    straight line ends more than 0.1 m from the arc's end)."""
+    R0c = _exp(np.array([2.0, 0.4, -0.3]))
+    u = moving_input(np.zeros(6), R0c)
+    speed, r = 0.03, 0.25
+    omega = speed / r
+    p0 = np.array([0.6, -0.1, 0.1])
+
+    def exact(t: float) -> np.ndarray:
+        a = omega * t
+        return p0 + [r * np.sin(a), r * (1.0 - np.cos(a)), 0.0]
+
+    x0 = np.concatenate(([1.0, 0.0, 0.0, 0.0], p0, [speed, 0.0, 0.0], np.zeros(3), [omega]))
+    errors = []
+    for dt in (2e-3, 1e-3):
+        x = x0.copy()
+        for _ in range(int(round(10.0 / dt))):
+            x = moving_step(x, u, dt)
+        errors.append(np.linalg.norm(x[4:7] - exact(10.0)))
+    assert errors[1] < 2e-4 and 1.8 < errors[0] / errors[1] < 2.2
+    line = x0[:13].copy()
+    for _ in range(10000):
+        line = moving_step(line, u, 1e-3)
+    assert np.linalg.norm(line[4:7] - exact(10.0)) > 0.1

@@ -84,6 +84,32 @@ def test_the_moving_model_publishes_the_twist_and_its_covariance(robot: Robot) -
     assert msgs[0].linear_velocity is None and msgs[0].motion_covariance is None
 
 
+def test_the_constant_turn_publishes_its_turn_rate_with_its_covariance_row(
+        robot: Robot) -> None:
+    """constant_turn: the message carries the turn rate (near 0 on this straight path)
+    and the last row of the 13x13 covariance; reassembled, the 13x13 is the filter's
+    (symmetric, its 12x12 block the message's motion_covariance), and the prediction
+    from it is the straight line's within 2 mm; the constant-velocity model sends no
+    turn rate."""
+    msgs = _run_node(robot, replace(STILL, motion_model="constant_turn", planar=True))
+    last = msgs[-1]
+    assert last.turn_rate is not None and abs(last.turn_rate) < 0.05
+    C13 = last.turn_motion_covariance_matrix()
+    assert C13.shape == (13, 13) and C13[12, 12] > 0.0
+    np.testing.assert_array_equal(C13, C13.T)
+    np.testing.assert_array_equal(C13[:12, :12], last.motion_covariance_matrix())
+    np.testing.assert_array_equal(C13[12], last.turn_covariance)
+    H_now = matrix_from_pose(last.pose_obj_in_base)
+    H, cov = predict_pose(H_now, last.linear_velocity, last.angular_velocity, C13, 1.0,
+                          turn_rate=last.turn_rate)
+    np.testing.assert_allclose(H[:3, 3], H_now[:3, 3] + VELOCITY, atol=2e-3)
+    _, cov12 = predict_pose(H_now, last.linear_velocity, last.angular_velocity,
+                            C13[:12, :12], 1.0, turn_rate=last.turn_rate)
+    assert np.trace(cov[:3, :3]) > np.trace(cov12[:3, :3])  # the turn rate's spread
+    cv = _run_node(robot, replace(STILL, motion_model="constant_velocity"))[-1]
+    assert cv.turn_rate is None and cv.turn_motion_covariance_matrix() is None
+
+
 def test_the_still_model_publishes_no_twist(robot: Robot) -> None:
     msgs = _run_node(robot, STILL)
     assert msgs and all(m.linear_velocity is None and m.angular_velocity is None
@@ -102,6 +128,15 @@ def test_the_command_line_selects_the_motion_model() -> None:
         cfg = node.filter.config
         assert cfg.motion_model == "constant_velocity" and cfg.moving
         assert (cfg.q_linear_acceleration, cfg.q_angular_acceleration) == (0.02, 0.03)
+    finally:
+        node.close()
+    turn = parser().parse_args(["--run-id", "t", "--motion-model", "constant_turn",
+                                "--q-turn-acceleration", "0.004"])
+    node = build(ServiceContext("estimator", turn, net.bus("estimator-2"),
+                                Recorder("estimator", None, ""), []))
+    try:
+        cfg = node.filter.config
+        assert cfg.turning and cfg.q_turn_acceleration == 0.004
     finally:
         node.close()
     with pytest.raises(SystemExit):

@@ -37,8 +37,12 @@ def test_motion_goes_to_the_sim_and_tracking_to_the_estimator_and_planner() -> N
     sim = _cmd(table, "sim")
     assert sim[sim.index("--motion") + 1] == "linear:0.05:30"
     est = _cmd(table, "estimator")
-    assert est[est.index("--motion-model") + 1] == "constant_velocity"
+    assert est[est.index("--motion-model") + 1] == "constant_turn"  # the default
     assert "--moving-target" in _cmd(table, "planner")
+    table = process_table("r", 7447, _args("--motion", "circular:0.03", "--motion-model",
+                                           "constant_velocity"))
+    est = _cmd(table, "estimator")
+    assert est[est.index("--motion-model") + 1] == "constant_velocity"
     still = process_table("r", 7447, _args())
     assert "--motion" not in _cmd(still, "sim")
     assert "--motion-model" not in _cmd(still, "estimator")
@@ -90,7 +94,7 @@ def _moving_logs(bias: tuple[float, float, float] = (0.0, 0.0, 0.0), t_end: floa
         H[:3, 3] += v * t
         truth.append((float(t), H))
         est.append((float(t), H.copy()))
-        vel.append((float(t), v + bias, np.zeros(3)))
+        vel.append((float(t), v + bias, np.zeros(3), 0.0))
     return est, vel, truth
 
 
@@ -101,6 +105,26 @@ def test_the_prediction_error_is_that_of_the_velocity_over_the_horizon() -> None
     errors = prediction_errors(est, vel, truth, t_until=4.0)
     assert np.allclose(errors, 0.004)  # 4 mm/s off for 1 s
     assert len(errors) == len([t for t, *_ in est if t + 1.0 <= 4.0 + 1e-9])
+
+
+def test_the_prediction_error_uses_the_estimated_turn_rate() -> None:
+    """On an arc (3 cm/s, 0.25 m) with exact estimates: the logged turn rate makes the
+    1 s prediction exact; logged as 0 it is the chord's error (1.8 mm)."""
+    H0 = random_object_pose(4)
+    speed, r = 0.03, 0.25
+    est, truth, turning, straight = [], [], [], []
+    for t in np.arange(0.0, 4.0, 0.05):
+        a = speed * float(t) / r
+        H = H0.copy()
+        H[:3, 3] += [r * np.sin(a), r * (1.0 - np.cos(a)), 0.0]
+        v = speed * np.array([np.cos(a), np.sin(a), 0.0])
+        truth.append((float(t), H))
+        est.append((float(t), H.copy()))
+        turning.append((float(t), v, np.zeros(3), speed / r))
+        straight.append((float(t), v, np.zeros(3), 0.0))
+    assert max(prediction_errors(est, turning, truth, t_until=4.0)) < 1e-9
+    chord = prediction_errors(est, straight, truth, t_until=4.0)
+    assert np.allclose(chord, r * (1.0 - np.cos(speed / r)), atol=1e-4)  # 1.8 mm
 
 
 def _plan(t_grasp: float):

@@ -21,6 +21,7 @@ from services.planner.moving import (
     observation,
     plan_for_moving_target,
     pose_at,
+    velocity_at,
 )
 from services.planner.online import OnlineUpdater
 from services.planner.planner import OfflinePlanner
@@ -116,6 +117,38 @@ def test_pose_at_predicts_forward_and_never_back() -> None:
     np.testing.assert_allclose(H[:3, 3], tgt.transform_object_to_base[:3, 3] + 2.5 * VELOCITY,
                                atol=1e-12)
     np.testing.assert_allclose(pose_at(tgt, 0.2), tgt.transform_object_to_base, atol=1e-12)
+
+
+def test_a_turning_target_is_aimed_along_its_arc_with_its_velocity_then() -> None:
+    """A constant-turn estimate (circular 3 cm/s on 0.25 m): pose_at runs on the arc,
+    velocity_at turns v; the offline plan gets the velocity at its grasp time and the
+    online loop's aim the one at its grasp time; the turn rate comes from the message."""
+    H0 = random_object_pose(2)
+    v, omega = np.array([0.03, 0.0, 0.0]), 0.12
+    msg = SimpleNamespace(pose_obj_in_base=pose_from_matrix(H0), linear_velocity=list(v),
+                          angular_velocity=None, turn_rate=omega)
+    tgt = observation(msg, 1.0, moving=True)
+    assert tgt.turn_rate == omega
+    a = omega * 4.0
+    centre = H0[:3, 3] + [0.0, 0.25, 0.0]
+    np.testing.assert_allclose(pose_at(tgt, 5.0)[:3, 3],
+                               centre + [0.25 * np.sin(a), -0.25 * np.cos(a), 0.0], atol=1e-9)
+    np.testing.assert_allclose(velocity_at(tgt, 5.0), [0.03 * np.cos(a), 0.03 * np.sin(a), 0.0],
+                               atol=1e-12)
+    np.testing.assert_array_equal(velocity_at(tgt, 0.5), v)  # never back
+    H_aim, v_aim = aim(tgt, 5.0)
+    np.testing.assert_allclose(H_aim, pose_at(tgt, 5.0), atol=1e-12)
+    np.testing.assert_allclose(v_aim, velocity_at(tgt, 5.0), atol=1e-12)
+    seen = []
+
+    def plan(H, vel, t1_min):
+        seen.append(vel)
+        return SimpleNamespace(success=True, durations=(LIMITS.t1_range[0], 0.5, 4.0))
+
+    plan_for_moving_target(plan, tgt, T_START)
+    np.testing.assert_allclose(seen[0], velocity_at(tgt, T_START + LIMITS.t1_range[0]),
+                               atol=1e-12)
+    assert np.linalg.norm(seen[0] - v) > 1e-3  # turned, not the estimate's
 
 
 def test_the_plan_is_made_again_for_the_solved_t1() -> None:

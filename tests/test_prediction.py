@@ -7,7 +7,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from models.errors import ModelError
-from models.prediction import PredictionError, left_jacobian_so3, predict_pose, rotation_exp
+from models.prediction import (
+    PredictionError,
+    left_jacobian_so3,
+    predict_pose,
+    predict_velocity,
+    rotation_exp,
+    turned_travel,
+)
 from models.rotations import homogeneous, rot_z
 
 
@@ -123,3 +130,64 @@ def test_bad_shapes_and_values_are_refused() -> None:
         args[i] = value
         with pytest.raises(PredictionError):
             predict_pose(*args)
+
+
+def test_a_constant_turn_follows_the_circle_exactly() -> None:
+    """v turning at omega = |v| / r about base z: the origin runs on the circle of radius
+    r (any horizon, several turns), v(tau) is v turned by omega tau; omega = 0 with the
+    13x13 covariance is the straight line."""
+    H = _pose(np.random.default_rng(5))
+    speed, r = 0.03, 0.25
+    v = np.array([speed, 0.0, 0.004])  # tangent to the circle about H + [0, r, 0]
+    centre = H[:3, 3] + [0.0, r, 0.0]
+    for tau in (0.3, 1.0, 7.0, 60.0):
+        out, _ = predict_pose(H, v, np.zeros(3), np.eye(12), tau, turn_rate=speed / r)
+        a = speed / r * tau
+        np.testing.assert_allclose(out[:3, 3], centre + [r * np.sin(a), -r * np.cos(a),
+                                                         0.004 * tau], atol=1e-12)
+        np.testing.assert_allclose(predict_velocity(v, speed / r, tau),
+                                   [speed * np.cos(a), speed * np.sin(a), 0.004], atol=1e-15)
+        np.testing.assert_array_equal(out[:3, :3], H[:3, :3])  # w = 0: orientation kept
+    line, _ = predict_pose(H, v, np.zeros(3), np.eye(12), 2.0)
+    zero, _ = predict_pose(H, v, np.zeros(3), np.eye(13), 2.0, turn_rate=0.0)
+    np.testing.assert_allclose(zero, line, atol=1e-15)
+    tiny, _ = predict_pose(H, v, np.zeros(3), np.eye(12), 2.0, turn_rate=1e-9)
+    np.testing.assert_allclose(tiny, line, atol=1e-12)  # the series near 0
+
+
+def test_the_travel_jacobians_match_finite_differences() -> None:
+    """d travel / d v = A and d travel / d omega (at omega tau = 0.6 and near 0)."""
+    v = np.array([0.04, -0.02, 0.01])
+    h = 1e-7
+    for omega, tau in ((0.3, 2.0), (1e-6, 1.5), (-0.8, 1.2)):
+        travel, A, d_omega = turned_travel(v, omega, tau)
+        num_v = np.column_stack([(turned_travel(v + h * e, omega, tau)[0]
+                                  - turned_travel(v - h * e, omega, tau)[0]) / (2 * h)
+                                 for e in np.eye(3)])
+        np.testing.assert_allclose(A, num_v, atol=1e-8)
+        np.testing.assert_allclose(travel, A @ v, atol=1e-15)
+        num_w = (turned_travel(v, omega + h, tau)[0]
+                 - turned_travel(v, omega - h, tau)[0]) / (2 * h)
+        np.testing.assert_allclose(d_omega, num_w, atol=1e-8)
+
+
+def test_the_turn_rate_variance_spreads_the_predicted_position() -> None:
+    """Monte Carlo over [pose, v, w, omega] (13), each sample predicted exactly: the
+    position covariance is J P J^T; without the turn rate's row it is visibly smaller."""
+    rng = np.random.default_rng(6)
+    H = _pose(rng)
+    v, omega, tau = np.array([0.05, 0.02, 0.0]), 0.2, 2.0
+    P = np.diag([1e-6] * 3 + [1e-6] * 3 + [4e-6, 4e-6, 1e-8] + [1e-6] * 3 + [0.01])
+    P[6, 12] = P[12, 6] = 5e-5  # v_x correlated with omega
+    n = 40000
+    e = rng.multivariate_normal(np.zeros(13), P, n)
+    err = np.array([e[i, :3] + turned_travel(v + e[i, 6:9], omega + e[i, 12], tau)[0]
+                    - turned_travel(v, omega, tau)[0] for i in range(n)])
+    empirical = np.cov(err.T)
+    _, cov = predict_pose(H, v, np.zeros(3), P, tau, turn_rate=omega)
+    scale = np.sqrt(np.outer(np.diag(empirical), np.diag(empirical)))
+    assert np.abs((cov[:3, :3] - empirical) / scale).max() < 0.06
+    _, without = predict_pose(H, v, np.zeros(3), P[:12, :12], tau, turn_rate=omega)
+    assert np.trace(without[:3, :3]) < 0.5 * np.trace(empirical)
+    with pytest.raises(PredictionError, match="turn_rate"):
+        predict_pose(H, v, np.zeros(3), P, tau, turn_rate=float("nan"))

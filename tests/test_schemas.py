@@ -387,6 +387,22 @@ def test_cross_field_rules() -> None:
     with pytest.raises(ValidationError, match="36"):
         ObjectPoseEstimate(pose_obj_in_base=pose, covariance=[0.0] * 35,
                            age_of_last_measurement=0.0)
+    moving = {"pose_obj_in_base": pose, "covariance": np.eye(6), "age_of_last_measurement": 0.0,
+              "linear_velocity": [0.03, 0.0, 0.0], "angular_velocity": [0.0] * 3,
+              "motion_covariance": np.eye(12)}
+    row = [0.0] * 12 + [0.01]
+    assert ObjectPoseEstimate(**moving, turn_rate=0.12, turn_covariance=row).turn_rate == 0.12
+    with pytest.raises(ValidationError, match="go together"):
+        ObjectPoseEstimate(**moving, turn_rate=0.12)
+    with pytest.raises(ValidationError, match="go together"):
+        ObjectPoseEstimate(**moving, turn_covariance=row)
+    with pytest.raises(ValidationError, match="variance"):
+        ObjectPoseEstimate(**moving, turn_rate=0.12, turn_covariance=[0.0] * 12 + [-1.0])
+    with pytest.raises(ValidationError, match="with motion_covariance"):
+        ObjectPoseEstimate(**{**moving, "motion_covariance": None}, turn_rate=0.1,
+                           turn_covariance=row)
+    with pytest.raises(ValidationError, match="13"):
+        ObjectPoseEstimate(**moving, turn_rate=0.12, turn_covariance=row[:12])
     seg = examples()[Plan].segments[0].model_dump()
     with pytest.raises(ValidationError, match="len\\(knots\\)"):
         BSplineSegment(**{**seg, "knots": seg["knots"][:-1]})
@@ -582,6 +598,11 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
     # the fields of issue 17 from a stream of their own (the others' values stay)
     rng17 = np.random.default_rng([seed, 17])
     cov12 = rng17.normal(size=(12, 12))
+    # the constant turn's fields (a stream of their own as well): the last row of a
+    # 13x13 covariance
+    rng_turn = np.random.default_rng([seed, 17, 13])
+    cov13 = rng_turn.normal(size=(13, 13))
+    turn_row = (cov13 @ cov13.T)[12].tolist()
     msgs: list[object] = [
         JointState(q=_rvec(rng, 7, 3.0), qd=_rvec(rng, 7), tau_measured=_rvec(rng, 7, 200.0),
                    q_h=_rvec(rng, 7), qd_h=_rvec(rng, 7), episode=3, frames_released=17),
@@ -596,13 +617,14 @@ def nontrivial_messages(seed: int = NONTRIVIAL_SEED) -> dict[type, object]:
         ObjectPoseEstimate(pose_obj_in_base=_rpose(rng), covariance=cov @ cov.T,
                            age_of_last_measurement=0.125, measurement_stamp=4.5,
                            linear_velocity=_rvec(rng, 3), angular_velocity=_rvec(rng, 3),
-                           rough=True, episode=7, motion_covariance=cov12 @ cov12.T),
+                           rough=True, episode=7, motion_covariance=cov12 @ cov12.T,
+                           turn_rate=float(rng_turn.normal()), turn_covariance=turn_row),
         PlanRequest(request_id="req-\u00e97", q0=_rvec(rng, 7), pose_obj_in_base=_rpose(rng),
                     options=PlanOptions(start_state="b", variant="4.30", nodes=73,
                                         deadline_s=12.5),
                     q_goal=_rvec(rng, 7), t_start=2.25,
                     obj_linear_velocity=_rvec(rng17, 3), obj_angular_velocity=_rvec(rng17, 3),
-                    pose_stamp=1.75),
+                    pose_stamp=1.75, obj_turn_rate=0.125),
         MoveRequest(request_id="move-9", q0=_rvec(rng, 7), q_goal=_rvec(rng, 7), t_start=0.75),
         ViewRequest(request_id="view-3", q0=_rvec(rng, 7), t_start=1.25,
                     pose_obj_in_base=_rpose(rng), rough=True, q_taken=[_rvec(rng, 7)],

@@ -17,22 +17,28 @@ def _floats(text: str) -> tuple[float, ...]:
     return tuple(float(v) for v in text.split(","))
 
 
+def filter_config(args: argparse.Namespace) -> FilterConfig:
+    """The filter's settings of the parsed command line (also bench.turn_model's)."""
+    q_diag = args.q_diag
+    if q_diag is None:  # Table A.5, or the constant-velocity model's small pose walk
+        q_diag = MOVING_Q_DIAG if args.motion_model != "still" else KALMAN.q_diag
+    return FilterConfig(r_diag=args.r_diag, q_diag=q_diag, max_age=args.max_age,
+                        gate_probability=args.gate, gate_translation=args.gate_translation,
+                        gate_rotation=math.radians(args.gate_rotation),
+                        min_confirmations=args.confirmations, nominal_dt=args.q_step,
+                        r_model=args.r_model, pixel_noise=args.pixel_noise,
+                        focal_px=args.focal_px, marker_baseline=args.marker_baseline,
+                        motion_model=args.motion_model,
+                        q_linear_acceleration=args.q_linear_acceleration,
+                        q_angular_acceleration=args.q_angular_acceleration,
+                        q_turn_acceleration=args.q_turn_acceleration,
+                        planar=args.planar_motion)
+
+
 def build(ctx: ServiceContext) -> EstimatorNode:
     """The estimator node of the parsed command line."""
     args = ctx.args
-    q_diag = args.q_diag
-    if q_diag is None:  # Table A.5, or the constant-velocity model's small pose walk
-        q_diag = MOVING_Q_DIAG if args.motion_model == "constant_velocity" else KALMAN.q_diag
-    config = FilterConfig(r_diag=args.r_diag, q_diag=q_diag, max_age=args.max_age,
-                          gate_probability=args.gate, gate_translation=args.gate_translation,
-                          gate_rotation=math.radians(args.gate_rotation),
-                          min_confirmations=args.confirmations, nominal_dt=args.q_step,
-                          r_model=args.r_model, pixel_noise=args.pixel_noise,
-                          focal_px=args.focal_px, marker_baseline=args.marker_baseline,
-                          motion_model=args.motion_model,
-                          q_linear_acceleration=args.q_linear_acceleration,
-                          q_angular_acceleration=args.q_angular_acceleration,
-                          planar=args.planar_motion)
+    config = filter_config(args)
     return EstimatorNode(ctx.bus, ObjectPoseFilter(config), NodeConfig(publish_rate=args.rate,
                                                                     sync=sync_config(args)),
                          ctx.recorder)
@@ -65,10 +71,11 @@ def parser() -> argparse.ArgumentParser:
                         "--camera-scale)")
     p.add_argument("--marker-baseline", type=float, default=defaults.marker_baseline,
                    help="[m] extent of the marker pattern of --r-model distance")
-    p.add_argument("--motion-model", choices=("still", "constant_velocity"),
+    p.add_argument("--motion-model", choices=("still", "constant_velocity", "constant_turn"),
                    default=defaults.motion_model,
-                   help="process model: still (the thesis) or constant_velocity (the "
-                        "object's twist in the state, published with the pose; issue 17)")
+                   help="process model: still (the thesis), constant_velocity (the "
+                        "object's twist in the state, published with the pose; issue 17) "
+                        "or constant_turn (and the turn rate of its velocity about z)")
     p.add_argument("--q-linear-acceleration", type=float,
                    default=defaults.q_linear_acceleration,
                    help="constant_velocity: white acceleration noise of the object's "
@@ -76,6 +83,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--q-angular-acceleration", type=float,
                    default=defaults.q_angular_acceleration,
                    help="constant_velocity: the same for its angular velocity [(rad/s^2)^2]")
+    p.add_argument("--q-turn-acceleration", type=float,
+                   default=defaults.q_turn_acceleration,
+                   help="constant_turn: the same for the turn rate [(rad/s^2)^2]")
     p.add_argument("--planar-motion", action="store_true",
                    help="constant_velocity: the object moves in the base's x-y plane and "
                         "turns about z only (a conveyor, a turntable): v_z, w_x, w_y stay 0")

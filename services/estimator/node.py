@@ -317,7 +317,10 @@ class EstimatorNode(WaitingNode):
             if est.motion_covariance is not None:
                 motion = {"linear_velocity": est.linear_velocity,
                           "angular_velocity": est.angular_velocity,
-                          "motion_covariance": est.motion_covariance}
+                          "motion_covariance": est.motion_covariance[:12, :12]}
+                if est.turn_rate is not None:  # constant turn: its row of the 13x13
+                    motion |= {"turn_rate": est.turn_rate,
+                               "turn_covariance": est.motion_covariance[12].tolist()}
             msg = ObjectPoseEstimate(pose_obj_in_base=pose, covariance=est.covariance,
                                      age_of_last_measurement=est.age,
                                      measurement_stamp=est.measurement_stamp,

@@ -31,12 +31,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.params import LIMITS
-from models.prediction import predict_pose
+from models.prediction import predict_pose, predict_velocity
 from services.planner.messages import pose_to_matrix
 
 __all__ = ["MAX_T1_ITERATIONS", "T1_SCAN_STEP_S", "T1_TOLERANCE_M", "MovingTarget",
            "Observation", "aim", "observation", "out_of_reach", "plan_for_moving_target",
-           "pose_at"]
+           "pose_at", "velocity_at"]
 
 #: plans per request at most (the first guess and one correction)
 MAX_T1_ITERATIONS = 2
@@ -49,29 +49,39 @@ T1_SCAN_STEP_S = 0.25
 
 @dataclass(frozen=True)
 class MovingTarget:
-    """An estimate of a moving object: its pose at ``stamp`` [s sim] and its twist."""
+    """An estimate of a moving object: its pose at ``stamp`` [s sim], its twist and the
+    turn rate of its linear velocity (0: constant velocity)."""
 
     transform_object_to_base: np.ndarray  # 4x4 at ``stamp``
     linear_velocity: np.ndarray  # [m/s] base
     angular_velocity: np.ndarray  # [rad/s] base
     stamp: float  # [s sim]
+    turn_rate: float = 0.0  # [rad/s] about base z (models.prediction, constant turn)
 
     @classmethod
-    def of(cls, H: np.ndarray, linear: object, angular: object | None, stamp: float
-           ) -> MovingTarget:
-        """From message fields (an angular velocity not sent: zero)."""
+    def of(cls, H: np.ndarray, linear: object, angular: object | None, stamp: float,
+           turn_rate: float | None = None) -> MovingTarget:
+        """From message fields (an angular velocity or turn rate not sent: zero)."""
         return cls(np.asarray(H, dtype=float), np.asarray(linear, dtype=float),
                    np.zeros(3) if angular is None else np.asarray(angular, dtype=float),
-                   float(stamp))
+                   float(stamp), 0.0 if turn_rate is None else float(turn_rate))
 
 
 def pose_at(target: MovingTarget, t: float) -> np.ndarray:
-    """H_0^o predicted at sim time ``t`` [s] at constant velocity (``predict_pose``);
-    a time before the estimate's stamp gives the estimate's pose (no prediction back)."""
+    """H_0^o predicted at sim time ``t`` [s] at constant velocity or turn
+    (``predict_pose``); a time before the estimate's stamp gives the estimate's pose (no
+    prediction back)."""
     H, _ = predict_pose(target.transform_object_to_base, target.linear_velocity,
                         target.angular_velocity, np.zeros((12, 12)),
-                        max(0.0, t - target.stamp))
+                        max(0.0, t - target.stamp), turn_rate=target.turn_rate)
     return H
+
+
+def velocity_at(target: MovingTarget, t: float) -> np.ndarray:
+    """v [m/s] (base) predicted at sim time ``t`` [s]: the estimate's, turned by the turn
+    rate over ``t - stamp`` (constant velocity: the estimate's)."""
+    return predict_velocity(target.linear_velocity, target.turn_rate,
+                            max(0.0, t - target.stamp))
 
 
 def out_of_reach(outcome: object) -> bool:
@@ -92,13 +102,13 @@ def plan_for_moving_target(plan: Callable[[np.ndarray, np.ndarray, float | None]
     last outcome, the pose it was planned for, the number of plans run)."""
     t1 = float(LIMITS.t1_range[0] if t1_guess is None else t1_guess)
     H = pose_at(target, t_start + t1)
-    outcome = plan(H, target.linear_velocity, None)
+    outcome = plan(H, velocity_at(target, t_start + t1), None)
     runs = 1
     t1_min: float | None = None
     if out_of_reach(outcome):
         for t1_scan in np.arange(t1 + T1_SCAN_STEP_S, LIMITS.t1_range[1], T1_SCAN_STEP_S):
             H_scan = pose_at(target, t_start + float(t1_scan))
-            scan = plan(H_scan, target.linear_velocity, float(t1_scan))
+            scan = plan(H_scan, velocity_at(target, t_start + float(t1_scan)), float(t1_scan))
             runs += 1
             if out_of_reach(scan):
                 continue
@@ -112,7 +122,7 @@ def plan_for_moving_target(plan: Callable[[np.ndarray, np.ndarray, float | None]
         H_solved = pose_at(target, t_start + t1_solved)
         if np.linalg.norm(H_solved[:3, 3] - H[:3, 3]) <= T1_TOLERANCE_M:
             break
-        again = plan(H_solved, target.linear_velocity, t1_min)
+        again = plan(H_solved, velocity_at(target, t_start + t1_solved), t1_min)
         runs += 1
         fixed += 1
         if not getattr(again, "success", False):
@@ -132,7 +142,8 @@ def observation(msg: object, stamp: float, moving: bool) -> Observation:
     linear = getattr(msg, "linear_velocity", None)
     if not moving or linear is None:
         return H
-    return MovingTarget.of(H, linear, getattr(msg, "angular_velocity", None), stamp)
+    return MovingTarget.of(H, linear, getattr(msg, "angular_velocity", None), stamp,
+                           getattr(msg, "turn_rate", None))
 
 
 def aim(obs: Observation, t_grasp: float
@@ -140,5 +151,5 @@ def aim(obs: Observation, t_grasp: float
     """The pose an update aims at (the one predicted at the grasp time ``t_grasp`` [s
     sim] for a moving target) and the object's velocity [m/s] (None: still)."""
     if isinstance(obs, MovingTarget):
-        return pose_at(obs, t_grasp), obs.linear_velocity
+        return pose_at(obs, t_grasp), velocity_at(obs, t_grasp)
     return obs, None

@@ -76,7 +76,7 @@ from services.planner.messages import (
     solver_stats_of,
     view_message,
 )
-from services.planner.moving import MovingTarget, plan_for_moving_target
+from services.planner.moving import MovingTarget, plan_for_moving_target, velocity_at
 from services.planner.online_node import OnlineUpdateLoop
 from services.planner.planner import OfflinePlanner
 from services.planner.solver import WALL_TIME_STATUS, wall_time_stops
@@ -248,7 +248,8 @@ class PlannerNode(WaitingNode):
                     episode = (self.online.launcher.episode if self.sync.enabled
                                and self.online.launcher.episode >= 0 else self._episode)
                     self.online.start(plan, H_o, envelope.stamp, episode,
-                                      None if target is None else target.linear_velocity)
+                                      None if target is None else velocity_at(
+                                          target, t_start + float(outcome.durations[0])))
                 self._pub.put(plan, stamp=envelope.stamp)
             else:
                 self.counters["failures"] += 1
@@ -261,7 +262,7 @@ class PlannerNode(WaitingNode):
             return None
         stamp = request.pose_stamp if request.pose_stamp is not None else request.t_start
         return MovingTarget.of(H_o, request.obj_linear_velocity,
-                               request.obj_angular_velocity, stamp)
+                               request.obj_angular_velocity, stamp, request.obj_turn_rate)
 
     def _log_funnel(self, outcome, t_start: float) -> None:
         """The Gaussian funnel (4.38)-(4.40) of the chosen grasp in the base frame, and

@@ -87,9 +87,10 @@ class FilterConfig:
     #: [m] extent of the marker pattern: the spread of the marker centres of
     #: models.grasp_object (0.14 m in x_o and in z_o)
     marker_baseline: float = 0.14
-    #: process model (issue 17): "still" (the thesis' static object, state 7) or
-    #: "constant_velocity" (the object's twist in the state, 13; :mod:`.moving`)
-    motion_model: Literal["still", "constant_velocity"] = "still"
+    #: process model (issue 17): "still" (the thesis' static object, state 7),
+    #: "constant_velocity" (the object's twist in the state, 13; :mod:`.moving`) or
+    #: "constant_turn" (and the turn rate of its velocity about the base z, 14)
+    motion_model: Literal["still", "constant_velocity", "constant_turn"] = "still"
     #: constant_velocity: covariance of the white acceleration noise of v_o
     #: [(m/s^2)^2] and of w_o [(rad/s^2)^2] per step of ``nominal_dt``, scaled with the
     #: step like ``q_diag`` (spectral density ``q * nominal_dt``); docs/estimator.md
@@ -99,6 +100,13 @@ class FilterConfig:
     #: initialisation, where both are set to 0 (0.1 m/s and 0.3 rad/s standard deviation)
     initial_linear_velocity_variance: float = 0.1**2
     initial_angular_velocity_variance: float = 0.3**2
+    #: constant_turn: white acceleration noise of the turn rate [(rad/s^2)^2] per step
+    #: of ``nominal_dt`` (scaled as the others), and its P_0 [(rad/s)^2] at a (re-)
+    #: initialisation, where it is set to 0. CHOSEN (docs/estimator.md, "Constant
+    #: turn"): 0.5 rad/s standard deviation covers the tasks' turns (circular 3 cm/s on
+    #: 0.25 m: 0.12 rad/s; turntable 0.10 m/s on 0.15 m: 0.67 rad/s)
+    q_turn_acceleration: float = 1e-3
+    initial_turn_rate_variance: float = 0.5**2
     #: constant_velocity: the object moves in the base's x-y plane and turns about z
     #: only (a conveyor, a turntable: the tasks of issue 17): v_z, w_x, w_y get neither
     #: noise nor initial variance and stay 0. Measured (linear 3 cm/s, half-resolution
@@ -143,11 +151,12 @@ class FilterConfig:
         for name in ("pixel_noise", "focal_px", "marker_baseline"):
             if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
                 raise EstimatorError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.motion_model not in ("still", "constant_velocity"):
-            raise EstimatorError("motion_model must be 'still' or 'constant_velocity', "
-                                 f"got {self.motion_model!r}")
+        if self.motion_model not in ("still", "constant_velocity", "constant_turn"):
+            raise EstimatorError("motion_model must be 'still', 'constant_velocity' or "
+                                 f"'constant_turn', got {self.motion_model!r}")
         for name in ("q_linear_acceleration", "q_angular_acceleration",
-                     "initial_linear_velocity_variance", "initial_angular_velocity_variance"):
+                     "initial_linear_velocity_variance", "initial_angular_velocity_variance",
+                     "q_turn_acceleration", "initial_turn_rate_variance"):
             if not (getattr(self, name) >= 0 and math.isfinite(getattr(self, name))):
                 raise EstimatorError(f"{name} must be >= 0 and finite, got {getattr(self, name)}")
         if self.min_confirmations < 1:
@@ -155,8 +164,13 @@ class FilterConfig:
 
     @property
     def moving(self) -> bool:
-        """True for the constant-velocity model (state 13)."""
-        return self.motion_model == "constant_velocity"
+        """True for a model with the object's twist in the state (13, or 14 turning)."""
+        return self.motion_model in ("constant_velocity", "constant_turn")
+
+    @property
+    def turning(self) -> bool:
+        """True for the constant-turn model (state 14)."""
+        return self.motion_model == "constant_turn"
 
     @property
     def gate_threshold(self) -> float:

@@ -17,8 +17,8 @@ predict and update algebra); the model and Jacobians are in
 * output (3.23) at the newest joint state with the 6x6 covariance ``J P J^T``; valid
   while the newest accepted measurement is at most ``max_age`` old;
 * ``motion_model="constant_velocity"`` (issue 17): the object's twist in the state
-  (:mod:`~.moving`, 13 states), measured through the pose only; the estimate then
-  carries the velocities and their 12x12 covariance with the pose's.
+  (:mod:`~.moving`, 13; ``"constant_turn"``: 14, with v's turn rate), measured through
+  the pose only; the estimate carries the velocities and their covariance.
 """
 
 from __future__ import annotations
@@ -51,6 +51,7 @@ from services.estimator.ekf.model import (
 from services.estimator.ekf.moving import (
     MOVING_INPUT_DIM,
     MOVING_STATE_DIM,
+    TURNING_STATE_DIM,
     MovingEKF,
     moving_initial_state,
     moving_input,
@@ -105,12 +106,15 @@ class ObjectPoseFilter:
                                  f"valid: {sorted(self.robot.frames)}")
         self._q_diag = np.asarray(self.config.q_diag, dtype=float)
         self._moving = self.config.moving
-        if self._moving:  # constant velocity: x (13), u with R_c^0 (15), y = C x (7)
+        if self._moving:  # x (13; 14 turning), u with R_c^0 (15), y = C x (7)
+            cfg, turning = self.config, self.config.turning
             self._kf: ExtendedKalmanFilter = MovingEKF(
-                dim_x=MOVING_STATE_DIM, dim_z=7, dim_u=MOVING_INPUT_DIM)
-            lin, ang = self.config.velocity_axes()  # planar: v_z, w_x, w_y stay 0
-            self._q_moving = np.concatenate((self._q_diag, self.config.q_linear_acceleration
-                                             * lin, self.config.q_angular_acceleration * ang))
+                dim_x=TURNING_STATE_DIM if turning else MOVING_STATE_DIM, dim_z=7,
+                dim_u=MOVING_INPUT_DIM)
+            lin, ang = cfg.velocity_axes()  # planar: v_z, w_x, w_y stay 0
+            self._q_moving = np.concatenate((self._q_diag, cfg.q_linear_acceleration * lin,
+                                             cfg.q_angular_acceleration * ang,
+                                             [cfg.q_turn_acceleration] if turning else []))
             self._h_jacobian, self._h = moving_measurement_jacobian, moving_measurement
         else:
             self._kf = ExtendedKalmanFilter(dim_x=7, dim_z=7, dim_u=6)
@@ -278,7 +282,8 @@ class ObjectPoseFilter:
                 lin, ang = cfg.velocity_axes()
                 entry.x, entry.P = moving_initial_state(
                     y, P0, cfg.initial_linear_velocity_variance * lin,
-                    cfg.initial_angular_velocity_variance * ang)
+                    cfg.initial_angular_velocity_variance * ang,
+                    cfg.initial_turn_rate_variance if cfg.turning else None)
             else:
                 entry.x, entry.P = y.copy(), P0
             project_to_tangent(entry.x, entry.P)
@@ -375,9 +380,8 @@ class ObjectPoseFilter:
         return x_new, kf.P
 
     def _predict_moving(self, prev: Entry, cur: Entry) -> tuple[FloatArray, FloatArray]:
-        """One Euler step of the constant-velocity model (:mod:`~.moving`) with filterpy's
-        predict: x by :func:`~.moving.moving_step`, P by the Jacobian F at x_k and
-        ``G Q_k G^T``. The input (15, R_c^0 with it) is held as in :meth:`_predict`."""
+        """One Euler step of a moving model (:mod:`~.moving`) with filterpy's predict: x by
+        :func:`~.moving.moving_step`, P by F at x_k and ``G Q_k G^T``; u held as above."""
         dt = cur.t - prev.t
         u = 0.5 * (prev.u + cur.u) if self.config.input_hold == "average" else prev.u
         x, P = prev.x, prev.P
@@ -416,7 +420,7 @@ class ObjectPoseFilter:
     def estimate(self, now: float | None = None) -> Estimate | None:
         """Output (3.23) at the newest joint state; None before the first measurement.
 
-        With the constant-velocity model also the base-frame velocities and the 12x12
+        A moving model adds the base-frame velocities (and turn rate) with their
         covariance (:func:`~.moving.moving_output_jacobian`).
 
         ``now`` [s] (default: the newest joint-state stamp) sets the age of the newest
@@ -439,9 +443,10 @@ class ObjectPoseFilter:
         cov = J @ P @ J.T
         cov = 0.5 * (cov + cov.T)
         motion = {}
-        if self._moving:  # 12x12 over [pose (6), v_o, w_o]; its top-left 6x6 is the pose's
+        if self._moving:  # 12x12 over [pose (6), v_o, w_o] (13x13 with omega)
             motion = {"linear_velocity": x[7:10].copy(), "angular_velocity": x[10:13].copy(),
-                      "motion_covariance": cov}
+                      "motion_covariance": cov,
+                      "turn_rate": float(x[13]) if self.config.turning else None}
             cov = cov[:6, :6].copy()
         now = entry.t if now is None else now
         age = max(0.0, now - self._last_accepted_t)

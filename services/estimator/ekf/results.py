@@ -35,10 +35,13 @@ class Estimate:
     age: float  # [s] now minus the stamp of the newest accepted measurement
     measurement_stamp: float  # [s] image stamp of that measurement (the newest one used)
     valid: bool  # initialised and age <= max_age
-    state: FloatArray  # 7 [r_c^o, d_c^o] (13 with v_o, w_o: constant-velocity model)
-    #: constant-velocity model only (None for the still one): the object's velocities in
-    #: base, v_o [m/s] and w_o [rad/s], and the 12x12 covariance over [position [m],
-    #: rotation vector [rad], v_o, w_o] in base (its top-left 6x6 is ``covariance``)
+    #: 7 [r_c^o, d_c^o] (13 with v_o, w_o: constant velocity; 14 with omega: turn)
+    state: FloatArray
+    #: moving models only (None for the still one): the object's velocities in base,
+    #: v_o [m/s] and w_o [rad/s], and the 12x12 covariance over [position [m], rotation
+    #: vector [rad], v_o, w_o] in base (its top-left 6x6 is ``covariance``; 13x13 with
+    #: the turn rate last for the constant-turn model)
     linear_velocity: FloatArray | None = None
     angular_velocity: FloatArray | None = None
     motion_covariance: FloatArray | None = None
+    turn_rate: float | None = None  # [rad/s] constant turn: v_o's turn about base z
