@@ -20,8 +20,8 @@ Shapes (our readings where the benchmark gives none; docs/models.md):
 
 - ``still``: no motion (the thesis' task);
 - ``linear``: a straight line in direction ``heading``;
-- ``vary``: the same line, the speed stepping from ``speed`` to ``speed_end`` at half
-  the path;
+- ``vary``: the same line, the speed stepping from ``speed`` to ``speed_end`` at
+  :data:`VARY_STEP_S` (in the approach, where a grasp must follow it);
 - ``circular``: an arc of radius :data:`CIRCLE_RADIUS_M` turning left from ``heading``,
   the support translated along it (its orientation kept);
 - ``sinusoid``: a line in direction ``heading`` with a lateral sine of amplitude
@@ -43,8 +43,8 @@ from models.errors import ModelError
 
 __all__ = ["CIRCLE_RADIUS_M", "HEADING_DRAWS", "KINDS", "MAX_SPEED", "MEET_ARC_MAX_M",
            "MIN_BASE_DISTANCE_M", "PATH_LENGTH", "SINE_AMPLITUDE_M", "SINE_WAVELENGTH_M",
-           "TURNTABLE_RADIUS_M", "T_MEET_S", "MotionError", "MotionTask", "episode_task",
-           "parse_motion"]
+           "TURNTABLE_RADIUS_M", "T_MEET_S", "VARY_STEP_S", "MotionError", "MotionTask",
+           "episode_task", "parse_motion"]
 
 KINDS = ("still", "linear", "vary", "circular", "sinusoid", "turntable")
 PATH_LENGTH = 1.0  # [m] the benchmark's path
@@ -65,6 +65,11 @@ MOTION_SALT = 0xD1A6
 #: path drawn without it started inside the base, support_collision at t = 0)
 MIN_BASE_DISTANCE_M = 0.3
 HEADING_DRAWS = 64  # headings drawn at most for that clearance (``episode_task``)
+#: [s] vary: the time of the speed step. CHOSEN inside the approach of our pipeline (the
+#: plan is asked at ~3-4 s, the grasp follows at ~8 s: docs/benchmarks.md): at half
+#: the path (10 s at 5 cm/s, the earlier reading) the step came after every grasp, and
+#: the task was the line's bit for bit
+VARY_STEP_S = 5.0
 
 
 class MotionError(ModelError):
@@ -77,7 +82,7 @@ class MotionTask:
 
     kind: str = "still"
     speed: float = 0.0  # [m/s] along the path (turntable: of the object on the plate)
-    speed_end: float | None = None  # [m/s] vary: after the step at half the path
+    speed_end: float | None = None  # [m/s] vary: after the step at VARY_STEP_S
     heading: float = 0.0  # [rad] direction of the path at its start, about the base z
 
     def __post_init__(self) -> None:
@@ -99,9 +104,9 @@ class MotionTask:
         if self.kind == "still" or t <= 0.0:
             return 0.0
         if self.kind == "vary":
-            t_half = 0.5 * PATH_LENGTH / self.speed
-            s = (self.speed * t if t <= t_half
-                 else 0.5 * PATH_LENGTH + self.speed_end * (t - t_half))  # type: ignore[operator]
+            t_step, s_step = self._step()
+            s = (self.speed * t if t <= t_step
+                 else s_step + self.speed_end * (t - t_step))  # type: ignore[operator]
         else:
             s = self.speed * t
         return min(s, PATH_LENGTH)
@@ -110,7 +115,7 @@ class MotionTask:
         """ds/dt [m/s] at t (0 once the path has ended)."""
         if self.kind == "still" or t < 0.0 or self.arc_length(t) >= PATH_LENGTH:
             return 0.0
-        if self.kind == "vary" and self.arc_length(t) >= 0.5 * PATH_LENGTH:
+        if self.kind == "vary" and t >= self._step()[0]:
             return float(self.speed_end)  # type: ignore[arg-type]
         return self.speed
 
@@ -120,11 +125,11 @@ class MotionTask:
         if self.kind == "still" or s <= 0.0:
             return 0.0
         s = min(s, PATH_LENGTH)
-        half = 0.5 * PATH_LENGTH
-        if self.kind == "vary" and s > half:
+        if self.kind == "vary" and s > self._step()[1]:
             if not self.speed_end:
                 return math.inf
-            return half / self.speed + (s - half) / self.speed_end
+            t_step, s_step = self._step()
+            return t_step + (s - s_step) / self.speed_end
         return s / self.speed
 
     def meeting_time(self) -> float:
@@ -137,10 +142,18 @@ class MotionTask:
         if self.kind == "still":
             return math.inf
         if self.kind == "vary":
-            t_half = 0.5 * PATH_LENGTH / self.speed
-            return t_half + (0.5 * PATH_LENGTH / self.speed_end  # type: ignore[operator]
+            t_step, s_step = self._step()
+            if s_step >= PATH_LENGTH:
+                return PATH_LENGTH / self.speed
+            return t_step + ((PATH_LENGTH - s_step) / self.speed_end  # type: ignore[operator]
                              if self.speed_end else math.inf)
         return PATH_LENGTH / self.speed
+
+    def _step(self) -> tuple[float, float]:
+        """vary: (the time [s], the arc length [m]) of the speed step: VARY_STEP_S, or the
+        end of the path if that comes first."""
+        s_step = min(self.speed * VARY_STEP_S, PATH_LENGTH)
+        return s_step / self.speed, s_step
 
     # ------------------------------------------------------------------ the motion
     def _local(self, s: float) -> tuple[np.ndarray, float, np.ndarray, float]:

@@ -55,9 +55,13 @@ def test_each_shape_keeps_its_invariant() -> None:
     assert np.allclose(d, 0.2 * np.array([math.cos(math.radians(30)),
                                          math.sin(math.radians(30))])) and yaw == 0.0
     assert np.linalg.norm(line.velocity(4.0)[0]) == pytest.approx(0.05)
-    vary = MotionTask("vary", 0.05, 0.03)
-    assert vary.path_speed(5.0) == 0.05 and vary.path_speed(11.0) == 0.03
-    assert vary.end_time() == pytest.approx(10.0 + 0.5 / 0.03)
+    vary = MotionTask("vary", 0.05, 0.03)  # the step at VARY_STEP_S = 5 s, at 0.25 m
+    assert vary.path_speed(4.99) == 0.05 and vary.path_speed(5.01) == 0.03
+    assert vary.arc_length(7.0) == pytest.approx(0.25 + 2.0 * 0.03)
+    assert vary.time_at_arc(0.31) == pytest.approx(7.0)
+    assert vary.end_time() == pytest.approx(5.0 + 0.75 / 0.03)
+    fast = MotionTask("vary", 0.30, 0.10)  # the path ends (3.3 s) before the step
+    assert fast.end_time() == pytest.approx(1.0 / 0.30) and fast.path_speed(3.0) == 0.30
     arc = MotionTask("circular", 0.03)
     centre = np.array([0.0, CIRCLE_RADIUS_M])
     for t in (3.0, 11.0, 30.0):
