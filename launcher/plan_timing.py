@@ -28,11 +28,23 @@ PLAN_VELOCITY_WAIT_S = 3.0  # [s sim] after the first valid estimate, plan anywa
 
 def velocity_std(est) -> float | None:
     """The largest velocity standard deviation [m/s] of an ``ObjectPoseEstimate``
-    (None when it carries no motion covariance: a still-object filter)."""
+    (None when it carries no motion covariance: a still-object filter).
+
+    A constant-turn estimate's velocity is given its turn rate (the Schur complement
+    ``P_vv - P_vw P_ww^-1 P_wv`` of the 13x13, w the turn rate): the turn is learnt
+    from the path's curvature, which takes seconds to show, and its initial variance
+    spreads the velocity's direction until then. Measured at 9cbc6f1 (linear 5 cm/s,
+    seeds 100-109): with the marginal std the plans came 1.4 s later than the
+    constant-velocity filter's (the 3 s cap), the median time to grasp 9.7 s against
+    8.1 s; the online updates follow the turn rate as it settles."""
     cov = getattr(est, "motion_covariance", None)
     if cov is None:
         return None
-    block = np.asarray(cov, dtype=float).reshape(12, 12)[6:9, 6:9]
+    full = getattr(est, "turn_motion_covariance_matrix", lambda: None)()
+    if full is not None and full[12, 12] > 0.0:
+        block = full[6:9, 6:9] - np.outer(full[6:9, 12], full[6:9, 12]) / full[12, 12]
+    else:
+        block = np.asarray(cov, dtype=float).reshape(12, 12)[6:9, 6:9]
     return float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (block + block.T)).max(), 0.0)))
 
 

@@ -13,12 +13,14 @@ import numpy as np
 import pytest
 
 from bench.dynamic import motion_spec, wilson_interval
+from common.convert import pose_from_matrix
 from launcher.cli import build_parser
 from launcher.motion_eval import apply_end_of_path, motion_block, prediction_errors
 from launcher.plan_timing import PLAN_VELOCITY_WAIT_S, PlanReadiness, velocity_std
 from launcher.processes import process_table, track_motion
 from models.grasp_object import random_object_pose
 from models.motion import MotionError, episode_task, parse_motion
+from schemas.perception import ObjectPoseEstimate
 
 
 def _args(*argv: str) -> argparse.Namespace:
@@ -64,6 +66,30 @@ def _estimate(v_std: float | None):
     cov = np.eye(12) * 1e-6
     cov[6:9, 6:9] = np.diag([v_std ** 2, (0.5 * v_std) ** 2, 1e-8])
     return SimpleNamespace(motion_covariance=cov.ravel().tolist())
+
+
+def test_a_turning_estimate_is_settled_given_its_turn_rate() -> None:
+    """The velocity std of a constant-turn estimate is conditional on its turn rate: a
+    velocity spread only along the direction the unknown turn moves it (correlated with
+    the turn rate) counts as settled; an uncorrelated one does not."""
+    H = random_object_pose(3)
+    cov = np.eye(12) * 1e-6
+    v_perp = np.array([0.0, 1.0, 0.0])  # the turn of v = [0.05, 0, 0] moves it along y
+    s_w, s_v = 0.5, 0.025  # [rad/s], [m/s]: the marginal std along y is 25 mm/s
+    cov[6:9, 6:9] += np.outer(v_perp, v_perp) * s_v ** 2
+    row = np.zeros(13)
+    row[6:9] = 0.999 * s_v * s_w * v_perp  # correlation 0.999 with the turn rate
+    row[12] = s_w ** 2
+    est = ObjectPoseEstimate(pose_obj_in_base=pose_from_matrix(H), covariance=cov[:6, :6],
+                             age_of_last_measurement=0.0, linear_velocity=[0.05, 0.0, 0.0],
+                             angular_velocity=[0.0] * 3, motion_covariance=cov,
+                             turn_rate=0.0, turn_covariance=row.tolist())
+    assert velocity_std(est) < 0.002  # sqrt(1 - 0.999^2) 25 mm/s = 1.1 mm/s
+    plain = est.model_copy(update={"turn_rate": None, "turn_covariance": None})
+    assert velocity_std(plain) == pytest.approx(s_v, rel=1e-2)  # the marginal
+    row[6:9] = 0.0
+    loose = est.model_copy(update={"turn_covariance": row.tolist()})
+    assert velocity_std(loose) == pytest.approx(s_v, rel=1e-2)
 
 
 def test_a_moving_object_is_planned_on_once_its_velocity_settled() -> None:
