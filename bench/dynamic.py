@@ -2,7 +2,8 @@
 
 ``python -m bench.dynamic --task linear|vary|circular|sinusoid|turntable|still
 --speed V [--speed-end V1] [--heading-deg H] --n N --seed S --json PATH [--q0 a|b]
-[--ideal | --realism] [--track-motion auto|on|off] [--motion-model constant_turn|constant_velocity]``
+[--ideal | --realism] [--track-motion auto|on|off]
+[--motion-model constant_turn|constant_velocity]``
 
 The tasks follow the field's dynamic-grasping benchmark (Akinola et al., IROS 2021;
 ``models.motion``): the support carries the object along a 1 m path, the heading drawn

@@ -21,13 +21,13 @@ then, the velocity error, and the turn rate against the task's (v / r on an arc)
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
 from bench.estimator import _noisy
+from bench.report import emit
 from models import grasp_object
 from models.motion import MotionTask, episode_task
 from models.params import SCENARIO
@@ -148,9 +148,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{spec:16} {m:18} {pred['median']:10.2f} / {pred['p95']:7.2f}   "
                   f"{vel['median']:17.2f} {turn['median']:21.4f}")
         result["tasks"][spec] = row  # type: ignore[index]
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+    emit(result, args.json)
     return 0
 
 

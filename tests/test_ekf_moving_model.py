@@ -79,6 +79,42 @@ def test_state_rate_matches_a_moving_camera_and_a_moving_object() -> None:
         assert np.abs(still[:4] - numeric[:4]).max() > 0.05
 
 
+def _numeric_jacobians(x: np.ndarray, u: np.ndarray, dt: float,
+                       h: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """Central differences of one Euler step w.r.t. x and the noise [w_omega, w_v
+    (u_true = u - w), a_v, a_w(, a_omega)] (the accelerations act on x[7:])."""
+    n = x.shape[0]
+
+    def step(xx: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        uu = u.copy()
+        uu[:6] -= noise[:6]
+        out = moving_step(xx, uu, dt)
+        out[7:] += dt * noise[6:]
+        return out
+
+    zero = np.zeros(n - 1)
+    num_x = np.column_stack([(step(x + h * e, zero) - step(x - h * e, zero)) / (2 * h)
+                             for e in np.eye(n)])
+    num_w = np.column_stack([(step(x, h * e) - step(x, -h * e)) / (2 * h)
+                             for e in np.eye(n - 1)])
+    return num_x, num_w
+
+
+def _check_jacobians(x: np.ndarray, u: np.ndarray, dt: float,
+                     rng: np.random.Generator) -> np.ndarray:
+    """F and G against finite differences, Q = G diag(q nominal/dt) G^T over a step
+    twice the nominal one; returns F."""
+    num_x, num_w = _numeric_jacobians(x, u, dt)
+    F = moving_transition_jacobian(x, u, dt)
+    np.testing.assert_allclose(F, num_x, atol=1e-9)
+    np.testing.assert_allclose(moving_noise_jacobian(x, dt), num_w, atol=1e-9)
+    q = rng.uniform(0.1, 2.0, x.shape[0] - 1)
+    Q = moving_process_noise(x, 2 * dt, q, dt)
+    G2 = moving_noise_jacobian(x, 2 * dt)
+    np.testing.assert_allclose(Q, G2 @ np.diag(q * 0.5) @ G2.T, atol=1e-18)
+    return F
+
+
 def test_transition_and_noise_jacobians_match_finite_differences() -> None:
     """F = dx_{k+1}/dx_k (not linear in x: the w_o r term) and G = dx_{k+1}/dw over
     [w_omega, w_v (u_true = u - w), a_v, a_w]; Q = G diag(q nominal/dt) G^T."""
@@ -86,29 +122,8 @@ def test_transition_and_noise_jacobians_match_finite_differences() -> None:
     dt = 1e-3
     for _ in range(3):
         x, u = _random_state_and_input(rng)
-
-        def step(xx: np.ndarray, noise: np.ndarray, u: np.ndarray = u) -> np.ndarray:
-            uu = u.copy()
-            uu[:6] -= noise[:6]
-            out = moving_step(xx, uu, dt)
-            out[7:] += dt * noise[6:]
-            return out
-
-        h = 1e-6
-        zero = np.zeros(12)
-        num_x = np.column_stack([(step(x + h * e, zero) - step(x - h * e, zero)) / (2 * h)
-                                 for e in np.eye(13)])
-        num_w = np.column_stack([(step(x, h * e) - step(x, -h * e)) / (2 * h)
-                                 for e in np.eye(12)])
-        F = moving_transition_jacobian(x, u, dt)
-        np.testing.assert_allclose(F, num_x, atol=1e-9)
+        F = _check_jacobians(x, u, dt, rng)
         assert np.abs(F[:4, 10:]).max() > 1e-4  # the rotation depends on w_o
-        G = moving_noise_jacobian(x, dt)
-        np.testing.assert_allclose(G, num_w, atol=1e-9)
-        q = rng.uniform(0.1, 2.0, 12)
-        Q = moving_process_noise(x, 2 * dt, q, dt)  # a step twice the nominal one
-        G2 = moving_noise_jacobian(x, 2 * dt)
-        np.testing.assert_allclose(Q, G2 @ np.diag(q * 0.5) @ G2.T, atol=1e-18)
 
 
 def test_output_and_measurement_maps() -> None:
@@ -182,35 +197,14 @@ def test_the_constant_turn_jacobians_match_finite_differences() -> None:
     dt = 1e-3
     for _ in range(3):
         x, u = _turning_state_and_input(rng)
-
-        def step(xx: np.ndarray, noise: np.ndarray, u: np.ndarray = u) -> np.ndarray:
-            uu = u.copy()
-            uu[:6] -= noise[:6]
-            out = moving_step(xx, uu, dt)
-            out[7:] += dt * noise[6:]
-            return out
-
-        h = 1e-6
-        zero = np.zeros(13)
-        num_x = np.column_stack([(step(x + h * e, zero) - step(x - h * e, zero)) / (2 * h)
-                                 for e in np.eye(14)])
-        num_w = np.column_stack([(step(x, h * e) - step(x, -h * e)) / (2 * h)
-                                 for e in np.eye(13)])
-        F = moving_transition_jacobian(x, u, dt)
-        np.testing.assert_allclose(F, num_x, atol=1e-9)
+        F = _check_jacobians(x, u, dt, rng)
         assert np.abs(F[7:9, 13]).max() > 1e-4  # v turns with omega
-        G = moving_noise_jacobian(x, dt)
-        np.testing.assert_allclose(G, num_w, atol=1e-9)
-        q = rng.uniform(0.1, 2.0, 13)
-        Q = moving_process_noise(x, 2 * dt, q, dt)
-        G2 = moving_noise_jacobian(x, 2 * dt)
-        np.testing.assert_allclose(Q, G2 @ np.diag(q * 0.5) @ G2.T, atol=1e-18)
         f, f13 = moving_state_rate(x, u), moving_state_rate(x[:13], u)
         np.testing.assert_array_equal(f[:7], f13[:7])
         np.testing.assert_allclose(f[7:10], x[13] * np.array([-x[8], x[7], 0.0]), atol=1e-15)
         assert f[13] == 0.0 and not f13[7:].any()
         with pytest.raises(ValueError, match="q_diag"):
-            moving_process_noise(x, dt, q[:12], dt)
+            moving_process_noise(x, dt, np.ones(12), dt)
 
 
 def test_the_constant_turn_output_and_initial_state() -> None:
