@@ -16,32 +16,37 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["PLAN_VELOCITY_STD_MPS", "PLAN_VELOCITY_WAIT_S", "PlanReadiness",
-           "velocity_std"]
+__all__ = ["PLAN_VELOCITY_STD_MPS", "PLAN_VELOCITY_WAIT_S", "TURN_VISIBLE_RADPS",
+           "PlanReadiness", "turning_visibly", "velocity_std"]
 
 #: [m/s] CHOSEN: the filter's covariance is conservative (Table A.5's R): at linear
 #: 3 cm/s its velocity std fell to 10 mm/s at 1.8 s while the velocity was already
 #: within 1 mm/s of the truth; its floor is ~4.5 mm/s
 PLAN_VELOCITY_STD_MPS = 0.010
 PLAN_VELOCITY_WAIT_S = 3.0  # [s sim] after the first valid estimate, plan anyway
+#: [rad/s] a turn rate above this is a visible turn. CHOSEN from bench.turn_model's
+#: setting (10 Hz, 1-3 mm; 6 seeds each): a line's estimate stays within 0.02 rad/s
+#: from 1.5 to 3 s (5 and 10 cm/s), the turntable's (0.67 rad/s) is 0.41-0.46 at 2 s,
+#: the circle's (0.12 rad/s) 0.01-0.02 at 2 s and 0.07-0.09 at 3 s. Not a test on the
+#: filter's own std: with Table A.5's R it is ~10x too wide (a turntable's estimate was
+#: 1.2-1.5 std from 0 at 2 s)
+TURN_VISIBLE_RADPS = 0.05
 
 
-def velocity_std(est) -> float | None:
+def velocity_std(est, given_turn: bool = True) -> float | None:
     """The largest velocity standard deviation [m/s] of an ``ObjectPoseEstimate``
     (None when it carries no motion covariance: a still-object filter).
 
-    A constant-turn estimate's velocity is given its turn rate (the Schur complement
-    ``P_vv - P_vw P_ww^-1 P_wv`` of the 13x13, w the turn rate): the turn is learnt
-    from the path's curvature, which takes seconds to show, and its initial variance
-    spreads the velocity's direction until then. Measured at 9cbc6f1 (linear 5 cm/s,
-    seeds 100-109): with the marginal std the plans came 1.4 s later than the
-    constant-velocity filter's (the 3 s cap), the median time to grasp 9.7 s against
-    8.1 s; the online updates follow the turn rate as it settles."""
+    ``given_turn``: a constant-turn estimate's velocity given its turn rate (the Schur
+    complement ``P_vv - P_vw P_ww^-1 P_wv`` of the 13x13, w the turn rate), else the
+    marginal. The turn is learnt from the path's curvature, which takes seconds to
+    show, and its initial variance spreads the velocity's direction until then
+    (:meth:`PlanReadiness.ready` says which it takes when)."""
     cov = getattr(est, "motion_covariance", None)
     if cov is None:
         return None
     full = getattr(est, "turn_motion_covariance_matrix", lambda: None)()
-    if full is not None and full[12, 12] > 0.0:
+    if given_turn and full is not None and full[12, 12] > 0.0:
         block = full[6:9, 6:9] - np.outer(full[6:9, 12], full[6:9, 12]) / full[12, 12]
     else:
         block = np.asarray(cov, dtype=float).reshape(12, 12)[6:9, 6:9]
@@ -62,9 +67,26 @@ class PlanReadiness:
         self.first_valid = None
 
     def ready(self, stamp: float, est) -> bool:
-        """For a valid, non-rough estimate at ``stamp`` [s sim]: plan now?"""
+        """For a valid, non-rough estimate at ``stamp`` [s sim]: plan now?
+
+        An object that looks straight (no turn rate, or one of at most
+        :data:`TURN_VISIBLE_RADPS`) once its velocity given the turn has settled; a
+        visibly turning one once its marginal velocity has (its turn known well enough
+        to aim along the arc). Measured, seeds 100-109: the
+        marginal std for every task (9cbc6f1) planned 1.4 s later on the line (time to
+        grasp median 9.7 s against 8.1 s); the std given the turn for every task
+        (57d15c3) aimed the turntable (0.67 rad/s) 0.23-0.40 m off, a straight line's
+        prediction, and two circular seeds 35-43 mm off. Either way at most
+        ``max_wait`` after the first valid estimate."""
         if self.first_valid is None:
             self.first_valid = stamp
-        std = velocity_std(est)
+        std = velocity_std(est, given_turn=not turning_visibly(est))
         return (std is None or std <= self.max_std
                 or stamp >= self.first_valid + self.max_wait)
+
+
+def turning_visibly(est) -> bool:
+    """Whether a constant-turn estimate's turn rate is above :data:`TURN_VISIBLE_RADPS`
+    (False without one)."""
+    rate = getattr(est, "turn_rate", None)
+    return rate is not None and abs(float(rate)) > TURN_VISIBLE_RADPS

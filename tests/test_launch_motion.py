@@ -16,7 +16,13 @@ from bench.dynamic import motion_spec, wilson_interval
 from common.convert import pose_from_matrix
 from launcher.cli import build_parser
 from launcher.motion_eval import apply_end_of_path, motion_block, prediction_errors
-from launcher.plan_timing import PLAN_VELOCITY_WAIT_S, PlanReadiness, velocity_std
+from launcher.plan_timing import (
+    PLAN_VELOCITY_WAIT_S,
+    TURN_VISIBLE_RADPS,
+    PlanReadiness,
+    turning_visibly,
+    velocity_std,
+)
 from launcher.processes import process_table, track_motion
 from models.grasp_object import random_object_pose
 from models.motion import MotionError, episode_task, parse_motion
@@ -90,6 +96,34 @@ def test_a_turning_estimate_is_settled_given_its_turn_rate() -> None:
     row[6:9] = 0.0
     loose = est.model_copy(update={"turn_covariance": row.tolist()})
     assert velocity_std(loose) == pytest.approx(s_v, rel=1e-2)
+
+
+def test_a_visibly_turning_object_waits_for_its_turn() -> None:
+    """The std given the turn rate settles first; a turn rate above TURN_VISIBLE_RADPS
+    makes the launcher wait for the marginal std as well (up to the cap)."""
+    H = random_object_pose(3)
+    cov = np.eye(12) * 1e-6
+    v_perp = np.array([0.0, 1.0, 0.0])
+    cov[6:9, 6:9] += np.outer(v_perp, v_perp) * 0.025 ** 2  # marginal 25 mm/s
+    row = np.zeros(13)
+    row[6:9] = 0.999 * 0.025 * 0.5 * v_perp  # given the turn: 1.1 mm/s
+    row[12] = 0.25
+
+    def estimate(rate: float) -> ObjectPoseEstimate:
+        return ObjectPoseEstimate(pose_obj_in_base=pose_from_matrix(H),
+                                  covariance=cov[:6, :6], age_of_last_measurement=0.0,
+                                  linear_velocity=[0.05, 0.0, 0.0], angular_velocity=[0.0] * 3,
+                                  motion_covariance=cov, turn_rate=rate,
+                                  turn_covariance=row.tolist())
+
+    straight, turning = estimate(0.5 * TURN_VISIBLE_RADPS), estimate(-2.0 * TURN_VISIBLE_RADPS)
+    assert not turning_visibly(straight) and turning_visibly(turning)
+    assert PlanReadiness(max_std=0.01).ready(1.0, straight)
+    r = PlanReadiness(max_std=0.01)
+    assert not r.ready(1.0, turning)
+    assert not r.ready(1.0 + PLAN_VELOCITY_WAIT_S - 0.01, turning)
+    assert r.ready(1.0 + PLAN_VELOCITY_WAIT_S, turning)  # the cap
+    assert not turning_visibly(_estimate(0.02))  # no turn rate at all
 
 
 def test_a_moving_object_is_planned_on_once_its_velocity_settled() -> None:
