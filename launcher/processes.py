@@ -66,7 +66,8 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
                      *rrd, *fault_args(injected, "vision"))),
         ServiceSpec("estimator", "services.estimator",
                     (*common_for("estimator"), *rrd,
-                     *(("--motion-model", motion_model(args), "--planar-motion")
+                     *(("--motion-model", motion_model(args), "--planar-motion",
+                        "--q-linear-acceleration", str(TRACK_Q_LINEAR_ACCELERATION))
                        if tracking else ()))),
         ServiceSpec("planner", "services.planner",
                     (*common_for("planner"), *rrd, *fault_args(injected, "planner"),
@@ -123,6 +124,16 @@ def track_motion(args: argparse.Namespace) -> bool:
 #: the estimator's process models when it tracks a moving object (the first: the
 #: default; measured against each other in docs/estimator.md, "Constant turn")
 TRACK_MODELS = ("constant_turn", "constant_velocity")
+
+
+#: [(m/s^2)^2 per 1 ms step] the tracking estimator's white acceleration noise of the
+#: object's velocity (the service's default is 1e-2, docs/estimator.md). CHOSEN for the
+#: service's R (Table A.5, ~10x the realised noise), which makes the filter follow a
+#: velocity step slowly. bench.turn_model's setting, vary 5 -> 3 cm/s: 3 seeds, the
+#: estimate 9-10 mm off 3 s after the step at 1e-2 (both models alike), 0.7-1.3 mm at
+#: 0.1; 5 seeds, the 1 s prediction 10.0 mm (median, 1e-2), 2.7 (5e-2), 2.1 (0.1), the
+#: line's 1.07 (5e-2) and 1.13 mm (0.1) against 0.75 at 1e-2 (docs/benchmarks.md)
+TRACK_Q_LINEAR_ACCELERATION = 5e-2
 
 
 def motion_model(args: argparse.Namespace) -> str:

@@ -23,7 +23,7 @@ from launcher.plan_timing import (
     turning_visibly,
     velocity_std,
 )
-from launcher.processes import process_table, track_motion
+from launcher.processes import TRACK_Q_LINEAR_ACCELERATION, process_table, track_motion
 from models.grasp_object import random_object_pose
 from models.motion import MotionError, episode_task, parse_motion
 from schemas.perception import ObjectPoseEstimate
@@ -46,6 +46,7 @@ def test_motion_goes_to_the_sim_and_tracking_to_the_estimator_and_planner() -> N
     assert sim[sim.index("--motion") + 1] == "linear:0.05:30"
     est = _cmd(table, "estimator")
     assert est[est.index("--motion-model") + 1] == "constant_turn"  # the default
+    assert float(est[est.index("--q-linear-acceleration") + 1]) == TRACK_Q_LINEAR_ACCELERATION
     assert "--moving-target" in _cmd(table, "planner")
     table = process_table("r", 7447, _args("--motion", "circular:0.03", "--motion-model",
                                            "constant_velocity"))
