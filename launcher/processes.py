@@ -122,7 +122,7 @@ def track_motion(args: argparse.Namespace) -> bool:
 
 
 #: the estimator's process models when it tracks a moving object (the first: the
-#: default; measured against each other in docs/estimator.md, "Constant turn")
+#: default; measured against each other in docs/estimator.md, "The constant-turn model")
 TRACK_MODELS = ("constant_turn", "constant_velocity")
 
 
@@ -131,8 +131,9 @@ TRACK_MODELS = ("constant_turn", "constant_velocity")
 #: service's R (Table A.5, ~10x the realised noise), which makes the filter follow a
 #: velocity step slowly. bench.turn_model's setting, vary 5 -> 3 cm/s: 3 seeds, the
 #: estimate 9-10 mm off 3 s after the step at 1e-2 (both models alike), 0.7-1.3 mm at
-#: 0.1; 5 seeds, the 1 s prediction 10.0 mm (median, 1e-2), 2.7 (5e-2), 2.1 (0.1), the
-#: line's 1.07 (5e-2) and 1.13 mm (0.1) against 0.75 at 1e-2 (docs/benchmarks.md)
+#: 0.1; 5 seeds, the constant-turn filter's 1 s prediction 2.7 mm (median, 5e-2) and
+#: 2.1 (0.1) against the constant-velocity filter's 10.0 at 1e-2; the line's 1.07 and
+#: 1.13 mm against 0.94 at 1e-2 (docs/estimator.md, "The velocities' noise")
 TRACK_Q_LINEAR_ACCELERATION = 5e-2
 
 
