@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.estimator import _noisy
+from bench.estimator import _noisy, _stats
 from bench.report import emit
 from models import grasp_object
 from models.motion import MotionTask, episode_task
@@ -44,14 +44,14 @@ TASKS = ("linear:0.05", "circular:0.03", "turntable:0.10", "sinusoid:0.01",
          "vary:0.05-0.03", "linear:0.20")
 
 
-def _filter(model: str, robot: Robot) -> ObjectPoseFilter:
+def _filter(model: str, robot: Robot, extra: tuple[str, ...] = ()) -> ObjectPoseFilter:
     args = parser().parse_args(["--run-id", "bench", "--motion-model", model,
-                                "--planar-motion"])
+                                "--planar-motion", *extra])
     return ObjectPoseFilter(filter_config(args), robot)
 
 
-def episode(robot: Robot, spec: str, seed: int, duration: float, rate: float
-            ) -> dict[str, dict[str, list[float]]]:
+def episode(robot: Robot, spec: str, seed: int, duration: float, rate: float,
+            turn_args: tuple[str, ...] = ()) -> dict[str, dict[str, list[float]]]:
     """One task, both models on the same measurements: per model the samples of the
     1 s prediction error [m], the velocity error [m/s], the turn-rate error [rad/s]."""
     rng = np.random.default_rng(seed)
@@ -65,7 +65,8 @@ def episode(robot: Robot, spec: str, seed: int, duration: float, rate: float
     def truth(t: float) -> np.ndarray:
         return task.displacement(t, H_start[:2, 3]) @ H_start
 
-    filters = {m: _filter(m, robot) for m in MODELS}
+    filters = {m: _filter(m, robot, turn_args if m == "constant_turn" else ())
+               for m in MODELS}
     out = {m: {"prediction_m": [], "velocity_mps": [], "turn_rate_radps": []} for m in MODELS}
     every = int(round(1.0 / (rate * DT)))
     queue: list[tuple[float, float, np.ndarray]] = []  # (arrival, stamp, H_c^o)
@@ -83,6 +84,11 @@ def episode(robot: Robot, spec: str, seed: int, duration: float, rate: float
             for f in filters.values():
                 f.on_measurement(stamp, H_meas)
             first = stamp if first is None else first
+        if k in (2000, 3000):  # the turn-rate estimate at 2 s and 3 s (plan_timing's)
+            est = filters["constant_turn"].estimate(t)
+            out["constant_turn"][f"turn_rate_at_{k // 1000}s_radps"] = [
+                abs(est.turn_rate) if est is not None and est.turn_rate is not None
+                else float("nan")]
         if first is None or t < first + SETTLE_S or t > end or k % 100:
             continue
         v_true, _ = task.velocity(t)
@@ -110,12 +116,6 @@ def _turn_rate(task: MotionTask, t: float, h: float = 1e-3) -> float:
     return turn / (2.0 * h)
 
 
-def _stats(values: list[float], scale: float) -> dict[str, float]:
-    a = np.asarray(values) * scale
-    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
-            "max": float(a.max()), "n": int(a.size)}
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=5, help="episodes (seeds) per task")
@@ -124,10 +124,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=10.0, help="[Hz] the camera's")
     p.add_argument("--tasks", nargs="+", default=list(TASKS))
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--turn-args", default="",
+                   help="extra estimator flags for the constant-turn filter only, one string "
+                        "(e.g. '--q-linear-acceleration 0.05': launch.py's tracking noise)")
     args = p.parse_args(argv)
+    turn_args = tuple(args.turn_args.split())
     robot = Robot()
     result: dict[str, object] = {"n": args.n, "seed": args.seed, "duration_s": args.duration,
-                                 "rate_hz": args.rate, "ahead_s": AHEAD_S, "tasks": {}}
+                                 "rate_hz": args.rate, "ahead_s": AHEAD_S,
+                                 "turn_args": list(turn_args), "tasks": {}}
     print(f"{'task':16} {'model':18} {'pred 1 s med/p95 [mm]':>22} "
           f"{'|v| err med [mm/s]':>19} {'turn err med [rad/s]':>21}")
     for spec in args.tasks:
@@ -135,10 +140,12 @@ def main(argv: list[str] | None = None) -> int:
                for m in MODELS}
         for i in range(args.n):
             for m, samples in episode(robot, spec, args.seed + i, args.duration,
-                                      args.rate).items():
+                                      args.rate, turn_args).items():
                 for key, values in samples.items():
-                    acc[m][key].extend(values)
+                    acc[m].setdefault(key, []).extend(values)
         row = {}
+        turn_at = {k: [min(v), max(v)] for k, v in acc["constant_turn"].items()
+                   if k.startswith("turn_rate_at_")}
         for m in MODELS:
             pred = _stats(acc[m]["prediction_m"], 1e3)
             vel = _stats(acc[m]["velocity_mps"], 1e3)
@@ -147,6 +154,9 @@ def main(argv: list[str] | None = None) -> int:
                       "turn_rate_error_radps": turn}
             print(f"{spec:16} {m:18} {pred['median']:10.2f} / {pred['p95']:7.2f}   "
                   f"{vel['median']:17.2f} {turn['median']:21.4f}")
+        row["constant_turn"]["abs_turn_rate_range_radps"] = turn_at
+        print(f"{spec:16} |turn rate| of the constant-turn filter [rad/s]: "
+              + ", ".join(f"{k[13:15]} {lo:.3f}-{hi:.3f}" for k, (lo, hi) in turn_at.items()))
         result["tasks"][spec] = row  # type: ignore[index]
     emit(result, args.json)
     return 0

@@ -24,12 +24,13 @@ __all__ = ["PLAN_VELOCITY_STD_MPS", "PLAN_VELOCITY_WAIT_S", "TURN_VISIBLE_RADPS"
 #: within 1 mm/s of the truth; its floor is ~4.5 mm/s
 PLAN_VELOCITY_STD_MPS = 0.010
 PLAN_VELOCITY_WAIT_S = 3.0  # [s sim] after the first valid estimate, plan anyway
-#: [rad/s] a turn rate above this is a visible turn. CHOSEN from bench.turn_model's
-#: setting (10 Hz, 1-3 mm; 6 seeds each): a line's estimate stays within 0.02 rad/s
-#: from 1.5 to 3 s (5 and 10 cm/s), the turntable's (0.67 rad/s) is 0.41-0.46 at 2 s,
-#: the circle's (0.12 rad/s) 0.01-0.02 at 2 s and 0.07-0.09 at 3 s. Not a test on the
-#: filter's own std: with Table A.5's R it is ~10x too wide (a turntable's estimate was
-#: 1.2-1.5 std from 0 at 2 s)
+#: [rad/s] a turn rate above this is a visible turn. CHOSEN from the constant-turn
+#: filter's |turn rate| at 2 s and 3 s (``python -m bench.turn_model --n 6 --seed 0
+#: --duration 4 --tasks linear:0.05 linear:0.10 circular:0.03 turntable:0.10``, 10 Hz,
+#: 1-3 mm): a line's 0.001-0.020 at 2 s and 3 s (5 and 10 cm/s), the turntable's
+#: (0.67 rad/s) 0.41-0.46 at 2 s, the circle's (0.12 rad/s) 0.012-0.023 at 2 s and
+#: 0.066-0.088 at 3 s. An absolute bound, not a test on the filter's own std, which
+#: Table A.5's R makes ~10x too wide
 TURN_VISIBLE_RADPS = 0.05
 
 

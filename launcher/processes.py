@@ -129,11 +129,11 @@ TRACK_MODELS = ("constant_turn", "constant_velocity")
 #: [(m/s^2)^2 per 1 ms step] the tracking estimator's white acceleration noise of the
 #: object's velocity (the service's default is 1e-2, docs/estimator.md). CHOSEN for the
 #: service's R (Table A.5, ~10x the realised noise), which makes the filter follow a
-#: velocity step slowly. bench.turn_model's setting, vary 5 -> 3 cm/s: 3 seeds, the
-#: estimate 9-10 mm off 3 s after the step at 1e-2 (both models alike), 0.7-1.3 mm at
-#: 0.1; 5 seeds, the constant-turn filter's 1 s prediction 2.7 mm (median, 5e-2) and
-#: 2.1 (0.1) against the constant-velocity filter's 10.0 at 1e-2; the line's 1.07 and
-#: 1.13 mm against 0.94 at 1e-2 (docs/estimator.md, "The velocities' noise")
+#: velocity step slowly: the constant-turn filter's 1 s prediction, median of 5 seeds
+#: (``python -m bench.turn_model --n 5 --seed 0 --duration 10 --tasks linear:0.05
+#: circular:0.03 vary:0.05-0.03 [--turn-args "--q-linear-acceleration 0.05"]``), vary
+#: 10.04 -> 2.67 mm, the line 0.96 -> 1.07 mm, the circle 1.07 -> 1.32 mm
+#: (docs/estimator.md, "The velocities' noise")
 TRACK_Q_LINEAR_ACCELERATION = 5e-2
 
 
