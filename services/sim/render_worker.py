@@ -52,6 +52,8 @@ log = logging.getLogger(__name__)
 OCCLUSION_COLOUR = (128, 128, 128)
 #: [s wall] for the worker process to start and load its renderer
 WORKER_START_TIMEOUT = 60.0
+#: [s wall] for a killed worker to exit (its EGL teardown is slow under load)
+KILL_WAIT_S = 10.0
 
 
 class RenderWorkerError(RuntimeError):
@@ -330,7 +332,7 @@ class RenderWorker:
             return
         self.failures += 1
         log.error("%s: rendering in the sim's process from now on", why)
-        self._stop_process()
+        self._stop_process(graceful=False)
         try:
             self._fallback, self._fallback_mirror = snapshot_renderer(self.camera)
         except Exception as exc:  # no renderer at all: the frames are lost, counted
@@ -350,17 +352,28 @@ class RenderWorker:
             self.lost += 1
             log.error("frame of step %d lost: %r", job.step, exc)
 
-    def _stop_process(self) -> None:
-        try:
-            self._conn.send(None)
-        except OSError:
-            pass
+    def _stop_process(self, graceful: bool = True) -> None:
+        """End the worker: ask it to stop (``graceful``) or kill it (it failed or is
+        stuck; a stopped process ignores everything but SIGKILL). Never raises: a
+        worker slow to exit (EGL teardown under load) is logged and left to the OS."""
+        if graceful:
+            try:
+                self._conn.send(None)
+            except OSError:
+                pass
         self._conn.close()  # a worker blocked sending a frame gets EPIPE and ends
+        if graceful:
+            try:
+                self._proc.wait(2.0)
+                return
+            except subprocess.TimeoutExpired:
+                pass
+        self._proc.kill()
         try:
-            self._proc.wait(2.0)
+            self._proc.wait(KILL_WAIT_S)
         except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait(2.0)
+            log.error("render worker %d still exiting %.0f s after SIGKILL",
+                      self._proc.pid, KILL_WAIT_S)
 
     def close(self) -> None:
         """Stop the worker (or close the fallback's mirror)."""
