@@ -98,6 +98,8 @@ def dynamic_aggregate(episodes: list[dict]) -> dict:
                                                     for m in motion]),
         "path_ended_before_grasp": sum(bool(m.get("path_ended_before_grasp"))
                                        for m in motion),
+        "episodes_replanned": sum(bool((e.get("replan") or {}).get("made")) for e in episodes),
+        "replans_refused": sum(bool((e.get("replan") or {}).get("refused")) for e in episodes),
     })
     return agg
 
@@ -123,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="[s sim] launch.py --plan-lead: 3 s (the realtime lead, room for the "
                         "solve) keeps the time to grasp comparable with a robot that plans "
                         "while time runs, as Columbia's figures do")
+    p.add_argument("--replan", choices=("on", "off"), default="on",
+                   help="launch.py --replan: re-plan from rest late in the plan lead when "
+                        "the grasp-time aim moved (launcher.replan)")
     p.add_argument("--timeout", type=float, default=1800.0, help="[s wall] per episode")
     p.add_argument("--wall-timeout-scale", type=float, default=3.0)
     p.add_argument("--out", default=None, help="folder of the episodes' results")
@@ -143,11 +148,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench.dynamic: {exc}", file=sys.stderr)
         return 2
     args.launch_extra = ["--motion", spec, "--track-motion", args.track_motion,
-                         "--motion-model", args.motion_model, "--plan-lead", str(args.plan_lead)]
+                         "--motion-model", args.motion_model, "--plan-lead", str(args.plan_lead),
+                         "--replan", args.replan]
     out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-dyn-"))
     config = {"task": args.task, "motion": spec, "n": args.n, "seed": args.seed,
               "q0": args.q0, "track_motion": args.track_motion,
-              "motion_model": args.motion_model, "out": str(out_dir),
+              "motion_model": args.motion_model, "replan": args.replan, "out": str(out_dir),
               "plan_lead_s": args.plan_lead,
               "camera_scale": args.camera_scale, "mode": "lockstep",
               "profile": args.profile or DEFAULT_PROFILE,

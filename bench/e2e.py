@@ -49,7 +49,8 @@ SUMMARY_KEYS = ("success", "reason", "lift_height_m", "held_between_fingers", "T
                 "estimate_error_at_grasp", "estimate_error_at_plan", "n_kf_updates",
                 "n_traj_updates", "n_measurements_T1", "n_traj_updates_T1",
                 "deadline_misses", "unsafe_events", "restarts", "run_id",
-                "online_update_wall_ms", "observation_moves", "realtime", "sync", "motion")
+                "online_update_wall_ms", "observation_moves", "realtime", "sync", "motion",
+                "replan")
 
 
 def _stats(values: list[float]) -> dict:

@@ -156,6 +156,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the estimator's process model when tracking: constant_turn (the "
                         "velocity turns at an estimated rate about z: arcs, turntables) "
                         "or constant_velocity (docs/estimator.md)")
+    p.add_argument("--replan", choices=("on", "off"), default="on",
+                   help="a tracked moving object: once, late in the plan lead, re-plan "
+                        "from rest when the grasp-time aim moved (launcher.replan)")
     p.set_defaults(profile=DEFAULT_PROFILE)
     return p
 

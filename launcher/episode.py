@@ -17,6 +17,14 @@ from launcher.moving_view import Looks
 from launcher.observer import Observer
 from launcher.plan_timing import PlanReadiness
 from launcher.processes import SERVICES, track_motion
+from launcher.replan import (
+    REPLAN_MARGIN_S,
+    check_time,
+    note_replan,
+    replan_block,
+    replan_check,
+    wants_replan_check,
+)
 from schemas import topics
 from schemas.planning import PlanOptions, PlanRequest, ViewReply, ViewRequest
 from schemas.system import EpisodeResetRequest
@@ -130,14 +138,18 @@ def reset_episode(bus: Bus, obs: Observer, args: argparse.Namespace) -> None:
 
 
 def plan_request(run_id: str, q: np.ndarray, est, stamp: float, t_start: float,
-                 start_state: str) -> PlanRequest:
+                 start_state: str, latest_start: float | None = None,
+                 deadline_s: float | None = None) -> PlanRequest:
     """The offline plan request for the estimate ``est`` of sim time ``stamp`` [s], from
     the joints q [rad], starting at ``t_start`` [s sim]; a moving object's estimate
-    (issue 17) sends its velocities and stamp, from which the planner predicts."""
+    (issue 17) sends its velocities and stamp, from which the planner predicts. A
+    re-plan (``launcher.replan``) sends ``latest_start`` [s sim] and may bound the
+    solve's wall time (``deadline_s``)."""
     moving = getattr(est, "linear_velocity", None) is not None
     return PlanRequest(
         request_id=run_id, q0=q, pose_obj_in_base=est.pose_obj_in_base, t_start=t_start,
-        options=PlanOptions(start_state=start_state),
+        options=PlanOptions(start_state=start_state, latest_start_s=latest_start,
+                            deadline_s=deadline_s),
         obj_linear_velocity=est.linear_velocity if moving else None,
         obj_angular_velocity=est.angular_velocity if moving else None,
         obj_turn_rate=getattr(est, "turn_rate", None) if moving else None,
@@ -148,7 +160,8 @@ def request_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
                  result: dict):
     """The offline plan query for the newest estimate, from the measured joint state.
 
-    Returns (plan, H_0^o of the estimate, requested start [s sim])."""
+    Returns (plan, H_0^o of the estimate, requested start [s sim], (the estimate's
+    stamp [s sim], the estimate))."""
     with obs.lock:
         t_est, valid, est = obs.estimate
         q_now = np.asarray(obs.state[1].q)
@@ -160,7 +173,49 @@ def request_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
     _, plan = bus.query(topics.PLAN_REQUEST, plan_request(run_id, q_now, est, t_est, t_plan,
                                                           args.q0), timeout=args.plan_timeout)
     result["offline_plan_wall_s"] = time.monotonic() - t_req
-    return plan, matrix_from_pose(est.pose_obj_in_base), t_plan
+    result["plan_estimate_stamp_s"] = t_est
+    return plan, matrix_from_pose(est.pose_obj_in_base), t_plan, (t_est, est)
+
+
+def replan_in_lead(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
+                   result: dict, lost: Abort, plan, H_est: np.ndarray, planned_on):
+    """:mod:`launcher.replan` where the sim runs on: at the check time (leaving room for
+    a solve as long as the first one), compare the newest estimate with the plan's
+    (``planned_on``: its stamp and message) and re-plan once if the aim moved; the
+    solve's wall time is bounded by the time left. Returns (plan, H_0^o)."""
+    t_start = segments_span(plan.segments)[0]
+    record = replan_block(check_time(t_start, False, result.get("offline_plan_wall_s")))
+    result["replan"] = record
+    if obs.sim_time() > record["check_time"]:
+        record["skipped"] = "no time for a solve left in the plan lead"
+        return plan, H_est
+    wait_until(lambda: obs.sim_time() >= record["check_time"], args.execute_timeout,
+               "the plan lead's re-plan check", abort=lost)
+    with obs.lock:
+        stamp, valid, est = obs.estimate
+        q_now = np.asarray(obs.state[1].q)
+    if not valid or getattr(est, "rough", False):
+        record["skipped"] = "the estimate at the check is not valid"
+        return plan, H_est
+    check = replan_check(plan, planned_on[1], planned_on[0], est, stamp)
+    record["checks"].append(check.record())
+    budget = t_start - obs.sim_time() - REPLAN_MARGIN_S  # [s] ~ wall in realtime
+    if not check.replan or budget <= 0.0:
+        if check.replan:
+            record["skipped"] = "no time for a solve left in the plan lead"
+        obs.log_replan(check, record["skipped"] or "the plan kept")
+        return plan, H_est
+    t_req = time.monotonic()
+    _, new = bus.query(topics.PLAN_REQUEST, plan_request(
+        f"{run_id}-replan", q_now, est, stamp, t_start, args.q0, latest_start=t_start,
+        deadline_s=budget), timeout=args.plan_timeout)
+    result["replan_wall_s"] = time.monotonic() - t_req
+    made = note_replan(record, new, check)
+    obs.log_replan(check, "re-planned" if made else "the re-plan refused")
+    if not made:
+        return plan, H_est
+    result["plan_estimate_stamp_s"] = stamp
+    return checked_plan(new, matrix_from_pose(est.pose_obj_in_base), t_start, obs)
 
 
 def move_to_view(bus: Bus, obs: Observer, args: argparse.Namespace, request_id: str,
@@ -232,9 +287,13 @@ def observe_and_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: 
         if obs.valid_estimate_after(t_look):
             wait_until(_ready, args.observe_timeout, "a settled velocity estimate", abort=lost)
         if obs.valid_estimate_after(t_look):
-            plan, H_est, t_plan = request_plan(bus, obs, args, run_id, result)
+            plan, H_est, t_plan, planned_on = request_plan(bus, obs, args, run_id, result)
             if not wants_observation_move(plan):
-                return checked_plan(plan, H_est, t_plan, obs)
+                plan, H_est = checked_plan(plan, H_est, t_plan, obs)
+                if wants_replan_check(args, planned_on[1]):
+                    plan, H_est = replan_in_lead(bus, obs, args, run_id, result, lost, plan,
+                                                 H_est, planned_on)
+                return plan, H_est
             why, pose, rough, image = f"planner: {plan.failure.reason}", H_est, False, None
         else:
             found = obs.rough_after(t_look)  # the pose and its image's stamp, together

@@ -194,6 +194,20 @@ class Observer:
             self.rec.time(stamp)
             self.rec.log("world/object/predicted_path", rr.LineStrips3D([path], radii=0.002))
 
+    def log_replan(self, check, what: str) -> None:
+        """A re-plan check of the plan lead (``launcher.replan.ReplanCheck``) in the
+        recording: the plan's grasp-time aim and the newer one, and ``what`` was done."""
+        if self.rec is None:
+            return
+        with self.lock:
+            self.rec.time(check.stamp)
+            self.rec.log("world/object/replan_aims", rr.Points3D(
+                [check.aim_plan, check.aim_now], radii=0.006,
+                colors=[[255, 160, 0], [0, 200, 80]]))
+            self.rec.log("logs/launch/replan", rr.TextLog(
+                f"plan lead check at {check.stamp:.2f} s: the aim at {check.t_grasp:.2f} s "
+                f"moved {1e3 * check.shift_m:.1f} mm: {what}"))
+
     def _on_state(self, env, msg) -> None:
         if self._old(msg):
             return

@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> dict:
                 wait_until_quiet(obs, SERVICES, t_halt, args.execute_timeout, faults.lost)
             result.update(judge_episode(obs, robot, plan, H_est, faults.injected))
             if getattr(args, "motion", "still") != "still":  # issue 17
-                t_est = plan.segments[0].t_start - args.plan_lead  # the request's estimate
+                t_est = result["plan_estimate_stamp_s"]  # the executed plan's estimate
                 H_meet = (args.object if args.object is not None
                           else random_object_pose(int(args.seed)))  # the sim's reset pose
                 result["motion"] = motion_block(args.motion, args.seed, H_meet, plan, obs,

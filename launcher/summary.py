@@ -108,6 +108,13 @@ def caveats(result: dict) -> list[str]:
     n_views = len(r.get("observation_moves") or [])
     if n_views:
         out.append(f"{n_views} observation move{'s' if n_views > 1 else ''} first")
+    rp = r.get("replan") if isinstance(r.get("replan"), dict) else {}
+    shifts = [c.get("shift_mm") for c in rp.get("checks") or [] if c.get("replan")]
+    if rp.get("made"):
+        out.append(f"re-planned in the plan lead (the aim moved {_fmt(shifts[-1], '.1f')} mm)"
+                   if shifts else "re-planned in the plan lead")
+    elif rp.get("refused"):
+        out.append(f"a re-plan was refused ({rp['refused']}): the first plan ran")
     return out
 
 

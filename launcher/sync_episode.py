@@ -45,6 +45,13 @@ from launcher.moving_view import Looks
 from launcher.observer import Observer
 from launcher.plan_timing import PlanReadiness
 from launcher.processes import track_motion
+from launcher.replan import (
+    check_time,
+    note_replan,
+    replan_block,
+    replan_check,
+    wants_replan_check,
+)
 from schemas import topics
 from schemas.planning import ViewRequest
 from schemas.system import SimHalt, SyncProgress
@@ -125,8 +132,13 @@ def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
         if valid and not rough:
             plan, H_est, t_plan = _request_plan(bus, obs, args, run_id, result, s, est)
             if not wants_observation_move(plan):
+                plan, H_est = checked_plan(plan, H_est, t_plan, obs)
+                if wants_replan_check(args, est):
+                    progress.decided(s)
+                    plan, H_est, s = _replan_in_lead(bus, obs, args, run_id, result, lost,
+                                                     progress, plan, H_est, s, est)
                 progress.decided(s, final=True)
-                return checked_plan(plan, H_est, t_plan, obs)
+                return plan, H_est
             why, pose, is_rough = f"planner: {plan.failure.reason}", H_est, False
         elif s > t_look + args.look_after:
             is_rough = rough and image is not None and image > t_look
@@ -148,16 +160,64 @@ def observe_and_plan_in_order(bus: Bus, obs: Observer, args: argparse.Namespace,
 
 
 def _request_plan(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
-                  result: dict, stamp: float, est):
+                  result: dict, stamp: float, est, t_plan: float | None = None,
+                  latest_start: float | None = None):
     """The offline plan query decided on the estimate at ``stamp`` [s sim]: from the
-    joints at ``stamp``, starting at ``stamp`` + ``--plan-lead``."""
+    joints at ``stamp``, starting at ``t_plan`` (default ``stamp`` + ``--plan-lead``);
+    a re-plan passes ``latest_start`` and keeps the first solve's wall time."""
     t_req = time.monotonic()
-    t_plan = stamp + args.plan_lead
-    _, plan = bus.query(topics.PLAN_REQUEST, plan_request(
-        run_id, _joints_at(obs, stamp), est, stamp, t_plan, args.q0), stamp=stamp,
-        timeout=args.plan_timeout)
-    result["offline_plan_wall_s"] = time.monotonic() - t_req
+    t_plan = stamp + args.plan_lead if t_plan is None else t_plan
+    request = plan_request(run_id, _joints_at(obs, stamp), est, stamp, t_plan, args.q0,
+                           latest_start=latest_start)
+    _, plan = bus.query(topics.PLAN_REQUEST, request, stamp=stamp, timeout=args.plan_timeout)
+    key = "offline_plan_wall_s" if latest_start is None else "replan_wall_s"
+    result[key] = time.monotonic() - t_req
+    if latest_start is None or plan.ok:
+        result["plan_estimate_stamp_s"] = stamp
     return plan, matrix_from_pose(est.pose_obj_in_base), t_plan
+
+
+def _replan_in_lead(bus: Bus, obs: Observer, args: argparse.Namespace, run_id: str,
+                    result: dict, lost: Abort, progress: LaunchProgress, plan, H_est,
+                    s_plan: float, est_plan):
+    """:mod:`launcher.replan` in the deterministic lockstep: decide on the estimates after
+    ``s_plan`` until the check time, compare the first one from then on, re-plan once if
+    the aim moved. Returns (plan, H_0^o of its estimate, the last stamp decided)."""
+    t_start = segments_span(plan.segments)[0]
+    record = replan_block(check_time(t_start, True, None))
+    result["replan"] = record
+    timeout = max(args.observe_timeout, SYNC_TIMEOUT + 30.0)
+    s = s_plan
+    while True:
+        item = obs.next_estimate(timeout)
+        if lost():
+            raise LaunchError(lost())
+        if item is None:
+            raise LaunchError(f"timed out after {timeout:.0f} s waiting for the next "
+                              "object estimate (the plan lead's re-plan check)")
+        s, valid, est = item
+        if est.episode != progress.episode:
+            continue
+        if s < record["check_time"]:
+            progress.decided(s)
+            continue
+        if s + 2 * HANDLE_LOOKAHEAD > t_start:
+            record["skipped"] = "no estimate in time"
+        elif not valid or getattr(est, "rough", False):
+            record["skipped"] = "the estimate at the check is not valid"
+        else:
+            check = replan_check(plan, est_plan, s_plan, est, s)
+            record["checks"].append(check.record())
+            if not check.replan:
+                obs.log_replan(check, "the plan kept")
+            else:
+                new, H_new, _ = _request_plan(bus, obs, args, f"{run_id}-replan", result, s,
+                                              est, t_plan=t_start, latest_start=t_start)
+                made = note_replan(record, new, check)
+                obs.log_replan(check, "re-planned" if made else "the re-plan refused")
+                if made:
+                    return checked_plan(new, H_new, t_start, obs) + (s,)
+        return plan, H_est, s
 
 
 def _move_to_view(bus: Bus, obs: Observer, args: argparse.Namespace, request_id: str,

@@ -26,6 +26,10 @@ class PlanOptions(WireModel):
     variant: str = "default"  # planner problem variant
     nodes: int = Field(default=50, ge=2)  # collocation nodes N
     deadline_s: PosFloat | None = None  # [s] wall-clock budget of the planner; None: default
+    #: [s sim] a re-plan of a plan not yet started (issue 17): a plan that could only
+    #: start after this (the solve took too long) is refused and not published, so the
+    #: arm keeps the plan it has; None: a late plan starts later (the arm waits at rest)
+    latest_start_s: FiniteFloat | None = None
 
 
 class PlanRequest(WireModel):
@@ -101,7 +105,7 @@ class GraspInfo(WireModel):
 class PlanFailure(WireModel):
     """Why no plan was made: the thesis problem that failed (e.g. "4.30") and the reason."""
 
-    problem: str  # "4.7" .. "4.46", "verification", "request" or "planner"
+    problem: str  # "4.7" .. "4.46", "verification", "request", "planner" or "late"
     # reason: human text; exactly "deadline" when the request's deadline ran out
     reason: str
     solver_stats: list[SolverStats] = Field(default_factory=list)

@@ -252,6 +252,26 @@ def test_a_late_plan_starts_after_the_newest_sim_time(stack) -> None:
     assert node.start_time(3.0) == pytest.approx(3.0)
 
 
+def test_a_replan_that_would_start_late_is_refused_and_not_published(stack) -> None:
+    """A re-plan (``latest_start_s``, launcher.replan) that could only start after its
+    latest start is a typed failure ("late"), counted, and never reaches the controller,
+    which keeps the plan it has; in time, it is published as any plan."""
+    node, client = stack
+    clock = client.bus.publisher(topics.CLOCK)
+    clock.put(Clock(t=10.0, step=10000, mode="lockstep"), stamp=10.0)
+    H = _pose(random_object_pose(0))
+    late = client.ask(PlanRequest(request_id="re1", q0=list(SCENARIO.q0_a),
+                                  pose_obj_in_base=H, t_start=4.0,
+                                  options=PlanOptions(latest_start_s=4.0)))
+    assert not late.ok and late.failure.problem == "late"
+    assert node.counters["replans_late"] == 1 and not client.published
+    ok = client.ask(PlanRequest(request_id="re2", q0=list(SCENARIO.q0_a),
+                                pose_obj_in_base=H, t_start=20.0,
+                                options=PlanOptions(latest_start_s=20.0)))
+    assert ok.ok and ok.segments[0].t_start == pytest.approx(20.0)
+    assert client.got.wait(5.0) and client.published[-1].revision == ok.revision
+
+
 def test_funnel_surface_passes_through_the_grasp_point_and_opens_upwards() -> None:
     """(4.38)-(4.40): f_G(0, 0) = 0, so the grid's middle line passes through g; far
     from the axis the surface reaches z_G along R_g^g's z axis."""

@@ -283,3 +283,37 @@ def test_before_the_first_reset_the_planner_does_not_wait_for_the_launcher() -> 
         wait_until(lambda: len(peers.progress) == 5, LOADED_S, "progress without the launcher")
     finally:
         peers.loop.close()
+
+
+def test_a_replan_is_armed_only_after_the_older_estimates_went_to_the_old_plan(
+        monkeypatch) -> None:
+    """A re-plan decided on the estimate s (launcher.replan) arms the loop only once
+    every estimate before s was taken (for the plan it replaces), whatever the threads'
+    timing: the loop's outputs do not depend on when the solve ended."""
+    import threading
+
+    from services.planner import online_node
+
+    peers = PlannerPeers()
+    monkeypatch.setattr(online_node.Snapshot, "of", staticmethod(lambda updater: None))
+    peers.loop.updater = type("Stub", (), {"reset": lambda self, *a: None,
+                                           "config": peers.loop.updater.config})()
+    armed = threading.Event()
+    try:
+        for i in range(11):
+            peers.estimate(0.01 * i)
+        peers.launcher(0.03)  # 0.00-0.03 taken; 0.04 waits for the launcher
+        wait_until(lambda: len(peers.progress) == 4, LOADED_S, "progress up to 30 ms")
+        q0 = np.asarray(SCENARIO.q0_a)
+        plan = joint_move_plan(q0, q0, 0.2, 1.0)
+        worker = threading.Thread(target=lambda: (peers.loop.start(plan, np.eye(4), 0.08,
+                                                                   EPISODE), armed.set()))
+        worker.start()
+        time.sleep(0.5)
+        assert not armed.is_set()  # 0.04-0.07 are older than the re-plan's 0.08
+        peers.launcher(0.07)  # the launcher's decisions before its re-plan
+        assert armed.wait(LOADED_S)
+        assert [s for _, s in peers.progress] == [round(0.01 * i, 6) for i in range(8)]
+        worker.join(LOADED_S)
+    finally:
+        peers.loop.close()

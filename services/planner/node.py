@@ -114,7 +114,7 @@ class PlannerNode(WaitingNode):
         self.counters = {"requests": 0, "plans": 0, "failures": 0, "moves": 0,
                          "move_failures": 0, "views": 0, "view_failures": 0,
                          "view_moves_refused": 0, "wall_clock_limits": 0,
-                         "study_poses": 0, "study_errors": 0}
+                         "study_poses": 0, "study_errors": 0, "replans_late": 0}
         if self.planner.config.moving_target:  # plans run for moving objects (issue 17)
             self.counters["moving_plans"] = 0
         self.views = ViewPlanner(CAMERA)
@@ -239,6 +239,11 @@ class PlannerNode(WaitingNode):
                 return failure_plan(request.request_id, rev, "planner",
                                     f"{type(exc).__name__}: {exc}")
             plan = outcome_to_plan(outcome, request.request_id, rev, t_start)
+            late = late_for_replan(t_start, request.options.latest_start_s,
+                                   None if self.sync.enabled else self._sim_time)
+            if plan.ok and late is not None:
+                self.counters["replans_late"] += 1
+                plan = failure_plan(request.request_id, rev, "late", late)
             if plan.ok:
                 self.counters["plans"] += 1
                 self._log_funnel(outcome, plan.segments[0].t_start)
@@ -427,6 +432,23 @@ class PlannerNode(WaitingNode):
         self._qbl_view.close()
         if self.online is not None:
             self.online.close()
+
+
+def late_for_replan(t_start: float, latest_start: float | None,
+                    sim_time: float | None) -> str | None:
+    """Why a plan starting at ``t_start`` [s sim] misses a re-plan's ``latest_start``
+    (``PlanOptions.latest_start_s``), or None. ``sim_time``: the newest sim time [s]
+    when the sim runs on while the plan is solved (None in the deterministic lockstep,
+    where it waits): the controller must have the plan :data:`START_MARGIN_S` before
+    its start, so a solve that ended later than that is late too."""
+    if latest_start is None:
+        return None
+    if t_start > latest_start + 1e-9:
+        return f"the plan would start at {t_start:.3f} s, after {latest_start:.3f} s"
+    if sim_time is not None and sim_time + START_MARGIN_S > latest_start + 1e-9:
+        return (f"solved at sim time {sim_time:.3f} s, less than {START_MARGIN_S} s "
+                f"before the latest start {latest_start:.3f} s")
+    return None
 
 
 def cut_by_wall_clock(plan: Plan) -> bool:

@@ -3,12 +3,28 @@ joint curves from its valid-from time, the update events, and re-selected grasp 
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from common.recording import Recorder
 from services.planner.online import UpdateOutcome
 
-__all__ = ["log_regrasp", "log_update_curves"]
+__all__ = ["log_regrasp", "log_update_curves", "record_update"]
+
+log = logging.getLogger(__name__)
+
+
+def record_update(rec: Recorder | None, out: UpdateOutcome, revision: int,
+                  t_act: float) -> None:
+    """Each update's joint curves into the Rerun recording (when recording); a failure
+    to log is logged, never raised (it must not break the online loop)."""
+    if rec is None or not rec.enabled:
+        return
+    try:
+        log_update_curves(rec, out, revision, t_act)
+    except Exception:
+        log.exception("recording the update failed")
 
 
 def log_update_curves(rec: Recorder, out: UpdateOutcome, revision: int, t_act: float,

@@ -37,8 +37,9 @@ Deterministic lockstep (``sync``, issue 19, :mod:`common.sync`): every estimate 
 taken in order on a worker thread, once the launcher's progress has reached its stamp s
 (``launch/progress``, after the first reset request) and with the controller's feedback
 as of s (:mod:`services.planner.online_feedback`); a plan asked on the estimate s_plan
-handles the valid ones after it. Then the loop publishes its progress
-(``planner/progress``, in the lane of the updates), which the controller waits for.
+handles the valid ones after it (a re-plan is armed once the older ones are taken).
+Then the loop publishes its progress (``planner/progress``, in the lane of the
+updates), which the controller waits for.
 """
 
 from __future__ import annotations
@@ -58,13 +59,13 @@ from common.sync import HANDLE_LOOKAHEAD, ProgressGate, SyncConfig, after_first_
 from schemas import topics
 from schemas.envelope import Envelope
 from schemas.perception import ObjectPoseEstimate
-from schemas.planning import Plan, RevisionAck, TrajectoryUpdate
+from schemas.planning import Plan, RevisionAck
 from schemas.system import SyncProgress
 from services.planner.moving import Observation, aim, observation
 from services.planner.online import OnlineUpdater, UpdateOutcome
 from services.planner.online.snapshot import Snapshot, pose_change
 from services.planner.online_feedback import SyncFeedback
-from services.planner.online_log import log_regrasp, log_update_curves
+from services.planner.online_log import log_regrasp, log_update_curves, record_update
 from services.planner.online_wire import UpdateWire
 
 __all__ = ["OnlineUpdateLoop", "log_regrasp", "log_update_curves"]
@@ -72,6 +73,13 @@ __all__ = ["OnlineUpdateLoop", "log_regrasp", "log_update_curves"]
 log = logging.getLogger(__name__)
 
 HISTORY = 64  # revisions whose state is kept for a rollback
+#: the loop's heartbeat counters (all start at 0; ``online_updates_enabled`` too)
+COUNTERS = ("updates_published", "updates_failed_ik", "updates_failed_qp",
+            "updates_failed_verify", "updates_failed_horizon", "updates_failed_fault",
+            "estimates_skipped", "update_ms_max", "updates_rebased", "updates_regrasped",
+            "updates_failed_regrasp_swing", "revision_feedback", "fault_stale_copies",
+            "fault_duplicates", "fault_reordered", "fault_released_late",
+            "wire_offsets_refused", "plans_resent", "estimates_ignored_offline")
 
 
 class OnlineUpdateLoop:
@@ -105,17 +113,7 @@ class OnlineUpdateLoop:
         self.min_change = min_change
         self._faults: list[Fault] = list(faults or [])
         self.recorder = recorder
-        self.counters = {"updates_published": 0, "updates_failed_ik": 0,
-                         "updates_failed_qp": 0, "updates_failed_verify": 0,
-                         "updates_failed_horizon": 0, "updates_failed_fault": 0,
-                         "estimates_skipped": 0, "update_ms_max": 0,
-                         "updates_rebased": 0, "updates_regrasped": 0,
-                         "updates_failed_regrasp_swing": 0,
-                         "revision_feedback": 0, "fault_stale_copies": 0, "fault_duplicates": 0,
-                         "fault_reordered": 0, "fault_released_late": 0,
-                         "wire_offsets_refused": 0, "plans_resent": 0,
-                         "online_updates_enabled": int(bool(enabled)),
-                         "estimates_ignored_offline": 0}
+        self.counters = {**dict.fromkeys(COUNTERS, 0), "online_updates_enabled": int(enabled)}
         self.last_update_ms: list[float] = []
         self._pub = bus.publisher(topics.UPDATE)
         self._cv = threading.Condition()
@@ -142,6 +140,7 @@ class OnlineUpdateLoop:
         self.launcher = ProgressGate()  # sync: the launcher's decisions
         #: sync: (stamp [s sim], valid, H_0^o, episode) of every estimate, oldest first
         self._queue: deque[tuple[float, bool, Observation, int]] = deque()
+        self._taking: float | None = None  # [s sim] the estimate the sync worker takes
         self._sync_feedback = SyncFeedback()  # sync: the controller's feedback by sim time
         self._last_ack: tuple[int, int] | None = None  # sync: the newest (restarts)
         self._plan_stamp = -np.inf  # sync: [s sim] the estimate the armed plan was asked on
@@ -186,6 +185,8 @@ class OnlineUpdateLoop:
         (sync: the loop handles the estimates of that episode after it); a moving object:
         H_0^o at the grasp time and its ``velocity`` [m/s]."""
         with self._cv:
+            if self.sync.enabled:  # a re-plan: the estimates before s go to the old plan
+                self._cv.wait_for(lambda: not self._older_pending(stamp), self.sync.timeout)
             self._plan_stamp, self._plan_episode = stamp, episode
             if self.sync.enabled:  # a new chain; the controller takes the plan at s + L
                 self._sync_feedback.reset()
@@ -311,13 +312,22 @@ class OnlineUpdateLoop:
                 if self._stop:
                     return
                 stamp, valid, H, episode = self._queue.popleft()
+                self._taking = stamp
             try:
                 self._take_in_order(stamp, valid, H, episode)
             except Exception:  # the loop must survive a bug in one update
                 log.exception("online update raised")
+            with self._cv:
+                self._taking = None
+                self._cv.notify_all()
             self._pub_progress.put(SyncProgress(service="planner", episode=episode,
                                                 stamp=stamp), stamp=stamp)
             self.counters["progress_published"] += 1
+
+    def _older_pending(self, stamp: float) -> bool:
+        """An estimate older than ``stamp`` [s sim] is queued or being taken (sync)."""
+        return ((self._taking is not None and self._taking < stamp)
+                or any(item[0] < stamp for item in self._queue))
 
     def _take_in_order(self, stamp: float, valid: bool, H: Observation, episode: int) -> None:
         """One estimate of the deterministic lockstep, after its gates."""
@@ -432,7 +442,7 @@ class OnlineUpdateLoop:
             0.0 if approach is None else approach.timings_ms.get("update", 0.0))
         self.last_update_ms.append(ms)
         self.counters["update_ms_max"] = max(self.counters["update_ms_max"], int(ms))
-        self._record(out, msg, t_act)
+        record_update(self.recorder, out, msg.revision, t_act)
         return True
 
     def _resend(self, t_act: float, min_period: float = 1.0) -> None:
@@ -474,16 +484,6 @@ class OnlineUpdateLoop:
         """sync: the controller takes ``revision``, sent stamped ``stamp``, then."""
         if self.sync.enabled:
             self._sync_feedback.sent(revision, stamp + HANDLE_LOOKAHEAD)
-
-    def _record(self, out: UpdateOutcome, msg: TrajectoryUpdate, t_act: float) -> None:
-        """Each update's joint curves into the Rerun recording (when recording)."""
-        rec = self.recorder
-        if rec is None or not rec.enabled:
-            return
-        try:
-            log_update_curves(rec, out, msg.revision, t_act)
-        except Exception:  # logging must never break the loop
-            log.exception("recording the update failed")
 
     def stop(self) -> None:
         """Disarm the schedule (a move without a grasp replaced the plan)."""
