@@ -4,7 +4,7 @@ An offline plan for a moving object aims at the pose the estimate of its request
 predicts at the grasp time. While the arm waits at rest for the plan's start (the
 plan lead), later estimates can predict that pose centimetres away: a constant-turn
 filter learns the turn of a circular path in the first seconds of watching (on the
-recorded circular runs of docs/benchmarks.md the aim moved 37-86 mm during the lead),
+recorded circular runs of docs/models.md the aim moved 37-86 mm during the lead),
 and the online updates of segment 1 (Sec. 4.5) then have to absorb all of it; where
 their QPs fail the fingers close off the object. So once, as late in the lead as the
 solve allows, the launcher compares the newest estimate's prediction of the grasp-time
@@ -29,9 +29,9 @@ __all__ = ["REPLAN_MARGIN_S", "REPLAN_SHIFT_M", "SOLVE_FACTOR", "ReplanCheck", "
            "grasp_time", "note_replan", "predicted_position", "replan_block", "replan_check",
            "wants_replan_check"]
 
-#: [m] the grasp-time pose moved this far: re-plan. CHOSEN: on the recorded runs of
-#: docs/benchmarks.md ("Re-plan from rest") the segment-1 updates absorbed shifts up
-#: to ~10 mm without a failed QP; larger ones failed in some episodes
+#: [m] the grasp-time pose moved this far: re-plan. CHOSEN (``bench.lead_shift`` over
+#: 30 recorded episodes, docs/models.md "A re-plan from rest"): none of the 13 whose aim
+#: moved at most 10 mm in the lead had a failed segment-1 QP, 3 of the 17 above did
 REPLAN_SHIFT_M = 0.010
 #: [s sim] the check comes this long before the plan's start in the deterministic
 #: lockstep (the sim waits for the solve; >= 2 x the controller's 50 ms lookahead)

@@ -210,3 +210,35 @@ def test_the_summary_says_a_replan_and_a_refusal() -> None:
     refused = recorded(replan={**replan_block(4.8), "asked": 1, "refused": "(late) x"})
     assert "a re-plan was refused ((late) x): the first plan ran" in summary(
         refused, Path("r.json")).splitlines()[0]
+
+
+def test_bench_lead_shift_reads_the_aims_shift_from_a_recorded_run(tmp_path, monkeypatch
+                                                                    ) -> None:
+    """bench.lead_shift: the plan request's estimate against the later ones, in the lead
+    (before the executed plan's start) and in segment 1, at that plan's grasp time."""
+    import json
+
+    from bench import lead_shift
+
+    p0 = np.array([0.6, 0.0, 0.2])
+    messages = [SimpleNamespace(key="estimator/object_pose", message=_estimate(p0),
+                                envelope=SimpleNamespace(stamp=2.0, valid=True)),
+                SimpleNamespace(key="planner/plan_request", message=None,
+                                envelope=SimpleNamespace(stamp=2.0, valid=True))]
+    for s, vy in ((3.0, 0.004), (4.5, 0.008), (6.0, 0.012)):  # [s], [m/s] sideways
+        messages.append(SimpleNamespace(
+            key="estimator/object_pose", message=_estimate(p0 + [0.03 * (s - 2.0), 0, 0],
+                                                           (0.03, vy, 0.0)),
+            envelope=SimpleNamespace(stamp=s, valid=True)))
+    messages.append(SimpleNamespace(key="planner/plan", message=_plan(),
+                                    envelope=SimpleNamespace(stamp=2.0, valid=True)))
+    monkeypatch.setattr(lead_shift, "read_messages", lambda path: iter(messages))
+    (tmp_path / "result.json").write_text(json.dumps({
+        "grasp_point_error_mm": 3.0, "success": True, "replan": {"made": 0},
+        "service_counters": {"planner": {"updates_published": 5, "updates_failed_qp": 1}}}))
+    row = lead_shift.lead_shifts(tmp_path)
+    assert row["start_s"] == T_START and row["grasp_s"] == T_GRASP
+    assert row["lead_shift_max_mm"] == pytest.approx(1e3 * 0.008 * (T_GRASP - 4.5))
+    assert row["lead_shift_end_mm"] == pytest.approx(1e3 * 0.008 * (T_GRASP - 4.5))
+    assert row["segment1_shift_max_mm"] == pytest.approx(1e3 * 0.012 * (T_GRASP - 6.0))
+    assert row["updates_failed_qp"] == 1 and row["replanned"] is False

@@ -1,0 +1,95 @@
+"""How far a moving object's grasp-time aim moves during the plan lead and segment 1,
+read from recorded runs (issue 17, the figures behind ``launcher.replan``).
+
+``python -m bench.lead_shift RUN_DIR [RUN_DIR ...] --json F``: for every run folder
+(``runs/<id>`` or bench.dynamic's ``--out`` folder ``seed<k>``, with ``result.json``
+and ``messages.dgrec``) the first plan request's estimate predicts the object origin
+at the executed plan's grasp time (``launcher.replan.predicted_position``); every later
+valid estimate predicts it again. Printed and written per run: the largest shift during
+the lead (before the plan's start) and at its end, the largest during segment 1, the
+grasp-point error |G - g|, the online updates published and the planner's failed
+approach and grasp QPs (``updates_failed_qp``), and whether the run re-planned.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from bench.report import emit
+from launcher.message_log import read_messages
+from launcher.replan import grasp_time, predicted_position
+
+__all__ = ["lead_shifts", "main"]
+
+
+def lead_shifts(run_dir: Path) -> dict | None:
+    """The figures of one run folder (module docstring), None without a plan."""
+    result = json.loads((run_dir / "result.json").read_text())
+    estimates: list[tuple[float, object]] = []
+    request, plans = None, []
+    for m in read_messages(run_dir / "messages.dgrec"):
+        if m.key == "estimator/object_pose" and m.envelope.valid:
+            estimates.append((m.envelope.stamp, m.message))
+        elif m.key == "planner/plan_request" and request is None:
+            request = m.envelope.stamp
+        elif m.key == "planner/plan":
+            plans.append(m.message)
+    if request is None or not plans:
+        return None
+    plan = plans[-1]  # the executed one (a re-plan comes last)
+    t_start = min(s.t_start for s in plan.segments)
+    t_grasp = grasp_time(plan)
+    first = [e for s, e in estimates if s <= request + 1e-9]
+    if not first:
+        return None
+    aim = predicted_position(first[-1], request, t_grasp)
+
+    def shifts(t0: float, t1: float) -> list[float]:
+        return [1e3 * float(np.linalg.norm(predicted_position(e, s, t_grasp) - aim))
+                for s, e in estimates if t0 < s <= t1
+                and getattr(e, "linear_velocity", None) is not None]
+
+    lead, seg1 = shifts(request, t_start), shifts(t_start, t_grasp)
+    planner = (result.get("service_counters") or {}).get("planner", {})
+    return {"run": run_dir.name, "request_s": request, "start_s": t_start,
+            "grasp_s": t_grasp, "lead_shift_max_mm": max(lead, default=0.0),
+            "lead_shift_end_mm": lead[-1] if lead else 0.0,
+            "segment1_shift_max_mm": max(seg1, default=0.0),
+            "grasp_point_error_mm": result.get("grasp_point_error_mm"),
+            "success": result.get("success"),
+            "updates_published": planner.get("updates_published"),
+            "updates_failed_qp": planner.get("updates_failed_qp"),
+            "replanned": bool((result.get("replan") or {}).get("made"))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path,
+                    help="run folders, or folders of them (bench.dynamic --out)")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    dirs: list[Path] = []
+    for d in args.runs:
+        dirs += [d] if (d / "result.json").exists() else sorted(
+            p.parent for p in d.glob("*/result.json"))
+    rows = [r for r in (lead_shifts(d) for d in dirs) if r is not None]
+    if not rows:
+        print("bench.lead_shift: no run with a plan", file=sys.stderr)
+        return 2
+    for r in rows:
+        print(f"{r['run']}: lead shift max {r['lead_shift_max_mm']:.1f} mm, end "
+              f"{r['lead_shift_end_mm']:.1f} mm, segment 1 max {r['segment1_shift_max_mm']:.1f}"
+              f" mm, |G - g| {r['grasp_point_error_mm'] or float('nan'):.1f} mm, updates "
+              f"{r['updates_published']}, failed QPs {r['updates_failed_qp']}, re-planned "
+              f"{r['replanned']}")
+    emit({"runs": [str(d) for d in args.runs], "rows": rows}, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
