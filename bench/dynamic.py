@@ -3,7 +3,7 @@
 ``python -m bench.dynamic --task linear|vary|circular|sinusoid|turntable|still
 --speed V [--speed-end V1] [--heading-deg H] --n N --seed S --json PATH [--q0 a|b]
 [--ideal | --realism] [--track-motion auto|on|off]
-[--motion-model constant_turn|constant_velocity]``
+[--motion-model constant_turn|constant_velocity] [--replan on|off] [--resume]``
 
 The tasks follow the field's dynamic-grasping benchmark (Akinola et al., IROS 2021;
 ``models.motion``): the support carries the object along a 1 m path, the heading drawn
@@ -13,6 +13,9 @@ estimator (never the truth), the realism profile by default. Success is launch.p
 (held between the fingers and lifted at least 5 cm above the support, stricter than the
 benchmark's 3 cm) and fails when the path ended before the fingers closed
 (``launcher.motion_eval``).
+
+``--resume`` keeps the episodes already in PATH (the same benchmark and commit; only
+``--n`` may grow) and runs the seeds it lacks, so that n = 100 can span sessions.
 
 The JSON written to PATH: ``success_rate`` with its Wilson 95 % interval, the time to
 grasp (sim time from the episode's start to the fingers closed: median, p95, mean),
@@ -128,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--replan", choices=("on", "off"), default="on",
                    help="launch.py --replan: re-plan from rest late in the plan lead when "
                         "the grasp-time aim moved (launcher.replan)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the episodes of --json (the same benchmark and commit) and "
+                        "run only the seeds it lacks")
     p.add_argument("--timeout", type=float, default=1800.0, help="[s wall] per episode")
     p.add_argument("--wall-timeout-scale", type=float, default=3.0)
     p.add_argument("--out", default=None, help="folder of the episodes' results")
@@ -138,6 +144,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(profile=None, mode="lockstep", sync="auto", realism_off=[],
                    no_online_updates=False)
     return p
+
+
+#: config entries a resumed run may change: the episode count and the results' folder
+RESUMABLE = ("n", "out")
+
+
+def _fixed(config: dict) -> dict:
+    return {k: v for k, v in config.items() if k not in RESUMABLE}
+
+
+def resumed_episodes(path: Path, config: dict) -> list[dict]:
+    """The episodes of an earlier run of the same benchmark in ``path`` (``--resume``):
+    its config must equal ``config`` but for :data:`RESUMABLE` (the same task, seeds'
+    start, options and commit), else ValueError; none when the file does not exist."""
+    if not path.exists():
+        return []
+    old = json.loads(path.read_text())
+    if (_fixed(old.get("config", {}))
+            != _fixed(json.loads(json.dumps(config, default=str)))):
+        raise ValueError(f"{path} is another run (config {old.get('config')}); give "
+                         "another --json or leave out --resume")
+    last = int(config["seed"]) + int(config["n"])
+    return [e for e in old.get("episodes", []) if config["seed"] <= int(e["seed"]) < last]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -164,13 +193,21 @@ def main(argv: list[str] | None = None) -> int:
     path.parent.mkdir(parents=True, exist_ok=True)
 
     def write(episodes: list[dict], complete: bool) -> dict:
+        episodes = sorted(episodes, key=lambda e: int(e["seed"]))
         report = {"config": config, "complete": complete, **dynamic_aggregate(episodes),
                   "episodes": episodes}
         path.write_text(json.dumps(report, indent=2, default=str) + "\n")
         return report
 
-    episodes: list[dict] = []
+    try:
+        episodes = resumed_episodes(path, config) if args.resume else []
+    except ValueError as exc:
+        print(f"bench.dynamic: {exc}", file=sys.stderr)
+        return 2
+    done = {int(e["seed"]) for e in episodes}
     for seed in range(args.seed, args.seed + args.n):
+        if seed in done:
+            continue
         e = episode(seed, args, out_dir)
         episodes.append(e)
         _print_episode(f"{spec}: ", e)

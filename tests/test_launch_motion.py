@@ -251,3 +251,26 @@ def test_bench_dynamic_builds_the_motion_spec_of_launch() -> None:
         motion_spec("vary", 0.05)
     with pytest.raises(MotionError):
         motion_spec("linear", 0.0)
+
+
+def test_bench_dynamic_resumes_only_the_same_benchmark(tmp_path) -> None:
+    """--resume keeps an earlier file's episodes of the seeds asked for when only n and
+    the results' folder differ; another task, option or commit is refused."""
+    import json
+
+    from bench.dynamic import resumed_episodes
+
+    config = {"task": "linear", "seed": 100, "n": 3, "out": "/a", "commit": "abc",
+              "replan": "on"}
+    path = tmp_path / "d.json"
+    assert resumed_episodes(path, config) == []  # nothing to resume
+    path.write_text(json.dumps({"config": config, "episodes": [
+        {"seed": 100, "success": True}, {"seed": 101, "success": False},
+        {"seed": 102, "success": True}]}))
+    more = {**config, "n": 10, "out": "/b"}
+    assert [e["seed"] for e in resumed_episodes(path, more)] == [100, 101, 102]
+    fewer = {**config, "n": 2}
+    assert [e["seed"] for e in resumed_episodes(path, fewer)] == [100, 101]
+    for changed in ({"commit": "def"}, {"replan": "off"}, {"seed": 101}):
+        with pytest.raises(ValueError, match="another run"):
+            resumed_episodes(path, {**config, **changed})
