@@ -74,15 +74,20 @@ def grasp_errors(obs: Observer, robot: Robot, t_grasp: float) -> dict:
 
 def t1_counts(obs: Observer, plan) -> dict:
     """Vision measurements (poses with status ok, i.e. Kalman measurement candidates) and
-    trajectory updates whose stamps fall in the approach segment T1 of ``plan``."""
+    trajectory updates whose stamps fall in the approach segment T1 of ``plan``, and the
+    updates valid from inside the swing T2 (a moving object's, issue 17)."""
     t1 = next((s for s in plan.segments if s.name == "approach"), None)
     if t1 is None:
         return {}
     a, b = t1.t_start, t1.t_start + t1.duration
+    t2 = next((s for s in plan.segments if s.name == "grasp"), None)
+    c = b if t2 is None else t2.t_start + t2.duration
     with obs.lock:
         meas = sum(a <= t <= b for t in obs.measurements)
         upd = len({u.revision for _, u in obs.traj_updates if a <= u.valid_from <= b})
-    return {"n_measurements_T1": int(meas), "n_traj_updates_T1": int(upd)}
+        swing = len({u.revision for _, u in obs.traj_updates if b < u.valid_from <= c})
+    return {"n_measurements_T1": int(meas), "n_traj_updates_T1": int(upd),
+            "n_traj_updates_T2": int(swing)}
 
 
 def update_wall_stats(obs: Observer) -> dict:

@@ -150,7 +150,8 @@ def test_t1_counts_count_each_revision_once() -> None:
     """Injected update faults send copies of the same revisions: they count once."""
     obs = launch_recorded.observer()
     plan = launch_recorded.plan()
-    assert t1_counts(obs, plan) == {"n_measurements_T1": 40, "n_traj_updates_T1": 49}
+    assert t1_counts(obs, plan) == {"n_measurements_T1": 40, "n_traj_updates_T1": 49,
+                                    "n_traj_updates_T2": 0}  # a still object
     obs.traj_updates = obs.traj_updates + obs.traj_updates[:10] + obs.traj_updates[-3:]
     assert t1_counts(obs, plan)["n_traj_updates_T1"] == 49
 
@@ -164,7 +165,10 @@ def test_t1_counts_only_inside_the_approach_segment() -> None:
     obs.traj_updates = [(stamp, update.model_copy(update={"revision": r, "valid_from": t}))
                         for r, t in ((1, a - 1e-3), (2, a), (3, b), (4, b + 1e-3), (5, 9.0))]
     obs.measurements = [a - 1e-3, a, (a + b) / 2, b, b + 1e-3]
-    assert t1_counts(obs, plan) == {"n_measurements_T1": 3, "n_traj_updates_T1": 2}
+    t2 = next(s for s in plan.segments if s.name == "grasp")
+    assert 9.0 > t2.t_start + t2.duration  # revision 5 is after the swing
+    assert t1_counts(obs, plan) == {"n_measurements_T1": 3, "n_traj_updates_T1": 2,
+                                    "n_traj_updates_T2": 1}  # revision 4, in the swing
     no_approach = plan.model_copy(update={"segments": [s for s in plan.segments
                                                        if s.name != "approach"]})
     assert t1_counts(obs, no_approach) == {}

@@ -7,7 +7,9 @@ worker thread (the offline queryable stays responsive):
 
 - while t_act < 0.9 T1: an update of segment 1 from t_act + dt' (``update_approach``);
 - then, once: segments 2 and 3 for the pose of the final segment 1
-  (``update_grasp_retreat``), retried on later estimates until the grasp starts.
+  (``update_grasp_retreat``), retried on later estimates until the grasp starts;
+- a moving object (issue 17): then the rest of segment 2 and segment 3 while the swing
+  runs (``services.planner.online.swing``).
 
 Each update is verified (joint, velocity, full-RNEA torque and image limits) before it
 is published as ``TrajectoryUpdate`` on topics.UPDATE with base_revision = the
@@ -15,20 +17,16 @@ revision it modifies, a new revision from the node's counter and ``compute_wall_
 (IK + QP + re-interpolation); a failed IK, QP or verification keeps the previous
 reference and is counted. Only the newest estimate is processed (older: skipped, counted).
 
-Revision feedback: the controller's ``RevisionAck`` (``controller/revision_ack``, at once
-after each plan or update it handled, and as a periodic report) carries ``accepted``
-(newest accepted) and ``seen`` (newest received). The loop keeps the state (segments and
-poses) of each revision it published and builds optimistically on its own newest one;
-when the feedback shows that a revision of that chain was handled but not accepted (or
-that the controller accepted a revision off the chain), the loop rolls back to the
-controller's accepted revision and bases the next update on it (``updates_rebased``).
-So one rejected update costs at most the updates already in flight.
+Revision feedback (the controller's ``RevisionAck``: ``accepted``, ``seen``): the loop
+keeps the state of each revision it published and builds on its own newest one; when a
+revision of that chain was handled but not accepted, it rolls back to the controller's
+accepted one (``updates_rebased``): a rejected update costs at most those in flight.
 
 Injected faults (``common.faults``, planner kinds, at the estimate's t_act):
 ``update_fail``; the wire faults: :mod:`services.planner.online_wire`.
 
-A moving object (``moving``, issue 17): an estimate with a velocity is predicted to the
-current end of segment 1 (:mod:`services.planner.moving`), and the update aims there.
+A moving object (``moving``, issue 17): an estimate with a velocity is predicted to T1
+(:mod:`services.planner.moving`), and the updates aim there.
 
 Online updates off (``enabled=False``, ``launch.py --no-online-updates``): the offline
 plan only; heartbeat ``online_updates_enabled`` (1/0), ``estimates_ignored_offline``.
@@ -64,6 +62,7 @@ from schemas.system import SyncProgress
 from services.planner.moving import Observation, aim, observation
 from services.planner.online import OnlineUpdater, UpdateOutcome
 from services.planner.online.snapshot import Snapshot, pose_change
+from services.planner.online.swing import swing_open, swing_over, swing_update_for
 from services.planner.online_feedback import SyncFeedback
 from services.planner.online_log import log_regrasp, log_update_curves, record_update
 from services.planner.online_wire import UpdateWire
@@ -95,8 +94,7 @@ class OnlineUpdateLoop:
         faults: the planner's injected faults (module docstring).
         recorder: each update's joint curves go into it (None or disabled: not logged).
         publish_plan: re-sends the reference to a restarted controller.
-        enabled: False: no online updates at all, the offline plan only (module
-            docstring); ``set_enabled`` changes it.
+        enabled: False: the offline plan only (module docstring; ``set_enabled``).
     """
 
     def __init__(self, bus: BusLike, next_revision: Callable[[], int],
@@ -374,6 +372,11 @@ class OnlineUpdateLoop:
             out = up.update_grasp_retreat(t_act)
             if not out.ok and out.failure == "horizon":
                 self._active = False
+        elif self.moving and not swing_over(up, t_act):  # issue 17: segment 2 runs
+            out = (swing_update_for(up, *aim(obs, up.segments["approach"].t_end), t_act,
+                                    self.min_change) if swing_open(up, t_act) else None)
+            if out is None or self._injected_failure(t_act):
+                return
         else:
             self._active = False
             return
@@ -407,11 +410,9 @@ class OnlineUpdateLoop:
 
     def _publish(self, out: UpdateOutcome, t_act: float,
                  approach: UpdateOutcome | None = None) -> bool:
-        """Send one successful update on the current head, adopt it, count and record
-        it; False when it is refused before sending (non-finite control points).
-        ``approach``: the re-selected approach ``out`` (its swing) was computed on; it is
-        adopted first and the message is valid from its time (the whole reference of
-        ``out`` includes it)."""
+        """Send one successful update on the current head, adopt, count and record it;
+        False when refused before sending (non-finite). ``approach``: the re-selected
+        approach ``out`` (its swing) was computed on, adopted first, valid from its time."""
         up = self.updater
         if not all(np.all(np.isfinite(s.spline.control_points)) for s in out.segments.values()):
             self.counters["updates_failed_verify"] += 1
@@ -446,10 +447,9 @@ class OnlineUpdateLoop:
         return True
 
     def _resend(self, t_act: float, min_period: float = 1.0) -> None:
-        """The controller restarted without a plan: send it the reference it had (the
-        revision it last accepted) as a new plan revision, which the controller joins
-        when the arm is still near it (services.controller.acceptance); at most once per
-        ``min_period`` [s wall], and only while the reference has not ended."""
+        """The controller restarted without a plan: send it the reference it last
+        accepted as a new plan revision, joined when the arm is still near it
+        (services.controller.acceptance); at most once per ``min_period`` [s wall]."""
         rev_old, self._resend_from = self._resend_from, None
         if self.publish_plan is None or self._plan is None:
             return

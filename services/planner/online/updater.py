@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -15,34 +14,12 @@ from services.planner.ik import hand_ik
 from services.planner.interpolate import segment_spline, spline_of
 from services.planner.online.config import OnlineConfig
 from services.planner.online.linearise import twist
+from services.planner.online.outcome import UpdateOutcome
 from services.planner.online.qp import QPResult, SegmentQP
 from services.planner.online.regrasp import hand_motion, plan_grasp, reselect
 from services.planner.online.verify import offset_within_bounds, verify_segments
 
 __all__ = ["OnlineUpdater", "UpdateOutcome"]
-
-
-@dataclass
-class UpdateOutcome:
-    """What one update computed; ``segments`` is the whole new reference when ok."""
-
-    ok: bool
-    kind: str  # "approach" or "grasp_retreat"
-    reason: str = ""
-    failure: str = ""  # "", "ik", "qp", "horizon", "verify"
-    valid_from: float = float("nan")
-    segments: dict[str, Segment] = field(default_factory=dict)
-    changed: tuple[str, ...] = ()
-    ddt: float = 0.0
-    timings_ms: dict[str, float] = field(default_factory=dict)
-    margins: dict[str, float] = field(default_factory=dict)
-    pose: np.ndarray | None = None
-    deviation: float = float("nan")  # max |dxi| of the (last) QP [rad, rad/s, rad/s^2, s]
-    qp_method: str = ""  # "kkt" (condensed equality optimum) or "osqp" (an inequality active)
-    phi_g: float = float("nan")  # [rad] the grasp angle the new reference is made for
-    regrasped: bool = False  # phi_g re-selected: the moved grasp pose was out of reach
-    ik_reason: str = ""  # why the IK at the old phi_g failed (when regrasped)
-    velocity: np.ndarray | None = None  # [m/s] the moving object's, with ``pose``
 
 
 #: the first pass of a re-linearised grasp QP tracks within this many bands
@@ -155,6 +132,8 @@ class OnlineUpdater:
             if out.velocity is not None:
                 self.velocity_approach = out.velocity.copy()
         else:
+            if out.kind == "swing":  # segment 1 is over: the new aim is both segments'
+                self.pose_approach, self.velocity_approach = out.pose, out.velocity.copy()
             self.pose_grasp = self.pose_approach.copy()
             self.phi_grasp = self.phi_approach
             self.velocity_grasp = self.velocity_approach.copy()
@@ -202,7 +181,9 @@ class OnlineUpdater:
         bends the wrist most). Beyond the bounds the updates keep (``_inside_bounds``)
         both go as planned (counted as ``wire_offsets_refused``)."""
         out = dict(segments)
-        if "approach" in out and "grasp" in out:
+        # (a swing updated while it runs starts after segment 1's end: nothing to close)
+        if "approach" in out and "grasp" in out and (
+                out["grasp"].t_start <= out["approach"].t_end + 1e-9):
             a, g = out["approach"], out["grasp"]
             gap = a.evaluate(a.t_end)[0] - g.evaluate(g.t_start)[0]  # [rad]
             moved = {"grasp": g.offset(joint_offset(g, gap))}
@@ -383,12 +364,12 @@ class OnlineUpdater:
         t0, c0 = time.perf_counter(), time.thread_time()
         cfg = self.config
         out = UpdateOutcome(False, "grasp_retreat", pose=self.pose_approach.copy())
-        g, r, a = self.segments["grasp"], self.segments["retreat"], self.segments["approach"]
+        g, a = self.segments["grasp"], self.segments["approach"]
         vf = out.valid_from = t_act + cfg.dt_prime
         if vf > g.t_start:
             out.failure, out.reason = "horizon", "the grasp has started"
             return out
-        Ng, Nr = self.n["grasp"], self.n["retreat"]
+        Ng = self.n["grasp"]
         q, qd, u, dt = self._nodes(g, g.t_start, Ng)
         qa, qda, _ = a.sample(np.array([a.t_end]))
         dx_start = np.concatenate([qa[:, 0] - q[:, 0], qda[:, 0] - qd[:, 0]])
@@ -413,10 +394,21 @@ class OnlineUpdater:
             out.failure, out.reason = "qp", f"OSQP (grasp): {res.status}"
             return out
         g_new = Segment("grasp", g.t_start, g.duration, segment_spline(*nodes, g.duration))
+        return self._with_retreat(out, res, g_new, q_end, dqd_end, (t0, c0, t1, t2), verify)
+
+    def _with_retreat(self, out: UpdateOutcome, res: QPResult, g_new: Segment,
+                      q_end: np.ndarray, dqd_end: np.ndarray, clocks: tuple[float, ...],
+                      verify: bool) -> UpdateOutcome:
+        """Finish a swing update: the retreat (once, (4.68)) from the new swing's end
+        (q_end [rad], dqd_end [rad/s] added to its planned velocity), timings, checks.
+        ``clocks``: (start, its thread CPU, IK start, QP start)."""
+        t0, c0, t1, t2 = clocks
+        r, Nr = self.segments["retreat"], self.n["retreat"]
         q3, qd3, u3, dt3 = self._nodes(r, r.t_start, Nr)
         dx3 = np.concatenate([q_end - q3[:, 0], dqd_end])
         res3 = self.qp["retreat"].solve(self.model, self.data, q3, qd3, u3, dt3, dx3,
-                                        np.zeros(14), fix_u_end=False, ddt_max=cfg.ddt_max)
+                                        np.zeros(14), fix_u_end=False,
+                                        ddt_max=self.config.ddt_max)
         t3 = time.perf_counter()
         out.timings_ms.update(ik=(t2 - t1) * 1e3, qp=(t3 - t2) * 1e3)
         if not res3.ok:
