@@ -44,15 +44,19 @@ def _updater(out, plan) -> OnlineUpdater:
     return up
 
 
-def test_the_swing_is_updated_while_it_runs_without_a_jump(setup) -> None:
+@pytest.mark.parametrize("scale", [1.0, 3.0])  # 4.5 mm and 10 mm/s; 13 mm and 30 mm/s
+def test_the_swing_is_updated_while_it_runs_without_a_jump(setup, scale: float) -> None:
+    """Also a correction of centimetres: ramped in (the whole of it at the first node
+    after valid-from was primal infeasible in the stack)."""
     out, plan = setup
+    dp, dv = scale * DP, scale * DV
     up = _updater(out, plan)
     g_old, r_old = up.segments["grasp"], up.segments["retreat"]
     t_act = g_old.t_start + 0.05  # the fingers are closing
     assert swing_open(up, t_act) and not swing_over(up, t_act)
     H = out.object_pose.copy()
-    H[:3, 3] += DP
-    res = update_swing(up, H, t_act, VELOCITY + DV)
+    H[:3, 3] += dp
+    res = update_swing(up, H, t_act, VELOCITY + dv)
     assert res.ok, res.reason
     assert res.kind == "swing" and res.changed == ("grasp", "retreat")
     vf = t_act + up.config.dt_prime
@@ -68,10 +72,10 @@ def test_the_swing_is_updated_while_it_runs_without_a_jump(setup) -> None:
     q_old, qd_old, _ = (x[:, 0] for x in g_old.sample(np.array([g_old.t_end])))
     q_new, qd_new, _ = (x[:, 0] for x in g_new.sample(np.array([g_new.t_end])))
     shift = robot.fk(q_new, "hand")[:3, 3] - robot.fk(q_old, "hand")[:3, 3]
-    np.testing.assert_allclose(shift, DP + DV * g_old.duration, atol=1.5e-3)
+    np.testing.assert_allclose(shift, dp + dv * g_old.duration, atol=1.5e-3 * scale)
     dv_hand = (robot.jacobian(q_new, "hand")[:3] @ qd_new
                - robot.jacobian(q_old, "hand")[:3] @ qd_old)
-    np.testing.assert_allclose(dv_hand, DV, atol=2e-3)
+    np.testing.assert_allclose(dv_hand, dv, atol=2e-3 * scale)
     # the retreat starts where the new swing ends, at the same time as planned
     assert r_new.t_start == pytest.approx(r_old.t_start)
     for a, b in zip(g_new.evaluate(g_new.t_end), r_new.evaluate(r_new.t_start), strict=True):
@@ -79,7 +83,7 @@ def test_the_swing_is_updated_while_it_runs_without_a_jump(setup) -> None:
     # adopted: both poses are the new aim, nothing pending
     up.commit(res)
     np.testing.assert_allclose(up.pose_grasp, H)
-    np.testing.assert_allclose(up.velocity_grasp, VELOCITY + DV)
+    np.testing.assert_allclose(up.velocity_grasp, VELOCITY + dv)
     assert not up.grasp_pending
 
 

@@ -8,7 +8,8 @@ velocity: H_new and v_new against the pose and velocity segments 2, 3 were made 
 t_v = t_act + dt' to its planned end T1 + T2 (the fingers keep their timing), is
 re-sampled at the grasp QP's nodes and solved again with its hand poses moved rigidly
 by Delta H = H_new H_grasp^-1 and carried by (v_new - v_grasp)(t_k - T1) (the same
-linearised tracking as the update before the grasp); it starts on the current
+linearised tracking as the update before the grasp), the correction ramped in over the
+first half of the rest (``RAMP_FRACTION``: the hand cannot jump); it starts on the current
 reference at t_v (x_S unchanged: no jump) and ends at the IK of the moved end pose,
 moving with the object; the retreat is solved again from there. Only while segment 1
 ended where segments 2, 3 begin (no update of segment 1 left unanswered), and while
@@ -20,7 +21,9 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
+from models.prediction import rotation_exp
 from models.trajectory import Segment
 from services.planner.errors import IKError
 from services.planner.interpolate import segment_spline
@@ -32,6 +35,12 @@ __all__ = ["MIN_SWING_HORIZON_S", "swing_open", "swing_over", "swing_update_for"
 
 #: [s] no update over a shorter rest of the swing (its QP needs room to move the nodes)
 MIN_SWING_HORIZON_S = 0.15
+#: the correction is ramped in over this fraction of the rest of the swing. CHOSEN: the
+#: hand cannot jump at valid-from, where the swing starts on the current reference (in
+#: the stack, vary 5 -> 3 cm/s seed 100, every swing QP with the whole correction at the
+#: first node after it was primal infeasible), and should be done before the fingers
+#: close on the object, in the second half of T2
+RAMP_FRACTION = 0.5
 
 
 def swing_open(up, t_act: float) -> bool:
@@ -43,6 +52,23 @@ def swing_open(up, t_act: float) -> bool:
         return False
     vf = t_act + up.config.dt_prime
     return g.t_start < vf <= g.t_end - MIN_SWING_HORIZON_S
+
+
+def _ramp(x: float) -> float:
+    """The share of the correction at the fraction x of the rest of the swing: 0 at
+    valid-from (the hand is where the reference is), all of it from
+    :data:`RAMP_FRACTION` on, smooth (C1) in between."""
+    s = min(1.0, max(0.0, x / RAMP_FRACTION))
+    return s * s * (3.0 - 2.0 * s)
+
+
+def _partial(dH: np.ndarray, w: float) -> np.ndarray:
+    """A share ``w`` of the rigid motion dH: its rotation vector and translation scaled
+    by w (identity at 0, dH at 1)."""
+    out = np.eye(4)
+    out[:3, :3] = rotation_exp(w * Rotation.from_matrix(dH[:3, :3]).as_rotvec())
+    out[:3, 3] = w * dH[:3, 3]
+    return out
 
 
 def swing_over(up, t_act: float) -> bool:
@@ -86,9 +112,10 @@ def update_swing(up, transform_object_to_base: np.ndarray, t_act: float,
     dv = v_new - up.velocity_grasp
     since_t1 = vf - g.t_start + dt * np.arange(n + 1)  # [s] node times after T1
 
-    def moved(k: int) -> np.ndarray:
-        H = dH @ up.robot.fk(q[:, k], "hand")
-        H[:3, 3] += dv * since_t1[k]
+    def moved(k: int) -> np.ndarray:  # ramped in: the hand cannot jump at t_v
+        w = _ramp(k / n)
+        H = _partial(dH, w) @ up.robot.fk(q[:, k], "hand")
+        H[:3, 3] += w * dv * since_t1[k]
         return H
 
     targets = [moved(k) for k in range(n + 1)]
