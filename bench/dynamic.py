@@ -101,6 +101,8 @@ def dynamic_aggregate(episodes: list[dict]) -> dict:
                                                     for m in motion]),
         "path_ended_before_grasp": sum(bool(m.get("path_ended_before_grasp"))
                                        for m in motion),
+        "grasp_point_error_closed_mm": _stats([e.get("grasp_point_error_closed_mm")
+                                               for e in episodes]),
         "episodes_replanned": sum(bool((e.get("replan") or {}).get("made")) for e in episodes),
         "replans_refused": sum(bool((e.get("replan") or {}).get("refused")) for e in episodes),
     })
@@ -214,7 +216,8 @@ def main(argv: list[str] | None = None) -> int:
         write(episodes, complete=False)
     report = write(episodes, complete=True)
     keys = ("n", "successes", "success_rate", "success_rate_wilson95", "time_to_grasp_s",
-            "grasp_point_error_mm", "prediction_error_1s_mm_median_of_episodes",
+            "grasp_point_error_mm", "grasp_point_error_closed_mm",
+            "prediction_error_1s_mm_median_of_episodes",
             "path_ended_before_grasp", "failures")
     print(json.dumps({k: report[k] for k in keys}, indent=2, default=str))
     return 0

@@ -46,6 +46,7 @@ from launcher.profile import parse_effect
 ROOT = Path(__file__).resolve().parents[1]
 SUMMARY_KEYS = ("success", "reason", "lift_height_m", "held_between_fingers", "T1", "T2", "T3",
                 "offline_plan_wall_s", "wall_s", "grasp_point_error_mm",
+                "grasp_point_error_closed_mm",
                 "estimate_error_at_grasp", "estimate_error_at_plan", "n_kf_updates",
                 "n_traj_updates", "n_measurements_T1", "n_traj_updates_T1", "n_traj_updates_T2",
                 "deadline_misses", "unsafe_events", "restarts", "run_id",

@@ -7,8 +7,10 @@ and ``messages.dgrec``) the first plan request's estimate predicts the object or
 at the executed plan's grasp time (``launcher.replan.predicted_position``); every later
 valid estimate predicts it again. Printed and written per run: the largest shift during
 the lead (before the plan's start) and at its end, the largest during segment 1, the
-grasp-point error |G - g|, the online updates published and the planner's failed
-approach and grasp QPs (``updates_failed_qp``), and whether the run re-planned.
+grasp-point error |G - g| of the result and, from the recorded joint states and truth,
+at the executed plan's T1 and once the fingers closed (T1 + T2; for runs older than
+result.json's ``grasp_point_error_closed_mm``), the online updates published and the
+planner's failed QPs (``updates_failed_qp``), and whether the run re-planned.
 """
 
 from __future__ import annotations
@@ -21,20 +23,31 @@ from pathlib import Path
 import numpy as np
 
 from bench.report import emit
+from common.convert import matrix_from_pose
+from launcher.evaluation import grasp_point_error_m
 from launcher.message_log import read_messages
 from launcher.replan import grasp_time, predicted_position
+from models.robot import Robot
 
 __all__ = ["lead_shifts", "main"]
+
+ROBOT = Robot()
 
 
 def lead_shifts(run_dir: Path) -> dict | None:
     """The figures of one run folder (module docstring), None without a plan."""
     result = json.loads((run_dir / "result.json").read_text())
     estimates: list[tuple[float, object]] = []
+    states: list[tuple[float, object]] = []
+    truths: list[tuple[float, object]] = []
     request, plans = None, []
     for m in read_messages(run_dir / "messages.dgrec"):
         if m.key == "estimator/object_pose" and m.envelope.valid:
             estimates.append((m.envelope.stamp, m.message))
+        elif m.key == "sim/joint_state":
+            states.append((m.envelope.stamp, m.message))
+        elif m.key == "sim/truth":
+            truths.append((m.envelope.stamp, m.message))
         elif m.key == "planner/plan_request" and request is None:
             request = m.envelope.stamp
         elif m.key == "planner/plan":
@@ -55,12 +68,24 @@ def lead_shifts(run_dir: Path) -> dict | None:
                 and getattr(e, "linear_velocity", None) is not None]
 
     lead, seg1 = shifts(request, t_start), shifts(t_start, t_grasp)
+    swing = next(seg for seg in plan.segments if seg.name == "grasp")
+
+    def closing_error(t: float) -> float | None:
+        """|G - g| [mm] at the samples nearest to t (launcher.evaluation's figure)."""
+        if not states or not truths:
+            return None
+        _, js = min(states, key=lambda x: abs(x[0] - t))
+        _, tr = min(truths, key=lambda x: abs(x[0] - t))
+        return 1e3 * grasp_point_error_m(ROBOT, np.asarray(js.q), np.asarray(js.q_h),
+                                         matrix_from_pose(tr.pose_obj_in_base))
     planner = (result.get("service_counters") or {}).get("planner", {})
     return {"run": run_dir.name, "request_s": request, "start_s": t_start,
             "grasp_s": t_grasp, "lead_shift_max_mm": max(lead, default=0.0),
             "lead_shift_end_mm": lead[-1] if lead else 0.0,
             "segment1_shift_max_mm": max(seg1, default=0.0),
             "grasp_point_error_mm": result.get("grasp_point_error_mm"),
+            "grasp_point_error_T1_mm": closing_error(swing.t_start),
+            "grasp_point_error_closed_mm": closing_error(swing.t_start + swing.duration),
             "success": result.get("success"),
             "updates_published": planner.get("updates_published"),
             "updates_failed_qp": planner.get("updates_failed_qp"),
@@ -84,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"{r['run']}: lead shift max {r['lead_shift_max_mm']:.1f} mm, end "
               f"{r['lead_shift_end_mm']:.1f} mm, segment 1 max {r['segment1_shift_max_mm']:.1f}"
-              f" mm, |G - g| {r['grasp_point_error_mm'] or float('nan'):.1f} mm, updates "
+              f" mm, |G - g| {r['grasp_point_error_mm'] or float('nan'):.1f} mm (closed "
+              f"{r['grasp_point_error_closed_mm'] or float('nan'):.1f} mm), updates "
               f"{r['updates_published']}, failed QPs {r['updates_failed_qp']}, re-planned "
               f"{r['replanned']}")
     emit({"runs": [str(d) for d in args.runs], "rows": rows}, args.json)

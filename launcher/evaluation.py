@@ -65,11 +65,20 @@ def grasp_errors(obs: Observer, robot: Robot, t_grasp: float) -> dict:
             "rotation_deg": float(np.rad2deg(rotation_angle_between(H_e[:3, :3],
                                                                     H_t[:3, :3])))}
     if state is not None and truth is not None:
-        H_h = robot.fk(state[1], "hand")
-        G = H_h[:3, :3] @ hand.finger_points(state[2])["G"] + H_h[:3, 3]
-        g = truth[1][:3, :3] @ grasp_object.GRASP_POINT_OBJECT + truth[1][:3, 3]
-        out["grasp_point_error_mm"] = float(np.linalg.norm(G - g) * 1e3)
+        out["grasp_point_error_mm"] = 1e3 * grasp_point_error_m(robot, state[1], state[2],
+                                                                truth[1])
     return out
+
+
+def grasp_point_error_m(robot: Robot, q: np.ndarray, q_h: np.ndarray,
+                        transform_object_to_base: np.ndarray) -> float:
+    """|G - g| [m]: the hand's grasp point G between the fingertips (4.9) at the joints q,
+    q_h [rad] against the object's grasp point g at its true H_0^o."""
+    H_h = robot.fk(q, "hand")
+    G = H_h[:3, :3] @ hand.finger_points(q_h)["G"] + H_h[:3, 3]
+    H_o = transform_object_to_base
+    g = H_o[:3, :3] @ grasp_object.GRASP_POINT_OBJECT + H_o[:3, 3]
+    return float(np.linalg.norm(G - g))
 
 
 def t1_counts(obs: Observer, plan) -> dict:
@@ -138,9 +147,13 @@ def judge_episode(obs: Observer, robot: Robot, plan, H_est: np.ndarray,
         out["estimate_error_at_plan"] = estimate_error(H_est, first)
         out["object_pose"] = {"position": list(first.pose_obj_in_base.position),
                               "quat_wxyz": list(first.pose_obj_in_base.quat_wxyz)}
-    t_grasp = next((s.t_start for s in plan.segments if s.name == "grasp"), None)
-    if t_grasp is not None:
-        out.update(grasp_errors(obs, robot, t_grasp))
+    swing = next((s for s in plan.segments if s.name == "grasp"), None)
+    if swing is not None:
+        out.update(grasp_errors(obs, robot, swing.t_start))
+        # and once the fingers have closed (T1 + T2): where segment-2 updates act
+        closed = grasp_errors(obs, robot, swing.t_start + swing.duration)
+        if "grasp_point_error_mm" in closed:
+            out["grasp_point_error_closed_mm"] = closed["grasp_point_error_mm"]
     out.update(t1_counts(obs, plan))
     return out
 

@@ -193,7 +193,9 @@ def summary(result: dict, path: Path) -> str:
         f"  T1 / T2 / T3 = {_fmt(r.get('T1'))} / {_fmt(r.get('T2'))} / {_fmt(r.get('T3'))} s,"
         f" offline plan {_fmt(r.get('offline_plan_wall_s'), '.2f', ' s')} wall,"
         f" plan lead {_fmt(r.get('plan_lead_s'), 'g', ' s')}",
-        f"  |G - g| at finger closing {_fmt(r.get('grasp_point_error_mm'), '.2f', ' mm')}; "
+        f"  |G - g| at finger closing {_fmt(r.get('grasp_point_error_mm'), '.2f', ' mm')}"
+        + ("" if r.get("grasp_point_error_closed_mm") is None else
+           f" (closed {_fmt(r['grasp_point_error_closed_mm'], '.2f', ' mm')})") + "; "
         f"estimate error {_fmt(est.get('translation_mm'), '.2f', ' mm')} / "
         f"{_fmt(est.get('rotation_deg'), '.2f', ' deg')}",
         f"  {_fmt(r.get('n_kf_updates'), 'd')} Kalman updates, "

@@ -69,6 +69,11 @@ def test_the_recorded_run_is_judged_as_it_was(robot: Robot) -> None:
                                                            abs=1e-6)
     assert (out["n_measurements_T1"], out["n_traj_updates_T1"]) == (40, 49)
     assert (rec["n_measurements_T1"], rec["n_traj_updates_T1"]) == (40, 49)
+    # once the fingers closed (T1 + T2): the same error, at the swing's end
+    swing = next(s for s in launch_recorded.plan().segments if s.name == "grasp")
+    at_end = grasp_errors(launch_recorded.observer(), robot, swing.t_start + swing.duration)
+    assert out["grasp_point_error_closed_mm"] == at_end["grasp_point_error_mm"]
+    assert out["grasp_point_error_closed_mm"] != pytest.approx(out["grasp_point_error_mm"])
 
 
 @pytest.mark.parametrize("links", [(FINGERTIP_LINKS[0],), (FINGERTIP_LINKS[1],), ()])
