@@ -49,7 +49,7 @@ from models.params import SCENARIO
 from schemas.planning import StudyRequest
 from services.planner.config import PlannerConfig
 from services.planner.planner import PROBLEMS, OfflinePlanner
-from services.planner.study import VARIANTS, plan_pose
+from services.planner.study import plan_pose, study_config
 
 THESIS_TABLE_6_1 = {"4.7": (20000, 100.0), "4.17": (19598, 98.0), "4.19": (20000, 100.0),
                     "4.30": (13440, 67.2), "4.44": (18780, 93.9), "4.46": (15845, 79.2)}
@@ -184,7 +184,7 @@ def run(n: int, seed: int, q0_name: str, config: PlannerConfig,
 
 def run_pool(n: int, seed: int, q0_name: str, variant: str, printed: bool, workers: int,
              rows: RowsFile, remote: int = 0, listen: str | None = None,
-             pool_id: str | None = None) -> dict:
+             pool_id: str | None = None, max_wall_time: float | None = None) -> dict:
     """:func:`run` by a pool of ``workers`` planner services on this host and ``remote``
     on others (``bench.planner_pool``)."""
     seeds = range(seed, seed + n)
@@ -197,7 +197,8 @@ def run_pool(n: int, seed: int, q0_name: str, variant: str, printed: bool, worke
                          remote=remote, listen=listen) as pool:
             # every worker builds the planners first: the rate counts planning only
             pool.warm_up(StudyRequest(request_id="warm-up", seed=0, variant=variant,
-                                      printed=printed, warm_up=True))
+                                      printed=printed, warm_up=True,
+                                      max_wall_time_s=max_wall_time))
             startup_s = time.perf_counter() - t0
             progress = Progress(n, n - len(todo),
                                 sum(bool(r["verified"]) for k, r in rows.rows.items()
@@ -209,14 +210,15 @@ def run_pool(n: int, seed: int, q0_name: str, variant: str, printed: bool, worke
 
             failed = pool.run(todo, lambda s: StudyRequest(
                 request_id=f"pose-{s}", seed=s, start_state=q0_name, variant=variant,
-                printed=printed), on_row)
+                printed=printed, max_wall_time_s=max_wall_time), on_row)
         sys.stderr.write("\n")
     done = [rows.rows[s] for s in seeds if s in rows.rows]
     if not done:
         raise PoolError(f"no pose was planned ({len(failed)} failed)")
-    config = VARIANTS[variant]()
+    config = study_config(variant, max_wall_time)
     result = result_of(done, len(done), seed, q0_name, config,
-                       PlannerConfig.thesis() if printed and variant != "thesis" else None)
+                       study_config("thesis", max_wall_time)
+                       if printed and variant != "thesis" else None)
     result.update(n_requested=n, workers=workers, remote_workers=remote,
                   poses_this_run=len(todo) - len(failed),
                   startup_s=startup_s if todo else None, seeds_failed=failed,
@@ -288,6 +290,40 @@ def print_table(result: dict, variant: str = "default") -> None:
     print(f"plan wall time [s]: median {w['median']:.3f}  p95 {w['p95']:.3f}  max {w['max']:.3f}")
 
 
+def report_rows(path: Path, json_path: Path | None) -> int:
+    """``--report-rows``: the report of a rows file (``bench.planner_pool.RowsFile``) as it
+    stands, nothing planned: its study's seeds from the first one up to the first one
+    missing (a run in progress answers out of order), with the commit it was run at."""
+    lines = path.read_text().splitlines()
+    study = json.loads(lines[0])["study"]
+    rows: dict[int, dict] = {}
+    for line in lines[1:]:
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:  # a line cut by an interruption
+            continue
+        rows[int(row["seed"])] = row
+    seed, n = int(study["seed"]), 0
+    while seed + n in rows:
+        n += 1
+    if n == 0:
+        print(f"bench.offline_planning: no row of seed {seed} in {path}", file=sys.stderr)
+        return 2
+    variant = study["variant"]
+    wall = study.get("max_wall_time")
+    result = result_of([rows[seed + k] for k in range(n)], n, seed, study["q0"],
+                       study_config(variant, wall), study_config("thesis", wall)
+                       if study["printed"] and variant != "thesis" else None)
+    result.update(study=study, rows_in_file=len(rows), complete=False)
+    print_table(result, variant)
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(result, indent=1))
+        scatter_matrix(result["rows"][:10000], json_path.with_suffix(".png"))
+        print(f"wrote {json_path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=100)
@@ -320,15 +356,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true",
                     help="plan only the poses not in --rows yet (the same study and "
                          "commit); without it the rows file starts afresh")
+    ap.add_argument("--report-rows", type=Path, default=None, metavar="ROWS",
+                    help="plan nothing: report the rows file ROWS as it stands (of any "
+                         "commit; an unfinished run's figures so far, complete: false)")
+    ap.add_argument("--max-wall-time", type=float, default=None, metavar="S",
+                    help="[s] IPOPT's max_wall_time for every solve (default: the "
+                         "variant's 10 s): Table 6.1 counts IPOPT's own verdict, which a "
+                         "loaded machine's clock must not cut")
     args = ap.parse_args(argv)
-    cfg = VARIANTS[args.variant]()
-    printed = None if args.no_printed or args.variant == "thesis" else PlannerConfig.thesis()
+    if args.report_rows is not None:
+        return report_rows(args.report_rows, args.json)
+    cfg = study_config(args.variant, args.max_wall_time)
+    printed = (None if args.no_printed or args.variant == "thesis"
+               else study_config("thesis", args.max_wall_time))
     rows_path = args.rows or (args.json.with_suffix(".rows.jsonl") if args.json else None)
     if args.remote_workers and (args.listen is None or args.pool_id is None):
         ap.error("--remote-workers needs --listen (the endpoint they connect to) and "
                  "--pool-id (the namespaces they are started in)")
     study = {"seed": args.seed, "q0": args.q0, "variant": args.variant,
-             "printed": printed is not None, "commit": source_revision()["commit"]}
+             "printed": printed is not None, "commit": source_revision()["commit"],
+             **({} if args.max_wall_time is None else {"max_wall_time": args.max_wall_time})}
     if rows_path is not None and not args.resume and rows_path.exists():
         rows_path.unlink()  # a new run measures afresh
     rows = RowsFile(rows_path, study) if rows_path is not None else None
@@ -336,7 +383,8 @@ def main(argv: list[str] | None = None) -> int:
         if rows is None:
             ap.error("--workers needs --json or --rows (the rows are kept per pose)")
         result = run_pool(args.n, args.seed, args.q0, args.variant, printed is not None,
-                          args.workers, rows, args.remote_workers, args.listen, args.pool_id)
+                          args.workers, rows, args.remote_workers, args.listen, args.pool_id,
+                          args.max_wall_time)
     else:
         result = run(args.n, args.seed, args.q0, cfg, printed, rows)
     print_table(result, args.variant)

@@ -253,6 +253,9 @@ class StudyRequest(WireModel):
     variant: Literal["default", "thesis", "thesis-literal", "thesis-robot"] = "default"
     printed: bool = True
     warm_up: bool = False  # only build the planners this study needs (an empty row)
+    #: [s] IPOPT's max_wall_time for every solve of the study (None: the variant's, 10 s):
+    #: Table 6.1 counts IPOPT's own verdict, which a loaded machine's clock must not cut
+    max_wall_time_s: PosFloat | None = None
 
 
 class StudyReply(WireModel):

@@ -133,3 +133,44 @@ def test_the_pool_loses_no_seed_when_a_worker_stalls_or_a_pose_fails() -> None:
     assert failed == [3, 4]
     assert sorted(r["seed"] for r in rows) == [0, 1, 2, 5, 6, 7]  # each once
     assert {r["worker"] for r in rows} == {"w1"}
+
+
+def test_a_study_may_lift_ipopts_wall_time_and_nothing_else() -> None:
+    """--max-wall-time: the variant's configuration with only IPOPT's max_wall_time
+    replaced (a loaded machine's clock must not decide Table 6.1's verdicts)."""
+    from dataclasses import asdict
+
+    from services.planner.config import PlannerConfig
+    from services.planner.study import study_config
+
+    assert study_config("default") == PlannerConfig()
+    lifted = study_config("thesis", 60.0)
+    assert lifted.max_wall_time == 60.0 and PlannerConfig.thesis().max_wall_time == 10.0
+    changed = {k for k, v in asdict(lifted).items() if asdict(PlannerConfig.thesis())[k] != v}
+    assert changed == {"max_wall_time"}
+
+
+def test_an_unfinished_rows_file_is_reported_up_to_its_first_gap(tmp_path, capsys) -> None:
+    """--report-rows: the seeds from the study's first up to the first one missing (a
+    pool answers out of order), nothing planned, complete: false."""
+    import json
+
+    from bench.offline_planning import report_rows
+
+    ok = dict.fromkeys(PROBLEMS, True)
+    path = tmp_path / "rows.jsonl"
+    lines = [json.dumps({"study": {"seed": 10, "q0": "a", "variant": "default",
+                                   "printed": False, "commit": "abc"}})]
+    for seed in (10, 11, 13):  # 12 still out
+        row = {**_run(ok, None), "seed": seed, "single_pass": {**_run(ok, None), "wall_s": 1.0},
+               "retried": False, "wall_s": 1.0, "margins": None, "attempts": 1,
+               "pose": {"x": 0.7, "y": 0.0, "z": 0.2, "alpha_deg": 0.0, "beta_deg": 0.0,
+                        "gamma_deg": 0.0}}
+        lines.append(json.dumps(row))
+    path.write_text("\n".join(lines) + "\n{\"seed\": 14, \"cut")  # a cut last line
+    out = tmp_path / "r.json"
+    assert report_rows(path, out) == 0
+    result = json.loads(out.read_text())
+    assert result["n"] == 2 and result["rows_in_file"] == 3 and result["complete"] is False
+    assert [r["seed"] for r in result["rows"]] == [10, 11]
+    assert result["study"]["commit"] == "abc"

@@ -387,11 +387,12 @@ class PlannerNode(WaitingNode):
         with self._lock:
             try:
                 if request.warm_up:
-                    self._study.prepare(request.variant, request.printed)
+                    self._study.prepare(request.variant, request.printed,
+                                        request.max_wall_time_s)
                     return StudyReply(request_id=request.request_id)
                 self.counters["study_poses"] += 1
                 row = self._study.row(request.seed, request.start_state, request.variant,
-                                      request.printed)
+                                      request.printed, request.max_wall_time_s)
                 return StudyReply(request_id=request.request_id, row_json=json.dumps(row))
             except Exception as exc:  # a bug must still produce a typed reply
                 log.exception("study pose %d raised", request.seed)

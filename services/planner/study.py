@@ -7,6 +7,7 @@ process or asks a pool of planner services (``planner/study_request``,
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Literal
 
 import numpy as np
@@ -19,7 +20,8 @@ from services.planner.outcome import PlanOutcome, record_of
 from services.planner.planner import PROBLEMS, OfflinePlanner
 from services.planner.solver import wall_time_stops
 
-__all__ = ["VARIANTS", "StudyPlanners", "failure_cause", "plan_pose", "pose_parameters"]
+__all__ = ["VARIANTS", "StudyPlanners", "failure_cause", "plan_pose", "pose_parameters",
+           "study_config"]
 
 Variant = Literal["default", "thesis", "thesis-literal", "thesis-robot"]
 #: the planner configurations a study can run, by name
@@ -137,22 +139,33 @@ class StudyPlanners:
         if default is not None and default.config == PlannerConfig():
             self._planners["default"] = default
 
-    def get(self, variant: str) -> OfflinePlanner:
-        """The planner of ``variant`` (:data:`VARIANTS`), built if new."""
+    def get(self, variant: str, max_wall_time: float | None = None) -> OfflinePlanner:
+        """The planner of ``variant`` (:data:`VARIANTS`; IPOPT's ``max_wall_time`` [s] if
+        given, else the variant's), built if new."""
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
-        if variant not in self._planners:
-            self._planners[variant] = OfflinePlanner(VARIANTS[variant]())
-        return self._planners[variant]
+        key = variant if max_wall_time is None else f"{variant}@{max_wall_time:g}s"
+        if key not in self._planners:
+            self._planners[key] = OfflinePlanner(study_config(variant, max_wall_time))
+        return self._planners[key]
 
-    def prepare(self, variant: str, printed: bool) -> None:
+    def prepare(self, variant: str, printed: bool, max_wall_time: float | None = None) -> None:
         """Build the planners a study of ``variant`` (and the printed pass) needs."""
-        self.get(variant)
+        self.get(variant, max_wall_time)
         if printed and variant != "thesis":
-            self.get("thesis")
+            self.get("thesis", max_wall_time)
 
-    def row(self, seed: int, q0_name: str, variant: str, printed: bool) -> dict:
+    def row(self, seed: int, q0_name: str, variant: str, printed: bool,
+            max_wall_time: float | None = None) -> dict:
         """:func:`plan_pose` of pose ``seed`` from start state (6.1a) or (6.1b)."""
         q0 = np.asarray(SCENARIO.q0_a if q0_name == "a" else SCENARIO.q0_b)
-        printed_planner = self.get("thesis") if printed and variant != "thesis" else None
-        return plan_pose(seed, q0, self.get(variant), printed_planner)
+        printed_planner = (self.get("thesis", max_wall_time) if printed and variant != "thesis"
+                           else None)
+        return plan_pose(seed, q0, self.get(variant, max_wall_time), printed_planner)
+
+
+def study_config(variant: str, max_wall_time: float | None = None) -> PlannerConfig:
+    """The configuration of ``variant`` with IPOPT's ``max_wall_time`` [s] replaced when
+    given (a study on a loaded machine; IPOPT's result is otherwise the same)."""
+    cfg = VARIANTS[variant]()
+    return cfg if max_wall_time is None else replace(cfg, max_wall_time=float(max_wall_time))
