@@ -6,7 +6,8 @@ read from recorded runs (issue 17, the figures behind ``launcher.replan``).
 and ``messages.dgrec``) the first plan request's estimate predicts the object origin
 at the executed plan's grasp time (``launcher.replan.predicted_position``); every later
 valid estimate predicts it again. Printed and written per run: the largest shift during
-the lead (before the plan's start) and at its end, the largest during segment 1, the
+the lead (before the plan's start) and at its end, the largest during segment 1 (against
+the executed plan's own request: a re-plan's, when the run re-planned), the
 grasp-point error |G - g| of the result and, from the recorded joint states and truth,
 at the executed plan's T1 and once the fingers closed (T1 + T2; for runs older than
 result.json's ``grasp_point_error_closed_mm``), the online updates published and the
@@ -40,7 +41,8 @@ def lead_shifts(run_dir: Path) -> dict | None:
     estimates: list[tuple[float, object]] = []
     states: list[tuple[float, object]] = []
     truths: list[tuple[float, object]] = []
-    request, plans = None, []
+    requests: list[float] = []
+    plans: list[object] = []
     for m in read_messages(run_dir / "messages.dgrec"):
         if m.key == "estimator/object_pose" and m.envelope.valid:
             estimates.append((m.envelope.stamp, m.message))
@@ -48,26 +50,33 @@ def lead_shifts(run_dir: Path) -> dict | None:
             states.append((m.envelope.stamp, m.message))
         elif m.key == "sim/truth":
             truths.append((m.envelope.stamp, m.message))
-        elif m.key == "planner/plan_request" and request is None:
-            request = m.envelope.stamp
+        elif m.key == "planner/plan_request":
+            requests.append(m.envelope.stamp)
         elif m.key == "planner/plan":
             plans.append(m.message)
-    if request is None or not plans:
+    if not requests or not plans:
         return None
     plan = plans[-1]  # the executed one (a re-plan comes last)
     t_start = min(s.t_start for s in plan.segments)
     t_grasp = grasp_time(plan)
-    first = [e for s, e in estimates if s <= request + 1e-9]
-    if not first:
-        return None
-    aim = predicted_position(first[-1], request, t_grasp)
 
-    def shifts(t0: float, t1: float) -> list[float]:
+    def aim_of(stamp: float) -> np.ndarray | None:
+        before = [(s, e) for s, e in estimates if s <= stamp + 1e-9]
+        return None if not before else predicted_position(before[-1][1], before[-1][0],
+                                                          t_grasp)
+
+    def shifts(aim: np.ndarray, t0: float, t1: float) -> list[float]:
         return [1e3 * float(np.linalg.norm(predicted_position(e, s, t_grasp) - aim))
                 for s, e in estimates if t0 < s <= t1
                 and getattr(e, "linear_velocity", None) is not None]
 
-    lead, seg1 = shifts(request, t_start), shifts(t_start, t_grasp)
+    request, executed = requests[0], requests[-1]
+    first_aim, executed_aim = aim_of(request), aim_of(executed)
+    if first_aim is None or executed_aim is None:
+        return None
+    # the lead against the first plan's aim, segment 1 against the executed plan's
+    lead = shifts(first_aim, request, t_start)
+    seg1 = shifts(executed_aim, t_start, t_grasp)
     swing = next(seg for seg in plan.segments if seg.name == "grasp")
 
     def closing_error(t: float) -> float | None:
