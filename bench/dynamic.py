@@ -133,6 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--replan", choices=("on", "off"), default="on",
                    help="launch.py --replan: re-plan from rest late in the plan lead when "
                         "the grasp-time aim moved (launcher.replan)")
+    p.add_argument("--swing-updates", choices=("on", "off"), default="off",
+                   help="launch.py --swing-updates: update segment 2 while it runs")
     p.add_argument("--resume", action="store_true",
                    help="keep the episodes of --json (the same benchmark and commit) and "
                         "run only the seeds it lacks")
@@ -180,11 +182,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     args.launch_extra = ["--motion", spec, "--track-motion", args.track_motion,
                          "--motion-model", args.motion_model, "--plan-lead", str(args.plan_lead),
-                         "--replan", args.replan]
+                         "--replan", args.replan, "--swing-updates", args.swing_updates]
     out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-dyn-"))
     config = {"task": args.task, "motion": spec, "n": args.n, "seed": args.seed,
               "q0": args.q0, "track_motion": args.track_motion,
-              "motion_model": args.motion_model, "replan": args.replan, "out": str(out_dir),
+              "motion_model": args.motion_model, "replan": args.replan,
+              "swing_updates": args.swing_updates, "out": str(out_dir),
               "plan_lead_s": args.plan_lead,
               "camera_scale": args.camera_scale, "mode": "lockstep",
               "profile": args.profile or DEFAULT_PROFILE,

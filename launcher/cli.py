@@ -156,6 +156,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the estimator's process model when tracking: constant_turn (the "
                         "velocity turns at an estimated rate about z: arcs, turntables) "
                         "or constant_velocity (docs/estimator.md)")
+    p.add_argument("--swing-updates", choices=("on", "off"), default="off",
+                   help="a tracked moving object: also update segment 2 while the "
+                        "fingers close (services.planner.online.swing; off: the thesis' "
+                        "schedule, measured no better in docs/benchmarks.md)")
     p.add_argument("--replan", choices=("on", "off"), default="on",
                    help="a tracked moving object: once, late in the plan lead, re-plan "
                         "from rest when the grasp-time aim moved (launcher.replan)")

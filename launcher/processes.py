@@ -71,7 +71,9 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
                        if tracking else ()))),
         ServiceSpec("planner", "services.planner",
                     (*common_for("planner"), *rrd, *fault_args(injected, "planner"),
-                     *(("--moving-target",) if tracking else ()))),
+                     *(("--moving-target",) if tracking else ()),
+                     *(("--swing-updates",) if tracking and getattr(
+                         args, "swing_updates", "off") == "on" else ()))),
         ServiceSpec("controller", "services.controller", (*common_for("controller"), *rrd)),
     ]
 

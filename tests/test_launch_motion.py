@@ -56,6 +56,12 @@ def test_motion_goes_to_the_sim_and_tracking_to_the_estimator_and_planner() -> N
     assert "--motion" not in _cmd(still, "sim")
     assert "--motion-model" not in _cmd(still, "estimator")
     assert "--moving-target" not in _cmd(still, "planner")
+    # segment-2 updates: off by default, on only for a tracked moving object
+    assert "--swing-updates" not in _cmd(table, "planner")
+    swing = _args("--motion", "linear:0.05", "--swing-updates", "on")
+    assert "--swing-updates" in _cmd(process_table("r", 7447, swing), "planner")
+    still_swing = process_table("r", 7447, _args("--swing-updates", "on"))
+    assert "--swing-updates" not in _cmd(still_swing, "planner")
     # the moving pipeline on a still object, and a moving object without it
     assert track_motion(_args("--track-motion", "on"))
     assert not track_motion(_args("--motion", "circular:0.03", "--track-motion", "off"))

@@ -106,3 +106,37 @@ def test_the_swing_schedule_opens_after_its_start_and_closes_before_its_end(setu
     assert a.ok, a.reason
     up.commit(a)
     assert up.grasp_pending and not swing_open(up, up.segments["grasp"].t_start + 0.05)
+
+
+def test_the_loop_updates_the_swing_only_when_asked(setup) -> None:
+    """OnlineConfig.swing_updates (planner --swing-updates) gates the schedule's segment-2
+    branch: off (the default, the thesis' schedule), the loop ends once segments 2, 3
+    are done; on, a changed aim during the swing is published as an update."""
+    from dataclasses import replace
+
+    from common.bus import MemoryNetwork
+    from services.planner.moving import MovingTarget
+    from services.planner.online_node import OnlineUpdateLoop
+
+    out, plan = setup
+    for on in (False, True):
+        loop = OnlineUpdateLoop(MemoryNetwork().bus("planner"), iter(range(2, 99)).__next__,
+                                moving=True)
+        published: list = []
+        loop._publish = lambda res, t, approach=None, sink=published: sink.append(res)
+        try:
+            loop.updater.config = replace(loop.updater.config, swing_updates=on)
+            loop.start(plan, out.object_pose, velocity=VELOCITY)
+            g = loop.updater.segments["grasp"]
+            H = out.object_pose.copy()
+            H[:3, 3] += DP
+            with loop._cv:
+                loop._step(g.t_start + 0.05, MovingTarget(H, VELOCITY + DV, np.zeros(3),
+                                                          g.t_start))
+                active = loop._active
+            if on:
+                assert [r.kind for r in published] == ["swing"] and active
+            else:
+                assert not published and not active
+        finally:
+            loop.close()

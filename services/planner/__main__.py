@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from dataclasses import replace
 
 from common.node import ServiceContext, run_service, service_parser, sync_config
 from services.planner.config import PlannerConfig
@@ -44,6 +45,9 @@ def build(ctx: ServiceContext) -> PlannerNode:
                        sync=sync_config(ctx.args))
     if node.online is not None:
         node.online.set_enabled(online_updates_on(ctx.args))
+        if ctx.args.swing_updates:
+            up = node.online.updater
+            up.config = replace(up.config, swing_updates=True)
         if not node.online.enabled:
             log.info("online updates off (realism object.online_updates): "
                      "the offline plan only")
@@ -56,6 +60,9 @@ def parser() -> argparse.ArgumentParser:
     p = service_parser("dyngrasp planner node")
     p.add_argument("--moving-target", action="store_true",
                    help="plan for a moving object (issue 17): aim at the predicted pose")
+    p.add_argument("--swing-updates", action="store_true",
+                   help="with --moving-target: also update segment 2 while it runs "
+                        "(services.planner.online.swing; off: the thesis' schedule)")
     return p
 
 

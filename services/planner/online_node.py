@@ -372,7 +372,7 @@ class OnlineUpdateLoop:
             out = up.update_grasp_retreat(t_act)
             if not out.ok and out.failure == "horizon":
                 self._active = False
-        elif self.moving and not swing_over(up, t_act):  # issue 17: segment 2 runs
+        elif self.moving and up.config.swing_updates and not swing_over(up, t_act):
             out = (swing_update_for(up, *aim(obs, up.segments["approach"].t_end), t_act,
                                     self.min_change) if swing_open(up, t_act) else None)
             if out is None or self._injected_failure(t_act):

@@ -43,6 +43,9 @@ class OnlineConfig:
             steps of this [deg] up to this far [deg] from the current one.
         wrist_fold_max_deg: the QPs keep |q6| <= this [deg] (or the plan's own |q6|
             where that is larger), as the offline problems do; None = no such bound.
+        swing_updates: a moving object's segment 2 is also updated while it runs
+            (``services.planner.online.swing``). Off by default: on unseen seeds it
+            did not lower the error once the fingers closed (docs/models.md).
     """
 
     dt_prime: float = 0.1
@@ -57,4 +60,5 @@ class OnlineConfig:
     regrasp_step_deg: float = 0.5
     regrasp_max_deg: float = 30.0
     wrist_fold_max_deg: float | None = WRIST_FOLD_MAX_DEG
+    swing_updates: bool = False
     weights: QPWeights = field(default_factory=QPWeights)
