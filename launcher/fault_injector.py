@@ -42,6 +42,7 @@ class FaultInjector:
             for f in faults if f.service != "launch"]
         self.sup, self.obs, self.t_wall0 = sup, obs, t_wall0
         self.episode_lost: str | None = None
+        self._killing_sim = False  # an injected sim kill names its own reason
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="faults", daemon=True)
 
@@ -57,7 +58,16 @@ class FaultInjector:
             self._thread.join(2.0)
 
     def lost(self) -> str | None:
-        """Why the episode cannot go on (the sim was killed), else None."""
+        """Why the episode cannot go on, else None: the sim was killed by a fault, or
+        its process exited by itself and was restarted (a crash: the physics state of
+        the episode is gone with it, and a deterministic lockstep would wait for it
+        until ``--execute-timeout``)."""
+        if (self.episode_lost is None and not self._killing_sim
+                and self.sup.restarts().get("sim", 0) > 0):
+            exits = [what for _, name, what in self.sup.events
+                     if name == "sim" and what.startswith("exited")]
+            self.episode_lost = ("the sim process " + (exits[0] if exits else "exited")
+                                 + " and was restarted: the episode's world is gone")
         return self.episode_lost
 
     def _loop(self) -> None:
@@ -68,6 +78,7 @@ class FaultInjector:
 
     def _fire(self, fault: Fault, t: float) -> None:
         pid = self.sup.pid(fault.target)
+        self._killing_sim = self._killing_sim or fault.target == "sim"  # its reason below
         self.sup.kill(fault.target, SIGNALS[fault.kind])
         entry = {"fault": fault.spec(), "kind": fault.kind,
                  "service": fault.target, "pid": pid, "t_sim_requested": fault.t0,
