@@ -48,6 +48,10 @@ log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[1]
 
 
+#: [s wall] the warm-up's bound (``PlannerPool.warm_up_timeout``)
+WARM_UP_TIMEOUT_S = 1800.0
+
+
 class PoolError(Exception):
     """The pool cannot run: no worker came up, or a rows file of another study."""
 
@@ -104,6 +108,10 @@ class PlannerPool:
         self.run_ids = ([f"{run_id}-w{i}" for i in range(workers)]
                         + [f"{run_id}-r{j}" for j in range(remote)])
         self.pose_timeout = pose_timeout
+        #: [s wall] for a worker to build a study's planners (several per worker: the
+        #: variant's and the printed one, each a few CasADi builds; measured: more than
+        #: 300 s for two workers at nice 19 beside two benchmarks and a test suite)
+        self.warm_up_timeout = max(WARM_UP_TIMEOUT_S, pose_timeout)
         self.attempts = 3  # a seed fails after this many timeouts on any workers
         port = free_port()
         first = listen or f"tcp/127.0.0.1:{port}"
@@ -157,7 +165,8 @@ class PlannerPool:
         a throughput starts); a worker that fails it is an error."""
         def ask(bus: Bus, errors: list[str]) -> None:
             try:
-                _, reply = bus.query(topics.STUDY_REQUEST, request, timeout=self.pose_timeout)
+                _, reply = bus.query(topics.STUDY_REQUEST, request,
+                                     timeout=self.warm_up_timeout)
                 if reply.error:
                     errors.append(f"{bus.config.run_id}: {reply.error}")
             except Exception as exc:
