@@ -6,7 +6,10 @@ at its own stamp s [s sim], and reports after each one that it has decided up to
 does not pass s before the launcher's decision on s is out. A plan request decided on
 the estimate s asks for the arm's joints at s and a start at s + ``--plan-lead``; the
 query carries s as its stamp, and the progress to s goes out only after the reply, so
-the sim waits while the plan is solved. After a plan the launcher decides nothing more
+the sim waits while the plan is solved. A tracked moving object's plan is followed by
+the re-plan check (``launcher.replan``): the launcher decides the estimates up to its
+check time, the check on the first one from then on, and a re-plan is asked stamped
+with that one's stamp, like the plan. After that the launcher decides nothing more
 in the episode (progress ``final``) and tells the sim to halt at the plan's end +
 ``--settle`` + :data:`HALT_MARGIN_S` (``launch/halt``), so that the figures of every
 service stop at the same sim time in every run; after an observation move it decides again on the
