@@ -25,7 +25,7 @@ import numpy as np
 
 from bench.report import emit
 from common.convert import matrix_from_pose
-from launcher.evaluation import grasp_point_error_m
+from launcher.evaluation import grasp_point_error_m, nearest_sample
 from launcher.message_log import read_messages
 from launcher.replan import grasp_time, predicted_position
 from models.robot import Robot
@@ -83,8 +83,8 @@ def lead_shifts(run_dir: Path) -> dict | None:
         """|G - g| [mm] at the samples nearest to t (launcher.evaluation's figure)."""
         if not states or not truths:
             return None
-        _, js = min(states, key=lambda x: abs(x[0] - t))
-        _, tr = min(truths, key=lambda x: abs(x[0] - t))
+        _, js = nearest_sample(states, t)
+        _, tr = nearest_sample(truths, t)
         return 1e3 * grasp_point_error_m(ROBOT, np.asarray(js.q), np.asarray(js.q_h),
                                          matrix_from_pose(tr.pose_obj_in_base))
     planner = (result.get("service_counters") or {}).get("planner", {})

@@ -44,7 +44,7 @@ def evaluate(obs: Observer) -> dict:
             "held_between_fingers": held, "contact_links": sorted(links)}
 
 
-def _nearest(log_: list, t: float):
+def nearest_sample(log_: list, t: float):
     """Entry of a (stamp, ...) log nearest to t, or None."""
     if not log_:
         return None
@@ -55,8 +55,9 @@ def grasp_errors(obs: Observer, robot: Robot, t_grasp: float) -> dict:
     """Estimate error and |G - g| (hand grasp point vs object grasp point, (4.9)) at the
     moment the fingers start closing, from the logged streams and the sim's truth."""
     with obs.lock:
-        est, truth, state = (_nearest(obs.estimate_log, t_grasp),
-                             _nearest(obs.truth_log, t_grasp), _nearest(obs.state_log, t_grasp))
+        est, truth, state = (nearest_sample(obs.estimate_log, t_grasp),
+                             nearest_sample(obs.truth_log, t_grasp),
+                             nearest_sample(obs.state_log, t_grasp))
     out: dict = {}
     if est is not None and truth is not None:
         H_e, H_t = est[1], truth[1]

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from launcher.evaluation import _nearest as nearest
+from launcher.evaluation import nearest_sample as nearest
 from models.motion import episode_task
 from models.prediction import predict_pose
 

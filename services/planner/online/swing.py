@@ -23,7 +23,6 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from models.prediction import rotation_exp
 from models.trajectory import Segment
 from services.planner.errors import IKError
 from services.planner.interpolate import segment_spline
@@ -66,7 +65,8 @@ def _partial(dH: np.ndarray, w: float) -> np.ndarray:
     """A share ``w`` of the rigid motion dH: its rotation vector and translation scaled
     by w (identity at 0, dH at 1)."""
     out = np.eye(4)
-    out[:3, :3] = rotation_exp(w * Rotation.from_matrix(dH[:3, :3]).as_rotvec())
+    out[:3, :3] = Rotation.from_rotvec(w * Rotation.from_matrix(dH[:3, :3]).as_rotvec()
+                                       ).as_matrix()
     out[:3, 3] = w * dH[:3, 3]
     return out
 
