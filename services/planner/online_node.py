@@ -469,8 +469,8 @@ class OnlineUpdateLoop:
         self.wire.drop_held()
         self._resent_wall = time.monotonic()
         self._note_handled(rev, t_act)
+        self.counters["plans_resent"] += 1  # before the send: a reader sees both together
         self.publish_plan(plan, t_act)
-        self.counters["plans_resent"] += 1
         log.warning("controller restarted: re-sent revision %d as plan %d", rev_old, rev)
 
     def _injected_failure(self, t_act: float) -> bool:
