@@ -95,6 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--render-worker", choices=("auto", "on", "off"), default="auto",
                    help="the camera's frames from a render process beside the sim's loop; "
                         "auto: on in realtime, off in lockstep")
+    p.add_argument("--control-link", choices=("auto", "on", "off"), default="auto",
+                   help="the sim and the controller on a direct access-controlled link "
+                        "(Unix socket) instead of two router hops per tick; auto: on in "
+                        "realtime (docs/deployment.md)")
     p.add_argument("--sync", choices=("auto", "on", "off"), default="auto",
                    help="deterministic lockstep: every stage tied to sim time, the same "
                         "seed gives the same result (issue 19, docs/determinism.md); "

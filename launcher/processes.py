@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import socket
 
-from common.bus import stack_deployment
+from common.bus import ControlLink, stack_deployment
 from common.faults import Fault, for_service
 from launcher.profile import realism_profile
 from launcher.supervisor import ServiceSpec
@@ -30,6 +30,9 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
     docs/deployment.md). Unsecured, every service is a peer that also listens on an
     OS-chosen loopback port, so that gossip connects the peers directly (one hop).
 
+    With :func:`control_link_on` the sim and the controller also get ``--control-link``
+    (the direct link of :mod:`common.bus.control_link`).
+
     Every service gets the run's realism profile as ``--realism JSON``
     (:func:`launcher.profile.realism_profile`), and ``--sync`` in a deterministic
     lockstep (:func:`sync_on`); a moving object (issue 17): the sim its ``--motion``, and
@@ -37,6 +40,8 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
     planner ``--moving-target``.
     """
     deployment = stack_deployment(run_id) if getattr(args, "access_control", True) else None
+    link = (ControlLink.of_deployment(deployment.credentials).cli_args()
+            if deployment is not None and control_link_on(args) else ())
 
     realism = ("--realism", realism_profile(args).to_json())
     sync = ("--sync",) if sync_on(args) else ()
@@ -53,7 +58,9 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
         if getattr(args, "viewer_url", None):
             rrd = (*rrd, "--viewer", args.viewer_url)
     motion = getattr(args, "motion", "still")
-    sim = (*common_for("sim"), "--mode", args.mode, "--camera-scale", str(args.camera_scale),
+    bus_state = ("--bus-state-rate", str(LINK_BUS_STATE_RATE)) if link else ()
+    sim = (*common_for("sim"), *link, *bus_state, "--mode", args.mode,
+           "--camera-scale", str(args.camera_scale),
            "--camera-rate", str(args.camera_rate), *rrd,
            "--render-worker", getattr(args, "render_worker", "auto"),
            *(("--motion", motion) if motion != "still" else ()))
@@ -74,8 +81,24 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
                      *(("--moving-target",) if tracking else ()),
                      *(("--swing-updates",) if tracking and getattr(
                          args, "swing_updates", "off") == "on" else ()))),
-        ServiceSpec("controller", "services.controller", (*common_for("controller"), *rrd)),
+        ServiceSpec("controller", "services.controller",
+                    (*common_for("controller"), *link, *rrd)),
     ]
+
+
+#: [Hz sim] the joint state on the router when the control link carries the controller's:
+#: the estimator's camera input and the launcher's plots (every 5 ms; 1 kHz cost them and
+#: the router ~0.45 of a core together, docs/benchmarks.md)
+LINK_BUS_STATE_RATE = 200.0
+
+
+def control_link_on(args: argparse.Namespace) -> bool:
+    """Whether the sim and the controller share the direct control link
+    (:mod:`common.bus.control_link`; secured runs only, the unsecured peer mesh links them
+    directly anyway): ``--control-link on``, or ``auto`` in realtime, where the router's
+    two hops per tick delay the torque; the lockstep keeps every message on the router."""
+    choice = getattr(args, "control_link", "auto")
+    return choice == "on" or (choice == "auto" and args.mode == "realtime")
 
 
 #: injected faults that restart a process: its restart happens at a wall-clock moment,

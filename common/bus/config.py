@@ -3,7 +3,7 @@
 All keys live under ``<root>/<run_id>/`` (default root ``dyngrasp``). Endpoints are
 explicit (``tcp/127.0.0.1:<port>``) and multicast scouting is off by default; gossip
 stays on so that peers which all connect to one listener also find each other.
-Loopback endpoints only, unless ``allow_remote`` is set. The access-control fields
+Loopback (or Unix-socket) endpoints only, unless ``allow_remote`` is set. The access-control fields
 are opt-in (see :mod:`common.bus.security`).
 """
 
@@ -41,6 +41,9 @@ class BusConfig:
     allow_remote: bool = False  # permit non-loopback endpoints (several hosts)
     root: str = "dyngrasp"
     query_timeout_s: float | None = None  # overrides QuerySpec.timeout_s when set
+    #: [ms] a peer's first wait before it dials a ``connect`` endpoint again (Zenoh's
+    #: default: 1000, growing to 4000); the control link dials a sim that may restart
+    connect_retry_ms: int | None = None
     # access control, all opt-in (None: plain session, as in the unit tests)
     user: str | None = None  # usrpwd user this session authenticates as
     password: str | None = field(default=None, repr=False)
@@ -70,7 +73,8 @@ class BusConfig:
             if match is None:
                 raise BusConfigError(f"endpoint {endpoint!r} is not <proto>/<host>:<port>")
             host = match.group(2)
-            if not self.allow_remote and host not in _LOOPBACK_HOSTS:
+            local = match.group(1) == "unixsock-stream"  # a socket file: this host only
+            if not (self.allow_remote or local or host in _LOOPBACK_HOSTS):
                 raise BusConfigError(
                     f"endpoint {endpoint!r} is not loopback; set allow_remote=True "
                     f"to use several hosts (loopback hosts: {sorted(_LOOPBACK_HOSTS)})"
@@ -108,6 +112,10 @@ class BusConfig:
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         conf.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip))
+        if self.connect_retry_ms is not None:
+            ms = int(self.connect_retry_ms)
+            conf.insert_json5("connect/retry", json.dumps(
+                {"period_init_ms": ms, "period_max_ms": 4 * ms, "period_increase_factor": 2}))
         if self.user is not None:
             conf.insert_json5("transport/auth/usrpwd/user", json.dumps(self.user))
             conf.insert_json5("transport/auth/usrpwd/password", json.dumps(self.password))

@@ -27,7 +27,8 @@ from common.bus.config import KEY_CHUNK
 from common.errors import BusConfigError
 
 __all__ = ["DEFAULT_ACCESS_CONTROL", "STACK_USERS", "Credentials", "Deployment",
-           "add_deployment_arguments", "deployment_options", "stack_deployment"]
+           "add_deployment_arguments", "deployment_options", "stack_deployment",
+           "write_private"]
 
 #: the Zenoh users of one stack: each service authenticates as its own name
 STACK_USERS = ("launch", "sim", "vision", "estimator", "planner", "controller")
@@ -35,7 +36,7 @@ STACK_USERS = ("launch", "sim", "vision", "estimator", "planner", "controller")
 DEFAULT_ACCESS_CONTROL = Path(__file__).resolve().parents[2] / "deploy" / "access_control.json5"
 
 
-def _write_private(path: Path, text: str) -> None:
+def write_private(path: Path, text: str) -> None:
     """Write ``text`` to a file readable by its owner only (mode 0600)."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
@@ -80,10 +81,10 @@ class Credentials:
         os.chmod(path, 0o700)
         creds = cls(path, tuple(users))
         passwords = {u: secrets.token_urlsafe(24) for u in users}  # [A-Za-z0-9_-]: no ':'
-        _write_private(creds.dictionary_file,
+        write_private(creds.dictionary_file,
                        "".join(f"{u}:{p}\n" for u, p in passwords.items()))
         for user, password in passwords.items():
-            _write_private(creds.auth_file(user),
+            write_private(creds.auth_file(user),
                            json.dumps({"user": user, "password": password}) + "\n")
         return creds
 
@@ -166,6 +167,9 @@ def add_deployment_arguments(parser: argparse.ArgumentParser) -> None:
                        help="Zenoh config file with access_control rules to enforce")
     group.add_argument("--allow-remote", action="store_true",
                        help="permit non-loopback endpoints (the stack on several hosts)")
+    group.add_argument("--control-link", metavar="DIR", default=None,
+                       help="sim and controller only: the direct control link's private "
+                            "directory (common.bus.control_link)")
 
 
 def deployment_options(args: argparse.Namespace) -> dict[str, Any]:

@@ -1,7 +1,9 @@
 """The controller node: ``ControllerCore`` on the Zenoh bus.
 
 Every joint state (1 kHz, stamp t_k) is answered at once with the torque for step
-k = round(t_k / 1 ms); finger set-points go out every 20 ms of sim time. Plans and
+k = round(t_k / 1 ms); finger set-points go out every 20 ms of sim time. With the sim's
+control link (``link``, :mod:`common.bus.control_link`) the joint states come in and the
+torques go out on the link only, never through the router. Plans and
 online updates arrive on their topics and are judged by the core (acceptance policy:
 :mod:`services.controller.acceptance`). When sim time runs backwards (a new episode)
 the core drops the plan and the arm is held until a new plan arrives. A heartbeat
@@ -62,7 +64,8 @@ class ControllerNode(WaitingNode):
 
     def __init__(self, bus: BusLike, core: ControllerCore, status_period: float = 0.5,
                  state_timeout: float = 0.2, recorder: Recorder | None = None,
-                 record_period: float = 0.02, sync: SyncConfig | None = None) -> None:
+                 record_period: float = 0.02, sync: SyncConfig | None = None,
+                 link: BusLike | None = None) -> None:
         super().__init__()
         self.sync = sync or SyncConfig()
         self._gate = ProgressGate()  # the planner's progress (sync)
@@ -84,7 +87,11 @@ class ControllerNode(WaitingNode):
         self._rec_next_t = -np.inf
         self.recorded_samples = 0  # torque samples sent to the recording
         self._lock = threading.Lock()
-        self._pub_tau = bus.publisher(topics.TORQUE)
+        #: the control path: the sim's direct link when there is one (its joint states
+        #: come in there and the torques go out there only), else the bus
+        control = link if link is not None else bus
+        self.link = link
+        self._pub_tau = control.publisher(topics.TORQUE)
         self._pub_finger = bus.publisher(topics.FINGER_VELOCITY)
         self._pub_ack = bus.publisher(topics.REVISION_ACK)
         self._last_stamp: float | None = None
@@ -96,7 +103,7 @@ class ControllerNode(WaitingNode):
         self.heartbeat = Heartbeat(bus, "controller", self.status,
                                    lambda: self._last_stamp or 0.0, status_period)
         #: heartbeat counter prefix -> subscription (its decode counters are reported)
-        self._subs = {"joint_state": bus.subscribe(topics.JOINT_STATE, self._on_state),
+        self._subs = {"joint_state": control.subscribe(topics.JOINT_STATE, self._on_state),
                       "plan": bus.subscribe(topics.PLAN, self._on_plan),
                       "update": bus.subscribe(topics.UPDATE, self._on_update)}
         self._worker: threading.Thread | None = None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from common.bus import Bus, control_link_config
 from common.node import ServiceContext, run_service, service_parser, sync_config
 from models.motion import MotionError, parse_motion
 from services.sim.core import SimConfig, SimCore
@@ -30,8 +31,14 @@ def build(ctx: ServiceContext) -> SimNode:
                         camera_rate=args.camera_rate, max_steps=args.max_steps,
                         render_worker=render_worker_on(args.render_worker, args.mode),
                         sync=args.sync and args.mode == "lockstep",
-                        sync_timeout=sync_config(args).timeout)
-    return SimNode(ctx.bus, core, config, ctx.recorder, faults=ctx.faults)
+                        sync_timeout=sync_config(args).timeout,
+                        bus_state_rate=args.bus_state_rate)
+    link_config = control_link_config(args, "sim")
+    link = None
+    if link_config is not None:  # the controller's direct link (common.bus.control_link)
+        link = Bus(link_config)
+        ctx.cleanups.append(link.close)
+    return SimNode(ctx.bus, core, config, ctx.recorder, faults=ctx.faults, link=link)
 
 
 def motion_spec(spec: str) -> str:
@@ -58,6 +65,9 @@ def parser() -> argparse.ArgumentParser:
                         "in realtime, off in lockstep (measured faster on 2 cores)")
     p.add_argument("--watchdog", type=float, default=0.05, help="torque timeout [s sim]")
     p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--bus-state-rate", type=float, default=1000.0,
+                   help="[Hz sim] the joint state on the bus when --control-link carries "
+                        "the controller's (the estimator's and the launcher's copy)")
     p.add_argument("--motion", type=motion_spec, default="still",
                    help="the support's motion (issue 17): still, linear:V[:HEADING_DEG], "
                         "vary:V0-V1, circular:V, sinusoid:V, turntable:V [m/s]; with a "

@@ -55,6 +55,9 @@ begin, stamped with their sim time and the episode. The core's and the node's co
 are the current episode's (zeroed at each reset), the bus' decode counters the
 process'.
 
+The control link (``link``, :mod:`common.bus.control_link`): the state goes out there, then
+on the bus at ``bus_state_rate``; torques come from both (``torque_link_...`` counted).
+
 Malformed commands (undecodable bytes, a wrong type or schema version) are dropped and
 counted by the bus; the heartbeat carries them per topic and reason
 (``torque_decode_errors``, ``torque_decode_errors_<reason>``, ``torque_received``,
@@ -114,7 +117,8 @@ class SimNode:
     """Publishes the cell's state, takes commands and resets, runs the clock."""
 
     def __init__(self, bus: BusLike, core: SimCore, config: NodeConfig | None = None,
-                 recorder: Recorder | None = None, faults: list[Fault] | None = None) -> None:
+                 recorder: Recorder | None = None, faults: list[Fault] | None = None,
+                 link: BusLike | None = None) -> None:
         self.bus = bus
         self.core = core
         self.config = config or NodeConfig()
@@ -130,6 +134,10 @@ class SimNode:
         # evaluation's samples)
         lossless = reliable if self.config.sync else (lambda topic: topic)
         self._pub_state = bus.publisher(lossless(topics.JOINT_STATE))
+        #: the controller's direct link (common.bus.control_link): the state goes out
+        #: there first, torques come in there as from the bus
+        self._link_state = link and link.publisher(lossless(topics.JOINT_STATE))
+        self._sub_torque_link = link and link.subscribe(topics.TORQUE, self._on_torque)
         self._pub_image = bus.publisher(topics.IMAGE)
         self._pub_clock = bus.publisher(lossless(topics.CLOCK))
         self._pub_truth = bus.publisher(lossless(topics.TRUTH))
@@ -165,6 +173,7 @@ class SimNode:
         self._cam_every = every(self.config.camera_rate)
         self._truth_every = every(self.config.truth_rate)
         self._clock_every = every(self.config.clock_rate)
+        self._bus_state_every = every(self.config.bus_state_rate) or 1
         cam = core.config.realism.camera
         #: steps between a frame's render (mid-exposure) and its publication
         self._latency_steps = (math.ceil((cam.exposure_time / 2 + cam.delivery_latency)
@@ -259,7 +268,10 @@ class SimNode:
         self._state_msg = JointState(q=s.q, qd=s.qd, tau_measured=s.tau_measured,
                                      q_h=s.q_h, qd_h=s.qd_h, episode=episode,
                                      frames_released=self.counters["images"])
-        self._pub_state.put(self._state_msg, stamp=t)
+        if self._link_state is not None:  # the controller's copy first
+            self._link_state.put(self._state_msg, stamp=t)
+        if self._link_state is None or k % self._bus_state_every == 0:
+            self._pub_state.put(self._state_msg, stamp=t)
         if self._clock_every and k % self._clock_every == 0:
             self._pub_clock.put(Clock(t=t, step=k, mode=self.config.mode, episode=episode),
                                 stamp=t)
@@ -391,7 +403,9 @@ class SimNode:
                         break
                     if self.config.sync and now >= resend and self._state_msg is not None:
                         # a controller (re)started after the state went out never saw it
-                        self._pub_state.put(self._state_msg, stamp=core.time)
+                        for pub in (self._link_state, self._pub_state):
+                            if pub is not None:
+                                pub.put(self._state_msg, stamp=core.time)
                         self.counters["states_republished"] += 1
                         resend = now + REPUBLISH_S
                     self._cond.wait(min(left, REPUBLISH_S) if self.config.sync else left)
@@ -431,8 +445,10 @@ class SimNode:
         counters = {**self.core.counters, **self.counters, **self.lateness.counters(),
                     **{f"unsafe_{k}": n for k, n in self.core.safety.counts.items()},
                     **safety_peak_counters(self.core.safety.peaks)}
-        for name, sub in (("torque", self._sub_torque), ("finger_velocity", self._sub_finger)):
-            counters.update(subscription_counters(sub.counters, f"{name}_"))
+        for name, sub in (("torque", self._sub_torque), ("finger_velocity", self._sub_finger),
+                          ("torque_link", self._sub_torque_link)):
+            if sub is not None:
+                counters.update(subscription_counters(sub.counters, f"{name}_"))
         counters["reset_request_errors"] = self._qbl_reset.errors
         counters["render_worker_alive"] = int(bool(getattr(self._renderer, "alive", True)))
         state = "degraded" if self.core.holding else "ok"

@@ -20,6 +20,10 @@ class NodeConfig:
     lockstep_deadline: float = 0.05  # [s wall] wait for the step's torque, then miss
     camera_rate: float = 10.0  # [Hz sim time]; 0 disables the camera
     truth_rate: float = 100.0  # [Hz sim time]
+    #: [Hz sim time] the joint state on the bus (the router) when a control link carries
+    #: the control path (the estimator's and the launcher's copy); without a link every
+    #: step's state goes on the bus, for it is the controller's
+    bus_state_rate: float = 1000.0
     clock_rate: float = 100.0  # [Hz sim time]
     status_period: float = 0.5  # [s wall]
     realtime_max_lag_steps: int = 50  # realtime: oldest command step still accepted
