@@ -72,12 +72,13 @@ def main(argv: list[str] | None = None) -> int:
                                     Path(tmp) / f"run{i}")
             rt = result.get("realtime") or {}
             row = {"seed": seed, "success": result.get("success"),
-                   "reason": result.get("reason"), "wall_s": wall, **rt}
+                   "reason": result.get("reason"), "wall_s": wall,
+                   "cpu_s": result.get("cpu_s"), **rt}
             report["episodes"].append(row)
             print(f"seed {seed}: success {row['success']}, held {rt.get('held')}, fresh "
                   f"torque {rt.get('fresh_torque_ratio')}, holds {rt.get('watchdog_holds')}, "
-                  f"lateness p95 <= {rt.get('lateness_p95_ms')} ms, {wall:.0f} s wall",
-                  flush=True)
+                  f"lateness p95 <= {rt.get('lateness_p95_ms')} ms, max "
+                  f"{rt.get('max_lateness_ms')} ms, {wall:.0f} s wall", flush=True)
             report["aggregate"] = aggregate(report["episodes"])
             Path(args.json).write_text(json.dumps(report, indent=2))
     agg = report["aggregate"]
