@@ -58,7 +58,10 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
         if getattr(args, "viewer_url", None):
             rrd = (*rrd, "--viewer", args.viewer_url)
     motion = getattr(args, "motion", "still")
-    bus_state = ("--bus-state-rate", str(LINK_BUS_STATE_RATE)) if link else ()
+    # realtime: thinned to spare the CPU; lockstep keeps every state, so that a link
+    # changes nothing the stages compute (the same seed, the same result)
+    bus_state = (("--bus-state-rate", str(LINK_BUS_STATE_RATE))
+                 if link and args.mode == "realtime" else ())
     sim = (*common_for("sim"), *link, *bus_state, "--mode", args.mode,
            "--camera-scale", str(args.camera_scale),
            "--camera-rate", str(args.camera_rate), *rrd,
@@ -86,9 +89,9 @@ def process_table(run_id: str, port: int, args: argparse.Namespace) -> list[Serv
     ]
 
 
-#: [Hz sim] the joint state on the router when the control link carries the controller's:
-#: the estimator's camera input and the launcher's plots (every 5 ms; 1 kHz cost them and
-#: the router ~0.45 of a core together, docs/benchmarks.md)
+#: [Hz sim] the joint state on the router in realtime when the control link carries the
+#: controller's: the estimator's camera input and the launcher's plots (every 5 ms; at
+#: 1 kHz they and the router took ~0.2 of a core more, docs/benchmarks.md)
 LINK_BUS_STATE_RATE = 200.0
 
 

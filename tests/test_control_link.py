@@ -283,3 +283,4 @@ def test_the_process_table_links_sim_and_controller_in_realtime_only() -> None:
                    for s in process_table(run_id, 7447, args))
     on = process_table(run_id, 7447, _args(mode="lockstep", control_link="on"))
     assert sum("--control-link" in s.args for s in on) == 2
+    assert all("--bus-state-rate" not in s.args for s in on)  # lockstep: every state
