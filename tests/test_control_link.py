@@ -284,3 +284,59 @@ def test_the_process_table_links_sim_and_controller_in_realtime_only() -> None:
     on = process_table(run_id, 7447, _args(mode="lockstep", control_link="on"))
     assert sum("--control-link" in s.args for s in on) == 2
     assert all("--bus-state-rate" not in s.args for s in on)  # lockstep: every state
+
+
+# ------------------------------------------------------------------ the services
+def test_the_real_services_close_the_loop_over_the_link(free_port: int, namespace: str,
+                                                        link: ControlLink,
+                                                        tmp_path: Path) -> None:
+    """services.sim (realtime) and services.controller as clients of a secured router,
+    both with ``--control-link``: every torque the sim takes comes over the link (none
+    through the router), and the router sees the joint state at the thinned rate."""
+    import subprocess
+    import sys
+
+    from common.bus import Deployment
+    from tests.processes import stop_process
+
+    root = Path(__file__).resolve().parents[1]
+    deployment = Deployment(Credentials.generate(tmp_path / "zenoh"))
+    stamps: list[float] = []
+    statuses: dict[str, dict] = {}
+    with Bus(BusConfig.loopback(namespace, "launch", listen_port=free_port,
+                                **deployment.router_options())) as router:
+        router.subscribe(topics.JOINT_STATE, lambda env, m: stamps.append(env.stamp))
+        router.subscribe(topics.STATUS, lambda env, st: statuses.__setitem__(
+            st.service, dict(st.counters)))
+        head = ["--run-id", namespace, "--connect", f"tcp/127.0.0.1:{free_port}",
+                *link.cli_args()]
+        logs = [(tmp_path / f"{name}.log").open("w") for name in ("sim", "controller")]
+        procs = [subprocess.Popen(
+            [sys.executable, "-m", "services.sim", *head, *deployment.cli_args("sim"),
+             "--mode", "realtime", "--camera-rate", "0", "--camera-scale", "0.25",
+             "--renderer", "tiny", "--bus-state-rate", "200"],
+            cwd=root, stdout=logs[0], stderr=subprocess.STDOUT, start_new_session=True),
+            subprocess.Popen(
+            [sys.executable, "-m", "services.controller", *head,
+             *deployment.cli_args("controller")],
+            cwd=root, stdout=logs[1], stderr=subprocess.STDOUT, start_new_session=True)]
+        try:
+            def linked() -> bool:
+                sim = statuses.get("sim", {})
+                return sim.get("torque_link_received", 0) > 500
+            wait_until(linked, 60.0, "500 torques over the link",
+                       observe=lambda: (statuses.get("sim"), (tmp_path / "sim.log").read_text()
+                                        [-2000:], (tmp_path / "controller.log").read_text()
+                                        [-2000:]))
+            sim = statuses["sim"]
+            assert sim["torque_received"] == 0  # the router carried no torque
+            # (two torques may come for one tick in realtime: the newer is taken)
+            assert sim["torque_accepted"] > 250 and sim["torque_link_decode_errors"] == 0
+            window = [s for s in stamps if s > 0.2]
+            steps = np.diff(window)
+            assert len(window) > 20 and np.median(steps) == pytest.approx(0.005, abs=1e-6)
+        finally:
+            for proc in procs:
+                stop_process(proc)
+            for f in logs:
+                f.close()

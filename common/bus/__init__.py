@@ -11,7 +11,7 @@ and queries, access control, and an in-memory twin for node tests.
 """
 
 from common.bus.config import BusConfig
-from common.bus.control_link import ControlLink, control_link_config
+from common.bus.control_link import ControlLink, control_link_config, open_control_link
 from common.bus.endpoints import Publisher, Queryable, Subscription, TopicCounters
 from common.bus.memory import MemoryBus, MemoryNetwork
 from common.bus.protocol import BusLike
@@ -32,5 +32,5 @@ __all__ = [
     "BusError", "BusLike", "ControlLink", "Credentials", "Deployment", "MemoryBus", "MemoryNetwork",
     "Publisher", "QueryError", "Queryable", "Subscription", "TopicCounters",
     "add_deployment_arguments", "control_link_config", "deployment_options",
-    "stack_deployment",
+    "open_control_link", "stack_deployment",
 ]

@@ -29,14 +29,17 @@ import argparse
 import json
 import os
 import secrets
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from common.bus.config import BusConfig
 from common.bus.security import Credentials, write_private
+from common.bus.session import Bus
 from common.errors import BusConfigError
 
-__all__ = ["LINK_ACCESS_CONTROL", "LINK_SERVICES", "ControlLink", "control_link_config"]
+__all__ = ["LINK_ACCESS_CONTROL", "LINK_SERVICES", "ControlLink", "control_link_config",
+           "open_control_link"]
 
 #: the link's access rules (the sim's session enforces them)
 LINK_ACCESS_CONTROL = Path(__file__).resolve().parents[2] / "deploy" / "control_link.json5"
@@ -130,3 +133,15 @@ def control_link_config(args: argparse.Namespace, service: str) -> BusConfig | N
     if not Path(directory).is_dir():
         raise BusConfigError(f"--control-link {directory!r} is not a directory")
     return ControlLink(Path(directory)).bus_config(args.run_id, service)
+
+
+def open_control_link(args: argparse.Namespace, service: str,
+                      cleanups: list[Callable[[], None]]) -> Bus | None:
+    """The open link session of ``service`` (closed by ``cleanups``), None without
+    ``--control-link``."""
+    config = control_link_config(args, service)
+    if config is None:
+        return None
+    link = Bus(config)
+    cleanups.append(link.close)
+    return link

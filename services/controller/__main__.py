@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from common.bus import Bus, control_link_config
+from common.bus import open_control_link
 from common.node import ServiceContext, run_service, service_parser, sync_config
 from services.controller.core import ControllerCore
 from services.controller.node import ControllerNode
@@ -16,11 +16,8 @@ def build(ctx: ServiceContext) -> ControllerNode:
     decides the inner-loop model and the friction compensation)."""
     core = ControllerCore.from_realism(ctx.args.realism.robot,
                                        flexible_joints=ctx.args.flexible_joints)
-    link_config = control_link_config(ctx.args, "controller")
-    link = None
-    if link_config is not None:  # the direct link to the sim (common.bus.control_link)
-        link = Bus(link_config)
-        ctx.cleanups.append(link.close)
+    # the direct sim <-> controller link (common.bus.control_link), None without
+    link = open_control_link(ctx.args, "controller", ctx.cleanups)
     return ControllerNode(ctx.bus, core, recorder=ctx.recorder, sync=sync_config(ctx.args),
                           link=link)
 

@@ -90,7 +90,6 @@ class ControllerNode(WaitingNode):
         #: the control path: the sim's direct link when there is one (its joint states
         #: come in there and the torques go out there only), else the bus
         control = link if link is not None else bus
-        self.link = link
         self._pub_tau = control.publisher(topics.TORQUE)
         self._pub_finger = bus.publisher(topics.FINGER_VELOCITY)
         self._pub_ack = bus.publisher(topics.REVISION_ACK)

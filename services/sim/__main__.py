@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from common.bus import Bus, control_link_config
+from common.bus import open_control_link
 from common.node import ServiceContext, run_service, service_parser, sync_config
 from models.motion import MotionError, parse_motion
 from services.sim.core import SimConfig, SimCore
@@ -33,11 +33,8 @@ def build(ctx: ServiceContext) -> SimNode:
                         sync=args.sync and args.mode == "lockstep",
                         sync_timeout=sync_config(args).timeout,
                         bus_state_rate=args.bus_state_rate)
-    link_config = control_link_config(args, "sim")
-    link = None
-    if link_config is not None:  # the controller's direct link (common.bus.control_link)
-        link = Bus(link_config)
-        ctx.cleanups.append(link.close)
+    # the direct sim <-> controller link (common.bus.control_link), None without
+    link = open_control_link(args, "sim", ctx.cleanups)
     return SimNode(ctx.bus, core, config, ctx.recorder, faults=ctx.faults, link=link)
 
 
