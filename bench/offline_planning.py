@@ -45,6 +45,7 @@ import numpy as np
 
 from bench.e2e import source_revision
 from bench.planner_pool import PlannerPool, PoolError, RowsFile
+from bench.table61 import describe, printed_difference
 from models.params import SCENARIO
 from schemas.planning import StudyRequest
 from services.planner.config import PlannerConfig
@@ -146,6 +147,7 @@ def summarise(rows: list[dict]) -> dict:
             "all_solved_rate": sum(x["all_solved"] for x in pr) / n,
             "verified_rate": sum(x["verified"] for x in pr) / n,
             "causes": _counts([x["cause"] for x in pr]),
+            "difference": printed_difference(rows),  # why it differs from Table 6.1
         }
     return out
 
@@ -283,6 +285,8 @@ def print_table(result: dict, variant: str = "default") -> None:
     print(f"{'verified':>10} | {'':>18}" + "".join(f" | {100 * v:>17.1f}%" for v in ver))
     if pr:
         print(f"causes, printed: {pr['causes']}")
+        if pr.get("difference"):
+            print("\n".join(describe(pr["difference"])))
     print(f"causes, {variant} single pass: {result['causes']['single_pass']}")
     print(f"causes, {variant} after retries ({result['retried']} retried): "
           f"{result['causes']['after_retries']}")

@@ -174,3 +174,39 @@ def test_an_unfinished_rows_file_is_reported_up_to_its_first_gap(tmp_path, capsy
     assert result["n"] == 2 and result["rows_in_file"] == 3 and result["complete"] is False
     assert [r["seed"] for r in result["rows"]] == [10, 11]
     assert result["study"]["commit"] == "abc"
+
+
+def _printed_row(pose: dict, solved: dict, cause=None, reason="") -> dict:
+    return {"pose": pose, "printed": {"solved": solved, "cause": cause, "reason": reason}}
+
+
+def test_the_printed_difference_splits_the_failures_by_class() -> None:
+    """bench.table61: poses without IK for the printed grasp (grasp or swing pose), the
+    robot problems' rates where (4.30) ran, (4.44)/(4.46) after a (4.30) IPOPT failure,
+    and the (4.30) failure share per half of the (6.3) range."""
+    from bench.table61 import describe, printed_difference
+
+    ok = {"4.7": True, "4.17": True, "4.19": True, "4.30": True, "4.44": True, "4.46": True}
+    no_robot = {**ok, "4.30": False, "4.44": False, "4.46": False}
+    mid = {"x": 0.7, "y": 0.1, "z": 0.16, "alpha_deg": 1.0, "beta_deg": -3.0, "gamma_deg": 1.0}
+    rows = [
+        _printed_row({**mid, "x": 0.74}, no_robot, "4.30: IK",
+                     "grasp pose unreachable (4.24): hand pose out of reach"),
+        _printed_row({**mid, "x": 0.73}, no_robot, "4.30: IK",
+                     "IK of the swing poses (4.24): hand pose out of reach"),
+        _printed_row({**mid, "x": 0.72}, {**ok, "4.30": False, "4.46": False},
+                     "4.30: IPOPT Infeasible_Problem_Detected"),
+        _printed_row({**mid, "x": 0.61}, ok, "verification: finger_acceleration"),
+    ]
+    d = printed_difference(rows)
+    assert d["n"] == 4
+    assert d["no_ik"] == {"grasp_pose": 1, "swing_pose": 1, "share": 0.5}
+    assert d["where_4_30_ran"] == {"n": 2, "4.30": 0.5, "4.44": 1.0, "4.46": 0.5}
+    assert d["after_4_30_failed"] == {"n": 1, "4.44": 1, "4.46": 0}
+    assert d["by_half"]["x"] == {"lower": {"n": 1, "failed_4_30": 0.0},
+                                 "upper": {"n": 3, "failed_4_30": 1.0}}
+    assert d["by_half"]["beta_deg"]["upper"]["n"] == 0
+    lines = describe(d)
+    assert "50.0 % (1 grasp pose, 1 swing pose)" in lines[0]
+    assert "x 0.0 / 100.0 %" in lines[-1] and "beta_deg" not in lines[-1]
+    assert printed_difference([{"pose": mid, "solved": ok}]) is None  # no printed pass
