@@ -9,19 +9,30 @@ for the threads a service starts later (its Zenoh runtime). A child process inhe
 them at its start: the sim's render worker puts itself back to normal priority on any
 CPU (``services.sim.render_worker``), since it is no part of the loop. Where the OS
 refuses (raising priority needs root or ``CAP_SYS_NICE``; a CPU that does not exist) the
-service runs as it is and the outcome says so: :class:`Applied` carries ``ok`` and a
-message that the launcher logs, writes into result.json (``scheduling``) and, when it
-failed, names on the summary's first line. Nothing else changes: the services behave the
-same at any priority.
+service runs as it is and the outcome says so.
+
+Where the kernel groups processes by session for scheduling (``CONFIG_SCHED_AUTOGROUP``,
+``/proc/sys/kernel/sched_autogroup_enabled`` = 1, as on this machine), a thread's
+niceness only weighs against the threads of its own session, and every service is a
+session of its own (the supervisor starts each with a new one): the loop's niceness then
+did nothing against vision, the planner or another shell's benchmark. So the niceness is
+also written to the session's autogroup (``/proc/<pid>/autogroup``), which weighs the
+session against the others.
+
+:class:`Applied` carries ``ok`` and a message that the launcher logs, writes into
+result.json (``scheduling``) and, when it failed, names on the summary's first line.
+Nothing else changes: the services behave the same at any priority.
 """
 
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 __all__ = ["Applied", "LOOP_NICE", "LOOP_SERVICES", "SERVICES", "SchedulingPolicy", "apply",
-           "parse_pins", "realtime_policy", "thread_ids"]
+           "autogroup_nice", "autogroups_enabled", "parse_pins", "realtime_policy",
+           "thread_ids"]
 
 #: niceness of the loop's processes in realtime (-20 highest, 0 normal)
 LOOP_NICE = -10
@@ -54,6 +65,7 @@ class Applied:
     cpus: tuple[int, ...] | None = None  # requested
     nice_observed: int | None = None  # of the main thread, read back
     cpus_observed: tuple[int, ...] | None = None
+    autogroup_nice_observed: int | None = None  # None: no autogroup (or not readable)
     ok: bool = True
     message: str = ""
 
@@ -61,7 +73,9 @@ class Applied:
         return {"nice": self.nice, "nice_observed": self.nice_observed,
                 "cpus": list(self.cpus) if self.cpus is not None else None,
                 "cpus_observed": (list(self.cpus_observed) if self.cpus_observed is not None
-                                  else None), "ok": self.ok, "message": self.message}
+                                  else None),
+                "autogroup_nice_observed": self.autogroup_nice_observed,
+                "ok": self.ok, "message": self.message}
 
 
 def realtime_policy(pins: dict[str, tuple[int, ...]] | None = None,
@@ -91,6 +105,40 @@ def parse_pins(text: str | None) -> dict[str, tuple[int, ...]]:
                                   f"{', '.join(SERVICES)})")
         out[name] = values
     return out
+
+
+def autogroup_nice(pid: int) -> int | None:
+    """The niceness of ``pid``'s session autogroup (``/proc/<pid>/autogroup`` reads
+    ``/autogroup-<id> nice <n>``), None without autogroups."""
+    try:
+        text = Path(f"/proc/{pid}/autogroup").read_text()
+    except OSError:
+        return None
+    parts = text.split()
+    return int(parts[-1]) if len(parts) >= 3 and parts[-2] == "nice" else None
+
+
+def _set_autogroup_nice(pid: int, nice: int) -> str:
+    """Write ``nice`` to ``pid``'s autogroup; '' when done or when the kernel has no
+    autogroups (or does not use them), else what went wrong."""
+    if autogroup_nice(pid) in (None, nice) or not autogroups_enabled():
+        return ""
+    try:
+        Path(f"/proc/{pid}/autogroup").write_text(str(nice))
+    except PermissionError:
+        return (f"autogroup niceness {nice} refused (needs root or CAP_SYS_NICE): the "
+                "session weighs as any other")
+    except OSError as exc:
+        return f"autogroup niceness {nice}: {exc}"
+    return ""
+
+
+def autogroups_enabled() -> bool:
+    """Whether the kernel schedules by session autogroup."""
+    try:
+        return Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1"
+    except OSError:
+        return False
 
 
 def thread_ids(pid: int) -> list[int]:
@@ -129,6 +177,11 @@ def apply(pid: int, service: str, policy: SchedulingPolicy) -> Applied:
         except (OSError, AttributeError) as exc:  # a CPU that does not exist; not Linux
             problems.append(f"CPUs {list(cpus or ())}: {exc}: any CPU")
             break
+    if nice is not None:
+        problem = _set_autogroup_nice(pid, nice)
+        if problem:
+            problems.append(problem)
+    out.autogroup_nice_observed = autogroup_nice(pid)
     try:
         out.nice_observed = os.getpriority(os.PRIO_PROCESS, pid)
         out.cpus_observed = tuple(sorted(os.sched_getaffinity(pid)))

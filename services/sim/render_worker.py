@@ -156,10 +156,18 @@ class InlineRenderer:
 
 
 def _leave_the_loop_scheduling() -> None:
-    """Back to normal priority on any CPU: the worker is started by the sim, whose
-    realtime priority and CPU set (``launcher.scheduling``) are the 1 kHz loop's, not
-    the renderer's. Lowering one's own priority and widening one's own CPU set need no
-    privilege; where the OS refuses, the worker renders as it is."""
+    """Back to normal priority on any CPU, in a session of its own: the worker is
+    started by the sim, whose realtime priority and CPU set (``launcher.scheduling``)
+    are the 1 kHz loop's, not the renderer's, and so is the weight of the sim's session
+    where the kernel schedules by session autogroup (a new session is a new autogroup at
+    normal weight). Lowering one's own priority, widening one's own CPU set and leaving
+    a session need no privilege; where the OS refuses, the worker renders as it is. (The
+    worker then gets no signal of the sim's process group: it ends when the sim closes
+    its end, or dies.)"""
+    try:
+        os.setsid()
+    except OSError:  # already a session leader
+        pass
     try:
         os.setpriority(os.PRIO_PROCESS, 0, 0)
     except OSError:
