@@ -88,8 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-scale", type=float, default=1.0)
     p.add_argument("--camera-rate", type=float, default=10.0, help="[Hz sim time]")
     p.add_argument("--priority", choices=("auto", "off"), default="auto",
-                   help="realtime: run the sim and the controller at a higher priority "
-                        "(needs root or CAP_SYS_NICE; said in the result when refused)")
+                   help="realtime: run the sim, the controller and the planner at a higher "
+                        "priority, their sessions' autogroups too (needs root or "
+                        "CAP_SYS_NICE; said in the result when refused)")
     p.add_argument("--pin", type=parse_pins, default=None, metavar="SERVICE=CPU[+CPU],...",
                    help="CPU affinity per service, e.g. sim=1,controller=1")
     p.add_argument("--render-worker", choices=("auto", "on", "off"), default="auto",

@@ -38,6 +38,10 @@ __all__ = ["Applied", "LOOP_NICE", "LOOP_SERVICES", "SERVICES", "SchedulingPolic
 LOOP_NICE = -10
 #: the processes of the 1 kHz loop
 LOOP_SERVICES = ("sim", "controller")
+#: raised with the loop: the offline plan must arrive within the plan lead, and at
+#: normal weight beside a raised loop (autogroups) it took 5.7-18.5 s of sim time and
+#: missed its start in 3 of 3 realtime episodes (docs/benchmarks.md)
+RAISED_WITH_THE_LOOP = ("planner",)
 #: the services a --pin may name (launcher.processes' table)
 SERVICES = ("sim", "vision", "estimator", "planner", "controller")
 
@@ -80,9 +84,10 @@ class Applied:
 
 def realtime_policy(pins: dict[str, tuple[int, ...]] | None = None,
                     raise_priority: bool = True) -> SchedulingPolicy:
-    """The loop's processes at ``LOOP_NICE`` (unless ``raise_priority`` is off), and the
-    CPU sets of ``pins``."""
-    nice = dict.fromkeys(LOOP_SERVICES, LOOP_NICE) if raise_priority else {}
+    """The loop's processes and the planner at ``LOOP_NICE`` (unless ``raise_priority``
+    is off), and the CPU sets of ``pins``."""
+    nice = (dict.fromkeys((*LOOP_SERVICES, *RAISED_WITH_THE_LOOP), LOOP_NICE)
+            if raise_priority else {})
     return SchedulingPolicy(nice=nice, cpus=dict(pins or {}))
 
 

@@ -49,7 +49,8 @@ def test_pins_are_parsed_and_bad_ones_named() -> None:
     with pytest.raises(SchedulingError, match="no service 'simm'"):
         parse_pins("simm=1")
     policy = realtime_policy({"vision": (0,)})
-    assert policy.nice == {"sim": -10, "controller": -10} and policy.cpus == {"vision": (0,)}
+    assert policy.nice == {"sim": -10, "controller": -10, "planner": -10}
+    assert policy.cpus == {"vision": (0,)}
     assert realtime_policy(raise_priority=False).nice == {}
 
 
@@ -136,6 +137,28 @@ def test_the_launcher_policy_follows_the_mode_and_the_options() -> None:
     lock = scheduling_policy(Namespace(mode="lockstep", pin="sim=0", priority="auto"))
     assert lock.nice == {} and lock.cpus == {"sim": (0,)}
     rt = scheduling_policy(Namespace(mode="realtime", pin=None, priority="auto"))
-    assert rt.nice == {"sim": -10, "controller": -10}
+    assert rt.nice == {"sim": -10, "controller": -10, "planner": -10}
     off = scheduling_policy(Namespace(mode="realtime", pin=None, priority="off"))
     assert off.nice == {} and not off.wants("sim")
+
+
+def test_the_niceness_also_goes_to_the_sessions_autogroup() -> None:
+    """With session autogroups the per-thread niceness weighs only inside the session;
+    apply() writes it to the autogroup of a service that leads its own session."""
+    if not scheduling.autogroups_enabled():
+        pytest.skip("this kernel does not schedule by session autogroup")
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"],
+                            start_new_session=True)
+    try:
+        assert scheduling.autogroup_nice(proc.pid) == 0
+        out = apply(proc.pid, "sim", SchedulingPolicy(nice={"sim": 5}))  # lowering: no root
+        assert out.ok, out.message
+        assert out.autogroup_nice_observed == 5 == scheduling.autogroup_nice(proc.pid)
+        assert out.as_dict()["autogroup_nice_observed"] == 5
+        if os.geteuid() == 0:  # raising needs root
+            out = apply(proc.pid, "sim", SchedulingPolicy(nice={"sim": -10}))
+            assert out.ok and out.autogroup_nice_observed == -10
+    finally:
+        proc.kill()
+        proc.wait()
+    assert scheduling.autogroup_nice(10**9) is None  # no such process
