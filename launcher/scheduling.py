@@ -39,8 +39,8 @@ LOOP_NICE = -10
 #: the processes of the 1 kHz loop
 LOOP_SERVICES = ("sim", "controller")
 #: raised with the loop: the offline plan must arrive within the plan lead, and at
-#: normal weight beside a raised loop (autogroups) it took 5.7-18.5 s of sim time and
-#: missed its start in 3 of 3 realtime episodes (docs/benchmarks.md)
+#: normal weight beside a raised loop (autogroups) it arrived 1.4-3.3 s of sim time
+#: after its start in 3 of 3 realtime episodes (docs/benchmarks.md)
 RAISED_WITH_THE_LOOP = ("planner",)
 #: the services a --pin may name (launcher.processes' table)
 SERVICES = ("sim", "vision", "estimator", "planner", "controller")
