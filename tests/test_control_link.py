@@ -340,3 +340,21 @@ def test_the_real_services_close_the_loop_over_the_link(free_port: int, namespac
                 stop_process(proc)
             for f in logs:
                 f.close()
+
+
+def test_a_restarted_sim_listens_again_over_a_stale_socket(link: ControlLink) -> None:
+    """A sim that died leaves its socket file; the next one removes it and listens."""
+    from common.bus import open_control_link
+
+    link.socket_path.write_text("stale")
+    cleanups: list = []
+    args = argparse.Namespace(run_id="r", control_link=str(link.directory))
+    bus = open_control_link(args, "sim", cleanups)
+    try:
+        assert bus is not None and link.socket_path.exists()
+        assert not link.socket_path.is_file()  # a socket now, not the stale file
+    finally:
+        for cleanup in cleanups:
+            cleanup()
+    assert open_control_link(argparse.Namespace(run_id="r", control_link=None), "sim",
+                             cleanups) is None

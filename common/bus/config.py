@@ -3,8 +3,8 @@
 All keys live under ``<root>/<run_id>/`` (default root ``dyngrasp``). Endpoints are
 explicit (``tcp/127.0.0.1:<port>``) and multicast scouting is off by default; gossip
 stays on so that peers which all connect to one listener also find each other.
-Loopback (or Unix-socket) endpoints only, unless ``allow_remote`` is set. The access-control fields
-are opt-in (see :mod:`common.bus.security`).
+Loopback (or Unix-socket) endpoints only, unless ``allow_remote`` is set. The
+access-control fields are opt-in (see :mod:`common.bus.security`).
 """
 
 from __future__ import annotations

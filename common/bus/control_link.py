@@ -98,8 +98,6 @@ class ControlLink:
                                  f"longer than {MAX_SOCKET_PATH} characters (a Unix "
                                  "socket's limit); set TMPDIR to a shorter directory")
         if service == "sim":
-            if self.socket_path.exists():  # a socket left by an earlier sim of this run
-                self.socket_path.unlink()
             return BusConfig(run_id=run_id, source="sim", listen=(self.endpoint,),
                              mode="peer", gossip=False,
                              dictionary_file=str(self.dictionary_file),
@@ -142,6 +140,8 @@ def open_control_link(args: argparse.Namespace, service: str,
     config = control_link_config(args, service)
     if config is None:
         return None
+    if service == "sim":  # a socket left by an earlier sim of this run (a restart)
+        ControlLink(Path(args.control_link)).socket_path.unlink(missing_ok=True)
     link = Bus(config)
     cleanups.append(link.close)
     return link
