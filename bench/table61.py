@@ -54,7 +54,9 @@ def printed_difference(rows: list[dict]) -> dict | None:
     for name, middle in HALVES.items():
         halves = {"lower": [], "upper": []}
         for row in rows:
-            halves["lower" if row["pose"][name] < middle else "upper"].append(row["printed"])
+            if "pose" in row:  # (a row without its pose draw counts in no half)
+                side = "lower" if row["pose"][name] < middle else "upper"
+                halves[side].append(row["printed"])
         by_half[name] = {side: {"n": len(ps), "failed_4_30": (
             sum(not p["solved"]["4.30"] for p in ps) / len(ps) if ps else None)}
             for side, ps in halves.items()}

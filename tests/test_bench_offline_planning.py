@@ -210,3 +210,5 @@ def test_the_printed_difference_splits_the_failures_by_class() -> None:
     assert "50.0 % (1 grasp pose, 1 swing pose)" in lines[0]
     assert "x 0.0 / 100.0 %" in lines[-1] and "beta_deg" not in lines[-1]
     assert printed_difference([{"pose": mid, "solved": ok}]) is None  # no printed pass
+    no_pose = printed_difference([{"printed": r["printed"]} for r in rows])
+    assert no_pose["by_half"]["x"]["lower"]["n"] == 0 and no_pose["no_ik"]["share"] == 0.5
