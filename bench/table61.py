@@ -7,7 +7,8 @@ configuration reaches its grasp pose (4.10) or a swing pose (4.24), and then (4.
 (4.46) have nothing to start from. So its rates split into:
 
 * ``no_ik``: the poses whose printed grasp has no IK (the grasp pose, or a later swing
-  pose): (4.30), (4.44) and (4.46) never ran there;
+  pose), and ``not_in_view``: the object outside the image at the start pose ((4.44)
+  infeasible at k = 0, the plan stops first): (4.30), (4.44) and (4.46) never ran there;
 * ``where_4_30_ran``: the three robot problems' rates over the other poses;
 * ``after_4_30_failed``: (4.44) and (4.46) over the poses where (4.30) ran and IPOPT
   failed (attempted from its last iterate, as the thesis did);
@@ -28,8 +29,13 @@ ROBOT_PROBLEMS = ("4.30", "4.44", "4.46")
 
 
 def _no_ik(printed: dict) -> str | None:
-    """'grasp_pose' or 'swing_pose' when the printed pass found no IK for (4.30)."""
-    if printed.get("cause") != "4.30: IK":
+    """Why the printed pass did not run (4.30): 'grasp_pose' or 'swing_pose' (no IK),
+    'not_in_view' (the object outside the image at the start, (4.44) infeasible at
+    k = 0, so the plan stops before (4.30)); None when it ran."""
+    cause = printed.get("cause")
+    if cause == "4.44: object not in the image at k = 0":
+        return "not_in_view"
+    if cause != "4.30: IK":
         return None
     return "grasp_pose" if "grasp pose" in (printed.get("reason") or "") else "swing_pose"
 
@@ -64,7 +70,8 @@ def printed_difference(rows: list[dict]) -> dict | None:
         "n": n,
         "no_ik": {"grasp_pose": kinds.count("grasp_pose"),
                   "swing_pose": kinds.count("swing_pose"),
-                  "share": (n - len(ran)) / n},
+                  "share": (kinds.count("grasp_pose") + kinds.count("swing_pose")) / n},
+        "not_in_view": kinds.count("not_in_view"),
         "where_4_30_ran": _rates(ran),
         "after_4_30_failed": {"n": len(failed),
                               "4.44": sum(p["solved"]["4.44"] for p in failed),
@@ -77,8 +84,9 @@ def describe(d: dict) -> list[str]:
     """The report's lines of :func:`printed_difference`."""
     ran, no_ik, after = d["where_4_30_ran"], d["no_ik"], d["after_4_30_failed"]
     out = [f"printed pass, no IK for its grasp: {100 * no_ik['share']:.1f} % "
-           f"({no_ik['grasp_pose']} grasp pose, {no_ik['swing_pose']} swing pose): (4.30), "
-           "(4.44), (4.46) not attempted there",
+           f"({no_ik['grasp_pose']} grasp pose, {no_ik['swing_pose']} swing pose), object "
+           f"not in the image at k = 0: {d['not_in_view']}: (4.30), (4.44), (4.46) not "
+           "attempted there",
            "printed pass where (4.30) ran (n = {}): (4.30) {}, (4.44) {}, (4.46) {}".format(
                ran["n"], *(f"{100 * ran[p]:.1f} %" if ran[p] is not None else "-"
                            for p in ROBOT_PROBLEMS)),

@@ -197,18 +197,21 @@ def test_the_printed_difference_splits_the_failures_by_class() -> None:
         _printed_row({**mid, "x": 0.72}, {**ok, "4.30": False, "4.46": False},
                      "4.30: IPOPT Infeasible_Problem_Detected"),
         _printed_row({**mid, "x": 0.61}, ok, "verification: finger_acceleration"),
+        _printed_row({**mid, "x": 0.62}, {**no_robot, "4.30": False},
+                     "4.44: object not in the image at k = 0"),
     ]
     d = printed_difference(rows)
-    assert d["n"] == 4
-    assert d["no_ik"] == {"grasp_pose": 1, "swing_pose": 1, "share": 0.5}
+    assert d["n"] == 5 and d["not_in_view"] == 1
+    assert d["no_ik"] == {"grasp_pose": 1, "swing_pose": 1, "share": 0.4}
     assert d["where_4_30_ran"] == {"n": 2, "4.30": 0.5, "4.44": 1.0, "4.46": 0.5}
     assert d["after_4_30_failed"] == {"n": 1, "4.44": 1, "4.46": 0}
-    assert d["by_half"]["x"] == {"lower": {"n": 1, "failed_4_30": 0.0},
+    assert d["by_half"]["x"] == {"lower": {"n": 2, "failed_4_30": 0.5},
                                  "upper": {"n": 3, "failed_4_30": 1.0}}
     assert d["by_half"]["beta_deg"]["upper"]["n"] == 0
     lines = describe(d)
-    assert "50.0 % (1 grasp pose, 1 swing pose)" in lines[0]
-    assert "x 0.0 / 100.0 %" in lines[-1] and "beta_deg" not in lines[-1]
+    assert "40.0 % (1 grasp pose, 1 swing pose), object not in the image at k = 0: 1" \
+        in lines[0]
+    assert "x 50.0 / 100.0 %" in lines[-1] and "beta_deg" not in lines[-1]
     assert printed_difference([{"pose": mid, "solved": ok}]) is None  # no printed pass
     no_pose = printed_difference([{"printed": r["printed"]} for r in rows])
-    assert no_pose["by_half"]["x"]["lower"]["n"] == 0 and no_pose["no_ik"]["share"] == 0.5
+    assert no_pose["by_half"]["x"]["lower"]["n"] == 0 and no_pose["no_ik"]["share"] == 0.4
