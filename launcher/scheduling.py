@@ -123,10 +123,10 @@ def autogroup_nice(pid: int) -> int | None:
     return int(parts[-1]) if len(parts) >= 3 and parts[-2] == "nice" else None
 
 
-def _set_autogroup_nice(pid: int, nice: int) -> str:
-    """Write ``nice`` to ``pid``'s autogroup; '' when done or when the kernel has no
-    autogroups (or does not use them), else what went wrong."""
-    if autogroup_nice(pid) in (None, nice) or not autogroups_enabled():
+def _set_autogroup_nice(pid: int, nice: int, current: int | None) -> str:
+    """Write ``nice`` to ``pid``'s autogroup (now at ``current``, None: none); '' when
+    done or when there is nothing to do, else what went wrong."""
+    if current in (None, nice) or not autogroups_enabled():
         return ""
     try:
         Path(f"/proc/{pid}/autogroup").write_text(str(nice))
@@ -182,11 +182,14 @@ def apply(pid: int, service: str, policy: SchedulingPolicy) -> Applied:
         except (OSError, AttributeError) as exc:  # a CPU that does not exist; not Linux
             problems.append(f"CPUs {list(cpus or ())}: {exc}: any CPU")
             break
+    group = autogroup_nice(pid)
     if nice is not None:
-        problem = _set_autogroup_nice(pid, nice)
+        problem = _set_autogroup_nice(pid, nice, group)
         if problem:
             problems.append(problem)
-    out.autogroup_nice_observed = autogroup_nice(pid)
+        elif group not in (None, nice) and autogroups_enabled():
+            group = nice  # written
+    out.autogroup_nice_observed = group
     try:
         out.nice_observed = os.getpriority(os.PRIO_PROCESS, pid)
         out.cpus_observed = tuple(sorted(os.sched_getaffinity(pid)))

@@ -145,8 +145,8 @@ def test_the_launcher_policy_follows_the_mode_and_the_options() -> None:
 def test_the_niceness_also_goes_to_the_sessions_autogroup() -> None:
     """With session autogroups the per-thread niceness weighs only inside the session;
     apply() writes it to the autogroup of a service that leads its own session."""
-    if not scheduling.autogroups_enabled():
-        pytest.skip("this kernel does not schedule by session autogroup")
+    if not scheduling.autogroups_enabled():  # the fallback has its own test below
+        pytest.skip("this kernel does not schedule by session autogroup: nothing to write")
     proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"],
                             start_new_session=True)
     try:
@@ -162,3 +162,22 @@ def test_the_niceness_also_goes_to_the_sessions_autogroup() -> None:
         proc.kill()
         proc.wait()
     assert scheduling.autogroup_nice(10**9) is None  # no such process
+
+
+def test_without_autogroups_nothing_is_written(monkeypatch) -> None:
+    """Where the kernel does not schedule by autogroup, apply() leaves the session's
+    autogroup as it is and reports ok (the per-thread niceness still applies)."""
+    monkeypatch.setattr(scheduling, "autogroups_enabled", lambda: False)
+    written: list = []
+    monkeypatch.setattr(scheduling.Path, "write_text",
+                        lambda self, text: written.append((self, text)))
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"],
+                            start_new_session=True)
+    try:
+        out = apply(proc.pid, "sim", SchedulingPolicy(nice={"sim": 5}))
+        assert out.ok, out.message
+        assert written == []
+        assert out.nice_observed == 5  # the threads' niceness still set
+    finally:
+        proc.kill()
+        proc.wait()

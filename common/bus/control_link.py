@@ -123,25 +123,32 @@ class ControlLink:
         return ("--control-link", str(self.directory))
 
 
-def control_link_config(args: argparse.Namespace, service: str) -> BusConfig | None:
-    """The link session of ``service`` from its ``--control-link DIR``, None without."""
+def _link_of(args: argparse.Namespace) -> ControlLink | None:
+    """The link of ``--control-link DIR``, None without."""
     directory = getattr(args, "control_link", None)
     if directory is None:
         return None
     if not Path(directory).is_dir():
         raise BusConfigError(f"--control-link {directory!r} is not a directory")
-    return ControlLink(Path(directory)).bus_config(args.run_id, service)
+    return ControlLink(Path(directory))
+
+
+def control_link_config(args: argparse.Namespace, service: str) -> BusConfig | None:
+    """The link session of ``service`` from its ``--control-link DIR``, None without."""
+    link = _link_of(args)
+    return None if link is None else link.bus_config(args.run_id, service)
 
 
 def open_control_link(args: argparse.Namespace, service: str,
                       cleanups: list[Callable[[], None]]) -> Bus | None:
     """The open link session of ``service`` (closed by ``cleanups``), None without
     ``--control-link``."""
-    config = control_link_config(args, service)
-    if config is None:
+    link = _link_of(args)
+    if link is None:
         return None
+    config = link.bus_config(args.run_id, service)
     if service == "sim":  # a socket left by an earlier sim of this run (a restart)
-        ControlLink(Path(args.control_link)).socket_path.unlink(missing_ok=True)
-    link = Bus(config)
-    cleanups.append(link.close)
-    return link
+        link.socket_path.unlink(missing_ok=True)
+    bus = Bus(config)
+    cleanups.append(bus.close)
+    return bus
